@@ -1,0 +1,1 @@
+"""koopgait fusion stages (see DESIGN.md)."""

@@ -1,0 +1,1 @@
+"""koopgait learning stages (see DESIGN.md)."""

@@ -1,0 +1,1 @@
+"""koopgait perception stages (see DESIGN.md)."""

@@ -1,0 +1,220 @@
+"""Frozen records passed between stages. Units and frames are in the field names; shapes in docstrings.
+
+Arrays inside records are made read-only, so a stage cannot mutate what it was given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+ACTIVITIES = ("walking", "standing", "sitting", "standing_up", "sitting_down")
+"""Activity names; an activity code is the index in this tuple, -1 where unknown."""
+TESTS = ("10mwt", "tug", "5xsts", "gait4m", "fga", "free")
+IMU_SENSORS = ("r_thigh", "r_shank", "l_thigh", "l_shank")
+SENSOR_LINK = {"r_thigh": 1, "r_shank": 2, "l_thigh": 4, "l_shank": 5}
+"""Link index (pipeline.skeleton.LINKS) each IMU is strapped to."""
+FEET = ("r", "l")
+GAIT_EVENT_KINDS = ("heel_strike", "toe_off")
+
+
+def _freeze(record) -> None:
+    for f in fields(record):
+        value = getattr(record, f.name)
+        if isinstance(value, np.ndarray):
+            value.flags.writeable = False
+
+
+class _Frozen:
+    def __post_init__(self):
+        _freeze(self)
+
+
+@dataclass(frozen=True)
+class CameraIntrinsics(_Frozen):
+    """Pinhole intrinsics of one image stream (pixels)."""
+
+    width_px: int
+    height_px: int
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 3x3 camera matrix K."""
+        return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
+
+    def project(self, p_camera_m: np.ndarray) -> np.ndarray:
+        """Pixel coordinates (..., 2) of points in the optical frame (..., 3) (x right, y down, z forward)."""
+        p = np.asarray(p_camera_m, dtype=float)
+        z = p[..., 2]
+        return np.stack([self.fx_px * p[..., 0] / z + self.cx_px, self.fy_px * p[..., 1] / z + self.cy_px], -1)
+
+    def back_project(self, uv_px: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+        """Points in the optical frame (..., 3) from pixels (..., 2) and depth along the optical axis (...)."""
+        uv = np.asarray(uv_px, dtype=float)
+        z = np.asarray(depth_m, dtype=float)
+        x = (uv[..., 0] - self.cx_px) / self.fx_px * z
+        y = (uv[..., 1] - self.cy_px) / self.fy_px * z
+        return np.stack([x, y, z], -1)
+
+
+@dataclass(frozen=True)
+class CameraPose(_Frozen):
+    """Rigid camera-to-world transform: p_world = R_world_camera p_camera + t_world_camera_m."""
+
+    R_world_camera: np.ndarray
+    """(3, 3) rotation, camera optical frame (x right, y down, z forward) to world (z up)."""
+    t_world_camera_m: np.ndarray
+    """(3,) camera centre in the world frame."""
+
+    def to_camera(self, p_world_m: np.ndarray) -> np.ndarray:
+        """World points (..., 3) in the camera optical frame (..., 3)."""
+        return (np.asarray(p_world_m, dtype=float) - self.t_world_camera_m) @ self.R_world_camera
+
+    def to_world(self, p_camera_m: np.ndarray) -> np.ndarray:
+        """Camera points (..., 3) in the world frame (..., 3)."""
+        return np.asarray(p_camera_m, dtype=float) @ self.R_world_camera.T + self.t_world_camera_m
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """The 4x4 homogeneous camera-to-world matrix."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R_world_camera, self.t_world_camera_m
+        return T
+
+
+@dataclass(frozen=True)
+class ImuPlacement(_Frozen):
+    """Where an IMU is strapped, and (when known) how it is rotated relative to its link."""
+
+    sensor: str
+    link: int
+    R_link_sensor: np.ndarray | None = None
+    """(3, 3) sensor-to-link rotation; None when unknown (fusion calibrates it from the recording)."""
+
+
+@dataclass(frozen=True)
+class ImuStream(_Frozen):
+    """One IMU's samples in its own frame and on its own clock."""
+
+    sensor: str
+    t_s: np.ndarray
+    """(N,) sample times, strictly increasing."""
+    gyro_rad_s: np.ndarray
+    """(N, 3) angular rate."""
+    acc_m_s2: np.ndarray
+    """(N, 3) specific force, gravity included (reads +9.81 up when at rest)."""
+
+
+@dataclass(frozen=True)
+class JointTrack(_Frozen):
+    """Joint trajectories in the motion CSV format (DESIGN.md): world frame, z up, metres."""
+
+    t_s: np.ndarray
+    """(T,) strictly increasing."""
+    joints_world_m: np.ndarray
+    """(T, 7, 3); NaN where missing."""
+    activity: np.ndarray
+    """(T,) int8 activity codes (index into ACTIVITIES), -1 where unknown."""
+
+    @property
+    def has_activity(self) -> bool:
+        return bool(np.any(self.activity >= 0))
+
+
+@dataclass(frozen=True)
+class Contacts(_Frozen):
+    """Foot contact flags."""
+
+    t_s: np.ndarray
+    """(T,)"""
+    contact: np.ndarray
+    """(T, 2) bool: right, left foot on the floor."""
+
+
+@dataclass(frozen=True)
+class GaitEvents(_Frozen):
+    """Heel strikes and toe-offs, in time order."""
+
+    t_s: np.ndarray
+    """(E,)"""
+    foot: np.ndarray
+    """(E,) 'r' or 'l'."""
+    kind: np.ndarray
+    """(E,) 'heel_strike' or 'toe_off'."""
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth shipped with a recording (simulated, or mocap)."""
+
+    joints: JointTrack
+    contacts: Contacts | None = None
+    events: GaitEvents | None = None
+
+
+@dataclass(frozen=True)
+class Keypoints2D(_Frozen):
+    """2-D keypoints of the tracked person mapped to the 7 joints, in the depth image's pixels."""
+
+    t_s: np.ndarray
+    """(F,)"""
+    uv_px: np.ndarray
+    """(F, 7, 2); NaN where the detector missed the joint."""
+    confidence: np.ndarray
+    """(F, 7) in [0, 1]; 0 where missed."""
+
+
+@dataclass(frozen=True)
+class RecordingMeta(_Frozen):
+    """Everything recording.yaml holds."""
+
+    id: str
+    test: str
+    participant: str
+    depth_intrinsics: CameraIntrinsics
+    camera_pose: CameraPose
+    imus: tuple[ImuPlacement, ...]
+    color_intrinsics: CameraIntrinsics | None = None
+    imu_clock_offset_s: float = 0.0
+    """t_camera = t_imu + offset, where known (0 when unknown: perception estimates it)."""
+    depth_scale_m: float = 0.001
+    """Metres per depth PNG count."""
+    keypoints_in: str = "depth"
+    """Which image the keypoint pixels refer to: 'depth' (aligned) or 'color'."""
+    course: dict = field(default_factory=dict)
+    """Test geometry in metres (e.g. 10MWT timed zone); informational."""
+    version: int = 1
+
+
+@dataclass(frozen=True)
+class Recording(_Frozen):
+    """A loaded, validated recording folder. Depth frames are read on demand."""
+
+    path: Path
+    meta: RecordingMeta
+    depth_t_s: np.ndarray
+    """(F,) camera frame times."""
+    depth_files: tuple[Path, ...]
+    keypoints: Keypoints2D | None
+    imu: tuple[ImuStream, ...]
+    truth: Truth | None = None
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.depth_t_s)
+
+    def depth_m(self, index: int) -> np.ndarray:
+        """Depth frame `index` in metres (H, W) float32, 0 where invalid."""
+        from pipeline.recording import read_depth_png
+
+        counts = read_depth_png(self.depth_files[index], self.meta.depth_intrinsics)
+        return counts.astype(np.float32) * np.float32(self.meta.depth_scale_m)
+
+    def imu_stream(self, sensor: str) -> ImuStream | None:
+        return next((s for s in self.imu if s.sensor == sensor), None)
