@@ -1,0 +1,35 @@
+# The two commands of the README: `make demo` (simulate a 10 m walk test and process it) and `make test`.
+# Both do all set-up on a fresh machine: the system library libusb-1.0-0 (needed by open3d), a virtual
+# environment in .venv and the pinned Python dependencies.
+
+PYTHON ?= python3
+VENV ?= .venv
+OUT ?= out/demo
+BIN := $(VENV)/bin
+
+.PHONY: setup demo test clean
+
+setup: $(VENV)/.installed
+
+$(VENV)/.installed: setup.cfg pyproject.toml
+	@if ! /sbin/ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
+	  echo "installing the system library libusb-1.0-0"; \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; elif command -v sudo >/dev/null; then SUDO=sudo; else \
+	    echo "koopgait needs libusb-1.0-0: run 'apt-get install libusb-1.0-0' as root" >&2; exit 1; fi; \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null; fi
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+demo: setup
+	rm -rf $(OUT)
+	$(BIN)/koopgait simulate --test 10mwt --participant 1 --seed 0 --out $(OUT)/recording
+	$(BIN)/koopgait inspect $(OUT)/recording --figure $(OUT)/overview.png
+	@echo "demo output: $(OUT)/recording (the simulated recording) and $(OUT)/overview.png"
+
+test: setup
+	$(BIN)/python -m pytest -q
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

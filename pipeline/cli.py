@@ -1,0 +1,107 @@
+"""The `koopgait` command line: parse, load, call, write. The work lives in the stage modules.
+
+Heavy libraries are imported inside the subcommands, so `koopgait --help` is instant.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from pipeline import __version__
+from pipeline.errors import InputError, run_cli
+
+TESTS_HELP = "10mwt (10 m walk), tug (Timed Up and Go), 5xsts (five-times sit-to-stand), gait4m, free"
+
+
+def _distances(text: str) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated metres, found {text!r}") from None
+    if not values or min(values) <= 0:
+        raise argparse.ArgumentTypeError(f"expected positive distances in metres, found {text!r}")
+    return values
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="koopgait", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"koopgait {__version__}")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    sim = sub.add_parser("simulate", help="simulate a clinical recording (IMUs, D435 depth, keypoints, truth)")
+    source = sim.add_mutually_exclusive_group(required=True)
+    source.add_argument("--test", choices=("10mwt", "tug", "5xsts", "gait4m", "free"), help=TESTS_HELP)
+    source.add_argument("--motion", type=Path, metavar="FILE.csv",
+                        help="drive the sensors from a motion CSV (DESIGN.md format) instead")
+    source.add_argument("--scene", choices=("wall",), help="wall: flat-wall frames for depth-noise calibration")
+    sim.add_argument("--participant", type=int, default=1, help="participant number (body and gait; default 1)")
+    sim.add_argument("--seed", type=int, default=0, help="seed of every random draw (default 0)")
+    sim.add_argument("--out", type=Path, required=True, help="recording folder to write")
+    sim.add_argument("--rig", type=Path, help="rig YAML placing the camera (camera: position_m, yaw_deg, pitch_deg)")
+    sim.add_argument("--distances", type=_distances, default=[1, 2, 3, 4, 5, 6, 7, 8, 9, 10],
+                     help="wall scene: comma-separated wall distances in metres (default 1,...,10)")
+    sim.add_argument("--frames-per-distance", type=int, default=5, help="wall scene: frames per distance")
+    _config_args(sim)
+    sim.add_argument("--overwrite", action="store_true", help="replace an existing recording folder")
+    sim.set_defaults(func=cmd_simulate)
+
+    ins = sub.add_parser("inspect", help="validate a recording and summarise it")
+    ins.add_argument("recording", type=Path)
+    ins.add_argument("--figure", type=Path, help="also write an overview PNG (depth frame, keypoints, truth)")
+    ins.set_defaults(func=cmd_inspect)
+    return parser
+
+
+def _config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, help="config YAML (default: configs/default.yaml)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value, e.g. simulator.camera.subpixel_px=0.1 (repeatable)")
+
+
+def cmd_simulate(args: argparse.Namespace) -> int:
+    from pipeline.config import load_config
+    from pipeline.simulator.recorder import simulate_recording, simulate_wall
+
+    config = load_config(args.config, args.set).simulator
+    progress = sys.stderr.isatty()
+    if args.scene == "wall":
+        if args.frames_per_distance < 1:
+            raise InputError(None, "--frames-per-distance must be at least 1")
+        summary = simulate_wall(args.out, args.distances, args.frames_per_distance, args.seed, config,
+                                overwrite=args.overwrite, progress=progress)
+    else:
+        if args.participant < 0:
+            raise InputError(None, f"--participant must be >= 0, found {args.participant}")
+        summary = simulate_recording(args.out, args.test, args.participant, args.seed, config,
+                                     motion_csv=args.motion, rig=args.rig, overwrite=args.overwrite,
+                                     progress=progress)
+    print(f"wrote {summary.path}: {summary.n_frames} depth frames over {summary.duration_s:.1f} s, "
+          f"{summary.n_imu_samples} IMU samples")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from pipeline.summary import describe, overview_figure
+    from pipeline.recording import load_recording
+
+    recording = load_recording(args.recording)
+    print(describe(recording))
+    if args.figure is not None:
+        overview_figure(recording, args.figure)
+        print(f"figure: {args.figure}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
+                        format="%(levelname)s %(name)s: %(message)s")
+    return run_cli(lambda: args.func(args), args.debug)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,976 @@
+"""Recording-folder io: the canonical on-disk format (DESIGN.md "The recording").
+
+Readers validate at the boundary: every problem is one `RecordingError` that names the file and says what
+was expected and what was found. CSV rows are numbered as in a spreadsheet (the header is row 1).
+Writers turn records into files the readers accept; `RecordingWriter` assembles a whole folder in a
+temporary sibling and renames it into place only once it loads back cleanly.
+
+    recording.yaml                   RecordingMeta (read_meta / write_meta)
+    depth/frames.csv                 index,t_s (read_frames_csv / write_frames_csv)
+    depth/NNNNNN.png                 uint16 depth counts, 0 = invalid (read_depth_png / write_depth_png)
+    keypoints/NNNNNN_keypoints.json  OpenPose BODY_25 or COCO-18 (read_openpose_json / write_openpose_json)
+    keypoints.csv                    alternative: index,t_s,{joint}_u,{joint}_v,{joint}_conf
+    imu.csv                          t_s,sensor,gyro_x..z (rad/s),acc_x..z (m/s^2), long format
+    truth/joints.csv                 motion CSV (read_motion_csv / write_motion_csv)
+    truth/contacts.csv               t_s,r_contact,l_contact
+    truth/events.csv                 t_s,foot,event
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import os
+import shutil
+import uuid
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from pipeline.errors import InputError, NotImplementedStageError, RecordingError
+from pipeline.records import (
+    ACTIVITIES,
+    FEET,
+    GAIT_EVENT_KINDS,
+    IMU_SENSORS,
+    TESTS,
+    CameraIntrinsics,
+    CameraPose,
+    Contacts,
+    GaitEvents,
+    ImuPlacement,
+    ImuStream,
+    JointTrack,
+    Keypoints2D,
+    Recording,
+    RecordingMeta,
+    Truth,
+)
+from pipeline.skeleton import BODY25, COCO18, JOINTS, LINK_NAMES, N_JOINTS
+
+log = logging.getLogger(__name__)
+
+META_VERSION = 1
+"""The recording.yaml version this module reads and writes."""
+META_FILE = "recording.yaml"
+FRAMES_FILE = "depth/frames.csv"
+KEYPOINTS_DIR = "keypoints"
+KEYPOINTS_CSV = "keypoints.csv"
+IMU_FILE = "imu.csv"
+JOINTS_FILE = "truth/joints.csv"
+CONTACTS_FILE = "truth/contacts.csv"
+EVENTS_FILE = "truth/events.csv"
+CAMERA_FILES = ("camera.bag", "camera.db3")
+
+KEYPOINT_LAYOUTS = {25: BODY25, 18: COCO18}
+"""OpenPose keypoint count -> keypoint index of each of the 7 joints."""
+ROTATION_TOLERANCE = 1e-6
+KEYPOINT_TIME_TOLERANCE_S = 1e-3
+"""keypoints.csv t_s may differ this much from depth/frames.csv (rounding in the CSV)."""
+ACC_G_UNITS_RANGE = (0.5, 2.0)
+"""A median |acc| in this range means the file is in g, not m/s^2."""
+ACC_PLAUSIBLE_RANGE_M_S2 = (4.0, 20.0)
+"""Median |acc| of a body-worn IMU with gravity included lies well inside this range."""
+GYRO_MAX_RAD_S = 35.0
+"""2000 deg/s, the full scale of common MEMS gyros: a p99 above it means deg/s."""
+
+TIME_FORMAT = "{:.6f}"
+VALUE_FORMAT = "{:.9g}"
+
+FRAME_COLUMNS = ("index", "t_s")
+IMU_AXES = ("x", "y", "z")
+IMU_COLUMNS = ("t_s", "sensor", *(f"gyro_{a}" for a in IMU_AXES), *(f"acc_{a}" for a in IMU_AXES))
+JOINT_COLUMNS = tuple(f"{joint}_{axis}" for joint in JOINTS for axis in ("x", "y", "z"))
+MOTION_COLUMNS = ("t_s", *JOINT_COLUMNS)
+ACTIVITY_COLUMN = "activity"
+CONTACT_COLUMNS = ("t_s", *(f"{foot}_contact" for foot in FEET))
+EVENT_COLUMNS = ("t_s", "foot", "event")
+KEYPOINT_COLUMNS = ("index", "t_s", *(f"{joint}_{c}" for joint in JOINTS for c in ("u", "v", "conf")))
+
+
+def depth_png_name(index: int) -> str:
+    """File name of depth frame `index` inside depth/."""
+    return f"{index:06d}.png"
+
+
+def keypoints_json_name(index: int) -> str:
+    """File name of the OpenPose output for frame `index` inside keypoints/."""
+    return f"{index:06d}_keypoints.json"
+
+
+# --------------------------------------------------------------------------------------------------
+# recording.yaml
+
+
+def _plain(value):
+    """Plain YAML-safe data: numpy arrays and scalars become lists and Python numbers."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _meta_to_dict(meta: RecordingMeta) -> dict:
+    def intrinsics(c: CameraIntrinsics) -> dict:
+        return {f.name: getattr(c, f.name) for f in fields(c)}
+
+    def placement(p: ImuPlacement) -> dict:
+        entry = {"link": LINK_NAMES[p.link]}
+        if p.R_link_sensor is not None:
+            entry["R_link_sensor"] = p.R_link_sensor
+        return entry
+
+    data = {"version": meta.version, "id": meta.id, "test": meta.test, "participant": meta.participant,
+            "depth_intrinsics": intrinsics(meta.depth_intrinsics)}
+    if meta.color_intrinsics is not None:
+        data["color_intrinsics"] = intrinsics(meta.color_intrinsics)
+    data["camera_to_world"] = {"R_world_camera": meta.camera_pose.R_world_camera,
+                               "t_world_camera_m": meta.camera_pose.t_world_camera_m}
+    data["imus"] = {p.sensor: placement(p) for p in meta.imus}
+    data["imu_clock_offset_s"] = meta.imu_clock_offset_s
+    data["depth_scale_m"] = meta.depth_scale_m
+    data["keypoints_in"] = meta.keypoints_in
+    data["course"] = meta.course
+    return _plain(data)
+
+
+@dataclass(frozen=True)
+class _YamlChecker:
+    """Typed access to the values of one YAML file; every failure names the file and the key."""
+
+    path: Path
+
+    def error(self, where: str, problem: str) -> RecordingError:
+        return RecordingError(self.path, f"{where}: {problem}" if where else problem)
+
+    def mapping(self, value, where: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict:
+        if not isinstance(value, dict):
+            raise self.error(where, f"expected a mapping, found {value!r}")
+        valid = (*required, *optional)
+        prefix = f"{where}." if where else ""
+        unknown = [k for k in value if k not in valid]
+        if unknown:
+            raise self.error("", f"unknown key {prefix}{unknown[0]}; valid keys here: {', '.join(valid)}")
+        missing = [k for k in required if k not in value]
+        if missing:
+            raise self.error("", f"missing key {prefix}{missing[0]}; required here: {', '.join(required)}")
+        return value
+
+    def number(self, value, where: str) -> float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise self.error(where, f"expected a finite number, found {value!r}")
+        return float(value)
+
+    def positive(self, value, where: str) -> float:
+        number = self.number(value, where)
+        if number <= 0:
+            raise self.error(where, f"expected a positive number, found {value!r}")
+        return number
+
+    def integer(self, value, where: str, minimum: int | None = None) -> int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise self.error(where, f"expected an integer, found {value!r}")
+        if minimum is not None and value < minimum:
+            raise self.error(where, f"expected an integer >= {minimum}, found {value}")
+        return value
+
+    def text(self, value, where: str) -> str:
+        if not isinstance(value, str) or not value.strip():
+            hint = " (quote it in the YAML)" if isinstance(value, (int, float)) else ""
+            raise self.error(where, f"expected non-empty text, found {value!r}{hint}")
+        return value
+
+    def choice(self, value, where: str, valid: Sequence[str]) -> str:
+        if value not in valid:
+            raise self.error(where, f"{value!r} is not one of {', '.join(valid)}")
+        return value
+
+    def array(self, value, where: str, shape: tuple[int, ...]) -> np.ndarray:
+        expected = f"{shape[0]} finite numbers" if len(shape) == 1 else f"a {'x'.join(map(str, shape))} matrix"
+        try:
+            array = np.asarray(value, dtype=float)
+        except (TypeError, ValueError):
+            array = None
+        if array is None or array.shape != shape or not np.all(np.isfinite(array)):
+            raise self.error(where, f"expected {expected} (nested lists of finite numbers), found {value!r}")
+        return array
+
+    def rotation(self, value, where: str) -> np.ndarray:
+        R = self.array(value, where, (3, 3))
+        orthonormality = float(np.max(np.abs(R.T @ R - np.eye(3))))
+        det = float(np.linalg.det(R))
+        if orthonormality > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+            raise self.error(where, f"not a proper rotation: max |R^T R - I| = {orthonormality:.2g}, "
+                                    f"det = {det:.6g}; expected orthonormal with det +1 "
+                                    f"(tolerance {ROTATION_TOLERANCE:g})")
+        return R
+
+    def intrinsics(self, value, where: str) -> CameraIntrinsics:
+        names = [f.name for f in fields(CameraIntrinsics)]
+        data = self.mapping(value, where, names)
+        width = self.integer(data["width_px"], f"{where}.width_px", minimum=1)
+        height = self.integer(data["height_px"], f"{where}.height_px", minimum=1)
+        fx = self.positive(data["fx_px"], f"{where}.fx_px")
+        fy = self.positive(data["fy_px"], f"{where}.fy_px")
+        cx, cy = self.number(data["cx_px"], f"{where}.cx_px"), self.number(data["cy_px"], f"{where}.cy_px")
+        for name, centre, size in (("cx_px", cx, width), ("cy_px", cy, height)):
+            if not 0.0 <= centre <= size:
+                raise self.error(f"{where}.{name}", f"principal point {centre:g} lies outside the image "
+                                                    f"(expected 0..{size})")
+        return CameraIntrinsics(width, height, fx, fy, cx, cy)
+
+    def camera_pose(self, value, where: str) -> CameraPose:
+        if isinstance(value, dict):
+            data = self.mapping(value, where, ("R_world_camera", "t_world_camera_m"))
+            R = self.rotation(data["R_world_camera"], f"{where}.R_world_camera")
+            t = self.array(data["t_world_camera_m"], f"{where}.t_world_camera_m", (3,))
+            return CameraPose(R, t)
+        T = self.array(value, f"{where} (a 4x4 matrix, or R_world_camera and t_world_camera_m)", (4, 4))
+        if np.max(np.abs(T[3] - [0.0, 0.0, 0.0, 1.0])) > ROTATION_TOLERANCE:
+            raise self.error(where, f"last row of the 4x4 matrix is {T[3].tolist()}; expected [0, 0, 0, 1]")
+        return CameraPose(self.rotation(T[:3, :3], f"{where} rotation block"), T[:3, 3].copy())
+
+    def placement(self, sensor: str, value, where: str) -> ImuPlacement:
+        self.choice(sensor, where, IMU_SENSORS)
+        if isinstance(value, str):
+            value = {"link": value}
+        data = self.mapping(value, where, ("link",), ("R_link_sensor",))
+        link = self.choice(data["link"], f"{where}.link", LINK_NAMES)
+        R = data.get("R_link_sensor")
+        R = None if R is None else self.rotation(R, f"{where}.R_link_sensor")
+        return ImuPlacement(sensor, LINK_NAMES.index(link), R)
+
+
+_META_REQUIRED = ("version", "id", "test", "participant", "depth_intrinsics", "camera_to_world")
+_META_OPTIONAL = ("color_intrinsics", "imus", "imu_clock_offset_s", "depth_scale_m", "keypoints_in", "course")
+KEYPOINT_IMAGES = ("depth", "color")
+
+
+def _meta_from_dict(path: Path, data) -> RecordingMeta:
+    check = _YamlChecker(path)
+    data = check.mapping(data, "", _META_REQUIRED, _META_OPTIONAL)
+    version = check.integer(data["version"], "version")
+    if version != META_VERSION:
+        raise check.error("version", f"found {version}; this koopgait reads version {META_VERSION}")
+    color = data.get("color_intrinsics")
+    color = None if color is None else check.intrinsics(color, "color_intrinsics")
+    imus = data.get("imus") or {}
+    if not isinstance(imus, dict):
+        raise check.error("imus", f"expected a mapping sensor -> link, found {imus!r}")
+    placements = {s: check.placement(s, v, f"imus.{s}") for s, v in imus.items()}
+    keypoints_in = check.choice(data.get("keypoints_in", "depth"), "keypoints_in", KEYPOINT_IMAGES)
+    if keypoints_in == "color" and color is None:
+        raise check.error("keypoints_in", "is color but recording.yaml has no color_intrinsics")
+    course = data.get("course") or {}
+    if not isinstance(course, dict):
+        raise check.error("course", f"expected a mapping, found {course!r}")
+    return RecordingMeta(
+        id=check.text(data["id"], "id"),
+        test=check.choice(data["test"], "test", TESTS),
+        participant=check.text(data["participant"], "participant"),
+        depth_intrinsics=check.intrinsics(data["depth_intrinsics"], "depth_intrinsics"),
+        camera_pose=check.camera_pose(data["camera_to_world"], "camera_to_world"),
+        imus=tuple(placements[s] for s in IMU_SENSORS if s in placements),
+        color_intrinsics=color,
+        imu_clock_offset_s=check.number(data.get("imu_clock_offset_s", 0.0), "imu_clock_offset_s"),
+        depth_scale_m=check.positive(data.get("depth_scale_m", 0.001), "depth_scale_m"),
+        keypoints_in=keypoints_in,
+        course=course,
+        version=version,
+    )
+
+
+def write_meta(path: str | Path, meta: RecordingMeta) -> None:
+    """Write recording.yaml; the content is checked with the reader's rules first."""
+    path = Path(path)
+    data = _meta_to_dict(meta)
+    _meta_from_dict(path, data)
+    path.write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
+
+
+def read_meta(path: str | Path) -> RecordingMeta:
+    """Read and validate recording.yaml (strict: unknown keys, wrong types, bad rotations are errors)."""
+    path = Path(path)
+    if not path.is_file():
+        raise RecordingError(path, "missing; every recording folder needs a recording.yaml")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as exc:
+        raise RecordingError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    if data is None:
+        raise RecordingError(path, "empty file; expected the recording's keys (id, test, participant, ...)")
+    if not isinstance(data, dict):
+        raise RecordingError(path, f"expected a mapping of keys at the top level, found {data!r}")
+    return _meta_from_dict(path, data)
+
+
+# --------------------------------------------------------------------------------------------------
+# depth PNG
+
+
+def write_depth_png(path: str | Path, counts: np.ndarray) -> None:
+    """Write a (H, W) uint16 depth image (counts of depth_scale_m, 0 = invalid) as a 16-bit PNG."""
+    import cv2
+
+    path = Path(path)
+    if not isinstance(counts, np.ndarray) or counts.dtype != np.uint16 or counts.ndim != 2:
+        raise ValueError(f"write_depth_png: expected a (H, W) uint16 array, found {getattr(counts, 'dtype', '?')} "
+                         f"{getattr(counts, 'shape', type(counts).__name__)}")
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"write_depth_png: {path} must end in .png")
+    if not cv2.imwrite(str(path), counts):
+        raise OSError(f"could not write {path}")
+
+
+def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
+    """Read a 16-bit depth PNG -> (H, W) uint16 counts; checks the size against `intrinsics` if given."""
+    import cv2
+
+    path = Path(path)
+    expected = "a single-channel 16-bit depth PNG (millimetre counts)"
+    if not path.is_file():
+        raise RecordingError(path, f"missing; expected {expected}")
+    if path.stat().st_size == 0:
+        raise RecordingError(path, f"empty file; expected {expected}")
+    counts = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if counts is None:
+        raise RecordingError(path, f"unreadable or corrupt image; expected {expected}")
+    if counts.dtype == np.uint8:
+        raise RecordingError(path, f"8-bit image: wrong units (an 8-bit PNG is a visualisation, not depth "
+                                   f"counts); expected {expected}")
+    if counts.ndim != 2:
+        raise RecordingError(path, f"{counts.shape[2]} channels; expected {expected}")
+    if counts.dtype != np.uint16:
+        raise RecordingError(path, f"{counts.dtype} pixels; expected {expected}")
+    if intrinsics is not None and counts.shape != (intrinsics.height_px, intrinsics.width_px):
+        raise RecordingError(path, f"image is {counts.shape[1]}x{counts.shape[0]} px but recording.yaml "
+                                   f"depth_intrinsics say {intrinsics.width_px}x{intrinsics.height_px}")
+    return counts
+
+
+# --------------------------------------------------------------------------------------------------
+# OpenPose keypoints
+
+
+def write_openpose_json(path: str | Path, people: Sequence[np.ndarray]) -> None:
+    """Write one frame of OpenPose output; each person is (K, 3) [x_px, y_px, confidence], K = 25 or 18."""
+    entries = []
+    for i, person in enumerate(people):
+        person = np.asarray(person, dtype=float)
+        if person.ndim != 2 or person.shape[1] != 3 or person.shape[0] not in KEYPOINT_LAYOUTS:
+            raise ValueError(f"write_openpose_json: person {i} has shape {person.shape}; expected (25, 3) or (18, 3)")
+        if not np.all(np.isfinite(person)):
+            raise ValueError(f"write_openpose_json: person {i} holds NaN or inf (use confidence 0 for a miss)")
+        entries.append({"person_id": [-1], "pose_keypoints_2d": person.ravel().tolist()})
+    Path(path).write_text(json.dumps({"version": 1.3, "people": entries}))
+
+
+def _person_keypoints(path: Path, i: int, person) -> np.ndarray:
+    where = f"people[{i}].pose_keypoints_2d"
+    values = person.get("pose_keypoints_2d") if isinstance(person, dict) else None
+    if not isinstance(values, list):
+        raise RecordingError(path, f'people[{i}] has no "pose_keypoints_2d" list; expected OpenPose output')
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+        raise RecordingError(path, f"{where} holds values that are not numbers")
+    if len(values) % 3:
+        raise RecordingError(path, f"{where} has {len(values)} values, not a multiple of 3 (x, y, confidence)")
+    n = len(values) // 3
+    if n not in KEYPOINT_LAYOUTS:
+        raise RecordingError(path, f"{where} has {n} keypoints; expected 25 (BODY_25) or 18 (COCO-18)")
+    keypoints = np.asarray(values, dtype=float).reshape(n, 3)
+    if not np.all(np.isfinite(keypoints)):
+        raise RecordingError(path, f"{where} holds NaN or inf; expected finite numbers (0 confidence for a miss)")
+    conf = keypoints[:, 2]
+    if np.any((conf < 0) | (conf > 1)):
+        bad = conf[(conf < 0) | (conf > 1)][0]
+        raise RecordingError(path, f"{where} has confidence {bad:g}; expected values in [0, 1]")
+    return keypoints
+
+
+def read_openpose_json(path: str | Path) -> np.ndarray:
+    """Read one frame of OpenPose output -> (P, K, 3) [x_px, y_px, confidence]; P may be 0 (then K is 0)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise RecordingError(path, "missing; expected OpenPose output") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise RecordingError(path, f"not valid JSON ({exc}); expected OpenPose output") from None
+    if not isinstance(data, dict) or not isinstance(data.get("people"), list):
+        raise RecordingError(path, 'no "people" list; expected OpenPose output {"version": 1.3, "people": [...]}')
+    people = [_person_keypoints(path, i, person) for i, person in enumerate(data["people"])]
+    counts = {p.shape[0] for p in people}
+    if len(counts) > 1:
+        raise RecordingError(path, f"people mix keypoint counts {sorted(counts)}; expected one layout per file")
+    return np.stack(people) if people else np.zeros((0, 0, 3))
+
+
+def keypoints_to_joints(people: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The 7 joints of the most confident person: (P, K, 3) -> uv_px (7, 2) (NaN where missed), confidence (7,).
+
+    The person with the highest confidence summed over the 7 joints wins (tracking across frames is the
+    perception stage's job). K selects the layout: 25 BODY_25, 18 COCO-18. No person: all missed.
+    """
+    people = np.asarray(people, dtype=float)
+    if people.ndim != 3 or people.shape[2] != 3:
+        raise ValueError(f"keypoints_to_joints: expected (P, K, 3), found {people.shape}")
+    uv = np.full((N_JOINTS, 2), np.nan)
+    if people.shape[0] == 0:
+        return uv, np.zeros(N_JOINTS)
+    if people.shape[1] not in KEYPOINT_LAYOUTS:
+        raise ValueError(f"keypoints_to_joints: {people.shape[1]} keypoints; expected 25 (BODY_25) or 18 (COCO-18)")
+    joints = people[:, list(KEYPOINT_LAYOUTS[people.shape[1]]), :]
+    best = joints[int(np.argmax(joints[:, :, 2].sum(axis=1)))]
+    confidence = best[:, 2].copy()
+    seen = confidence > 0
+    uv[seen] = best[seen, :2]
+    return uv, confidence
+
+
+# --------------------------------------------------------------------------------------------------
+# CSV tables
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+@dataclass(frozen=True)
+class _Table:
+    """A CSV file read as text cells, with typed column access that reports the spreadsheet row."""
+
+    path: Path
+    columns: tuple[str, ...]
+    rows: list[list[str]]
+    row_numbers: list[int]
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    def error(self, problem: str, i: int | None = None) -> RecordingError:
+        return RecordingError(self.path, problem if i is None else f"row {self.row_numbers[i]}: {problem}")
+
+    def text(self, name: str) -> list[str]:
+        k = self.columns.index(name)
+        return [row[k].strip() for row in self.rows]
+
+    def floats(self, name: str, missing_ok: bool = False) -> np.ndarray:
+        """Column as floats; with missing_ok empty cells (and 'nan') are NaN, else NaN is an error."""
+        cells = self.text(name)
+        if missing_ok:
+            cells = [c or "nan" for c in cells]
+        try:
+            values = np.asarray(cells, dtype=float)
+        except ValueError:
+            i = next(i for i, c in enumerate(cells) if not _is_float(c))
+            found = "empty" if not cells[i] else repr(cells[i])
+            raise self.error(f"{name} is {found}; expected a number", i) from None
+        bad = np.isinf(values) if missing_ok else ~np.isfinite(values)
+        if bad.any():
+            i = int(np.argmax(bad))
+            kind = "NaN" if np.isnan(values[i]) else "inf"
+            raise self.error(f"{kind} in {name}; expected a finite number", i)
+        return values
+
+    def integers(self, name: str) -> np.ndarray:
+        cells = self.text(name)
+        for i, cell in enumerate(cells):
+            if not (cell.isascii() and cell.isdigit()):
+                raise self.error(f"{name} is {cell!r}; expected a non-negative integer", i)
+        return np.asarray(cells, dtype=np.int64)
+
+    def choices(self, name: str, valid: Sequence[str], missing_ok: bool = False) -> list[str]:
+        cells = self.text(name)
+        for i, cell in enumerate(cells):
+            if cell not in valid and not (missing_ok and not cell):
+                raise self.error(f"{name} {cell!r} is not one of {', '.join(valid)}", i)
+        return cells
+
+    def times(self, name: str = "t_s", strict: bool = True, rows: np.ndarray | None = None,
+              label: str = "") -> np.ndarray:
+        """Time column (or its `rows`), checked increasing (strictly unless strict=False)."""
+        t = self.floats(name)
+        rows = np.arange(len(t)) if rows is None else rows
+        t = t[rows]
+        step = np.diff(t)
+        bad = step <= 0 if strict else step < 0
+        if bad.any():
+            k = int(np.argmax(bad))
+            before, after = TIME_FORMAT.format(t[k]), TIME_FORMAT.format(t[k + 1])
+            trend = "not increasing" if strict else "decreasing"
+            problem = (f"duplicated {name} {after}{label}" if step[k] == 0
+                       else f"{name} {trend}{label} ({after} after {before})")
+            raise self.error(problem, int(rows[k + 1]))
+        return t
+
+
+def _read_table(path: Path, required: Sequence[str], optional: Sequence[str] = (), min_rows: int = 1) -> _Table:
+    """Read a CSV with a header; the columns must be `required` plus any of `optional`, nothing else."""
+    expected = ",".join((*required, *optional))
+    if not path.is_file():
+        raise RecordingError(path, f"missing; expected a CSV with columns {expected}")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise RecordingError(path, f"not a text file; expected a CSV with columns {expected}") from None
+    reader = csv.reader(text.splitlines())
+    header = next(reader, None)
+    if not header or not any(cell.strip() for cell in header):
+        raise RecordingError(path, f"empty file; expected a header row {expected}")
+    columns = tuple(cell.strip() for cell in header)
+    duplicated = sorted({c for c in columns if columns.count(c) > 1})
+    missing = [c for c in required if c not in columns]
+    unknown = [c for c in columns if c not in required and c not in optional]
+    if duplicated:
+        raise RecordingError(path, f"duplicated columns {', '.join(duplicated)}; expected {expected}")
+    if missing:
+        raise RecordingError(path, f"missing columns {', '.join(missing)}; expected {expected}")
+    if unknown:
+        raise RecordingError(path, f"unknown columns {', '.join(unknown)}; expected {expected}")
+    rows, numbers = [], []
+    for row in reader:
+        if not any(cell.strip() for cell in row):
+            continue
+        if len(row) != len(columns):
+            raise RecordingError(path, f"row {reader.line_num}: {len(row)} fields; expected {len(columns)} "
+                                       f"({','.join(columns)})")
+        rows.append(row)
+        numbers.append(reader.line_num)
+    if len(rows) < min_rows:
+        raise RecordingError(path, f"{len(rows)} data rows below the header; expected at least {min_rows}")
+    return _Table(path, columns, rows, numbers)
+
+
+def _format(values, form: str = VALUE_FORMAT) -> list[str]:
+    """Cells for a column of numbers; NaN becomes an empty cell."""
+    return ["" if v != v else form.format(v) for v in np.asarray(values, dtype=float).ravel().tolist()]
+
+
+def _write_table(path: str | Path, header: Sequence[str], columns: Sequence[Sequence[str]]) -> None:
+    with Path(path).open("w", newline="", encoding="utf-8") as f:
+        writer = csv.writer(f, lineterminator="\n")
+        writer.writerow(header)
+        writer.writerows(zip(*columns))
+
+
+def _xyz(table: _Table, prefix: str) -> np.ndarray:
+    return np.stack([table.floats(f"{prefix}_{a}") for a in IMU_AXES], axis=1)
+
+
+# --------------------------------------------------------------------------------------------------
+# depth/frames.csv and keypoints.csv
+
+
+def write_frames_csv(path: str | Path, index: np.ndarray, t_s: np.ndarray) -> None:
+    """Write depth/frames.csv: frame index (F,) and camera time (F,)."""
+    _write_table(path, FRAME_COLUMNS, [[str(int(i)) for i in index], _format(t_s, TIME_FORMAT)])
+
+
+def read_frames_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read depth/frames.csv -> index (F,) int64 and t_s (F,), both strictly increasing."""
+    table = _read_table(Path(path), FRAME_COLUMNS)
+    index = table.integers("index")
+    step = np.diff(index)
+    if np.any(step <= 0):
+        k = int(np.argmax(step <= 0)) + 1
+        raise table.error(f"index {index[k]} after {index[k - 1]}; expected increasing frame indices", k)
+    return index, table.times()
+
+
+def write_keypoints_csv(path: str | Path, index: np.ndarray, keypoints: Keypoints2D) -> None:
+    """Write keypoints.csv: frame index (F,) and the 7 joints' pixels and confidences."""
+    columns = [[str(int(i)) for i in index], _format(keypoints.t_s, TIME_FORMAT)]
+    for j in range(N_JOINTS):
+        columns += [_format(keypoints.uv_px[:, j, 0]), _format(keypoints.uv_px[:, j, 1]),
+                    _format(keypoints.confidence[:, j])]
+    _write_table(path, KEYPOINT_COLUMNS, columns)
+
+
+def read_keypoints_csv(path: str | Path) -> tuple[np.ndarray, Keypoints2D]:
+    """Read keypoints.csv -> frame index (F,) and Keypoints2D; u, v may be empty only where conf is 0."""
+    table = _read_table(Path(path), KEYPOINT_COLUMNS)
+    index = table.integers("index")
+    uv = np.full((len(table), N_JOINTS, 2), np.nan)
+    confidence = np.zeros((len(table), N_JOINTS))
+    for j, joint in enumerate(JOINTS):
+        conf = table.floats(f"{joint}_conf")
+        if np.any((conf < 0) | (conf > 1)):
+            i = int(np.argmax((conf < 0) | (conf > 1)))
+            raise table.error(f"{joint}_conf is {conf[i]:g}; expected a confidence in [0, 1]", i)
+        u, v = table.floats(f"{joint}_u", missing_ok=True), table.floats(f"{joint}_v", missing_ok=True)
+        seen = conf > 0
+        unplaced = seen & (np.isnan(u) | np.isnan(v))
+        if unplaced.any():
+            raise table.error(f"{joint}_u/{joint}_v empty but {joint}_conf > 0", int(np.argmax(unplaced)))
+        uv[seen, j] = np.stack([u, v], axis=1)[seen]
+        confidence[:, j] = conf
+    return index, Keypoints2D(t_s=table.times(), uv_px=uv, confidence=confidence)
+
+
+# --------------------------------------------------------------------------------------------------
+# imu.csv
+
+
+def write_imu_csv(path: str | Path, streams: Sequence[ImuStream]) -> None:
+    """Write imu.csv in long format, rows in time order across sensors."""
+    sensors = [s.sensor for s in streams]
+    if len(set(sensors)) != len(sensors) or not set(sensors) <= set(IMU_SENSORS):
+        raise ValueError(f"write_imu_csv: sensors {sensors}; expected distinct names from {IMU_SENSORS}")
+    t = np.concatenate([s.t_s for s in streams]) if streams else np.zeros(0)
+    name = np.concatenate([np.full(len(s.t_s), s.sensor) for s in streams]) if streams else np.zeros(0, str)
+    gyro = np.concatenate([s.gyro_rad_s for s in streams]).reshape(-1, 3) if streams else np.zeros((0, 3))
+    acc = np.concatenate([s.acc_m_s2 for s in streams]).reshape(-1, 3) if streams else np.zeros((0, 3))
+    order = np.argsort(t, kind="stable")
+    columns = [_format(t[order], TIME_FORMAT), name[order].tolist()]
+    columns += [_format(gyro[order, k]) for k in range(3)] + [_format(acc[order, k]) for k in range(3)]
+    _write_table(path, IMU_COLUMNS, columns)
+
+
+def _check_imu_units(table: _Table, stream: ImuStream) -> None:
+    acc = float(np.median(np.linalg.norm(stream.acc_m_s2, axis=1)))
+    if ACC_G_UNITS_RANGE[0] <= acc <= ACC_G_UNITS_RANGE[1]:
+        raise table.error(f"acc magnitude median {acc:.2f} for sensor {stream.sensor} looks like g units, "
+                          f"expected m/s^2")
+    if not ACC_PLAUSIBLE_RANGE_M_S2[0] <= acc <= ACC_PLAUSIBLE_RANGE_M_S2[1]:
+        raise table.error(f"acc magnitude median {acc:.2f} m/s^2 for sensor {stream.sensor} is far from "
+                          f"gravity (9.81); expected specific force with gravity included, in m/s^2")
+    gyro = float(np.percentile(np.linalg.norm(stream.gyro_rad_s, axis=1), 99))
+    if gyro > GYRO_MAX_RAD_S:
+        raise table.error(f"gyro magnitude p99 {gyro:.0f} for sensor {stream.sensor} looks like deg/s, "
+                          f"expected rad/s")
+
+
+def read_imu_csv(path: str | Path) -> tuple[ImuStream, ...]:
+    """Read imu.csv -> one stream per sensor present, in IMU_SENSORS order; checks time order and units."""
+    table = _read_table(Path(path), IMU_COLUMNS)
+    sensor = np.asarray(table.choices("sensor", IMU_SENSORS))
+    gyro, acc = _xyz(table, "gyro"), _xyz(table, "acc")
+    streams = []
+    for name in IMU_SENSORS:
+        rows = np.flatnonzero(sensor == name)
+        if len(rows) == 0:
+            continue
+        if len(rows) < 2:
+            raise table.error(f"sensor {name} has 1 sample; expected at least 2", int(rows[0]))
+        t = table.times(rows=rows, label=f" for sensor {name}")
+        stream = ImuStream(sensor=name, t_s=t, gyro_rad_s=gyro[rows], acc_m_s2=acc[rows])
+        _check_imu_units(table, stream)
+        streams.append(stream)
+    return tuple(streams)
+
+
+# --------------------------------------------------------------------------------------------------
+# truth: motion CSV, contacts, events
+
+
+def write_motion_csv(path: str | Path, track: JointTrack) -> None:
+    """Write a motion CSV (t_s, {joint}_{x,y,z}, and activity when any is known); NaN as empty cells."""
+    joints = np.asarray(track.joints_world_m, dtype=float)
+    if joints.shape != (len(track.t_s), N_JOINTS, 3):
+        raise ValueError(f"write_motion_csv: joints_world_m {joints.shape}; expected ({len(track.t_s)}, 7, 3)")
+    columns = [_format(track.t_s, TIME_FORMAT)] + [_format(c) for c in joints.reshape(len(joints), -1).T]
+    header = list(MOTION_COLUMNS)
+    if track.has_activity:
+        header.append(ACTIVITY_COLUMN)
+        columns.append([ACTIVITIES[a] if a >= 0 else "" for a in track.activity.tolist()])
+    _write_table(path, header, columns)
+
+
+def read_motion_csv(path: str | Path) -> JointTrack:
+    """Read a motion CSV (truth/joints.csv, simulator --motion, evaluation) -> JointTrack.
+
+    A joint is all three coordinates or none (NaN); activity is optional, empty cells unknown (-1).
+    """
+    table = _read_table(Path(path), MOTION_COLUMNS, (ACTIVITY_COLUMN,), min_rows=2)
+    t = table.times()
+    joints = np.stack([table.floats(c, missing_ok=True) for c in JOINT_COLUMNS], axis=1).reshape(-1, N_JOINTS, 3)
+    missing = np.isnan(joints)
+    partial = missing.any(axis=2) & ~missing.all(axis=2)
+    if partial.any():
+        i, j = np.argwhere(partial)[0]
+        names = ", ".join(f"{JOINTS[j]}_{a}" for a in "xyz")
+        raise table.error(f"{JOINTS[j]} has some but not all of {names}; expected all three or none", int(i))
+    activity = np.full(len(table), -1, dtype=np.int8)
+    if ACTIVITY_COLUMN in table.columns:
+        names = table.choices(ACTIVITY_COLUMN, ACTIVITIES, missing_ok=True)
+        activity[:] = [ACTIVITIES.index(a) if a else -1 for a in names]
+    return JointTrack(t_s=t, joints_world_m=joints, activity=activity)
+
+
+def write_contacts_csv(path: str | Path, contacts: Contacts) -> None:
+    """Write truth/contacts.csv: t_s and a 0/1 flag per foot."""
+    flags = np.asarray(contacts.contact, dtype=bool).reshape(len(contacts.t_s), len(FEET))
+    columns = [_format(contacts.t_s, TIME_FORMAT)] + [[str(int(v)) for v in flags[:, k]] for k in range(len(FEET))]
+    _write_table(path, CONTACT_COLUMNS, columns)
+
+
+def read_contacts_csv(path: str | Path) -> Contacts:
+    """Read truth/contacts.csv -> Contacts (flags must be 0 or 1)."""
+    table = _read_table(Path(path), CONTACT_COLUMNS)
+    flags = np.stack([np.asarray(table.choices(c, ("0", "1"))) == "1" for c in CONTACT_COLUMNS[1:]], axis=1)
+    return Contacts(t_s=table.times(), contact=flags)
+
+
+def write_events_csv(path: str | Path, events: GaitEvents) -> None:
+    """Write truth/events.csv: t_s, foot (r|l), event (heel_strike|toe_off), in time order."""
+    _write_table(path, EVENT_COLUMNS, [_format(events.t_s, TIME_FORMAT), [str(f) for f in events.foot],
+                                       [str(k) for k in events.kind]])
+
+
+def read_events_csv(path: str | Path) -> GaitEvents:
+    """Read truth/events.csv -> GaitEvents (may be empty; times non-decreasing)."""
+    table = _read_table(Path(path), EVENT_COLUMNS, min_rows=0)
+    foot = np.asarray(table.choices("foot", FEET), dtype=str)
+    kind = np.asarray(table.choices("event", GAIT_EVENT_KINDS), dtype=str)
+    return GaitEvents(t_s=table.times(strict=False), foot=foot, kind=kind)
+
+
+# --------------------------------------------------------------------------------------------------
+# the whole folder
+
+
+def _load_depth(root: Path, meta: RecordingMeta) -> tuple[np.ndarray, np.ndarray, tuple[Path, ...]]:
+    frames_path = root / FRAMES_FILE
+    if not frames_path.is_file():
+        camera = next((root / name for name in CAMERA_FILES if (root / name).is_file()), None)
+        if camera is not None:
+            raise NotImplementedStageError(f"{camera}: RealSense playback arrives with the perception stage; "
+                                           f"meanwhile export depth/NNNNNN.png with {FRAMES_FILE}")
+        raise RecordingError(frames_path, f"missing; expected {FRAMES_FILE} (index,t_s) with depth/NNNNNN.png, "
+                                          f"or a {' or '.join(CAMERA_FILES)}")
+    index, t_s = read_frames_csv(frames_path)
+    files = tuple(frames_path.parent / depth_png_name(i) for i in index)
+    absent = next((f for f in files if not f.is_file()), None)
+    if absent is not None:
+        raise RecordingError(frames_path, f"{len(files)} frames listed but depth/{absent.name} is missing")
+    read_depth_png(files[0], meta.depth_intrinsics)  # units and size; the rest are read on demand
+    return index, t_s, files
+
+
+def _load_keypoints(root: Path, index: np.ndarray, t_s: np.ndarray) -> Keypoints2D | None:
+    folder, table = root / KEYPOINTS_DIR, root / KEYPOINTS_CSV
+    if folder.is_dir() and table.is_file():
+        raise RecordingError(root, f"both {KEYPOINTS_DIR}/ and {KEYPOINTS_CSV} are present; keep one")
+    if table.is_file():
+        return _keypoints_from_csv(table, index, t_s)
+    if not folder.is_dir():
+        return None
+    uv, confidence = np.full((len(index), N_JOINTS, 2), np.nan), np.zeros((len(index), N_JOINTS))
+    for k, i in enumerate(index):
+        path = folder / keypoints_json_name(int(i))
+        if not path.is_file():
+            raise RecordingError(folder, f"{FRAMES_FILE} lists {len(index)} frames but "
+                                         f"{KEYPOINTS_DIR}/{path.name} is missing")
+        uv[k], confidence[k] = keypoints_to_joints(read_openpose_json(path))
+    return Keypoints2D(t_s=t_s, uv_px=uv, confidence=confidence)
+
+
+def _keypoints_from_csv(path: Path, index: np.ndarray, t_s: np.ndarray) -> Keypoints2D:
+    csv_index, keypoints = read_keypoints_csv(path)
+    if not np.array_equal(csv_index, index):
+        extra = np.setdiff1d(csv_index, index)
+        lacking = np.setdiff1d(index, csv_index)
+        found = (f"frame {extra[0]} is not in {FRAMES_FILE}" if len(extra)
+                 else f"no row for frame {lacking[0]}" if len(lacking) else "frames in a different order")
+        raise RecordingError(path, f"{found}; expected one row per frame of {FRAMES_FILE}")
+    off = np.abs(keypoints.t_s - t_s) > KEYPOINT_TIME_TOLERANCE_S
+    if off.any():
+        k = int(np.argmax(off))
+        raise RecordingError(path, f"frame {index[k]}: t_s {keypoints.t_s[k]:.6f} differs from {FRAMES_FILE} "
+                                   f"({t_s[k]:.6f})")
+    return Keypoints2D(t_s=t_s, uv_px=keypoints.uv_px, confidence=keypoints.confidence)
+
+
+def _load_imu(root: Path, meta: RecordingMeta) -> tuple[ImuStream, ...]:
+    path = root / IMU_FILE
+    listed = [p.sensor for p in meta.imus]
+    if not path.is_file():
+        if listed:
+            raise RecordingError(path, f"recording.yaml lists IMUs {','.join(listed)} but imu.csv is missing")
+        return ()
+    streams = read_imu_csv(path)
+    found = [s.sensor for s in streams]
+    absent = [s for s in listed if s not in found]
+    if absent:
+        raise RecordingError(path, f"no samples for {', '.join(absent)}, listed in recording.yaml; "
+                                   f"found {', '.join(found) or 'no sensors'}")
+    unlisted = [s for s in found if s not in listed]
+    if unlisted:
+        log.warning("%s: ignoring %s, not listed under imus in recording.yaml", path, ", ".join(unlisted))
+    return tuple(s for s in streams if s.sensor in listed)
+
+
+def _load_truth(root: Path) -> Truth | None:
+    joints, contacts, events = (root / JOINTS_FILE, root / CONTACTS_FILE, root / EVENTS_FILE)
+    if not joints.is_file():
+        other = next((p for p in (contacts, events) if p.is_file()), None)
+        if other is not None:
+            raise RecordingError(joints, f"missing, but {other.relative_to(root)} is present; ground truth "
+                                         f"needs {JOINTS_FILE}")
+        return None
+    return Truth(joints=read_motion_csv(joints),
+                 contacts=read_contacts_csv(contacts) if contacts.is_file() else None,
+                 events=read_events_csv(events) if events.is_file() else None)
+
+
+def load_recording(path: str | Path) -> Recording:
+    """Validate a recording folder and load it (depth frames stay on disk; the first is checked)."""
+    root = Path(path)
+    if not root.is_dir():
+        raise RecordingError(root, f"not a folder; expected a recording folder with {META_FILE}")
+    meta = read_meta(root / META_FILE)
+    index, t_s, files = _load_depth(root, meta)
+    recording = Recording(path=root, meta=meta, depth_t_s=t_s, depth_files=files,
+                          keypoints=_load_keypoints(root, index, t_s), imu=_load_imu(root, meta),
+                          truth=_load_truth(root))
+    log.info("loaded %s: %d frames, %d IMUs, keypoints %s, truth %s", root, recording.n_frames,
+             len(recording.imu), "yes" if recording.keypoints else "no", "yes" if recording.truth else "no")
+    return recording
+
+
+def _is_nonempty_dir(path: Path) -> bool:
+    return path.is_dir() and any(path.iterdir())
+
+
+class RecordingWriter:
+    """Write a recording folder atomically.
+
+    Everything goes into a temporary sibling folder (`.{name}.partial-...`), which is loaded back with
+    `load_recording` and renamed to `out_dir` only on success; on an exception it is removed, so a crash
+    leaves no half-written recording. An existing non-empty `out_dir` is refused unless `overwrite`,
+    and then replaced only at the final rename. Use it as a context manager:
+
+        with RecordingWriter(out) as writer:
+            writer.write_meta(meta)
+            for i, t in enumerate(t_s):
+                writer.add_frame(i, t, depth_counts[i], people[i])
+            writer.write_imu(streams)
+    """
+
+    def __init__(self, out_dir: str | Path, overwrite: bool = False):
+        self.out_dir = Path(out_dir)
+        self.overwrite = overwrite
+        self._check_target()
+        self.out_dir.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.out_dir.parent / f".{self.out_dir.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        (self._tmp / "depth").mkdir(parents=True)
+        self._index: list[int] = []
+        self._t_s: list[float] = []
+        self._open = True
+
+    def _check_target(self) -> None:
+        if self.out_dir.exists() and not self.out_dir.is_dir():
+            raise InputError(self.out_dir, "exists and is not a folder; refusing to replace it")
+        if _is_nonempty_dir(self.out_dir) and not self.overwrite:
+            raise InputError(self.out_dir, "exists and is not empty; choose a new folder or allow overwrite")
+
+    def _path(self, relpath: str | Path) -> Path:
+        if not self._open:
+            raise ValueError(f"RecordingWriter for {self.out_dir} is closed")
+        relpath = Path(relpath)
+        if relpath.is_absolute() or ".." in relpath.parts:
+            raise ValueError(f"RecordingWriter: {relpath} must be a relative path inside the recording")
+        path = self._tmp / relpath
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path
+
+    def __enter__(self) -> RecordingWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            self.abort()
+        elif self._open:
+            self.close()
+
+    def write_meta(self, meta: RecordingMeta) -> None:
+        write_meta(self._path(META_FILE), meta)
+
+    def add_frame(self, index: int, t_s: float, depth_counts: np.ndarray | None = None,
+                  people: Sequence[np.ndarray] | None = None) -> None:
+        """Add camera frame `index` at `t_s`: its depth PNG and/or OpenPose JSON (people may be empty)."""
+        index, t_s = int(index), float(t_s)
+        if index < 0 or not math.isfinite(t_s):
+            raise ValueError(f"add_frame: index {index} and t_s {t_s}; expected index >= 0 and a finite time")
+        if self._index and (index <= self._index[-1] or t_s <= self._t_s[-1]):
+            raise ValueError(f"add_frame: frame {index} at {t_s} s after frame {self._index[-1]} at "
+                             f"{self._t_s[-1]} s; frames must be added with increasing index and t_s")
+        if depth_counts is not None:
+            write_depth_png(self._path(f"depth/{depth_png_name(index)}"), depth_counts)
+        if people is not None:
+            write_openpose_json(self._path(f"{KEYPOINTS_DIR}/{keypoints_json_name(index)}"), people)
+        self._index.append(index)
+        self._t_s.append(t_s)
+
+    def write_imu(self, streams: Sequence[ImuStream]) -> None:
+        write_imu_csv(self._path(IMU_FILE), streams)
+
+    def write_truth(self, truth: Truth) -> None:
+        write_motion_csv(self._path(JOINTS_FILE), truth.joints)
+        if truth.contacts is not None:
+            write_contacts_csv(self._path(CONTACTS_FILE), truth.contacts)
+        if truth.events is not None:
+            write_events_csv(self._path(EVENTS_FILE), truth.events)
+
+    def write_file(self, relpath: str | Path, text: str) -> None:
+        """Write an extra text file (e.g. truth/imu.yaml) at `relpath` inside the recording."""
+        self._path(relpath).write_text(text, encoding="utf-8")
+
+    def close(self) -> None:
+        """Write depth/frames.csv, check the folder loads, and rename it into place."""
+        try:
+            write_frames_csv(self._path(FRAMES_FILE), np.asarray(self._index), np.asarray(self._t_s))
+            self._validate()
+            self._commit()
+        except BaseException:
+            self.abort()
+            raise
+        self._open = False
+        log.info("wrote recording %s (%d frames)", self.out_dir, len(self._index))
+
+    def abort(self) -> None:
+        """Discard everything written so far."""
+        shutil.rmtree(self._tmp, ignore_errors=True)
+        self._open = False
+
+    def _validate(self) -> None:
+        try:
+            load_recording(self._tmp)
+        except RecordingError as exc:
+            try:
+                where = self.out_dir / exc.path.relative_to(self._tmp)
+            except (AttributeError, ValueError):
+                where = exc.path
+            raise RecordingError(where, f"{exc.problem} (recording not written)") from None
+
+    def _commit(self) -> None:
+        self._check_target()
+        old = None
+        if self.out_dir.is_dir():
+            if _is_nonempty_dir(self.out_dir):
+                old = self.out_dir.parent / f".{self.out_dir.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+                self.out_dir.rename(old)
+            else:
+                self.out_dir.rmdir()
+        try:
+            self._tmp.rename(self.out_dir)
+        except BaseException:
+            if old is not None:
+                old.rename(self.out_dir)
+            raise
+        if old is not None:
+            shutil.rmtree(old)

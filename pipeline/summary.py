@@ -1,0 +1,79 @@
+"""A loaded recording, summarised in text and in one overview figure."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.records import ACTIVITIES, Recording
+from pipeline.skeleton import JOINTS, LINKS
+
+
+def describe(rec: Recording) -> str:
+    """A few lines a user reads to check a recording before processing it."""
+    m = rec.meta
+    lines = [f"recording {m.id}: test {m.test}, participant {m.participant}"]
+    if rec.n_frames:
+        t = rec.depth_t_s
+        rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else float("nan")
+        i = m.depth_intrinsics
+        lines.append(f"  depth: {rec.n_frames} frames, {t[-1] - t[0]:.2f} s at {rate:.1f} Hz, "
+                     f"{i.width_px}x{i.height_px}, fx {i.fx_px:.1f} px")
+    if rec.keypoints is not None:
+        seen = np.mean(rec.keypoints.confidence > 0, axis=0)
+        lines.append("  keypoints: detected " + ", ".join(f"{j} {100 * s:.0f}%" for j, s in zip(JOINTS, seen)))
+    else:
+        lines.append("  keypoints: none")
+    for s in rec.imu:
+        rate = (len(s.t_s) - 1) / (s.t_s[-1] - s.t_s[0])
+        lines.append(f"  imu {s.sensor}: {len(s.t_s)} samples at {rate:.1f} Hz")
+    if not rec.imu:
+        lines.append("  imu: none")
+    if rec.truth is not None:
+        tr = rec.truth.joints
+        acts = [ACTIVITIES[a] for a in np.unique(tr.activity) if a >= 0]
+        lines.append(f"  truth: {len(tr.t_s)} samples, activities: {', '.join(acts) or 'unlabelled'}"
+                     + (f", {len(rec.truth.events.t_s)} gait events" if rec.truth.events is not None else ""))
+    return "\n".join(lines)
+
+
+def overview_figure(rec: Recording, path: str | Path) -> None:
+    """A depth frame with the keypoints drawn on it, and (with truth) the joints' paths seen from above
+    and the sternum's distance from the camera over time."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3 if rec.truth is not None else 1, figsize=(16, 4.5), squeeze=False)
+    ax = axes[0, 0]
+    if rec.n_frames:
+        i = rec.n_frames // 3
+        ax.imshow(np.where(rec.depth_m(i) > 0, rec.depth_m(i), np.nan), cmap="turbo")
+        if rec.keypoints is not None:
+            uv = rec.keypoints.uv_px[i]
+            for a, b in LINKS:
+                ax.plot(uv[[a, b], 0], uv[[a, b], 1], "w-", lw=1.5)
+            ax.plot(uv[:, 0], uv[:, 1], "wo", ms=3)
+        ax.set_title(f"depth frame {i} (t = {rec.depth_t_s[i]:.2f} s) and keypoints")
+    ax.set_axis_off()
+    if rec.truth is not None:
+        joints = rec.truth.joints.joints_world_m
+        top = axes[0, 1]
+        for j, name in enumerate(JOINTS):
+            top.plot(joints[:, j, 0], joints[:, j, 1], lw=0.8, label=name)
+        cam = rec.meta.camera_pose.t_world_camera_m
+        top.plot(cam[0], cam[1], "k^", label="camera")
+        top.set_aspect("equal")
+        top.set_xlabel("x (m)"), top.set_ylabel("y (m)")
+        top.set_title("truth, top view")
+        top.legend(fontsize=6, loc="upper right")
+        side = axes[0, 2]
+        distance = np.linalg.norm(joints[:, 0, :2] - cam[:2], axis=-1)
+        side.plot(rec.truth.joints.t_s, distance)
+        side.set_xlabel("t (s)"), side.set_ylabel("sternum distance from camera (m)")
+        side.set_title("truth, distance")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

@@ -1,0 +1,131 @@
+"""The simulated motion against its own parameters."""
+
+import numpy as np
+import pytest
+
+from pipeline.config import DepthCameraConfig, GaitConfig
+from pipeline.records import ACTIVITIES
+from pipeline.simulator import DENSE_RATE_HZ
+from pipeline.simulator import motion as mo
+from pipeline.simulator.clinical import SIMULATED_TESTS, simulate_motion
+
+ACT = {a: i for i, a in enumerate(ACTIVITIES)}
+
+
+@pytest.fixture(scope="module")
+def tests_by_name():
+    out = {}
+    for number in (1, 4):
+        p = mo.draw_participant(number, GaitConfig())
+        for test in SIMULATED_TESTS:
+            out[number, test] = (p, simulate_motion(test, p, DepthCameraConfig(), np.random.default_rng(0)))
+    return out
+
+
+def _knee_flexion_deg(joints, hip, knee, foot):
+    u, v = joints[:, hip] - joints[:, knee], joints[:, foot] - joints[:, knee]
+    cos = np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+    return 180.0 - np.degrees(np.arccos(np.clip(cos, -1, 1)))
+
+
+def test_participants_are_reproducible_and_within_ranges():
+    cfg = GaitConfig()
+    a, b = mo.draw_participant(7, cfg), mo.draw_participant(7, cfg)
+    assert a.stature_m == b.stature_m and a.speed_m_s == b.speed_m_s
+    people = [mo.draw_participant(n, cfg) for n in range(30)]
+    speeds = np.array([p.speed_m_s for p in people])
+    cadences = np.array([p.cadence_steps_min for p in people])
+    assert speeds.min() >= 0.5 and speeds.max() <= 1.5 and np.ptp(speeds) > 0.5
+    assert cadences.min() >= 80 and cadences.max() <= 120
+    assert len({round(p.stature_m, 6) for p in people}) == 30
+
+
+@pytest.mark.parametrize("number", [1, 4])
+@pytest.mark.parametrize("test", SIMULATED_TESTS)
+def test_links_rigid_and_feet_do_not_slide(tests_by_name, number, test):
+    p, sim = tests_by_name[number, test]
+    body = sim.body
+    J = body.joints_world_m
+    lengths = np.stack([np.linalg.norm(J[:, c] - J[:, pa], axis=-1) for pa, c in [(0, 1), (1, 2), (2, 3), (0, 4), (4, 5), (5, 6)]], -1)
+    np.testing.assert_allclose(lengths, np.broadcast_to(p.link_lengths_m, lengths.shape), atol=1e-9)
+    for foot, joint in ((0, 3), (1, 6)):
+        both = body.contact[1:, foot] & body.contact[:-1, foot]
+        ankle_step = np.linalg.norm(np.diff(J[:, joint], axis=0), axis=-1)[both]
+        toe_step = np.linalg.norm(np.diff(body.toes_world_m[:, foot], axis=0), axis=-1)[both]
+        assert np.max(np.minimum(ankle_step, toe_step)) < 1e-9  # the ankle or, in heel-off, the toe stays put
+    assert J[:, [3, 6], 2].min() >= p.ankle_height_m - 1e-6  # never through the floor
+    assert body.toes_world_m[..., 2].min() >= p.shape.foot_radius_m - 1e-6
+    np.testing.assert_allclose(np.diff(body.t_s), 1 / DENSE_RATE_HZ, atol=1e-9)
+
+
+@pytest.mark.parametrize("number", [1, 4])
+def test_walk_speed_cadence_and_gait_shape(tests_by_name, number):
+    p, sim = tests_by_name[number, "10mwt"]
+    body, t = sim.body, sim.body.t_s
+    pelvis = 0.5 * (body.joints_world_m[:, 1] + body.joints_world_m[:, 4])
+    x = pelvis[:, 0] - pelvis[0, 0]
+    inside = (x > 2.0) & (x < 8.0)  # the timed middle 6 m
+    speed = 6.0 / (t[inside][-1] - t[inside][0])
+    assert speed == pytest.approx(p.speed_m_s, rel=0.03)
+    strikes = sim.events.t_s[sim.events.kind == "heel_strike"]
+    cadence = 60.0 / np.median(np.diff(strikes))
+    assert cadence == pytest.approx(p.cadence_steps_min, rel=0.01)
+    steady = (body.activity == ACT["walking"]) & inside
+    knee = _knee_flexion_deg(body.joints_world_m, 1, 2, 3)[steady]
+    assert 50 < knee.max() < 85 and knee.min() < 15
+    thigh = body.joints_world_m[:, 2] - body.joints_world_m[:, 1]
+    hip = np.degrees(np.arctan2(thigh[:, 0], -thigh[:, 2]))[steady]
+    assert 20 < hip.max() < 50 and hip.min() < 0
+    rise = np.ptp(pelvis[steady, 2])
+    assert 0.015 < rise < 0.07
+    stance = body.contact[steady, 0].mean()
+    assert stance == pytest.approx(p.stance_fraction, abs=0.05)
+    assert np.sum(sim.events.kind == "toe_off") == np.sum(sim.events.kind == "heel_strike")
+
+
+def test_ten_metre_walk_goes_from_near_to_past_13_m(tests_by_name):
+    _, sim = tests_by_name[1, "10mwt"]
+    cam = sim.camera_pose.t_world_camera_m
+    distance = sim.body.joints_world_m[:, 0, 0] - cam[0]
+    assert distance[0] < 1.5 and distance.max() > 13.0
+    assert set(np.unique(sim.body.activity)) == {ACT["walking"], ACT["standing"]}
+    assert 15.0 < sim.body.t_s[-1] < 40.0
+
+
+def test_tug_and_sts_sequences(tests_by_name):
+    _, tug = tests_by_name[1, "tug"]
+    acts = tug.body.activity
+    changes = acts[np.concatenate([[True], acts[1:] != acts[:-1]])]
+    names = [ACTIVITIES[a] for a in changes]
+    assert names[0] == "sitting" and names[-1] == "sitting"
+    assert names.index("standing_up") < names.index("walking") < names.index("sitting_down")
+    pelvis = 0.5 * (tug.body.joints_world_m[:, 1] + tug.body.joints_world_m[:, 4])
+    walking = acts == ACTIVITIES.index("walking")
+    start = pelvis[np.argmax(walking), 0]
+    assert pelvis[walking, 0].max() - start == pytest.approx(3.0, abs=0.05)  # walk 3 m out, and back
+    np.testing.assert_allclose(pelvis[0], pelvis[-1], atol=0.02)  # back on the same chair
+    _, sts = tests_by_name[1, "5xsts"]
+    ups = np.sum((sts.body.activity[1:] == ACT["standing_up"]) & (sts.body.activity[:-1] != ACT["standing_up"]))
+    downs = np.sum((sts.body.activity[1:] == ACT["sitting_down"]) & (sts.body.activity[:-1] != ACT["sitting_down"]))
+    assert ups == 5 and downs == 5
+    seated = sts.body.activity == ACT["sitting"]
+    hips_z = sts.body.joints_world_m[seated][:, [1, 4], 2]
+    assert np.all(np.abs(hips_z - hips_z.mean()) < 0.02)
+    standing = sts.body.activity == ACT["standing"]
+    assert sts.body.joints_world_m[standing][:, 0, 2].min() > sts.body.joints_world_m[seated][:, 0, 2].max()
+
+
+def test_motion_is_deterministic_per_seed():
+    p = mo.draw_participant(2, GaitConfig())
+    a = simulate_motion("free", p, DepthCameraConfig(), np.random.default_rng(5))
+    b = simulate_motion("free", p, DepthCameraConfig(), np.random.default_rng(5))
+    c = simulate_motion("free", p, DepthCameraConfig(), np.random.default_rng(6))
+    np.testing.assert_array_equal(a.body.joints_world_m, b.body.joints_world_m)
+    assert a.body.joints_world_m.shape != c.body.joints_world_m.shape or \
+        not np.array_equal(a.body.joints_world_m, c.body.joints_world_m)
+
+
+def test_unknown_test_is_refused():
+    p = mo.draw_participant(1, GaitConfig())
+    with pytest.raises(ValueError, match="unknown simulated test"):
+        simulate_motion("marathon", p, DepthCameraConfig(), np.random.default_rng(0))
