@@ -324,8 +324,8 @@ def write_depth_png(path: str | Path, counts: np.ndarray) -> None:
 
     path = Path(path)
     if not isinstance(counts, np.ndarray) or counts.dtype != np.uint16 or counts.ndim != 2:
-        raise ValueError(f"write_depth_png: expected a (H, W) uint16 array, found {getattr(counts, 'dtype', '?')} "
-                         f"{getattr(counts, 'shape', type(counts).__name__)}")
+        found = f"{counts.dtype} {counts.shape}" if isinstance(counts, np.ndarray) else type(counts).__name__
+        raise ValueError(f"write_depth_png: expected a (H, W) uint16 array, found {found}")
     if path.suffix.lower() != ".png":
         raise ValueError(f"write_depth_png: {path} must end in .png")
     if not cv2.imwrite(str(path), counts):
@@ -337,7 +337,7 @@ def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None)
     import cv2
 
     path = Path(path)
-    expected = "a single-channel 16-bit depth PNG (millimetre counts)"
+    expected = "a single-channel 16-bit depth PNG (uint16 counts, 0 = invalid)"
     if not path.is_file():
         raise RecordingError(path, f"missing; expected {expected}")
     if path.stat().st_size == 0:
@@ -368,7 +368,8 @@ def write_openpose_json(path: str | Path, people: Sequence[np.ndarray]) -> None:
     for i, person in enumerate(people):
         person = np.asarray(person, dtype=float)
         if person.ndim != 2 or person.shape[1] != 3 or person.shape[0] not in KEYPOINT_LAYOUTS:
-            raise ValueError(f"write_openpose_json: person {i} has shape {person.shape}; expected (25, 3) or (18, 3)")
+            raise ValueError(f"write_openpose_json: person {i} has shape {person.shape}; "
+                             "expected (25, 3) or (18, 3)")
         if not np.all(np.isfinite(person)):
             raise ValueError(f"write_openpose_json: person {i} holds NaN or inf (use confidence 0 for a miss)")
         entries.append({"person_id": [-1], "pose_keypoints_2d": person.ravel().tolist()})
@@ -389,7 +390,8 @@ def _person_keypoints(path: Path, i: int, person) -> np.ndarray:
         raise RecordingError(path, f"{where} has {n} keypoints; expected 25 (BODY_25) or 18 (COCO-18)")
     keypoints = np.asarray(values, dtype=float).reshape(n, 3)
     if not np.all(np.isfinite(keypoints)):
-        raise RecordingError(path, f"{where} holds NaN or inf; expected finite numbers (0 confidence for a miss)")
+        raise RecordingError(path, f"{where} holds NaN or inf; expected finite numbers "
+                                   "(0 confidence for a miss)")
     conf = keypoints[:, 2]
     if np.any((conf < 0) | (conf > 1)):
         bad = conf[(conf < 0) | (conf > 1)][0]
@@ -407,7 +409,8 @@ def read_openpose_json(path: str | Path) -> np.ndarray:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise RecordingError(path, f"not valid JSON ({exc}); expected OpenPose output") from None
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
-        raise RecordingError(path, 'no "people" list; expected OpenPose output {"version": 1.3, "people": [...]}')
+        raise RecordingError(path, 'no "people" list; expected OpenPose output '
+                                   '{"version": 1.3, "people": [...]}')
     people = [_person_keypoints(path, i, person) for i, person in enumerate(data["people"])]
     counts = {p.shape[0] for p in people}
     if len(counts) > 1:
@@ -428,7 +431,8 @@ def keypoints_to_joints(people: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if people.shape[0] == 0:
         return uv, np.zeros(N_JOINTS)
     if people.shape[1] not in KEYPOINT_LAYOUTS:
-        raise ValueError(f"keypoints_to_joints: {people.shape[1]} keypoints; expected 25 (BODY_25) or 18 (COCO-18)")
+        raise ValueError(f"keypoints_to_joints: {people.shape[1]} keypoints; "
+                         "expected 25 (BODY_25) or 18 (COCO-18)")
     joints = people[:, list(KEYPOINT_LAYOUTS[people.shape[1]]), :]
     best = joints[int(np.argmax(joints[:, :, 2].sum(axis=1)))]
     confidence = best[:, 2].copy()
@@ -628,12 +632,12 @@ def read_keypoints_csv(path: str | Path) -> tuple[np.ndarray, Keypoints2D]:
 def write_imu_csv(path: str | Path, streams: Sequence[ImuStream]) -> None:
     """Write imu.csv in long format, rows in time order across sensors."""
     sensors = [s.sensor for s in streams]
-    if len(set(sensors)) != len(sensors) or not set(sensors) <= set(IMU_SENSORS):
+    if not sensors or len(set(sensors)) != len(sensors) or not set(sensors) <= set(IMU_SENSORS):
         raise ValueError(f"write_imu_csv: sensors {sensors}; expected distinct names from {IMU_SENSORS}")
-    t = np.concatenate([s.t_s for s in streams]) if streams else np.zeros(0)
-    name = np.concatenate([np.full(len(s.t_s), s.sensor) for s in streams]) if streams else np.zeros(0, str)
-    gyro = np.concatenate([s.gyro_rad_s for s in streams]).reshape(-1, 3) if streams else np.zeros((0, 3))
-    acc = np.concatenate([s.acc_m_s2 for s in streams]).reshape(-1, 3) if streams else np.zeros((0, 3))
+    t = np.concatenate([s.t_s for s in streams])
+    name = np.concatenate([np.full(len(s.t_s), s.sensor) for s in streams])
+    gyro = np.concatenate([s.gyro_rad_s for s in streams]).reshape(-1, 3)
+    acc = np.concatenate([s.acc_m_s2 for s in streams]).reshape(-1, 3)
     order = np.argsort(t, kind="stable")
     columns = [_format(t[order], TIME_FORMAT), name[order].tolist()]
     columns += [_format(gyro[order, k]) for k in range(3)] + [_format(acc[order, k]) for k in range(3)]
@@ -697,7 +701,8 @@ def read_motion_csv(path: str | Path) -> JointTrack:
     """
     table = _read_table(Path(path), MOTION_COLUMNS, (ACTIVITY_COLUMN,), min_rows=2)
     t = table.times()
-    joints = np.stack([table.floats(c, missing_ok=True) for c in JOINT_COLUMNS], axis=1).reshape(-1, N_JOINTS, 3)
+    joints = np.stack([table.floats(c, missing_ok=True) for c in JOINT_COLUMNS], axis=1)
+    joints = joints.reshape(-1, N_JOINTS, 3)
     missing = np.isnan(joints)
     partial = missing.any(axis=2) & ~missing.all(axis=2)
     if partial.any():
@@ -714,7 +719,7 @@ def read_motion_csv(path: str | Path) -> JointTrack:
 def write_contacts_csv(path: str | Path, contacts: Contacts) -> None:
     """Write truth/contacts.csv: t_s and a 0/1 flag per foot."""
     flags = np.asarray(contacts.contact, dtype=bool).reshape(len(contacts.t_s), len(FEET))
-    columns = [_format(contacts.t_s, TIME_FORMAT)] + [[str(int(v)) for v in flags[:, k]] for k in range(len(FEET))]
+    columns = [_format(contacts.t_s, TIME_FORMAT), *([str(int(v)) for v in foot] for foot in flags.T)]
     _write_table(path, CONTACT_COLUMNS, columns)
 
 

@@ -50,7 +50,9 @@ def overview_figure(rec: Recording, path: str | Path) -> None:
     ax = axes[0, 0]
     if rec.n_frames:
         i = rec.n_frames // 3
-        ax.imshow(np.where(rec.depth_m(i) > 0, rec.depth_m(i), np.nan), cmap="turbo")
+        depth = rec.depth_m(i)
+        image = ax.imshow(np.where(depth > 0, depth, np.nan), cmap="turbo", vmin=0.0)
+        fig.colorbar(image, ax=ax, label="depth (m), white = invalid", shrink=0.8)
         if rec.keypoints is not None:
             uv = rec.keypoints.uv_px[i]
             for a, b in LINKS:
@@ -59,21 +61,23 @@ def overview_figure(rec: Recording, path: str | Path) -> None:
         ax.set_title(f"depth frame {i} (t = {rec.depth_t_s[i]:.2f} s) and keypoints")
     ax.set_axis_off()
     if rec.truth is not None:
-        joints = rec.truth.joints.joints_world_m
-        top = axes[0, 1]
-        for j, name in enumerate(JOINTS):
-            top.plot(joints[:, j, 0], joints[:, j, 1], lw=0.8, label=name)
+        truth = rec.truth.joints
         cam = rec.meta.camera_pose.t_world_camera_m
-        top.plot(cam[0], cam[1], "k^", label="camera")
-        top.set_aspect("equal")
-        top.set_xlabel("x (m)"), top.set_ylabel("y (m)")
-        top.set_title("truth, top view")
-        top.legend(fontsize=6, loc="upper right")
-        side = axes[0, 2]
-        distance = np.linalg.norm(joints[:, 0, :2] - cam[:2], axis=-1)
-        side.plot(rec.truth.joints.t_s, distance)
-        side.set_xlabel("t (s)"), side.set_ylabel("sternum distance from camera (m)")
-        side.set_title("truth, distance")
+        side = axes[0, 1]
+        centre = len(truth.t_s) // 2
+        step = max(int(round(0.1 / np.median(np.diff(truth.t_s)))), 1)  # every 0.1 s
+        for k in range(centre - 5 * step, centre + 6 * step, step):
+            if 0 <= k < len(truth.t_s):
+                pose = truth.joints_world_m[k]
+                for a, b in LINKS:
+                    side.plot(pose[[a, b], 0], pose[[a, b], 2], "r-" if b in (2, 3) else "b-", lw=1)
+        side.set_aspect("equal")
+        side.set_xlabel("x (m)"), side.set_ylabel("z (m)")
+        side.set_title(f"truth, side view every 0.1 s around t = {truth.t_s[centre]:.1f} s (right leg red)")
+        dist = axes[0, 2]
+        dist.plot(truth.t_s, np.linalg.norm(truth.joints_world_m[:, 0, :2] - cam[:2], axis=-1))
+        dist.set_xlabel("t (s)"), dist.set_ylabel("sternum distance from camera (m)")
+        dist.set_title("truth, distance")
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)

@@ -162,10 +162,9 @@ def test_meta_round_trip(tmp_path, meta):
 
 def test_meta_accepts_4x4_pose_and_bare_link_names(tmp_path):
     meta = make_meta(imus=(ImuPlacement("r_shank", 2),))
-    data = yaml.safe_load(yaml.safe_dump(rio._meta_to_dict(meta)))
-    data["camera_to_world"] = meta.camera_pose.matrix.tolist()
-    data["imus"] = {"r_shank": "r_shank"}
-    (tmp_path / "recording.yaml").write_text(yaml.safe_dump(data))
+    rio.write_meta(tmp_path / "recording.yaml", meta)
+    edit_yaml(tmp_path, set_key("camera_to_world", meta.camera_pose.matrix.tolist()))
+    edit_yaml(tmp_path, set_key("imus", {"r_shank": "r_shank"}))
     assert_same(rio.read_meta(tmp_path / "recording.yaml"), meta, atol=0)
 
 
@@ -419,10 +418,6 @@ def keypoint_values(n: int, fill: float = 0.5) -> dict:
     return {"version": 1.3, "people": [{"pose_keypoints_2d": [fill] * n}]}
 
 
-def bad_rotation(R: np.ndarray) -> list:
-    return R.tolist()
-
-
 R_CAMERA = make_meta().camera_pose.R_world_camera
 KP = "keypoints/000001_keypoints.json"
 PNG = "depth/000000.png"
@@ -457,13 +452,15 @@ CASES = [
      "imus.r_thigh.link: 'thigh' is not one of r_pelvis, r_thigh"),
     (lambda r: edit_yaml(r, set_key("imus.r_shank.R_link_sensor", np.diag([1.0, 1.0, 2.0]).tolist())), Y,
      "imus.r_shank.R_link_sensor: not a proper rotation"),
-    (lambda r: edit_yaml(r, set_key("keypoints_in", "color")), Y, "keypoints_in: is color but recording.yaml has no"),
+    (lambda r: edit_yaml(r, set_key("keypoints_in", "color")), Y,
+     "keypoints_in: is color but recording.yaml has no"),
     # depth/frames.csv and depth PNGs
     (lambda r: (r / "depth/000002.png").unlink(), F, "4 frames listed but depth/000002.png is missing"),
     (lambda r: (r / F).write_text(""), F, "empty file; expected a header row index,t_s"),
     (lambda r: edit_csv(r, F, keep_rows(0)), F, "0 data rows below the header; expected at least 1"),
     (lambda r: edit_csv(r, F, drop_column("t_s")), F, "missing columns t_s; expected index,t_s"),
-    (lambda r: edit_csv(r, F, set_cell(4, "t_s", "0.1")), F, "row 4: t_s not increasing (0.100000 after 0.133333)"),
+    (lambda r: edit_csv(r, F, set_cell(4, "t_s", "0.1")), F,
+     "row 4: t_s not increasing (0.100000 after 0.133333)"),
     (lambda r: edit_csv(r, F, copy_cell(3, "t_s", 2)), F, "row 3: duplicated t_s 0.100000"),
     (lambda r: edit_csv(r, F, set_cell(3, "index", "0")), F, "row 3: index 0 after 0; expected increasing"),
     (lambda r: edit_csv(r, F, set_cell(3, "index", "1.5")), F, "row 3: index is '1.5'; expected a non-negative"),
@@ -476,16 +473,19 @@ CASES = [
     # keypoints
     (lambda r: (r / KP).write_text("{"), KP, "not valid JSON"),
     (lambda r: write_json(r, KP, {"version": 1.3}), KP, 'no "people" list'),
-    (lambda r: write_json(r, KP, {"people": [{"face_keypoints_2d": []}]}), KP, 'people[0] has no "pose_keypoints_2d"'),
+    (lambda r: write_json(r, KP, {"people": [{"face_keypoints_2d": []}]}), KP,
+     'people[0] has no "pose_keypoints_2d"'),
     (lambda r: write_json(r, KP, keypoint_values(74)), KP, "has 74 values, not a multiple of 3"),
     (lambda r: write_json(r, KP, keypoint_values(60)), KP, "has 20 keypoints; expected 25 (BODY_25) or 18"),
     (lambda r: write_json(r, KP, keypoint_values(75, float("nan"))), KP, "holds NaN or inf"),
     (lambda r: write_json(r, KP, keypoint_values(75, 1.5)), KP, "has confidence 1.5; expected values in [0, 1]"),
     (lambda r: (r / "keypoints/000003_keypoints.json").unlink(), "keypoints",
      "lists 4 frames but keypoints/000003_keypoints.json is missing"),
-    (lambda r: (r / "keypoints.csv").write_text("index,t_s\n"), ".", "both keypoints/ and keypoints.csv are present"),
+    (lambda r: (r / "keypoints.csv").write_text("index,t_s\n"), ".",
+     "both keypoints/ and keypoints.csv are present"),
     # imu.csv
-    (lambda r: (r / I).unlink(), I, "recording.yaml lists IMUs r_thigh,r_shank,l_thigh,l_shank but imu.csv is missing"),
+    (lambda r: (r / I).unlink(), I,
+     "recording.yaml lists IMUs r_thigh,r_shank,l_thigh,l_shank but imu.csv is missing"),
     (lambda r: (r / I).write_text(""), I, "empty file; expected a header row t_s,sensor,gyro_x"),
     (lambda r: edit_csv(r, I, drop_column("acc_z")), I, "missing columns acc_z"),
     (lambda r: edit_csv(r, I, lambda rows: rows[0].__setitem__(0, "time")), I, "missing columns t_s"),
@@ -500,7 +500,7 @@ CASES = [
      "row 11: t_s not increasing for sensor r_shank (0.001000 after 0.058333)"),
     (lambda r: edit_csv(r, I, copy_cell(11, "t_s", 7)), I, "row 11: duplicated t_s 0.058333 for sensor r_shank"),
     (lambda r: edit_csv(r, I, scale_columns("acc_", 1 / 9.81)), I,
-     "acc magnitude median 1.00 for sensor r_thigh looks like g units, expected m/s^2"),
+     "for sensor r_thigh looks like g units, expected m/s^2"),
     (lambda r: edit_csv(r, I, scale_columns("acc_", 0.3)), I, "is far from gravity (9.81)"),
     (lambda r: edit_csv(r, I, scale_columns("gyro_", 57.3)), I, "looks like deg/s, expected rad/s"),
     # truth
@@ -509,7 +509,8 @@ CASES = [
     (lambda r: edit_csv(r, J, set_cell(4, "r_knee_x", "")), J,
      "row 4: r_knee has some but not all of r_knee_x, r_knee_y, r_knee_z"),
     (lambda r: edit_csv(r, J, keep_rows(1)), J, "1 data rows below the header; expected at least 2"),
-    (lambda r: edit_csv(r, J, set_cell(4, "t_s", "0.001")), J, "row 4: t_s not increasing (0.001000 after 0.005000)"),
+    (lambda r: edit_csv(r, J, set_cell(4, "t_s", "0.001")), J,
+     "row 4: t_s not increasing (0.001000 after 0.005000)"),
     (lambda r: edit_csv(r, J, set_cell(4, "l_foot_z", "inf")), J, "row 4: inf in l_foot_z"),
     (lambda r: (r / J).unlink(), J, "missing, but truth/contacts.csv is present"),
     (lambda r: edit_csv(r, "truth/contacts.csv", set_cell(2, "r_contact", "2")), "truth/contacts.csv",
@@ -538,7 +539,7 @@ KEYPOINT_CSV_CASES = [
     (set_cell(3, "l_knee_u", ""), "row 3: l_knee_u/l_knee_v empty but l_knee_conf > 0"),
     (set_cell(5, "index", "9"), "frame 9 is not in depth/frames.csv"),
     (keep_rows(3), "no row for frame 3"),
-    (set_cell(3, "t_s", "0.2"), "frame 1: t_s 0.200000 differs from depth/frames.csv (0.133333)"),
+    (set_cell(3, "t_s", "0.15"), "frame 1: t_s 0.150000 differs from depth/frames.csv (0.133333)"),
 ]
 
 
