@@ -59,4 +59,8 @@ simulator:
     transition_s:
     - 1.5
     - 3.0
-
+perception:
+  depth: {}
+  keypoints: {}
+  imu: {}
+learning: {}

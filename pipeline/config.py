@@ -123,10 +123,39 @@ class SimulatorConfig:
 
 
 @dataclass(frozen=True)
+class DepthStageConfig:
+    """Perception: the Open3D depth stages and joint depth sampling (perception/depth.py)."""
+
+
+@dataclass(frozen=True)
+class KeypointStageConfig:
+    """Perception: keypoint ingest, person tracking and left/right swap repair (perception/keypoints.py)."""
+
+
+@dataclass(frozen=True)
+class ImuStageConfig:
+    """Perception: IMU cleaning, resampling, gyro bias and camera-IMU clock offset (perception/imu.py)."""
+
+
+@dataclass(frozen=True)
+class PerceptionConfig:
+    depth: DepthStageConfig = field(default_factory=DepthStageConfig)
+    keypoints: KeypointStageConfig = field(default_factory=KeypointStageConfig)
+    imu: ImuStageConfig = field(default_factory=ImuStageConfig)
+
+
+@dataclass(frozen=True)
+class LearningConfig:
+    """Learned priors: datasets, Koopman EDMD, contact classifier (learning/)."""
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole tree; every run saves the resolved tree next to its outputs."""
 
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
+    perception: PerceptionConfig = field(default_factory=PerceptionConfig)
+    learning: LearningConfig = field(default_factory=LearningConfig)
 
 
 def _type_name(tp) -> str:
