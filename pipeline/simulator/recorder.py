@@ -74,7 +74,7 @@ def simulate_recording(out_dir: str | Path, test: str, participant: int, seed: i
                        motion_csv: str | Path | None = None, rig: str | Path | None = None,
                        overwrite: bool = False, progress: bool = False) -> SimulationSummary:
     """Simulate one clinical test (or replay a motion CSV through the sensors) into `out_dir`."""
-    from pipeline.recording import RecordingWriter, read_motion_csv
+    from pipeline.recording import read_motion_csv
     from pipeline.simulator.motion import draw_participant
 
     streams = _streams(seed, participant)
