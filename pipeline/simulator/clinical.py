@@ -16,11 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from pipeline.config import DepthCameraConfig
-from pipeline.records import GaitEvents
+from pipeline.records import CameraPose, GaitEvents
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator import motion as mo
 from pipeline.simulator.body import BodyMotion, Box, Scene, look_at_pose
-from pipeline.records import CameraPose
 
 SIMULATED_TESTS = ("10mwt", "tug", "5xsts", "gait4m", "free")
 

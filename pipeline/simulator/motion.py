@@ -208,10 +208,7 @@ def _sway(rng: np.random.Generator, t: np.ndarray, amplitude_m: float) -> np.nda
     phases = rng.uniform(0, 2 * np.pi, size=(3, 2))
     tt = (t - t[0])[:, None, None]
     wave = np.sin(2 * np.pi * freqs * tt + phases).sum(axis=1) / 3.0
-    duration = max(t[-1] - t[0], 1e-9)
     fade = np.minimum(_smoothstep((t - t[0]) / 0.5), _smoothstep((t[-1] - t) / 0.5))
-    if duration < 1.0:
-        fade = fade * 0.0
     return amplitude_m * wave * fade[:, None]
 
 
@@ -288,7 +285,6 @@ class Path:
 
     xy_m: np.ndarray
     heading_rad: np.ndarray
-    curvature: np.ndarray
     ds_m: float
 
     @property
@@ -312,7 +308,7 @@ def build_path(start_xy, heading_rad: float, segments: list[tuple[str, float, fl
     Each segment is sampled in closed form, so a loop that should close does so exactly.
     """
     xy0, psi0 = np.asarray(start_xy, dtype=float), float(heading_rad)
-    sig, pts, psis, curvs = [np.zeros(1)], [xy0[None]], [np.array([psi0])], [np.zeros(1)]
+    sig, pts, psis = [np.zeros(1)], [xy0[None]], [np.array([psi0])]
     total = 0.0
     for kind, a, b in segments:
         if kind == "line":
@@ -327,14 +323,14 @@ def build_path(start_xy, heading_rad: float, segments: list[tuple[str, float, fl
             xy = xy0 + s[:, None] * np.array([np.cos(psi0), np.sin(psi0)])
         else:
             xy = xy0 + np.stack([np.sin(psi) - np.sin(psi0), np.cos(psi0) - np.cos(psi)], -1) / k
-        sig.append(total + s), pts.append(xy), psis.append(psi), curvs.append(np.full(len(s), k))
+        sig.append(total + s), pts.append(xy), psis.append(psi)
         xy0, psi0, total = xy[-1], psi[-1], total + length
     sigma, xy_all = np.concatenate(sig), np.concatenate(pts)
-    psi_all, curv_all = np.concatenate(psis), np.concatenate(curvs)
+    psi_all = np.concatenate(psis)
     n = max(int(round(total / ds_m)), 1)
     grid = np.linspace(0.0, total, n + 1)
     out = np.stack([np.interp(grid, sigma, xy_all[:, 0]), np.interp(grid, sigma, xy_all[:, 1])], -1)
-    return Path(out, np.interp(grid, sigma, psi_all), np.interp(grid, sigma, curv_all), total / n)
+    return Path(out, np.interp(grid, sigma, psi_all), total / n)
 
 
 @dataclass(frozen=True)
