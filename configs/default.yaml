@@ -1,4 +1,4 @@
-# koopgait default configuration. Every key is documented in pipeline/config.py; unknown keys are errors.
+# koopgait configuration. Every key is documented in pipeline/config.py; unknown keys are errors.
 simulator:
   camera:
     width_px: 848
@@ -60,7 +60,171 @@ simulator:
     - 1.5
     - 3.0
 perception:
-  depth: {}
-  keypoints: {}
-  imu: {}
-learning: {}
+  depth:
+    noise_model: ''
+    roi: true
+    roi_pad_px: 12
+    roi_pad_fraction: 0.1
+    max_points: 2500
+    floor_frames: 10
+    floor_rows_fraction: 0.5
+    floor_stride: 4
+    floor_ransac_threshold_m: 0.03
+    floor_ransac_iterations: 500
+    floor_max_tilt_deg: 30.0
+    floor_clearance_m: 0.02
+    floor_clearance_sigmas: 1.0
+    sor_neighbors: 20
+    sor_std_ratio: 2.0
+    voxel_size_m: 0.01
+    sample_radius_m: 0.04
+    sample_radius_min_px: 8.0
+    sample_radius_max_px: 12.0
+    cluster_band_m: 0.1
+    cluster_band_sigmas: 3.0
+    cluster_min_fraction: 0.25
+    min_points: 3
+    surface_offset_m:
+    - 0.14
+    - 0.11
+    - 0.075
+    - 0.04
+    - 0.11
+    - 0.075
+    - 0.04
+    offset_sigma_m: 0.015
+    noise_correlation_px: 1.5
+    min_keypoint_confidence: 0.0
+    plausible_depth_m:
+    - 0.1
+    - 20.0
+    seed: 0
+    calibration:
+      stride: 2
+      ransac_threshold_min_m: 0.01
+      ransac_threshold_per_m: 0.01
+      ransac_iterations: 200
+      max_planes: 3
+      min_plane_fraction: 0.02
+      min_facing_cos: 0.5
+      refit_sigmas: 5.0
+      bin_width_m: 0.25
+      min_bin_samples: 500
+      min_span_m: 2.0
+      seed: 0
+  keypoints:
+    min_confidence: 0.05
+    sigma_min_px: 3.0
+    sigma_max_px: 30.0
+    gate_fraction: 0.5
+    gate_drift_fraction: 0.1
+    min_person_px: 20.0
+    max_lost_frames: 15
+    swap_switch_cost: 8.0
+    swap_flip_cost: 1.0
+    swap_context_frames: 15
+    swap_leave_out_frames: 3
+    swap_iterations: 2
+    swap_accel_fraction: 0.04
+    swap_residual_cap: 25.0
+    min_gap_s: 0.5
+  imu:
+    rate_hz: 120.0
+    max_gap_s: 0.05
+    still_window_s: 0.5
+    still_gyro_std_rad_s: 0.05
+    still_gyro_max_rad_s: 0.1
+    still_acc_tol_m_s2: 0.3
+    still_acc_std_m_s2: 0.3
+    still_min_run_s: 1.0
+    min_still_s: 1.0
+    max_lag_s: 0.2
+    smoothing_s: 0.08
+    min_signal_rad_s: 0.1
+    min_quality: 0.6
+    min_overlap_s: 3.0
+learning:
+  data:
+    tests:
+    - 10mwt
+    - tug
+    - 5xsts
+    - gait4m
+    - free
+    train_participants:
+    - 1
+    - 16
+    held_out_participants:
+    - 1001
+    - 1008
+    repeats: 1
+    seed: 0
+    keyframe_rate_hz: 30.0
+  koopman:
+    rotations: 24
+    rotation_step_deg: 15.0
+    ridge: 1.0e-06
+    min_pairs: 50
+  contact:
+    windows_s:
+    - 0.05
+    - 0.15
+    lags_s:
+    - -0.1
+    - -0.05
+    - 0.05
+    - 0.1
+    l2: 0.001
+    max_samples: 200000
+    threshold: 0.5
+    min_phase_s: 0.1
+    seed: 0
+fusion:
+  ekf:
+    accel_psd_m2_s3: 20.0
+    initial_velocity_sigma_m_s: 1.0
+    borrowed_depth_sigma_m: 1.0
+    min_depth_m: 0.1
+    scale_depth_sigma_fraction: 0.15
+    gate_probability: 0.999
+    reinit_after_rejects: 10
+    smooth: true
+    backend: vectorised
+  graph:
+    mode: batch
+    use_image: true
+    use_depth: true
+    use_imu: true
+    use_contact: true
+    use_koopman: true
+    image_weight: 1.0
+    depth_weight: 1.0
+    imu_weight: 1.0
+    contact_weight: 1.0
+    koopman_weight: 1.0
+    robust_loss: huber
+    huber_k: 1.345
+    min_depth_m: 0.1
+    gyro_noise_density_rad_s_rt_hz: 0.001
+    imu_sigma_rad: 0.01
+    contact_sigma_m: 0.02
+    contact_min_probability: 0.5
+    koopman_sigma_m: 0.03
+    length_prior_sigma_m: 0.05
+    first_root_sigma_m: 0.5
+    first_rotation_sigma_rad: 0.5
+    rotation_anchor_sigma_rad: 1.0
+    max_iterations: 30
+    relative_tolerance: 1.0e-05
+    lambda_initial: 0.001
+    lambda_factor: 10.0
+    lambda_max: 100000000.0
+    fixed_lag_keyframes: 20
+    relinearize_threshold: 0.01
+    calibration_pair_step: 3
+    calibration_min_angle_rad: 0.05
+    calibration_quiet_acc_m_s2: 0.3
+    calibration_quiet_gyro_rad_s: 0.3
+    calibration_refinements: 1
+    bias_still_window_s: 0.5
+    bias_still_gyro_std_rad_s: 0.02

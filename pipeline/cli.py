@@ -49,10 +49,24 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--overwrite", action="store_true", help="replace an existing recording folder")
     sim.set_defaults(func=cmd_simulate)
 
+    cfg = sub.add_parser("config", help="print the resolved configuration (YAML), every key with its value")
+    cfg.add_argument("--builtin", action="store_true",
+                     help="the built-in defaults, ignoring configs/default.yaml (regenerates that file)")
+    _config_args(cfg)
+    cfg.set_defaults(func=cmd_config)
+
     ins = sub.add_parser("inspect", help="validate a recording and summarise it")
     ins.add_argument("recording", type=Path)
     ins.add_argument("--figure", type=Path, help="also write an overview PNG (depth frame, keypoints, truth)")
     ins.set_defaults(func=cmd_inspect)
+
+    cal = sub.add_parser("calibrate-depth", help="fit the depth noise model sigma(z) = a + b z + c z^2 to "
+                                                 "frames of a flat wall")
+    cal.add_argument("frames", type=Path, metavar="FRAMES", help="recording folder of wall depth frames")
+    cal.add_argument("--out", type=Path, required=True, help="noise model YAML to write")
+    cal.add_argument("--plot", type=Path, metavar="PNG", help="also plot the binned sigmas and the fit")
+    _config_args(cal)
+    cal.set_defaults(func=cmd_calibrate_depth)
     return parser
 
 
@@ -84,15 +98,39 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_inspect(args: argparse.Namespace) -> int:
-    from pipeline.summary import describe, overview_figure
-    from pipeline.recording import load_recording
+def cmd_config(args: argparse.Namespace) -> int:
+    from pipeline.config import Config, config_yaml, load_config
 
-    recording = load_recording(args.recording)
+    print(config_yaml(Config() if args.builtin else load_config(args.config, args.set)), end="")
+    return 0
+
+
+def cmd_inspect(args: argparse.Namespace) -> int:
+    from pipeline.sources import open_recording
+    from pipeline.summary import describe, overview_figure
+
+    recording = open_recording(args.recording)
     print(describe(recording))
     if args.figure is not None:
         overview_figure(recording, args.figure)
         print(f"figure: {args.figure}")
+    return 0
+
+
+def cmd_calibrate_depth(args: argparse.Namespace) -> int:
+    from perception.calibrate import calibrate_depth_noise, plot_calibration
+    from perception.noise import save_noise_model
+    from pipeline.config import load_config
+    from pipeline.recording import load_recording
+
+    config = load_config(args.config, args.set).perception.depth
+    calibration = calibrate_depth_noise(load_recording(args.frames), config, progress=sys.stderr.isatty())
+    save_noise_model(calibration.model, args.out)
+    if args.plot is not None:
+        plot_calibration(calibration, args.plot)
+    m = calibration.model
+    print(f"wrote {args.out}: sigma(z) = {m.a_m * 1000:.3f} mm + {m.b * 1000:.3f} mm/m z + "
+          f"{m.c_per_m * 1000:.4f} mm/m^2 z^2 over {m.range_m[0]:.2f}-{m.range_m[1]:.2f} m")
     return 0
 
 

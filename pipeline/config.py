@@ -126,15 +126,168 @@ class SimulatorConfig:
 class DepthStageConfig:
     """Perception: the Open3D depth stages and joint depth sampling (perception/depth.py)."""
 
+    @dataclass(frozen=True)
+    class Calibration:
+        """`koopgait calibrate-depth`: the noise model from frames of a flat wall (perception/calibrate.py)."""
+
+        stride: int = 2
+        """Back-project every stride-th pixel along rows and columns (1 = every pixel)."""
+        ransac_threshold_min_m: float = 0.01
+        """RANSAC inlier distance at near range ..."""
+        ransac_threshold_per_m: float = 0.01
+        """... growing as this times z^2 (m^-1) at the frame's median depth z, as stereo noise does."""
+        ransac_iterations: int = 200
+        max_planes: int = 3
+        """Planes extracted per frame (a wall frame also sees the floor)."""
+        min_plane_fraction: float = 0.02
+        """A plane holds at least this fraction of a frame's points (RANSAC inliers)."""
+        min_facing_cos: float = 0.5
+        """The calibration plane faces the camera: median |cos| of the angle between ray and normal."""
+        refit_sigmas: float = 5.0
+        """The plane is refitted to points within this many robust sigmas of it."""
+        bin_width_m: float = 0.25
+        """Residuals are binned by the plane's depth in bins this wide."""
+        min_bin_samples: int = 500
+        min_span_m: float = 2.0
+        """Refuse frames whose plane depths span less than this."""
+        seed: int = 0
+        """Seed of Open3D's RANSAC."""
+
+    noise_model: str = ""
+    """Depth noise model YAML (perception/noise.py); empty: configs/depth_noise.yaml (D435, 848x480)."""
+    roi: bool = True
+    """Process only the keypoints' padded bounding box; false: the whole frame (slow; for checks)."""
+    roi_pad_px: int = 12
+    """Padding of the keypoints' bounding box (pixels) ..."""
+    roi_pad_fraction: float = 0.1
+    """... plus this fraction of the box's larger side."""
+    max_points: int = 2500
+    """Back-project every k-th pixel so that at most about this many points enter the filters (0: all)."""
+    floor_frames: int = 10
+    """The floor plane is fitted once, over this many frames from the start of the recording."""
+    floor_rows_fraction: float = 0.5
+    """... using the lowest fraction of the image rows, outside the person's box."""
+    floor_stride: int = 4
+    floor_ransac_threshold_m: float = 0.03
+    floor_ransac_iterations: int = 500
+    floor_max_tilt_deg: float = 30.0
+    """The floor's normal lies within this of the camera pose's up direction."""
+    floor_clearance_m: float = 0.02
+    """Points less than this plus floor_clearance_sigmas times their depth noise across the floor above
+    the floor plane are removed ..."""
+    floor_clearance_sigmas: float = 1.0
+    sor_neighbors: int = 20
+    """Statistical outlier removal: neighbours per point ..."""
+    sor_std_ratio: float = 2.0
+    """... and the mean-distance threshold in standard deviations."""
+    voxel_size_m: float = 0.01
+    """Voxel downsampling (0: none)."""
+    sample_radius_m: float = 0.04
+    """Points projecting within this radius on the body (pixels: fx r / z) of a keypoint sample its depth ..."""
+    sample_radius_min_px: float = 8.0
+    """... never fewer pixels than this (far away) ..."""
+    sample_radius_max_px: float = 12.0
+    """... nor more (near)."""
+    cluster_band_m: float = 0.1
+    """A depth cluster holds the depths within max(this, cluster_band_sigmas sigma(z)) of its median ..."""
+    cluster_band_sigmas: float = 3.0
+    cluster_min_fraction: float = 0.25
+    """... and a joint's depth is that of the nearest cluster holding this fraction of its window."""
+    min_points: int = 3
+    """A joint's depth is valid with at least this many points in its cluster."""
+    surface_offset_m: tuple[float, float, float, float, float, float, float] = (0.14, 0.11, 0.075, 0.04, 0.11, 0.075, 0.04)
+    """Depth of each joint centre behind the body surface the camera sees (sternum, r hip, knee, foot, l ...)."""
+    offset_sigma_m: float = 0.015
+    """Uncertainty of those offsets, added to every joint's depth sigma."""
+    noise_correlation_px: float = 1.5
+    """Spatial correlation (Gaussian sigma, pixels) of the depth noise: a window holds area / (4 pi s^2)
+    independent samples."""
+    min_keypoint_confidence: float = 0.0
+    """Keypoints at or below this confidence are missing."""
+    plausible_depth_m: tuple[float, float] = (0.1, 20.0)
+    """The median valid depth of a recording must lie here, or its depth units are wrong."""
+    seed: int = 0
+    """Seed of Open3D's RANSAC (floor plane)."""
+    calibration: Calibration = field(default_factory=Calibration)
+
 
 @dataclass(frozen=True)
 class KeypointStageConfig:
     """Perception: keypoint ingest, person tracking and left/right swap repair (perception/keypoints.py)."""
 
+    min_confidence: float = 0.05
+    """Keypoints less confident than this count as missed (NaN pixels, confidence 0)."""
+    sigma_min_px: float = 3.0
+    """Pixel sigma of a keypoint with confidence 1; sigma_px = sigma_min_px / confidence, clipped."""
+    sigma_max_px: float = 30.0
+    """Upper clip of the pixel sigma (the least confident keypoints)."""
+    gate_fraction: float = 0.5
+    """A detection continues the track when its median joint distance to the track's last pose is
+    below this fraction of the person's pixel size (plus gate_drift_fraction per frame unseen)."""
+    gate_drift_fraction: float = 0.1
+    """Growth of the gate per frame since the tracked person was last seen (fraction of its size)."""
+    min_person_px: float = 20.0
+    """Floor of the person's pixel size used by the gate and the swap repair."""
+    max_lost_frames: int = 15
+    """After this many frames without a match the track restarts on the most confident person."""
+    swap_switch_cost: float = 8.0
+    """Cost of each change between as-reported and mirrored legs (a swap episode has two), against
+    the evidence (negative log-likelihood ratios) of the legs' smoothness; higher repairs fewer,
+    surer swaps."""
+    swap_flip_cost: float = 1.0
+    """Extra cost per mirrored frame, so that long mirrored stretches need strong evidence."""
+    swap_context_frames: int = 15
+    """Half-width of the window whose frames predict a frame's right-minus-left leg vectors."""
+    swap_leave_out_frames: int = 3
+    """Frames within this distance are left out of that prediction, so that a swap episode (up to
+    4 frames) cannot predict itself."""
+    swap_iterations: int = 2
+    """Rounds of long-context evidence after the first, three-frame labelling."""
+    swap_accel_fraction: float = 0.04
+    """Allowance for genuine leg acceleration: RMS second difference per frame, as a fraction of the
+    leg's pixel length (hip-knee-foot)."""
+    swap_residual_cap: float = 25.0
+    """Cap of one joint's normalised squared second difference, so one wild keypoint cannot force a
+    repair."""
+    min_gap_s: float = 0.5
+    """Stretches this long or longer without the tracked person are reported as gaps."""
+
 
 @dataclass(frozen=True)
 class ImuStageConfig:
     """Perception: IMU cleaning, resampling, gyro bias and camera-IMU clock offset (perception/imu.py)."""
+
+    rate_hz: float = 120.0
+    """Rate of the uniform clock every sensor is resampled onto."""
+    max_gap_s: float = 0.05
+    """Samples further apart than this (after dropping NaN samples) leave a gap, not an interpolation."""
+    still_window_s: float = 0.5
+    """Length of the sliding window that tests for stillness."""
+    still_gyro_std_rad_s: float = 0.05
+    """A window is still when the RMS deviation of the gyro (all axes) stays below this..."""
+    still_gyro_max_rad_s: float = 0.1
+    """...its mean gyro magnitude below this (far above any plausible bias; a slow steady turn has a
+    low variance too)..."""
+    still_acc_tol_m_s2: float = 0.3
+    """...the mean accelerometer magnitude lies this close to gravity (9.81)..."""
+    still_acc_std_m_s2: float = 0.3
+    """...and the RMS deviation of the accelerometer (all axes) is below this (the sensor does not tilt)."""
+    still_min_run_s: float = 1.0
+    """Still stretches shorter than this are not used (mostly motion dying away slowly)."""
+    min_still_s: float = 1.0
+    """Still time a sensor needs for a gyro bias estimate; with less the bias is unknown (zero)."""
+    max_lag_s: float = 0.2
+    """The camera-IMU clock offset is searched over +- this."""
+    smoothing_s: float = 0.08
+    """Gaussian sigma of the low-pass applied to both the gyro and the vision link directions before
+    they are compared (zero phase, so it shifts neither)."""
+    min_signal_rad_s: float = 0.1
+    """A sensor takes part in the offset estimate only if its smoothed angular speed varies by at
+    least this (standard deviation): standing still carries no timing information."""
+    min_quality: float = 0.6
+    """Peak normalised cross-correlation needed to trust an estimated clock offset."""
+    min_overlap_s: float = 3.0
+    """Vision and IMU must overlap for this long (valid samples) to estimate the clock offset."""
 
 
 @dataclass(frozen=True)
@@ -145,8 +298,171 @@ class PerceptionConfig:
 
 
 @dataclass(frozen=True)
+class TrainingDataConfig:
+    """Training data of the learned priors: simulated clinical tests, split by participant (learning/datasets.py)."""
+
+    tests: tuple[str, ...] = ("10mwt", "tug", "5xsts", "gait4m", "free")
+    """Simulated tests every participant performs."""
+    train_participants: tuple[int, int] = (1, 16)
+    """Participant numbers first..last (inclusive) that the models are trained on."""
+    held_out_participants: tuple[int, int] = (1001, 1008)
+    """Participant numbers first..last (inclusive) held out for evaluation; never trained on."""
+    repeats: int = 1
+    """Sessions of every test per participant (the free test's layout and the sway differ)."""
+    seed: int = 0
+    """Seed of the simulated sessions (each session has its own stream from seed, participant, test, repeat)."""
+    keyframe_rate_hz: float = 30.0
+    """Keyframe clock the sequences are resampled to (the camera rate)."""
+
+
+@dataclass(frozen=True)
+class KoopmanTrainingConfig:
+    """Koopman EDMD, one matrix per activity (learning/koopman.py; paper section III)."""
+
+    rotations: int = 24
+    """Copies of every training pair rotated about the vertical (the paper: 24)."""
+    rotation_step_deg: float = 15.0
+    """Angle between consecutive copies (the paper: 15 deg)."""
+    ridge: float = 1e-6
+    """Tikhonov weight per training row: K = H^T (G + ridge n I)^-1; keeps iterated predictions stable."""
+    min_pairs: int = 50
+    """An activity with fewer training pairs gets no matrix."""
+
+
+@dataclass(frozen=True)
+class ContactTrainingConfig:
+    """Foot-contact classifier: L2 logistic regression on leg IMU features (learning/contact.py)."""
+
+    windows_s: tuple[float, ...] = (0.05, 0.15)
+    """Centred windows of the moving mean and standard deviation features."""
+    lags_s: tuple[float, ...] = (-0.1, -0.05, 0.05, 0.1)
+    """Time shifts of the sagittal gyro and acceleration features (offline: past and future)."""
+    l2: float = 1e-3
+    """L2 weight on the (standardised) feature weights."""
+    max_samples: int = 200000
+    """Training rows drawn (seeded, without replacement) when there are more."""
+    threshold: float = 0.5
+    """P(contact) above which a foot is on the floor."""
+    min_phase_s: float = 0.1
+    """Contact or swing phases shorter than this are merged into their neighbours before events are read."""
+    seed: int = 0
+    """Seed of the training-row draw."""
+
+
+@dataclass(frozen=True)
 class LearningConfig:
     """Learned priors: datasets, Koopman EDMD, contact classifier (learning/)."""
+
+    data: TrainingDataConfig = field(default_factory=TrainingDataConfig)
+    koopman: KoopmanTrainingConfig = field(default_factory=KoopmanTrainingConfig)
+    contact: ContactTrainingConfig = field(default_factory=ContactTrainingConfig)
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    """Fusion: the per-joint constant-velocity EKF that gives the initial guess (fusion/ekf.py)."""
+
+    accel_psd_m2_s3: float = 20.0
+    """White-noise acceleration spectral density q per axis: Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]."""
+    initial_velocity_sigma_m_s: float = 1.0
+    """Velocity sigma of a joint's filter when it starts (at rest, unknown speed)."""
+    borrowed_depth_sigma_m: float = 1.0
+    """Depth sigma of a joint started without its own depth (from the other joints' median depth)."""
+    min_depth_m: float = 0.1
+    """Depth samples nearer than this count as missing."""
+    scale_depth_sigma_fraction: float = 0.15
+    """A keypoint without depth gets the person's depth from its apparent size (fx sum(l) / sum(pixel
+    lengths)) as a pseudo-measurement with this relative sigma; 0 turns it off (depth then drifts)."""
+    gate_probability: float = 0.999
+    """Chi-square gate: a (u, v, depth) measurement beyond this quantile (3 dof) is retried as (u, v)
+    (2 dof), and skipped when that fails too."""
+    reinit_after_rejects: int = 10
+    """After this many consecutive rejected depths a joint's filter restarts at the measurement."""
+    smooth: bool = True
+    """Run the backward Rauch-Tung-Striebel pass (offline); false keeps the causal forward filter."""
+    backend: typing.Literal["vectorised", "filterpy"] = "vectorised"
+    """Same equations: the 7 joints batched in numpy (fast), or one filterpy ExtendedKalmanFilter each."""
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """Fusion: the factor graph and its solvers (fusion/factors.py, fusion/graph.py)."""
+
+    mode: typing.Literal["batch", "fixed_lag"] = "batch"
+    """Batch over the whole recording (offline), or a fixed-lag window (online)."""
+    use_image: bool = True
+    use_depth: bool = True
+    use_imu: bool = True
+    use_contact: bool = True
+    use_koopman: bool = True
+    image_weight: float = 1.0
+    """Information weight of the image factors (whitened residuals scale by its square root)."""
+    depth_weight: float = 1.0
+    imu_weight: float = 1.0
+    contact_weight: float = 1.0
+    koopman_weight: float = 1.0
+    robust_loss: typing.Literal["huber", "none"] = "huber"
+    """Robust loss of the image, depth, IMU, contact and Koopman residuals."""
+    huber_k: float = 1.345
+    """Huber threshold in whitened units (sigmas)."""
+    min_depth_m: float = 0.1
+    """Joints nearer the camera plane than this (or behind it) contribute no image or depth rows."""
+    gyro_noise_density_rad_s_rt_hz: float = 1.0e-3
+    """Gyro white noise (soft tissue included); a keyframe interval dt gets density sqrt(dt) of rotation."""
+    imu_sigma_rad: float = 0.01
+    """Floor of the between-rotation sigma per keyframe interval (mounting calibration, soft tissue)."""
+    contact_sigma_m: float = 0.02
+    """How far a foot in contact may move between keyframes (one sigma, per axis)."""
+    contact_min_probability: float = 0.5
+    """Contact factors only where P(contact) exceeds this; their information is scaled by P."""
+    koopman_sigma_m: float = 0.03
+    """Sigma of the Koopman prediction residual, per joint coordinate."""
+    length_prior_sigma_m: float = 0.05
+    """Weak prior of the link lengths on the initial guess."""
+    first_root_sigma_m: float = 0.5
+    """Weak prior of the first keyframe's root on the initial guess."""
+    first_rotation_sigma_rad: float = 0.5
+    """Weak prior of the first keyframe's link rotations on the initial guess."""
+    rotation_anchor_sigma_rad: float = 1.0
+    """Very weak prior of every link rotation on its initial guess; it fixes the twists about the link
+    axes that no factor sees (pelvis links always, legs without an IMU). 0 turns it off."""
+    max_iterations: int = 30
+    """Levenberg-Marquardt outer iterations (batch), or iSAM2 updates per new keyframe (fixed lag)."""
+    relative_tolerance: float = 1.0e-5
+    """Stop when an accepted step lowers the error by less than this fraction."""
+    lambda_initial: float = 1.0e-3
+    """Initial Levenberg-Marquardt damping (whitened units)."""
+    lambda_factor: float = 10.0
+    """Damping multiplier after a rejected step (divisor after an accepted one)."""
+    lambda_max: float = 1.0e8
+    """Give up on a step when the damping exceeds this."""
+    fixed_lag_keyframes: int = 20
+    """Window length K of the fixed-lag smoother."""
+    relinearize_threshold: float = 0.01
+    """iSAM2 relinearisation threshold of the fixed-lag smoother (tangent units)."""
+    calibration_pair_step: int = 3
+    """Sensor-to-segment calibration compares rotations over pairs of keyframes this far apart."""
+    calibration_min_angle_rad: float = 0.05
+    """Pairs that rotate less than this carry no mounting information and are skipped."""
+    calibration_quiet_acc_m_s2: float = 0.3
+    """Keyframes whose mean specific force lies this close to g (and rate below the next field) give
+    the mounting calibration a gravity direction."""
+    calibration_quiet_gyro_rad_s: float = 0.3
+    calibration_refinements: int = 1
+    """Batch: after solving, re-calibrate the IMU mountings on the graph's rotations and solve again
+    this many times (the EKF's rotations are noisy, above all far away)."""
+    bias_still_window_s: float = 0.5
+    """Gyro bias (when not given): mean over windows this long whose rates stay still..."""
+    bias_still_gyro_std_rad_s: float = 0.02
+    """...with an RMS deviation of the gyro (all axes) below this and below 1.5 x the quietest window's."""
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """Fusion: EKF initial guess, then the factor graph."""
+
+    ekf: EkfConfig = field(default_factory=EkfConfig)
+    graph: GraphConfig = field(default_factory=GraphConfig)
 
 
 @dataclass(frozen=True)
@@ -156,6 +472,7 @@ class Config:
     simulator: SimulatorConfig = field(default_factory=SimulatorConfig)
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
 
 
 def _type_name(tp) -> str:
@@ -276,5 +593,13 @@ def config_hash(config) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
+CONFIG_HEADER = "# koopgait configuration. Every key is documented in pipeline/config.py; unknown keys are errors.\n"
+
+
+def config_yaml(config) -> str:
+    """The config tree as YAML text, keys in definition order."""
+    return CONFIG_HEADER + yaml.safe_dump(config_to_dict(config), sort_keys=False)
+
+
 def save_config(config, path: str | Path) -> None:
-    Path(path).write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))
+    Path(path).write_text(config_yaml(config))

@@ -19,6 +19,7 @@ temporary sibling and renames it into place only once it loads back cleanly.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import logging
 import math
@@ -32,7 +33,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pipeline.errors import InputError, NotImplementedStageError, RecordingError
+from pipeline.errors import InputError, RecordingError
 from pipeline.records import (
     ACTIVITIES,
     FEET,
@@ -46,10 +47,12 @@ from pipeline.records import (
     ImuPlacement,
     ImuStream,
     JointTrack,
+    DepthSource,
     Keypoints2D,
     Recording,
     RecordingMeta,
     Truth,
+    imu_units_problem,
 )
 from pipeline.skeleton import BODY25, COCO18, JOINTS, LINK_NAMES, N_JOINTS
 
@@ -66,18 +69,14 @@ JOINTS_FILE = "truth/joints.csv"
 CONTACTS_FILE = "truth/contacts.csv"
 EVENTS_FILE = "truth/events.csv"
 CAMERA_FILES = ("camera.bag", "camera.db3")
+INTRINSICS_TOLERANCE_PX = 0.05
+"""recording.yaml intrinsics may differ this much from a camera file's (rounding when copied)."""
 
 KEYPOINT_LAYOUTS = {25: BODY25, 18: COCO18}
 """OpenPose keypoint count -> keypoint index of each of the 7 joints."""
 ROTATION_TOLERANCE = 1e-6
 KEYPOINT_TIME_TOLERANCE_S = 1e-3
 """keypoints.csv t_s may differ this much from depth/frames.csv (rounding in the CSV)."""
-ACC_G_UNITS_RANGE = (0.5, 2.0)
-"""A median |acc| in this range means the file is in g, not m/s^2."""
-ACC_PLAUSIBLE_RANGE_M_S2 = (4.0, 20.0)
-"""Median |acc| of a body-worn IMU with gravity included lies well inside this range."""
-GYRO_MAX_RAD_S = 35.0
-"""2000 deg/s, the full scale of common MEMS gyros: a p99 above it means deg/s."""
 
 TIME_FORMAT = "{:.6f}"
 VALUE_FORMAT = "{:.9g}"
@@ -645,17 +644,9 @@ def write_imu_csv(path: str | Path, streams: Sequence[ImuStream]) -> None:
 
 
 def _check_imu_units(table: _Table, stream: ImuStream) -> None:
-    acc = float(np.median(np.linalg.norm(stream.acc_m_s2, axis=1)))
-    if ACC_G_UNITS_RANGE[0] <= acc <= ACC_G_UNITS_RANGE[1]:
-        raise table.error(f"acc magnitude median {acc:.2f} for sensor {stream.sensor} looks like g units, "
-                          f"expected m/s^2")
-    if not ACC_PLAUSIBLE_RANGE_M_S2[0] <= acc <= ACC_PLAUSIBLE_RANGE_M_S2[1]:
-        raise table.error(f"acc magnitude median {acc:.2f} m/s^2 for sensor {stream.sensor} is far from "
-                          f"gravity (9.81); expected specific force with gravity included, in m/s^2")
-    gyro = float(np.percentile(np.linalg.norm(stream.gyro_rad_s, axis=1), 99))
-    if gyro > GYRO_MAX_RAD_S:
-        raise table.error(f"gyro magnitude p99 {gyro:.0f} for sensor {stream.sensor} looks like deg/s, "
-                          f"expected rad/s")
+    problem = imu_units_problem(f"sensor {stream.sensor}", stream.gyro_rad_s, stream.acc_m_s2)
+    if problem is not None:
+        raise table.error(problem)
 
 
 def read_imu_csv(path: str | Path) -> tuple[ImuStream, ...]:
@@ -753,8 +744,8 @@ def _load_depth(root: Path, meta: RecordingMeta) -> tuple[np.ndarray, np.ndarray
     if not frames_path.is_file():
         camera = next((root / name for name in CAMERA_FILES if (root / name).is_file()), None)
         if camera is not None:
-            raise NotImplementedStageError(f"{camera}: RealSense playback arrives with the perception stage; "
-                                           f"meanwhile export depth/NNNNNN.png with {FRAMES_FILE}")
+            raise RecordingError(camera, "the camera frames are in this file: open the folder with "
+                                         "pipeline.sources.open_recording, as every koopgait command does")
         raise RecordingError(frames_path, f"missing; expected {FRAMES_FILE} (index,t_s) with depth/NNNNNN.png, "
                                           f"or a {' or '.join(CAMERA_FILES)}")
     index, t_s = read_frames_csv(frames_path)
@@ -766,56 +757,67 @@ def _load_depth(root: Path, meta: RecordingMeta) -> tuple[np.ndarray, np.ndarray
     return index, t_s, files
 
 
-def _load_keypoints(root: Path, index: np.ndarray, t_s: np.ndarray) -> Keypoints2D | None:
+def _load_keypoints(root: Path, index: np.ndarray, t_s: np.ndarray, frames_name: str
+                    ) -> tuple[Keypoints2D | None, tuple[np.ndarray, ...] | None]:
+    """The keypoints (most confident person per frame) and every frame's raw people, if OpenPose JSON."""
     folder, table = root / KEYPOINTS_DIR, root / KEYPOINTS_CSV
     if folder.is_dir() and table.is_file():
         raise RecordingError(root, f"both {KEYPOINTS_DIR}/ and {KEYPOINTS_CSV} are present; keep one")
     if table.is_file():
-        return _keypoints_from_csv(table, index, t_s)
+        return _keypoints_from_csv(table, index, t_s, frames_name), None
     if not folder.is_dir():
-        return None
+        return None, None
     uv, confidence = np.full((len(index), N_JOINTS, 2), np.nan), np.zeros((len(index), N_JOINTS))
+    people = []
     for k, i in enumerate(index):
         path = folder / keypoints_json_name(int(i))
         if not path.is_file():
-            raise RecordingError(folder, f"{FRAMES_FILE} lists {len(index)} frames but "
+            raise RecordingError(folder, f"{frames_name} lists {len(index)} frames but "
                                          f"{KEYPOINTS_DIR}/{path.name} is missing")
-        uv[k], confidence[k] = keypoints_to_joints(read_openpose_json(path))
-    return Keypoints2D(t_s=t_s, uv_px=uv, confidence=confidence)
+        people.append(read_openpose_json(path))
+        uv[k], confidence[k] = keypoints_to_joints(people[-1])
+    return Keypoints2D(t_s=t_s, uv_px=uv, confidence=confidence), tuple(people)
 
 
-def _keypoints_from_csv(path: Path, index: np.ndarray, t_s: np.ndarray) -> Keypoints2D:
+def _keypoints_from_csv(path: Path, index: np.ndarray, t_s: np.ndarray, frames_name: str) -> Keypoints2D:
     csv_index, keypoints = read_keypoints_csv(path)
     if not np.array_equal(csv_index, index):
         extra = np.setdiff1d(csv_index, index)
         lacking = np.setdiff1d(index, csv_index)
-        found = (f"frame {extra[0]} is not in {FRAMES_FILE}" if len(extra)
+        found = (f"frame {extra[0]} is not in {frames_name}" if len(extra)
                  else f"no row for frame {lacking[0]}" if len(lacking) else "frames in a different order")
-        raise RecordingError(path, f"{found}; expected one row per frame of {FRAMES_FILE}")
+        raise RecordingError(path, f"{found}; expected one row per frame of {frames_name}")
     off = np.abs(keypoints.t_s - t_s) > KEYPOINT_TIME_TOLERANCE_S
     if off.any():
         k = int(np.argmax(off))
-        raise RecordingError(path, f"frame {index[k]}: t_s {keypoints.t_s[k]:.6f} differs from {FRAMES_FILE} "
+        raise RecordingError(path, f"frame {index[k]}: t_s {keypoints.t_s[k]:.6f} differs from {frames_name} "
                                    f"({t_s[k]:.6f})")
     return Keypoints2D(t_s=t_s, uv_px=keypoints.uv_px, confidence=keypoints.confidence)
 
 
-def _load_imu(root: Path, meta: RecordingMeta) -> tuple[ImuStream, ...]:
+def _load_imu(root: Path, meta: RecordingMeta, from_camera: tuple[ImuStream, ...] | None = None,
+              camera_name: str = "") -> tuple[ImuStream, ...]:
+    """The IMU streams of the sensors recording.yaml lists: from imu.csv, or from the camera file's topics."""
     path = root / IMU_FILE
     listed = [p.sensor for p in meta.imus]
-    if not path.is_file():
+    if from_camera is not None:
+        if path.is_file():
+            raise RecordingError(root, f"both {IMU_FILE} and IMU topics in {camera_name}; keep one")
+        source, streams = root / camera_name, from_camera
+    elif not path.is_file():
         if listed:
             raise RecordingError(path, f"recording.yaml lists IMUs {','.join(listed)} but imu.csv is missing")
         return ()
-    streams = read_imu_csv(path)
+    else:
+        source, streams = path, read_imu_csv(path)
     found = [s.sensor for s in streams]
     absent = [s for s in listed if s not in found]
     if absent:
-        raise RecordingError(path, f"no samples for {', '.join(absent)}, listed in recording.yaml; "
-                                   f"found {', '.join(found) or 'no sensors'}")
+        raise RecordingError(source, f"no samples for {', '.join(absent)}, listed in recording.yaml; "
+                                     f"found {', '.join(found) or 'no sensors'}")
     unlisted = [s for s in found if s not in listed]
     if unlisted:
-        log.warning("%s: ignoring %s, not listed under imus in recording.yaml", path, ", ".join(unlisted))
+        log.warning("%s: ignoring %s, not listed under imus in recording.yaml", source, ", ".join(unlisted))
     return tuple(s for s in streams if s.sensor in listed)
 
 
@@ -832,19 +834,59 @@ def _load_truth(root: Path) -> Truth | None:
                  events=read_events_csv(events) if events.is_file() else None)
 
 
-def load_recording(path: str | Path) -> Recording:
-    """Validate a recording folder and load it (depth frames stay on disk; the first is checked)."""
+def load_recording(path: str | Path, camera: DepthSource | None = None,
+                   camera_imu: tuple[ImuStream, ...] | None = None) -> Recording:
+    """Validate a recording folder and load it (depth frames stay on disk; the first is checked).
+
+    `camera`: frames decoded from the folder's camera.db3 / camera.bag (see pipeline.sources), which take
+    the place of depth/; frame i is the camera file's i-th depth frame. `camera_imu`: IMU streams from
+    the camera file (a ROS bag's topics), which take the place of imu.csv.
+    """
     root = Path(path)
     if not root.is_dir():
         raise RecordingError(root, f"not a folder; expected a recording folder with {META_FILE}")
     meta = read_meta(root / META_FILE)
-    index, t_s, files = _load_depth(root, meta)
-    recording = Recording(path=root, meta=meta, depth_t_s=t_s, depth_files=files,
-                          keypoints=_load_keypoints(root, index, t_s), imu=_load_imu(root, meta),
-                          truth=_load_truth(root))
+    if camera is None:
+        index, t_s, files = _load_depth(root, meta)
+        frames_name = FRAMES_FILE
+    else:
+        meta = _with_camera_intrinsics(root / META_FILE, meta, camera)
+        index, t_s, files = np.arange(camera.n_frames), camera.depth_t_s, ()
+        frames_name = camera.source.name
+    keypoints, people = _load_keypoints(root, index, t_s, frames_name)
+    recording = Recording(path=root, meta=meta, depth_t_s=t_s, depth_files=files, keypoints=keypoints,
+                          imu=_load_imu(root, meta, camera_imu, frames_name), truth=_load_truth(root),
+                          keypoint_people=people, camera=camera)
     log.info("loaded %s: %d frames, %d IMUs, keypoints %s, truth %s", root, recording.n_frames,
              len(recording.imu), "yes" if recording.keypoints else "no", "yes" if recording.truth else "no")
     return recording
+
+
+def _with_camera_intrinsics(meta_path: Path, meta: RecordingMeta, camera: DepthSource) -> RecordingMeta:
+    """recording.yaml's meta with the camera file's intrinsics (and depth units), which must agree."""
+    height, width = camera.depth_m(0).shape if camera.n_frames else (0, 0)
+    actual = camera.intrinsics or dataclasses.replace(meta.depth_intrinsics, width_px=width, height_px=height)
+    _check_intrinsics(meta_path, "depth_intrinsics", meta.depth_intrinsics, camera.source, actual)
+    if meta.color_intrinsics is not None and camera.color_intrinsics is not None:
+        _check_intrinsics(meta_path, "color_intrinsics", meta.color_intrinsics, camera.source,
+                          camera.color_intrinsics)
+    updates = {"depth_intrinsics": actual}
+    if camera.stores_counts:  # the camera's depth units replace recording.yaml's PNG scale
+        updates["depth_scale_m"] = camera.depth_scale_m
+    return dataclasses.replace(meta, **updates)
+
+
+def _check_intrinsics(meta_path: Path, key: str, stated: CameraIntrinsics, camera_path: Path,
+                      actual: CameraIntrinsics) -> None:
+    same_size = (stated.width_px, stated.height_px) == (actual.width_px, actual.height_px)
+    close = all(abs(getattr(stated, f) - getattr(actual, f)) <= INTRINSICS_TOLERANCE_PX
+                for f in ("fx_px", "fy_px", "cx_px", "cy_px"))
+    if not (same_size and close):
+        def text(c):
+            return (f"{c.width_px}x{c.height_px}, fx {c.fx_px:.3f}, fy {c.fy_px:.3f}, cx {c.cx_px:.3f}, "
+                    f"cy {c.cy_px:.3f}")
+        raise RecordingError(meta_path, f"{key} ({text(stated)}) differ from {camera_path.name}'s "
+                                        f"({text(actual)}); copy the camera's values into recording.yaml")
 
 
 def _is_nonempty_dir(path: Path) -> bool:

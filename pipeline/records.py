@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 
@@ -17,6 +18,13 @@ IMU_SENSORS = ("r_thigh", "r_shank", "l_thigh", "l_shank")
 SENSOR_LINK = {"r_thigh": 1, "r_shank": 2, "l_thigh": 4, "l_shank": 5}
 """Link index (pipeline.skeleton.LINKS) each IMU is strapped to."""
 FEET = ("r", "l")
+GRAVITY_M_S2 = 9.81
+ACC_G_UNITS_RANGE = (0.5, 2.0)
+"""A median |acc| in this range means the accelerometer is in g, not m/s^2."""
+ACC_PLAUSIBLE_RANGE_M_S2 = (4.0, 20.0)
+"""Median |acc| of a body-worn IMU with gravity included lies inside this."""
+GYRO_MAX_RAD_S = 35.0
+"""2000 deg/s, the full scale of common MEMS gyros: a p99 above it means deg/s."""
 GAIT_EVENT_KINDS = ("heel_strike", "toe_off")
 
 
@@ -111,6 +119,23 @@ class ImuStream(_Frozen):
     """(N, 3) specific force, gravity included (reads +9.81 up when at rest)."""
 
 
+def imu_units_problem(sensor: str, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray) -> str | None:
+    """What is wrong with an IMU's units (g for m/s^2, deg/s for rad/s, no gravity), or None.
+
+    Every IMU reader calls this one check on finite samples (N, 3), so the limits and words agree.
+    """
+    acc = float(np.median(np.linalg.norm(acc_m_s2, axis=-1)))
+    if ACC_G_UNITS_RANGE[0] <= acc <= ACC_G_UNITS_RANGE[1]:
+        return f"{sensor}: acc magnitude median {acc:.2f} looks like g units, expected m/s^2"
+    if not ACC_PLAUSIBLE_RANGE_M_S2[0] <= acc <= ACC_PLAUSIBLE_RANGE_M_S2[1]:
+        return (f"{sensor}: acc magnitude median {acc:.2f} m/s^2 is far from gravity ({GRAVITY_M_S2}); "
+                f"expected specific force with gravity included, in m/s^2")
+    gyro = float(np.percentile(np.linalg.norm(gyro_rad_s, axis=-1), 99))
+    if gyro > GYRO_MAX_RAD_S:
+        return f"{sensor}: gyro magnitude p99 {gyro:.0f} looks like deg/s, expected rad/s"
+    return None
+
+
 @dataclass(frozen=True)
 class JointTrack(_Frozen):
     """Joint trajectories in the motion CSV format (DESIGN.md): world frame, z up, metres."""
@@ -192,18 +217,40 @@ class RecordingMeta(_Frozen):
     version: int = 1
 
 
+class DepthSource(Protocol):
+    """Depth frames from a camera file (perception.readers.DepthFrames) instead of depth/NNNNNN.png."""
+
+    source: Path
+    depth_t_s: np.ndarray
+    intrinsics: CameraIntrinsics | None
+    color_intrinsics: CameraIntrinsics | None
+    depth_scale_m: float
+    stores_counts: bool
+    n_frames: int
+
+    def depth_m(self, index: int) -> np.ndarray: ...
+
+    def color_rgb(self, index: int) -> np.ndarray | None: ...
+
+
 @dataclass(frozen=True)
 class Recording(_Frozen):
-    """A loaded, validated recording folder. Depth frames are read on demand."""
+    """A loaded, validated recording. Depth frames are read on demand, from PNGs or a camera file."""
 
     path: Path
     meta: RecordingMeta
     depth_t_s: np.ndarray
     """(F,) camera frame times."""
     depth_files: tuple[Path, ...]
+    """depth/NNNNNN.png per frame; empty when the frames come from `camera`."""
     keypoints: Keypoints2D | None
+    """The most confident person per frame; perception tracks the participant from `keypoint_people`."""
     imu: tuple[ImuStream, ...]
     truth: Truth | None = None
+    keypoint_people: tuple[np.ndarray, ...] | None = field(default=None, repr=False, compare=False)
+    """Per frame every detected person, (P, K, 3) OpenPose [x, y, c] (K = 25 or 18); None for keypoints.csv."""
+    camera: DepthSource | None = field(default=None, repr=False, compare=False)
+    """The camera file's frames (camera.db3 / camera.bag), when the recording has no depth/ folder."""
 
     @property
     def n_frames(self) -> int:
@@ -211,10 +258,16 @@ class Recording(_Frozen):
 
     def depth_m(self, index: int) -> np.ndarray:
         """Depth frame `index` in metres (H, W) float32, 0 where invalid."""
+        if self.camera is not None:
+            return self.camera.depth_m(index)
         from pipeline.recording import read_depth_png
 
         counts = read_depth_png(self.depth_files[index], self.meta.depth_intrinsics)
         return counts.astype(np.float32) * np.float32(self.meta.depth_scale_m)
+
+    def color_rgb(self, index: int) -> np.ndarray | None:
+        """The color image paired with frame `index` (Hc, Wc, 3) uint8 RGB, where the camera file has one."""
+        return None if self.camera is None else self.camera.color_rgb(index)
 
     def imu_stream(self, sensor: str) -> ImuStream | None:
         return next((s for s in self.imu if s.sensor == sensor), None)

@@ -33,14 +33,12 @@ from scipy.spatial.transform import Rotation
 from pipeline import records
 from pipeline.config import ImuConfig
 from pipeline.errors import ConfigError
-from pipeline.records import ImuPlacement, ImuStream, _Frozen
+from pipeline.records import GRAVITY_M_S2, ImuPlacement, ImuStream, _Frozen
 from pipeline.simulator.body import BodyMotion
 from pipeline.skeleton import LINK_NAMES, LINKS
 
 log = logging.getLogger(__name__)
 
-GRAVITY_M_S2 = 9.81
-"""Magnitude of gravity; world z is up, so a sensor at rest reads +9.81 along world up."""
 MICRO_G_M_S2 = GRAVITY_M_S2 * 1e-6
 """One micro-g in m/s^2."""
 

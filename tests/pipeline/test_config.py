@@ -1,12 +1,13 @@
 import pytest
 import yaml
 
-from pipeline.config import Config, config_hash, config_to_dict, load_config, save_config
+from pipeline.config import DEFAULT_CONFIG, Config, config_hash, config_to_dict, config_yaml, load_config, save_config
 from pipeline.errors import ConfigError
 
 
-def test_default_yaml_matches_the_dataclass_defaults():
+def test_default_yaml_is_the_builtin_defaults_written_out():
     assert load_config() == Config()
+    assert DEFAULT_CONFIG.read_text() == config_yaml(Config())  # regenerate: koopgait config --builtin
 
 
 def test_override_and_round_trip(tmp_path):

@@ -14,7 +14,7 @@ import pytest
 import yaml
 
 from pipeline import recording as rio
-from pipeline.errors import InputError, NotImplementedStageError, RecordingError
+from pipeline.errors import InputError, RecordingError
 from pipeline.records import (
     IMU_SENSORS,
     CameraIntrinsics,
@@ -500,7 +500,7 @@ CASES = [
      "row 11: t_s not increasing for sensor r_shank (0.001000 after 0.058333)"),
     (lambda r: edit_csv(r, I, copy_cell(11, "t_s", 7)), I, "row 11: duplicated t_s 0.058333 for sensor r_shank"),
     (lambda r: edit_csv(r, I, scale_columns("acc_", 1 / 9.81)), I,
-     "for sensor r_thigh looks like g units, expected m/s^2"),
+     "sensor r_thigh: acc magnitude median 1.01 looks like g units, expected m/s^2"),
     (lambda r: edit_csv(r, I, scale_columns("acc_", 0.3)), I, "is far from gravity (9.81)"),
     (lambda r: edit_csv(r, I, scale_columns("gyro_", 57.3)), I, "looks like deg/s, expected rad/s"),
     # truth
@@ -569,9 +569,9 @@ def test_missing_frames_without_camera_file(rec):
 
 
 @pytest.mark.parametrize("camera_file", ["camera.bag", "camera.db3"])
-def test_realsense_files_are_not_read_yet(rec, camera_file):
+def test_camera_files_are_opened_through_sources(rec, camera_file):
     (rec / "depth" / "frames.csv").unlink()
     (rec / camera_file).write_bytes(b"")
-    with pytest.raises(NotImplementedStageError, match=f"{camera_file}: RealSense playback arrives with the "
-                                                       "perception stage"):
+    with pytest.raises(RecordingError, match=f"{camera_file}: the camera frames are in this file: open the "
+                                             "folder with pipeline.sources.open_recording"):
         rio.load_recording(rec)

@@ -50,6 +50,8 @@ def test_simulated_recording_loads_with_truth(gait4m):
     assert np.median(np.diff(truth.joints.t_s)) == pytest.approx(1 / 200)
     assert {ACTIVITIES[a] for a in np.unique(truth.joints.activity)} == {"walking", "standing"}
     assert rec.keypoints is not None and np.mean(rec.keypoints.confidence[:, 0] > 0) > 0.8
+    assert len(rec.keypoint_people) == rec.n_frames
+    assert all(p.shape in ((1, 25, 3), (0, 0, 3)) for p in rec.keypoint_people)
     assert (gait4m / "truth" / "imu.yaml").exists() and (gait4m / "truth" / "keypoint_errors.csv").exists()
 
 

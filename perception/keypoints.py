@@ -1,0 +1,374 @@
+"""Keypoint ingest: OpenPose people per frame -> the tracked participant's 7 joints, with pixel sigmas,
+left/right leg swaps repaired, and the stretches without the participant reported.
+
+Three steps, each a function of plain arrays:
+
+1. `track_person`: the participant is the detection that continues the track (median joint distance to
+   the track's last pose, mirror-invariant so a leg swap does not break the track, gated by the person's
+   pixel size); a track starts, and restarts after `max_lost_frames` unmatched frames, on the most
+   confident person. Per-frame maximum confidence would jump to a bystander.
+2. `pixel_sigma`: sigma_px = sigma_min_px / confidence, clipped to [sigma_min_px, sigma_max_px].
+3. `repair_swaps`: a label per frame, as reported or mirrored (skeleton.MIRROR), chosen by dynamic
+   programming over the whole recording. Costs: the legs' second differences over every three
+   consecutive frames (chi-square, sigma from step 2 plus an acceleration allowance that scales with
+   the leg's pixel length); `swap_switch_cost` per change of label and `swap_flip_cost` per mirrored
+   frame; then, for `swap_iterations` rounds, how well each frame's right-minus-left leg vectors agree
+   with their prediction from +-swap_context_frames around it under the labels so far (the frame's own
+   episode left out). A swap episode breaks the legs' trajectories at both of its ends and flips the
+   sign of the right-minus-left vectors; a genuine leg crossing (in a side view the legs pass each other
+   in the image) keeps every trajectory smooth as reported, so it is left alone.
+
+   Limit: far from the camera the legs lie a few pixels apart, about the pixel noise, and a swap there
+   can hardly be told from noise (benchmarks/bench_swap_repair.py breaks the repair rate down by
+   distance); such swaps are left as reported, which costs little, since they move the joints by about
+   the noise.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.lib.stride_tricks import sliding_window_view
+
+from pipeline.config import KeypointStageConfig
+from pipeline.errors import InputError
+from pipeline.records import Keypoints2D, _Frozen
+from pipeline.skeleton import BODY25, COCO18, MIRROR, N_JOINTS, SIDES
+
+log = logging.getLogger(__name__)
+
+LAYOUTS = {25: BODY25, 18: COCO18}
+"""OpenPose keypoint count -> keypoint index of each of the 7 joints."""
+LEGS = np.array(SIDES["r"] + SIDES["l"])
+"""The six leg joints: the ones a left/right swap moves."""
+MIRRORED_LEGS = np.array(MIRROR)[LEGS]
+
+
+@dataclass(frozen=True)
+class KeypointTrack(_Frozen):
+    """The tracked participant's 7 joints per camera frame (pixels of the image the detector ran on)."""
+
+    t_s: np.ndarray
+    """(F,) camera frame times."""
+    uv_px: np.ndarray
+    """(F, 7, 2) pixel coordinates; NaN where missed."""
+    confidence: np.ndarray
+    """(F, 7) detector confidence in [0, 1]; 0 where missed."""
+    sigma_px: np.ndarray
+    """(F, 7) pixel sigma per coordinate; NaN where missed."""
+    repaired: np.ndarray
+    """(F,) bool: the legs were reported swapped and have been mirrored back."""
+    person: np.ndarray
+    """(F,) int: index of the tracked person among the frame's detections; -1 where not found."""
+    gaps: np.ndarray
+    """(G, 2) int: [first, stop) frames of the stretches of at least min_gap_s without the participant."""
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.t_s)
+
+    @property
+    def gap_times_s(self) -> np.ndarray:
+        """(G, 2) [first frame time, last frame time] of each gap."""
+        return np.stack([self.t_s[self.gaps[:, 0]], self.t_s[self.gaps[:, 1] - 1]], axis=-1).reshape(-1, 2)
+
+    def to_keypoints2d(self) -> Keypoints2D:
+        """The repaired joints as the plain per-frame record."""
+        return Keypoints2D(t_s=self.t_s.copy(), uv_px=self.uv_px.copy(), confidence=self.confidence.copy())
+
+
+# --------------------------------------------------------------------------------------------------
+# ingest
+
+
+def people_joints(people: np.ndarray, frame: int, min_confidence: float) -> np.ndarray:
+    """One frame's OpenPose people (P, K, 3), K = 25 or 18 -> their 7 joints (P, 7, 3) [u, v, confidence].
+
+    Keypoints below `min_confidence` become missed (u = v = NaN, confidence 0). P = 0 gives (0, 7, 3).
+    Raises InputError naming the frame for a wrong shape, a confidence outside [0, 1], or NaN at a
+    detected keypoint.
+    """
+    people = np.asarray(people, dtype=float)
+    if people.ndim != 3 or people.shape[2] != 3:
+        raise InputError(None, f"keypoints frame {frame}: people array has shape {people.shape}; "
+                               "expected (P, K, 3) [x_px, y_px, confidence]")
+    if people.shape[0] == 0:
+        return np.zeros((0, N_JOINTS, 3))
+    if people.shape[1] not in LAYOUTS:
+        raise InputError(None, f"keypoints frame {frame}: {people.shape[1]} keypoints per person; "
+                               "expected 25 (BODY_25) or 18 (COCO-18)")
+    joints = people[:, list(LAYOUTS[people.shape[1]]), :].copy()
+    confidence = joints[..., 2]
+    if not np.all(np.isfinite(confidence)) or np.any((confidence < 0) | (confidence > 1)):
+        raise InputError(None, f"keypoints frame {frame}: confidence outside [0, 1] or not finite")
+    seen = confidence >= max(min_confidence, np.finfo(float).tiny)
+    if not np.all(np.isfinite(joints[..., :2][seen])):
+        raise InputError(None, f"keypoints frame {frame}: NaN or inf pixel at a detected keypoint")
+    joints[~seen] = [np.nan, np.nan, 0.0]
+    return joints
+
+
+# --------------------------------------------------------------------------------------------------
+# person tracking
+
+
+def _lower_median(values: np.ndarray) -> np.ndarray:
+    """Median over the last axis ignoring inf (the lower middle value); inf where all are inf."""
+    ordered = np.sort(values, axis=-1)
+    count = np.isfinite(ordered).sum(axis=-1)
+    middle = np.maximum(count - 1, 0) // 2
+    median = np.take_along_axis(ordered, middle[..., None], axis=-1)[..., 0]
+    return np.where(count > 0, median, np.inf)
+
+
+def person_size_px(uv_px: np.ndarray, floor_px: float) -> np.ndarray:
+    """Pixel size (...,) of poses (..., 7, 2): diagonal of the seen joints' bounding box, at least floor_px."""
+    with np.errstate(invalid="ignore"):
+        lo, hi = np.fmin.reduce(uv_px, axis=-2), np.fmax.reduce(uv_px, axis=-2)
+    diagonal = np.linalg.norm(hi - lo, axis=-1)
+    return np.where(np.isfinite(diagonal), np.maximum(diagonal, floor_px), floor_px)
+
+
+def track_person(frames: Sequence[np.ndarray], config: KeypointStageConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Pick the participant in every frame: per-frame people (P_f, 7, 3) -> joints (F, 7, 3), person (F,).
+
+    `joints` holds [u, v, confidence] of the chosen detection (NaN, NaN, 0 where none); `person` its
+    index, -1 where no detection continues the track.
+    """
+    n = len(frames)
+    joints = np.tile([np.nan, np.nan, 0.0], (n, N_JOINTS, 1))
+    person = np.full(n, -1)
+    last_uv = np.full((N_JOINTS, 2), np.nan)
+    last_frame = None
+    mirror = list(MIRROR)
+    for f, candidates in enumerate(frames):
+        if len(candidates) == 0:
+            continue
+        lost = last_frame is None or f - last_frame > config.max_lost_frames
+        if lost:
+            best = int(np.argmax(candidates[:, :, 2].sum(axis=1)))
+        else:
+            uv = candidates[:, :, :2]
+            direct = np.linalg.norm(uv - last_uv, axis=-1)
+            mirrored = np.linalg.norm(uv - last_uv[mirror], axis=-1)
+            distance = np.minimum(_lower_median(np.nan_to_num(direct, nan=np.inf)),
+                                  _lower_median(np.nan_to_num(mirrored, nan=np.inf)))
+            best = int(np.argmin(distance))
+            gate = person_size_px(last_uv, config.min_person_px) * (
+                config.gate_fraction + config.gate_drift_fraction * (f - last_frame - 1))
+            if distance[best] > gate:
+                continue
+        joints[f], person[f] = candidates[best], best
+        seen = candidates[best, :, 2] > 0
+        last_uv = np.where(seen[:, None], candidates[best, :, :2], np.nan if lost else last_uv)
+        last_frame = f
+    return joints, person
+
+
+# --------------------------------------------------------------------------------------------------
+# pixel sigma
+
+
+def pixel_sigma(confidence: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
+    """Pixel sigma (...) from confidence (...): sigma_min_px / confidence clipped to [sigma_min, sigma_max];
+    NaN where the confidence is 0 (missed)."""
+    confidence = np.asarray(confidence, dtype=float)
+    with np.errstate(divide="ignore"):
+        sigma = np.clip(config.sigma_min_px / confidence, config.sigma_min_px, config.sigma_max_px)
+    return np.where(confidence > 0, sigma, np.nan)
+
+
+# --------------------------------------------------------------------------------------------------
+# left/right swap repair
+
+
+def _leg_length_px(uv_px: np.ndarray, floor_px: float) -> np.ndarray:
+    """(F,) pixel length hip-knee-foot, mean of the legs seen, filled across frames where neither is."""
+    hip_knee = np.linalg.norm(uv_px[:, [1, 4]] - uv_px[:, [2, 5]], axis=-1)
+    knee_foot = np.linalg.norm(uv_px[:, [2, 5]] - uv_px[:, [3, 6]], axis=-1)
+    legs = hip_knee + knee_foot  # (F, 2), NaN where a joint is missed
+    seen = np.isfinite(legs)
+    length = np.where(seen, legs, 0.0).sum(axis=1) / np.maximum(seen.sum(axis=1), 1)
+    known = seen.any(axis=1)
+    if not known.any():
+        return np.full(len(uv_px), floor_px)
+    frames = np.arange(len(uv_px))
+    length = np.interp(frames, frames[known], length[known])
+    return np.maximum(length, floor_px)
+
+
+def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
+    """Smoothness cost (F-2, 2, 2, 2) of labels (a, b, c) for frames (f, f+1, f+2), 1 = mirrored.
+
+    Half the sum over the leg joints seen in all three frames of min(|x_{f+2} - 2 x_{f+1} + x_f|^2 / var,
+    cap), var = sigma_f^2 + 4 sigma_{f+1}^2 + sigma_{f+2}^2 + (swap_accel_fraction * leg length)^2; half,
+    since every frame enters three overlapping terms.
+    """
+    x = np.stack([uv_px[:, LEGS], uv_px[:, MIRRORED_LEGS]], axis=1)  # (F, 2, 6, 2)
+    s2 = np.stack([sigma_px[:, LEGS], sigma_px[:, MIRRORED_LEGS]], axis=1) ** 2  # (F, 2, 6)
+    accel = config.swap_accel_fraction * _leg_length_px(uv_px, config.min_person_px)  # (F,)
+    second = x[:-2, :, None, None] - 2.0 * x[1:-1, None, :, None] + x[2:, None, None, :]  # (F-2, 2, 2, 2, 6, 2)
+    var = (s2[:-2, :, None, None] + 4.0 * s2[1:-1, None, :, None] + s2[2:, None, None, :]
+           + accel[1:-1, None, None, None, None] ** 2)
+    chi2 = np.sum(second**2, axis=-1) / var  # (F-2, 2, 2, 2, 6), NaN where a joint is missed
+    return 0.5 * np.where(np.isfinite(chi2), np.minimum(chi2, config.swap_residual_cap), 0.0).sum(axis=-1)
+
+
+def local_quadratic(y: np.ndarray, weight: np.ndarray, half_width: int, leave_out: int
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Leave-out local quadratic regression along axis 0: y (F, P, 2), weights (F, P) (0 = missing).
+
+    Each frame's value is predicted from the frames within +-half_width (tricube kernel) but for the
+    frames within +-leave_out, which are left out. Returns the prediction (F, P, 2), NaN where there is
+    too little data, and its variance in units of 1 / weight (F, P), inf there.
+    """
+    offsets = np.arange(-half_width, half_width + 1)
+    kernel = (1.0 - (np.abs(offsets) / (half_width + 1.0)) ** 3) ** 3
+    kernel[np.abs(offsets) <= leave_out] = 0.0
+    pad = ((half_width, half_width),) + ((0, 0),) * (y.ndim - 1)
+    y_windows = sliding_window_view(np.pad(np.nan_to_num(y), pad), len(offsets), axis=0)  # (F, P, 2, W)
+    w_windows = sliding_window_view(np.pad(weight, pad[:2]), len(offsets), axis=0) * kernel  # (F, P, W)
+    basis = np.stack([np.ones_like(offsets), offsets, offsets**2], axis=-1).astype(float)  # (W, 3)
+    normal = np.einsum("fpw,wi,wj->fpij", w_windows, basis, basis)
+    solvable = np.linalg.cond(normal) < 1e8
+    normal = np.where(solvable[..., None, None], normal, np.eye(3))
+    inverse = np.linalg.inv(normal)
+    moments = np.einsum("fpw,wj,fpcw->fpcj", w_windows, basis, y_windows)
+    coef = np.einsum("fpij,fpcj->fpci", inverse, moments)
+    prediction = np.where(solvable[..., None], coef[..., 0], np.nan)
+    return prediction, np.where(solvable, inverse[..., 0, 0], np.inf)
+
+
+def context_costs(uv_px: np.ndarray, sigma_px: np.ndarray, swapped: np.ndarray, config: KeypointStageConfig
+                  ) -> np.ndarray:
+    """Cost (F, 2) of each frame as reported (0) or mirrored (1), from its right-minus-left leg vectors
+    D (3 joint pairs) against their prediction from the surrounding frames (corrected by the current
+    labels `swapped` (F,), the frame's own episode left out): -log-likelihood ratio 2 D . D_hat / var.
+
+    A swap flips the sign of D and leaves the legs' sum alone, so D carries all the evidence; it varies
+    slowly when the person walks in one direction, so a long context predicts it well even far away.
+    """
+    right, left = list(SIDES["r"]), list(SIDES["l"])
+    d = uv_px[:, right] - uv_px[:, left]  # (F, 3, 2)
+    var_d = sigma_px[:, right] ** 2 + sigma_px[:, left] ** 2  # (F, 3) per coordinate
+    seen = np.all(np.isfinite(d), axis=-1) & np.isfinite(var_d)
+    weight = np.where(seen, 1.0 / np.where(seen, var_d, 1.0), 0.0)
+    sign = np.where(swapped, -1.0, 1.0)[:, None, None]
+    predicted, var_predicted = local_quadratic(d * sign, weight, config.swap_context_frames,
+                                               config.swap_leave_out_frames)
+    model = (config.swap_accel_fraction * _leg_length_px(uv_px, config.min_person_px))[:, None] ** 2
+    usable = seen & np.all(np.isfinite(predicted), axis=-1)
+    llr = np.where(usable, 2.0 * np.sum(np.nan_to_num(d * predicted), axis=-1) / (var_d + var_predicted + model),
+                   0.0)
+    return np.stack([np.zeros(len(uv_px)), llr.sum(axis=1)], axis=-1)
+
+
+def _viterbi(triple: np.ndarray, unary: np.ndarray, switch_cost: float) -> np.ndarray:
+    """Labels (F,) of least cost: triple (F-2, 2, 2, 2) over frames (f, f+1, f+2), unary (F, 2), and
+    switch_cost per label change, the recording starting and ending as reported. States are the pairs
+    of consecutive labels, since the triple terms span three frames."""
+    n = len(unary)
+    step = switch_cost * (1.0 - np.eye(2))  # (b, c): label c after label b
+    edge = switch_cost * np.array([0.0, 1.0])
+    total = (edge + unary[0])[:, None] + step + unary[1][None, :]  # (a, b): labels of frames 0 and 1
+    back = np.zeros((n - 2, 2, 2), dtype=np.int8)  # best label of frame f given labels (f+1, f+2)
+    for f in range(n - 2):
+        candidates = total[:, :, None] + triple[f]  # (a, b, c)
+        back[f] = np.argmin(candidates, axis=0)
+        total = np.min(candidates, axis=0) + step + unary[f + 2][None, :]
+    labels = np.zeros(n, dtype=np.int8)
+    labels[-2:] = np.unravel_index(int(np.argmin(total + edge[None, :])), (2, 2))
+    for f in range(n - 3, -1, -1):
+        labels[f] = back[f, labels[f + 1], labels[f + 2]]
+    return labels.astype(bool)
+
+
+def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
+    """Frames (F,) bool whose legs are reported swapped, from uv (F, 7, 2) and sigma (F, 7).
+
+    The labelling of least total cost: smoothness over three frames (swap_costs), swap_switch_cost per
+    change between reported and mirrored (an episode of a few frames costs about as much as a single
+    one), swap_flip_cost per mirrored frame; then swap_iterations rounds adding the long-context
+    evidence (context_costs) of the labelling so far. Frames without leg keypoints are never marked.
+    """
+    n = len(uv_px)
+    if n < 3:
+        return np.zeros(n, dtype=bool)
+    triple = swap_costs(uv_px, sigma_px, config)
+    flip = np.tile([0.0, config.swap_flip_cost], (n, 1))
+    swapped = _viterbi(triple, flip, config.swap_switch_cost)
+    for _ in range(config.swap_iterations):
+        unary = flip + context_costs(uv_px, sigma_px, swapped, config)
+        swapped = _viterbi(triple, unary, config.swap_switch_cost)
+    return swapped & np.isfinite(uv_px[:, LEGS, 0]).any(axis=1)
+
+
+# --------------------------------------------------------------------------------------------------
+# gaps and the whole stage
+
+
+def missing_runs(present: np.ndarray, min_frames: int) -> np.ndarray:
+    """(G, 2) [first, stop) of the runs of False in `present` (F,) at least `min_frames` long."""
+    absent = np.concatenate([[0], (~np.asarray(present, dtype=bool)).astype(np.int8), [0]])
+    edges = np.diff(absent)
+    runs = np.stack([np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)], axis=-1)
+    return runs[runs[:, 1] - runs[:, 0] >= max(min_frames, 1)]
+
+
+def _frame_period_s(t_s: np.ndarray) -> float:
+    return float(np.median(np.diff(t_s))) if len(t_s) > 1 else 1.0
+
+
+def _finish(t_s: np.ndarray, joints: np.ndarray, person: np.ndarray, config: KeypointStageConfig
+            ) -> KeypointTrack:
+    """Sigma, swap repair and gaps for the chosen joints (F, 7, 3) [u, v, confidence]."""
+    uv, confidence = joints[..., :2], joints[..., 2]
+    sigma = pixel_sigma(confidence, config)
+    repaired = repair_swaps(uv, sigma, config)
+    mirror = list(MIRROR)
+    uv = np.where(repaired[:, None, None], uv[:, mirror], uv)
+    confidence = np.where(repaired[:, None], confidence[:, mirror], confidence)
+    sigma = np.where(repaired[:, None], sigma[:, mirror], sigma)
+    min_frames = int(np.ceil(config.min_gap_s / _frame_period_s(t_s) - 1e-9))
+    gaps = missing_runs((confidence > 0).any(axis=1), min_frames)
+    for first, stop in gaps:
+        log.warning("no keypoints of the participant for %.2f s (frames %d-%d, t = %.2f-%.2f s)",
+                    t_s[stop - 1] - t_s[first], first, stop - 1, t_s[first], t_s[stop - 1])
+    log.info("keypoints: %d frames, %d with the participant, %d leg swaps repaired, %d gaps",
+             len(t_s), int((person >= 0).sum()), int(repaired.sum()), len(gaps))
+    return KeypointTrack(t_s=np.array(t_s, dtype=float), uv_px=uv, confidence=confidence, sigma_px=sigma,
+                         repaired=repaired, person=person, gaps=gaps.reshape(-1, 2))
+
+
+def _check_times(t_s: np.ndarray, n_frames: int) -> np.ndarray:
+    t_s = np.asarray(t_s, dtype=float)
+    if t_s.shape != (n_frames,):
+        raise InputError(None, f"keypoints: {t_s.shape[0] if t_s.ndim == 1 else t_s.shape} frame times "
+                               f"for {n_frames} frames")
+    if not np.all(np.isfinite(t_s)) or np.any(np.diff(t_s) <= 0):
+        raise InputError(None, "keypoints: frame times are not finite and strictly increasing")
+    return t_s
+
+
+def track_keypoints(t_s: np.ndarray, frames: Sequence[np.ndarray], config: KeypointStageConfig
+                    ) -> KeypointTrack:
+    """The participant's keypoint track from OpenPose output: frame times (F,) and per frame the people
+    array (P, K, 3) [x_px, y_px, confidence] of read_openpose_json (BODY_25 or COCO-18, P may be 0)."""
+    t_s = _check_times(t_s, len(frames))
+    people = [people_joints(frame, f, config.min_confidence) for f, frame in enumerate(frames)]
+    joints, person = track_person(people, config)
+    return _finish(t_s, joints, person, config)
+
+
+def track_single(keypoints: Keypoints2D, config: KeypointStageConfig) -> KeypointTrack:
+    """The keypoint track from one person per frame already mapped to the 7 joints (keypoints.csv)."""
+    t_s = _check_times(keypoints.t_s, len(keypoints.uv_px))
+    confidence = np.asarray(keypoints.confidence, dtype=float)
+    seen = confidence >= max(config.min_confidence, np.finfo(float).tiny)
+    joints = np.concatenate([np.where(seen[..., None], keypoints.uv_px, np.nan),
+                             np.where(seen, confidence, 0.0)[..., None]], axis=-1)
+    person = np.where(seen.any(axis=1), 0, -1)
+    return _finish(t_s, joints, person, config)

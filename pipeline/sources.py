@@ -1,0 +1,59 @@
+"""Open a recording folder, whatever holds its camera frames (DESIGN.md "The recording").
+
+depth/frames.csv present: the canonical folder (pipeline.recording.load_recording). Otherwise camera.db3
+or camera.bag: a RealSense recording, or, with ROS topics from the rig, a ROS1 bag whose IMU topics (if
+any) replace imu.csv; the camera file is decoded by perception.readers, and recording.yaml, keypoints,
+imu.csv and truth/ are read from the folder as usual, with frame i the camera file's i-th depth frame.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from pipeline.errors import ConfigError, RecordingError
+from pipeline.recording import CAMERA_FILES, FRAMES_FILE, load_recording
+from pipeline.records import Recording
+
+log = logging.getLogger(__name__)
+
+CAMERA_SUFFIXES = tuple(Path(name).suffix for name in CAMERA_FILES)
+
+
+def open_recording(path: str | Path, realsense=None, ros=None, cache_dir: str | Path | None = None) -> Recording:
+    """Validate and open a recording folder.
+
+    `realsense`: perception.readers.RealSenseOptions (post-processing filters, color); `ros`:
+    perception.readers.RosTopics to read camera.bag as a ROS1 bag; `cache_dir`: where decoded camera
+    frames are cached (default: the system's temporary folder).
+    """
+    root = Path(path)
+    if root.is_file() and root.suffix.lower() in CAMERA_SUFFIXES:
+        raise RecordingError(root, f"is a camera file, not a recording folder; put it in a folder as camera"
+                                   f"{root.suffix.lower()} next to a recording.yaml")
+    cameras = [root / name for name in CAMERA_FILES if (root / name).is_file()]
+    if not root.is_dir() or (root / FRAMES_FILE).is_file() or not cameras:
+        if cameras:
+            log.warning("%s: reading depth/ and ignoring %s", root, ", ".join(c.name for c in cameras))
+        return load_recording(root)
+    if len(cameras) > 1:
+        raise RecordingError(root, f"both {' and '.join(c.name for c in cameras)} are present; keep one")
+    from perception.readers import RealSenseOptions, read_realsense, read_ros_bag
+
+    realsense = realsense or RealSenseOptions()
+    if ros is None and any(f.name == "decimation" for f in realsense.filters):
+        raise ConfigError(None, "realsense filter 'decimation' changes the depth image size that "
+                                "recording.yaml and the keypoints refer to; leave it out when reading a "
+                                "recording folder")
+    camera_imu = None
+    if ros is not None:
+        contents = read_ros_bag(cameras[0], ros, cache_dir)
+        frames = contents.depth
+        camera_imu = contents.imu if ros.imu.items() else None
+    else:
+        frames = read_realsense(cameras[0], realsense, cache_dir)
+    try:
+        return load_recording(root, camera=frames, camera_imu=camera_imu)
+    except BaseException:
+        frames.close()
+        raise

@@ -1,0 +1,268 @@
+"""IMU cleaning on simulated IMUs: units, uniform clock and gaps, gyro bias, camera-IMU clock offset."""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import cache
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from perception.imu import (
+    check_imu_units,
+    clean_imu,
+    estimate_gyro_bias,
+    link_angular_speed,
+    resample,
+)
+from pipeline.config import ImuStageConfig, SimulatorConfig
+from pipeline.errors import InputError
+from pipeline.records import ImuStream, JointTrack
+from pipeline.simulator import DENSE_RATE_HZ
+from pipeline.simulator import motion as mo
+from pipeline.simulator.body import BodyMotion
+from pipeline.simulator.clinical import simulate_motion
+from pipeline.simulator.imu import simulate_imus
+from pipeline.simulator.motion import draw_participant
+from pipeline.skeleton import forward_kinematics
+
+SIM = SimulatorConfig()
+STAGE = ImuStageConfig()
+CAMERA_STEP = int(round(DENSE_RATE_HZ / SIM.camera.rate_hz))
+NO_CLOCK_OFFSET = dataclasses.replace(SIM.imu, clock_offset_max_s=0.0)
+
+
+@cache
+def clinical(test: str, participant: int) -> BodyMotion:
+    return simulate_motion(test, draw_participant(participant, SIM.gait), SIM.camera,
+                           np.random.default_rng(participant)).body
+
+
+def standing_still(duration_s: float, participant: int = 1) -> BodyMotion:
+    """A participant standing (with postural sway) for the whole recording."""
+    p = draw_participant(participant, SIM.gait)
+    t = np.arange(int(round(duration_s * DENSE_RATE_HZ))) / DENSE_RATE_HZ
+    half = 0.5 * p.hip_width_m
+    ankles = np.array([[1.0, -half, p.ankle_height_m], [1.0, half, p.ankle_height_m]])
+    return mo.assemble_body(p, mo.still(p, t, ankles, 0.0, "standing", np.random.default_rng(participant)))
+
+
+def swinging(duration_s: float, amplitude_rad: float, frequency_hz: float = 0.5) -> BodyMotion:
+    """Standing on the spot, both legs swinging fore and aft (thighs and shanks together)."""
+    base = standing_still(1.0)
+    t = np.arange(int(round(duration_s * DENSE_RATE_HZ))) / DENSE_RATE_HZ
+    root = np.repeat(base.joints_world_m[:1, 0], len(t), axis=0)
+    R = np.repeat(base.R_world_link[:1], len(t), axis=0)
+    angle = amplitude_rad * np.sin(2 * np.pi * frequency_hz * t)
+    swing = Rotation.from_rotvec(np.outer(angle, [0.0, 1.0, 0.0])).as_matrix()
+    for link, sign in ((1, 1.0), (2, 1.0), (4, -1.0), (5, -1.0)):
+        R[:, link] = (swing if sign > 0 else np.swapaxes(swing, 1, 2)) @ R[:, link]
+    joints = forward_kinematics(root, R, base.link_lengths_m)
+    return BodyMotion(t, joints, R, joints[:, [3, 6]].copy(), np.zeros(len(t), np.int8),
+                      np.ones((len(t), 2), bool), base.link_lengths_m)
+
+
+def imus(body: BodyMotion, offset_s: float = 0.0, seed: int = 0, **imu_config):
+    """Simulated streams with the camera-IMU clock offset set to offset_s, and the truth."""
+    config = dataclasses.replace(NO_CLOCK_OFFSET, **imu_config)
+    streams, truth = simulate_imus(body, config, np.random.default_rng(seed))
+    shifted = tuple(ImuStream(s.sensor, s.t_s - offset_s, s.gyro_rad_s, s.acc_m_s2) for s in streams)
+    return shifted, truth
+
+
+def vision(body: BodyMotion, noise_m: float = 0.0, seed: int = 1) -> JointTrack:
+    """Joints at the camera rate, with isotropic Gaussian noise."""
+    frames = body.every(CAMERA_STEP)
+    noise = np.random.default_rng(seed).normal(0.0, noise_m, frames.joints_world_m.shape)
+    return JointTrack(frames.t_s, frames.joints_world_m + noise, frames.activity)
+
+
+def test_link_angular_speed_of_a_steadily_turning_link():
+    t = np.arange(90) / 30.0
+    rate = 1.3  # rad/s about world x
+    joints = np.zeros((len(t), 7, 3))
+    joints[:, 2] = [0.0, 0.0, 0.5]
+    joints[:, 3] = joints[:, 2] + 0.4 * np.stack([0 * t, np.sin(rate * t), -np.cos(rate * t)], axis=-1)
+    speed = link_angular_speed(t, joints, 2, 0.05)
+    np.testing.assert_allclose(speed, rate, rtol=1e-2)  # local linear fits: unbiased up to the ends
+    joints[40:50, 3] = np.nan
+    gap = link_angular_speed(t, joints, 2, 0.05)
+    assert np.isnan(gap[45]) and np.allclose(gap[:38], rate, rtol=1e-2)
+
+
+def test_walking_gyro_matches_vision_link_speed():
+    body = clinical("10mwt", 2)
+    streams, _ = imus(body, gyro_noise_density_deg_s_rt_hz=0.0, gyro_bias_deg_h=0.0)
+    uniform = resample(streams, STAGE)
+    track = vision(body)
+    k = uniform.sensors.index("r_shank")
+    speed = link_angular_speed(track.t_s, track.joints_world_m, 2, STAGE.smoothing_s)
+    gyro = np.interp(track.t_s, uniform.t_s + 0.5 / uniform.rate_hz, np.linalg.norm(uniform.gyro_rad_s[k], axis=1))
+    walking = (track.activity == 0) & np.isfinite(speed)
+    assert np.corrcoef(speed[walking], gyro[walking])[0, 1] > 0.9
+
+
+# --------------------------------------------------------------------------------------------------
+# units
+
+
+def test_deg_s_gyro_is_refused():
+    streams, _ = imus(clinical("10mwt", 1))
+    bad = (streams[0], dataclasses.replace(streams[1], gyro_rad_s=np.rad2deg(streams[1].gyro_rad_s)))
+    with pytest.raises(InputError, match="r_shank: gyro magnitude p99 .* looks like deg/s"):
+        check_imu_units(bad)
+
+
+def test_deg_s_gyro_of_slow_motion_is_refused_against_vision():
+    body = swinging(12.0, amplitude_rad=0.12)
+    streams, _ = imus(body)
+    slow = tuple(dataclasses.replace(s, gyro_rad_s=np.rad2deg(s.gyro_rad_s)) for s in streams)
+    check_imu_units(slow)  # too slow for the p99 test
+    with pytest.raises(InputError, match="looks like deg/s"):
+        clean_imu(slow, STAGE, vision(body))
+    assert clean_imu(streams, STAGE, vision(body)).offset_estimated  # rad/s: fine
+
+
+def test_acc_in_g_and_malformed_streams_are_refused():
+    streams, _ = imus(clinical("tug", 1))
+    in_g = dataclasses.replace(streams[2], acc_m_s2=streams[2].acc_m_s2 / 9.81)
+    with pytest.raises(InputError, match="l_thigh: acc magnitude median 1.00 looks like g units"):
+        check_imu_units((in_g,))
+    backwards = ImuStream("r_thigh", streams[0].t_s[::-1].copy(), streams[0].gyro_rad_s, streams[0].acc_m_s2)
+    with pytest.raises(InputError, match="not finite and strictly increasing"):
+        check_imu_units((backwards,))
+    with pytest.raises(InputError, match="expected \\(N,\\), \\(N, 3\\), \\(N, 3\\)"):
+        check_imu_units((ImuStream("r_thigh", streams[0].t_s, streams[0].gyro_rad_s[:, :2], streams[0].acc_m_s2),))
+    with pytest.raises(InputError, match="not distinct"):
+        check_imu_units((streams[0], streams[0]))
+
+
+# --------------------------------------------------------------------------------------------------
+# uniform clock and gaps
+
+
+def test_gaps_and_nan_runs_are_kept_as_gaps_and_short_holes_interpolated():
+    streams, _ = imus(clinical("tug", 2))
+    r_thigh, r_shank, *rest = streams
+    dropped = (r_thigh.t_s > 5.0) & (r_thigh.t_s < 5.5)
+    r_thigh = ImuStream("r_thigh", r_thigh.t_s[~dropped], r_thigh.gyro_rad_s[~dropped], r_thigh.acc_m_s2[~dropped])
+    gyro = r_shank.gyro_rad_s.copy()
+    gyro[1200:1224] = np.nan  # 0.2 s of NaN samples
+    gyro[2000] = np.nan  # one NaN sample: interpolated
+    r_shank = dataclasses.replace(r_shank, gyro_rad_s=gyro)
+    uniform = resample((r_thigh, r_shank, *rest), STAGE)
+    assert [g.sensor for g in uniform.gaps] == ["r_thigh", "r_shank"]
+    thigh_gap, shank_gap = uniform.gaps
+    assert thigh_gap.t_start_s <= 5.0 < 5.5 <= thigh_gap.t_stop_s and thigh_gap.duration_s < 0.52
+    assert shank_gap.t_start_s == pytest.approx(r_shank.t_s[1199])
+    assert shank_gap.t_stop_s == pytest.approx(r_shank.t_s[1224])
+    inside = (uniform.t_s > thigh_gap.t_start_s + 1e-6) & (uniform.t_s < thigh_gap.t_stop_s - 1e-6)
+    assert not uniform.valid[0, inside].any() and uniform.valid[0, ~inside].all()
+    near = np.argmin(np.abs(uniform.t_s - r_shank.t_s[2000]))
+    assert uniform.valid[1, near - 2:near + 3].all()
+    np.testing.assert_allclose(uniform.t_s[1:] - uniform.t_s[:-1], 1.0 / STAGE.rate_hz, atol=1e-9)
+
+    offset = 0.03
+    shifted = tuple(ImuStream(s.sensor, s.t_s - offset, s.gyro_rad_s, s.acc_m_s2) for s in (r_thigh, r_shank))
+    clean = clean_imu(shifted, STAGE, prior_offset_s=offset)
+    assert clean.gaps[0].t_start_s == pytest.approx(thigh_gap.t_start_s)  # back on camera time
+
+
+def test_resampling_a_uniform_stream_on_its_own_clock_changes_nothing():
+    streams, _ = imus(clinical("5xsts", 1))
+    uniform = resample(streams, STAGE)
+    assert uniform.gaps == ()
+    np.testing.assert_allclose(uniform.t_s, streams[0].t_s, atol=1e-9)
+    np.testing.assert_allclose(uniform.gyro_rad_s[0], streams[0].gyro_rad_s, atol=1e-9)
+    np.testing.assert_allclose(uniform.acc_m_s2[3], streams[3].acc_m_s2, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------------
+# gyro bias
+
+
+@pytest.mark.parametrize("test, participant", [("5xsts", 1), ("tug", 2), ("10mwt", 3)])
+def test_gyro_bias_from_still_periods_within_noise_of_truth(test, participant):
+    streams, truth = imus(clinical(test, participant), gyro_bias_deg_h=3600.0)  # ~1 deg/s, a cheap MEMS gyro
+    bias = estimate_gyro_bias(resample(streams, STAGE), STAGE)
+    assert bias.from_still.all() and np.all(bias.still_s >= 2.0)
+    gyro_sigma = (np.deg2rad(SIM.imu.gyro_noise_density_deg_s_rt_hz) * SIM.imu.soft_tissue_factor
+                  * np.sqrt(SIM.imu.rate_hz))
+    standard_error = gyro_sigma / np.sqrt(bias.still_s * SIM.imu.rate_hz)  # (S,) per axis
+    error = bias.bias_rad_s - truth.gyro_bias_mean_rad_s
+    assert np.all(np.abs(error) < 4.0 * standard_error[:, None] + 2e-4)
+    assert np.all(np.abs(error) < 0.2 * np.abs(truth.gyro_bias_mean_rad_s).max())
+
+
+def test_no_still_period_leaves_the_bias_unknown_and_flagged():
+    streams, _ = imus(swinging(8.0, amplitude_rad=0.4, frequency_hz=0.8), gyro_bias_deg_h=3600.0)
+    bias = estimate_gyro_bias(resample(streams, STAGE), STAGE)
+    assert not bias.from_still.any()
+    np.testing.assert_array_equal(bias.bias_rad_s, 0.0)
+
+
+# --------------------------------------------------------------------------------------------------
+# clock offset
+
+
+@pytest.mark.parametrize("offset_s", [-0.040, 0.0, 0.035])
+@pytest.mark.parametrize("noise_m", [0.0, 0.02])
+@pytest.mark.parametrize("test", ["10mwt", "tug"])
+def test_clock_offset_recovered_from_vision(test, noise_m, offset_s):
+    body = clinical(test, 2)
+    streams, _ = imus(body, offset_s)
+    clean = clean_imu(streams, STAGE, vision(body, noise_m))
+    assert clean.offset_estimated and clean.offset_quality > STAGE.min_quality
+    assert clean.clock_offset_s == pytest.approx(offset_s, abs=0.005)
+    np.testing.assert_allclose(clean.t_s, resample(streams, STAGE).t_s + clean.clock_offset_s)
+
+
+def test_simulated_clock_offset_matches_truth_imu_yaml_convention():
+    body = clinical("free", 3)
+    streams, truth = simulate_imus(body, SIM.imu, np.random.default_rng(7))  # draws its own offset
+    assert abs(truth.clock_offset_s) > 0.005
+    clean = clean_imu(streams, STAGE, vision(body, 0.02))
+    assert clean.clock_offset_s == pytest.approx(truth.clock_offset_s, abs=0.005)
+
+
+def test_standing_still_gives_a_flagged_offset_not_a_confident_wrong_one():
+    body = standing_still(15.0)
+    streams, _ = imus(body, 0.03)
+    clean = clean_imu(streams, STAGE, vision(body, 0.02), prior_offset_s=0.0)
+    assert not clean.offset_estimated and clean.clock_offset_s == 0.0
+    assert clean.offset_quality < STAGE.min_quality
+    assert clean.bias_from_still.all()
+
+
+def test_offset_needs_overlap_with_vision():
+    body = clinical("10mwt", 1)
+    streams, _ = imus(body, 0.02)
+    short = vision(body)
+    keep = short.t_s < 2.0  # the first two seconds: standing, then the first step
+    start = JointTrack(short.t_s[keep], short.joints_world_m[keep], short.activity[keep])
+    clean = clean_imu(streams, STAGE, start)
+    assert not clean.offset_estimated and clean.clock_offset_s == 0.0
+
+
+def test_without_vision_the_prior_offset_is_applied_and_flagged():
+    streams, _ = imus(clinical("5xsts", 2), 0.01)
+    clean = clean_imu(streams, STAGE, prior_offset_s=0.01)
+    assert not clean.offset_estimated and clean.offset_quality == 0.0
+    np.testing.assert_allclose(clean.t_s[0], streams[0].t_s[0] + 0.01)
+    stream = clean.stream("l_shank")
+    np.testing.assert_allclose(stream.gyro_rad_s, streams[3].gyro_rad_s, atol=1e-9)
+    np.testing.assert_allclose(clean.gyro_unbiased_rad_s[3], stream.gyro_rad_s - clean.gyro_bias_rad_s[3])
+
+
+def test_missing_vision_joints_are_tolerated():
+    body = clinical("tug", 1)
+    streams, _ = imus(body, -0.02)
+    track = vision(body, 0.02)
+    joints = track.joints_world_m.copy()
+    joints[100:160] = np.nan  # a 2 s vision gap
+    joints[np.random.default_rng(3).random(len(joints)) < 0.05, 2] = np.nan  # scattered missed knees
+    clean = clean_imu(streams, STAGE, JointTrack(track.t_s, joints, track.activity))
+    assert clean.offset_estimated
+    assert clean.clock_offset_s == pytest.approx(-0.02, abs=0.005)
+

@@ -1,0 +1,193 @@
+"""Keypoint ingest on simulated OpenPose output: person tracking, pixel sigma, leg swap repair, gaps."""
+
+from __future__ import annotations
+
+import dataclasses
+from functools import cache
+
+import numpy as np
+import pytest
+
+from perception.keypoints import LEGS, pixel_sigma, track_keypoints, track_single
+from pipeline.config import KeypointStageConfig, SimulatorConfig
+from pipeline.errors import InputError
+from pipeline.records import Keypoints2D
+from pipeline.simulator import DENSE_RATE_HZ
+from pipeline.simulator.body import look_at_pose
+from pipeline.simulator.clinical import simulate_motion
+from pipeline.simulator.depth_camera import depth_intrinsics
+from pipeline.simulator.keypoints import simulate_keypoints
+from pipeline.simulator.motion import draw_participant
+from pipeline.skeleton import BODY25, COCO18
+
+SIM = SimulatorConfig()
+STAGE = KeypointStageConfig()
+SIDE_CAMERA = look_at_pose(np.array([7.5, -4.5, 1.0]), yaw_rad=np.pi / 2, pitch_deg=0.0)
+"""Beside the 10MWT walkway, looking across it: the legs cross in the image at every step."""
+
+
+@cache
+def frames_of(test: str, participant: int) -> tuple:
+    """Camera-rate joints (F, 7, 3), times (F,) and the camera pose of a simulated test."""
+    motion = simulate_motion(test, draw_participant(participant, SIM.gait), SIM.camera,
+                             np.random.default_rng(participant))
+    frames = motion.body.every(int(round(DENSE_RATE_HZ / SIM.camera.rate_hz)))
+    return frames.joints_world_m, frames.t_s, motion.camera_pose
+
+
+def detections(test: str, participant: int, seed: int = 0, side: bool = False, **keypoint_config):
+    """Simulated detector output with the given keypoint config fields, and the frame times."""
+    joints, t_s, pose = frames_of(test, participant)
+    config = dataclasses.replace(SIM.keypoints, **keypoint_config)
+    sim = simulate_keypoints(joints, depth_intrinsics(SIM.camera), SIDE_CAMERA if side else pose, config,
+                             np.random.default_rng(seed))
+    return sim, t_s
+
+
+def as_coco(people: np.ndarray) -> np.ndarray:
+    """BODY_25 people (P, 25, 3) -> COCO-18 (P, 18, 3) holding the same 7 joints (the rest zero)."""
+    coco = np.zeros((len(people), 18, 3))
+    coco[:, list(COCO18)] = people[:, list(BODY25)]
+    return coco
+
+
+def test_pixel_sigma_is_monotone_clipped_and_nan_where_missed():
+    confidence = np.array([0.0, 0.01, 0.2, 0.5, 0.9, 1.0])
+    sigma = pixel_sigma(confidence, STAGE)
+    assert np.isnan(sigma[0])
+    assert np.all(np.diff(sigma[1:]) <= 0)
+    assert sigma[1] == STAGE.sigma_max_px and sigma[-1] == STAGE.sigma_min_px
+    assert sigma[3] == pytest.approx(STAGE.sigma_min_px / 0.5)
+
+
+def test_clean_detections_pass_through_unchanged():
+    sim, t_s = detections("tug", 1, swap_probability=0.0)
+    track = track_keypoints(t_s, sim.people, STAGE)
+    reported = np.stack([p[0, list(BODY25)] if len(p) else np.full((7, 3), [np.nan, np.nan, 0.0])
+                         for p in sim.people])
+    reported[reported[..., 2] == 0, :2] = np.nan
+    np.testing.assert_array_equal(track.uv_px, reported[..., :2])
+    np.testing.assert_array_equal(track.confidence, reported[..., 2])
+    assert not track.repaired.any()
+    np.testing.assert_array_equal(np.isnan(track.sigma_px), track.confidence == 0)
+
+
+def test_swap_repair_fixes_injected_swaps_with_few_false_repairs():
+    clean, t_s = detections("tug", 2, swap_probability=0.0)
+    sim, _ = detections("tug", 2, swap_probability=0.02)  # same seed: the same noise, plus swaps
+    track = track_keypoints(t_s, sim.people, STAGE)
+    swapped = sim.swapped & (~sim.missed[:, LEGS]).any(axis=1)
+    assert swapped.sum() >= 20
+    assert (track.repaired & swapped).sum() >= 0.95 * swapped.sum()
+    assert (track.repaired & ~swapped).sum() <= 0.01 * (~swapped).sum()
+    reference = track_keypoints(t_s, clean.people, STAGE)
+    fixed = track.repaired & swapped
+    np.testing.assert_array_equal(track.uv_px[fixed], reference.uv_px[fixed])
+
+
+@pytest.mark.parametrize("test", ["10mwt", "5xsts"])
+def test_isolated_swaps_and_episodes_of_up_to_four_frames(test):
+    sim, t_s = detections(test, 3, seed=5, swap_probability=0.03, swap_frames_max=4)
+    track = track_keypoints(t_s, sim.people, STAGE)
+    lengths = sim.swap_episodes[:, 1] - sim.swap_episodes[:, 0]
+    assert set(lengths.tolist()) >= {1, 4}
+    joints, _, pose = frames_of(test, 3)
+    near = pose.to_camera(joints)[:, 0, 2] < 5.0  # farther away a swap moves the legs by about the noise
+    swapped = sim.swapped & (~sim.missed[:, LEGS]).any(axis=1)
+    assert (track.repaired & swapped & near).sum() >= 0.95 * (swapped & near).sum()
+    assert (track.repaired & ~swapped).sum() <= 0.01 * (~swapped).sum()
+
+
+def test_genuine_leg_crossings_in_a_side_view_are_not_repaired():
+    sim, t_s = detections("10mwt", 1, side=True, swap_probability=0.0)
+    uv = np.stack([p[0, list(BODY25), :2] if len(p) else np.full((7, 2), np.nan) for p in sim.people])
+    crossing = np.diff(np.sign(uv[:, 3, 0] - uv[:, 6, 0])) != 0  # the feet trade sides in the image
+    assert crossing.sum() >= 10
+    track = track_keypoints(t_s, sim.people, STAGE)
+    assert track.repaired.sum() <= 0.005 * len(t_s)
+
+
+def test_tracking_keeps_the_participant_when_a_more_confident_person_appears():
+    sim, t_s = detections("10mwt", 2, swap_probability=0.0)
+    bystander_joints, _, _ = frames_of("5xsts", 4)  # seated 3 m away, facing the camera
+    other, _ = detections("5xsts", 4, swap_probability=0.0)
+    n = min(len(sim.people), len(other.people))
+    frames = []
+    for f in range(n):
+        people = sim.people[f]
+        if f >= 60 and len(other.people[f]):
+            stranger = other.people[f].copy()
+            stranger[:, :, 0] += 150.0  # beside the participant in the image
+            stranger[:, :, 2] = np.where(stranger[:, :, 2] > 0, 0.99, 0.0)  # more confident
+            people = np.concatenate([stranger, people]) if f % 2 else np.concatenate([people, stranger])
+        frames.append(people)
+    track = track_keypoints(t_s[:n], frames, STAGE)
+    alone = track_keypoints(t_s[:n], sim.people[:n], STAGE)
+    np.testing.assert_array_equal(track.uv_px, alone.uv_px)
+    has_both = np.array([len(p) == 2 for p in frames])
+    assert has_both.sum() > 100
+    assert set(track.person[has_both & (np.arange(n) % 2 == 1)]) == {1}
+
+
+def test_coco18_input_gives_the_same_track_as_body25():
+    sim, t_s = detections("free", 1, swap_probability=0.02)
+    body25 = track_keypoints(t_s, sim.people, STAGE)
+    coco = track_keypoints(t_s, [as_coco(p) for p in sim.people], STAGE)
+    for name in ("uv_px", "confidence", "sigma_px", "repaired", "person", "gaps"):
+        np.testing.assert_array_equal(getattr(coco, name), getattr(body25, name))
+
+
+def test_missing_stretches_stay_missing_and_long_ones_are_reported():
+    sim, t_s = detections("tug", 1, swap_probability=0.02)
+    frames = list(sim.people)
+    empty = np.zeros((0, 25, 3))
+    for f in (*range(100, 160), *range(300, 305)):  # 2 s and 0.17 s without a detection
+        frames[f] = empty
+    track = track_keypoints(t_s, frames, STAGE)
+    for f in (*range(100, 160), *range(300, 305)):
+        assert np.all(np.isnan(track.uv_px[f])) and np.all(track.confidence[f] == 0)
+        assert np.all(np.isnan(track.sigma_px[f])) and not track.repaired[f] and track.person[f] == -1
+    assert [100, 160] in track.gaps.tolist()
+    assert not any(first == 300 for first, _ in track.gaps.tolist())
+    np.testing.assert_allclose(track.gap_times_s[track.gaps[:, 0] == 100][0], [t_s[100], t_s[159]])
+
+
+def test_no_detections_at_all_is_one_gap_not_a_crash():
+    t_s = np.arange(90) / 30.0
+    track = track_keypoints(t_s, [np.zeros((0, 0, 3))] * 90, STAGE)
+    assert track.gaps.tolist() == [[0, 90]]
+    assert np.all(np.isnan(track.uv_px)) and not track.repaired.any()
+
+
+def test_track_single_repairs_the_one_person_per_frame_record():
+    clean, t_s = detections("5xsts", 2, swap_probability=0.0)
+    sim, _ = detections("5xsts", 2, swap_probability=0.02)
+
+    def record(s) -> Keypoints2D:
+        joints = np.stack([p[0, list(BODY25)] if len(p) else np.zeros((7, 3)) for p in s.people])
+        uv = np.where(joints[..., 2:] > 0, joints[..., :2], np.nan)
+        return Keypoints2D(t_s=t_s, uv_px=uv, confidence=joints[..., 2])
+
+    track = track_single(record(sim), STAGE)
+    reference = track_single(record(clean), STAGE)
+    assert track.repaired.sum() >= 0.95 * sim.swapped.sum()
+    np.testing.assert_array_equal(track.uv_px, reference.uv_px)
+
+
+@pytest.mark.parametrize("frame, problem", [
+    (np.zeros((1, 25, 2)), "expected \\(P, K, 3\\)"),
+    (np.zeros((1, 20, 3)), "20 keypoints per person"),
+    (np.full((1, 25, 3), 1.5), "confidence outside"),
+])
+def test_bad_frames_are_input_errors_naming_the_frame(frame, problem):
+    frames = [np.zeros((0, 25, 3))] * 3 + [frame]
+    with pytest.raises(InputError, match=f"frame 3: .*{problem}"):
+        track_keypoints(np.arange(4) / 30.0, frames, STAGE)
+
+
+def test_frame_times_must_match_and_increase():
+    frames = [np.zeros((0, 25, 3))] * 3
+    with pytest.raises(InputError, match="strictly increasing"):
+        track_keypoints(np.array([0.0, 0.1, 0.1]), frames, STAGE)
+    with pytest.raises(InputError, match="2 frame times for 3 frames"):
+        track_keypoints(np.array([0.0, 0.1]), frames, STAGE)
