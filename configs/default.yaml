@@ -214,8 +214,8 @@ fusion:
     first_root_sigma_m: 0.5
     first_rotation_sigma_rad: 0.5
     rotation_anchor_sigma_rad: 1.0
-    max_iterations: 30
-    relative_tolerance: 1.0e-05
+    max_iterations: 20
+    relative_tolerance: 0.001
     lambda_initial: 0.001
     lambda_factor: 10.0
     lambda_max: 100000000.0
@@ -225,6 +225,6 @@ fusion:
     calibration_min_angle_rad: 0.05
     calibration_quiet_acc_m_s2: 0.3
     calibration_quiet_gyro_rad_s: 0.3
-    calibration_refinements: 1
+    calibration_refinements: 0
     bias_still_window_s: 0.5
     bias_still_gyro_std_rad_s: 0.02

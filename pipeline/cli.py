@@ -62,7 +62,8 @@ def _parser() -> argparse.ArgumentParser:
 
     cal = sub.add_parser("calibrate-depth", help="fit the depth noise model sigma(z) = a + b z + c z^2 to "
                                                  "frames of a flat wall")
-    cal.add_argument("frames", type=Path, metavar="FRAMES", help="recording folder of wall depth frames")
+    cal.add_argument("frames", type=Path, metavar="FRAMES",
+                     help="recording folder of wall depth frames (depth/ PNGs, or camera.bag / camera.db3)")
     cal.add_argument("--out", type=Path, required=True, help="noise model YAML to write")
     cal.add_argument("--plot", type=Path, metavar="PNG", help="also plot the binned sigmas and the fit")
     _config_args(cal)
@@ -121,10 +122,10 @@ def cmd_calibrate_depth(args: argparse.Namespace) -> int:
     from perception.calibrate import calibrate_depth_noise, plot_calibration
     from perception.noise import save_noise_model
     from pipeline.config import load_config
-    from pipeline.recording import load_recording
+    from pipeline.sources import open_recording
 
     config = load_config(args.config, args.set).perception.depth
-    calibration = calibrate_depth_noise(load_recording(args.frames), config, progress=sys.stderr.isatty())
+    calibration = calibrate_depth_noise(open_recording(args.frames), config, progress=sys.stderr.isatty())
     save_noise_model(calibration.model, args.out)
     if args.plot is not None:
         plot_calibration(calibration, args.plot)

@@ -137,6 +137,7 @@ class DepthStageConfig:
         ransac_threshold_per_m: float = 0.01
         """... growing as this times z^2 (m^-1) at the frame's median depth z, as stereo noise does."""
         ransac_iterations: int = 200
+        """RANSAC iterations per plane."""
         max_planes: int = 3
         """Planes extracted per frame (a wall frame also sees the floor)."""
         min_plane_fraction: float = 0.02
@@ -148,6 +149,7 @@ class DepthStageConfig:
         bin_width_m: float = 0.25
         """Residuals are binned by the plane's depth in bins this wide."""
         min_bin_samples: int = 500
+        """Bins with fewer residuals are left out of the fit."""
         min_span_m: float = 2.0
         """Refuse frames whose plane depths span less than this."""
         seed: int = 0
@@ -168,14 +170,18 @@ class DepthStageConfig:
     floor_rows_fraction: float = 0.5
     """... using the lowest fraction of the image rows, outside the person's box."""
     floor_stride: int = 4
+    """... every floor_stride-th pixel along rows and columns ..."""
     floor_ransac_threshold_m: float = 0.03
+    """... RANSAC inlier distance ..."""
     floor_ransac_iterations: int = 500
+    """... and iterations."""
     floor_max_tilt_deg: float = 30.0
     """The floor's normal lies within this of the camera pose's up direction."""
     floor_clearance_m: float = 0.02
     """Points less than this plus floor_clearance_sigmas times their depth noise across the floor above
     the floor plane are removed ..."""
     floor_clearance_sigmas: float = 1.0
+    """... (sigma(z) |n . p| / z: far away the rays graze the floor, and its points scatter little off it)."""
     sor_neighbors: int = 20
     """Statistical outlier removal: neighbours per point ..."""
     sor_std_ratio: float = 2.0
@@ -183,20 +189,25 @@ class DepthStageConfig:
     voxel_size_m: float = 0.01
     """Voxel downsampling (0: none)."""
     sample_radius_m: float = 0.04
-    """Points projecting within this radius on the body (pixels: fx r / z) of a keypoint sample its depth ..."""
+    """The points projecting within fx r / z pixels of a keypoint sample its depth (z: the person's depth) ..."""
     sample_radius_min_px: float = 8.0
-    """... never fewer pixels than this (far away) ..."""
+    """... but never within fewer pixels than this (far away, the keypoints' own noise is 5 px) ..."""
     sample_radius_max_px: float = 12.0
     """... nor more (near)."""
     cluster_band_m: float = 0.1
     """A depth cluster holds the depths within max(this, cluster_band_sigmas sigma(z)) of its median ..."""
     cluster_band_sigmas: float = 3.0
+    """... (sigma: the noise model's) ..."""
     cluster_min_fraction: float = 0.25
-    """... and a joint's depth is that of the nearest cluster holding this fraction of its window."""
+    """... and a joint's depth is that of the nearest cluster holding this fraction of its window's weight
+    (points weigh less the farther they project from the keypoint)."""
     min_points: int = 3
     """A joint's depth is valid with at least this many points in its cluster."""
-    surface_offset_m: tuple[float, float, float, float, float, float, float] = (0.14, 0.11, 0.075, 0.04, 0.11, 0.075, 0.04)
-    """Depth of each joint centre behind the body surface the camera sees (sternum, r hip, knee, foot, l ...)."""
+    surface_offset_m: tuple[float, float, float, float, float, float, float] = (
+        0.14, 0.11, 0.075, 0.04, 0.11, 0.075, 0.04)
+    """Depth of each joint centre behind the body surface the camera sees (sternum, r hip, knee, foot, l hip,
+    knee, foot): trunk, hip (seen through the buttocks or belly), thigh-at-knee and ankle radii of a 1.7 m
+    adult, as the simulator's body has them."""
     offset_sigma_m: float = 0.015
     """Uncertainty of those offsets, added to every joint's depth sigma."""
     noise_correlation_px: float = 1.5
@@ -426,10 +437,11 @@ class GraphConfig:
     rotation_anchor_sigma_rad: float = 1.0
     """Very weak prior of every link rotation on its initial guess; it fixes the twists about the link
     axes that no factor sees (pelvis links always, legs without an IMU). 0 turns it off."""
-    max_iterations: int = 30
+    max_iterations: int = 20
     """Levenberg-Marquardt outer iterations (batch), or iSAM2 updates per new keyframe (fixed lag)."""
-    relative_tolerance: float = 1.0e-5
-    """Stop when an accepted step lowers the error by less than this fraction."""
+    relative_tolerance: float = 1.0e-3
+    """Stop when an accepted step lowers the error by less than this fraction (on simulated walks the
+    joints stop changing after ~10 iterations, while the error creeps on along weak far-range directions)."""
     lambda_initial: float = 1.0e-3
     """Initial Levenberg-Marquardt damping (whitened units)."""
     lambda_factor: float = 10.0
@@ -448,7 +460,7 @@ class GraphConfig:
     """Keyframes whose mean specific force lies this close to g (and rate below the next field) give
     the mounting calibration a gravity direction."""
     calibration_quiet_gyro_rad_s: float = 0.3
-    calibration_refinements: int = 1
+    calibration_refinements: int = 0
     """Batch: after solving, re-calibrate the IMU mountings on the graph's rotations and solve again
     this many times (the EKF's rotations are noisy, above all far away)."""
     bias_still_window_s: float = 0.5

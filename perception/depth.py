@@ -1,0 +1,453 @@
+"""The depth stage (DESIGN.md "Stages", perception): the depth of every joint, per camera frame, in Open3D.
+
+Per frame: the keypoints' padded bounding box -> point cloud of that box only (Open3D tensor
+`create_from_depth_image`, every k-th pixel to stay within a point budget) -> points near the floor
+removed (the floor plane is fitted once per recording) -> statistical outlier removal -> voxel
+downsampling -> for each keypoint, the points projecting within a radius of it: the median of their
+nearest substantial depth cluster is the depth of the body surface; the joint centre lies
+`surface_offset_m` behind it. The sigma combines the noise model, the cluster's spread, the number of independent noise
+samples in the window, and the uncertainty of the offset.
+
+Depth is z along the optical axis of the depth camera (x right, y down, z forward), metres. Planes are
+(n_x, n_y, n_z, d) with n . p + d = 0, unit n, oriented so that the camera (p = 0) is on the positive
+side: d is the camera's distance from the plane.
+
+`window_median_depth` is the plain numpy baseline (median of valid pixels in a small window).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from pipeline.config import DepthStageConfig
+from pipeline.errors import InputError, RecordingError
+from pipeline.records import CameraIntrinsics, Keypoints2D, Recording, _Frozen
+from pipeline.skeleton import N_JOINTS
+from perception.noise import DepthNoiseModel, load_noise_model
+
+log = logging.getLogger(__name__)
+
+UNITS_CHECK_FRAMES = 5
+"""Frames, spread over the recording, whose valid depths must have a plausible median."""
+CLUSTER_ITERATIONS = 3
+"""Re-centring passes of the nearest-cluster median."""
+CLUSTER_STARTS = (0.05, 0.2, 0.35, 0.5, 0.65, 0.8)
+"""Quantiles of a window's depths that depth clusters start from."""
+WEIGHT_SIGMA_FRACTION = 0.5
+"""A window's points weigh exp(-d^2 / 2 s^2) with s this fraction of its radius (d: pixels to the keypoint)."""
+FLOOR_MAX_PLANES = 3
+"""Planes tried for the floor (the walls of a hallway are planes too)."""
+FLOOR_MIN_POINTS = 100
+REFINE_ITERATIONS = 100
+REFINE_TOLERANCE = 1e-12
+"""Reweighted least-squares refits of a RANSAC plane: at most this many, until it moves less than this."""
+MAD_TO_SIGMA = 1.4826
+MEDIAN_VARIANCE_FACTOR = math.pi / 2
+"""Variance of a sample median over that of the mean, for Gaussian samples."""
+
+
+@dataclass(frozen=True)
+class JointDepth(_Frozen):
+    """Depth of the 7 joints per camera frame (perception stage output), camera frame, metres."""
+
+    t_s: np.ndarray
+    """(F,) camera frame times."""
+    depth_m: np.ndarray
+    """(F, 7) depth of the joint centre along the optical axis (surface + offset); NaN where invalid."""
+    surface_depth_m: np.ndarray
+    """(F, 7) depth of the body surface the camera sees at the keypoint; NaN where invalid."""
+    sigma_m: np.ndarray
+    """(F, 7) standard deviation of depth_m; NaN where invalid."""
+    n_points: np.ndarray
+    """(F, 7) int32 points in the joint's depth cluster."""
+    valid: np.ndarray
+    """(F, 7) bool."""
+    floor_plane: np.ndarray
+    """(4,) the floor (n, d) in the camera frame, n up; NaN where no floor was found."""
+    noise: DepthNoiseModel
+    """The noise model the sigmas come from."""
+
+
+class FrameJointDepth(NamedTuple):
+    """One frame's joint depths, all (7,); see JointDepth."""
+
+    depth_m: np.ndarray
+    surface_depth_m: np.ndarray
+    sigma_m: np.ndarray
+    n_points: np.ndarray
+    valid: np.ndarray
+
+
+class Plane(NamedTuple):
+    """A plane found in a point cloud."""
+
+    plane: np.ndarray
+    """(4,) n, d with the camera on the positive side."""
+    inliers: np.ndarray
+    """(K,) indices into the points it was fitted to."""
+
+
+# --- point clouds and planes ----------------------------------------------------------------------------
+
+
+def point_cloud(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tuple[int, int, int, int] | None = None,
+                stride: int = 1):
+    """Open3D tensor point cloud (camera frame) of the valid pixels of depth (H, W) metres inside `box`.
+
+    `box` = (u0, v0, u1, v1), end exclusive (default: the whole frame); every `stride`-th pixel along
+    rows and columns. depth_max is set from the data (Open3D's default of 3 m drops everything beyond).
+    """
+    import open3d as o3d
+
+    u0, v0, u1, v1 = box if box is not None else (0, 0, depth_m.shape[1], depth_m.shape[0])
+    crop = np.ascontiguousarray(depth_m[v0:v1, u0:u1], dtype=np.float32)
+    K = intrinsics.matrix
+    K[0, 2] -= u0
+    K[1, 2] -= v0
+    # Open3D keeps depth < depth_max, compared in float32: the next float32 above the largest depth.
+    depth_max = float(np.nextafter(crop.max(initial=np.float32(0.0)), np.float32(np.inf)))
+    return o3d.t.geometry.PointCloud.create_from_depth_image(
+        o3d.t.geometry.Image(o3d.core.Tensor.from_numpy(crop)), o3d.core.Tensor(K),
+        depth_scale=1.0, depth_max=depth_max, stride=int(stride),
+    )
+
+
+def positions(pcd) -> np.ndarray:
+    """(N, 3) float32 points of an Open3D tensor point cloud."""
+    return pcd.point.positions.numpy().reshape(-1, 3)
+
+
+def fit_plane(points_m: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """(Weighted) least-squares orthogonal plane (4,) through points (N, 3), camera on the positive side."""
+    p = np.asarray(points_m, dtype=float)
+    w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=float)
+    centre = (w @ p) / w.sum()
+    normal = np.linalg.eigh(((p - centre) * w[:, None]).T @ (p - centre))[1][:, 0]
+    d = -float(normal @ centre)
+    return np.append(normal, d) * (1.0 if d >= 0 else -1.0)
+
+
+def ray_depth_on_plane(plane: np.ndarray, points_m: np.ndarray) -> np.ndarray:
+    """Depth z (N,) where the camera ray through each point (N, 3) meets the plane; NaN if never in front."""
+    rays = points_m / points_m[:, 2:3]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = -plane[3] / (rays @ plane[:3])
+    return np.where(z > 0, z, np.nan)
+
+
+def _refine_plane(points_m: np.ndarray, inliers: np.ndarray, threshold_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Plane (4,) refitted to a RANSAC pick by iteratively reweighted least squares (Tukey weights, zero
+    beyond threshold_m) until it settles, and the indices of the points within threshold_m of it.
+
+    Open3D's RANSAC runs its iterations in parallel threads, so its pick varies from run to run; the
+    refit converges to the same plane from any pick near it.
+    """
+    plane = fit_plane(points_m[inliers])
+    for _ in range(REFINE_ITERATIONS):
+        r = (points_m @ plane[:3] + plane[3]) / threshold_m
+        near = np.abs(r) < 1.0
+        if near.sum() < 3:
+            break
+        new = fit_plane(points_m[near], (1.0 - r[near] ** 2) ** 2)
+        converged = np.max(np.abs(new - plane)) < REFINE_TOLERANCE
+        plane = new
+        if converged:
+            break
+    return plane, np.flatnonzero(np.abs(points_m @ plane[:3] + plane[3]) <= threshold_m)
+
+
+def segment_planes(points_m: np.ndarray, threshold_m: float, max_planes: int, min_points: int,
+                   iterations: int, seed: int) -> list[Plane]:
+    """Up to `max_planes` planes in points (N, 3), largest first, each RANSAC (Open3D `segment_plane`) on
+    the points the previous ones left, then refitted (`_refine_plane`); stops at a plane with fewer than
+    `min_points` inliers."""
+    import open3d as o3d
+
+    o3d.utility.random.seed(int(seed))
+    remaining = np.arange(len(points_m))
+    planes: list[Plane] = []
+    while len(planes) < max_planes and len(remaining) >= max(min_points, 3):
+        pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor.from_numpy(np.ascontiguousarray(points_m[remaining])))
+        _, inliers = pcd.segment_plane(distance_threshold=float(threshold_m), ransac_n=3,
+                                       num_iterations=int(iterations))
+        inliers = inliers.numpy().astype(np.int64)
+        if len(inliers) < min_points:
+            break
+        plane, inliers = _refine_plane(points_m[remaining], inliers, threshold_m)
+        planes.append(Plane(plane, remaining[inliers]))
+        remaining = np.delete(remaining, inliers)
+    return planes
+
+
+# --- the recording-level checks and the floor ---------------------------------------------------------
+
+
+def check_depth_units(recording: Recording, config: DepthStageConfig) -> None:
+    """Refuse a recording whose valid depths are implausible (wrong depth_scale_m or wrong PNG units)."""
+    index = np.unique(np.linspace(0, recording.n_frames - 1, min(UNITS_CHECK_FRAMES, recording.n_frames)).astype(int))
+    depths = [d[d > 0] for d in (recording.depth_m(int(i)) for i in index)]
+    values = np.concatenate(depths) if depths else np.empty(0)
+    if values.size == 0:
+        log.warning("%s: no valid depth in frames %s; every joint depth will be invalid", recording.path,
+                    index.tolist())
+        return
+    median = float(np.median(values))
+    lo, hi = config.plausible_depth_m
+    if not lo <= median <= hi:
+        scale = recording.meta.depth_scale_m
+        raise RecordingError(recording.path / "depth", f"median valid depth is {median:.4g} m (counts x "
+                             f"depth_scale_m {scale:g} m), outside the plausible {lo:g}-{hi:g} m: the depth PNGs "
+                             f"are probably not in units of depth_scale_m (recording.yaml)")
+
+
+def usable_keypoints(uv_px: np.ndarray, confidence: np.ndarray, intrinsics: CameraIntrinsics,
+                     min_confidence: float = 0.0) -> np.ndarray:
+    """(..., 7) bool: detected (finite, confident) and inside the image."""
+    u, v = uv_px[..., 0], uv_px[..., 1]
+    with np.errstate(invalid="ignore"):
+        inside = (u >= 0) & (u <= intrinsics.width_px - 1) & (v >= 0) & (v <= intrinsics.height_px - 1)
+    return np.isfinite(u) & np.isfinite(v) & (confidence > min_confidence) & inside
+
+
+def _roi_box(uv_px: np.ndarray, intrinsics: CameraIntrinsics, config: DepthStageConfig) -> tuple[int, int, int, int]:
+    """Padded bounding box (u0, v0, u1, v1), end exclusive, of keypoints (K, 2), clipped to the image."""
+    lo, hi = uv_px.min(axis=0), uv_px.max(axis=0)
+    pad = config.roi_pad_px + config.roi_pad_fraction * float(np.max(hi - lo))
+    u0, v0 = np.maximum(np.floor(lo - pad), 0).astype(int)
+    u1 = int(min(np.ceil(hi[0] + pad) + 1, intrinsics.width_px))
+    v1 = int(min(np.ceil(hi[1] + pad) + 1, intrinsics.height_px))
+    return int(u0), int(v0), u1, v1
+
+
+def fit_floor(recording: Recording, keypoints: Keypoints2D, config: DepthStageConfig) -> np.ndarray:
+    """The floor plane (4,) in the camera frame, fitted once: RANSAC over the lowest rows of the first
+    frames, the person's box left out; the plane whose normal is nearest the camera pose's up direction
+    (within floor_max_tilt_deg). NaN (4,) with a warning when no such plane is found."""
+    K = recording.meta.depth_intrinsics
+    row0 = int(round(K.height_px * (1.0 - config.floor_rows_fraction)))
+    clouds = []
+    for i in range(min(config.floor_frames, recording.n_frames)):
+        depth = recording.depth_m(i)
+        depth[:row0] = 0.0
+        ok = usable_keypoints(keypoints.uv_px[i], keypoints.confidence[i], K, config.min_keypoint_confidence)
+        if ok.any():
+            u0, v0, u1, v1 = _roi_box(keypoints.uv_px[i][ok], K, config)
+            depth[v0:v1, u0:u1] = 0.0
+        if depth.any():
+            clouds.append(positions(point_cloud(depth, K, stride=config.floor_stride)))
+    points = np.concatenate(clouds) if clouds else np.empty((0, 3), np.float32)
+    up = recording.meta.camera_pose.R_world_camera.T @ np.array([0.0, 0.0, 1.0])
+    planes = segment_planes(points, config.floor_ransac_threshold_m, FLOOR_MAX_PLANES, FLOOR_MIN_POINTS,
+                            config.floor_ransac_iterations, config.seed)
+    cos_tilt = np.cos(np.deg2rad(config.floor_max_tilt_deg))
+    for plane, inliers in planes:
+        if plane[:3] @ up >= cos_tilt:
+            log.info("floor: %d points, camera %.3f m above it, tilt %.1f deg from the pose's up", len(inliers),
+                     plane[3], np.rad2deg(np.arccos(min(plane[:3] @ up, 1.0))))
+            return plane
+    log.warning("%s: no floor plane within %g deg of the camera pose's up in the first %d frames; points "
+                "near the floor are kept", recording.path, config.floor_max_tilt_deg, config.floor_frames)
+    return np.full(4, np.nan)
+
+
+# --- joint depth -------------------------------------------------------------------------------------------
+
+
+def _invalid_frame() -> FrameJointDepth:
+    nan = np.full(N_JOINTS, np.nan)
+    return FrameJointDepth(nan, nan.copy(), nan.copy(), np.zeros(N_JOINTS, np.int32), np.zeros(N_JOINTS, bool))
+
+
+def filtered_points(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tuple[int, int, int, int] | None,
+                    floor_plane: np.ndarray, noise: DepthNoiseModel,
+                    config: DepthStageConfig) -> tuple[np.ndarray, int]:
+    """Points (N, 3) of the box after floor removal, outlier removal and voxel downsampling, and the
+    pixel stride used (from the point budget max_points).
+
+    A point is floor when it lies less than floor_clearance_m + floor_clearance_sigmas sigma_perp above
+    the floor plane, sigma_perp = sigma(z) |n . p| / z being its depth noise across the plane (far away,
+    the rays graze the floor and depth noise barely moves a point off it)."""
+    u0, v0, u1, v1 = box if box is not None else (0, 0, depth_m.shape[1], depth_m.shape[0])
+    n_valid = int(np.count_nonzero(depth_m[v0:v1, u0:u1]))
+    if n_valid == 0:
+        return np.empty((0, 3), np.float32), 1
+    stride = max(1, math.ceil(math.sqrt(n_valid / config.max_points))) if config.max_points > 0 else 1
+    pcd = point_cloud(depth_m, intrinsics, box, stride)
+    if np.all(np.isfinite(floor_plane)):
+        import open3d as o3d
+
+        points = positions(pcd).astype(float)
+        along_normal = points @ floor_plane[:3]
+        across_sigma = noise.sigma_m(points[:, 2]) * np.abs(along_normal) / points[:, 2]
+        clearance = config.floor_clearance_m + config.floor_clearance_sigmas * across_sigma
+        pcd = pcd.select_by_mask(o3d.core.Tensor.from_numpy(along_normal + floor_plane[3] > clearance))
+    if len(pcd.point.positions) > config.sor_neighbors:
+        pcd, _ = pcd.remove_statistical_outliers(config.sor_neighbors, config.sor_std_ratio)
+    if config.voxel_size_m > 0 and len(pcd.point.positions) > 0:
+        pcd = pcd.voxel_down_sample(config.voxel_size_m)
+    return positions(pcd), stride
+
+
+def _sorted_median(sorted_rows: np.ndarray, start: np.ndarray, count: np.ndarray) -> np.ndarray:
+    """Median of sorted_rows[j, start[j, c] : start[j, c] + count[j, c]] for rows sorted ascending (J, M)
+    and start, count (J, C) -> (J, C); NaN where count is 0."""
+    last = sorted_rows.shape[1] - 1
+    lower = np.take_along_axis(sorted_rows, np.clip(start + (count - 1) // 2, 0, last), axis=1)
+    upper = np.take_along_axis(sorted_rows, np.clip(start + count // 2, 0, last), axis=1)
+    return np.where(count > 0, 0.5 * (lower + upper), np.nan)
+
+
+def _nearest_cluster(z_m: np.ndarray, weight: np.ndarray, count: np.ndarray, noise: DepthNoiseModel,
+                     config: DepthStageConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The nearest substantial depth cluster of each row of depths (J, M), sorted ascending with `count`
+    (J,) >= 1 values each (the rest padded with inf) and a weight (J, M) each: the cluster's median (J,),
+    size (J,) and robust spread (J,).
+
+    Clusters start at several quantiles of the row (CLUSTER_STARTS) and are re-centred on the median of
+    the depths within max(cluster_band_m, cluster_band_sigmas sigma(z)) of them. The nearest one that
+    holds cluster_min_fraction of the row's weight wins (the heaviest, where none does): background and
+    flying pixels behind the body do not pull the estimate, nor a few points of another limb in front.
+    """
+    index = np.clip(np.ceil(np.asarray(CLUSTER_STARTS)[None, :] * count[:, None]).astype(int) - 1, 0, None)
+    centre = np.take_along_axis(z_m, index, axis=1)  # (J, C)
+    for _ in range(CLUSTER_ITERATIONS):
+        band = np.maximum(config.cluster_band_m, config.cluster_band_sigmas * noise.sigma_m(centre))
+        start = np.sum(z_m[:, None, :] < (centre - band)[..., None], axis=-1)
+        size = np.sum(z_m[:, None, :] <= (centre + band)[..., None], axis=-1) - start
+        centre = _sorted_median(z_m, start, size)
+    cumulative = np.concatenate([np.zeros((len(z_m), 1)), np.cumsum(weight, axis=1)], axis=1)
+    share = np.take_along_axis(cumulative, start + size, axis=1) - np.take_along_axis(cumulative, start, axis=1)
+    substantial = share >= config.cluster_min_fraction * cumulative[:, -1:]
+    chosen = np.where(substantial.any(axis=1), np.argmin(np.where(substantial, centre, np.inf), axis=1),
+                      np.argmax(share, axis=1))[:, None]
+    centre, start, size = (np.take_along_axis(a, chosen, axis=1) for a in (centre, start, size))
+    columns = np.arange(z_m.shape[1])[None, :]
+    member = (columns >= start) & (columns < start + size)
+    deviation = np.sort(np.where(member, np.abs(z_m - centre), np.inf), axis=1)
+    spread = MAD_TO_SIGMA * _sorted_median(deviation, np.zeros_like(size), size)
+    return centre[:, 0], size[:, 0], spread[:, 0]
+
+
+def _window(z_m: np.ndarray, d2_px: np.ndarray, radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The depths of the points within radius_px of each keypoint, from point depths (N,) and squared
+    pixel distances (J, N): sorted ascending (J, M) padded with inf, their weights (J, M) (Gaussian in
+    pixel distance, sigma WEIGHT_SIGMA_FRACTION radius; 0 as padding) and counts (J,)."""
+    inside = d2_px <= radius_px**2
+    counts = inside.sum(axis=1)
+    width = max(int(counts.max(initial=0)), 1)
+    order = np.argsort(np.where(inside, z_m[None, :], np.inf), axis=1, kind="stable")[:, :width]
+    padding = np.arange(width)[None, :] >= counts[:, None]
+    depths = np.where(padding, np.inf, z_m[order])
+    sigma_px = WEIGHT_SIGMA_FRACTION * radius_px
+    weights = np.where(padding, 0.0, np.exp(-0.5 * np.take_along_axis(d2_px, order, axis=1) / sigma_px**2))
+    return depths, weights, counts
+
+
+def sample_joint_depth(points_m: np.ndarray, uv_px: np.ndarray, ok: np.ndarray, stride: int,
+                       intrinsics: CameraIntrinsics, noise: DepthNoiseModel,
+                       config: DepthStageConfig) -> FrameJointDepth:
+    """Joint depths from filtered points (N, 3) and keypoints (7, 2) (`ok` (7,) marks the usable ones),
+    `stride` the pixel stride the points were taken at.
+
+    Each window has radius clip(fx sample_radius_m / z, sample_radius_min_px, sample_radius_max_px)
+    pixels, z the person's depth (the median depth of the points inside the keypoints' box): a fixed
+    size on the body near the camera, and never smaller than the keypoints' own pixel noise far away.
+    """
+    out = _invalid_frame()
+    joints = np.flatnonzero(ok)
+    if len(points_m) == 0 or len(joints) == 0:
+        return out
+    z = points_m[:, 2].astype(float)
+    uv = intrinsics.project(points_m)
+    lo, hi = uv_px[joints].min(axis=0), uv_px[joints].max(axis=0)
+    on_person = np.all((uv >= lo) & (uv <= hi), axis=1)
+    person_z = float(np.median(z[on_person])) if on_person.any() else float(np.median(z))
+    radius = float(np.clip(intrinsics.fx_px * config.sample_radius_m / person_z,
+                           config.sample_radius_min_px, config.sample_radius_max_px))
+    d2_px = np.sum((uv[None, :, :] - uv_px[joints, None, :]) ** 2, axis=-1)  # (J, N)
+    depths, weights, count = _window(z, d2_px, radius)
+    has = count > 0
+    joints, depths, weights, count = joints[has], depths[has], weights[has], count[has]
+    if len(joints) == 0:
+        return out
+    surface, n, spread = _nearest_cluster(depths, weights, count, noise, config)
+    pixel_sigma = np.maximum(noise.sigma_m(surface), spread)
+    covered_px = np.minimum(n * stride**2, np.pi * radius**2)
+    independent = np.maximum(1.0, covered_px / (4 * np.pi * config.noise_correlation_px**2))
+    sigma = np.sqrt(MEDIAN_VARIANCE_FACTOR * pixel_sigma**2 / independent + config.offset_sigma_m**2)
+    valid = n >= config.min_points
+    joints, surface, sigma, n = joints[valid], surface[valid], sigma[valid], n[valid]
+    out.surface_depth_m[joints] = surface
+    out.depth_m[joints] = surface + np.asarray(config.surface_offset_m)[joints]
+    out.sigma_m[joints] = sigma
+    out.n_points[joints] = n
+    out.valid[joints] = True
+    return out
+
+
+def frame_joint_depth(depth_m: np.ndarray, uv_px: np.ndarray, confidence: np.ndarray,
+                      intrinsics: CameraIntrinsics, floor_plane: np.ndarray, noise: DepthNoiseModel,
+                      config: DepthStageConfig) -> FrameJointDepth:
+    """The joint depths of one frame: depth (H, W) metres (0 invalid), keypoints (7, 2) px, confidence (7,),
+    the floor plane (4,) (NaN: keep the floor)."""
+    ok = usable_keypoints(uv_px, confidence, intrinsics, config.min_keypoint_confidence)
+    if not ok.any():
+        return _invalid_frame()
+    box = _roi_box(uv_px[ok], intrinsics, config) if config.roi else None
+    points, stride = filtered_points(depth_m, intrinsics, box, floor_plane, noise, config)
+    return sample_joint_depth(points, uv_px, ok, stride, intrinsics, noise, config)
+
+
+def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoints: Keypoints2D | None = None,
+                         noise: DepthNoiseModel | None = None, progress: bool = False) -> JointDepth:
+    """The depth stage over a whole recording: joint depths (F, 7) at the keypoints (default: the
+    recording's own), floor plane fitted once, sigmas from `noise` (default: config.noise_model)."""
+    from tqdm import tqdm
+
+    keypoints = recording.keypoints if keypoints is None else keypoints
+    if keypoints is None:
+        raise InputError(recording.path, "no keypoints: the depth stage samples depth at the joints' keypoints")
+    if recording.meta.keypoints_in != "depth":
+        raise InputError(recording.path, f"keypoints are in the {recording.meta.keypoints_in} image; the depth "
+                                         "stage needs them in depth-image pixels (keypoints_in: depth)")
+    if keypoints.uv_px.shape != (recording.n_frames, N_JOINTS, 2):
+        raise InputError(recording.path, f"keypoints have shape {keypoints.uv_px.shape}; expected "
+                                         f"({recording.n_frames}, {N_JOINTS}, 2), one row per depth frame")
+    noise = load_noise_model(config.noise_model or None) if noise is None else noise
+    check_depth_units(recording, config)
+    floor = fit_floor(recording, keypoints, config)
+    K = recording.meta.depth_intrinsics
+    frames = [frame_joint_depth(recording.depth_m(i), keypoints.uv_px[i], keypoints.confidence[i], K, floor,
+                                noise, config)
+              for i in tqdm(range(recording.n_frames), desc="joint depth", unit="frame", disable=not progress)]
+    stacked = {name: np.stack(column) for name, column in zip(FrameJointDepth._fields, zip(*frames))}
+    result = JointDepth(t_s=recording.depth_t_s.copy(), floor_plane=floor, noise=noise, **stacked)
+    log.info("joint depth: %.1f%% of joints valid over %d frames", 100 * result.valid.mean(), recording.n_frames)
+    return result
+
+
+# --- baseline ------------------------------------------------------------------------------------------------
+
+
+def window_median_depth(depth_m: np.ndarray, uv_px: np.ndarray, half_window_px: int = 2) -> np.ndarray:
+    """Baseline: median of the valid pixels of depth (H, W) in a (2h+1)^2 window at each keypoint (J, 2)
+    -> surface depth (J,), NaN where the keypoint is missing or the window holds no valid depth."""
+    h, w = depth_m.shape
+    ok = np.all(np.isfinite(uv_px), axis=-1)
+    centre = np.rint(np.where(ok[:, None], uv_px, 0.0)).astype(int)
+    offsets = np.arange(-half_window_px, half_window_px + 1)
+    u = np.clip(centre[:, 0, None, None] + offsets[None, None, :], 0, w - 1)
+    v = np.clip(centre[:, 1, None, None] + offsets[None, :, None], 0, h - 1)
+    values = depth_m[v, u].reshape(len(uv_px), -1).astype(float)
+    inside = (centre[:, 0] >= 0) & (centre[:, 0] < w) & (centre[:, 1] >= 0) & (centre[:, 1] < h)
+    values[~(ok & inside)] = 0.0
+    values[values <= 0] = np.nan
+    out = np.full(len(uv_px), np.nan)
+    has = ~np.all(np.isnan(values), axis=1)
+    out[has] = np.nanmedian(values[has], axis=1)
+    return out

@@ -1,0 +1,244 @@
+"""The depth stage: joint depth against simulated truth, invalid cases, ROI vs whole frame, the floor,
+depth-unit checks, and the numpy window baseline."""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.config import load_config
+from pipeline.errors import InputError, RecordingError
+from pipeline.records import CameraIntrinsics, Keypoints2D
+from pipeline.recording import load_recording
+from pipeline.simulator.recorder import simulate_recording
+from pipeline.skeleton import N_JOINTS
+from perception.depth import (JointDepth, estimate_joint_depth, filtered_points, fit_floor, frame_joint_depth,
+                              point_cloud, positions, ray_depth_on_plane, usable_keypoints, window_median_depth)
+from perception.noise import load_noise_model
+
+HALF_CAMERA = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
+               "simulator.camera.fx_px=212", "simulator.camera.fy_px=212"]
+"""Half the D435's resolution: a quarter of the pixels, twice the noise."""
+CONFIG = load_config(None).perception.depth
+NOISE = dataclasses.replace(load_noise_model(), c_per_m=2 * load_noise_model().c_per_m, source="half the D435's fx")
+"""Half the focal length doubles the disparity noise in depth."""
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    out = tmp_path_factory.mktemp("depth") / "gait4m"
+    simulate_recording(out, "gait4m", 3, 0, load_config(None, HALF_CAMERA).simulator)
+    return load_recording(out)
+
+
+@pytest.fixture(scope="module")
+def joint_depth(recording) -> JointDepth:
+    return estimate_joint_depth(recording, CONFIG, noise=NOISE)
+
+
+@pytest.fixture(scope="module")
+def truth_depth_m(recording) -> np.ndarray:
+    """(F, 7) true depth of every joint centre at the camera frame times."""
+    joints = recording.truth.joints
+    at_frames = np.stack([[np.interp(recording.depth_t_s, joints.t_s, joints.joints_world_m[:, j, k])
+                           for k in range(3)] for j in range(N_JOINTS)]).transpose(2, 0, 1)
+    return recording.meta.camera_pose.to_camera(at_frames)[..., 2]
+
+
+def detected(recording) -> np.ndarray:
+    """(F, 7) keypoint detected and inside the image."""
+    return usable_keypoints(recording.keypoints.uv_px, recording.keypoints.confidence, recording.meta.depth_intrinsics)
+
+
+def test_the_record_is_complete_and_read_only(recording, joint_depth):
+    jd = joint_depth
+    F = recording.n_frames
+    for name in ("depth_m", "surface_depth_m", "sigma_m", "n_points", "valid"):
+        assert getattr(jd, name).shape == (F, N_JOINTS)
+        assert not getattr(jd, name).flags.writeable
+    assert jd.floor_plane.shape == (4,) and jd.t_s.shape == (F,)
+    assert jd.noise == NOISE
+    assert np.all(np.isfinite(jd.depth_m[jd.valid])) and np.all(np.isnan(jd.depth_m[~jd.valid]))
+    assert np.all(jd.sigma_m[jd.valid] > 0) and np.all(jd.n_points[jd.valid] >= CONFIG.min_points)
+    np.testing.assert_allclose(jd.depth_m - jd.surface_depth_m,
+                               np.broadcast_to(CONFIG.surface_offset_m, (F, N_JOINTS)) + 0 * jd.depth_m)
+
+
+def test_joint_depth_is_accurate_near_the_camera(joint_depth, truth_depth_m):
+    near = joint_depth.valid & (truth_depth_m < 3.0)
+    error = np.abs(joint_depth.depth_m - truth_depth_m)[near]
+    assert near.sum() > 200
+    assert np.median(error) < 0.02
+    assert np.percentile(error, 90) < 0.06
+
+
+def test_joint_depth_is_valid_where_the_keypoint_is_seen(recording, joint_depth, truth_depth_m):
+    seen = detected(recording) & (truth_depth_m < 7.0)
+    assert joint_depth.valid[seen].mean() > 0.95
+    assert not joint_depth.valid[~detected(recording)].any()
+
+
+def test_the_surface_offsets_match_the_simulated_body(joint_depth, truth_depth_m):
+    """The defaults (an adult's limb and trunk radii) against the simulator's capsules, near the camera."""
+    near = joint_depth.valid & (truth_depth_m < 3.0)
+    for j in range(N_JOINTS):
+        offset = np.median((truth_depth_m - joint_depth.surface_depth_m)[near[:, j], j])
+        assert offset == pytest.approx(CONFIG.surface_offset_m[j], abs=0.02), j
+
+
+def test_sigma_follows_the_noise_model(joint_depth, truth_depth_m):
+    jd = joint_depth
+    near, far = jd.valid & (truth_depth_m < 2.5), jd.valid & (truth_depth_m > 5.0)
+    assert np.median(jd.sigma_m[far]) > 3 * np.median(jd.sigma_m[near])
+    assert np.all(jd.sigma_m[jd.valid] >= CONFIG.offset_sigma_m)
+    z_scores = np.abs(jd.depth_m - truth_depth_m)[jd.valid] / jd.sigma_m[jd.valid]
+    assert 0.2 < np.median(z_scores) < 1.5
+
+
+def test_a_missing_keypoint_or_an_all_zero_frame_is_invalid(recording, joint_depth):
+    K, kp = recording.meta.depth_intrinsics, recording.keypoints
+    i = int(np.argmax(joint_depth.valid.all(axis=1)))
+    depth = recording.depth_m(i)
+    uv, confidence = kp.uv_px[i].copy(), kp.confidence[i].copy()
+    uv[2], confidence[5] = np.nan, 0.0
+    frame = frame_joint_depth(depth, uv, confidence, K, joint_depth.floor_plane, NOISE, CONFIG)
+    assert not frame.valid[2] and not frame.valid[5] and frame.valid[[0, 1, 3, 4, 6]].all()
+    assert np.isnan(frame.depth_m[[2, 5]]).all() and (frame.n_points[[2, 5]] == 0).all()
+    zero = frame_joint_depth(np.zeros_like(depth), kp.uv_px[i], kp.confidence[i], K, joint_depth.floor_plane,
+                             NOISE, CONFIG)
+    assert not zero.valid.any() and np.isnan(zero.depth_m).all()
+    none = frame_joint_depth(depth, np.full((N_JOINTS, 2), np.nan), np.zeros(N_JOINTS), K,
+                             joint_depth.floor_plane, NOISE, CONFIG)
+    assert not none.valid.any()
+
+
+def test_roi_equals_the_whole_frame_on_the_body(recording, joint_depth):
+    """The same points reach the joints either way, except that outlier removal's statistics are global:
+    over the whole frame it drops a few other points, which now and then tips a window to another cluster."""
+    K, kp = recording.meta.depth_intrinsics, recording.keypoints
+    roi = dataclasses.replace(CONFIG, max_points=0)
+    whole = dataclasses.replace(roi, roi=False)
+    frames = np.flatnonzero(joint_depth.valid.sum(axis=1) >= 5)[::30]
+    assert len(frames) >= 8
+    differences, agree = [], []
+    for i in frames:
+        depth = recording.depth_m(int(i))
+        a = frame_joint_depth(depth, kp.uv_px[i], kp.confidence[i], K, joint_depth.floor_plane, NOISE, roi)
+        b = frame_joint_depth(depth, kp.uv_px[i], kp.confidence[i], K, joint_depth.floor_plane, NOISE, whole)
+        both = a.valid & b.valid
+        agree.append(a.valid == b.valid)
+        differences.append(np.abs(a.surface_depth_m - b.surface_depth_m)[both] / NOISE.sigma_m(a.surface_depth_m[both]))
+    differences = np.concatenate(differences)
+    assert np.mean(agree) > 0.9
+    assert np.median(differences) == 0.0 and np.mean(differences < 0.5) > 0.9
+
+
+def test_the_floor_is_fitted_and_removed(recording, joint_depth):
+    K = recording.meta.depth_intrinsics
+    pose = recording.meta.camera_pose
+    floor = joint_depth.floor_plane
+    up = pose.R_world_camera.T @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(floor[:3] @ up)) < 1.0
+    assert floor[3] == pytest.approx(pose.t_world_camera_m[2], abs=0.02)
+    np.testing.assert_allclose(fit_floor(recording, recording.keypoints, CONFIG), floor, atol=1e-6)
+
+    i = 300  # the person is far away, small in the middle of the image
+    depth = recording.depth_m(i)
+    points, _ = filtered_points(depth, K, None, floor, NOISE, CONFIG)
+    assert np.all(points @ floor[:3] + floor[3] > CONFIG.floor_clearance_m)
+    # A keypoint on the floor near the camera: nothing left there once the floor is removed.
+    uv = np.full((N_JOINTS, 2), np.nan)
+    uv[3] = (K.width_px / 2 + 60, K.height_px - 12.0)
+    confidence = np.where(np.isfinite(uv[:, 0]), 1.0, 0.0)
+    assert depth[int(uv[3, 1]), int(uv[3, 0])] > 0
+    removed = frame_joint_depth(depth, uv, confidence, K, floor, NOISE, CONFIG)
+    kept = frame_joint_depth(depth, uv, confidence, K, np.full(4, np.nan), NOISE, CONFIG)
+    assert kept.valid[3] and removed.n_points[3] < 0.1 * kept.n_points[3]
+    floor_z = ray_depth_on_plane(floor, K.back_project(uv[3:4], np.ones(1)))[0]
+    assert kept.surface_depth_m[3] == pytest.approx(floor_z, rel=0.05)
+
+
+def test_the_window_baseline_takes_the_median_of_valid_pixels():
+    depth = np.zeros((20, 30), np.float32)
+    depth[5:10, 5:10] = 2.0
+    depth[7, 7] = 9.0
+    depth[6, 6] = 0.0
+    uv = np.array([[7.0, 7.0], [25.0, 15.0], [np.nan, 3.0], [0.2, 0.4]])
+    result = window_median_depth(depth, uv, half_window_px=2)
+    assert result[0] == 2.0
+    assert np.isnan(result[1]) and np.isnan(result[2]) and np.isnan(result[3])
+
+
+def test_the_stage_is_not_worse_than_the_window_baseline(recording, joint_depth, truth_depth_m):
+    kp = recording.keypoints
+    frames = np.arange(0, recording.n_frames, 5)
+    baseline = np.stack([window_median_depth(recording.depth_m(int(i)), kp.uv_px[i]) for i in frames])
+    baseline = baseline + np.asarray(CONFIG.surface_offset_m)
+    both = joint_depth.valid[frames] & np.isfinite(baseline)
+    ours = np.abs(joint_depth.depth_m[frames] - truth_depth_m[frames])[both]
+    theirs = np.abs(baseline - truth_depth_m[frames])[both]
+    assert np.median(ours) <= np.median(theirs)
+
+
+def _copy_with_meta(recording, tmp_path, **changes):
+    out = tmp_path / "copy"
+    shutil.copytree(recording.path, out)
+    meta = yaml.safe_load((out / "recording.yaml").read_text())
+    meta.update(changes)
+    (out / "recording.yaml").write_text(yaml.safe_dump(meta))
+    return load_recording(out)
+
+
+@pytest.mark.parametrize("scale, found", [(1e-6, r"median valid depth is 0\.00\d+ m"),
+                                          (1.0, r"median valid depth is \d{4} m")])
+def test_wrong_depth_units_are_refused(recording, tmp_path, scale, found):
+    """Millimetre PNGs read as micrometres (metres stored as counts of 1 look the same) or as metres."""
+    wrong = _copy_with_meta(recording, tmp_path, depth_scale_m=scale)
+    with pytest.raises(RecordingError, match=found) as info:
+        estimate_joint_depth(wrong, CONFIG, noise=NOISE)
+    assert "depth_scale_m" in str(info.value) and "\n" not in str(info.value)
+
+
+def test_keypoints_must_be_in_depth_pixels_and_present(recording):
+    in_color = dataclasses.replace(recording, meta=dataclasses.replace(recording.meta, keypoints_in="color"))
+    with pytest.raises(InputError, match="keypoints are in the color image"):
+        estimate_joint_depth(in_color, CONFIG)
+    with pytest.raises(InputError, match="no keypoints"):
+        estimate_joint_depth(dataclasses.replace(recording, keypoints=None), CONFIG)
+    short = Keypoints2D(recording.depth_t_s[:5], recording.keypoints.uv_px[:5], recording.keypoints.confidence[:5])
+    with pytest.raises(InputError, match="one row per depth frame"):
+        estimate_joint_depth(recording, CONFIG, keypoints=short)
+
+
+def test_an_all_zero_recording_gives_invalid_depth_without_a_floor(recording, tmp_path):
+    import cv2
+
+    out = tmp_path / "zeros"
+    shutil.copytree(recording.path, out)
+    for png in sorted((out / "depth").glob("*.png"))[:40]:
+        cv2.imwrite(str(png), np.zeros((240, 424), np.uint16))
+    rec = load_recording(out)
+    rec = dataclasses.replace(rec, depth_t_s=rec.depth_t_s[:40], depth_files=rec.depth_files[:40],
+                              keypoints=Keypoints2D(rec.depth_t_s[:40], rec.keypoints.uv_px[:40],
+                                                    rec.keypoints.confidence[:40]))
+    result = estimate_joint_depth(rec, CONFIG, noise=NOISE)
+    assert not result.valid.any() and np.isnan(result.floor_plane).all()
+
+
+def test_the_point_cloud_keeps_every_valid_pixel_at_any_depth():
+    """Open3D drops depth at or beyond depth_max (3 m by default): it is set from the data."""
+    K = CameraIntrinsics(20, 10, 10.0, 10.0, 10.0, 5.0)
+    depth = np.full((10, 20), 11.5, np.float32)
+    depth[2, 3], depth[4, :5] = 0.7, 0.0
+    points = positions(point_cloud(depth, K))
+    assert len(points) == np.count_nonzero(depth)
+    np.testing.assert_allclose(np.sort(points[:, 2])[[0, -1]], [0.7, 11.5], rtol=1e-6)
+    np.testing.assert_allclose(points, K.back_project(K.project(points), points[:, 2]), atol=1e-5)
+    uv = K.project(positions(point_cloud(depth, K, box=(2, 1, 8, 6), stride=2)))
+    assert len(uv) >= 6 and np.all((uv >= (2, 1)) & (uv < (8, 6)))
+    np.testing.assert_allclose(np.rint(uv), uv, atol=1e-4)  # pixel centres ...
+    assert np.all(np.rint(uv - (2, 1)).astype(int) % 2 == 0)  # ... every second one from the box corner
