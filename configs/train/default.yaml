@@ -1,0 +1,24 @@
+# Training config of the shipped learned priors (learning/models/koopman.npz, contact.npz).
+# Same file -> byte-identical artifacts. Sections not given here take the dataclass defaults
+# (pipeline/config.py); the simulator's gait and IMU sections shape the simulated training data.
+learning:
+  data:
+    tests: [10mwt, tug, 5xsts, gait4m, free]
+    train_participants: [1, 16]
+    held_out_participants: [1001, 1008]
+    repeats: 1
+    seed: 0
+    keyframe_rate_hz: 30.0
+  koopman:
+    rotations: 24
+    rotation_step_deg: 15.0
+    ridge: 1.0e-6
+    min_pairs: 50
+  contact:
+    windows_s: [0.05, 0.15]
+    lags_s: [-0.1, -0.05, 0.05, 0.1]
+    l2: 1.0e-3
+    max_samples: 200000
+    threshold: 0.5
+    min_phase_s: 0.1
+    seed: 0

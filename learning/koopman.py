@@ -1,0 +1,463 @@
+"""The Koopman prior (paper, section III): EDMD with a univariate Fourier basis, one matrix per activity.
+
+A skeleton x_k (7, 3) is normalised (paper eq. n-map): N(x) = ((x - n^3_k) - c_min) / (c_max - c_min),
+centred on its own right foot n^3_k and scaled with the training set's scalars c_min, c_max. The
+coordinates x, y, z are decoupled: each is a 7-vector xbar_i that goes through the same matrix K_a.
+Observables (Remark "Predicting x"):
+
+    Psi(xbar_i) = [xbar_i, cos(pi c_m^T xbar_i) for c_m in {0, 1}^7]  in R^135,
+
+with c_m the bits of m = 0..127 (c_m[j] = (m >> j) & 1, stored with the model as `frequencies`). K_a is
+the ridge least-squares solution of Psi(N(x_{k+1})) ~ K_a Psi(N(x_k)) over the training pairs of
+activity a (both frames normalised with the right foot of x_k). The prediction is
+
+    xhat_{k+1} = N^-1(K_a^[7] Psi(N(x_k)))  with N^-1(xbar) = (c_max - c_min) xbar + c_min + n^3_k,
+
+and its Jacobian with respect to x_k (paper eq. jacobian-wrt-general, with dN/dX carrying the centring
+on x_k's own right foot) is, per coordinate i, D_i = J_i (I - 1 e_3^T) + 1 e_3^T, where
+J_i = K_a^[7] dPsi/dxbar (xbar_i); the scale (c_max - c_min) cancels. The 21-vector orders joints first:
+x.reshape(21) of a (7, 3) skeleton, [n^0_x, n^0_y, n^0_z, n^1_x, ...].
+
+`KoopmanPrior` is plain numpy (this module imports numpy, learning.artifacts and pipeline base modules
+only; no torch, scipy or simulator): fusion gets it through the prior protocol (fusion.prior.MotionPrior).
+Its .npz holds `K` (5, 135, 135), `fitted` (5,), `c_min`, `c_max`, `frequencies` (128, 7) and a header
+(learning/artifacts.py), all plain arrays.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Protocol, Sequence
+
+import numpy as np
+
+from learning.artifacts import load_artifact, save_artifact
+from pipeline.records import ACTIVITIES
+from pipeline.skeleton import CENTRE_JOINT, N_JOINTS, skeleton_hash
+
+if TYPE_CHECKING:
+    from learning.datasets import KeyframeSequence, KoopmanPairs
+    from pipeline.config import KoopmanTrainingConfig
+
+log = logging.getLogger(__name__)
+
+KIND = "koopman"
+VERSION = 1
+"""Format version of koopman artifacts; bump when the file layout or the model's meaning changes."""
+FREQUENCIES = ((np.arange(2**N_JOINTS)[:, None] >> np.arange(N_JOINTS)[None, :]) & 1).astype(np.int8)
+"""(128, 7) the Fourier frequencies c_m in {0, 1}^7, row m holding the bits of m."""
+N_OBSERVABLES = N_JOINTS + len(FREQUENCIES)
+"""135: the identity (7) and the order-1 Fourier basis (128)."""
+_CHUNK_ROWS = 65536
+
+
+def observables(xbar: np.ndarray) -> np.ndarray:
+    """Psi of normalised 7-vectors: (..., 7) -> (..., 135), identity first.
+
+    cos(pi c_m^T xbar) for all m is built by angle addition, one joint at a time: appending joint j
+    doubles the list (bit j of m). Computed in place, observables along the first axis, it is several
+    times faster than 128 cosines and exact to rounding.
+    """
+    xbar = np.asarray(xbar, dtype=float)
+    flat = xbar.reshape(-1, N_JOINTS).T  # (7, R)
+    out = np.empty((N_OBSERVABLES, flat.shape[1]))
+    out[:N_JOINTS] = flat
+    cos, sin = out[N_JOINTS:], np.empty((len(FREQUENCIES), flat.shape[1]))
+    cos[0], sin[0] = 1.0, 0.0
+    cos_j, sin_j = np.cos(np.pi * flat), np.sin(np.pi * flat)
+    scratch = np.empty((len(FREQUENCIES) // 2, flat.shape[1]))
+    for j in range(N_JOINTS):
+        n = 1 << j
+        low, high, tmp = slice(0, n), slice(n, 2 * n), scratch[:n]
+        np.multiply(cos[low], cos_j[j], out=cos[high])  # cos(a + b) = cos a cos b - sin a sin b
+        cos[high] -= np.multiply(sin[low], sin_j[j], out=tmp)
+        np.multiply(sin[low], cos_j[j], out=sin[high])  # sin(a + b) = sin a cos b + cos a sin b
+        sin[high] += np.multiply(cos[low], sin_j[j], out=tmp)
+    return out.T.reshape(xbar.shape[:-1] + (N_OBSERVABLES,))
+
+
+def observables_jacobian(xbar: np.ndarray) -> np.ndarray:
+    """dPsi/dxbar: (..., 7) -> (..., 135, 7); the Fourier rows are -sin(pi c^T xbar) pi c^T."""
+    xbar = np.asarray(xbar, dtype=float)
+    sines = -np.pi * np.sin(np.pi * (xbar @ FREQUENCIES.T))  # (..., 128)
+    fourier = sines[..., :, None] * FREQUENCIES  # (..., 128, 7)
+    identity = np.broadcast_to(np.eye(N_JOINTS), xbar.shape[:-1] + (N_JOINTS, N_JOINTS))
+    return np.concatenate([identity, fourier], axis=-2)
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """The map N of the paper: centre on a right foot, then scale by the training set's c_min, c_max."""
+
+    c_min: float
+    c_max: float
+
+    @property
+    def scale(self) -> float:
+        return self.c_max - self.c_min
+
+    def forward(self, x: np.ndarray, foot: np.ndarray | None = None) -> np.ndarray:
+        """N(x): skeletons (..., 7, 3) -> normalised (..., 7, 3); `foot` (..., 3) defaults to x's own joint 3."""
+        x = np.asarray(x, dtype=float)
+        foot = x[..., CENTRE_JOINT, :] if foot is None else np.asarray(foot, dtype=float)
+        return (x - foot[..., None, :] - self.c_min) / self.scale
+
+    def inverse(self, xbar: np.ndarray, foot: np.ndarray) -> np.ndarray:
+        """N^-1: normalised (..., 7, 3) back to the world, around the same right foot (..., 3)."""
+        return np.asarray(xbar, dtype=float) * self.scale + self.c_min + np.asarray(foot, dtype=float)[..., None, :]
+
+    @classmethod
+    def of_centred(cls, centred: Sequence[np.ndarray]) -> "Normalisation":
+        """c_min, c_max: the smallest and largest coordinate of already centred skeletons."""
+        values = [np.asarray(c) for c in centred if np.size(c)]
+        if not values:
+            raise ValueError("Normalisation.of_centred: no coordinates")
+        c_min, c_max = min(float(v.min()) for v in values), max(float(v.max()) for v in values)
+        if not c_max > c_min:
+            raise ValueError(f"Normalisation.of_centred: c_max {c_max} must exceed c_min {c_min}")
+        return cls(c_min, c_max)
+
+
+def activity_code(activity: int | str) -> int:
+    """An activity name or code as its code (index into ACTIVITIES)."""
+    if isinstance(activity, str):
+        if activity not in ACTIVITIES:
+            raise ValueError(f"unknown activity {activity!r}; expected one of {', '.join(ACTIVITIES)}")
+        return ACTIVITIES.index(activity)
+    code = int(activity)
+    if not 0 <= code < len(ACTIVITIES):
+        raise ValueError(f"activity code {code} outside 0..{len(ACTIVITIES) - 1}")
+    return code
+
+
+@dataclass(frozen=True)
+class KoopmanPrior:
+    """One Koopman matrix per activity and the normalisation: predicts the next skeleton, with Jacobian."""
+
+    K: np.ndarray
+    """(5, 135, 135) one matrix per activity (ACTIVITIES order); zeros where not fitted."""
+    fitted: np.ndarray
+    """(5,) bool: which activities have a matrix."""
+    normalisation: Normalisation
+    config_hash: str
+    """Hash of the training config that made it."""
+    skeleton_hash: str = skeleton_hash()
+    version: int = VERSION
+
+    def __post_init__(self):
+        for array in (self.K, self.fitted):
+            array.flags.writeable = False
+
+    @property
+    def c_min(self) -> float:
+        return self.normalisation.c_min
+
+    @property
+    def c_max(self) -> float:
+        return self.normalisation.c_max
+
+    @property
+    def activities(self) -> tuple[str, ...]:
+        """Names of the activities with a matrix."""
+        return tuple(a for a, ok in zip(ACTIVITIES, self.fitted) if ok)
+
+    def _rows(self, activity: int | str) -> np.ndarray:
+        code = activity_code(activity)
+        if not self.fitted[code]:
+            raise ValueError(f"no Koopman matrix for {ACTIVITIES[code]!r}; fitted: {', '.join(self.activities)}")
+        return self.K[code, :N_JOINTS]  # K^[7]
+
+    def predict(self, x: np.ndarray, activity: int | str) -> np.ndarray:
+        """xhat_{k+1} = N^-1(K^[7] Psi(N(x_k))): skeletons (..., 7, 3) -> (..., 7, 3), all with `activity`."""
+        x = np.asarray(x, dtype=float)
+        foot = x[..., CENTRE_JOINT, :]
+        xbar = np.swapaxes(self.normalisation.forward(x), -1, -2)  # (..., 3, 7): one 7-vector per coordinate
+        nxt = observables(xbar) @ self._rows(activity).T
+        return self.normalisation.inverse(np.swapaxes(nxt, -1, -2), foot)
+
+    def rollout(self, x: np.ndarray, activity: int | str, steps: int) -> np.ndarray:
+        """Iterated predictions xhat_{k+1..k+steps}, each re-centred on its own predicted right foot:
+        (..., 7, 3) -> (steps, ..., 7, 3)."""
+        out = []
+        for _ in range(steps):
+            x = self.predict(x, activity)
+            out.append(x)
+        return np.stack(out)
+
+    def jacobian(self, x: np.ndarray, activity: int | str) -> np.ndarray:
+        """d xhat_{k+1} / d x_k (21, 21) at one skeleton (7, 3), joint-major order (x.reshape(21))."""
+        x = np.asarray(x, dtype=float).reshape(N_JOINTS, 3)
+        xbar = self.normalisation.forward(x).T  # (3, 7)
+        J = self._rows(activity) @ observables_jacobian(xbar)  # (3, 7, 7): d xbar_{k+1,i} / d xbar_{k,i}
+        ones_e3 = np.zeros((N_JOINTS, N_JOINTS))
+        ones_e3[:, CENTRE_JOINT] = 1.0  # 1 e_3^T: every joint moves with the centring foot
+        D = J @ (np.eye(N_JOINTS) - ones_e3) + ones_e3  # (3, 7, 7)
+        return np.einsum("ijm,ik->jimk", D, np.eye(3)).reshape(3 * N_JOINTS, 3 * N_JOINTS)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the .npz artifact (deterministic bytes)."""
+        arrays = {"K": self.K, "fitted": self.fitted, "c_min": np.float64(self.c_min),
+                  "c_max": np.float64(self.c_max), "frequencies": FREQUENCIES}
+        return save_artifact(path, KIND, self.version, self.config_hash, arrays,
+                             activities=list(ACTIVITIES), centre_joint=CENTRE_JOINT)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "KoopmanPrior":
+        """Read a .npz written by `save`; an ArtifactError names the file on any mismatch."""
+        from learning.artifacts import ArtifactError
+
+        artifact = load_artifact(path, KIND, VERSION)
+        K, fitted = artifact["K"], artifact["fitted"]
+        n_act = len(ACTIVITIES)
+        if K.shape != (n_act, N_OBSERVABLES, N_OBSERVABLES) or fitted.shape != (n_act,):
+            raise ArtifactError(artifact.path, f"K has shape {K.shape}, fitted {fitted.shape}; expected "
+                                               f"({n_act}, {N_OBSERVABLES}, {N_OBSERVABLES}) and ({n_act},)")
+        if not np.array_equal(artifact["frequencies"], FREQUENCIES):
+            raise ArtifactError(artifact.path, "its Fourier frequencies differ from this koopgait's basis")
+        if tuple(artifact.header.get("activities", ())) != ACTIVITIES:
+            raise ArtifactError(artifact.path, f"activities {artifact.header.get('activities')}; expected "
+                                               f"{list(ACTIVITIES)}")
+        normalisation = Normalisation(float(artifact["c_min"]), float(artifact["c_max"]))
+        return cls(K.astype(float), fitted.astype(bool), normalisation, artifact.field("config_hash", str))
+
+
+# --------------------------------------------------------------------------------------------------
+# EDMD
+
+
+def accumulate_gram(xbar: np.ndarray, ybar: np.ndarray, weight: float = 1.0,
+                    out: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Add weight * (Psi_X^T Psi_X, Psi_X^T Psi_Y) of row pairs xbar, ybar (R, 7) to `out` (135 x 135 each)."""
+    if out is None:
+        out = (np.zeros((N_OBSERVABLES, N_OBSERVABLES)), np.zeros((N_OBSERVABLES, N_OBSERVABLES)))
+    G, H = out
+    for start in range(0, len(xbar), _CHUNK_ROWS):
+        px = observables(xbar[start:start + _CHUNK_ROWS])
+        py = observables(ybar[start:start + _CHUNK_ROWS])
+        G += weight * (px.T @ px)
+        H += weight * (px.T @ py)
+    return G, H
+
+
+def solve_edmd(G: np.ndarray, H: np.ndarray, n_rows: float, ridge: float) -> np.ndarray:
+    """K (P, P) minimising sum_r |Psi(y_r) - K Psi(x_r)|^2 + ridge n_rows |K|_F^2, from the Gram sums.
+
+    K = H^T (G + ridge n I)^-1, solved by SVD least squares (the minimum-norm solution when ridge = 0).
+    """
+    A = G / n_rows + ridge * np.eye(len(G))
+    Kt, *_ = np.linalg.lstsq(A, H / n_rows, rcond=None)
+    return Kt.T
+
+
+def fit_edmd(xbar: np.ndarray, ybar: np.ndarray, ridge: float) -> np.ndarray:
+    """K (135, 135) from row pairs of normalised 7-vectors xbar -> ybar, each (R, 7)."""
+    G, H = accumulate_gram(np.asarray(xbar, dtype=float), np.asarray(ybar, dtype=float))
+    return solve_edmd(G, H, len(xbar), ridge)
+
+
+def projection_directions(angles_rad: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The horizontal directions the rotated x and y coordinates project onto, with their multiplicity.
+
+    Rotating by theta makes x' = (cos -theta, sin -theta).(x, y) and y' = (cos(pi/2 - theta), sin(pi/2 - theta)).(x, y):
+    projections onto the directions -theta and pi/2 - theta. For the paper's 24 x 15 deg every direction
+    appears twice (y' at theta is x' at theta - 90 deg), so the fit computes each once with weight 2.
+    Returns (phi (D,), count (D,)).
+    """
+    phi = np.mod(np.concatenate([-angles_rad, np.pi / 2 - angles_rad]), 2 * np.pi)
+    key = np.mod(np.round(phi / (2 * np.pi) * 1e9).astype(np.int64), 10**9)
+    _, first, count = np.unique(key, return_index=True, return_counts=True)
+    return phi[first], count
+
+
+def _project(centred: np.ndarray, phi: float) -> np.ndarray:
+    """Centred skeletons (M, 7, 3) -> their horizontal coordinate along direction phi, (M, 7)."""
+    return centred[..., 0] * np.cos(phi) + centred[..., 1] * np.sin(phi)
+
+
+def fit_koopman(pairs: "KoopmanPairs", config: "KoopmanTrainingConfig", config_hash: str,
+                progress: bool = False) -> KoopmanPrior:
+    """One matrix per activity from right-foot-centred pairs, with the rotation augmentation.
+
+    Every pair is rotated by each of config.rotations angles (config.rotation_step_deg apart) about the
+    vertical through the centring foot, and its x, y and z 7-vectors all enter the ridge least squares
+    of the activity of x_k; c_min, c_max span every rotated coordinate of x_k and x_{k+1}. The sums are
+    the same as for the materialised augmented set, computed without repeats: the z rows do not change
+    under the rotation (weight = rotations), and the x, y rows are projections onto the directions of
+    `projection_directions` (each with its multiplicity).
+    """
+    from tqdm import tqdm
+
+    from learning.datasets import rotation_angles
+
+    if len(pairs) == 0:
+        raise ValueError("fit_koopman: no training pairs")
+    angles = rotation_angles(config.rotations, config.rotation_step_deg)
+    phis, counts = projection_directions(angles)
+    coordinates = [pairs.x_m[..., 2], pairs.y_m[..., 2]]
+    for phi in phis:  # the extremes only, not every rotated copy
+        coordinates += [np.array([p.min(), p.max()]) for p in (_project(pairs.x_m, phi), _project(pairs.y_m, phi))]
+    normalisation = Normalisation.of_centred(coordinates)
+    scale, c_min = normalisation.scale, normalisation.c_min
+    K = np.zeros((len(ACTIVITIES), N_OBSERVABLES, N_OBSERVABLES))
+    fitted = np.zeros(len(ACTIVITIES), bool)
+    subsets = [(code, pairs.of(code)) for code in range(len(ACTIVITIES))]
+    for code, subset in subsets:
+        if 0 < len(subset) < config.min_pairs:
+            log.warning("koopman: %d pairs of %s (< %d): no matrix", len(subset), ACTIVITIES[code], config.min_pairs)
+    subsets = [(code, subset) for code, subset in subsets if len(subset) >= config.min_pairs]
+    with tqdm(total=len(subsets) * (len(phis) + 1), desc="koopman fit", unit="direction",
+              disable=not progress) as bar:
+        for code, subset in subsets:
+            gram = accumulate_gram((subset.x_m[..., 2] - c_min) / scale, (subset.y_m[..., 2] - c_min) / scale,
+                                   weight=float(len(angles)))
+            bar.update()
+            for phi, count in zip(phis, counts):
+                gram = accumulate_gram((_project(subset.x_m, phi) - c_min) / scale,
+                                       (_project(subset.y_m, phi) - c_min) / scale, weight=float(count), out=gram)
+                bar.update()
+            K[code] = solve_edmd(*gram, n_rows=3 * len(subset) * len(angles), ridge=config.ridge)
+            fitted[code] = True
+            log.debug("koopman: %s from %d pairs x %d rotations", ACTIVITIES[code], len(subset), len(angles))
+    return KoopmanPrior(K, fitted, normalisation, config_hash)
+
+
+# --------------------------------------------------------------------------------------------------
+# evaluation
+
+
+@dataclass(frozen=True)
+class ErrorRow:
+    """Mean joint error (cm) at one horizon over windows of one (true activity, model) combination."""
+
+    activity: str
+    """The label of the windows ('unlabelled' where the data has none)."""
+    model: str
+    """The Koopman matrix used."""
+    horizon: int
+    """Keyframes predicted ahead (iterated beyond 1)."""
+    windows: int
+    koopman_cm: float
+    constant_position_cm: float
+    constant_velocity_cm: float
+
+
+@dataclass(frozen=True)
+class ClassifierReport:
+    """Activity classifier against the labels (filled when a classifier is given; the ST-GCN hooks in here)."""
+
+    accuracy: float
+    confusion: np.ndarray
+    """(5, 5) counts, rows true activity, columns predicted."""
+    frames: int
+
+
+@dataclass(frozen=True)
+class KoopmanEvaluation:
+    """One-step and iterated Koopman errors next to the constant-position and constant-velocity predictors."""
+
+    rows: tuple[ErrorRow, ...]
+    classifier: ClassifierReport | None = None
+
+    def table(self) -> str:
+        """A plain-text table for the command line."""
+        head = f"{'activity':<13} {'model':<13} {'steps':>5} {'windows':>7} {'koopman':>8} {'const.pos':>9} " \
+               f"{'const.vel':>9}  (mean joint error, cm)"
+        lines = [head] + [f"{r.activity:<13} {r.model:<13} {r.horizon:>5} {r.windows:>7} {r.koopman_cm:>8.2f} "
+                          f"{r.constant_position_cm:>9.2f} {r.constant_velocity_cm:>9.2f}" for r in self.rows]
+        if self.classifier is not None:
+            lines.append(f"activity classifier: {100 * self.classifier.accuracy:.2f}% of "
+                         f"{self.classifier.frames} labelled frames")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        out = {"rows": [vars(r) for r in self.rows]}
+        if self.classifier is not None:
+            out["classifier"] = {"accuracy": self.classifier.accuracy, "frames": self.classifier.frames,
+                                 "confusion": self.classifier.confusion.tolist()}
+        return out
+
+
+class ActivityClassifier(Protocol):
+    """Per-keyframe activity codes of a joint trajectory (the ST-GCN, later; fusion.prior has the same)."""
+
+    def classify(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """(K,) int codes (index into ACTIVITIES) for joints (K, 7, 3) at times t_s (K,)."""
+        ...
+
+
+def _windows(valid: np.ndarray, key: np.ndarray, horizon: int) -> np.ndarray:
+    """Start frames k (k >= 1) whose frames k-1 .. k+horizon are all valid with one `key`."""
+    k = np.arange(1, len(valid) - horizon)
+    frames = k[:, None] + np.arange(-1, horizon + 1)[None, :]
+    keep = valid[frames].all(axis=1) & (key[frames] == key[k][:, None]).all(axis=1)
+    return k[keep]
+
+
+def evaluate_koopman(prior: KoopmanPrior, sequences: Sequence["KeyframeSequence"], horizons: Sequence[int] = (1, 5, 15),
+                     classifier: ActivityClassifier | None = None,
+                     targets: Sequence["KeyframeSequence"] | None = None) -> KoopmanEvaluation:
+    """Koopman errors per activity and horizon, with constant-position and constant-velocity baselines.
+
+    Windows are keyframes k-1 .. k+h, all present and of one activity (k-1 feeds constant velocity:
+    x_k + h (x_k - x_{k-1})); the Koopman prediction is iterated h times from x_k with one matrix.
+    The matrix is that of the frame labels; where a sequence has no labels, every window is evaluated
+    with each fitted matrix (rows 'unlabelled' x model). With a `classifier` (the ST-GCN hook), its
+    per-frame activity picks the matrix instead, and its accuracy and confusion against the labels
+    are reported. `targets` (default: the sequences themselves) are what the predictions are scored
+    against, frame for frame: ground truth when the inputs are estimates or noisy.
+    """
+    targets = sequences if targets is None else targets
+    if len(targets) != len(sequences) or any(t.joints_world_m.shape != s.joints_world_m.shape
+                                             for s, t in zip(sequences, targets)):
+        raise ValueError("evaluate_koopman: targets must match the sequences frame for frame")
+    horizons = sorted({int(h) for h in horizons})
+    if not horizons or horizons[0] < 1:
+        raise ValueError(f"horizons must be positive integers, found {horizons}")
+    n_act = len(ACTIVITIES)
+    sums: dict[tuple[str, str, int], np.ndarray] = {}
+    confusion = np.zeros((n_act, n_act), np.int64)
+    for seq, target_seq in zip(sequences, targets):
+        joints, truth = seq.joints_world_m, np.asarray(seq.activity, dtype=np.int64)
+        valid = seq.valid & target_seq.valid
+        if classifier is not None:
+            model = np.asarray(classifier.classify(joints, seq.t_s), dtype=np.int64)
+            known = (truth >= 0) & valid & (model >= 0)
+            np.add.at(confusion, (truth[known], model[known]), 1)
+        else:
+            model = truth if np.any(truth >= 0) else None
+        for h in horizons:
+            if model is None:
+                starts = _windows(valid, truth, h)
+                groups = [(m, starts) for m in np.flatnonzero(prior.fitted)]
+            else:
+                starts = _windows(valid, model * (n_act + 1) + truth + 1, h)
+                groups = [(m, starts[model[starts] == m]) for m in np.unique(model[starts])
+                          if m >= 0 and prior.fitted[m]]
+            for m, ks in groups:
+                predicted = prior.rollout(joints[ks], int(m), h)[-1]
+                still = joints[ks]
+                moving = still + h * (still - joints[ks - 1])
+                for t in np.unique(truth[ks]):
+                    sel = truth[ks] == t
+                    target = target_seq.joints_world_m[ks[sel] + h]
+                    key = (ACTIVITIES[t] if t >= 0 else "unlabelled", ACTIVITIES[m], h)
+                    add = np.array([*(_sum_error_m(p[sel], target) for p in (predicted, still, moving)), sel.sum()])
+                    sums[key] = sums.get(key, 0.0) + add
+    rows = tuple(ErrorRow(a, m, h, int(s[3]), 100 * s[0] / s[3], 100 * s[1] / s[3], 100 * s[2] / s[3])
+                 for (a, m, h), s in sorted(sums.items(), key=lambda kv: _row_order(kv[0])))
+    report = None
+    if classifier is not None and confusion.sum() > 0:
+        report = ClassifierReport(float(np.trace(confusion) / confusion.sum()), confusion, int(confusion.sum()))
+    return KoopmanEvaluation(rows, report)
+
+
+def _sum_error_m(predicted: np.ndarray, truth: np.ndarray) -> float:
+    """Sum over windows of the mean joint error (m)."""
+    return float(np.linalg.norm(predicted - truth, axis=-1).mean(axis=-1).sum())
+
+
+def _row_order(key: tuple[str, str, int]) -> tuple:
+    names = (*ACTIVITIES, "unlabelled")
+    return names.index(key[0]), ACTIVITIES.index(key[1]), key[2]

@@ -1,0 +1,85 @@
+"""The contact classifier on short simulated walks: accuracy, event timing, events, features, io."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from learning.contact import (ContactModel, _merge_short, contact_labels, evaluate_contact, fit_contact,
+                              foot_features, match_events, n_features)
+from learning.datasets import simulated_sessions
+from learning.train import contact_cases
+from pipeline.config import ContactTrainingConfig, GaitConfig, ImuConfig
+from pipeline.errors import InputError
+from pipeline.records import GaitEvents
+
+CONFIG = replace(ContactTrainingConfig(), max_samples=30000)
+
+
+def _cases(participants, tests=("10mwt",)):
+    return list(contact_cases(simulated_sessions(participants, tests, 1, 0, GaitConfig()), ImuConfig()))
+
+
+@pytest.fixture(scope="module")
+def model():
+    rows, labels = [], []
+    for case in _cases([1, 2], ("10mwt", "tug")):
+        t, features = foot_features(case.streams, CONFIG.windows_s, CONFIG.lags_s)
+        rows.append(features.reshape(-1, features.shape[-1]))
+        labels.append(contact_labels(case.truth, t + case.clock_offset_s).reshape(-1))
+    return fit_contact(np.concatenate(rows), np.concatenate(labels), CONFIG, "test")
+
+
+def test_accuracy_and_event_timing_on_a_held_out_walk(model):
+    report = evaluate_contact(model, _cases([1001]))
+    assert report.accuracy_keyframe >= 0.95 and report.accuracy_imu >= 0.95
+    assert report.accuracy_walking_keyframe >= 0.9
+    assert report.timing.matched >= 0.9 * report.timing.true_events > 0
+    assert report.timing.median_abs_frames(30.0) <= 1.0
+    assert set(report.to_dict()) >= {"accuracy_keyframe", "median_abs_event_error_frames"}
+
+
+def test_features_per_foot_and_missing_sensor(model):
+    case = _cases([3])[0]
+    t, features = foot_features(case.streams, CONFIG.windows_s, CONFIG.lags_s)
+    assert features.shape == (len(t), 2, n_features(CONFIG.windows_s, CONFIG.lags_s)) == (len(t), 2, len(model.weights))
+    assert np.isfinite(features).all()
+    with pytest.raises(InputError, match="missing l_shank") as info:
+        model.probability([s for s in case.streams if s.sensor != "l_shank"], source="rec/imu.csv")
+    assert str(info.value).startswith("rec/imu.csv: ")
+
+
+def test_events_from_a_known_probability(model):
+    t = np.arange(200) * 0.01
+    p = np.full(200, 0.1)
+    p[51:120] = 0.9  # crosses 0.5 half-way between samples 50, 51 and 119, 120
+    p[100] = 0.1  # a one-sample dropout inside the contact: merged away
+    events = model.events(t, np.stack([p, p], -1))
+    assert list(events.kind[events.foot == "r"]) == ["heel_strike", "toe_off"]
+    np.testing.assert_allclose(events.t_s[events.foot == "r"], [0.505, 1.195], atol=1e-9)
+    timing = match_events(events, GaitEvents(np.array([0.51, 1.19]), np.array(["r", "r"]),
+                                             np.array(["heel_strike", "toe_off"])))
+    np.testing.assert_allclose(np.sort(timing.errors_s), [-0.005, 0.005], atol=1e-9)
+
+
+def test_merge_short_keeps_the_ends():
+    flags = np.array([1, 0, 1, 1, 1, 0, 0, 0, 1, 0], bool)
+    np.testing.assert_array_equal(_merge_short(flags, 2), [1, 1, 1, 1, 1, 0, 0, 0, 0, 0])
+
+
+def test_probability_at_keyframes(model):
+    case = _cases([5])[0]
+    t, p = model.probability(case.streams, case.clock_offset_s)
+    frames = np.arange(t[0], t[-1], 1 / 30)
+    at = model.probability_at(case.streams, frames, case.clock_offset_s)
+    assert at.shape == (len(frames), 2) and np.all((at >= 0) & (at <= 1))
+    np.testing.assert_allclose(at[::4], np.stack([np.interp(frames[::4], t, p[:, f]) for f in range(2)], -1))
+    truth = contact_labels(case.truth, frames)
+    assert np.mean((at > 0.5) == truth) > 0.9
+
+
+def test_save_load_round_trip(model, tmp_path):
+    loaded = ContactModel.load(model.save(tmp_path / "contact.npz"))
+    case = _cases([4])[0]
+    np.testing.assert_array_equal(loaded.probability(case.streams)[1], model.probability(case.streams)[1])
+    assert loaded.windows_s == model.windows_s and loaded.config_hash == "test"

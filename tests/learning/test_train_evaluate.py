@@ -1,0 +1,176 @@
+"""Training entry points (seeded, byte-identical) and `models evaluate` on motion CSVs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from learning.contact import ContactModel
+from learning.datasets import simulated_sessions
+from learning.koopman import KoopmanPrior
+from learning.train import (evaluate_motion, koopman_config_hash, report_path, train_contact, train_koopman)
+from pipeline.config import GaitConfig
+from pipeline.errors import InputError, RecordingError
+from pipeline.records import ACTIVITIES, JointTrack
+from pipeline.recording import write_motion_csv
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_config, tmp_path_factory):
+    out = tmp_path_factory.mktemp("models")
+    return (train_koopman(tiny_config, out / "koopman.npz"), train_contact(tiny_config, out / "contact.npz"))
+
+
+@pytest.fixture(scope="module")
+def motion_csv(tmp_path_factory):
+    """A held-out participant's TUG at the mocap rate (200 Hz), with and without the activity column."""
+    session = next(simulated_sessions([1002], ["tug"], 1, 0, GaitConfig()))
+    body = session.motion.body.every(3)
+    folder = tmp_path_factory.mktemp("motion")
+    labelled, plain = folder / "tug.csv", folder / "tug_plain.csv"
+    write_motion_csv(labelled, JointTrack(body.t_s, body.joints_world_m, body.activity))
+    write_motion_csv(plain, JointTrack(body.t_s, body.joints_world_m, np.full(len(body.t_s), -1, np.int8)))
+    return labelled, plain
+
+
+def test_training_writes_models_and_reports(trained, tiny_config):
+    koopman, contact = trained
+    prior = KoopmanPrior.load(koopman.path)
+    assert prior.config_hash == koopman.config_hash == koopman_config_hash(tiny_config)
+    assert prior.fitted.all() and koopman.counts["walking"] > 100
+    model = ContactModel.load(contact.path)
+    assert model.config_hash == contact.config_hash != koopman.config_hash
+    for result in trained:
+        report = json.loads(report_path(result.path).read_text())
+        assert report["training_seconds"] == round(result.seconds, 2) > 0
+        assert report["learning"]["data"]["train_participants"] == [1, 2]
+
+
+def test_same_config_gives_byte_identical_artifacts(trained, tiny_config, tmp_path):
+    again = train_koopman(tiny_config, tmp_path / "k.npz"), train_contact(tiny_config, tmp_path / "c.npz")
+    for first, second in zip(trained, again):
+        assert first.path.read_bytes() == second.path.read_bytes()
+
+
+def test_a_different_config_gives_a_different_hash(tiny_config):
+    from dataclasses import replace
+
+    other = replace(tiny_config, learning=replace(tiny_config.learning, koopman=replace(
+        tiny_config.learning.koopman, ridge=1e-3)))
+    assert koopman_config_hash(other) != koopman_config_hash(tiny_config)
+
+
+def test_evaluate_with_activity_column(trained, motion_csv):
+    report = evaluate_motion(motion_csv[0], trained[0].path)
+    seen = {(r.activity, r.horizon) for r in report.rows}
+    assert {("walking", 1), ("walking", 5), ("walking", 15), ("sitting", 1), ("standing_up", 1)} <= seen
+    assert all(r.activity == r.model for r in report.rows)
+    walk = next(r for r in report.rows if r.activity == "walking" and r.horizon == 1)
+    assert walk.koopman_cm < walk.constant_position_cm and walk.windows > 50
+    assert report.classifier is None
+    assert "koopman" in report.table() and json.dumps(report.to_dict())
+
+
+def test_evaluate_without_activity_column_reports_every_model(trained, motion_csv):
+    report = evaluate_motion(motion_csv[1], trained[0].path, horizons=(1, 5))
+    assert {r.activity for r in report.rows} == {"unlabelled"}
+    assert {(r.model, r.horizon) for r in report.rows} == {(a, h) for a in ACTIVITIES for h in (1, 5)}
+    windows = {r.windows for r in report.rows if r.horizon == 1}
+    assert len(windows) == 1  # every model sees the same windows
+
+
+class TruthClassifier:
+    """Stands in for the ST-GCN: returns the labels it was built with."""
+
+    def __init__(self, codes):
+        self.codes = codes
+
+    def classify(self, joints, t_s):
+        return self.codes[: len(joints)]
+
+
+def test_evaluate_with_an_activity_classifier_hook(trained, motion_csv):
+    from learning.datasets import keyframes_from_track
+    from pipeline.recording import read_motion_csv
+
+    labels = keyframes_from_track(read_motion_csv(motion_csv[0])).activity
+    labelled = evaluate_motion(motion_csv[0], trained[0].path)
+    classified = evaluate_motion(motion_csv[0], trained[0].path, classifier=TruthClassifier(labels))
+    assert classified.classifier.accuracy == 1.0
+    assert np.trace(classified.classifier.confusion) == classified.classifier.frames
+    assert classified.rows == labelled.rows
+    wrong = evaluate_motion(motion_csv[0], trained[0].path, classifier=TruthClassifier(np.zeros_like(labels)))
+    assert wrong.classifier.accuracy < 0.9 and {r.model for r in wrong.rows} == {"walking"}
+
+
+def test_train_koopman_on_motion_csvs(tiny_config, motion_csv, tmp_path):
+    result = train_koopman(tiny_config, tmp_path / "own.npz", motion=[motion_csv[0]])
+    assert result.counts["walking"] > 0 and KoopmanPrior.load(result.path).fitted[0]
+    with pytest.raises(InputError, match="training needs the activity column"):
+        train_koopman(tiny_config, tmp_path / "bad.npz", motion=[motion_csv[1]])
+
+
+def test_bad_motion_csv_is_one_clear_error(tmp_path, trained):
+    bad = tmp_path / "bad.csv"
+    bad.write_text("t_s,sternum_x\n0,1\n")
+    with pytest.raises(RecordingError) as info:
+        evaluate_motion(bad, trained[0].path)
+    assert str(info.value).startswith(f"{bad}: missing columns")
+    short = tmp_path / "short.csv"
+    write_motion_csv(short, JointTrack(np.array([0.0, 0.01]), np.zeros((2, 7, 3)), np.zeros(2, np.int8)))
+    with pytest.raises(InputError, match="need at least 3"):
+        evaluate_motion(short, trained[0].path)
+    with pytest.raises(InputError, match="koopman model not found"):
+        evaluate_motion(_any_csv(tmp_path), tmp_path / "none.npz")
+
+
+def _any_csv(folder):
+    path = folder / "ok.csv"
+    t = np.arange(10) / 30
+    write_motion_csv(path, JointTrack(t, np.random.default_rng(0).normal(size=(10, 7, 3)), np.zeros(10, np.int8)))
+    return path
+
+
+def test_shipped_models_load_and_match_the_training_config():
+    """learning/models/ holds what configs/train/default.yaml trains (same config hash)."""
+    from pathlib import Path
+
+    from learning.train import CONTACT_MODEL, KOOPMAN_MODEL, contact_config_hash
+    from pipeline.config import load_config
+
+    config = load_config(Path(__file__).resolve().parents[2] / "configs" / "train" / "default.yaml")
+    prior = KoopmanPrior.load(KOOPMAN_MODEL)
+    assert prior.fitted.all() and prior.config_hash == koopman_config_hash(config)
+    assert ContactModel.load(CONTACT_MODEL).config_hash == contact_config_hash(config)
+    assert KOOPMAN_MODEL.stat().st_size < 2_000_000 and CONTACT_MODEL.stat().st_size < 100_000
+
+
+@pytest.mark.parametrize("data, message", [
+    ({"train_participants": (5, 1)}, "learning.data.train_participants: expected [first, last]"),
+    ({"train_participants": (1, 3), "held_out_participants": (3, 4)}, "overlap"),
+    ({"tests": ("10mwt", "marathon")}, "unknown simulated test 'marathon'"),
+])
+def test_bad_training_data_config(tiny_config, tmp_path, data, message):
+    from dataclasses import replace
+
+    from pipeline.errors import ConfigError
+
+    config = replace(tiny_config, learning=replace(tiny_config.learning,
+                                                   data=replace(tiny_config.learning.data, **data)))
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
+        train_koopman(config, tmp_path / "k.npz")
+    assert not (tmp_path / "k.npz").exists()
+
+
+def test_training_configs_load_strictly(tmp_path):
+    from pathlib import Path
+
+    from pipeline.config import load_config
+    from pipeline.errors import ConfigError
+
+    for path in (Path(__file__).resolve().parents[2] / "configs" / "train").glob("*.yaml"):
+        load_config(path)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("learning:\n  koopman:\n    ridges: 1.0\n")
+    with pytest.raises(ConfigError, match="unknown key learning.koopman.ridges; valid keys here: rotations"):
+        load_config(bad)
