@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import io
 import json
-import os
-import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +26,7 @@ from typing import Mapping
 
 import numpy as np
 
-from pipeline.errors import InputError
+from pipeline.errors import InputError, atomic_file
 from pipeline.skeleton import skeleton_hash
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -66,16 +64,8 @@ class Artifact:
 
 
 def _atomic_write(path: Path, write) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            write(f)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, "wb") as f:
+        write(f)
 
 
 def save_artifact(path: str | Path, kind: str, version: int, config_hash: str, arrays: Mapping[str, np.ndarray],

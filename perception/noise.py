@@ -11,15 +11,13 @@ The YAML is strict: keys a_m, b, c_per_m (required), range_m and source (optiona
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from pipeline.errors import ConfigError
+from pipeline.errors import ConfigError, atomic_file
 
 DEFAULT_NOISE_MODEL = Path(__file__).resolve().parent.parent / "configs" / "depth_noise.yaml"
 """The packaged D435 (848x480) model."""
@@ -118,11 +116,5 @@ def save_noise_model(model: DepthNoiseModel, path: str | Path) -> None:
             "# sigma_m(z) = a_m + b z + c_per_m z^2 (z and sigma in metres).\n" + yaml.safe_dump(data, sort_keys=False))
     if not path.parent.is_dir():
         raise ConfigError(path, f"folder {path.parent} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path) as f:
+        f.write(text)

@@ -13,6 +13,7 @@ from pathlib import Path
 from pipeline import __version__
 from pipeline.errors import InputError, run_cli
 
+STAGE_NAMES = ("perception", "init", "graph", "outputs")
 TESTS_HELP = "10mwt (10 m walk), tug (Timed Up and Go), 5xsts (five-times sit-to-stand), gait4m, free"
 
 
@@ -48,6 +49,15 @@ def _parser() -> argparse.ArgumentParser:
     _config_args(sim)
     sim.add_argument("--overwrite", action="store_true", help="replace an existing recording folder")
     sim.set_defaults(func=cmd_simulate)
+
+    run = sub.add_parser("run", help="process a recording: perception -> init -> graph -> outputs")
+    run.add_argument("recording", type=Path)
+    run.add_argument("--out", type=Path, required=True, help="output folder (stage artifacts in OUT/stages/)")
+    run.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES,
+                     help="first stage to run (reads the previous stage's artifact)")
+    run.add_argument("--to", dest="to_stage", default="outputs", choices=STAGE_NAMES, help="last stage to run")
+    _config_args(run)
+    run.set_defaults(func=cmd_run)
 
     cfg = sub.add_parser("config", help="print the resolved configuration (YAML), every key with its value")
     cfg.add_argument("--builtin", action="store_true",
@@ -99,6 +109,19 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run(args: argparse.Namespace) -> int:
+    from pipeline.config import load_config
+    from pipeline.run import process_recording
+
+    config = load_config(args.config, args.set)
+    result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage,
+                               progress=sys.stderr.isatty())
+    for stage, seconds in result.timings_s.items():
+        print(f"{stage:<12} {seconds:7.2f} s")
+    print(f"output: {result.out_dir}")
+    return 0
+
+
 def cmd_config(args: argparse.Namespace) -> int:
     from pipeline.config import Config, config_yaml, load_config
 
@@ -137,8 +160,12 @@ def cmd_calibrate_depth(args: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.debug else logging.WARNING,
-                        format="%(levelname)s %(name)s: %(message)s")
+    console = logging.StreamHandler()
+    console.setLevel(logging.DEBUG if args.debug else logging.WARNING)
+    console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(console)
+    root.setLevel(logging.DEBUG if args.debug else logging.INFO)  # run.log records INFO (pipeline.run)
     return run_cli(lambda: args.func(args), args.debug)
 
 

@@ -1,11 +1,15 @@
-"""One exception hierarchy, and the one handler that turns it into a single line for the user."""
+"""Errors and data safety: one exception hierarchy, the one handler that turns it into a single line for the
+user, and the atomic file write every output goes through (a crash leaves the old file or none)."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import sys
+import tempfile
 from pathlib import Path
-from typing import Callable
+from typing import IO, Callable, Iterator
 
 log = logging.getLogger(__name__)
 
@@ -53,3 +57,24 @@ def run_cli(main: Callable[[], int | None], debug: bool) -> int:
     except KeyboardInterrupt:
         print("koopgait: interrupted", file=sys.stderr)
         return 130
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | Path, mode: str = "w") -> Iterator[IO]:
+    """Open a temporary sibling of `path` for writing; rename it over `path` only if the block succeeds.
+
+    The file gets the permissions a plain `open` would give (umask applied); the folder is created.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
+    try:
+        with os.fdopen(fd, mode) as f:
+            yield f
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

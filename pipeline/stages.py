@@ -8,15 +8,13 @@ Files are written to a temporary name and renamed, so a crash never leaves half 
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from pipeline import __version__
-from pipeline.errors import InputError
+from pipeline.errors import InputError, atomic_file
 
 STAGES = ("perception", "init", "graph", "outputs")
 FORMAT_VERSION = 1
@@ -44,15 +42,8 @@ def save_stage(out_dir: str | Path, stage: str, arrays: dict[str, np.ndarray], c
         raise ValueError(f"array name {_HEADER} is reserved")
     header = {"stage": stage, "format_version": FORMAT_VERSION, "koopgait_version": __version__,
               "config_hash": config_hash, "recording_id": recording_id, **(extra or {})}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{stage}.", suffix=".npz.partial")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **{_HEADER: np.array(json.dumps(header, sort_keys=True))}, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_file(path, "wb") as f:
+        np.savez(f, **{_HEADER: np.array(json.dumps(header, sort_keys=True))}, **arrays)
     return path
 
 

@@ -4,7 +4,8 @@ World frame: origin on the floor below the camera, x along the camera's viewing 
 - 10mwt: stand ~1.2 m in front of the camera, walk 12.5 m straight away (to ~13.7 m), stand.
   The 10 m course starts at the start line; the timed zone is its middle 6 m (2 -> 8 m).
 - gait4m: the same with 1 m + 4 m + 1 m.
-- tug: sit on a chair 3 m from the camera facing away, stand up, walk 3 m, turn, walk back, turn, sit.
+- tug: sit on a chair 3 m from the camera facing across its view, stand up, walk 3 m, turn, walk back,
+  turn, sit (seen from the side).
 - 5xsts: sit on a chair 3 m from the camera facing it; five stand-ups and sit-downs.
 - free: sit, stand up, stand, walk out and back on a random loop, stand, sit down, sit.
 """
@@ -22,6 +23,11 @@ from pipeline.simulator import motion as mo
 from pipeline.simulator.body import BodyMotion, Box, Scene, look_at_pose
 
 SIMULATED_TESTS = ("10mwt", "tug", "5xsts", "gait4m", "free")
+TUG_SEAT_XY = (3.0, 1.5)
+TUG_HEADING = -np.pi / 2
+"""The TUG chair stands 3 m from the camera, facing across its view: the walk (3 m out, a turn away from
+the camera, back) is seen from the side, as clinics film it. A camera behind the chair would see only the
+backrest below the hips, and the knees of a seated person hidden behind the back."""
 
 
 @dataclass(frozen=True)
@@ -103,24 +109,24 @@ def _straight_walk(p, tl, rng, start_x: float, length_m: float, stand_s=(1.5, 1.
     tl.add(mo.still(p, tl.span(stand_s[1]), drive.ankles_m[-1], 0.0, "standing", rng))
 
 
-def _loop_path(start_xy, out_m: float, radius_m: float) -> mo.Path:
+def _loop_path(start_xy, heading: float, out_m: float, radius_m: float) -> mo.Path:
     """Out `out_m`, a left U-turn, back, and a tight turn to face the way out again at the start."""
     r2 = 0.2
-    return mo.build_path(start_xy, 0.0, [
+    return mo.build_path(start_xy, heading, [
         ("line", out_m - radius_m, 0.0), ("arc", radius_m, np.pi), ("line", out_m - radius_m, 0.0),
         ("arc", r2, np.pi / 2), ("line", 2 * radius_m - 2 * r2, 0.0), ("arc", r2, np.pi / 2),
     ])
 
 
-def _sit_walk_sit(p, tl, rng, seat_xy, out_m: float, radius_m: float, pauses=(2.0, 0.5, 0.5, 2.0)):
-    heading = 0.0
+def _sit_walk_sit(p, tl, rng, seat_xy, heading: float, out_m: float, radius_m: float,
+                  pauses=(2.0, 0.5, 0.5, 2.0)):
     seated = mo.seated_pelvis(p, seat_xy)
     ankles = mo.seated_ankles(p, seat_xy, heading)
     tl.add(mo.still(p, tl.span(pauses[0]), ankles, heading, "sitting", rng, pelvis=seated))
     tl.add(mo.transition(p, tl.span(p.transition_s), seat_xy, heading, standing_up=True))
     tl.add(mo.still(p, tl.span(pauses[1]), ankles, heading, "standing", rng))
     start_xy = ankles[:, :2].mean(axis=0)
-    tl.walk(p, _loop_path(start_xy, out_m, radius_m), ankles)
+    tl.walk(p, _loop_path(start_xy, heading, out_m, radius_m), ankles)
     tl.add(mo.still(p, tl.span(pauses[2]), ankles, heading, "standing", rng))
     tl.add(mo.transition(p, tl.span(p.transition_s), seat_xy, heading, standing_up=False))
     tl.add(mo.still(p, tl.span(pauses[3]), ankles, heading, "sitting", rng, pelvis=seated))
@@ -140,11 +146,11 @@ def simulate_motion(test: str, p: mo.Participant, camera: DepthCameraConfig, rng
         course = {"start_xy_m": [start_x, 0.0], "direction_deg": 0.0, "walk_length_m": length,
                   "timed_from_m": timed[0], "timed_to_m": timed[1]}
     elif test in ("tug", "free"):
-        seat_xy = np.array([3.0, 0.0])
-        out_m, radius = (3.0, 0.4) if test == "tug" else (rng.uniform(2.0, 4.5), rng.uniform(0.4, 0.8))
+        seat_xy = np.array(TUG_SEAT_XY)
+        out_m, radius = (3.0, 0.4) if test == "tug" else (rng.uniform(2.0, 3.0), rng.uniform(0.4, 0.8))
         pauses = (2.0, 0.3, 0.2, 2.0) if test == "tug" else tuple(rng.uniform(0.5, 2.5, size=4))
-        _sit_walk_sit(p, tl, rng, seat_xy, out_m, radius, pauses)
-        boxes += _hallway() + _chair(p, seat_xy, 0.0)
+        _sit_walk_sit(p, tl, rng, seat_xy, TUG_HEADING, out_m, radius, pauses)
+        boxes += _hallway(half_width_m=2.5) + _chair(p, seat_xy, TUG_HEADING)
         course = {"chair_xy_m": seat_xy.tolist(), "walk_out_m": float(out_m)}
     elif test == "5xsts":
         seat_xy, heading = np.array([3.0, 0.0]), np.pi

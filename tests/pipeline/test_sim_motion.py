@@ -101,8 +101,8 @@ def test_tug_and_sts_sequences(tests_by_name):
     assert names.index("standing_up") < names.index("walking") < names.index("sitting_down")
     pelvis = 0.5 * (tug.body.joints_world_m[:, 1] + tug.body.joints_world_m[:, 4])
     walking = acts == ACTIVITIES.index("walking")
-    start = pelvis[np.argmax(walking), 0]
-    assert pelvis[walking, 0].max() - start == pytest.approx(3.0, abs=0.05)  # walk 3 m out, and back
+    start = pelvis[np.argmax(walking), 1]
+    assert start - pelvis[walking, 1].min() == pytest.approx(3.0, abs=0.05)  # walk 3 m out (along -y), and back
     np.testing.assert_allclose(pelvis[0], pelvis[-1], atol=0.02)  # back on the same chair
     _, sts = tests_by_name[1, "5xsts"]
     ups = np.sum((sts.body.activity[1:] == ACT["standing_up"]) & (sts.body.activity[:-1] != ACT["standing_up"]))

@@ -1,0 +1,92 @@
+"""The stage runner: `process_recording` runs perception -> init -> graph -> outputs (DESIGN.md "Stages").
+
+Each stage reads the previous stage's artifact from `OUT/stages/` and writes its own, so a run can start
+or stop at any stage; every stage is timed, the resolved config is saved as `OUT/config.yaml` and the
+log as `OUT/run.log`. Stages that are not built yet are refused with a clear error.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from pipeline.config import Config, config_hash, config_yaml
+from pipeline.errors import InputError, NotImplementedStageError, atomic_file
+from pipeline.stages import STAGES, load_stage, save_stage
+
+log = logging.getLogger(__name__)
+
+BUILT = ("perception",)
+"""The stages this version can run; the others are planned (see the README)."""
+
+
+@dataclass(frozen=True)
+class RunResult:
+    out_dir: Path
+    stages: tuple[str, ...]
+    timings_s: dict[str, float]
+    """Wall time per stage run, loading the recording included in the first."""
+
+
+def _stage_span(from_stage: str, to_stage: str) -> tuple[str, ...]:
+    for name in (from_stage, to_stage):
+        if name not in STAGES:
+            raise InputError(None, f"unknown stage {name!r}; stages: {', '.join(STAGES)}")
+    first, last = STAGES.index(from_stage), STAGES.index(to_stage)
+    if first > last:
+        raise InputError(None, f"--from {from_stage} comes after --to {to_stage}")
+    span = STAGES[first:last + 1]
+    missing = [s for s in span if s not in BUILT]
+    if missing:
+        raise NotImplementedStageError(f"stage {missing[0]} is not built yet (this version runs: "
+                                       f"{', '.join(BUILT)}); use --to {BUILT[-1]}")
+    return span
+
+
+def process_recording(recording_path: str | Path, out_dir: str | Path, config: Config,
+                      from_stage: str = "perception", to_stage: str = "outputs",
+                      progress: bool = False) -> RunResult:
+    """Run the stages from `from_stage` to `to_stage` on one recording, writing into `out_dir`."""
+    from pipeline.sources import open_recording
+
+    span = _stage_span(from_stage, to_stage)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    handler = logging.FileHandler(out / "run.log")
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    logging.getLogger().addHandler(handler)
+    try:
+        with atomic_file(out / "config.yaml") as f:
+            f.write(config_yaml(config))
+        timings: dict[str, float] = {}
+        start = time.perf_counter()
+        recording = open_recording(recording_path)
+        for stage in span:
+            if stage == "perception":
+                _run_perception(recording, out, config, progress)
+            timings[stage] = time.perf_counter() - start
+            log.info("stage %s: %.2f s", stage, timings[stage])
+            start = time.perf_counter()
+        return RunResult(out, span, timings)
+    finally:
+        logging.getLogger().removeHandler(handler)
+        handler.close()
+
+
+def _run_perception(recording, out: Path, config: Config, progress: bool) -> None:
+    from perception.stage import perceive, perception_arrays
+
+    result = perceive(recording, config.perception, progress=progress)
+    arrays, header = perception_arrays(result)
+    save_stage(out, "perception", arrays, config_hash(config.perception), recording.meta.id, header)
+
+
+def load_perception(out_dir: str | Path):
+    """The perception stage's result, read back from its artifact."""
+    from perception.stage import perception_from_arrays
+
+    artifact = load_stage(out_dir, "perception")
+    return perception_from_arrays(artifact.arrays, artifact.header)
