@@ -14,6 +14,7 @@ from pipeline import __version__
 from pipeline.errors import InputError, run_cli
 
 STAGE_NAMES = ("perception", "init", "graph", "outputs")
+TRAINABLE = ("koopman", "contact")
 TESTS_HELP = "10mwt (10 m walk), tug (Timed Up and Go), 5xsts (five-times sit-to-stand), gait4m, free"
 
 
@@ -58,6 +59,23 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--to", dest="to_stage", default="outputs", choices=STAGE_NAMES, help="last stage to run")
     _config_args(run)
     run.set_defaults(func=cmd_run)
+
+    train = sub.add_parser("train", help="train the learned priors (Koopman matrices, contact classifier, ST-GCN)")
+    train.add_argument("model", choices=TRAINABLE + ("all",))
+    train.add_argument("--out", type=Path, help="folder for the artifacts (default: the shipped learning/models/)")
+    train.add_argument("--motion", type=Path, nargs="+", metavar="FILE.csv",
+                       help="koopman: train on these motion CSVs (with an activity column) instead of simulation")
+    _config_args(train)
+    train.set_defaults(func=cmd_train)
+
+    models = sub.add_parser("models", help="check the learned priors on your own motion data")
+    models_sub = models.add_subparsers(dest="models_command", required=True, metavar="ACTION")
+    evaluate = models_sub.add_parser("evaluate", help="Koopman 1/5/15-step errors (and activity accuracy) "
+                                                      "on a motion CSV, next to constant-position/velocity")
+    evaluate.add_argument("motion", type=Path, metavar="MOTION.csv")
+    evaluate.add_argument("--koopman", type=Path, help="Koopman artifact (default: the shipped one)")
+    evaluate.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    evaluate.set_defaults(func=cmd_models_evaluate)
 
     cfg = sub.add_parser("config", help="print the resolved configuration (YAML), every key with its value")
     cfg.add_argument("--builtin", action="store_true",
@@ -119,6 +137,44 @@ def cmd_run(args: argparse.Namespace) -> int:
     for stage, seconds in result.timings_s.items():
         print(f"{stage:<12} {seconds:7.2f} s")
     print(f"output: {result.out_dir}")
+    return 0
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from pipeline.config import load_config
+
+    config = load_config(args.config, args.set)
+    names = TRAINABLE if args.model == "all" else (args.model,)
+    if args.motion and names != ("koopman",):
+        raise InputError(None, "--motion trains the Koopman matrices only: use 'koopgait train koopman --motion ...'")
+    for name in names:
+        result = _train(name, config, args)
+        print(f"{name}: {result.path} ({result.seconds:.1f} s; report {result.report_path})")
+    return 0
+
+
+def _train(name: str, config, args: argparse.Namespace):
+    from learning import train
+
+    trainer = {"koopman": train.train_koopman, "contact": train.train_contact}[name]
+    default = {"koopman": train.KOOPMAN_MODEL, "contact": train.CONTACT_MODEL}[name]
+    out = default if args.out is None else args.out / default.name
+    extra = {"motion": args.motion} if name == "koopman" and args.motion else {}
+    return trainer(config, out, progress=sys.stderr.isatty(), **extra)
+
+
+def cmd_models_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from learning.train import KOOPMAN_MODEL, evaluate_motion
+    from pipeline.errors import atomic_file
+
+    evaluation = evaluate_motion(args.motion, args.koopman or KOOPMAN_MODEL)
+    print(evaluation.table())
+    if args.json is not None:
+        with atomic_file(args.json) as f:
+            json.dump(evaluation.to_dict(), f, indent=2)
+        print(f"json: {args.json}")
     return 0
 
 
