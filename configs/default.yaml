@@ -179,6 +179,22 @@ learning:
     threshold: 0.5
     min_phase_s: 0.1
     seed: 0
+  stgcn:
+    window: 13
+    temporal_kernel: 7
+    channels:
+    - 128
+    - 256
+    alpha: 0.001
+    rotations: 8
+    rotation_step_deg: 45.0
+    epochs: 6
+    samples_per_epoch: 16384
+    batch_size: 256
+    lr: 0.002
+    weight_decay: 0.0001
+    seed: 0
+    threads: 2
 fusion:
   ekf:
     accel_psd_m2_s3: 20.0

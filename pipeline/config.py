@@ -361,12 +361,44 @@ class ContactTrainingConfig:
 
 
 @dataclass(frozen=True)
+class StgcnTrainingConfig:
+    """ST-GCN activity classifier and its IMU-only baseline (learning/stgcn.py; paper sections II, III, V)."""
+
+    window: int = 13
+    """Keyframes per input window, ending at the keyframe labelled (the paper: T = 13)."""
+    temporal_kernel: int = 7
+    """Temporal kernel size Gamma of every layer (the paper: 7); unpadded, so 13 -> 7 -> 1 keyframes."""
+    channels: tuple[int, ...] = (128, 256)
+    """Output channels of the spatio-temporal layers (the paper: 128 and 256)."""
+    alpha: float = 1e-3
+    """alpha of the partition normalisation Lambda^ii = sum_m A^im + alpha (avoids singular rows)."""
+    rotations: int = 8
+    """Copies of every training window rotated about the vertical (the paper: 8)."""
+    rotation_step_deg: float = 45.0
+    """Angle between consecutive copies (the paper: 45 deg)."""
+    epochs: int = 6
+    """Passes of `samples_per_epoch` drawn samples."""
+    samples_per_epoch: int = 16384
+    """(window, rotation) samples drawn per epoch, seeded, without replacement, from the augmented set."""
+    batch_size: int = 256
+    lr: float = 2e-3
+    """Peak AdamW learning rate, cosine-annealed to zero over the run."""
+    weight_decay: float = 1e-4
+    """AdamW decoupled weight decay."""
+    seed: int = 0
+    """Seed of the weight initialisation (torch) and of the sample draws (numpy)."""
+    threads: int = 2
+    """torch intra-op threads while training; results are reproducible for the same thread count."""
+
+
+@dataclass(frozen=True)
 class LearningConfig:
-    """Learned priors: datasets, Koopman EDMD, contact classifier (learning/)."""
+    """Learned priors: datasets, Koopman EDMD, contact classifier, ST-GCN (learning/)."""
 
     data: TrainingDataConfig = field(default_factory=TrainingDataConfig)
     koopman: KoopmanTrainingConfig = field(default_factory=KoopmanTrainingConfig)
     contact: ContactTrainingConfig = field(default_factory=ContactTrainingConfig)
+    stgcn: StgcnTrainingConfig = field(default_factory=StgcnTrainingConfig)
 
 
 @dataclass(frozen=True)
@@ -415,7 +447,8 @@ class GraphConfig:
     robust_loss: typing.Literal["huber", "none"] = "huber"
     """Robust loss of the image, depth, IMU, contact and Koopman residuals."""
     huber_k: float = 1.345
-    """Huber threshold in whitened units (sigmas)."""
+    """Huber threshold in whitened units (sigmas) of a scalar residual; blocks (pixel pairs, 3-D joint and
+    rotation residuals) use the threshold of their norm with the same chi-square tail probability."""
     min_depth_m: float = 0.1
     """Joints nearer the camera plane than this (or behind it) contribute no image or depth rows."""
     gyro_noise_density_rad_s_rt_hz: float = 1.0e-3

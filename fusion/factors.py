@@ -1,0 +1,699 @@
+"""The factors of the graph (DESIGN.md "Factor graph"; paper sections II-C and IV-D), and IMU calibration.
+
+Variables, keyed with gtsam.symbol: per keyframe k the root n0_k (Point3, `root_key`) and six link
+rotations R_k^i (Rot3, `rot_key`); one shared lengths vector L (6,) (`LENGTHS_KEY`).
+
+Each custom factor is a small error function, measurement first, bound with functools.partial; it
+fills its Jacobians only when gtsam asks, each of the shape (rows, dim of its key), because a
+missing or misshapen Jacobian crashes the process. Factors that group several measurements keep a
+fixed number of rows: a missing measurement gives zero rows, never a change in shape. Their robust
+loss is applied per measurement inside the error function (fusion.kinematics.huber_residual) and
+their noise model is the unit one; built-in factors use gtsam's Robust(Huber) noise model.
+
+Factors: `camera_factor` (image reprojection + joint depth of one keyframe), `imu_factor` (native
+BetweenFactorRot3 from integrated gyro), `contact_factor` (a foot stays put), `koopman_factor`
+(r_k = xhat_{k+1}(S_k) - x_{k+1}), and weak priors (`length_prior`, `keyframe_prior`,
+`rotation_anchor`).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from functools import partial
+from typing import NamedTuple
+
+import gtsam
+import numpy as np
+
+from fusion.inputs import FusionInputs, ImuInput
+from fusion.kinematics import (
+    LENGTH_COLS, ROOT_COLS, TANGENT_DIM, block_threshold, huber_residual, rotation_cols, so3_exp, so3_log,
+    state_jacobian,
+)
+from fusion.prior import MotionPrior, checked_predictions
+from pipeline.config import GraphConfig
+from pipeline.records import CameraIntrinsics, CameraPose, ImuStream, _Frozen
+from pipeline.skeleton import CHAIN_MASK, CHAINS, N_JOINTS, N_LINKS
+
+log = logging.getLogger(__name__)
+
+LENGTHS_KEY = gtsam.symbol("l", 0)
+GRAVITY_M_S2 = 9.81
+"""What an accelerometer at rest reads (upwards)."""
+FEET = (3, 6)
+"""Joint index of the right and left foot (contact_probability columns)."""
+
+
+def root_key(k: int) -> int:
+    """Key of keyframe k's root n0_k (Point3)."""
+    return gtsam.symbol("n", k)
+
+
+def rot_key(k: int, link: int) -> int:
+    """Key of keyframe k's rotation of link `link` (Rot3)."""
+    return gtsam.symbol("r", N_LINKS * k + link)
+
+
+def keyframe_keys(k: int) -> list[int]:
+    """[root, rotation 0 .. 5] of keyframe k."""
+    return [root_key(k)] + [rot_key(k, i) for i in range(N_LINKS)]
+
+
+def read_keyframe(values: gtsam.Values, keys) -> tuple[np.ndarray, np.ndarray]:
+    """Root (3,) and rotations (6, 3, 3) from values at keys [root, r0 .. r5]."""
+    return values.atPoint3(keys[0]), np.array([values.atRot3(keys[1 + i]).matrix() for i in range(N_LINKS)])
+
+
+def _robust_k(config: GraphConfig) -> float:
+    return config.huber_k if config.robust_loss == "huber" else 0.0
+
+
+def _noise(sigma: float, dim: int, huber_k: float) -> gtsam.noiseModel.Base:
+    """Isotropic noise, wrapped in gtsam's Robust(Huber) at the block threshold when huber_k > 0."""
+    base = gtsam.noiseModel.Isotropic.Sigma(dim, float(sigma))
+    if huber_k <= 0:
+        return base
+    return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(block_threshold(huber_k, dim)), base)
+
+
+def _fill(H: list, blocks: list[np.ndarray], rows: int) -> None:
+    """Hand Jacobian blocks to gtsam after checking their row count (a wrong shape would crash it)."""
+    for i, block in enumerate(blocks):
+        if block.ndim != 2 or block.shape[0] != rows:
+            raise ValueError(f"factor Jacobian {i} has shape {block.shape}; {rows} rows expected")
+        H[i] = block
+
+
+_STATE_COLS = (ROOT_COLS,) + tuple(rotation_cols(i) for i in range(N_LINKS))
+
+
+def _split_state(J: np.ndarray, links=None) -> list[np.ndarray]:
+    """Columns of a (rows, 27) keyframe Jacobian as [root, r_i for i in links (all)] blocks (no lengths)."""
+    if links is None:
+        return [J[:, cols] for cols in _STATE_COLS]
+    return [J[:, ROOT_COLS]] + [J[:, _STATE_COLS[1 + i]] for i in links]
+
+
+# --- batched kernels ----------------------------------------------------------------------------------
+#
+# Every residual is computed by a kernel over a batch of keyframes: a factor's error function runs it
+# on a batch of one, and the batch solver runs it once over all keyframes (`BatchEvaluation`), because
+# numpy's per-call overhead, not arithmetic, dominates a single keyframe.
+
+
+def keyframe_state(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, jacobian: bool
+                   ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Joints x (B, 7, 3) of roots (B, 3), rotations (B, 6, 3, 3), lengths (6,); d vec(x) / d tangent (B, 21, 27)."""
+    x = root_m[:, None, :] + CHAIN_MASK @ (lengths_m[:, None] * R_world_link[..., :, 2])
+    return x, (state_jacobian(R_world_link, lengths_m) if jacobian else None)
+
+
+class Camera(NamedTuple):
+    """The camera every keyframe shares."""
+
+    intrinsics: CameraIntrinsics
+    pose: CameraPose
+    min_depth_m: float = 0.1
+
+
+class CameraMeasurement(NamedTuple):
+    """Keypoints and joint depths of B keyframes, pre-whitened: 0 weights where missing or switched off."""
+
+    uv_px: np.ndarray
+    """(B, 7, 2), 0 where missing."""
+    depth_m: np.ndarray
+    """(B, 7), 0 where missing."""
+    w_uv: np.ndarray
+    """(B, 7) sqrt(weight) / sigma_px, 0 where missing."""
+    w_depth: np.ndarray
+    """(B, 7) sqrt(weight) / sigma_z, 0 where missing."""
+    depth_offset_m: np.ndarray
+    """(7,) joint centre behind the seen surface: the model is z_joint - offset."""
+    huber_k: float
+
+    def at(self, k: int) -> "CameraMeasurement":
+        """Keyframe k alone (a batch of one)."""
+        return CameraMeasurement(self.uv_px[k:k + 1], self.depth_m[k:k + 1], self.w_uv[k:k + 1],
+                                 self.w_depth[k:k + 1], self.depth_offset_m, self.huber_k)
+
+
+def camera_measurements(inputs: FusionInputs, config: GraphConfig, ks: slice | None = None) -> CameraMeasurement:
+    """The CameraMeasurement of keyframes ks (all by default) from the inputs, switches and weights."""
+    ks = slice(None) if ks is None else ks
+    uv = inputs.uv_px[ks]
+    seen = np.all(np.isfinite(uv), axis=-1) & config.use_image
+    z = inputs.depth_m[ks]
+    has_z = np.isfinite(z) & (z > config.min_depth_m) & config.use_depth
+    w_uv = np.where(seen, np.sqrt(config.image_weight) / np.where(seen, inputs.pixel_sigma_px[ks], 1.0), 0.0)
+    w_z = np.where(has_z, np.sqrt(config.depth_weight) / np.where(has_z, inputs.depth_sigma_m[ks], 1.0), 0.0)
+    offset = np.zeros(N_JOINTS) if inputs.depth_surface_offset_m is None else inputs.depth_surface_offset_m
+    return CameraMeasurement(np.where(seen[..., None], uv, 0.0), np.where(has_z, z, 0.0), w_uv, w_z,
+                             np.asarray(offset, dtype=float), _robust_k(config))
+
+
+def camera_measurement_at(inputs: FusionInputs, k: int, config: GraphConfig) -> CameraMeasurement:
+    """The CameraMeasurement of keyframe k alone."""
+    return camera_measurements(inputs, config, slice(k, k + 1))
+
+
+def camera_residuals(m: CameraMeasurement, camera: Camera, x: np.ndarray, Jx: np.ndarray | None
+                     ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Whitened, robustified image and depth residuals (B, 21), per joint [u, v, z], and d / d tangent (B, 21, 27).
+
+    Image: (u, v)(n^j) - (u, v)_meas over sigma_px (paper II-C, item 2); depth: z(n^j) - offset - z_meas
+    over sigma(z) (item 3). Each joint's pixel pair and its depth get their own Huber loss. Joints with
+    no measurement, or nearer the camera plane than min_depth_m, give zero rows. x (B, 7, 3) and
+    Jx (B, 21, 27) come from `keyframe_state`.
+    """
+    p_c = (x - camera.pose.t_world_camera_m) @ camera.pose.R_world_camera
+    valid = p_c[..., 2] > camera.min_depth_m
+    p_c = np.where(valid[..., None], p_c, _AHEAD)
+    intr = camera.intrinsics
+    inv_z = 1.0 / p_c[..., 2]
+    u = intr.fx_px * p_c[..., 0] * inv_z + intr.cx_px
+    v = intr.fy_px * p_c[..., 1] * inv_z + intr.cy_px
+    w_uv = np.where(valid, m.w_uv, 0.0)
+    w_z = np.where(valid, m.w_depth, 0.0)
+    e_uv, J_uv = huber_residual(np.stack([u - m.uv_px[..., 0], v - m.uv_px[..., 1]], axis=-1) * w_uv[..., None],
+                                m.huber_k, lazy=True)
+    e_z, J_z = huber_residual(((p_c[..., 2] - m.depth_offset_m - m.depth_m) * w_z)[..., None], m.huber_k, lazy=True)
+    r = np.concatenate([e_uv, e_z], axis=-1).reshape(len(x), 3 * N_JOINTS)
+    if Jx is None:
+        return r, None
+    # d(u, v, z) / d p_c, whitened and robustified, then through p_c = R_wc^T (n - t) and the state.
+    D = np.zeros(x.shape + (3,))
+    D[..., 0, 0] = intr.fx_px * inv_z
+    D[..., 0, 2] = -intr.fx_px * p_c[..., 0] * inv_z**2
+    D[..., 1, 1] = intr.fy_px * inv_z
+    D[..., 1, 2] = -intr.fy_px * p_c[..., 1] * inv_z**2
+    D[..., :2, :] *= w_uv[..., None, None]
+    if J_uv is not None:
+        D[..., :2, :] = J_uv @ D[..., :2, :]
+    D[..., 2, 2] = w_z if J_z is None else J_z[..., 0, 0] * w_z
+    M = D @ camera.pose.R_world_camera.T  # (B, 7, 3, 3)
+    J = M @ Jx.reshape(len(x), N_JOINTS, 3, TANGENT_DIM)
+    return r, J.reshape(len(x), 3 * N_JOINTS, TANGENT_DIM)
+
+
+_AHEAD = np.array([0.0, 0.0, 1.0])
+"""Stand-in camera point for joints behind the camera (their rows are zeroed)."""
+
+
+def koopman_residuals(prior: MotionPrior, activity: np.ndarray, weight: float, huber_k: float, x0: np.ndarray,
+                      x1: np.ndarray, J0x: np.ndarray | None, J1x: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """r_k = xhat_{k+1}(x_k) - x_{k+1} (P, 21), whitened and robustified per joint, for P pairs of keyframes;
+    d r / d tangent_k and d r / d tangent_{k+1} (P, 21, 27) each (the length columns of both add up).
+
+    Paper eq. (jacobian-wrt-general): d r / d S_k = (d xhat / d x_k)(d x_k / d S_k), the prior's
+    Jacobian carrying N, K_a and N^-1, and d r / d S_{k+1} = -d x_{k+1} / d S_{k+1}, where d x / d S
+    are eqs. (derivatives-joint-R) and (jac-links). The activity of each pair is held fixed.
+    """
+    jacobian = J0x is not None
+    P = len(x0)
+    xhat, Jp = checked_predictions(prior, x0, activity, jacobian)
+    e, J_rob = huber_residual((xhat - x1) * weight, huber_k, lazy=True)  # (P, 7, 3), (P, 7, 3, 3) or None
+    r = e.reshape(P, 3 * N_JOINTS)
+    if not jacobian:
+        return r, None, None
+    J0 = weight * (Jp @ J0x).reshape(P, N_JOINTS, 3, TANGENT_DIM)
+    J1 = -weight * J1x.reshape(P, N_JOINTS, 3, TANGENT_DIM)
+    if J_rob is not None:
+        J0, J1 = J_rob @ J0, J_rob @ J1
+    return r, J0.reshape(P, 3 * N_JOINTS, TANGENT_DIM), J1.reshape(P, 3 * N_JOINTS, TANGENT_DIM)
+
+
+def contact_residuals(joint: np.ndarray, weight: np.ndarray, huber_k: float, x0: np.ndarray, x1: np.ndarray,
+                      J0x: np.ndarray | None, J1x: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
+    """Foot motion n^f_{k+1} - n^f_k (C, 3), whitened (weight sqrt(w P) / sigma) and robustified, for C
+    contacts with foot joints joint (C,); d / d tangent_k and d / d tangent_{k+1} (C, 3, 27)."""
+    c = np.arange(len(joint))
+    e, J_rob = huber_residual((x1[c, joint] - x0[c, joint]) * weight[:, None], huber_k, lazy=True)
+    if J0x is None:
+        return e, None, None
+    rows = 3 * joint[:, None] + np.arange(3)  # (C, 3)
+    scale = weight[:, None, None] * (np.eye(3) if J_rob is None else J_rob)
+    return e, -scale @ J0x[c[:, None], rows], scale @ J1x[c[:, None], rows]
+
+
+class BatchEvaluation:
+    """All keyframes' custom-factor residuals (and Jacobians) at one Values, computed in one batch.
+
+    The batch solver calls `evaluate` on the state arrays of a Values right before gtsam linearises
+    that Values; each custom factor's error function then hands gtsam its cached rows. An error
+    function uses the cache only while it is active (`deactivate` ends it) and only if the roots of
+    its keyframes equal the cached ones bit for bit (else it computes its rows itself), so a stale
+    cache cannot leak into a result: every solver step moves every root. `error` sums the cached
+    residuals, which is how the solver evaluates the custom factors' share of the graph error.
+    """
+
+    def __init__(self, camera: Camera, measurement: CameraMeasurement | None):
+        self.camera = camera
+        self.measurement = measurement
+        self.koopman: tuple[MotionPrior, float, float] | None = None
+        self.activity: np.ndarray | None = None
+        self.contacts = np.zeros((0, 3), int)  # (C, 3): k, foot joint, row
+        self.contact_weight = np.zeros(0)
+        self.contact_huber_k = 0.0
+        self.active = False
+        self.root: np.ndarray | None = None
+        self.out: dict[str, tuple] = {}
+
+    def set_koopman(self, prior: MotionPrior, activity: np.ndarray, weight: float, huber_k: float) -> None:
+        self.koopman = (prior, weight, huber_k)
+        self.activity = np.asarray(activity, dtype=int).copy()
+
+    def add_contact(self, k: int, joint: int, weight: float, huber_k: float) -> int:
+        """Register the contact of foot `joint` over keyframes k, k + 1; returns its row in the batch."""
+        row = len(self.contacts)
+        self.contacts = np.vstack([self.contacts, [k, joint, row]])
+        self.contact_weight = np.append(self.contact_weight, weight)
+        self.contact_huber_k = huber_k
+        return row
+
+    def evaluate(self, root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, jacobian: bool) -> None:
+        """Compute every registered residual at the state (K, 3), (K, 6, 3, 3), (6,) and activate the cache."""
+        x, Jx = keyframe_state(root_m, R_world_link, lengths_m, jacobian)
+        out = {}
+        if self.measurement is not None:
+            out["camera"] = camera_residuals(self.measurement, self.camera, x, Jx)
+        if self.koopman is not None and len(x) > 1:
+            prior, weight, huber_k = self.koopman
+            out["koopman"] = koopman_residuals(prior, self.activity[:-1], weight, huber_k, x[:-1], x[1:],
+                                               None if Jx is None else Jx[:-1], None if Jx is None else Jx[1:])
+        if len(self.contacts):
+            k, joint = self.contacts[:, 0], self.contacts[:, 1]
+            out["contact"] = contact_residuals(joint, self.contact_weight, self.contact_huber_k, x[k], x[k + 1],
+                                               None if Jx is None else Jx[k], None if Jx is None else Jx[k + 1])
+        self.out, self.jacobian, self.active = out, jacobian, True
+        self.root = [tuple(r) for r in np.asarray(root_m).tolist()]
+
+    def error(self) -> float:
+        """0.5 sum of squared residuals of every registered factor (their gtsam error: unit noise models)."""
+        return float(sum(0.5 * np.sum(out[0] ** 2) for out in self.out.values()))
+
+    def deactivate(self) -> None:
+        self.active = False
+        self.out = {}
+
+    def lookup(self, kind: str, index: int, roots: tuple[tuple[int, np.ndarray], ...], jacobian: bool):
+        """The cached (residual, Jacobians...) of factor `index` of `kind`, or None unless active and the
+        factor's keyframes (k, root at k) all match the cached state."""
+        if not self.active or (jacobian and not self.jacobian) or kind not in self.out:
+            return None
+        if any(self.root[k] != tuple(root) for k, root in roots):
+            return None
+        return tuple(None if a is None else a[index] for a in self.out[kind])
+
+
+class _Slot(NamedTuple):
+    """Where a factor finds its rows in a BatchEvaluation."""
+
+    batch: BatchEvaluation
+    index: int
+
+
+# --- image + depth ------------------------------------------------------------------------------------
+
+
+def _camera_error(measurement: CameraMeasurement, camera: Camera, slot: _Slot | None, k: int,
+                  this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
+    keys = this.keys()
+    jacobian = H is not None
+    root = values.atPoint3(keys[0])
+    hit = None if slot is None else slot.batch.lookup("camera", slot.index, ((k, root),), jacobian)
+    if hit is None:
+        _, R = read_keyframe(values, keys)
+        x, Jx = keyframe_state(root[None], R[None], values.atVector(keys[7]), jacobian)
+        r, J = camera_residuals(measurement, camera, x, Jx)
+        hit = (r[0], None if J is None else J[0])
+    r, J = hit
+    if jacobian:
+        _fill(H, _split_state(J) + [J[:, LENGTH_COLS]], len(r))
+    return r
+
+
+def camera_factor(k: int, measurement: CameraMeasurement, camera: Camera, batch: BatchEvaluation | None = None
+                  ) -> gtsam.CustomFactor:
+    """All image and depth residuals of keyframe k in one factor on its root, rotations and L (21 rows).
+
+    `measurement` holds keyframe k alone (CameraMeasurement.at(k)), or all keyframes with `batch`.
+    """
+    slot = None if batch is None else _Slot(batch, k)
+    single = measurement if batch is None else measurement.at(k)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * N_JOINTS), keyframe_keys(k) + [LENGTHS_KEY],
+                              partial(_camera_error, single, camera, slot, k))
+
+
+# --- contact ------------------------------------------------------------------------------------------
+
+
+class ContactMeasurement(NamedTuple):
+    """A foot on the floor between two keyframes."""
+
+    joint: int
+    """FEET[0] (right) or FEET[1] (left)."""
+    weight: float
+    """sqrt(contact_weight P(contact)) / sigma_m."""
+    huber_k: float
+
+
+def _read_pair(values: gtsam.Values, keys, chain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Roots (2, 3) and rotations (2, 6, 3, 3) (identity off the chain) of a contact factor's keys."""
+    n = len(chain)
+    root = np.array([values.atPoint3(keys[0]), values.atPoint3(keys[n + 1])])
+    R = np.broadcast_to(np.eye(3), (2, N_LINKS, 3, 3)).copy()
+    for i, link in enumerate(chain):
+        R[0, link] = values.atRot3(keys[1 + i]).matrix()
+        R[1, link] = values.atRot3(keys[n + 2 + i]).matrix()
+    return root, R, values.atVector(keys[-1])
+
+
+def _contact_error(measurement: ContactMeasurement, slot: _Slot | None, k: int, this: gtsam.CustomFactor,
+                   values: gtsam.Values, H: list | None) -> np.ndarray:
+    keys = this.keys()
+    chain = list(CHAINS[measurement.joint])
+    jacobian = H is not None
+    hit = None
+    if slot is not None:
+        roots = ((k, values.atPoint3(keys[0])), (k + 1, values.atPoint3(keys[len(chain) + 1])))
+        hit = slot.batch.lookup("contact", slot.index, roots, jacobian)
+    if hit is None:
+        root, R, lengths = _read_pair(values, keys, chain)
+        x, Jx = keyframe_state(root, R, lengths, jacobian)
+        e, J0, J1 = contact_residuals(np.array([measurement.joint]), np.array([measurement.weight]),
+                                      measurement.huber_k, x[:1], x[1:], None if Jx is None else Jx[:1],
+                                      None if Jx is None else Jx[1:])
+        hit = (e[0], None if J0 is None else J0[0], None if J1 is None else J1[0])
+    e, J0, J1 = hit
+    if jacobian:
+        blocks = []
+        for J in (J0, J1):
+            blocks += _split_state(J, chain)
+        _fill(H, blocks + [J0[:, LENGTH_COLS] + J1[:, LENGTH_COLS]], 3)
+    return e
+
+
+def contact_factor(k: int, foot: int, probability: float, config: GraphConfig, batch: BatchEvaluation | None = None
+                   ) -> gtsam.CustomFactor:
+    """Foot `foot` (0 right, 1 left) stays put from keyframe k to k + 1: n^f_{k+1} - n^f_k = 0 (3 rows).
+
+    Information scales with the contact probability; keys: root and chain rotations of k, then of k + 1, L.
+    """
+    joint = FEET[foot]
+    chain = CHAINS[joint]
+    keys = ([root_key(k)] + [rot_key(k, i) for i in chain] + [root_key(k + 1)] + [rot_key(k + 1, i) for i in chain]
+            + [LENGTHS_KEY])
+    weight = float(np.sqrt(config.contact_weight * probability) / config.contact_sigma_m)
+    measurement = ContactMeasurement(joint, weight, _robust_k(config))
+    slot = None if batch is None else _Slot(batch, batch.add_contact(k, joint, weight, measurement.huber_k))
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3), keys, partial(_contact_error, measurement, slot, k))
+
+
+# --- Koopman ------------------------------------------------------------------------------------------
+
+
+class KoopmanMeasurement(NamedTuple):
+    """What the Koopman factor holds fixed while it is linearised: the prior, the activity, the weight."""
+
+    prior: MotionPrior
+    activity: int
+    weight: float
+    """sqrt(koopman_weight) / sigma_m."""
+    huber_k: float
+
+
+def _koopman_error(measurement: KoopmanMeasurement, slot: _Slot | None, k: int, this: gtsam.CustomFactor,
+                   values: gtsam.Values, H: list | None) -> np.ndarray:
+    keys = this.keys()
+    jacobian = H is not None
+    hit = None
+    if slot is not None and slot.batch.activity is not None and slot.batch.activity[k] == measurement.activity:
+        roots = ((k, values.atPoint3(keys[0])), (k + 1, values.atPoint3(keys[7])))
+        hit = slot.batch.lookup("koopman", slot.index, roots, jacobian)
+    if hit is None:
+        root0, R0 = read_keyframe(values, keys[0:7])
+        root1, R1 = read_keyframe(values, keys[7:14])
+        x, Jx = keyframe_state(np.array([root0, root1]), np.array([R0, R1]), values.atVector(keys[14]), jacobian)
+        r, J0, J1 = koopman_residuals(measurement.prior, np.array([measurement.activity]), measurement.weight,
+                                      measurement.huber_k, x[:1], x[1:], None if Jx is None else Jx[:1],
+                                      None if Jx is None else Jx[1:])
+        hit = (r[0], None if J0 is None else J0[0], None if J1 is None else J1[0])
+    r, J0, J1 = hit
+    if jacobian:
+        _fill(H, _split_state(J0) + _split_state(J1) + [J0[:, LENGTH_COLS] + J1[:, LENGTH_COLS]], len(r))
+    return r
+
+
+def koopman_factor(k: int, prior: MotionPrior, activity: int, config: GraphConfig,
+                   batch: BatchEvaluation | None = None) -> gtsam.CustomFactor:
+    """The Koopman factor between keyframes k and k + 1 for a fixed activity a_k (21 rows, 15 keys)."""
+    weight = float(np.sqrt(config.koopman_weight) / config.koopman_sigma_m)
+    measurement = KoopmanMeasurement(prior, int(activity), weight, _robust_k(config))
+    slot = None if batch is None else _Slot(batch, k)
+    return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * N_JOINTS),
+                              keyframe_keys(k) + keyframe_keys(k + 1) + [LENGTHS_KEY],
+                              partial(_koopman_error, measurement, slot, k))
+
+
+# --- IMU ----------------------------------------------------------------------------------------------
+
+
+def imu_factor(k: int, link: int, delta_R_link: np.ndarray, sigma_rad: float, huber_k: float
+               ) -> gtsam.BetweenFactorRot3:
+    """R_k^T R_{k+1} of `link` equals the gyro's rotation in the link frame (native BetweenFactorRot3)."""
+    return gtsam.BetweenFactorRot3(rot_key(k, link), rot_key(k + 1, link), gtsam.Rot3(np.asarray(delta_R_link)),
+                                   _noise(sigma_rad, 3, huber_k))
+
+
+def integrate_gyro(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sensor-frame rotations between consecutive keyframes (K-1, 3, 3) and which are covered (K-1,) bool.
+
+    Zero-order hold: sample i's rate (minus the bias) acts on [t_i, t_{i+1}); the rotation over
+    [t_k, t_{k+1}] is the ordered product of Exp((w_i - b) dt_i) over the overlapping pieces. An
+    interval is covered when it lies inside the stream and no sample gap inside it exceeds twice the
+    median sample period.
+    """
+    t = np.asarray(stream.t_s, dtype=float)
+    w = np.asarray(stream.gyro_rad_s, dtype=float) - np.asarray(bias_rad_s, dtype=float)
+    period = float(np.median(np.diff(t)))
+    ends = np.append(t[1:], t[-1] + period)
+    a, b = np.asarray(t_s[:-1], dtype=float), np.asarray(t_s[1:], dtype=float)
+    first = np.clip(np.searchsorted(t, a, side="right") - 1, 0, len(t) - 1)
+    stop = np.searchsorted(t, b, side="left")
+    n = stop - first
+    delta = np.broadcast_to(np.eye(3), (len(a), 3, 3)).copy()
+    gap = np.zeros(len(a), bool)
+    for m in range(int(n.max(initial=0))):
+        i = np.minimum(first + m, len(t) - 1)
+        live = m < n
+        d = np.clip(np.minimum(b, ends[i]) - np.maximum(a, t[i]), 0.0, None) * live
+        gap |= live & (ends[i] - t[i] > 2.0 * period)
+        delta = delta @ so3_exp(w[i] * d[:, None])
+    covered = (a >= t[0]) & (b <= ends[-1]) & ~gap & (n > 0)
+    return delta, covered
+
+
+def gyro_bias_from_still(stream: ImuStream, window_s: float, max_std_rad_s: float) -> np.ndarray | None:
+    """Mean gyro (3,) over the still windows, or None if there are none.
+
+    A window is still when the RMS deviation of its rates (all axes) stays below max_std_rad_s and
+    below 1.5 x the quietest window's (the noise floor): standing sway moves a leg segment by a net
+    degree or so, which would otherwise pass for a bias of ~1 deg/s.
+    """
+    t = np.asarray(stream.t_s, dtype=float)
+    w = np.asarray(stream.gyro_rad_s, dtype=float)
+    index = np.floor((t - t[0]) / window_s).astype(int)
+    n_windows = index[-1] + 1
+    count = np.bincount(index, minlength=n_windows)
+    sums = np.stack([np.bincount(index, w[:, a], n_windows) for a in range(3)], axis=1)
+    squares = np.stack([np.bincount(index, w[:, a] ** 2, n_windows) for a in range(3)], axis=1)
+    mean = sums / np.maximum(count, 1)[:, None]
+    std = np.sqrt(np.clip((squares / np.maximum(count, 1)[:, None] - mean**2).mean(axis=1), 0.0, None))
+    full = count >= 5
+    if not full.any():
+        return None
+    still = full & (std < min(max_std_rad_s, 1.5 * std[full].min()))
+    if not still.any():
+        return None
+    return sums[still].sum(axis=0) / count[still].sum()
+
+
+def keyframe_gravity(stream: ImuStream, t_s: np.ndarray, quiet_acc_m_s2: float, quiet_gyro_rad_s: float
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Gravity direction in the sensor frame at each keyframe (K, 3) and where it is trustworthy (K,) bool.
+
+    The accelerometer (mean over the keyframe interval around t_k) reads +g up at rest; a keyframe is
+    quiet when that mean's magnitude is within quiet_acc_m_s2 of g and the mean rate below
+    quiet_gyro_rad_s (little linear or centripetal acceleration).
+    """
+    t = np.asarray(stream.t_s, dtype=float)
+    half = 0.5 * float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.02
+    first = np.searchsorted(t, t_s - half, side="left")
+    stop = np.searchsorted(t, t_s + half, side="right")
+    acc_sum = np.vstack([np.zeros(3), np.cumsum(stream.acc_m_s2, axis=0)])
+    gyro_sum = np.vstack([np.zeros(3), np.cumsum(stream.gyro_rad_s, axis=0)])
+    n = np.maximum(stop - first, 1)[:, None]
+    acc = (acc_sum[stop] - acc_sum[first]) / n
+    gyro = (gyro_sum[stop] - gyro_sum[first]) / n
+    norm = np.linalg.norm(acc, axis=1)
+    quiet = ((stop - first) > 0) & (np.abs(norm - GRAVITY_M_S2) < quiet_acc_m_s2)
+    quiet &= np.linalg.norm(gyro, axis=1) < quiet_gyro_rad_s
+    return acc / np.maximum(norm, 1e-9)[:, None], quiet
+
+
+def _wahba(sets: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """X in SO(3) minimising sum_sets sum_i w_i |b_i - X a_i|^2 / sum_i w_i |a_i|^2, by SVD (Kabsch)."""
+    B = np.zeros((3, 3))
+    for b, a, w in sets:
+        if len(a):
+            B += (w[:, None] * b).T @ a / max(np.sum(w * np.sum(a * a, axis=1)), 1e-300)
+    U, _, Vt = np.linalg.svd(B)
+    return U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+
+
+def calibrate_mounting(delta_R_sensor: np.ndarray, delta_R_link: np.ndarray, pair_weight: np.ndarray | None = None,
+                       gravity_sensor: np.ndarray | None = None, gravity_link: np.ndarray | None = None,
+                       gravity_weight: np.ndarray | None = None, min_angle_rad: float = 0.05,
+                       iterations: int = 8) -> tuple[np.ndarray, float, int]:
+    """R_link_sensor X (3, 3) from rotation pairs, delta_R_link = X delta_R_sensor X^T (hand-eye, AX = XB),
+    and optionally from gravity directions, g_link = X g_sensor.
+
+    Log is equivariant, Log(X A X^T) = X Log(A), so the rotation axes obey a_link = X a_sensor: with
+    the gravity directions a weighted Wahba problem (each set normalised to equal total weight),
+    solved by SVD and re-weighted (Huber at 1.5 x the median residual of each set) against outliers
+    of the vision rotations. Gravity matters: walking rotates a leg segment about one axis, which
+    leaves X about that axis nearly unobserved by the rotations alone. Pairs with either rotation
+    below min_angle_rad are skipped. Returns X, the RMS axis residual (rad) and the number of pairs
+    used; raises ValueError with fewer than 3 pairs and no gravity directions.
+    """
+    a_s = so3_log(delta_R_sensor)
+    a_l = so3_log(delta_R_link)
+    ok = (np.linalg.norm(a_s, axis=1) > min_angle_rad) & (np.linalg.norm(a_l, axis=1) > min_angle_rad)
+    ok &= np.all(np.isfinite(a_s), axis=1) & np.all(np.isfinite(a_l), axis=1)
+    w_pair = np.ones(len(a_s)) if pair_weight is None else np.asarray(pair_weight, dtype=float)
+    ok &= np.isfinite(w_pair) & (w_pair > 0)
+    a_s, a_l, w_pair = a_s[ok], a_l[ok], w_pair[ok]
+    if gravity_sensor is None or gravity_link is None or len(gravity_sensor) == 0:
+        g_s = g_l = np.zeros((0, 3))
+        w_grav = np.zeros(0)
+    else:
+        g_s, g_l = np.asarray(gravity_sensor, dtype=float), np.asarray(gravity_link, dtype=float)
+        w_grav = np.ones(len(g_s)) if gravity_weight is None else np.asarray(gravity_weight, dtype=float)
+    if len(a_s) < 3 and len(g_s) == 0:
+        raise ValueError(f"calibrate_mounting: {len(a_s)} rotation pairs above {min_angle_rad} rad; need 3")
+    robust_pair, robust_grav = np.ones(len(a_s)), np.ones(len(g_s))
+    X = np.eye(3)
+    for _ in range(iterations):
+        X = _wahba([(a_l, a_s, w_pair * robust_pair), (g_l, g_s, w_grav * robust_grav)])
+        for b, a, robust in ((a_l, a_s, robust_pair), (g_l, g_s, robust_grav)):
+            if len(a):
+                residual = np.linalg.norm(b - a @ X.T, axis=1)
+                c = 1.5 * max(np.median(residual), 1e-9)
+                robust[:] = np.minimum(1.0, c / np.maximum(residual, 1e-12))
+    residual = np.linalg.norm(a_l - a_s @ X.T, axis=1)
+    rms = float(np.sqrt(np.mean(residual**2))) if len(residual) else float("nan")
+    return X, rms, int(len(a_s))
+
+
+@dataclass(frozen=True)
+class ImuCalibration(_Frozen):
+    """What the graph uses of one IMU: its calibration and its between-keyframe link rotations."""
+
+    sensor: str
+    link: int
+    R_link_sensor: np.ndarray
+    """(3, 3) given, or calibrated against the initial guess."""
+    gyro_bias_rad_s: np.ndarray
+    """(3,) subtracted before integration (given, from still periods, or zero)."""
+    mounting_calibrated: bool
+    bias_source: str
+    """'given', 'still' or 'none'."""
+    delta_R_link: np.ndarray
+    """(K-1, 3, 3) R_link_sensor delta_R_sensor R_link_sensor^T between keyframes k and k + 1."""
+    covered: np.ndarray
+    """(K-1,) bool: the stream covers the interval."""
+    sigma_rad: np.ndarray
+    """(K-1,) between-rotation sigma: sqrt(imu_sigma_rad^2 + density^2 dt)."""
+    residual_rad: float
+    """RMS axis residual of the mounting calibration (NaN when the rotation was given)."""
+
+
+def calibrate_imu(imu: ImuInput, t_s: np.ndarray, R_world_link: np.ndarray, config: GraphConfig,
+                  direction_sigma_rad: np.ndarray | None = None) -> ImuCalibration:
+    """Gyro bias and sensor-to-segment rotation of one IMU from the recording, then its link rotations.
+
+    R_world_link (K, 6, 3, 3) is the initial guess (the EKF's) and direction_sigma_rad (K,) the
+    uncertainty of its link direction per keyframe (weights; uniform when None). The mounting is the
+    Wahba fit of `calibrate_mounting` on keyframe pairs calibration_pair_step apart and on the
+    gravity direction at quiet keyframes (R^T e_z against the accelerometer).
+    """
+    if imu.gyro_bias_rad_s is not None:
+        bias, source = np.asarray(imu.gyro_bias_rad_s, dtype=float), "given"
+    else:
+        still = gyro_bias_from_still(imu.stream, config.bias_still_window_s, config.bias_still_gyro_std_rad_s)
+        bias, source = (np.zeros(3), "none") if still is None else (still, "still")
+        if still is None:
+            log.info("IMU %s: no still period for a gyro bias; using zero", imu.stream.sensor)
+    delta_s, covered = integrate_gyro(imu.stream, t_s, bias)
+    residual = float("nan")
+    if imu.R_link_sensor is not None:
+        X = np.asarray(imu.R_link_sensor, dtype=float)
+    else:
+        m = max(int(config.calibration_pair_step), 1)
+        R = np.asarray(R_world_link[:, imu.link], dtype=float)
+        K = len(t_s)
+        var = np.ones(K) if direction_sigma_rad is None else np.asarray(direction_sigma_rad, dtype=float) ** 2
+        starts = np.arange(0, max(K - m, 0))
+        chained = np.broadcast_to(np.eye(3), (len(starts), 3, 3)).copy()
+        ok = np.ones(len(starts), bool)
+        for i in range(m):
+            chained = chained @ delta_s[starts + i]
+            ok &= covered[starts + i]
+        delta_l = np.swapaxes(R[starts], -1, -2) @ R[starts + m]
+        g_s, quiet = keyframe_gravity(imu.stream, t_s, config.calibration_quiet_acc_m_s2,
+                                      config.calibration_quiet_gyro_rad_s)
+        X, residual, used = calibrate_mounting(
+            chained[ok], delta_l[ok], 1.0 / (var[starts] + var[starts + m])[ok], g_s[quiet], R[quiet, 2, :],
+            1.0 / var[quiet], config.calibration_min_angle_rad)
+        log.debug("IMU %s: mounting calibrated on %d pairs and %d quiet keyframes, RMS residual %.4f rad",
+                  imu.stream.sensor, used, int(quiet.sum()), residual)
+    delta_l = X @ delta_s @ X.T
+    dt = np.diff(t_s)
+    sigma = np.sqrt(config.imu_sigma_rad**2 + config.gyro_noise_density_rad_s_rt_hz**2 * dt)
+    return ImuCalibration(imu.stream.sensor, imu.link, X, bias, imu.R_link_sensor is None, source, delta_l, covered,
+                          sigma, residual)
+
+
+# --- weak priors --------------------------------------------------------------------------------------
+
+
+def length_prior(lengths_m: np.ndarray, sigma_m: float) -> gtsam.PriorFactorVector:
+    """Weak prior of the link lengths L (6,) on a guess."""
+    return gtsam.PriorFactorVector(LENGTHS_KEY, np.asarray(lengths_m, dtype=float),
+                                   gtsam.noiseModel.Isotropic.Sigma(N_LINKS, float(sigma_m)))
+
+
+def keyframe_prior(k: int, root_m: np.ndarray, R_world_link: np.ndarray, root_sigma_m: float,
+                   rotation_sigma_rad: float) -> list:
+    """Weak priors of keyframe k's root (PriorFactorPoint3) and rotations (PriorFactorRot3) on a guess."""
+    factors = [gtsam.PriorFactorPoint3(root_key(k), np.asarray(root_m, dtype=float),
+                                       gtsam.noiseModel.Isotropic.Sigma(3, float(root_sigma_m)))]
+    factors += rotation_anchor(k, R_world_link, rotation_sigma_rad)
+    return factors
+
+
+def rotation_anchor(k: int, R_world_link: np.ndarray, sigma_rad: float, links=None) -> list:
+    """Weak PriorFactorRot3 on keyframe k's link rotations (6, 3, 3) (all, or `links`): fixes the unseen twists."""
+    links = range(N_LINKS) if links is None else links
+    noise = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_rad))
+    return [gtsam.PriorFactorRot3(rot_key(k, i), gtsam.Rot3(np.asarray(R_world_link[i])), noise) for i in links]
+
+
+def insert_keyframe(values: gtsam.Values, k: int, root_m: np.ndarray, R_world_link: np.ndarray) -> None:
+    """Insert keyframe k's root (3,) and rotations (6, 3, 3) into values."""
+    values.insert(root_key(k), np.asarray(root_m, dtype=float))
+    for i in range(N_LINKS):
+        values.insert(rot_key(k, i), gtsam.Rot3(np.asarray(R_world_link[i], dtype=float)))

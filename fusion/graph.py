@@ -1,0 +1,585 @@
+"""The factor graph solvers: batch Levenberg-Marquardt over the recording, and a fixed-lag window.
+
+Batch (offline default): Levenberg-Marquardt driven from Python on gtsam's linearisation: linearise,
+add damping lambda I on every variable, solve (multifrontal Cholesky in keyframe order, the lengths
+last), retract, accept the step if the error fell, with Nielsen's damping update; stop when an
+accepted step lowers the error by less than relative_tolerance. gtsam's own optimizers call the
+Python factors through a copy of the whole Values, which is far slower (DESIGN.md "Factor graph").
+Before each linearisation or error evaluation the custom factors' residuals and Jacobians of all
+keyframes are computed in one vectorised batch (factors.BatchEvaluation), which the factors' error
+functions hand to gtsam. With a classifier, the Koopman factors' activities are classified once per
+outer iteration on the current estimate and held fixed while linearising (paper IV-B).
+
+Fixed lag (online): gtsam's IncrementalFixedLagSmoother (iSAM2, relinearize threshold from the
+config) over a window of K keyframes; keyframe k is reported when it leaves the window, so every
+estimate has seen K - 1 keyframes after it (the last K: the final window). New keyframes start
+from the forward (causal) EKF guess. The IMU mounting calibration uses the whole recording in both
+modes (an online system would calibrate on a first stretch). iSAM2 has no damping: keep
+rotation_anchor_sigma_rad > 0, or the unseen link twists make the system singular.
+
+Any subset of the four IMUs works, none included (camera + Koopman prior only). Joint sigmas come
+from gtsam.Marginals when asked (compute_sigma): ~30 ms per keyframe, ten times the solve.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import gtsam
+import numpy as np
+
+from fusion import factors as fa
+from fusion.inputs import FusionInputs
+from fusion.kinematics import so3_exp, state_jacobian
+from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
+from pipeline.config import GraphConfig
+from pipeline.records import _Frozen
+from pipeline.skeleton import LINKS, N_JOINTS, N_LINKS, forward_kinematics
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GraphResult(_Frozen):
+    """The fused skeleton for K keyframes."""
+
+    t_s: np.ndarray
+    """(K,)"""
+    root_m: np.ndarray
+    """(K, 3)"""
+    R_world_link: np.ndarray
+    """(K, 6, 3, 3)"""
+    lengths_m: np.ndarray
+    """(6,)"""
+    joints_m: np.ndarray
+    """(K, 7, 3) forward kinematics of the estimate."""
+    joint_sigma_m: np.ndarray | None
+    """(K, 7, 3) marginal standard deviations of the joints, when computed."""
+    activity: np.ndarray
+    """(K,) activity codes the Koopman factors used last (-1 where none)."""
+    imu: tuple[fa.ImuCalibration, ...]
+    iterations: int
+    """LM iterations (batch) or smoother updates (fixed lag)."""
+    initial_error: float
+    """Graph error at the initial guess (0.5 sum of squared whitened residuals, robust)."""
+    final_error: float
+    converged: bool
+    mode: str
+    timings_s: dict = field(default_factory=dict)
+    """Wall time of the parts: calibrate, build, linearize, solve, error, classify, total."""
+
+
+# --- BLAS threads -------------------------------------------------------------------------------------
+
+
+def _openblas_handles() -> list[tuple[ctypes._CFuncPtr, ctypes._CFuncPtr]]:
+    """(get, set) thread-count functions of every OpenBLAS this process has loaded (Linux)."""
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({line.split()[-1] for line in maps if "openblas" in line.lower() and "/" in line})
+    except OSError:
+        return []
+    handles = []
+    for path in paths:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for suffix in ("64_", "_64_", ""):
+            for prefix in ("scipy_openblas", "openblas"):
+                get = getattr(lib, f"{prefix}_get_num_threads{suffix}", None)
+                put = getattr(lib, f"{prefix}_set_num_threads{suffix}", None)
+                if get is not None and put is not None:
+                    handles.append((get, put))
+                    break
+            else:
+                continue
+            break
+    return handles
+
+
+@contextlib.contextmanager
+def single_threaded_blas():
+    """Pin BLAS to one thread inside the block (threadpoolctl if installed, else OpenBLAS via ctypes).
+
+    Measured in this project: two BLAS threads on two shared cores made banded solves 5x slower.
+    """
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:
+        threadpool_limits = None
+    if threadpool_limits is not None:
+        with threadpool_limits(limits=1, user_api="blas"):
+            yield
+        return
+    handles = _openblas_handles()
+    previous = [get() for get, _ in handles]
+    for _, put in handles:
+        put(1)
+    try:
+        yield
+    finally:
+        for (_, put), n in zip(handles, previous, strict=True):
+            put(n)
+
+
+# --- building ----------------------------------------------------------------------------------------
+
+
+def _initial_values(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, ks) -> gtsam.Values:
+    values = gtsam.Values()
+    for k in ks:
+        fa.insert_keyframe(values, k, root_m[k], R_world_link[k])
+    values.insert(fa.LENGTHS_KEY, np.asarray(lengths_m, dtype=float))
+    return values
+
+
+def calibrate_imus(inputs: FusionInputs, initial, config: GraphConfig) -> tuple[fa.ImuCalibration, ...]:
+    """Calibrate every IMU of the inputs against an initial guess (R_world_link (K, 6, 3, 3); its
+    joint_sigma_m (K, 7, 3) and lengths_m weigh the keyframes when it has them, as an EkfResult does)."""
+    if not config.use_imu:
+        return ()
+    R = np.asarray(initial.R_world_link)
+    sigma = getattr(initial, "joint_sigma_m", None)
+    out = []
+    for imu in inputs.imus:
+        direction_sigma = None
+        if sigma is not None:
+            parent, child = LINKS[imu.link]
+            var = np.sum(sigma[:, parent] ** 2, axis=1) + np.sum(sigma[:, child] ** 2, axis=1)
+            direction_sigma = np.sqrt(var) / max(float(initial.lengths_m[imu.link]), 1e-3)
+        out.append(fa.calibrate_imu(imu, inputs.t_s, R, config, direction_sigma))
+    return tuple(out)
+
+
+def imu_factors(imus: tuple[fa.ImuCalibration, ...], k: int, config: GraphConfig) -> list:
+    """The IMU between-rotation factors from keyframe k - 1 to k."""
+    huber = config.huber_k if config.robust_loss == "huber" else 0.0
+    return [fa.imu_factor(k - 1, imu.link, imu.delta_R_link[k - 1], imu.sigma_rad[k - 1] / np.sqrt(config.imu_weight),
+                          huber) for imu in imus if imu.covered[k - 1]]
+
+
+def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tuple[fa.ImuCalibration, ...],
+                     camera: fa.Camera, batch: fa.BatchEvaluation | None = None) -> list:
+    """The factors that arrive with keyframe k: its camera factor, and the IMU and contact factors
+    from k - 1 to k (the Koopman factor and the priors are added apart). With `batch`, the custom
+    factors read their rows from it (its measurement covers all keyframes)."""
+    factors = []
+    if config.use_image or config.use_depth:
+        if batch is None:
+            factors.append(fa.camera_factor(k, fa.camera_measurement_at(inputs, k, config), camera))
+        else:
+            factors.append(fa.camera_factor(k, batch.measurement, camera, batch))
+    if k == 0:
+        return factors
+    factors += imu_factors(imus, k, config)
+    p = inputs.contact_probability
+    if config.use_contact and p is not None:
+        for foot in range(2):
+            both = min(p[k - 1, foot], p[k, foot])
+            if np.isfinite(both) and both > config.contact_min_probability:
+                factors.append(fa.contact_factor(k - 1, foot, float(both), config, batch))
+    return factors
+
+
+def prior_factors(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, ks, first: bool,
+                  config: GraphConfig) -> list:
+    """Weak priors: lengths and first keyframe (when `first`), and rotation anchors for keyframes ks."""
+    factors = []
+    if first:
+        factors.append(fa.length_prior(lengths_m, config.length_prior_sigma_m))
+        factors += fa.keyframe_prior(ks[0], root_m[ks[0]], R_world_link[ks[0]], config.first_root_sigma_m,
+                                     config.first_rotation_sigma_rad)
+    if config.rotation_anchor_sigma_rad > 0:
+        for k in ks:
+            factors += fa.rotation_anchor(k, R_world_link[k], config.rotation_anchor_sigma_rad)
+    return factors
+
+
+def _graph(factors) -> gtsam.NonlinearFactorGraph:
+    graph = gtsam.NonlinearFactorGraph()
+    for f in factors:
+        graph.add(f)
+    return graph
+
+
+def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, classifier: ActivityClassifier | None,
+                index: np.ndarray) -> np.ndarray:
+    """Activity codes for keyframes `index`: the classifier's on joints (n, 7, 3), else the inputs', else 0."""
+    if classifier is not None:
+        codes = checked_activities(classifier, joints, t_s)
+    elif inputs.activity is not None:
+        codes = inputs.activity[index]
+    else:
+        codes = np.zeros(len(index), int)
+    return np.where(codes < 0, 0, codes)
+
+
+def read_estimate(values: gtsam.Values, ks) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Root (n, 3), rotations (n, 6, 3, 3), lengths (6,) of keyframes ks from values."""
+    root = np.array([values.atPoint3(fa.root_key(k)) for k in ks]).reshape(-1, 3)
+    R = np.array([[values.atRot3(fa.rot_key(k, i)).matrix() for i in range(N_LINKS)] for k in ks])
+    return root, R.reshape(-1, N_LINKS, 3, 3), values.atVector(fa.LENGTHS_KEY)
+
+
+def _joint_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, K: int) -> np.ndarray:
+    """(K, 7, 3) joint standard deviations from the marginal covariance of each keyframe's state and L."""
+    marginals = gtsam.Marginals(graph, values)
+    _, R, lengths = read_estimate(values, range(K))
+    J = state_jacobian(R, lengths)  # (K, 21, 27)
+    sigma = np.empty((K, N_JOINTS, 3))
+    for k in range(K):
+        keys = gtsam.KeyVector(fa.keyframe_keys(k) + [fa.LENGTHS_KEY])
+        cov = marginals.jointMarginalCovariance(keys).fullMatrix()
+        sigma[k] = np.sqrt(np.clip(np.diag(J[k] @ cov @ J[k].T), 0.0, None)).reshape(N_JOINTS, 3)
+    return sigma
+
+
+# --- batch --------------------------------------------------------------------------------------------
+
+
+class _Damping:
+    """lambda I on every variable as unit JacobianFactors, for lambda on a grid of 4 steps per decade
+    (cached: building them costs about half a linear solve)."""
+
+    STEPS_PER_DECADE = 4
+
+    def __init__(self, dims: dict[int, int]):
+        self.dims = dims
+        self.cache: dict[int, gtsam.GaussianFactorGraph] = {}
+
+    def snap(self, lam: float) -> float:
+        """The grid value nearest lam."""
+        return 10.0 ** (round(np.log10(lam) * self.STEPS_PER_DECADE) / self.STEPS_PER_DECADE)
+
+    def __call__(self, lam: float) -> gtsam.GaussianFactorGraph:
+        step = int(round(np.log10(lam) * self.STEPS_PER_DECADE))
+        if step not in self.cache:
+            graph = gtsam.GaussianFactorGraph()
+            s = float(np.sqrt(10.0 ** (step / self.STEPS_PER_DECADE)))
+            by_dim: dict[int, list[int]] = {}
+            for key, d in self.dims.items():
+                by_dim.setdefault(d, []).append(key)
+            for d, keys in by_dim.items():  # three variables per (block-diagonal) factor: fewer to eliminate
+                for i in range(0, len(keys), 3):
+                    group = keys[i:i + 3]
+                    rows = d * len(group)
+                    args = []
+                    for j, key in enumerate(group):
+                        A = np.zeros((rows, d))
+                        A[j * d:(j + 1) * d] = s * np.eye(d)
+                        args += [key, A]
+                    graph.add(gtsam.JacobianFactor(*args, np.zeros(rows), gtsam.noiseModel.Unit.Create(rows)))
+            if len(self.cache) > 24:
+                self.cache.clear()
+            self.cache[step] = graph
+        return self.cache[step]
+
+
+class _Problem:
+    """The batch graph: custom factors batched, the IMU factors rebuilt per calibration, the Koopman
+    factors rebuilt per activity labelling."""
+
+    def __init__(self, inputs: FusionInputs, initial_state, config: GraphConfig, prior: MotionPrior | None):
+        K = inputs.n_keyframes
+        root0, R0, L0 = initial_state
+        self.K, self.config, self.prior = K, config, prior
+        camera = fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m)
+        uses_camera = config.use_image or config.use_depth
+        self.batch = fa.BatchEvaluation(camera, fa.camera_measurements(inputs, config) if uses_camera else None)
+        factors = []
+        for k in range(K):
+            factors += keyframe_factors(inputs, k, config, (), camera, self.batch)
+        factors += prior_factors(root0, R0, L0, list(range(K)), True, config)
+        self.static = _graph(factors)
+        self.native_static = _graph(f for f in factors if not isinstance(f, gtsam.CustomFactor))
+        self.imu_graph = gtsam.NonlinearFactorGraph()
+        self.koopman_graph = gtsam.NonlinearFactorGraph()
+        self.koopman = config.use_koopman and prior is not None
+        self.ordering = gtsam.Ordering()
+        dims = {}
+        for k in range(K):
+            for key in fa.keyframe_keys(k):
+                self.ordering.push_back(key)
+                dims[key] = 3
+        self.ordering.push_back(fa.LENGTHS_KEY)
+        dims[fa.LENGTHS_KEY] = N_LINKS
+        self.damping = _Damping(dims)
+        self.graph = self._assemble()
+
+    def _assemble(self) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph(self.static)
+        graph.push_back(self.imu_graph)
+        graph.push_back(self.koopman_graph)
+        self.native = gtsam.NonlinearFactorGraph(self.native_static)
+        self.native.push_back(self.imu_graph)
+        return graph
+
+    def set_imus(self, imus: tuple[fa.ImuCalibration, ...]) -> None:
+        self.imu_graph = _graph(f for k in range(1, self.K) for f in imu_factors(imus, k, self.config))
+        self.graph = self._assemble()
+
+    def set_activities(self, codes: np.ndarray) -> None:
+        if not self.koopman:
+            return
+        config = self.config
+        self.batch.set_koopman(self.prior, codes, np.sqrt(config.koopman_weight) / config.koopman_sigma_m,
+                               config.huber_k if config.robust_loss == "huber" else 0.0)
+        self.koopman_graph = _graph(fa.koopman_factor(k, self.prior, codes[k], config, self.batch)
+                                    for k in range(self.K - 1))
+        self.graph = self._assemble()
+
+    def evaluate(self, values: gtsam.Values, jacobian: bool, state=None):
+        """graph.linearize (jacobian) or graph.error at values (whose arrays `state` mirrors, when given),
+        the custom factors batched: their error is summed from the batch, the built-in factors' by gtsam."""
+        self.batch.evaluate(*(read_estimate(values, range(self.K)) if state is None else state), jacobian)
+        try:
+            if jacobian:
+                return self.graph.linearize(values)
+            return self.batch.error() + self.native.error(values)
+        finally:
+            self.batch.deactivate()
+
+
+def _retract(values: gtsam.Values, state: tuple, delta: gtsam.VectorValues, K: int) -> tuple[gtsam.Values, tuple]:
+    """values.retract(delta), and the same step on the arrays (root, R, L) that mirror values.
+
+    The VectorValues stacks its keys in key order: L ('l'), the roots ('n'), the rotations ('r', keyframe
+    by keyframe), which the arrays follow; a check on two roots falls back to reading the values.
+    """
+    new = values.retract(delta)
+    v = delta.vector()
+    root, R, L = state
+    if v.size == N_LINKS + 3 * K + 3 * N_LINKS * K:
+        L = L + v[:N_LINKS]
+        root = root + v[N_LINKS:N_LINKS + 3 * K].reshape(K, 3)
+        R = R @ so3_exp(v[N_LINKS + 3 * K:].reshape(K, N_LINKS, 3))
+        ends = (0, K - 1)
+        if all(np.array_equal(root[k], new.atPoint3(fa.root_key(k))) for k in ends):
+            return new, (root, R, L)
+    return new, read_estimate(new, range(K))
+
+
+def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphConfig, relabel, timings: dict
+                         ) -> tuple[gtsam.Values, float, float, int, bool]:
+    """LM from Python on gtsam's linearisation, with Nielsen's damping update.
+
+    A step is accepted when the error falls; the damping then shrinks by max(1/3, 1 - (2 rho - 1)^3),
+    rho being the actual over the linear model's predicted decrease, and a rejected step multiplies it
+    by nu (2, doubling on every further rejection). relabel(state) -> True when the Koopman activities
+    changed (the error is then re-evaluated). Returns values, initial and final error, iterations,
+    converged.
+    """
+    state = read_estimate(values, range(problem.K))
+    error = initial_error = problem.evaluate(values, False, state)
+    lam, nu = config.lambda_initial, 2.0
+    converged = False
+    iterations = 0
+    for iterations in range(1, config.max_iterations + 1):
+        if iterations > 1:
+            t = time.perf_counter()
+            if relabel(state):
+                error = problem.evaluate(values, False, state)
+            timings["classify"] += time.perf_counter() - t
+        t = time.perf_counter()
+        linear = problem.evaluate(values, True, state)
+        model_at_zero = linear.error(values.zeroVectors())
+        timings["linearize"] += time.perf_counter() - t
+        accepted = False
+        while lam <= config.lambda_max:
+            t = time.perf_counter()
+            damped = gtsam.GaussianFactorGraph()
+            damped.push_back(linear)
+            damped.push_back(problem.damping(lam))
+            delta = damped.optimize(problem.ordering)
+            trial, trial_state = _retract(values, state, delta, problem.K)
+            predicted = model_at_zero - linear.error(delta)
+            timings["solve"] += time.perf_counter() - t
+            t = time.perf_counter()
+            trial_error = problem.evaluate(trial, False, trial_state)
+            timings["error"] += time.perf_counter() - t
+            if np.isfinite(trial_error) and trial_error < error:
+                rho = (error - trial_error) / max(predicted, 1e-300)
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3)
+                lam, nu = problem.damping.snap(max(lam, 1e-9)), 2.0
+                accepted = True
+                break
+            lam = problem.damping.snap(lam * nu)
+            nu *= 2.0
+        if not accepted:
+            converged = True  # no damping lowers the error: a (local) minimum
+            break
+        decrease = (error - trial_error) / max(error, 1e-300)
+        values, state, error = trial, trial_state, trial_error
+        log.debug("LM iteration %d: error %.6g (-%.2e), lambda %.1e", iterations, error, decrease, lam)
+        if decrease < config.relative_tolerance:
+            converged = True
+            break
+    return values, initial_error, error, iterations, converged
+
+
+def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: MotionPrior | None = None,
+                classifier: ActivityClassifier | None = None, compute_sigma: bool = False) -> GraphResult:
+    """The batch factor graph over all K keyframes, solved by Levenberg-Marquardt (see module docs).
+
+    `initial` has root_m (K, 3), R_world_link (K, 6, 3, 3), lengths_m (6,) (an EkfResult; its
+    joint_sigma_m weighs the IMU calibration). The Koopman factors need `prior` (and
+    config.use_koopman); activities come from `classifier`, else inputs.activity, else 0. With
+    calibration_refinements, IMU mountings calibrated here are re-fitted on the solution and the
+    graph solved again from it.
+    """
+    start = time.perf_counter()
+    timings = dict.fromkeys(("calibrate", "build", "linearize", "solve", "error", "classify"), 0.0)
+    K = inputs.n_keyframes
+    root0, R0, L0 = (np.asarray(initial.root_m), np.asarray(initial.R_world_link), np.asarray(initial.lengths_m))
+    if root0.shape != (K, 3) or R0.shape != (K, N_LINKS, 3, 3) or L0.shape != (N_LINKS,):
+        raise ValueError(f"solve_batch: initial guess shapes {root0.shape}, {R0.shape}, {L0.shape} do not fit K={K}")
+    with single_threaded_blas():
+        t = time.perf_counter()
+        imus = calibrate_imus(inputs, initial, config)
+        timings["calibrate"] = time.perf_counter() - t
+        t = time.perf_counter()
+        problem = _Problem(inputs, (root0, R0, L0), config, prior)
+        problem.set_imus(imus)
+        activity = np.full(K, -1)
+        if problem.koopman:
+            activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier, np.arange(K))
+            problem.set_activities(activity)
+        values = _initial_values(root0, R0, L0, range(K))
+        timings["build"] = time.perf_counter() - t
+
+        def relabel(state: tuple) -> bool:
+            nonlocal activity
+            if not problem.koopman or classifier is None:
+                return False
+            root, R, L = state
+            codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K))
+            if np.array_equal(codes, activity):
+                return False
+            activity = codes
+            problem.set_activities(activity)
+            return True
+
+        values, initial_error, error, iterations, converged = _levenberg_marquardt(problem, values, config, relabel,
+                                                                                  timings)
+        for _ in range(config.calibration_refinements if any(c.mounting_calibrated for c in imus) else 0):
+            t = time.perf_counter()
+            root, R, L = read_estimate(values, range(K))
+            refit = calibrate_imus(inputs, _State(root, R, L), config)
+            imus = tuple(new if old.mounting_calibrated else old for old, new in zip(imus, refit, strict=True))
+            problem.set_imus(imus)
+            timings["calibrate"] += time.perf_counter() - t
+            values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings)
+            iterations += more
+        root, R, L = read_estimate(values, range(K))
+        sigma = _joint_sigmas(problem.graph, values, K) if compute_sigma else None
+    timings["total"] = time.perf_counter() - start
+    log.info("batch graph: %d keyframes, %d iterations, error %.6g -> %.6g in %.2f s",
+             K, iterations, initial_error, error, timings["total"])
+    return GraphResult(
+        t_s=inputs.t_s.copy(), root_m=root, R_world_link=R, lengths_m=L, joints_m=forward_kinematics(root, R, L),
+        joint_sigma_m=sigma, activity=np.asarray(activity, dtype=int), imu=imus, iterations=iterations,
+        initial_error=float(initial_error), final_error=float(error), converged=converged, mode="batch",
+        timings_s=timings,
+    )
+
+
+class _State(NamedTuple):
+    root_m: np.ndarray
+    R_world_link: np.ndarray
+    lengths_m: np.ndarray
+
+
+# --- fixed lag ----------------------------------------------------------------------------------------
+
+
+def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: MotionPrior | None = None,
+                    classifier: ActivityClassifier | None = None, calibration_guess=None) -> GraphResult:
+    """The graph over a sliding window of config.fixed_lag_keyframes keyframes (IncrementalFixedLagSmoother).
+
+    `initial` (root_m, R_world_link, lengths_m) gives each new keyframe its starting point (use the
+    causal EKF, smooth=False, for an online run); `calibration_guess` (default: `initial`) the
+    rotations the IMU mounting is calibrated against. Keyframe k is reported as estimated when it
+    leaves the window. The Koopman factor from k - 1 to k takes the activity of keyframe k - 1
+    classified on the window's current estimate.
+    """
+    start = time.perf_counter()
+    timings = dict.fromkeys(("calibrate", "build", "update", "classify"), 0.0)
+    K = inputs.n_keyframes
+    window = int(config.fixed_lag_keyframes)
+    if window < 2:
+        raise ValueError(f"solve_fixed_lag: fixed_lag_keyframes must be at least 2, found {window}")
+    root0, R0, L0 = (np.asarray(initial.root_m), np.asarray(initial.R_world_link), np.asarray(initial.lengths_m))
+    guess = initial if calibration_guess is None else calibration_guess
+    with single_threaded_blas():
+        t = time.perf_counter()
+        imus = calibrate_imus(inputs, guess, config)
+        timings["calibrate"] = time.perf_counter() - t
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(config.relinearize_threshold)
+        params.relinearizeSkip = 1
+        smoother = gtsam.IncrementalFixedLagSmoother(float(window - 1), params)
+        camera = fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m)
+        koopman = config.use_koopman and prior is not None
+        activity = np.full(K, -1)
+        root_out = np.empty((K, 3))
+        R_out = np.empty((K, N_LINKS, 3, 3))
+        estimate = None
+        for k in range(K):
+            t = time.perf_counter()
+            factors = keyframe_factors(inputs, k, config, imus, camera)
+            factors += prior_factors(root0, R0, L0, [k], k == 0, config)
+            new_values = gtsam.Values()
+            if estimate is not None and k > 0:
+                # Start keyframe k from the guess, moved by how far the estimate of k - 1 is from its guess.
+                shift = estimate.atPoint3(fa.root_key(k - 1)) - root0[k - 1]
+                fa.insert_keyframe(new_values, k, root0[k] + shift, R0[k])
+            else:
+                fa.insert_keyframe(new_values, k, root0[k], R0[k])
+                new_values.insert(fa.LENGTHS_KEY, L0.astype(float))
+            timings["build"] += time.perf_counter() - t
+            if koopman and k > 0:
+                t = time.perf_counter()
+                first = max(0, k - window)
+                ks = list(range(first, k))
+                root, R, L = read_estimate(estimate, ks)
+                codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], classifier,
+                                    np.arange(first, k))
+                activity[k - 1] = codes[-1]
+                factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config))
+                timings["classify"] += time.perf_counter() - t
+            stamps = {key: float(k) for key in fa.keyframe_keys(k)}
+            stamps[fa.LENGTHS_KEY] = float(k)
+            t = time.perf_counter()
+            smoother.update(_graph(factors), new_values, stamps)
+            estimate = smoother.calculateEstimate()
+            timings["update"] += time.perf_counter() - t
+            leaving = k - window + 1
+            if leaving >= 0:
+                root, R, _ = read_estimate(estimate, [leaving])
+                root_out[leaving], R_out[leaving] = root[0], R[0]
+        last = list(range(max(K - window + 1, 0), K))
+        root_out[last], R_out[last], L = read_estimate(estimate, last)
+        graph = smoother.getFactors()
+        final_error = float(graph.error(estimate))
+    timings["total"] = time.perf_counter() - start
+    log.info("fixed-lag graph: %d keyframes, window %d, in %.2f s", K, window, timings["total"])
+    return GraphResult(
+        t_s=inputs.t_s.copy(), root_m=root_out, R_world_link=R_out, lengths_m=L,
+        joints_m=forward_kinematics(root_out, R_out, L), joint_sigma_m=None, activity=activity, imu=imus,
+        iterations=K, initial_error=float("nan"), final_error=final_error, converged=True,
+        mode="fixed_lag", timings_s=timings,
+    )
+
+
+def solve(inputs: FusionInputs, initial, config: GraphConfig, prior: MotionPrior | None = None,
+          classifier: ActivityClassifier | None = None) -> GraphResult:
+    """solve_batch or solve_fixed_lag, as config.mode says."""
+    if config.mode == "fixed_lag":
+        return solve_fixed_lag(inputs, initial, config, prior, classifier)
+    return solve_batch(inputs, initial, config, prior, classifier)

@@ -1,0 +1,304 @@
+"""Every factor: zero error at ground truth, analytic Jacobians equal numerical ones, the no-Jacobian path."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fusion import factors as fa
+from fusion.kinematics import block_threshold
+from fusion.prior import CentredLinearPrior, ConstantPositionPrior
+from pipeline.config import GraphConfig
+from pipeline.skeleton import CENTRE_JOINT, forward_kinematics
+
+CONFIG = GraphConfig()
+
+
+@pytest.fixture(scope="module")
+def walk(sim):
+    """Three walking keyframes ~3 m from the camera: inputs and truth."""
+    inputs, truth = sim.simulate()
+    return sim.window(inputs, truth, 200, 203)
+
+
+def truth_values(truth, ks=(0, 1, 2)) -> gtsam.Values:
+    values = gtsam.Values()
+    for k in ks:
+        fa.insert_keyframe(values, k, truth.joints_m[k, 0], truth.R_world_link[k])
+    values.insert(fa.LENGTHS_KEY, np.array(truth.lengths_m, dtype=float))
+    return values
+
+
+def exact_camera(inputs, truth, k):
+    """The camera measurement of keyframe k made exactly from truth (nothing missing)."""
+    p_c = inputs.camera_pose.to_camera(truth.joints_m[k])
+    uv = inputs.intrinsics.project(p_c)
+    return replace(inputs, uv_px=np.broadcast_to(uv, inputs.uv_px.shape).copy(),
+                   depth_m=np.broadcast_to(p_c[:, 2], inputs.depth_m.shape).copy())
+
+
+def check_three_ways(jac, factor, values, rng, atol=1e-6):
+    assert factor.error(values) == pytest.approx(0.0, abs=1e-12)  # zero at truth
+    moved = jac.perturb(values, rng)
+    jac.assert_match(factor, moved, atol=atol)
+    r = factor.whitenedError(moved)  # the no-Jacobian path
+    assert np.all(np.isfinite(r)) and factor.error(moved) > 0
+    np.testing.assert_allclose(factor.error(moved), 0.5 * r @ r, rtol=1e-9)
+
+
+def test_camera_factor(walk, jac):
+    inputs, truth = walk
+    exact = exact_camera(inputs, truth, 0)
+    camera = fa.Camera(inputs.intrinsics, inputs.camera_pose)
+    factor = fa.camera_factor(0, fa.camera_measurement_at(exact, 0, CONFIG), camera)
+    check_three_ways(jac, factor, truth_values(truth), np.random.default_rng(0))
+
+
+def test_camera_factor_robust_tail_and_missing_joints(walk, jac):
+    """Real measurements (large residuals beyond the Huber threshold) and missing joints: zero rows."""
+    inputs, truth = walk
+    uv = inputs.uv_px.copy()
+    uv[0, 2] = np.nan
+    uv[0, 5] += 80.0  # an outlier far in the Huber tail
+    depth = inputs.depth_m.copy()
+    depth[0, 4] = np.nan
+    depth[0, 2] = np.nan
+    noisy = replace(inputs, uv_px=uv, depth_m=depth)
+    camera = fa.Camera(inputs.intrinsics, inputs.camera_pose)
+    factor = fa.camera_factor(0, fa.camera_measurement_at(noisy, 0, CONFIG), camera)
+    values = jac.perturb(truth_values(truth), np.random.default_rng(1), 0.02)
+    r = factor.whitenedError(values).reshape(7, 3)
+    assert np.all(r[2] == 0) and r[4, 2] == 0 and np.all(r[4, :2] != 0)
+    jac.assert_match(factor, values, atol=1e-5)
+    assert factor.linearize(values).jacobian()[0].shape == (21, 3 + 18 + 6)
+    # Huber: the cost of the outlier grows linearly, 0.5 |r|^2 = k s - k^2 / 2 for s > k.
+    m = fa.camera_measurement_at(noisy, 0, CONFIG)
+    s = np.linalg.norm((inputs.intrinsics.project(inputs.camera_pose.to_camera(
+        forward_kinematics(values.atPoint3(fa.root_key(0)), np.array(
+            [values.atRot3(fa.rot_key(0, i)).matrix() for i in range(6)]), values.atVector(fa.LENGTHS_KEY))))[5]
+        - m.uv_px[0, 5]) * m.w_uv[0, 5])
+    k = block_threshold(CONFIG.huber_k, 2)
+    assert s > k and 0.5 * r[5, :2] @ r[5, :2] == pytest.approx(k * s - 0.5 * k * k, rel=1e-9)
+
+
+def test_camera_factor_switches_and_behind_camera(walk):
+    inputs, truth = walk
+    camera = fa.Camera(inputs.intrinsics, inputs.camera_pose)
+    off = fa.camera_measurement_at(inputs, 0, replace(CONFIG, use_image=False, use_depth=False))
+    factor = fa.camera_factor(0, off, camera)
+    values = truth_values(truth)
+    assert np.all(factor.whitenedError(values) == 0)
+    assert np.all(factor.linearize(values).jacobian()[0] == 0)
+    behind = gtsam.Values(values)
+    behind.update(fa.root_key(0), np.array([-5.0, 0.0, 1.0]))  # the camera sits at the origin looking +x
+    factor = fa.camera_factor(0, fa.camera_measurement_at(inputs, 0, CONFIG), camera)
+    assert np.all(factor.whitenedError(behind) == 0)
+    A, _ = factor.linearize(behind).jacobian()
+    assert A.shape == (21, 27) and np.all(A == 0)
+
+
+@pytest.mark.parametrize("foot", [0, 1])
+def test_contact_factor(walk, jac, foot):
+    _, truth = walk
+    values = truth_values(truth, ks=(0,))
+    fa.insert_keyframe(values, 1, truth.joints_m[0, 0] + 0.0, truth.R_world_link[0])  # nothing moved
+    factor = fa.contact_factor(0, foot, 0.8, CONFIG)
+    check_three_ways(jac, factor, values, np.random.default_rng(2 + foot))
+    moved = jac.perturb(values, np.random.default_rng(5), 0.2)  # in the Huber tail
+    jac.assert_match(factor, moved)
+
+
+def test_koopman_factor_with_a_centred_linear_prior(walk, jac):
+    """A random linear map made exact on the true pair: zero at truth, and a non-trivial chain rule."""
+    _, truth = walk
+    rng = np.random.default_rng(3)
+    A = np.eye(21) + 0.1 * rng.normal(size=(21, 21))
+    x0, x1 = truth.joints_m[0], truth.joints_m[1]
+    foot = x0[CENTRE_JOINT]
+    b = (x1 - foot).reshape(-1) - A @ (x0 - foot).reshape(-1)
+    prior = CentredLinearPrior(A=np.stack([A, 2 * A]), b=np.stack([b, b]))
+    factor = fa.koopman_factor(0, prior, 0, CONFIG)
+    check_three_ways(jac, factor, truth_values(truth, ks=(0, 1)), rng)
+    assert fa.koopman_factor(0, prior, 1, CONFIG).error(truth_values(truth, ks=(0, 1))) > 0  # activity matters
+
+
+def test_koopman_factor_constant_position(walk, jac):
+    _, truth = walk
+    values = truth_values(truth, ks=(0,))
+    fa.insert_keyframe(values, 1, truth.joints_m[0, 0], truth.R_world_link[0])
+    factor = fa.koopman_factor(0, ConstantPositionPrior(), 0, CONFIG)
+    check_three_ways(jac, factor, values, np.random.default_rng(4))
+
+
+def test_koopman_factor_refuses_a_misshapen_prior(walk):
+    _, truth = walk
+
+    class Bad:
+        def predict(self, x, activity):
+            return x
+
+        def jacobian(self, x, activity):
+            return np.eye(20)
+
+    factor = fa.koopman_factor(0, Bad(), 0, CONFIG)
+    values = truth_values(truth, ks=(0, 1))
+    factor.whitenedError(values)  # the error alone does not need the Jacobian
+    with pytest.raises(ValueError, match="jacobian returned shape"):
+        factor.linearize(values)
+
+
+def test_imu_factor_and_priors(walk, jac):
+    _, truth = walk
+    values = truth_values(truth, ks=(0, 1))
+    R = truth.R_world_link
+    rng = np.random.default_rng(6)
+    delta = R[0, 1].T @ R[1, 1]
+    check_three_ways(jac, fa.imu_factor(0, 1, delta, 0.01, 0.0), values, rng)
+    robust = fa.imu_factor(0, 1, delta, 0.01, 1.345)
+    assert robust.error(values) == pytest.approx(0.0, abs=1e-12)
+    assert np.isfinite(robust.error(jac.perturb(values, rng)))
+    check_three_ways(jac, fa.length_prior(truth.lengths_m, 0.05), values, rng)
+    for f in fa.keyframe_prior(0, truth.joints_m[0, 0], R[0], 0.5, 0.5):
+        check_three_ways(jac, f, values, rng)
+
+
+# --- IMU preprocessing --------------------------------------------------------------------------------
+
+
+def quiet_imus():
+    """Noise- and bias-free simulated IMUs (with misalignment and clock offset) on the camera clock."""
+    from pipeline.config import ImuConfig, SimulatorConfig
+    from pipeline.records import ImuStream
+    from pipeline.simulator.clinical import simulate_motion
+    from pipeline.simulator.imu import simulate_imus
+    from pipeline.simulator.motion import draw_participant
+
+    cfg = SimulatorConfig()
+    quiet = ImuConfig(gyro_noise_density_deg_s_rt_hz=0.0, gyro_bias_deg_h=0.0, gyro_bias_walk_deg_s_rt_s=0.0)
+    sim = simulate_motion("10mwt", draw_participant(1, cfg.gait), cfg.camera, np.random.default_rng(0))
+    streams, imu_truth = simulate_imus(sim.body, quiet, np.random.default_rng(1))
+    streams = tuple(ImuStream(s.sensor, s.t_s + imu_truth.clock_offset_s, s.gyro_rad_s, s.acc_m_s2) for s in streams)
+    return sim.body.every(20), streams, imu_truth
+
+
+def test_integrated_gyro_matches_the_true_link_rotations():
+    frames, streams, imu_truth = quiet_imus()
+    K = 200
+    for s, stream in enumerate(streams):
+        link = imu_truth.links[s]
+        delta_s, covered = fa.integrate_gyro(stream, frames.t_s[:K], np.zeros(3))
+        X = imu_truth.R_link_sensor[s]
+        R = frames.R_world_link[:K, link]
+        truth = np.swapaxes(R[:-1], -1, -2) @ R[1:]
+        error = Rotation.from_matrix(np.swapaxes(truth, -1, -2) @ X @ delta_s @ X.T).magnitude()
+        assert covered[1:].all() and not covered[0] or covered.all()
+        assert np.max(error[covered]) < 3e-3  # zero-order hold over split IMU intervals
+
+
+def test_mounting_calibration_recovers_the_misalignment():
+    frames, streams, imu_truth = quiet_imus()
+    for s, stream in enumerate(streams):
+        delta_s, covered = fa.integrate_gyro(stream, frames.t_s, np.zeros(3))
+        R = frames.R_world_link[:, imu_truth.links[s]]
+        k = np.flatnonzero(covered)
+        X, rms, used = fa.calibrate_mounting(delta_s[k], np.swapaxes(R[k], -1, -2) @ R[k + 1], min_angle_rad=0.02)
+        angle = Rotation.from_matrix(X.T @ imu_truth.R_link_sensor[s]).magnitude()
+        assert used > 100 and np.rad2deg(angle) < 0.2 and rms < 5e-3
+
+
+def test_mounting_calibration_needs_rotation():
+    with pytest.raises(ValueError, match="need 3"):
+        fa.calibrate_mounting(np.broadcast_to(np.eye(3), (10, 3, 3)), np.broadcast_to(np.eye(3), (10, 3, 3)))
+
+
+def test_gyro_bias_from_still_periods():
+    from pipeline.records import ImuStream
+
+    rng = np.random.default_rng(7)
+    t = np.arange(0, 6.0, 1 / 120)
+    bias = np.array([0.01, -0.02, 0.005])
+    gyro = bias + 0.005 * rng.standard_normal((len(t), 3))
+    moving = (t > 2) & (t < 4)
+    gyro[moving] += np.sin(6 * t[moving])[:, None] * np.array([2.0, 0.5, 0.1])
+    stream = ImuStream("r_thigh", t, gyro, np.zeros_like(gyro))
+    estimate = fa.gyro_bias_from_still(stream, 0.5, 0.05)
+    np.testing.assert_allclose(estimate, bias, atol=1e-3)
+    assert fa.gyro_bias_from_still(ImuStream("r_thigh", t[moving], gyro[moving], gyro[moving]), 0.5, 0.05) is None
+
+
+def test_mounting_calibration_needs_gravity_for_planar_motion():
+    """Rotations about one axis leave X free about it; gravity directions pin it down."""
+    rng = np.random.default_rng(8)
+    X = Rotation.from_rotvec([0.1, -0.2, 0.15]).as_matrix()
+    axis = np.array([1.0, 0.05, 0.0]) / np.linalg.norm([1.0, 0.05, 0.0])  # flexion about the link x axis
+    delta_l = Rotation.from_rotvec(rng.uniform(-0.5, 0.5, (200, 1)) * axis).as_matrix()
+    delta_s = X.T @ delta_l @ X
+    delta_l_noisy = Rotation.from_rotvec(rng.normal(0, 0.02, (200, 3))).as_matrix() @ delta_l
+    g_l = Rotation.from_rotvec(rng.normal(0, 0.3, (50, 3))).apply([0.0, 0.0, -1.0])  # standing: link z down
+    g_s = g_l @ X  # X^T g_l
+    with_gravity, _, _ = fa.calibrate_mounting(delta_s, delta_l_noisy, gravity_sensor=g_s, gravity_link=g_l)
+    assert Rotation.from_matrix(with_gravity.T @ X).magnitude() < np.deg2rad(1.0)
+
+
+def test_keyframe_gravity_reads_the_accelerometer_at_rest():
+    from pipeline.records import ImuStream
+
+    t = np.arange(0, 2.0, 1 / 120)
+    acc = np.tile([0.0, 9.81, 0.0], (len(t), 1))
+    acc[t > 1.0] += [4.0, 0.0, 0.0]  # moving
+    stream = ImuStream("r_shank", t, np.zeros_like(acc), acc)
+    g, quiet = fa.keyframe_gravity(stream, np.arange(0.1, 1.9, 1 / 30), 0.3, 0.3)
+    assert quiet[:20].all() and not quiet[-20:].any()
+    np.testing.assert_allclose(g[:20], np.tile([0.0, 1.0, 0.0], (20, 1)), atol=1e-12)
+
+
+def test_batch_evaluation_hands_gtsam_the_same_rows(sim):
+    """Factors reading a BatchEvaluation linearise exactly as when they compute their own rows, and
+    a cache made at another state is never used."""
+    inputs, truth = sim.window(*sim.simulate(), 300, 306)
+    rng = np.random.default_rng(9)
+    camera = fa.Camera(inputs.intrinsics, inputs.camera_pose)
+    measurement = fa.camera_measurements(inputs, CONFIG)
+    batch = fa.BatchEvaluation(camera, measurement)
+    prior = CentredLinearPrior(A=np.eye(21)[None] + 0.05 * rng.normal(size=(1, 21, 21)), b=np.zeros((1, 21)))
+    batch.set_koopman(prior, np.zeros(6, int), np.sqrt(CONFIG.koopman_weight) / CONFIG.koopman_sigma_m, CONFIG.huber_k)
+    pairs = [
+        (fa.camera_factor(2, measurement, camera, batch), fa.camera_factor(2, measurement.at(2), camera)),
+        (fa.koopman_factor(3, prior, 0, CONFIG, batch), fa.koopman_factor(3, prior, 0, CONFIG)),
+        (fa.contact_factor(1, 1, 0.7, CONFIG, batch), fa.contact_factor(1, 1, 0.7, CONFIG)),
+    ]
+    values = jac_values = truth_values(truth, ks=range(6))
+    moved = gtsam.Values(values)
+    moved.update(fa.root_key(2), values.atPoint3(fa.root_key(2)) + 0.01)
+    from fusion.graph import read_estimate
+
+    batch.evaluate(*read_estimate(values, range(6)), jacobian=True)
+    for cached, direct in pairs:
+        A1, b1 = cached.linearize(jac_values).jacobian()
+        A2, b2 = direct.linearize(jac_values).jacobian()
+        np.testing.assert_allclose(A1, A2, atol=1e-10)
+        np.testing.assert_allclose(b1, b2, atol=1e-10)
+        np.testing.assert_allclose(cached.error(moved), direct.error(moved), rtol=1e-12)  # stale: recomputed
+    batch.deactivate()
+    for cached, direct in pairs:
+        assert cached.error(moved) == pytest.approx(direct.error(moved), rel=1e-12)
+
+
+def test_calibrate_imu_on_the_recording(sim):
+    """Bias from still periods, mounting from true rotations plus gravity; between rotations then fit."""
+    inputs, truth = sim.simulate()
+    for s, imu in enumerate(inputs.imus):
+        cal = fa.calibrate_imu(imu, inputs.t_s, truth.R_world_link, CONFIG)
+        assert cal.mounting_calibrated and cal.bias_source == "still"
+        assert np.linalg.norm(cal.gyro_bias_rad_s - truth.imu.gyro_bias_mean_rad_s[s]) < 0.01
+        assert Rotation.from_matrix(cal.R_link_sensor.T @ truth.imu.R_link_sensor[s]).magnitude() < np.deg2rad(2.0)
+        R = truth.R_world_link[:, imu.link]
+        residual = Rotation.from_matrix(np.swapaxes(R[1:], -1, -2) @ R[:-1] @ cal.delta_R_link).magnitude()
+        assert np.median(residual[cal.covered]) < 0.005 and cal.sigma_rad.shape == (inputs.n_keyframes - 1,)
+    given = fa.calibrate_imu(replace(inputs.imus[0], R_link_sensor=np.eye(3), gyro_bias_rad_s=np.zeros(3)),
+                             inputs.t_s, truth.R_world_link, CONFIG)
+    assert not given.mounting_calibrated and given.bias_source == "given" and np.isnan(given.residual_rad)

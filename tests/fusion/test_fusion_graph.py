@@ -1,0 +1,138 @@
+"""The solvers on short simulated walks: they improve on the EKF, with any subset of IMUs, with and
+without the Koopman factor, re-classify activities, and the fixed-lag window matches the batch."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fusion import graph as gr
+from fusion.ekf import run_ekf
+from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
+from pipeline.config import EkfConfig, GraphConfig
+from pipeline.records import IMU_SENSORS
+
+CONFIG = GraphConfig()
+
+
+def form_error(joints: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Skeleton form error (K, 7): joints centred on their centroid per keyframe (DESIGN.md "Evaluation")."""
+    centre = lambda j: j - j.mean(axis=1, keepdims=True)  # noqa: E731
+    return np.linalg.norm(centre(joints) - centre(truth), axis=-1)
+
+
+@pytest.fixture(scope="module")
+def walk(sim):
+    """30 keyframes of walking 3-5 m from the camera, its EKF guess, and a prior fitted on other people."""
+    inputs, truth = sim.window(*sim.simulate(), 250, 280)
+    others = [sim.simulate(participant=p)[1] for p in (2, 3)]
+    prior = fit_centred_linear_prior([t.joints_m for t in others], [t.activity for t in others])
+    return inputs, truth, run_ekf(inputs, EkfConfig()), prior
+
+
+def test_batch_improves_on_the_ekf(walk):
+    inputs, truth, ekf, prior = walk
+    result = gr.solve_batch(inputs, ekf, CONFIG)
+    assert result.final_error < result.initial_error and result.converged and result.mode == "batch"
+    assert result.joints_m.shape == (30, 7, 3) and result.R_world_link.shape == (30, 6, 3, 3)
+    assert np.median(form_error(result.joints_m, truth.joints_m)) < np.median(form_error(ekf.joints_m, truth.joints_m))
+    assert np.all(result.activity == -1)  # no Koopman factor
+    R = result.R_world_link
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-9)
+    assert set(result.timings_s) >= {"linearize", "solve", "total"}
+    assert {c.sensor for c in result.imu} == set(IMU_SENSORS)
+
+
+def test_koopman_prior_helps(walk):
+    inputs, truth, ekf, prior = walk
+    plain = gr.solve_batch(inputs, ekf, CONFIG)
+    koopman = gr.solve_batch(inputs, ekf, CONFIG, prior=prior)
+    e_koopman, e_plain = (np.median(form_error(r.joints_m, truth.joints_m)) for r in (koopman, plain))
+    assert e_koopman < e_plain
+    np.testing.assert_array_equal(koopman.activity, np.where(inputs.activity < 0, 0, inputs.activity))
+    off = gr.solve_batch(inputs, ekf, replace(CONFIG, use_koopman=False), prior=prior)
+    np.testing.assert_allclose(off.joints_m, plain.joints_m)
+
+
+@pytest.mark.parametrize("sensors", [(), ("r_thigh",), ("l_thigh", "l_shank"), IMU_SENSORS])
+def test_any_subset_of_imus(walk, sensors):
+    inputs, truth, ekf, prior = walk
+    sub = replace(inputs, imus=tuple(imu for imu in inputs.imus if imu.stream.sensor in sensors))
+    result = gr.solve_batch(sub, ekf, CONFIG, prior=ConstantPositionPrior())
+    assert len(result.imu) == len(sensors) and result.final_error < result.initial_error
+    assert np.median(form_error(result.joints_m, truth.joints_m)) < 0.05
+
+
+def test_camera_and_prior_only(walk):
+    """No IMUs, no contacts: the camera factors and the Koopman prior alone."""
+    inputs, truth, ekf, prior = walk
+    bare = replace(inputs, imus=(), contact_probability=None)
+    result = gr.solve_batch(bare, ekf, CONFIG, prior=prior)
+    assert result.imu == () and np.median(form_error(result.joints_m, truth.joints_m)) < 0.04
+
+
+def test_activities_are_reclassified_once_per_iteration(walk):
+    inputs, truth, ekf, prior = walk
+
+    class Counting:
+        def __init__(self):
+            self.calls = 0
+
+        def classify(self, joints, t_s):
+            self.calls += 1
+            assert joints.shape == (len(t_s), 7, 3)
+            return np.full(len(t_s), self.calls % 2)  # flips every call: the Koopman factors are rebuilt
+
+    classifier = Counting()
+    result = gr.solve_batch(inputs, ekf, replace(CONFIG, max_iterations=4, relative_tolerance=0.0), prior=prior,
+                            classifier=classifier)
+    assert classifier.calls == result.iterations  # the start, then once per further outer iteration
+    assert np.all(result.activity == classifier.calls % 2)
+
+
+def test_fixed_lag_matches_the_batch(walk):
+    inputs, truth, ekf, prior = walk
+    causal = run_ekf(inputs, EkfConfig(smooth=False))
+    config = replace(CONFIG, fixed_lag_keyframes=10)
+    online = gr.solve_fixed_lag(inputs, causal, config, prior=prior, calibration_guess=ekf)
+    batch = gr.solve_batch(inputs, ekf, config, prior=prior)
+    assert online.mode == "fixed_lag" and online.joints_m.shape == (30, 7, 3)
+    e_online = np.median(form_error(online.joints_m, truth.joints_m))
+    e_causal = np.median(form_error(causal.joints_m, truth.joints_m))
+    assert e_online < e_causal and e_online < np.median(form_error(batch.joints_m, truth.joints_m)) + 0.01
+    assert np.all(online.activity[:-1] >= 0) and online.activity[-1] == -1
+    via_mode = gr.solve(inputs, causal, replace(config, mode="fixed_lag"), prior=prior)
+    assert via_mode.mode == "fixed_lag"
+
+
+def test_joint_sigmas_from_marginals(sim):
+    inputs, truth = sim.window(*sim.simulate(), 250, 260)
+    result = gr.solve_batch(inputs, run_ekf(inputs, EkfConfig()), CONFIG, compute_sigma=True)
+    assert result.joint_sigma_m.shape == (10, 7, 3)
+    assert np.all(np.isfinite(result.joint_sigma_m)) and np.all(result.joint_sigma_m > 0)
+    assert np.all(result.joint_sigma_m < 0.2)
+
+
+def test_initial_guess_shapes_are_checked(walk):
+    inputs, truth, ekf, prior = walk
+    with pytest.raises(ValueError, match="initial guess shapes"):
+        gr.solve_batch(inputs.subset(0, 10), ekf, CONFIG)
+
+
+def test_blas_is_single_threaded_inside_the_solver():
+    handles = gr._openblas_handles()
+    if not handles:
+        pytest.skip("no OpenBLAS loaded")
+    with gr.single_threaded_blas():
+        assert all(get() == 1 for get, _ in handles)
+
+
+def test_batched_error_equals_the_graph_error(walk):
+    inputs, truth, ekf, prior = walk
+    problem = gr._Problem(inputs, (ekf.root_m, ekf.R_world_link, ekf.lengths_m), CONFIG, prior)
+    problem.set_imus(gr.calibrate_imus(inputs, ekf, CONFIG))
+    problem.set_activities(np.zeros(inputs.n_keyframes, int))
+    values = gr._initial_values(ekf.root_m, ekf.R_world_link, ekf.lengths_m, range(inputs.n_keyframes))
+    assert problem.evaluate(values, False) == pytest.approx(problem.graph.error(values), rel=1e-12)
