@@ -26,7 +26,9 @@ demo: setup
 	rm -rf $(OUT)
 	$(BIN)/koopgait simulate --test 10mwt --participant 1 --seed 0 --out $(OUT)/recording
 	$(BIN)/koopgait inspect $(OUT)/recording --figure $(OUT)/overview.png
-	@echo "demo output: $(OUT)/recording (the simulated recording) and $(OUT)/overview.png"
+	$(BIN)/koopgait run $(OUT)/recording --out $(OUT)/run
+	$(BIN)/koopgait evaluate $(OUT)/run --truth $(OUT)/recording --json $(OUT)/run/evaluation.json
+	@echo "demo output: $(OUT)/recording (simulated recording), $(OUT)/overview.png, $(OUT)/run (stage artifacts, config, log, evaluation.json)"
 
 test: setup
 	$(BIN)/python -m pytest -q

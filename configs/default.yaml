@@ -196,6 +196,12 @@ learning:
     seed: 0
     threads: 2
 fusion:
+  method: koopman
+  imus:
+  - r_thigh
+  - r_shank
+  - l_thigh
+  - l_shank
   ekf:
     accel_psd_m2_s3: 20.0
     initial_velocity_sigma_m_s: 1.0

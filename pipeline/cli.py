@@ -56,9 +56,20 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--out", type=Path, required=True, help="output folder (stage artifacts in OUT/stages/)")
     run.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES,
                      help="first stage to run (reads the previous stage's artifact)")
-    run.add_argument("--to", dest="to_stage", default="outputs", choices=STAGE_NAMES, help="last stage to run")
+    run.add_argument("--to", dest="to_stage", choices=STAGE_NAMES,
+                     help="last stage to run (default: the last stage this version has, graph)")
+    run.add_argument("--method", choices=("vision", "ekf", "baseline", "koopman"),
+                     help="skeleton estimate (default koopman; sets fusion.method)")
+    run.add_argument("--imus", help="comma-separated IMUs the graph uses, e.g. r_shank,l_shank, or 'none' "
+                                    "(sets fusion.imus)")
     _config_args(run)
     run.set_defaults(func=cmd_run)
+
+    ev = sub.add_parser("evaluate", help="score a run's skeleton against ground truth (the paper's protocol)")
+    ev.add_argument("out", type=Path, help="a koopgait run output folder")
+    ev.add_argument("--truth", type=Path, required=True, help="the recording folder with truth/joints.csv")
+    ev.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    ev.set_defaults(func=cmd_evaluate)
 
     train = sub.add_parser("train", help="train the learned priors (Koopman matrices, contact classifier, ST-GCN)")
     train.add_argument("model", choices=TRAINABLE + ("all",))
@@ -129,10 +140,16 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
-    from pipeline.run import process_recording
+    from pipeline.run import BUILT, process_recording
 
-    config = load_config(args.config, args.set)
-    result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage,
+    overrides = list(args.set)
+    if args.method:
+        overrides.append(f"fusion.method={args.method}")
+    if args.imus:
+        names = [] if args.imus.strip() == "none" else [s.strip() for s in args.imus.split(",") if s.strip()]
+        overrides.append(f"fusion.imus=[{', '.join(names)}]")
+    config = load_config(args.config, overrides)
+    result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage or BUILT[-1],
                                progress=sys.stderr.isatty())
     for stage, seconds in result.timings_s.items():
         print(f"{stage:<12} {seconds:7.2f} s")
@@ -175,6 +192,38 @@ def cmd_models_evaluate(args: argparse.Namespace) -> int:
         with atomic_file(args.json) as f:
             json.dump(evaluation.to_dict(), f, indent=2)
         print(f"json: {args.json}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    import json
+
+    from pipeline.errors import RecordingError, atomic_file
+    from pipeline.evaluate import evaluate_estimate
+    from pipeline.sources import open_recording
+    from pipeline.stages import load_stage
+
+    recording = open_recording(args.truth)
+    if recording.truth is None:
+        raise RecordingError(args.truth, "has no truth/joints.csv to evaluate against")
+    graph = load_stage(args.out, "graph")
+    if graph.header.get("recording_id") != recording.meta.id:
+        raise InputError(args.out, f"was made from recording {graph.header.get('recording_id')!r}, "
+                                   f"not {recording.meta.id!r}")
+    scores = evaluate_estimate(graph.arrays["t_s"], graph.arrays["joints_m"], recording.truth.joints,
+                               recording.meta.camera_pose)
+    scores["method"] = graph.header.get("method")
+    form = scores["form_error_m"]
+    print(f"method {scores['method']}: form error median {100 * form['median']:.1f} cm, p95 "
+          f"{100 * form['p95']:.1f} cm, max {100 * form['max']:.1f} cm; sudden jumps {scores['jumps']}")
+    print(f"{'distance':<10} {'keyframes':>9} {'depth RMSE':>11} {'jitter p95':>11}")
+    for name, b in scores["bins"].items():
+        rmse = "-" if b["depth_rmse_m"] is None else f"{100 * b['depth_rmse_m']:.1f} cm"
+        jitter = "-" if b["jitter_p95_m"] is None else f"{100 * b['jitter_p95_m']:.1f} cm"
+        print(f"{name:<10} {b['keyframes']:>9} {rmse:>11} {jitter:>11}")
+    if args.json is not None:
+        with atomic_file(args.json) as f:
+            json.dump(scores, f, indent=2)
     return 0
 
 

@@ -506,6 +506,11 @@ class GraphConfig:
 class FusionConfig:
     """Fusion: EKF initial guess, then the factor graph."""
 
+    method: typing.Literal["vision", "ekf", "baseline", "koopman"] = "koopman"
+    """vision: keypoints back-projected with their sampled depth; ekf: the EKF alone; baseline: the graph
+    without the Koopman factor; koopman: the graph with it (the paper's comparison)."""
+    imus: tuple[str, ...] = ("r_thigh", "r_shank", "l_thigh", "l_shank")
+    """The IMUs the graph uses (any subset of the recording's, possibly none)."""
     ekf: EkfConfig = field(default_factory=EkfConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
 

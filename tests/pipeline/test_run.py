@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from pipeline.config import load_config
+from pipeline.evaluate import evaluate_estimate
 from pipeline.errors import InputError, NotImplementedStageError
 from pipeline.recording import load_recording
 from pipeline.run import load_perception, process_recording
@@ -27,19 +28,10 @@ def recording(tmp_path_factory):
 @pytest.fixture(scope="module")
 def perceived(recording, tmp_path_factory):
     out = tmp_path_factory.mktemp("out")
-    config = load_config(None, ["perception.depth.noise_model=" + str(_half_resolution_noise(tmp_path_factory))])
+    noise = _half_resolution_noise_file(tmp_path_factory.mktemp("noise"))
+    config = load_config(None, ["perception.depth.noise_model=" + str(noise)])
     result = process_recording(recording, out, config, to_stage="perception")
     return out, result
-
-
-def _half_resolution_noise(tmp_path_factory):
-    """The packaged noise model is for fx = 424 px; at half resolution sigma_z doubles (c doubles)."""
-    from perception.noise import load_noise_model, save_noise_model, DepthNoiseModel
-
-    model = load_noise_model()
-    path = tmp_path_factory.mktemp("noise") / "noise.yaml"
-    save_noise_model(DepthNoiseModel(2 * model.a_m, 2 * model.b, 2 * model.c_per_m, source="test"), path)
-    return path
 
 
 def test_perception_artifact_and_outputs(perceived, recording):
@@ -72,10 +64,39 @@ def test_clock_offset_recovered_on_a_near_recording(perceived, recording):
     assert p.imu.clock_offset_s == pytest.approx(true, abs=0.01)
 
 
+@pytest.mark.parametrize("method", ["vision", "ekf", "baseline", "koopman"])
+def test_every_method_runs_from_the_saved_perception(perceived, recording, tmp_path, method):
+    out, _ = perceived
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "stages" / "perception.npz").write_bytes((out / "stages" / "perception.npz").read_bytes())
+    config = load_config(out / "config.yaml", [f"fusion.method={method}"])
+    result = process_recording(recording, tmp_path, config, from_stage="init", to_stage="graph")
+    assert result.stages == ("init", "graph")
+    graph = load_stage(tmp_path, "graph")
+    assert graph.header["method"] == method
+    rec = load_recording(recording)
+    scores = evaluate_estimate(graph.arrays["t_s"], graph.arrays["joints_m"], rec.truth.joints,
+                               rec.meta.camera_pose)
+    assert scores["form_error_m"]["median"] < 0.10
+    if method in ("baseline", "koopman"):
+        lengths = np.linalg.norm(np.diff(graph.arrays["joints_m"][:, [1, 2]], axis=1), axis=-1)
+        assert np.ptp(lengths) < 1e-6  # the graph's skeleton keeps its link lengths
+
+
+def test_stages_of_another_recording_are_refused(perceived, tmp_path):
+    out, _ = perceived
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "stages" / "perception.npz").write_bytes((out / "stages" / "perception.npz").read_bytes())
+    other = tmp_path / "other"
+    simulate_recording(other, "5xsts", 1, 0, load_config(None, SMALL).simulator)
+    with pytest.raises(InputError, match="comes from recording"):
+        process_recording(other, tmp_path, load_config(), from_stage="init", to_stage="init")
+
+
 def test_unbuilt_and_inconsistent_stage_spans_are_refused(recording, tmp_path):
     config = load_config()
-    with pytest.raises(NotImplementedStageError, match="stage init is not built yet"):
-        process_recording(recording, tmp_path / "o", config, to_stage="graph")
+    with pytest.raises(NotImplementedStageError, match="stage outputs is not built yet"):
+        process_recording(recording, tmp_path / "o", config, to_stage="outputs")
     with pytest.raises(InputError, match="--from graph comes after --to perception"):
         process_recording(recording, tmp_path / "o", config, from_stage="graph", to_stage="perception")
 
@@ -86,3 +107,37 @@ def test_cli_run_reports_bad_input_in_one_line(tmp_path):
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "not a folder" in lines[0]
+
+
+def test_cli_run_then_evaluate(recording, tmp_path):
+    noise = _half_resolution_noise_file(tmp_path)
+    out = tmp_path / "out"
+    run = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(recording), "--out", str(out),
+                          "--method", "baseline", "--imus", "r_shank,l_shank", "--set",
+                          f"perception.depth.noise_model={noise}"], capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    assert "graph" in run.stdout and "output:" in run.stdout
+    assert load_config(out / "config.yaml").fusion.imus == ("r_shank", "l_shank")
+    done = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", str(out), "--truth", str(recording),
+                           "--json", str(tmp_path / "scores.json")], capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert "method baseline: form error median" in done.stdout and "3-7 m" in done.stdout
+    import json
+
+    scores = json.loads((tmp_path / "scores.json").read_text())
+    assert scores["method"] == "baseline" and scores["form_error_m"]["median"] < 0.1
+    no_truth = tmp_path / "no-truth"
+    no_truth.mkdir()
+    done = subprocess.run([sys.executable, "-m", "pipeline.cli", "evaluate", str(out), "--truth", str(no_truth)],
+                          capture_output=True, text=True)
+    assert done.returncode == 2 and len(done.stderr.strip().splitlines()) == 1
+
+
+def _half_resolution_noise_file(folder):
+    """The packaged noise model is for fx = 424 px; at half resolution sigma_z doubles (c doubles)."""
+    from perception.noise import DepthNoiseModel, load_noise_model, save_noise_model
+
+    model = load_noise_model()
+    path = folder / "noise.yaml"
+    save_noise_model(DepthNoiseModel(2 * model.a_m, 2 * model.b, 2 * model.c_per_m, source="test"), path)
+    return path

@@ -1,0 +1,96 @@
+"""From the perception stage's result to a skeleton estimate by one of the four methods of the paper's
+comparison: `vision` (keypoints back-projected with their sampled depth), `ekf` (the EKF initial guess),
+`baseline` (the factor graph without the Koopman factor) and `koopman` (the graph with it).
+
+This is where the learned priors (learning/) meet fusion: fusion sees them only through its protocols.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.config import Config
+from pipeline.errors import InputError
+from pipeline.records import Recording
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One method's skeleton over the keyframes."""
+
+    method: str
+    t_s: np.ndarray
+    """(K,)"""
+    joints_m: np.ndarray
+    """(K, 7, 3) world frame; NaN where the method has no estimate (vision only)."""
+    activity: np.ndarray
+    """(K,) activity codes (-1 where unknown)."""
+    joint_sigma_m: np.ndarray | None = None
+    """(K, 7, 3) when the method provides it."""
+
+
+def fusion_inputs(recording: Recording, perception, config: Config, contact_probability=None):
+    """fusion.inputs.FusionInputs from the perception result, with the configured subset of IMUs."""
+    from fusion.inputs import FusionInputs, ImuInput
+
+    unknown = [s for s in config.fusion.imus if s not in ("r_thigh", "r_shank", "l_thigh", "l_shank")]
+    if unknown:
+        raise InputError(None, f"unknown IMU {unknown[0]!r} in fusion.imus; valid: r_thigh, r_shank, l_thigh, l_shank")
+    imus = []
+    if perception.imu is not None:
+        placements = {p.sensor: p for p in recording.meta.imus}
+        for k, sensor in enumerate(perception.imu.sensors):
+            if sensor in config.fusion.imus:
+                imus.append(ImuInput(perception.imu.stream(sensor), placements[sensor].link,
+                                     placements[sensor].R_link_sensor, perception.imu.gyro_bias_rad_s[k]))
+    depth = perception.depth
+    return FusionInputs(
+        t_s=perception.keypoints.t_s, uv_px=perception.keypoints.uv_px,
+        pixel_sigma_px=perception.keypoints.sigma_px,
+        depth_m=np.where(depth.valid, depth.depth_m, np.nan), depth_sigma_m=np.where(depth.valid, depth.sigma_m, np.nan),
+        intrinsics=recording.meta.depth_intrinsics, camera_pose=recording.meta.camera_pose,
+        imus=tuple(imus), contact_probability=contact_probability,
+    )
+
+
+def contact_probability(perception, t_s: np.ndarray):
+    """P(foot contact) (K, 2) at the keyframes from the shipped contact classifier, or None without IMUs."""
+    if perception.imu is None:
+        return None
+    from learning.contact import ContactModel
+    from learning.train import CONTACT_MODEL
+
+    streams = [perception.imu.stream(s) for s in perception.imu.sensors]
+    return ContactModel.load(CONTACT_MODEL).probability_at(streams, t_s)
+
+
+def activity_classifier():
+    """The shipped ST-GCN activity classifier, or None where this version ships none."""
+    from learning import train
+
+    path = getattr(train, "STGCN_MODEL", None)
+    if path is None or not path.exists():
+        return None
+    from learning.stgcn import ActivityClassifierModel
+
+    return ActivityClassifierModel.load(path)
+
+
+def run_graph(inputs, initial, config: Config):
+    """The factor graph of `config.fusion.method` (baseline: without the Koopman factor) on an initial guess."""
+    import dataclasses
+
+    from fusion.graph import solve
+    from learning.koopman import KoopmanPrior
+    from learning.train import KOOPMAN_MODEL
+
+    koopman = config.fusion.method == "koopman"
+    graph_config = dataclasses.replace(config.fusion.graph, use_koopman=koopman)
+    prior = KoopmanPrior.load(KOOPMAN_MODEL) if koopman else None
+    classifier = activity_classifier() if koopman else None
+    return solve(inputs, initial, graph_config, prior, classifier)
