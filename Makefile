@@ -31,6 +31,9 @@ demo: setup
 	@echo "demo output: $(OUT)/recording (simulated recording), $(OUT)/overview.png, $(OUT)/run (stage artifacts, config, log, evaluation.json)"
 
 test: setup
+	@command -v chromium >/dev/null || { echo "installing chromium (the report test renders report.html)"; \
+	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
+	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq chromium >/dev/null; }
 	$(BIN)/python -m pytest -q
 
 clean:

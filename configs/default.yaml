@@ -250,3 +250,27 @@ fusion:
     calibration_refinements: 0
     bias_still_window_s: 0.5
     bias_still_gyro_std_rad_s: 0.02
+batch:
+  workers: 0
+  threads_per_worker: 0
+  scheduler: ''
+outputs:
+  angle_lowpass_hz: 6.0
+  contact_threshold: 0.5
+  min_phase_s: 0.1
+  smoothing_s: 0.25
+  walk_speed_min_m_s: 0.15
+  event_prominence_m: 0.1
+  crossing_window_s: 1.0
+  sit_stand_source: kinematics
+  transition_threshold: 0.05
+  min_sit_stand_m: 0.15
+  max_transition_s: 4.0
+  turn_rate_deg_s: 45.0
+  max_step_time_s: 2.0
+  max_turn_deg: 20.0
+  bout_trim_steps: 2
+  export_units: mm
+  trc_axes: opensim
+  report: true
+  report_dpi: 80

@@ -57,7 +57,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES,
                      help="first stage to run (reads the previous stage's artifact)")
     run.add_argument("--to", dest="to_stage", choices=STAGE_NAMES,
-                     help="last stage to run (default: the last stage this version has, graph)")
+                     help="last stage to run (default: outputs)")
     run.add_argument("--method", choices=("vision", "ekf", "baseline", "koopman"),
                      help="skeleton estimate (default koopman; sets fusion.method)")
     run.add_argument("--imus", help="comma-separated IMUs the graph uses, e.g. r_shank,l_shank, or 'none' "
@@ -140,7 +140,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
-    from pipeline.run import BUILT, process_recording
+    from pipeline.run import process_recording
 
     overrides = list(args.set)
     if args.method:
@@ -149,7 +149,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         names = [] if args.imus.strip() == "none" else [s.strip() for s in args.imus.split(",") if s.strip()]
         overrides.append(f"fusion.imus=[{', '.join(names)}]")
     config = load_config(args.config, overrides)
-    result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage or BUILT[-1],
+    result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage or "outputs",
                                progress=sys.stderr.isatty())
     for stage, seconds in result.timings_s.items():
         print(f"{stage:<12} {seconds:7.2f} s")

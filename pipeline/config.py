@@ -516,6 +516,67 @@ class FusionConfig:
 
 
 @dataclass(frozen=True)
+class BatchConfig:
+    """`run_batch`: how a folder or session of recordings is processed (pipeline/batch.py). These apply to the
+    whole batch, never to one recording, and do not enter a recording's config hash (changing them redoes nothing)."""
+
+    workers: int = 0
+    """Local worker processes; 0: min(CPU count, 4). Not used with a dask scheduler."""
+    threads_per_worker: int = 0
+    """BLAS/OpenMP threads of each local worker process; 0: CPU count / workers (at least 1)."""
+    scheduler: str = ""
+    """Address of a dask.distributed scheduler (e.g. tcp://10.0.0.5:8786) to process the recordings on a
+    cluster; empty: a local process pool. Its workers must import koopgait and see INPUT and OUT at the same paths."""
+
+
+@dataclass(frozen=True)
+class OutputsConfig:
+    """Outputs stage: joint angles, gait events, clinical outcomes, exports, report (pipeline/outputs.py)."""
+
+    angle_lowpass_hz: float = 6.0
+    """Zero-phase 2nd-order Butterworth low-pass of the joint angles (Hz); 0 turns it off."""
+    contact_threshold: float = 0.5
+    """A foot is on the floor where its contact probability reaches this."""
+    min_phase_s: float = 0.1
+    """Contact and swing phases shorter than this are merged into their neighbours."""
+    smoothing_s: float = 0.25
+    """Moving-average window of the pelvis path, trunk lean and heading the outcomes read."""
+    walk_speed_min_m_s: float = 0.15
+    """The (smoothed) pelvis moves faster than this while walking."""
+    event_prominence_m: float = 0.1
+    """Kinematic gait events (no contacts): least prominence of the foot's fore-aft excursion about the
+    pelvis (Zeni et al. 2008: heel strike at its forward peak, toe-off at its rear peak)."""
+    crossing_window_s: float = 1.0
+    """Moving-average window of the progress along the course before the timed lines are crossed."""
+    sit_stand_source: typing.Literal["kinematics", "activity"] = "kinematics"
+    """Sit-to-stand timing from trunk lean and pelvis height (the same definition on estimate and truth),
+    or from the changes of the activity labels."""
+    transition_threshold: float = 0.05
+    """A sit-to-stand starts (ends) where trunk lean and pelvis height leave (reach) their level by this
+    fraction of the transition's excursion."""
+    min_sit_stand_m: float = 0.15
+    """The pelvis must rise at least this much from seated to standing for a sit-to-stand to count."""
+    max_transition_s: float = 4.0
+    """Longest sit-to-stand or stand-to-sit searched for around a pelvis-height crossing."""
+    turn_rate_deg_s: float = 45.0
+    """The body turns (TUG phases) where its smoothed direction of travel changes faster than this."""
+    max_step_time_s: float = 2.0
+    """Consecutive heel strikes further apart than this do not form a step."""
+    max_turn_deg: float = 20.0
+    """Steps whose stride turns more than this from the previous stride are not steady gait."""
+    bout_trim_steps: int = 2
+    """Heel strikes dropped at each end of a walking bout (acceleration, deceleration) outside a timed zone."""
+    export_units: typing.Literal["mm", "m"] = "mm"
+    """Units of joints.trc and joints.c3d."""
+    trc_axes: typing.Literal["opensim", "world"] = "opensim"
+    """joints.trc axes: opensim (X forward = world x, Y up = world z, Z = -world y) or world (z up)."""
+    report: bool = True
+    """Write report.html."""
+    report_dpi: int = 80
+    """Resolution of the report's figures."""
+
+
+@dataclass(frozen=True)
 class Config:
     """The whole tree; every run saves the resolved tree next to its outputs."""
 
@@ -523,6 +584,8 @@ class Config:
     perception: PerceptionConfig = field(default_factory=PerceptionConfig)
     learning: LearningConfig = field(default_factory=LearningConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
+    batch: BatchConfig = field(default_factory=BatchConfig)
+    outputs: OutputsConfig = field(default_factory=OutputsConfig)
 
 
 def _type_name(tp) -> str:

@@ -2,7 +2,7 @@
 
 Each stage reads the previous stage's artifact from `OUT/stages/` and writes its own, so a run can start
 or stop at any stage; every stage is timed, the resolved config is saved as `OUT/config.yaml` and the
-log as `OUT/run.log`. Stages that are not built yet are refused with a clear error.
+log as `OUT/run.log`.
 """
 
 from __future__ import annotations
@@ -13,13 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.config import Config, config_hash, config_yaml
-from pipeline.errors import InputError, NotImplementedStageError, atomic_file
+from pipeline.errors import InputError, atomic_file
 from pipeline.stages import STAGES, load_stage, save_stage
 
 log = logging.getLogger(__name__)
 
-BUILT = ("perception", "init", "graph")
-"""The stages this version can run; the others are planned (see the README)."""
 
 
 @dataclass(frozen=True)
@@ -37,12 +35,7 @@ def _stage_span(from_stage: str, to_stage: str) -> tuple[str, ...]:
     first, last = STAGES.index(from_stage), STAGES.index(to_stage)
     if first > last:
         raise InputError(None, f"--from {from_stage} comes after --to {to_stage}")
-    span = STAGES[first:last + 1]
-    missing = [s for s in span if s not in BUILT]
-    if missing:
-        raise NotImplementedStageError(f"stage {missing[0]} is not built yet (this version runs: "
-                                       f"{', '.join(BUILT)}); use --to {BUILT[-1]}")
-    return span
+    return STAGES[first:last + 1]
 
 
 def process_recording(recording_path: str | Path, out_dir: str | Path, config: Config,
@@ -65,7 +58,7 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
         start = time.perf_counter()
         recording = open_recording(recording_path)
         for stage in span:
-            {"perception": _run_perception, "init": _run_init, "graph": _run_graph}[stage](
+            {"perception": _run_perception, "init": _run_init, "graph": _run_graph, "outputs": _run_outputs}[stage](
                 recording, out, config, progress)
             timings[stage] = time.perf_counter() - start
             log.info("stage %s: %.2f s", stage, timings[stage])
@@ -126,6 +119,13 @@ def _run_graph(recording, out: Path, config: Config, progress: bool) -> None:
         header |= {"iterations": result.iterations, "final_error": result.final_error,
                    "converged": result.converged, "timings_s": result.timings_s}
     save_stage(out, "graph", arrays, config_hash(config.fusion), recording.meta.id, header)
+
+
+def _run_outputs(recording, out: Path, config: Config, progress: bool) -> None:
+    """joints.csv, angles.csv, events.csv, outcomes.json, joints.trc/.c3d and report.html."""
+    from pipeline.outputs import write_outputs
+
+    write_outputs(recording, out, config)
 
 
 @dataclass(frozen=True)

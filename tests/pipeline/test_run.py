@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.config import load_config
 from pipeline.evaluate import evaluate_estimate
-from pipeline.errors import InputError, NotImplementedStageError
+from pipeline.errors import InputError
 from pipeline.recording import load_recording
 from pipeline.run import load_perception, process_recording
 from pipeline.simulator.recorder import simulate_recording
@@ -93,10 +93,10 @@ def test_stages_of_another_recording_are_refused(perceived, tmp_path):
         process_recording(other, tmp_path, load_config(), from_stage="init", to_stage="init")
 
 
-def test_unbuilt_and_inconsistent_stage_spans_are_refused(recording, tmp_path):
+def test_inconsistent_stage_spans_are_refused(recording, tmp_path):
     config = load_config()
-    with pytest.raises(NotImplementedStageError, match="stage outputs is not built yet"):
-        process_recording(recording, tmp_path / "o", config, to_stage="outputs")
+    with pytest.raises(InputError, match="unknown stage 'report'"):
+        process_recording(recording, tmp_path / "o", config, to_stage="report")
     with pytest.raises(InputError, match="--from graph comes after --to perception"):
         process_recording(recording, tmp_path / "o", config, from_stage="graph", to_stage="perception")
 

@@ -1,0 +1,712 @@
+"""Clinical outcomes from a skeleton trajectory (DESIGN.md "Clinical outcomes").
+
+Everything here reads plain arrays, `t_s` (K,) and `joints_m` (K, 7, 3) in the world frame (z up), so the
+same functions score an estimate and the ground truth (`truth/joints.csv` + `truth/contacts.csv`).
+
+Definitions (the pelvis is the midpoint of the two hip joints):
+
+- Joint angles (degrees in angles.csv), sagittal: the sagittal plane is vertical and holds the body's
+  forward direction (`body_forward_xy`: direction of travel, knee bending directions and the hip axis
+  r_hip -> l_hip crossed with up, smoothed). Hip flexion: angle from the trunk's downward line
+  (sternum -> pelvis) to the thigh (hip -> knee), both projected onto that plane, positive with the
+  thigh in front, 0 with thigh and trunk aligned (about 90 seated upright). Knee flexion: angle between
+  the thigh and the shank (knee -> ankle), the knee being a hinge, 0 for a straight leg.
+- Gait events: heel strike where a foot's contact starts, toe-off where it ends (contact probabilities
+  thresholded, phases shorter than `min_phase_s` merged). Without contacts, from foot kinematics (Zeni
+  et al. 2008): heel strike at the ankle's forward-most and toe-off at its rear-most excursion about the
+  pelvis along the direction of travel, while walking.
+- Steps (GAITRite convention): a footprint is the ankle's median position over the first half of its
+  stance. Step time and length run from the opposite foot's previous heel strike; length is measured
+  along the line of progression, the current foot's stride (its previous footprint to this one). Step
+  width is the distance of the opposite footprint from that line. Stride = two steps of the same foot.
+  Cadence = 60 / mean step time. Only steady gait counts: the steps inside the timed zone of a 10MWT or
+  4MGS, else every walking bout without its first and last `bout_trim_steps` heel strikes and without
+  steps whose stride turns more than `max_turn_deg`.
+- 10MWT (4MGS): time over the middle 6 m (4 m) of the walk: first crossings of the timed lines by the
+  pelvis' progress along the course (course metadata from recording.yaml, else the longest walking bout,
+  its start as the start line); speed = distance / time.
+- Sit-to-stand (kinematics): each rise of the pelvis through the middle of its seated and standing
+  heights is one stand-up, each fall one sit-down. A transition starts where the first of trunk lean and
+  pelvis height leaves its level before the transition by `transition_threshold` of its excursion, and
+  ends where the last of them reaches its level after it likewise. Motion starts smoothly, so this
+  marks the start a little later (and the end a little earlier) than a label of "any motion" would;
+  it is the same definition on estimate and truth. With `sit_stand_source: activity` the changes of the
+  activity labels are used instead.
+- TUG: from the start of the first stand-up to the end of the last sit-down (seated again). Phases:
+  sit-to-stand (to the end of standing up), walk out (to the start of the turn farthest from the chair),
+  turn, walk back (to the start of the next turn, or to the start of sitting down), turn-and-sit (to
+  seated). A turn is where the pelvis' direction of travel turns faster than `turn_rate_deg_s`.
+- 5xSTS: from the start of the first stand-up to the end of the fifth stand-up (standing fully for the
+  fifth time); the clinical stopwatch convention that stops on standing after the fifth rise.
+
+`clinical_outcomes` returns a JSON-ready dict; an outcome that does not apply to the test is absent, one
+that applies but cannot be measured is absent and explained under "notes".
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.config import OutputsConfig
+from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents
+from pipeline.skeleton import SIDES
+
+log = logging.getLogger(__name__)
+
+ANGLE_NAMES = ("r_hip_flexion", "r_knee_flexion", "l_hip_flexion", "l_knee_flexion")
+"""Columns of `joint_angles`."""
+TIMED_ZONES_M = {"10mwt": (2.0, 8.0), "gait4m": (1.0, 5.0)}
+"""Timed zone (from, to) along the walk, from its start line, when recording.yaml has no course."""
+GAIT_TESTS = ("10mwt", "gait4m", "tug", "fga", "free")
+"""Tests whose outcomes include the spatio-temporal gait parameters."""
+STANDS_5XSTS = 5
+UP = np.array([0.0, 0.0, 1.0])
+_WALKING, _STANDING_UP, _SITTING_DOWN = (ACTIVITIES.index(a) for a in ("walking", "standing_up", "sitting_down"))
+
+
+# ----------------------------------------------------------------------------------------------------
+# Signals
+
+
+def _samples(t_s: np.ndarray, seconds: float) -> int:
+    """Number of samples spanning `seconds` at the median sample interval (at least 1)."""
+    dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 1.0
+    return max(int(round(seconds / dt)), 1)
+
+
+def fill_nan(x: np.ndarray) -> np.ndarray:
+    """Columns of x (K, ...) with NaN gaps linearly interpolated over the sample index (ends held)."""
+    x = np.array(x, dtype=float)
+    flat = x.reshape(len(x), -1)
+    k = np.arange(len(x))
+    for c in range(flat.shape[1]):
+        ok = np.isfinite(flat[:, c])
+        if ok.any() and not ok.all():
+            flat[:, c] = np.interp(k, k[ok], flat[ok, c])
+    return flat.reshape(x.shape)
+
+
+def _smooth(x: np.ndarray, size: int) -> np.ndarray:
+    """Centred moving average along axis 0 (edges held), NaN gaps interpolated first."""
+    from scipy.ndimage import uniform_filter1d
+
+    return uniform_filter1d(fill_nan(x), size=max(size, 1), axis=0, mode="nearest")
+
+
+def pelvis_m(joints_m: np.ndarray) -> np.ndarray:
+    """Midpoint of the hip joints (K, 3)."""
+    return 0.5 * (joints_m[:, 1] + joints_m[:, 4])
+
+
+def trunk_lean_rad(joints_m: np.ndarray) -> np.ndarray:
+    """Angle of the trunk (pelvis -> sternum) from the vertical (K,), radians."""
+    trunk = joints_m[:, 0] - pelvis_m(joints_m)
+    return np.arctan2(np.linalg.norm(trunk[:, :2], axis=-1), trunk[:, 2])
+
+
+def forward_xy(joints_m: np.ndarray) -> np.ndarray:
+    """Unit horizontal forward direction of the pelvis (K, 2): hip axis (right -> left) crossed with up."""
+    lateral = joints_m[:, 4] - joints_m[:, 1]
+    forward = np.stack([lateral[:, 1], -lateral[:, 0]], -1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return forward / np.linalg.norm(forward, axis=-1, keepdims=True)
+
+
+def _signed_angle(a: np.ndarray, b: np.ndarray, axis: np.ndarray) -> np.ndarray:
+    """Angle (K,) from a to b (K, 3) about axis (K, 3) (unit), after projecting both onto its plane."""
+    a = a - np.sum(a * axis, -1, keepdims=True) * axis
+    b = b - np.sum(b * axis, -1, keepdims=True) * axis
+    return np.arctan2(np.sum(np.cross(a, b) * axis, -1), np.sum(a * b, -1))
+
+
+def body_forward_xy(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig = OutputsConfig()) -> np.ndarray:
+    """Unit horizontal forward direction of the body (K, 2), robust to a poorly seen hip axis.
+
+    The smoothed sum of: the direction of travel (unit, while walking), each knee's bending direction
+    (horizontal part of (thigh x shank) x up for unit thigh and shank: as long as sin of the knee angle),
+    and 0.25 x the hip axis crossed with up (seen from the side, the hip axis lies along the noisy depth).
+    """
+    joints_m = fill_nan(joints_m)
+    cue = 0.25 * np.nan_to_num(forward_xy(joints_m))
+    for hip, knee, foot in (SIDES["r"], SIDES["l"]):
+        thigh, shank = joints_m[:, knee] - joints_m[:, hip], joints_m[:, foot] - joints_m[:, knee]
+        normal = np.cross(thigh, shank) / (np.linalg.norm(thigh, axis=-1) * np.linalg.norm(shank, axis=-1))[:, None]
+        cue += np.nan_to_num(np.cross(normal, UP)[:, :2])
+    walking, velocity = _walking_mask(t_s, joints_m, config)
+    speed = np.linalg.norm(velocity, axis=-1, keepdims=True)
+    cue += np.where(walking[:, None], velocity / np.maximum(speed, 1e-9), 0.0)
+    forward = _smooth(cue, _samples(t_s, 2 * config.smoothing_s))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return forward / np.linalg.norm(forward, axis=-1, keepdims=True)
+
+
+def joint_angles(t_s: np.ndarray, joints_m: np.ndarray, lowpass_hz: float = 0.0,
+                 config: OutputsConfig = OutputsConfig()) -> np.ndarray:
+    """Sagittal hip and knee flexion (K, 4) in ANGLE_NAMES order, radians (module docstring for the
+    definitions); zero-phase 2nd-order Butterworth low-pass at `lowpass_hz` where > 0 and below Nyquist."""
+    joints_m = np.asarray(joints_m, dtype=float)
+    forward = body_forward_xy(t_s, joints_m, config)
+    right = np.stack([forward[:, 1], -forward[:, 0], np.zeros(len(forward))], -1)  # forward x up
+    trunk_down = pelvis_m(joints_m) - joints_m[:, 0]
+    columns = []
+    for hip, knee, foot in (SIDES["r"], SIDES["l"]):
+        thigh = joints_m[:, knee] - joints_m[:, hip]
+        shank = joints_m[:, foot] - joints_m[:, knee]
+        columns.append(_signed_angle(trunk_down, thigh, right))
+        cos = np.sum(thigh * shank, -1) / (np.linalg.norm(thigh, axis=-1) * np.linalg.norm(shank, axis=-1))
+        columns.append(np.arccos(np.clip(cos, -1.0, 1.0)))
+    return _lowpass(t_s, np.stack(columns, -1), lowpass_hz)
+
+
+def _lowpass(t_s: np.ndarray, x: np.ndarray, cutoff_hz: float) -> np.ndarray:
+    """Zero-phase Butterworth (order 2) along axis 0; NaN samples stay NaN; off when cutoff_hz <= 0."""
+    from scipy.signal import butter, filtfilt
+
+    if cutoff_hz <= 0 or len(t_s) < 16:
+        return x
+    rate_hz = 1.0 / float(np.median(np.diff(t_s)))
+    if cutoff_hz >= 0.5 * rate_hz:
+        log.warning("angle low-pass %.1f Hz is not below the Nyquist rate of %.1f Hz samples; not filtered",
+                    cutoff_hz, rate_hz)
+        return x
+    b, a = butter(2, cutoff_hz / (0.5 * rate_hz))
+    missing = ~np.isfinite(x)
+    if missing.all():
+        return x
+    filtered = filtfilt(b, a, fill_nan(x), axis=0)
+    filtered[missing] = np.nan
+    return filtered
+
+
+# ----------------------------------------------------------------------------------------------------
+# Gait events
+
+
+def _runs(mask: np.ndarray) -> np.ndarray:
+    """(R, 2) [start, stop) of the runs of True in a bool vector."""
+    padded = np.concatenate([[False], mask, [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return edges.reshape(-1, 2)
+
+
+def _merge_short_phases(on: np.ndarray, t_s: np.ndarray, min_s: float) -> np.ndarray:
+    """Flip interior runs (of either value) shorter than min_s, shortest first, until none is left."""
+    on = on.copy()
+    while True:
+        change = np.flatnonzero(on[1:] != on[:-1]) + 1
+        bounds = np.concatenate([[0], change, [len(on)]])
+        if len(bounds) <= 3:
+            return on
+        starts, stops = bounds[1:-2], bounds[2:-1]  # interior runs only
+        length = t_s[stops - 1] - t_s[starts - 1]
+        shortest = int(np.argmin(length))
+        if length[shortest] >= min_s:
+            return on
+        on[starts[shortest]:stops[shortest]] = ~on[starts[shortest]]
+
+
+def _event_record(times: list[np.ndarray], feet: list[np.ndarray], kinds: list[np.ndarray]) -> GaitEvents:
+    t = np.concatenate(times) if times else np.zeros(0)
+    foot = np.concatenate(feet) if feet else np.zeros(0, "<U1")
+    kind = np.concatenate(kinds) if kinds else np.zeros(0, "<U11")
+    order = np.lexsort((kind, t))
+    return GaitEvents(t[order], foot[order].astype("<U1"), kind[order].astype("<U11"))
+
+
+def events_from_contacts(t_s: np.ndarray, contact: np.ndarray, threshold: float = 0.5,
+                         min_phase_s: float = 0.1) -> GaitEvents:
+    """Heel strikes (contact starts) and toe-offs (contact ends) from contact flags or probabilities.
+
+    contact: (K, 2) right, left, bool or P(contact) at t_s (K,). Each edge is placed where the
+    probability crosses `threshold`, linearly interpolated between the two samples (the midpoint for
+    flags); phases shorter than `min_phase_s` are merged into their neighbours first.
+    """
+    t_s = np.asarray(t_s, dtype=float)
+    p = fill_nan(np.asarray(contact, dtype=float))
+    times, feet, kinds = [], [], []
+    for f, foot in enumerate(FEET):
+        on = _merge_short_phases(p[:, f] >= threshold, t_s, min_phase_s)
+        k = np.flatnonzero(on[1:] != on[:-1])
+        p0, p1 = p[k, f], p[k + 1, f]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.where(np.abs(p1 - p0) > 1e-12, (threshold - p0) / (p1 - p0), 0.5)
+        w = np.where((w >= 0) & (w <= 1), w, 0.5)
+        if np.all((p[:, f] == 0) | (p[:, f] == 1)):
+            w = np.full(len(k), 0.5)
+        times.append(t_s[k] + w * (t_s[k + 1] - t_s[k]))
+        feet.append(np.full(len(k), foot))
+        kinds.append(np.where(on[k + 1], "heel_strike", "toe_off"))
+    return _event_record(times, feet, kinds)
+
+
+def _walking_mask(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Where the smoothed pelvis moves faster than walk_speed_min_m_s (K,), and its velocity (K, 2)."""
+    pelvis = _smooth(pelvis_m(joints_m)[:, :2], _samples(t_s, config.smoothing_s))
+    velocity = np.gradient(pelvis, t_s, axis=0)
+    return np.linalg.norm(velocity, axis=-1) > config.walk_speed_min_m_s, velocity
+
+
+def events_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig = OutputsConfig()
+                           ) -> GaitEvents:
+    """Heel strikes and toe-offs from foot kinematics alone (Zeni et al. 2008), while walking.
+
+    Heel strike at a forward peak, toe-off at a rear peak of the ankle's position relative to the pelvis
+    along the direction of travel (peaks of prominence >= event_prominence_m, >= 0.3 s apart).
+    """
+    from scipy.signal import find_peaks
+
+    t_s = np.asarray(t_s, dtype=float)
+    joints_m = fill_nan(joints_m)
+    walking, velocity = _walking_mask(t_s, joints_m, config)
+    direction = _smooth(velocity, _samples(t_s, 2 * config.smoothing_s))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    pelvis = pelvis_m(joints_m)[:, :2]
+    distance = _samples(t_s, 0.3)
+    times, feet, kinds = [], [], []
+    for foot, (_, _, ankle) in zip(FEET, (SIDES["r"], SIDES["l"])):
+        rel = np.sum((joints_m[:, ankle, :2] - pelvis) * direction, -1)
+        rel = np.where(np.isfinite(rel), rel, 0.0)
+        for sign, kind in ((1.0, "heel_strike"), (-1.0, "toe_off")):
+            peaks, _ = find_peaks(sign * rel, prominence=config.event_prominence_m, distance=distance)
+            peaks = peaks[walking[peaks]]
+            times.append(t_s[peaks])
+            feet.append(np.full(len(peaks), foot))
+            kinds.append(np.full(len(peaks), kind))
+    return _event_record(times, feet, kinds)
+
+
+def contacts_at(t_s: np.ndarray, contact: np.ndarray | Contacts) -> np.ndarray:
+    """Contact flags or probabilities (K, 2) at t_s from an array on t_s or a Contacts record."""
+    if isinstance(contact, Contacts):
+        flags = contact.contact.astype(float)
+        if len(contact.t_s) == len(t_s) and np.allclose(contact.t_s, t_s):
+            return flags
+        return np.stack([np.interp(t_s, contact.t_s, flags[:, f]) for f in range(2)], -1)
+    contact = np.asarray(contact, dtype=float)
+    if contact.shape != (len(t_s), 2):
+        raise ValueError(f"contact {contact.shape}; expected ({len(t_s)}, 2) at the keyframes")
+    return contact
+
+
+def gait_events(t_s: np.ndarray, joints_m: np.ndarray, contact: np.ndarray | Contacts | None = None,
+                config: OutputsConfig = OutputsConfig()) -> tuple[GaitEvents, str]:
+    """Gait events from contacts when given, else from kinematics; returns them and their source."""
+    if contact is not None:
+        return events_from_contacts(t_s, contacts_at(t_s, contact), config.contact_threshold,
+                                    config.min_phase_s), "contacts"
+    return events_from_kinematics(t_s, joints_m, config), "kinematics"
+
+
+# ----------------------------------------------------------------------------------------------------
+# Steps
+
+
+@dataclass(frozen=True)
+class Steps:
+    """Heel strikes in time order with their footprints, and the step/stride quantities ending at each."""
+
+    t_s: np.ndarray
+    """(S,) heel-strike times."""
+    foot: np.ndarray
+    """(S,) 'r' or 'l'."""
+    footprint_m: np.ndarray
+    """(S, 2) horizontal footprint position."""
+    step_time_s: np.ndarray
+    """(S,) from the opposite foot's previous heel strike; NaN where that is no step."""
+    step_length_m: np.ndarray
+    """(S,) along the line of progression (the current foot's stride); NaN without a stride."""
+    step_width_m: np.ndarray
+    """(S,) of the opposite footprint from the line of progression."""
+    stride_time_s: np.ndarray
+    stride_length_m: np.ndarray
+    turn_rad: np.ndarray
+    """(S,) change of the stride direction from the previous heel strike's stride."""
+
+
+def steps_from_events(t_s: np.ndarray, joints_m: np.ndarray, events: GaitEvents, max_step_time_s: float = 2.0
+                      ) -> Steps:
+    """Footprints and GAITRite step/stride parameters at every heel strike (module docstring)."""
+    t_s = np.asarray(t_s, dtype=float)
+    hs = np.flatnonzero(events.kind == "heel_strike")
+    t_hs, foot = events.t_s[hs], events.foot[hs]
+    prints = np.full((len(hs), 2), np.nan)
+    for i, (t0, f) in enumerate(zip(t_hs, foot)):
+        later = (events.foot == f) & (events.kind == "toe_off") & (events.t_s > t0)
+        t_to = events.t_s[later][0] if later.any() else t0 + 0.4
+        ankle = SIDES[f][2]
+        window = (t_s >= t0) & (t_s <= t0 + 0.5 * min(t_to - t0, max_step_time_s))
+        if not window.any():
+            window = np.arange(len(t_s)) == min(np.searchsorted(t_s, t0), len(t_s) - 1)
+        prints[i] = np.nanmedian(joints_m[window, ankle, :2], axis=0) if np.isfinite(
+            joints_m[window, ankle, :2]).any() else np.nan
+    n = len(hs)
+    nan = np.full(n, np.nan)
+    step_time, step_len, width, stride_time, stride_len, turn = (nan.copy() for _ in range(6))
+    if n >= 2:
+        dt = np.diff(t_hs)
+        ok = (foot[1:] != foot[:-1]) & (dt <= max_step_time_s)
+        step_time[1:] = np.where(ok, dt, np.nan)
+    if n >= 3:
+        stride_ok = np.isfinite(step_time[2:]) & np.isfinite(step_time[1:-1])
+        stride = prints[2:] - prints[:-2]
+        length = np.linalg.norm(stride, axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = stride / length[:, None]
+        step = prints[2:] - prints[1:-1]
+        back = prints[1:-1] - prints[:-2]
+        step_len[2:] = np.where(stride_ok, np.sum(step * u, -1), np.nan)
+        width[2:] = np.where(stride_ok, np.abs(u[:, 0] * back[:, 1] - u[:, 1] * back[:, 0]), np.nan)
+        stride_time[2:] = np.where(stride_ok, t_hs[2:] - t_hs[:-2], np.nan)
+        stride_len[2:] = np.where(stride_ok, length, np.nan)
+        angle = np.arctan2(u[:, 1], u[:, 0])
+        turn[3:] = np.abs((np.diff(angle) + np.pi) % (2 * np.pi) - np.pi)
+        turn[3:] = np.where(stride_ok[1:] & stride_ok[:-1], turn[3:], np.nan)
+    return Steps(t_hs, foot, prints, step_time, step_len, width, stride_time, stride_len, turn)
+
+
+def _steady(steps: Steps, window: tuple[float, float] | None, config: OutputsConfig) -> np.ndarray:
+    """Which heel strikes (S,) end a steady step: inside the timed window, or inside a walking bout
+    without its first and last bout_trim_steps and without turning strides."""
+    if window is not None:
+        lo, hi = window
+        prev = np.concatenate([[np.nan], steps.t_s[:-1]])
+        return (steps.t_s <= hi) & (prev >= lo) & np.isfinite(steps.step_time_s)
+    keep = np.zeros(len(steps.t_s), bool)
+    for start, stop in _runs(np.isfinite(steps.step_time_s)):
+        first, last = start - 1, stop - 1  # heel-strike indices of the bout
+        lo, hi = first + config.bout_trim_steps, last - config.bout_trim_steps
+        if hi > lo:
+            keep[lo + 1:hi + 1] = True
+    turning = np.nan_to_num(steps.turn_rad, nan=0.0) > np.deg2rad(config.max_turn_deg)
+    return keep & ~turning
+
+
+def _summary(values: np.ndarray, unit: str, foot: np.ndarray | None = None, digits: int = 4) -> dict | None:
+    ok = np.isfinite(values)
+    if not ok.any():
+        return None
+    out = {"value": round(float(np.mean(values[ok])), digits), "unit": unit,
+           "sd": round(float(np.std(values[ok])), digits), "n": int(ok.sum())}
+    if foot is not None:
+        for f, side in (("r", "right"), ("l", "left")):
+            sel = ok & (foot == f)
+            if sel.any():
+                out[side] = round(float(np.mean(values[sel])), digits)
+    return out
+
+
+def gait_parameters(t_s: np.ndarray, steps: Steps, window: tuple[float, float] | None,
+                    config: OutputsConfig = OutputsConfig()) -> dict:
+    """Cadence (steps/min), step and stride time (s) and length (m), step width (m) over steady steps;
+    each with mean ("value"), sd, n, the heel-strike times and the keyframes used."""
+    keep = _steady(steps, window, config)
+    if keep.sum() < 2:
+        return {}
+    times = steps.t_s[keep]
+    first = steps.t_s[np.flatnonzero(keep)[0] - 1]
+    used = {"t_start_s": round(float(first), 4), "t_end_s": round(float(times[-1]), 4),
+            "frames": [int(np.searchsorted(t_s, first)), int(min(np.searchsorted(t_s, times[-1]), len(t_s) - 1))]}
+    foot = steps.foot[keep]
+    step_time = steps.step_time_s[keep]
+    out = {"cadence": {"value": round(60.0 / float(np.mean(step_time)), 3), "unit": "steps/min",
+                       "n": int(len(step_time))}}
+    for name, values, unit in (("step_time", step_time, "s"), ("step_length", steps.step_length_m[keep], "m"),
+                               ("stride_time", steps.stride_time_s[keep], "s"),
+                               ("stride_length", steps.stride_length_m[keep], "m"),
+                               ("step_width", steps.step_width_m[keep], "m")):
+        summary = _summary(values, unit, foot)
+        if summary is not None:
+            out[name] = summary
+    for entry in out.values():
+        entry.update(used)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Timed walk
+
+
+def _course_line(test: str, course: dict, t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray,
+                 config: OutputsConfig, notes: list[str]) -> tuple[np.ndarray, np.ndarray, tuple[float, float], str]:
+    """Start point (2,), unit direction (2,), timed zone (m from the start) and where they came from."""
+    keys = ("start_xy_m", "direction_deg", "timed_from_m", "timed_to_m")
+    if all(k in course for k in keys):
+        angle = np.deg2rad(float(course["direction_deg"]))
+        return (np.asarray(course["start_xy_m"], dtype=float), np.array([np.cos(angle), np.sin(angle)]),
+                (float(course["timed_from_m"]), float(course["timed_to_m"])), "recording course")
+    moving, _ = _walking_mask(t_s, joints_m, config)
+    runs = _runs(moving)
+    if not len(runs):
+        raise _Absent("no walking found (the pelvis never moves faster than "
+                      f"{config.walk_speed_min_m_s} m/s)")
+    start, stop = runs[np.argmax(runs[:, 1] - runs[:, 0])]
+    labelled = activity[start:stop]
+    if np.any(labelled >= 0) and np.mean(labelled[labelled >= 0] == _WALKING) < 0.5:
+        notes.append("the longest walking bout is mostly not labelled walking")
+    pelvis = fill_nan(pelvis_m(joints_m)[:, :2])
+    a, b = pelvis[max(start - 1, 0)], pelvis[stop - 1]
+    direction = (b - a) / max(np.linalg.norm(b - a), 1e-9)
+    return a, direction, TIMED_ZONES_M[test], "detected walk (start of the longest walking bout)"
+
+
+class _Absent(Exception):
+    """An applicable outcome that cannot be measured on this trajectory; the text goes to "notes"."""
+
+
+def _first_crossing(t_s: np.ndarray, x: np.ndarray, level: float, after: int = 0) -> tuple[float, int] | None:
+    """Time of the first upward crossing of `level` by x at or after sample `after` (interpolated)."""
+    above = np.flatnonzero(x[after:] >= level)
+    if not len(above):
+        return None
+    k = after + int(above[0])
+    if k == 0:
+        return float(t_s[0]), 0
+    w = (level - x[k - 1]) / (x[k] - x[k - 1])
+    return float(t_s[k - 1] + w * (t_s[k] - t_s[k - 1])), k
+
+
+def timed_walk(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray, test: str, course: dict,
+               config: OutputsConfig = OutputsConfig(), notes: list[str] | None = None) -> dict:
+    """Gait speed over the timed zone of a 10MWT / 4MGS: time (s) between the pelvis' first crossings of
+    the two timed lines (progress along the course averaged over crossing_window_s), speed (m/s)."""
+    notes = [] if notes is None else notes
+    start, direction, (lo, hi), source = _course_line(test, course, t_s, joints_m, activity, config, notes)
+    progress = (fill_nan(pelvis_m(joints_m)[:, :2]) - start) @ direction
+    progress = _smooth(progress, _samples(t_s, config.crossing_window_s))
+    enter = _first_crossing(t_s, progress, lo)
+    leave = None if enter is None else _first_crossing(t_s, progress, hi, enter[1])
+    if leave is None:
+        raise _Absent(f"the pelvis does not cross the timed zone {lo:g}-{hi:g} m (it reaches "
+                      f"{np.nanmax(progress):.2f} m along the course)")
+    time_s = leave[0] - enter[0]
+    return {"value": round((hi - lo) / time_s, 4), "unit": "m/s", "time_s": round(time_s, 4),
+            "distance_m": hi - lo, "zone_m": [lo, hi], "t_start_s": round(enter[0], 4),
+            "t_end_s": round(leave[0], 4), "frames": [enter[1], leave[1]], "course": source}
+
+
+# ----------------------------------------------------------------------------------------------------
+# Sit-to-stand
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One stand-up or sit-down."""
+
+    kind: str
+    """'stand_up' or 'sit_down'."""
+    t_start_s: float
+    t_end_s: float
+    k_start: int
+    k_end: int
+
+    def as_dict(self) -> dict:
+        return {"t_start_s": round(self.t_start_s, 4), "t_end_s": round(self.t_end_s, 4),
+                "frames": [self.k_start, self.k_end]}
+
+
+def _transitions_from_activity(t_s: np.ndarray, activity: np.ndarray) -> list[Transition]:
+    out = []
+    for code, kind in ((_STANDING_UP, "stand_up"), (_SITTING_DOWN, "sit_down")):
+        for start, stop in _runs(activity == code):
+            end = min(stop, len(t_s) - 1)
+            out.append(Transition(kind, float(t_s[start]), float(t_s[end]), int(start), int(end)))
+    return sorted(out, key=lambda tr: tr.t_start_s)
+
+
+def _last_within(x: np.ndarray, lo: int, hi: int, level: float, below: bool) -> int:
+    """Last index in [lo, hi] where x is at or below (above) level; lo if none."""
+    hit = np.flatnonzero(x[lo:hi + 1] <= level if below else x[lo:hi + 1] >= level)
+    return lo + int(hit[-1]) if len(hit) else lo
+
+
+def _first_within(x: np.ndarray, lo: int, hi: int, level: float, below: bool) -> int:
+    """First index in [lo, hi] where x is at or below (above) level; hi if none."""
+    hit = np.flatnonzero(x[lo:hi + 1] <= level if below else x[lo:hi + 1] >= level)
+    return lo + int(hit[0]) if len(hit) else hi
+
+
+def _transitions_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig
+                                 ) -> list[Transition]:
+    """Stand-ups and sit-downs from pelvis height and trunk lean (module docstring)."""
+    size = _samples(t_s, config.smoothing_s)
+    height = _smooth(pelvis_m(joints_m)[:, 2], size)
+    lean = _smooth(trunk_lean_rad(joints_m), size)
+    low, high = np.percentile(height, [5, 95])
+    if high - low < config.min_sit_stand_m:
+        return []
+    mid, band = 0.5 * (low + high), 0.1 * (high - low)
+    # standing, with hysteresis: inside the band the previous state holds (forward fill)
+    known = np.where(height > mid + band, 1, np.where(height < mid - band, 0, -1))
+    known[0] = known[0] if known[0] >= 0 else int(height[0] > mid)
+    last = np.maximum.accumulate(np.where(known >= 0, np.arange(len(known)), 0))
+    state = known[last].astype(bool)
+    crossings = np.flatnonzero(state[1:] != state[:-1]) + 1
+    reach = _samples(t_s, config.max_transition_s)
+    f = config.transition_threshold
+    out = []
+    for i, c in enumerate(crossings):
+        rising = bool(state[c])
+        lo = (crossings[i - 1] + c) // 2 if i > 0 else max(c - reach, 0)
+        hi = (c + crossings[i + 1]) // 2 if i + 1 < len(crossings) else min(c + reach, len(t_s) - 1)
+        # the trunk's flexion peak: before the rise of a stand-up, after the fall of a sit-down
+        peak = (lo + int(np.argmax(lean[lo:c + 1]))) if rising else (c + int(np.argmax(lean[c:hi + 1])))
+        # levels before and after: medians of the window's settled ends
+        before, after = np.median(lean[lo:lo + size]), np.median(lean[max(hi + 1 - size, 0):hi + 1])
+        lean_start = _last_within(lean, lo, peak, before + f * (lean[peak] - before), below=True)
+        lean_end = _first_within(lean, peak, hi, after + f * (lean[peak] - after), below=True)
+        h_lo, h_hi = np.percentile(height[lo:hi + 1], [2, 98])
+        h_thr = f * (h_hi - h_lo)
+        if rising:
+            h_start = _last_within(height, lo, c, h_lo + h_thr, below=True)
+            h_end = _first_within(height, c, hi, h_hi - h_thr, below=False)
+        else:
+            h_start = _last_within(height, lo, c, h_hi - h_thr, below=False)
+            h_end = _first_within(height, c, hi, h_lo + h_thr, below=True)
+        k0, k1 = int(min(lean_start, h_start)), int(max(lean_end, h_end))
+        out.append(Transition("stand_up" if rising else "sit_down", float(t_s[k0]), float(t_s[k1]), k0, k1))
+    return out
+
+
+def sit_stand_transitions(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray | None,
+                          config: OutputsConfig = OutputsConfig()) -> tuple[list[Transition], str]:
+    """Stand-ups and sit-downs in time order, and their source ('kinematics' or 'activity labels')."""
+    if config.sit_stand_source == "activity":
+        if activity is not None and np.any(np.isin(activity, (_STANDING_UP, _SITTING_DOWN))):
+            return _transitions_from_activity(t_s, np.asarray(activity)), "activity labels"
+        log.warning("no standing_up/sitting_down labels; sit-to-stand timing from kinematics")
+    return _transitions_from_kinematics(t_s, fill_nan(joints_m), config), "kinematics"
+
+
+def five_times_sit_to_stand(t_s: np.ndarray, transitions: list[Transition]) -> dict:
+    """Start of the first stand-up to the end of the fifth (s), with every stand-up used."""
+    stands = [tr for tr in transitions if tr.kind == "stand_up"]
+    if len(stands) < STANDS_5XSTS:
+        raise _Absent(f"{len(stands)} stand-ups found; the 5xSTS needs {STANDS_5XSTS}")
+    first, fifth = stands[0], stands[STANDS_5XSTS - 1]
+    return {"value": round(fifth.t_end_s - first.t_start_s, 4), "unit": "s",
+            "t_start_s": round(first.t_start_s, 4), "t_end_s": round(fifth.t_end_s, 4),
+            "frames": [first.k_start, fifth.k_end], "stands": [s.as_dict() for s in stands[:STANDS_5XSTS]],
+            "convention": "start of the first stand-up to the end of the fifth (standing fully)"}
+
+
+def travel_heading_rad(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig = OutputsConfig()
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Unwrapped direction of travel of the smoothed pelvis (K,), radians, held where it stands, and
+    where it walks (K,) bool. (The hip axis is a poor heading seen from the side: it lies along depth.)"""
+    walking, velocity = _walking_mask(t_s, joints_m, config)
+    velocity = _smooth(velocity, _samples(t_s, 2 * config.smoothing_s))
+    heading = np.where(walking, np.arctan2(velocity[:, 1], velocity[:, 0]), np.nan)
+    if not walking.any():
+        return np.zeros(len(t_s)), walking
+    k = np.flatnonzero(walking)
+    unwrapped = np.unwrap(heading[k])
+    return np.interp(np.arange(len(t_s)), k, unwrapped), walking
+
+
+def _turns(t_s: np.ndarray, joints_m: np.ndarray, lo: int, hi: int, config: OutputsConfig) -> np.ndarray:
+    """(T, 2) [start, stop) keyframes in [lo, hi) where the direction of travel turns faster than
+    turn_rate_deg_s, gaps shorter than 0.5 s closed, turns shorter than 0.2 s dropped."""
+    heading, walking = travel_heading_rad(t_s, joints_m, config)
+    rate = np.gradient(heading, t_s)
+    turning = walking & (np.abs(rate) > np.deg2rad(config.turn_rate_deg_s))
+    turning[:lo], turning[hi:] = False, False
+    gap = _samples(t_s, 0.5)
+    runs = _runs(turning)
+    for a, b in zip(runs[:-1], runs[1:]):
+        if b[0] - a[1] < gap:
+            turning[a[1]:b[0]] = True
+    runs = _runs(turning)
+    return runs[(t_s[np.minimum(runs[:, 1], len(t_s) - 1)] - t_s[runs[:, 0]]) >= 0.2] if len(runs) else runs
+
+
+def timed_up_and_go(t_s: np.ndarray, joints_m: np.ndarray, transitions: list[Transition],
+                    config: OutputsConfig = OutputsConfig()) -> dict:
+    """TUG time (s) from the first stand-up's start to the last sit-down's end, and its five phases."""
+    ups = [tr for tr in transitions if tr.kind == "stand_up"]
+    downs = [tr for tr in transitions if tr.kind == "sit_down"]
+    if not ups or not downs or downs[-1].t_start_s <= ups[0].t_end_s:
+        raise _Absent(f"needs a stand-up followed by a sit-down; found {len(ups)} stand-ups and "
+                      f"{len(downs)} sit-downs")
+    up, down = ups[0], downs[-1]
+    out = {"value": round(down.t_end_s - up.t_start_s, 4), "unit": "s", "t_start_s": round(up.t_start_s, 4),
+           "t_end_s": round(down.t_end_s, 4), "frames": [up.k_start, down.k_end]}
+    pelvis = fill_nan(pelvis_m(joints_m)[:, :2])
+    chair = pelvis[up.k_start]
+    turns = _turns(t_s, fill_nan(joints_m), up.k_end, down.k_start, config)
+    if len(turns):
+        distance = np.linalg.norm(pelvis - chair, axis=-1)
+        far = int(np.argmax([distance[a:b].max() for a, b in turns]))
+        turn = turns[far]
+        later = turns[far + 1:]
+        k_back = int(later[0, 0]) if len(later) else down.k_start
+        bounds = [up.k_start, up.k_end, int(turn[0]), int(min(turn[1], len(t_s) - 1)), k_back, down.k_end]
+        names = ("sit_to_stand", "walk_out", "turn", "walk_back", "turn_and_sit")
+        out["phases"] = {name: {"value": round(float(t_s[b] - t_s[a]), 4), "unit": "s",
+                                "t_start_s": round(float(t_s[a]), 4), "t_end_s": round(float(t_s[b]), 4),
+                                "frames": [a, b]}
+                         for name, a, b in zip(names, bounds[:-1], bounds[1:])}
+    else:
+        out["phases_note"] = "no turn found between standing up and sitting down"
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# All outcomes
+
+
+def clinical_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray | None, test: str,
+                      course: dict | None = None, contact: np.ndarray | Contacts | None = None,
+                      config: OutputsConfig = OutputsConfig()) -> dict:
+    """The clinical outcomes of one recording of `test` (DESIGN.md), as a JSON-ready dict.
+
+    t_s (K,), joints_m (K, 7, 3) world frame z up, activity (K,) codes into ACTIVITIES (-1 unknown) or
+    None, course: recording.yaml's course (may be empty), contact: (K, 2) P(contact) / flags on t_s or a
+    Contacts record, None to use foot kinematics. Keys present only where the outcome applies to the test:
+    gait_speed (10mwt, gait4m), tug_time (tug), five_times_sit_to_stand_time (5xsts), and the gait
+    parameters cadence, step_time, step_length, stride_time, stride_length, step_width (walking tests);
+    each a dict with "value", "unit" and the times ("t_start_s", "t_end_s") and keyframes ("frames") it
+    used. Also: "test", "events" (source and counts) and "notes" (why an applicable outcome is absent).
+    """
+    t_s = np.asarray(t_s, dtype=float)
+    joints_m = np.asarray(joints_m, dtype=float)
+    if joints_m.shape != (len(t_s), 7, 3) or len(t_s) < 2:
+        raise ValueError(f"joints_m {joints_m.shape} with {len(t_s)} times; expected (K, 7, 3), K >= 2")
+    activity = np.full(len(t_s), -1) if activity is None else np.asarray(activity)
+    course = course or {}
+    notes: list[str] = []
+    out: dict = {"test": test}
+    window = None
+    if test in TIMED_ZONES_M:
+        try:
+            out["gait_speed"] = timed_walk(t_s, joints_m, activity, test, course, config, notes)
+            window = (out["gait_speed"]["t_start_s"], out["gait_speed"]["t_end_s"])
+        except _Absent as exc:
+            notes.append(f"gait_speed: {exc}")
+    if test in ("tug", "5xsts"):
+        transitions, source = sit_stand_transitions(t_s, joints_m, activity, config)
+        try:
+            if test == "tug":
+                out["tug_time"] = timed_up_and_go(t_s, joints_m, transitions, config)
+                out["tug_time"]["source"] = source
+            else:
+                out["five_times_sit_to_stand_time"] = five_times_sit_to_stand(t_s, transitions)
+                out["five_times_sit_to_stand_time"]["source"] = source
+        except _Absent as exc:
+            notes.append(f"{'tug_time' if test == 'tug' else 'five_times_sit_to_stand_time'}: {exc}")
+    if test in GAIT_TESTS:
+        events, source = gait_events(t_s, joints_m, contact, config)
+        steps = steps_from_events(t_s, joints_m, events, config.max_step_time_s)
+        params = gait_parameters(t_s, steps, window, config)
+        if not params:
+            notes.append("gait parameters: fewer than 2 steady steps")
+        out.update(params)
+        out["events"] = {"source": source, "heel_strikes": int(np.sum(events.kind == "heel_strike")),
+                         "toe_offs": int(np.sum(events.kind == "toe_off"))}
+    out["notes"] = notes
+    for note in notes:
+        log.warning("%s: %s", test, note)
+    return out

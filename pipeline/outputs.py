@@ -1,0 +1,140 @@
+"""The outputs stage (DESIGN.md "Stages", 4): joints, joint angles, gait events, clinical outcomes,
+exports and the report, from the graph stage's artifact (and the init stage's contacts and sigmas).
+
+Every file is rendered in memory first and only then written, each through `atomic_file`: a failure
+while computing leaves the folder as it was, and a crash while writing never leaves half a file. Output
+files of an earlier run that this run does not write (the report switched off, no sigma) are removed.
+
+    OUT/joints.csv       motion CSV (t_s, {joint}_{x,y,z}, activity), world frame, metres
+    OUT/joint_sigma.csv  t_s, {joint}_sigma_m: 3-D sigma per joint, the graph artifact's or else the EKF's
+                         (not for the vision method); outcomes.json says which
+    OUT/angles.csv       t_s, hip and knee flexion per side in degrees (pipeline.outcomes)
+    OUT/events.csv       t_s, foot, event (heel strikes and toe-offs)
+    OUT/outcomes.json    clinical outcomes with units and the times/keyframes they came from
+    OUT/joints.trc       OpenSim TRC
+    OUT/joints.c3d       C3D (ezc3d), with the gait events
+    OUT/report.html      one self-contained page (config outputs.report)
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from pathlib import Path
+
+import numpy as np
+
+from pipeline import __version__
+from pipeline.config import Config, config_hash
+from pipeline.errors import InputError, atomic_file
+from pipeline.records import Recording
+from pipeline.stages import load_stage, stage_path
+
+log = logging.getLogger(__name__)
+
+OUTPUT_FILES = ("joints.csv", "joint_sigma.csv", "angles.csv", "events.csv", "outcomes.json", "joints.trc",
+                "joints.c3d", "report.html")
+
+
+def _jsonable(value):
+    """Plain JSON data: numpy scalars and arrays to Python, NaN/inf to None."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in (value.tolist() if isinstance(value, np.ndarray) else value)]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _on_keyframes(t_s: np.ndarray, source_t_s: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """values (N, ...) sampled at source_t_s, at t_s (K,): as is when the clocks agree, else linearly."""
+    if len(source_t_s) == len(t_s) and np.allclose(source_t_s, t_s, atol=1e-6):
+        return values
+    flat = values.reshape(len(source_t_s), -1)
+    out = np.stack([np.interp(t_s, source_t_s, flat[:, c], left=np.nan, right=np.nan)
+                    for c in range(flat.shape[1])], -1)
+    return out.reshape((len(t_s),) + values.shape[1:])
+
+
+def write_outputs(recording: Recording, out_dir: str | Path, config: Config) -> tuple[Path, ...]:
+    """Compute every output of one processed recording and write them into out_dir; returns their paths."""
+    from pipeline import exports
+    from pipeline.outcomes import ANGLE_NAMES, clinical_outcomes, gait_events, joint_angles
+
+    out = Path(out_dir)
+    cfg = config.outputs
+    graph = load_stage(out, "graph")
+    if graph.header.get("recording_id") != recording.meta.id:
+        raise InputError(stage_path(out, "graph"), f"comes from recording {graph.header.get('recording_id')!r}, "
+                                                   f"not {recording.meta.id!r}; re-run from that stage")
+    init = load_stage(out, "init") if stage_path(out, "init").exists() else None
+    t_s = np.asarray(graph.arrays["t_s"], dtype=float)
+    joints = np.asarray(graph.arrays["joints_m"], dtype=float)
+    activity = np.asarray(graph.arrays.get("activity", np.full(len(t_s), -1)), dtype=np.int8)
+    method = graph.header.get("method", "unknown")
+    contact = sigma = None
+    if init is not None and "contact_probability" in init.arrays:
+        contact = _on_keyframes(t_s, init.arrays["t_s"], init.arrays["contact_probability"])
+    if "joint_sigma_m" in graph.arrays:
+        sigma, sigma_source = graph.arrays["joint_sigma_m"], f"{method} estimate"
+    elif init is not None and "joint_sigma_m" in init.arrays and method != "vision":
+        sigma = _on_keyframes(t_s, init.arrays["t_s"], init.arrays["joint_sigma_m"])
+        sigma_source = "EKF initial guess (init stage); the graph's own marginals are not computed"
+
+    meta = recording.meta
+    angles = joint_angles(t_s, joints, cfg.angle_lowpass_hz, cfg)
+    events, event_source = gait_events(t_s, joints, contact, cfg)
+    outcomes = clinical_outcomes(t_s, joints, activity, meta.test, meta.course, contact, cfg)
+    outcomes = {"recording_id": meta.id, "participant": meta.participant, "method": method,
+                "koopgait_version": __version__, "config_hash": config_hash(cfg), **outcomes}
+    if sigma is not None:
+        outcomes["joint_sigma"] = sigma_source
+    files: dict[str, bytes] = {
+        "joints.csv": exports.motion_csv_bytes(t_s, joints, activity),
+        "angles.csv": exports.angles_csv_bytes(t_s, angles, ANGLE_NAMES),
+        "events.csv": exports.events_csv_bytes(events),
+        "outcomes.json": (json.dumps(_jsonable(outcomes), indent=2, allow_nan=False) + "\n").encode(),
+        "joints.trc": exports.trc_bytes(t_s, joints, cfg.export_units, cfg.trc_axes),
+        "joints.c3d": exports.c3d_bytes(t_s, joints, cfg.export_units, events),
+    }
+    if sigma is not None:
+        files["joint_sigma.csv"] = exports.sigma_csv_bytes(t_s, sigma)
+    if cfg.report:
+        files["report.html"] = _report(recording, t_s, joints, activity, angles, events, outcomes, method,
+                                       config).encode()
+    paths = []
+    for name in OUTPUT_FILES:
+        if name in files:
+            path = out / name
+            with atomic_file(path, "wb") as f:
+                f.write(files[name])
+            paths.append(path)
+    stale = [out / name for name in OUTPUT_FILES if name not in files and (out / name).exists()]
+    for path in stale:  # from an earlier run with other options; it no longer matches the estimate
+        path.unlink()
+    log.info("outputs: %s (events from %s)%s", ", ".join(p.name for p in paths), event_source,
+             f"; removed stale {', '.join(p.name for p in stale)}" if stale else "")
+    return tuple(paths)
+
+
+def _report(recording: Recording, t_s, joints, activity, angles, events, outcomes, method: str,
+            config: Config) -> str:
+    from pipeline.evaluate import evaluate_estimate
+    from pipeline.outcomes import ANGLE_NAMES, clinical_outcomes
+    from pipeline.report import ReportData, render_report
+
+    truth = recording.truth
+    truth_outcomes = scores = None
+    if truth is not None:
+        j = truth.joints
+        truth_outcomes = clinical_outcomes(j.t_s, j.joints_world_m, j.activity, recording.meta.test,
+                                           recording.meta.course, truth.contacts, config.outputs)
+        scores = evaluate_estimate(t_s, joints, j, recording.meta.camera_pose)
+    data = ReportData(recording.meta.id, recording.meta.test, method, t_s, joints, activity, angles,
+                      ANGLE_NAMES, events, outcomes, recording.meta.camera_pose,
+                      None if truth is None else truth.joints, truth_outcomes, scores)
+    return render_report(data, config.outputs.report_dpi)

@@ -1,0 +1,236 @@
+"""Clinical outcomes on simulated ground truth reproduce the simulator's own parameters and labels."""
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.config import OutputsConfig, load_config
+from pipeline.outcomes import (
+    ANGLE_NAMES,
+    clinical_outcomes,
+    events_from_contacts,
+    events_from_kinematics,
+    joint_angles,
+    sit_stand_transitions,
+)
+from pipeline.records import ACTIVITIES, Contacts
+from pipeline.simulator.clinical import simulate_motion
+from pipeline.simulator.motion import draw_participant
+
+TRUTH_STEP = 3
+"""The simulator's dense 600 Hz clock every 3rd sample: the 200 Hz of truth/joints.csv."""
+
+
+def _simulate(test: str, participant: int, seed: int = 0):
+    config = load_config().simulator
+    p = draw_participant(participant, config.gait)
+    sim = simulate_motion(test, p, config.camera, np.random.default_rng(seed))
+    return p, sim, sim.body.every(TRUTH_STEP)
+
+
+def _outcomes(sim, body, **kwargs):
+    contacts = kwargs.pop("contact", Contacts(body.t_s, body.contact))
+    return clinical_outcomes(body.t_s, body.joints_world_m, body.activity, kwargs.pop("test"),
+                             kwargs.pop("course", sim.course), contacts, **kwargs)
+
+
+def _label_runs(t_s, activity, name):
+    code = ACTIVITIES.index(name)
+    padded = np.concatenate([[False], activity == code, [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(int))).reshape(-1, 2)
+    return [(t_s[a], t_s[min(b, len(t_s) - 1)]) for a, b in edges]
+
+
+@pytest.mark.parametrize("participant", [1, 2, 4])
+def test_10mwt_speed_cadence_and_steps_match_the_participant(participant):
+    p, sim, body = _simulate("10mwt", participant)
+    out = _outcomes(sim, body, test="10mwt")
+    speed = out["gait_speed"]
+    assert speed["unit"] == "m/s" and speed["distance_m"] == 6.0 and speed["course"] == "recording course"
+    assert speed["value"] == pytest.approx(p.speed_m_s, rel=0.01)
+    assert speed["time_s"] == pytest.approx(6.0 / p.speed_m_s, rel=0.01)
+    assert out["cadence"]["unit"] == "steps/min"
+    assert out["cadence"]["value"] == pytest.approx(p.cadence_steps_min, abs=0.2)
+    assert out["step_time"]["value"] == pytest.approx(p.step_time_s, abs=0.003)
+    # right and left steps alternate (1 +- a/2) times the mean step
+    assert out["step_length"]["right"] == pytest.approx(p.step_length_m * (1 + p.asymmetry / 2), abs=0.005)
+    assert out["step_length"]["left"] == pytest.approx(p.step_length_m * (1 - p.asymmetry / 2), abs=0.005)
+    assert out["step_length"]["value"] == pytest.approx(p.step_length_m, abs=0.015)
+    assert out["stride_length"]["value"] == pytest.approx(2 * p.step_length_m, abs=0.01)
+    assert out["stride_time"]["value"] == pytest.approx(2 * p.step_time_s, abs=0.005)
+    assert out["step_width"]["value"] == pytest.approx(p.step_width_m, abs=0.003)
+    lo, hi = speed["frames"]
+    assert body.t_s[lo] >= speed["t_start_s"] and body.t_s[hi - 1] < speed["t_end_s"] <= body.t_s[hi]
+    assert out["cadence"]["t_start_s"] >= speed["t_start_s"] and out["cadence"]["t_end_s"] <= speed["t_end_s"]
+    assert out["events"]["source"] == "contacts" and out["notes"] == []
+    assert "tug_time" not in out and "five_times_sit_to_stand_time" not in out
+    json.dumps(out, allow_nan=False)
+
+
+def test_10mwt_without_course_detects_the_walk():
+    p, sim, body = _simulate("10mwt", 3)
+    out = _outcomes(sim, body, test="10mwt", course={})
+    assert out["gait_speed"]["course"].startswith("detected")
+    assert out["gait_speed"]["value"] == pytest.approx(p.speed_m_s, rel=0.02)
+
+
+def test_4m_gait_speed_uses_its_4_m_zone():
+    p, sim, body = _simulate("gait4m", 2)
+    out = _outcomes(sim, body, test="gait4m")
+    assert out["gait_speed"]["distance_m"] == 4.0
+    assert out["gait_speed"]["value"] == pytest.approx(p.speed_m_s, rel=0.02)
+
+
+def test_a_walk_too_short_for_the_zone_is_absent_with_a_note():
+    _, sim, body = _simulate("gait4m", 2)
+    out = _outcomes(sim, body, test="10mwt", course={})
+    assert "gait_speed" not in out
+    assert any(n.startswith("gait_speed: the pelvis does not cross") for n in out["notes"])
+
+
+@pytest.mark.parametrize("participant", [1, 2])
+def test_tug_time_matches_the_label_changes(participant):
+    p, sim, body = _simulate("tug", participant)
+    start = _label_runs(body.t_s, body.activity, "standing_up")[0][0]
+    end = _label_runs(body.t_s, body.activity, "sitting_down")[-1][1]
+    out = _outcomes(sim, body, test="tug")
+    tug = out["tug_time"]
+    # the kinematic start lags the label's first sample, the end leads its last: 3-8 % of a transition
+    assert start < tug["t_start_s"] < start + 0.1 * p.transition_s
+    assert end - 0.1 * p.transition_s < tug["t_end_s"] < end
+    assert tug["value"] == pytest.approx(end - start, abs=0.2 * p.transition_s)
+    labelled = _outcomes(sim, body, test="tug", config=OutputsConfig(sit_stand_source="activity"))["tug_time"]
+    assert labelled["value"] == pytest.approx(end - start, abs=1e-9) and labelled["source"] == "activity labels"
+    phases = tug["phases"]
+    assert list(phases) == ["sit_to_stand", "walk_out", "turn", "walk_back", "turn_and_sit"]
+    bounds = [ph["t_start_s"] for ph in phases.values()] + [phases["turn_and_sit"]["t_end_s"]]
+    assert bounds[0] == tug["t_start_s"] and bounds[-1] == tug["t_end_s"] and np.all(np.diff(bounds) > 0)
+    assert sum(ph["value"] for ph in phases.values()) == pytest.approx(tug["value"], abs=1e-3)
+    assert 1.0 < phases["turn"]["value"] < 4.0
+    # the turn happens out at the far end, ~3 m from the chair
+    turn = (body.t_s >= phases["turn"]["t_start_s"]) & (body.t_s <= phases["turn"]["t_end_s"])
+    pelvis = 0.5 * (body.joints_world_m[:, 1] + body.joints_world_m[:, 4])
+    assert np.max(np.linalg.norm(pelvis[turn, :2] - sim.course["chair_xy_m"], axis=-1)) > 2.5
+    assert "cadence" in out and "gait_speed" not in out
+
+
+@pytest.mark.parametrize("participant", [1, 2])
+def test_5xsts_time_matches_the_label_changes(participant):
+    p, sim, body = _simulate("5xsts", participant)
+    ups = _label_runs(body.t_s, body.activity, "standing_up")
+    assert len(ups) == 5
+    out = _outcomes(sim, body, test="5xsts")
+    sts = out["five_times_sit_to_stand_time"]
+    assert sts["value"] == pytest.approx(ups[4][1] - ups[0][0], abs=0.3)
+    assert sts["unit"] == "s" and len(sts["stands"]) == 5 and "fifth" in sts["convention"]
+    quick = 0.6 * p.transition_s  # the simulator's 5xSTS stand-up
+    for found, (a, b) in zip(sts["stands"], ups):  # starts late, ends early, by < 10 % of a transition
+        assert a < found["t_start_s"] < a + 0.1 * quick and b - 0.1 * quick < found["t_end_s"] < b
+    labelled = _outcomes(sim, body, test="5xsts", config=OutputsConfig(sit_stand_source="activity"))
+    assert labelled["five_times_sit_to_stand_time"]["value"] == pytest.approx(ups[4][1] - ups[0][0], abs=1e-9)
+    assert "cadence" not in out and "gait_speed" not in out and "events" not in out
+
+
+def test_fewer_than_five_stands_is_absent_with_a_note():
+    _, sim, body = _simulate("5xsts", 2)
+    cut = np.searchsorted(body.t_s, _label_runs(body.t_s, body.activity, "standing_up")[4][0] - 0.5)
+    out = clinical_outcomes(body.t_s[:cut], body.joints_world_m[:cut], body.activity[:cut], "5xsts", sim.course)
+    assert "five_times_sit_to_stand_time" not in out
+    assert out["notes"] == ["five_times_sit_to_stand_time: 4 stand-ups found; the 5xSTS needs 5"]
+
+
+def test_outcomes_on_a_noisy_copy_agree_with_those_on_truth():
+    """The estimate's outcome error is what the benchmark reports: same functions on noisy joints."""
+    rng = np.random.default_rng(3)
+    for test, key, tolerance in (("10mwt", "gait_speed", 0.02), ("tug", "tug_time", 0.3),
+                                 ("5xsts", "five_times_sit_to_stand_time", 0.3)):
+        _, sim, dense = _simulate(test, 2)
+        body = sim.body.every(20)  # 30 Hz keyframes
+        noisy = body.joints_world_m + rng.normal(0.0, 0.01, body.joints_world_m.shape)
+        truth = _outcomes(sim, dense, test=test)
+        estimate = clinical_outcomes(body.t_s, noisy, None, test, sim.course, Contacts(body.t_s, body.contact))
+        assert estimate[key]["value"] == pytest.approx(truth[key]["value"], abs=tolerance), test
+
+
+def test_events_from_truth_contacts_reproduce_the_simulators_events():
+    for test in ("10mwt", "tug"):
+        _, sim, body = _simulate(test, 2)
+        events = events_from_contacts(body.t_s, body.contact)
+        truth = sim.events
+        assert len(events.t_s) == len(truth.t_s) > 10
+        assert np.array_equal(events.foot, truth.foot) and np.array_equal(events.kind, truth.kind)
+        assert np.max(np.abs(events.t_s - truth.t_s)) <= 0.5 / 200 + 1e-9
+
+
+def test_contact_probabilities_with_glitches_give_clean_events():
+    t = np.arange(0, 4, 1 / 30)
+    p = np.clip(0.5 + 0.6 * np.sin(2 * np.pi * t), 0, 1)[:, None].repeat(2, 1)  # contact in (k, k + 0.5) s
+    p[7, 0] = 0.1  # a one-frame dropout inside the right foot's first contact
+    events = events_from_contacts(t, p, 0.5, min_phase_s=0.1)
+    for foot in ("r", "l"):
+        strikes = events.t_s[(events.foot == foot) & (events.kind == "heel_strike")]
+        offs = events.t_s[(events.foot == foot) & (events.kind == "toe_off")]
+        assert strikes == pytest.approx([1.0, 2.0, 3.0], abs=0.005)
+        assert offs == pytest.approx([0.5, 1.5, 2.5, 3.5], abs=0.005)
+    assert np.all(np.diff(events.t_s) >= 0)
+
+
+def test_kinematic_events_without_contacts():
+    p, sim, body = _simulate("10mwt", 2)
+    events = events_from_kinematics(body.t_s, body.joints_world_m)
+    truth = sim.events
+    for kind in ("heel_strike", "toe_off"):
+        for foot in ("r", "l"):
+            found = events.t_s[(events.kind == kind) & (events.foot == foot)]
+            true = truth.t_s[(truth.kind == kind) & (truth.foot == foot)]
+            nearest = np.abs(found[:, None] - true[None, :]).min(axis=1)
+            assert len(found) >= len(true) - 3 and np.median(nearest) < 0.1, (kind, foot)
+    out = clinical_outcomes(body.t_s, body.joints_world_m, body.activity, "10mwt", sim.course, None)
+    assert out["events"]["source"] == "kinematics"
+    assert out["cadence"]["value"] == pytest.approx(p.cadence_steps_min, abs=1.0)
+    assert out["step_length"]["value"] == pytest.approx(p.step_length_m, abs=0.03)
+
+
+def test_sit_stand_transitions_come_in_pairs_in_time_order():
+    _, _, body = _simulate("5xsts", 1)
+    transitions, source = sit_stand_transitions(body.t_s, body.joints_world_m, None)
+    assert source == "kinematics"
+    assert [tr.kind for tr in transitions] == ["stand_up", "sit_down"] * 5
+    starts = [tr.t_start_s for tr in transitions]
+    assert np.all(np.diff(starts) > 0) and all(tr.t_end_s > tr.t_start_s for tr in transitions)
+
+
+def _pose(hip_deg: float, knee_deg: float, lean_deg: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
+    """A skeleton facing +x (then turned by yaw): both legs with this hip and knee flexion."""
+    lean, hip, knee = np.deg2rad([lean_deg, hip_deg, knee_deg])
+    joints = np.zeros((7, 3))
+    pelvis = np.array([0.0, 0.0, 0.9])
+    joints[0] = pelvis + 0.5 * np.array([np.sin(lean), 0.0, np.cos(lean)])
+    thigh_dir = hip - lean  # thigh angle forward of straight down; the trunk-down line is behind by lean
+    for side, (h, k, f) in ((-1, (1, 2, 3)), (1, (4, 5, 6))):
+        joints[h] = pelvis + np.array([0.0, 0.09 * side, 0.0])
+        joints[k] = joints[h] + 0.42 * np.array([np.sin(thigh_dir), 0.0, -np.cos(thigh_dir)])
+        shank_dir = thigh_dir - knee
+        joints[f] = joints[k] + 0.42 * np.array([np.sin(shank_dir), 0.0, -np.cos(shank_dir)])
+    c, s = np.cos(np.deg2rad(yaw_deg)), np.sin(np.deg2rad(yaw_deg))
+    return joints @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]).T
+
+
+@pytest.mark.parametrize("yaw", [0.0, 90.0, 215.0])
+def test_joint_angle_definitions(yaw):
+    cases = [(0, 0, 0), (30, 0, 0), (-10, 5, 0), (30, 60, 10), (90, 90, 8)]
+    t = np.arange(len(cases) * 20) / 30.0
+    joints = np.concatenate([np.repeat(_pose(*c, yaw_deg=yaw)[None], 20, 0) for c in cases])
+    angles = np.rad2deg(joint_angles(t, joints))
+    assert ANGLE_NAMES == ("r_hip_flexion", "r_knee_flexion", "l_hip_flexion", "l_knee_flexion")
+    for i, (hip, knee, _) in enumerate(cases):
+        k = 20 * i + 10
+        assert angles[k] == pytest.approx([hip, knee, hip, knee], abs=1e-6), (hip, knee)
+
+
+def test_outcomes_config_is_part_of_the_config_tree():
+    config = load_config(None, ["outputs.transition_threshold=0.1", "outputs.sit_stand_source=activity"])
+    assert config.outputs == dataclasses.replace(OutputsConfig(), transition_threshold=0.1,
+                                                 sit_stand_source="activity")
