@@ -190,6 +190,8 @@ learning:
     rotation_step_deg: 45.0
     epochs: 6
     samples_per_epoch: 16384
+    transition_frames: 15
+    transition_weight: 1.0
     batch_size: 256
     lr: 0.002
     weight_decay: 0.0001

@@ -65,6 +65,16 @@ def _parser() -> argparse.ArgumentParser:
     _config_args(run)
     run.set_defaults(func=cmd_run)
 
+    batch = sub.add_parser("batch", help="process every recording under a folder (or in a session YAML)")
+    batch.add_argument("input", type=Path, help="a folder searched for recording.yaml, or a session YAML")
+    batch.add_argument("--out", type=Path, required=True, help="output folder: OUT/<recording>/, summary.csv")
+    batch.add_argument("--workers", type=int, help="local worker processes (default: min(cores, 4))")
+    batch.add_argument("--scheduler", help="address of a Dask distributed scheduler, e.g. tcp://10.0.0.5:8786")
+    batch.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES)
+    batch.add_argument("--to", dest="to_stage", choices=STAGE_NAMES, help="last stage (default: outputs)")
+    _config_args(batch)
+    batch.set_defaults(func=cmd_batch)
+
     ev = sub.add_parser("evaluate", help="score a run's skeleton against ground truth (the paper's protocol)")
     ev.add_argument("out", type=Path, help="a koopgait run output folder")
     ev.add_argument("--truth", type=Path, required=True, help="the recording folder with truth/joints.csv")
@@ -193,6 +203,16 @@ def cmd_models_evaluate(args: argparse.Namespace) -> int:
             json.dump(evaluation.to_dict(), f, indent=2)
         print(f"json: {args.json}")
     return 0
+
+
+def cmd_batch(args: argparse.Namespace) -> int:
+    from pipeline.batch import run_batch
+
+    result = run_batch(args.input, args.out, args.config, args.set, workers=args.workers,
+                       scheduler=args.scheduler, progress=sys.stderr.isatty(), from_stage=args.from_stage,
+                       to_stage=args.to_stage)
+    print(result.describe())
+    return 1 if result.failed else 0
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:

@@ -28,7 +28,7 @@ class RunResult:
     """Wall time per stage run, loading the recording included in the first."""
 
 
-def _stage_span(from_stage: str, to_stage: str) -> tuple[str, ...]:
+def stage_span(from_stage: str, to_stage: str) -> tuple[str, ...]:
     for name in (from_stage, to_stage):
         if name not in STAGES:
             raise InputError(None, f"unknown stage {name!r}; stages: {', '.join(STAGES)}")
@@ -44,7 +44,7 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
     """Run the stages from `from_stage` to `to_stage` on one recording, writing into `out_dir`."""
     from pipeline.sources import open_recording
 
-    span = _stage_span(from_stage, to_stage)
+    span = stage_span(from_stage, to_stage)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     handler = logging.FileHandler(out / "run.log")
