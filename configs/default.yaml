@@ -188,12 +188,12 @@ learning:
     alpha: 0.001
     rotations: 8
     rotation_step_deg: 45.0
-    epochs: 6
+    epochs: 8
     samples_per_epoch: 16384
     transition_frames: 15
-    transition_weight: 1.0
-    batch_size: 256
-    lr: 0.002
+    transition_weight: 5.0
+    batch_size: 128
+    lr: 0.003
     weight_decay: 0.0001
     seed: 0
     threads: 2

@@ -30,6 +30,10 @@ KOOPMAN_MODEL = MODELS_DIR / "koopman.npz"
 """The shipped Koopman prior."""
 CONTACT_MODEL = MODELS_DIR / "contact.npz"
 """The shipped contact classifier."""
+STGCN_MODEL = MODELS_DIR / "stgcn.npz"
+"""The shipped ST-GCN activity classifier (header; its weights are stgcn.pt beside it)."""
+STGCN_IMU_MODEL = MODELS_DIR / "stgcn_imu.npz"
+"""Where `train_imu_baseline` writes the IMU-only ST-GCN baseline by default (not shipped)."""
 
 
 @dataclass(frozen=True)
@@ -214,6 +218,106 @@ def train_contact(config: Config, out_path: str | Path = CONTACT_MODEL, progress
 
 
 # --------------------------------------------------------------------------------------------------
+# ST-GCN activity classifier and its IMU-only baseline
+
+
+def stgcn_config_hash(config: Config) -> str:
+    """Hash of what the ST-GCN depends on: data and stgcn sections, gait simulation."""
+    return _hash({"data": config_to_dict(config.learning.data), "stgcn": config_to_dict(config.learning.stgcn),
+                  "gait": config_to_dict(config.simulator.gait)})
+
+
+def stgcn_imu_config_hash(config: Config) -> str:
+    """Hash of what the IMU-only baseline depends on: the ST-GCN's inputs and the IMU simulation."""
+    return _hash({"data": config_to_dict(config.learning.data), "stgcn": config_to_dict(config.learning.stgcn),
+                  "gait": config_to_dict(config.simulator.gait), "imu": config_to_dict(config.simulator.imu),
+                  "inputs": "imu_rates"})
+
+
+def train_stgcn(config: Config, out_path: str | Path = STGCN_MODEL, progress: bool = False) -> TrainingResult:
+    """Train the skeleton ST-GCN on the training participants' simulated keyframes and save it (.npz + .pt).
+
+    Seeded by learning.stgcn.seed and run on learning.stgcn.threads torch threads: the same config and
+    thread count give the same weights. The sidecar records the wall time of the whole run.
+    """
+    from learning.stgcn import fit_activity_classifier, joint_window_set
+
+    start = time.perf_counter()
+    digest = stgcn_config_hash(config)
+    c, rate = config.learning.stgcn, config.learning.data.keyframe_rate_hz
+    data = joint_window_set(keyframe_sequences(config, progress=progress), rate, c.window)
+    if len(data) == 0:
+        raise InputError(None, "stgcn: no labelled keyframes to train on")
+    with one_blas_thread():
+        model = fit_activity_classifier(data, c, rate, digest, progress=progress)
+    path = model.save(out_path)
+    counts = {"windows": data.counts(), "rotations": c.rotations,
+              "samples_drawn": c.epochs * min(c.samples_per_epoch, len(data) * c.rotations)}
+    result = TrainingResult(path, digest, time.perf_counter() - start, counts)
+    _write_report(result, "stgcn", config)
+    log.info("stgcn: %s from %d windows in %.1f s", path, len(data), result.seconds)
+    return result
+
+
+def imu_cases(config: Config, held_out: bool = False, progress: bool = False) -> Iterator:
+    """(keyframes, IMU streams, clock offset) of every simulated session, IMUs from each session's own seed."""
+    from tqdm import tqdm
+
+    from pipeline.simulator.imu import simulate_imus
+
+    rate = config.learning.data.keyframe_rate_hz
+    for session in tqdm(sessions(config, held_out), desc="simulating", unit="session", disable=not progress,
+                        total=None if held_out else _count_sessions(config)):
+        rng = np.random.default_rng(session.imu_seed)
+        streams, truth = simulate_imus(session.motion.body, config.simulator.imu, rng)
+        yield session.keyframes(rate), streams, truth.clock_offset_s
+
+
+def train_imu_baseline(config: Config, out_path: str | Path = STGCN_IMU_MODEL, progress: bool = False
+                       ) -> TrainingResult:
+    """Train the IMU-only ST-GCN baseline (paper, section V-B) on the training participants' simulated IMUs."""
+    from learning.stgcn import fit_imu_classifier, imu_window_set
+
+    start = time.perf_counter()
+    digest = stgcn_imu_config_hash(config)
+    c, rate = config.learning.stgcn, config.learning.data.keyframe_rate_hz
+    data = imu_window_set(list(imu_cases(config, progress=progress)), rate, c.window)
+    with one_blas_thread():
+        model = fit_imu_classifier(data, c, rate, digest, progress=progress)
+    path = model.save(out_path)
+    counts = {"windows": data.counts(), "samples_drawn": c.epochs * min(c.samples_per_epoch, len(data))}
+    result = TrainingResult(path, digest, time.perf_counter() - start, counts)
+    _write_report(result, "stgcn_imu", config)
+    log.info("stgcn imu: %s from %d windows in %.1f s", path, len(data), result.seconds)
+    return result
+
+
+def evaluate_stgcn(config: Config, model: str | Path = STGCN_MODEL, held_out: bool = True):
+    """Per-frame accuracy and confusion (learning.koopman.ClassifierReport) of an ST-GCN on the held-out
+    (or training) participants' simulated keyframes, each sequence classified online from its start."""
+    from learning.stgcn import ActivityClassifierModel, classifier_report
+
+    classifier = ActivityClassifierModel.load(model)
+    truth, predicted = [], []
+    for seq in keyframe_sequences(config, held_out=held_out):
+        truth.append(np.where(seq.valid, seq.activity, -1))
+        predicted.append(classifier.classify(seq.joints_world_m, seq.t_s))
+    return classifier_report(np.concatenate(truth), np.concatenate(predicted))
+
+
+def evaluate_imu_baseline(config: Config, model: str | Path = STGCN_IMU_MODEL, held_out: bool = True):
+    """Per-frame accuracy and confusion of the IMU-only baseline on the held-out (or training) participants."""
+    from learning.stgcn import ImuActivityModel, classifier_report
+
+    classifier = ImuActivityModel.load(model)
+    truth, predicted = [], []
+    for seq, streams, offset in imu_cases(config, held_out=held_out):
+        truth.append(seq.activity)
+        predicted.append(classifier.classify(streams, seq.t_s, offset))
+    return classifier_report(np.concatenate(truth), np.concatenate(predicted))
+
+
+# --------------------------------------------------------------------------------------------------
 # evaluation
 
 
@@ -224,13 +328,18 @@ def evaluate_motion(path: str | Path, koopman: str | Path = KOOPMAN_MODEL, horiz
     The CSV is resampled to the keyframe clock. With an activity column each window uses its label's
     matrix; without one, every window is evaluated with each of the five matrices (one row per model),
     so the user sees which model fits their data. `classifier` (an object with classify(joints, t_s),
-    the ST-GCN once it exists) picks the matrices instead and adds its accuracy and confusion.
+    or the path of an ST-GCN artifact such as STGCN_MODEL) picks the matrices instead and, where the
+    CSV has labels, adds its per-frame accuracy and confusion (learning.stgcn.format_confusion prints it).
     Returns a learning.koopman.KoopmanEvaluation (`.table()` for the terminal, `.to_dict()` for JSON).
     """
     from learning.datasets import keyframes_from_track
     from learning.koopman import KoopmanPrior, evaluate_koopman
     from pipeline.recording import read_motion_csv
 
+    if isinstance(classifier, (str, Path)):
+        from learning.stgcn import ActivityClassifierModel
+
+        classifier = ActivityClassifierModel.load(classifier)
     path = Path(path)
     track = read_motion_csv(path)
     sequence = keyframes_from_track(track, rate_hz, path.stem, str(path))

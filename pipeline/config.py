@@ -376,12 +376,16 @@ class StgcnTrainingConfig:
     """Copies of every training window rotated about the vertical (the paper: 8)."""
     rotation_step_deg: float = 45.0
     """Angle between consecutive copies (the paper: 45 deg)."""
-    epochs: int = 6
+    epochs: int = 8
     """Passes of `samples_per_epoch` drawn samples."""
     samples_per_epoch: int = 16384
     """(window, rotation) samples drawn per epoch, seeded, without replacement, from the augmented set."""
-    batch_size: int = 256
-    lr: float = 2e-3
+    transition_frames: int = 15
+    """Windows ending this many keyframes or fewer from an activity change count as near a transition."""
+    transition_weight: float = 5.0
+    """Relative draw probability of the windows near a transition (1: every window alike)."""
+    batch_size: int = 128
+    lr: float = 3e-3
     """Peak AdamW learning rate, cosine-annealed to zero over the run."""
     weight_decay: float = 1e-4
     """AdamW decoupled weight decay."""

@@ -1,4 +1,4 @@
-# Training config of the shipped learned priors (learning/models/koopman.npz, contact.npz).
+# Training config of the shipped learned priors (learning/models/koopman.npz, contact.npz, stgcn.npz).
 # Same file -> byte-identical artifacts. Sections not given here take the dataclass defaults
 # (pipeline/config.py); the simulator's gait and IMU sections shape the simulated training data.
 learning:
@@ -22,3 +22,19 @@ learning:
     threshold: 0.5
     min_phase_s: 0.1
     seed: 0
+  stgcn:
+    window: 13
+    temporal_kernel: 7
+    channels: [128, 256]
+    alpha: 1.0e-3
+    rotations: 8
+    rotation_step_deg: 45.0
+    epochs: 8
+    samples_per_epoch: 16384
+    transition_frames: 15
+    transition_weight: 5.0
+    batch_size: 128
+    lr: 3.0e-3
+    weight_decay: 1.0e-4
+    seed: 0
+    threads: 2

@@ -9,3 +9,10 @@ learning:
     rotation_step_deg: 90.0
   contact:
     max_samples: 20000
+  stgcn:
+    channels: [16, 32]
+    epochs: 4
+    samples_per_epoch: 8192
+    batch_size: 64
+    lr: 5.0e-3
+    threads: 1

@@ -1,0 +1,689 @@
+"""Per-keyframe activity classifier: the ST-GCN of the paper (sections II, III-B and V-B), run online.
+
+Input. The label of keyframe k comes from the window of the `window` (13) keyframes ending at k, so it
+depends on keyframes <= k only. Before the first keyframe the window repeats the first frame. Windows are
+taken on the model's keyframe clock (30 Hz) by time, t_k - i / rate_hz for i = 12..0, linearly
+interpolated between the keyframes around each time (for a recording at 30 Hz, these are the keyframes
+k-12..k themselves). Every frame is centred on its own right foot and scaled with the training set's
+scalars c_min, c_max (paper eq. n-map, the map N of learning.koopman.Normalisation), so the network sees
+[B, 3, 7, 13]: coordinates x, y, z; 7 joints; 13 keyframes. A missing joint (NaN) holds its last value
+(before it is first seen, its first value), which keeps the labels online; a joint never seen at all
+makes every label -1 (unknown).
+
+Graph. Spatial partitions (paper eq. spatial-convolution): the neighbours B(v_i) of joint i (itself and
+the joints one link away) split by their hop distance to the sternum: the root subset (the same distance,
+which is i itself on this tree), the centripetal subset (closer) and the centrifugal subset (farther),
+A_j (3, 7, 7) with rows the centre joint i and columns the neighbour. Each is normalised as the paper
+writes it (eq. st gcn): Lambda_j^-1/2 A_j Lambda_j^-1/2 with Lambda_j^ii = sum_m A_j^im + alpha. Note that
+a node with no neighbour in a subset (the sternum has no centripetal one, the feet no centrifugal one)
+gets Lambda^ii = alpha, so the edges from it carry a weight 1 / sqrt(alpha (1 + alpha)) (~32 for alpha =
+1e-3); the learnable edge mask M_j (one per layer and subset, initialised to ones) and the batch norms
+absorb that scale.
+
+Network. Two spatio-temporal layers (128 and 256 channels), each: the spatial graph convolution
+sum_j (A_j o M_j) F W_j (one 1x1 convolution to 3 x C_out channels, then the partition sum), batch norm,
+ReLU, an unpadded temporal convolution of kernel Gamma = 7, batch norm, ReLU. Unpadded, the two temporal
+convolutions take the 13 keyframes to 7 and then to exactly 1: the receptive field is the window, no zero
+padding enters at its edges, and it costs a quarter of a padded network. The remaining features are
+averaged over the joints and go through one fully connected layer to the 5 classes (records.ACTIVITIES).
+
+Training (`fit_network`): every training window is copied `rotations` (8) times, rotated about the
+vertical by multiples of 45 deg after the centring (the paper, section V-B); each epoch draws
+`samples_per_epoch` (window, rotation) samples from that set, seeded, without replacement, the windows
+near an activity change (`transition_frames`) `transition_weight` times as likely as the others: almost
+every error of an online classifier sits within a few keyframes of a change, and both sides of a change
+are drawn alike, so the class odds of an ambiguous window stay as they are. AdamW, cross entropy, cosine
+learning-rate decay; torch seeded and in deterministic mode, so the same config and thread count give
+the same weights.
+
+IMU-only baseline (the paper, section V-B): the same network on the graph of the four leg IMUs
+(records.IMU_SENSORS as nodes; edges thigh-shank on each leg and thigh-thigh through the pelvis) fed with
+the pre-integrated IMU angular velocity between consecutive keyframes, Log(R(t_{k-1})^T R(t_k)) / dt in
+each sensor's frame (`imu_rates`). The paper grouped the IMU neighbours by comparing speeds with the
+average of the four IMUs; here the subsets are fixed by hop distance to the pelvis (thighs 1, shanks 2),
+so the thigh-thigh edge joins the root subset. The inputs live in the sensor frames, which do not turn
+with the heading, so the baseline is trained without the rotation copies.
+
+Artifacts: NAME.npz (header: kind, version, skeleton hash, training-config hash, the network's shape;
+arrays: the unnormalised partitions A, c_min, c_max) plus the state_dict NAME.pt, loaded with
+weights_only=True (learning/artifacts.py). torch is imported inside the functions that need it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Iterator, Sequence
+
+import numpy as np
+
+from learning.artifacts import ArtifactError, load_torch_artifact, save_torch_artifact, state_dict_path
+from learning.datasets import rotation_angles
+from learning.koopman import ClassifierReport, Normalisation
+from pipeline.records import ACTIVITIES, IMU_SENSORS, ImuStream
+from pipeline.skeleton import CENTRE_JOINT, LINKS, N_JOINTS, ROOT
+
+if TYPE_CHECKING:
+    import torch
+
+    from learning.datasets import KeyframeSequence
+    from pipeline.config import StgcnTrainingConfig
+
+log = logging.getLogger(__name__)
+
+KIND = "stgcn"
+IMU_KIND = "stgcn_imu"
+VERSION = 1
+"""Format version of stgcn and stgcn_imu artifacts; bump when the layout or the model's meaning changes."""
+PARTITIONS = ("root", "centripetal", "centrifugal")
+N_CLASSES = len(ACTIVITIES)
+IMU_EDGES = ((0, 1), (2, 3), (0, 2))
+"""Edges of the IMU graph over records.IMU_SENSORS (r_thigh, r_shank, l_thigh, l_shank)."""
+IMU_DISTANCE = (1, 2, 1, 2)
+"""Hop distance of each IMU to the pelvis (the IMU graph's centre)."""
+_INFERENCE_BATCH = 2048
+
+
+# --------------------------------------------------------------------------------------------------
+# graph
+
+
+def hop_distances(n_nodes: int, edges: Sequence[tuple[int, int]], root: int) -> np.ndarray:
+    """(N,) number of edges from `root` to every node of an undirected graph; ValueError if one is unreachable."""
+    distance = np.full(n_nodes, -1)
+    distance[root] = 0
+    frontier = [root]
+    while frontier:
+        nxt = []
+        for node in frontier:
+            for a, b in edges:
+                for here, there in ((a, b), (b, a)):
+                    if here == node and distance[there] < 0:
+                        distance[there] = distance[node] + 1
+                        nxt.append(there)
+        frontier = nxt
+    if np.any(distance < 0):
+        raise ValueError(f"hop_distances: nodes {np.flatnonzero(distance < 0).tolist()} are not connected to {root}")
+    return distance
+
+
+def spatial_partitions(n_nodes: int, edges: Sequence[tuple[int, int]], distance: Sequence[int]) -> np.ndarray:
+    """A_j (3, N, N): the one-hop neighbourhoods split into root / centripetal / centrifugal subsets.
+
+    A[j, i, m] = 1 where m is i itself or one edge from i and m is as far from the centre as i (j = 0),
+    closer (j = 1) or farther (j = 2), by `distance` (N,).
+    """
+    distance = np.asarray(distance)
+    A = np.zeros((len(PARTITIONS), n_nodes, n_nodes))
+    pairs = [(i, i) for i in range(n_nodes)] + [p for a, b in edges for p in ((a, b), (b, a))]
+    for i, m in pairs:
+        j = 0 if distance[m] == distance[i] else (1 if distance[m] < distance[i] else 2)
+        A[j, i, m] = 1.0
+    return A
+
+
+def normalised_partitions(A: np.ndarray, alpha: float) -> np.ndarray:
+    """Lambda_j^-1/2 A_j Lambda_j^-1/2 (3, N, N) with Lambda_j^ii = sum_m A_j^im + alpha (paper eq. st gcn)."""
+    lam = A.sum(axis=-1) + alpha  # (3, N)
+    return A / np.sqrt(lam[:, :, None] * lam[:, None, :])
+
+
+def skeleton_partitions() -> np.ndarray:
+    """A_j (3, 7, 7) of the skeleton (pipeline.skeleton.LINKS), centred on the sternum."""
+    return spatial_partitions(N_JOINTS, LINKS, hop_distances(N_JOINTS, LINKS, ROOT))
+
+
+def imu_partitions() -> np.ndarray:
+    """A_j (3, 4, 4) of the IMU graph (IMU_EDGES), centred on the pelvis (IMU_DISTANCE)."""
+    return spatial_partitions(len(IMU_SENSORS), IMU_EDGES, IMU_DISTANCE)
+
+
+# --------------------------------------------------------------------------------------------------
+# inputs
+
+
+def fill_missing(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Causal fill of missing nodes: (K, N, C) -> (filled (K, N, C), seen (N,) bool).
+
+    A node is missing at a frame where any of its coordinates is not finite. It takes its last earlier
+    value (hold), so a label never depends on later frames; before its first value it takes that first
+    value. A node never seen (seen[n] False) is left NaN.
+    """
+    values = np.asarray(values, dtype=float)
+    ok = np.isfinite(values).all(axis=-1)  # (K, N)
+    index = np.where(ok, np.arange(len(values))[:, None], -1)
+    index = np.maximum.accumulate(index, axis=0)
+    seen = ok.any(axis=0)
+    first = np.argmax(ok, axis=0)
+    index = np.where(index < 0, first[None, :], index)
+    return np.take_along_axis(values, index[:, :, None], axis=0), seen
+
+
+def keyframe_windows(values: np.ndarray, t_s: np.ndarray, rate_hz: float, length: int) -> np.ndarray:
+    """The window ending at every frame: values (K, N, C) at t_s (K,) -> (K, length, N, C).
+
+    Window k samples the times t_k - (length - 1 - i) / rate_hz, i = 0..length-1, linearly between the
+    frames around each time and never from a frame after k; times before t_0 take frame 0 (the first
+    frame repeated). At the model's rate these are frames k-length+1 .. k exactly.
+    """
+    t = np.asarray(t_s, dtype=float)
+    values = np.asarray(values)
+    if t.ndim != 1 or len(t) != len(values):
+        raise ValueError(f"keyframe_windows: {len(values)} frames but t_s of shape {t.shape}")
+    if len(t) > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("keyframe_windows: t_s must be strictly increasing")
+    k = np.arange(len(t))[:, None]
+    tau = t[:, None] - (length - 1 - np.arange(length))[None, :] / rate_hz  # (K, L)
+    left = np.minimum(np.clip(np.searchsorted(t, tau, side="right") - 1, 0, None), k)
+    right = np.minimum(left + 1, k)
+    span = t[right] - t[left]
+    w = np.clip((tau - t[left]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
+    w = np.where(span > 0, w, 0.0)
+    w = np.where(w < 1e-6, 0.0, np.where(w > 1.0 - 1e-6, 1.0, w))  # on a frame (rounding of t): take it
+    w = w[:, :, None, None]
+    out = (1.0 - w) * values[left] + w * values[right]
+    return out.astype(values.dtype, copy=False)
+
+
+def centred_frames(joints: np.ndarray) -> np.ndarray:
+    """Every skeleton (..., 7, 3) minus its own right foot (the centring of the paper's map N)."""
+    joints = np.asarray(joints, dtype=float)
+    return joints - joints[..., CENTRE_JOINT:CENTRE_JOINT + 1, :]
+
+
+def rotate_vertical(points: np.ndarray, angle_rad: np.ndarray) -> np.ndarray:
+    """Points (B, ..., 3) rotated about the z axis by a per-sample angle (B,) -> (B, ..., 3)."""
+    angle = np.asarray(angle_rad, dtype=float).reshape((-1,) + (1,) * (points.ndim - 2))
+    c, s = np.cos(angle), np.sin(angle)
+    x, y = points[..., 0], points[..., 1]
+    return np.stack([c * x - s * y, s * x + c * y, points[..., 2]], axis=-1).astype(points.dtype, copy=False)
+
+
+def to_network_input(windows: np.ndarray, normalisation: Normalisation) -> np.ndarray:
+    """Centred windows (B, T, N, C) -> scaled float32 network input (B, C, N, T)."""
+    scaled = (np.asarray(windows, dtype=np.float32) - np.float32(normalisation.c_min)) / np.float32(normalisation.scale)
+    return np.ascontiguousarray(scaled.transpose(0, 3, 2, 1))
+
+
+def scale_of(frames: np.ndarray, angles_rad: Sequence[float] = (0.0,)) -> Normalisation:
+    """c_min, c_max over every coordinate of frames (F, N, 3) rotated by each angle (paper eq. n-map)."""
+    frames = np.asarray(frames, dtype=float)
+    lo, hi = [float(frames[..., 2].min())], [float(frames[..., 2].max())]
+    for angle in angles_rad:
+        c, s = np.cos(angle), np.sin(angle)
+        for coordinate in (c * frames[..., 0] - s * frames[..., 1], s * frames[..., 0] + c * frames[..., 1]):
+            lo.append(float(coordinate.min()))
+            hi.append(float(coordinate.max()))
+    return Normalisation(min(lo), max(hi))
+
+
+def imu_rates(streams: Sequence[ImuStream], t_s: np.ndarray, clock_offset_s: float = 0.0,
+              rate_hz: float = 30.0) -> np.ndarray:
+    """Pre-integrated angular velocity of every IMU over each keyframe interval: (K, 4, 3) rad/s.
+
+    Each sensor's orientation is integrated from its gyro (R_{i+1} = R_i Exp(w_i dt_i), the simulator's
+    convention) and slerped at the keyframe times on the IMU clock (t_imu = t_camera - clock_offset_s);
+    row k is Log(R(t_{k-1})^T R(t_k)) / (t_k - t_{k-1}) in the sensor frame, with t_{-1} = t_0 - 1 / rate_hz.
+    Times outside the IMU's span are clamped to it. Nodes follow records.IMU_SENSORS; ValueError when
+    one is missing.
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+
+    by_name = {s.sensor: s for s in streams}
+    missing = [name for name in IMU_SENSORS if name not in by_name]
+    if missing:
+        raise ValueError(f"imu_rates: needs IMUs {', '.join(IMU_SENSORS)}; missing {', '.join(missing)}")
+    t = np.asarray(t_s, dtype=float)
+    times = np.concatenate([[t[0] - 1.0 / rate_hz], t]) - clock_offset_s
+    out = np.zeros((len(t), len(IMU_SENSORS), 3))
+    for n, name in enumerate(IMU_SENSORS):
+        stream = by_name[name]
+        t_imu, gyro = np.asarray(stream.t_s, dtype=float), np.asarray(stream.gyro_rad_s, dtype=float)
+        steps = Rotation.from_rotvec(gyro[:-1] * np.diff(t_imu)[:, None]).as_matrix()
+        R = np.empty((len(t_imu), 3, 3))
+        R[0] = np.eye(3)
+        for i, step in enumerate(steps):
+            R[i + 1] = R[i] @ step
+        at = Slerp(t_imu, Rotation.from_matrix(R))(np.clip(times, t_imu[0], t_imu[-1])).as_matrix()
+        relative = np.swapaxes(at[:-1], -1, -2) @ at[1:]
+        out[:, n] = Rotation.from_matrix(relative).as_rotvec() / np.diff(times)[:, None]
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# network
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """The shape of an ST-GCN: what `build_network` needs besides the weights."""
+
+    partitions: np.ndarray
+    """(3, N, N) unnormalised A_j."""
+    alpha: float
+    in_channels: int
+    channels: tuple[int, ...]
+    temporal_kernel: int
+    window: int
+
+    def __post_init__(self):
+        remaining = self.window - len(self.channels) * (self.temporal_kernel - 1)
+        if remaining < 1:
+            raise ValueError(f"a window of {self.window} keyframes is too short for {len(self.channels)} unpadded "
+                             f"temporal convolutions of kernel {self.temporal_kernel}")
+
+    @property
+    def n_nodes(self) -> int:
+        return self.partitions.shape[-1]
+
+    def header(self) -> dict:
+        return {"alpha": self.alpha, "in_channels": self.in_channels, "channels": list(self.channels),
+                "temporal_kernel": self.temporal_kernel, "window": self.window}
+
+
+@functools.lru_cache(maxsize=None)
+def _network_class():
+    """The torch module classes, defined on first use so that importing this module does not import torch."""
+    import torch
+    from torch import nn
+
+    class SpatioTemporalLayer(nn.Module):
+        """sum_j (A_j o M_j) F W_j, BN, ReLU, unpadded temporal conv (kernel G), BN, ReLU.
+
+        (B, C_in, N, T) -> (B, C_out, N, T - G + 1).
+        """
+
+        def __init__(self, in_channels: int, out_channels: int, n_partitions: int, n_nodes: int, kernel: int):
+            super().__init__()
+            self.out_channels, self.n_partitions = out_channels, n_partitions
+            self.spatial = nn.Conv2d(in_channels, n_partitions * out_channels, kernel_size=1)  # W_j, all j at once
+            self.edge_mask = nn.Parameter(torch.ones(n_partitions, n_nodes, n_nodes))  # M_j
+            self.spatial_norm = nn.BatchNorm2d(out_channels)
+            self.temporal = nn.Conv2d(out_channels, out_channels, kernel_size=(1, kernel))
+            self.temporal_norm = nn.BatchNorm2d(out_channels)
+
+        def forward(self, x: "torch.Tensor", adjacency: "torch.Tensor") -> "torch.Tensor":
+            b, _, n, t = x.shape
+            h = self.spatial(x).view(b, self.n_partitions, self.out_channels, n, t)
+            h = torch.einsum("bkcmt,kim->bcit", h, adjacency * self.edge_mask)  # f_out(v_i) = sum_m A^im f(v_m) W
+            h = torch.relu(self.spatial_norm(h))
+            return torch.relu(self.temporal_norm(self.temporal(h)))
+
+    class StgcnNetwork(nn.Module):
+        """ST layers, mean over nodes and the remaining keyframes, fully connected: (B, C, N, T) -> logits (B, 5)."""
+
+        def __init__(self, spec: NetworkSpec, n_classes: int):
+            super().__init__()
+            adjacency = normalised_partitions(spec.partitions, spec.alpha)
+            self.register_buffer("adjacency", torch.as_tensor(adjacency, dtype=torch.float32))
+            widths = (spec.in_channels, *spec.channels)
+            self.layers = nn.ModuleList(
+                SpatioTemporalLayer(a, b, len(adjacency), spec.n_nodes, spec.temporal_kernel)
+                for a, b in zip(widths[:-1], widths[1:]))
+            self.classifier = nn.Linear(widths[-1], n_classes)
+
+        def forward(self, x: "torch.Tensor") -> "torch.Tensor":
+            for layer in self.layers:
+                x = layer(x, self.adjacency)
+            return self.classifier(x.mean(dim=(2, 3)))
+
+    return StgcnNetwork
+
+
+def build_network(spec: NetworkSpec, n_classes: int = N_CLASSES) -> "torch.nn.Module":
+    """A freshly initialised ST-GCN (torch's default initialisation, from torch's current seed)."""
+    return _network_class()(spec, n_classes)
+
+
+@contextlib.contextmanager
+def torch_threads(threads: int | None) -> Iterator[None]:
+    """torch's intra-op thread count set to `threads` (None: unchanged) inside the block."""
+    import torch
+
+    before = torch.get_num_threads()
+    if threads:
+        torch.set_num_threads(int(threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@contextlib.contextmanager
+def _deterministic(seed: int) -> Iterator[None]:
+    import torch
+
+    before = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(True)
+    torch.manual_seed(seed)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before)
+
+
+def predict_logits(network: "torch.nn.Module", inputs: np.ndarray, batch: int = _INFERENCE_BATCH) -> np.ndarray:
+    """Logits (B, 5) of network inputs (B, C, N, T), in eval mode, without autograd, in chunks of `batch`."""
+    import torch
+
+    network.eval()
+    out = []
+    with torch.inference_mode():
+        for start in range(0, len(inputs), batch):
+            out.append(network(torch.from_numpy(inputs[start:start + batch])).numpy())
+    return np.concatenate(out) if out else np.zeros((0, N_CLASSES), np.float32)
+
+
+@dataclass(frozen=True)
+class WindowSet:
+    """Labelled training or test windows (not yet rotated or scaled)."""
+
+    windows: np.ndarray
+    """(M, T, N, C) float32: centred joints (or IMU rates) of the window ending at each labelled keyframe."""
+    labels: np.ndarray
+    """(M,) int64 activity code of the window's last keyframe."""
+    groups: np.ndarray
+    """(M,) int index of the sequence each window comes from."""
+    change_distance: np.ndarray
+    """(M,) keyframes between the window's last keyframe and the nearest activity change of its sequence."""
+
+    def __len__(self) -> int:
+        return len(self.labels)
+
+    def counts(self) -> dict[str, int]:
+        return {name: int(np.sum(self.labels == code)) for code, name in enumerate(ACTIVITIES)}
+
+
+def change_distance(activity: np.ndarray) -> np.ndarray:
+    """(K,) keyframes from each keyframe to the nearest label change (a k with activity[k] != activity[k-1])."""
+    activity = np.asarray(activity)
+    changes = np.flatnonzero(activity[1:] != activity[:-1]) + 1
+    k = np.arange(len(activity))
+    if len(changes) == 0:
+        return np.full(len(activity), len(activity), np.int64)
+    index = np.searchsorted(changes, k)
+    before = changes[np.clip(index - 1, 0, len(changes) - 1)]
+    after = changes[np.clip(index, 0, len(changes) - 1)]
+    return np.minimum(np.abs(k - before), np.abs(k - after)).astype(np.int64)
+
+
+def _concat(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], shape: tuple[int, ...]) -> WindowSet:
+    if not parts:
+        empty = np.zeros(0, np.int64)
+        return WindowSet(np.zeros((0, *shape), np.float32), empty, empty, empty)
+    return WindowSet(np.concatenate([w for w, _, _ in parts]).astype(np.float32),
+                     np.concatenate([y for _, y, _ in parts]),
+                     np.concatenate([np.full(len(y), i) for i, (_, y, _) in enumerate(parts)]),
+                     np.concatenate([d for _, _, d in parts]))
+
+
+def joint_window_set(sequences: Sequence["KeyframeSequence"], rate_hz: float, window: int) -> WindowSet:
+    """Windows of every complete, labelled keyframe of `sequences` (missing joints filled as `classify` does)."""
+    parts = []
+    for seq in sequences:
+        joints, seen = fill_missing(seq.joints_world_m)
+        if not seen.all():
+            log.warning("stgcn: %s lacks joints %s entirely; skipped", seq.source, np.flatnonzero(~seen).tolist())
+            continue
+        keep = seq.valid & (seq.activity >= 0)
+        windows = keyframe_windows(centred_frames(joints).astype(np.float32), seq.t_s, rate_hz, window)
+        parts.append((windows[keep], np.asarray(seq.activity, dtype=np.int64)[keep],
+                      change_distance(seq.activity)[keep]))
+    return _concat(parts, (window, N_JOINTS, 3))
+
+
+def _weighted_draw(rng: np.random.Generator, log_weight: np.ndarray, n: int) -> np.ndarray:
+    """n indices drawn without replacement, each with probability proportional to exp(log_weight) at every
+    draw (Gumbel top-k), in a random order."""
+    keys = log_weight + rng.gumbel(size=len(log_weight))
+    chosen = np.argpartition(-keys, n - 1)[:n] if n < len(keys) else np.arange(len(keys))
+    return rng.permutation(chosen)
+
+
+def fit_network(data: WindowSet, spec: NetworkSpec, normalisation: Normalisation, config: "StgcnTrainingConfig",
+                angles_rad: Sequence[float] = (0.0,), samples: np.ndarray | None = None,
+                progress: bool = False, desc: str = "stgcn") -> tuple["torch.nn.Module", list[float]]:
+    """Train an ST-GCN on (window, rotation) samples of `data`; returns (network in eval mode, loss per epoch).
+
+    `samples` (S, 2) int: the (window index, angle index) pairs to draw from; default every window with
+    every angle of `angles_rad`. Each epoch draws min(config.samples_per_epoch, S) of them without
+    replacement (numpy, seeded by config.seed; a window within config.transition_frames of an activity
+    change config.transition_weight times as likely), rotates each window about the vertical by its angle,
+    scales it with `normalisation` and takes AdamW steps on the cross entropy in batches of
+    config.batch_size, the learning rate cosine-annealed from config.lr to zero. torch is seeded with
+    config.seed, in deterministic mode and on config.threads threads.
+    """
+    import torch
+    from tqdm import tqdm
+
+    from pipeline.errors import ConfigError
+
+    for name in ("epochs", "samples_per_epoch", "batch_size", "transition_weight", "lr"):
+        if not getattr(config, name) > 0:
+            raise ConfigError(None, f"learning.stgcn.{name} must be positive, found {getattr(config, name)}")
+    angles = np.asarray(angles_rad, dtype=float)
+    if samples is None:
+        samples = np.stack(np.meshgrid(np.arange(len(data)), np.arange(len(angles)), indexing="ij"), -1).reshape(-1, 2)
+    if len(samples) == 0:
+        raise ValueError("fit_network: no training samples")
+    per_epoch = min(config.samples_per_epoch, len(samples))
+    steps_per_epoch = -(-per_epoch // config.batch_size)
+    rng = np.random.default_rng(config.seed)
+    near = data.change_distance[samples[:, 0]] <= config.transition_frames
+    log_weight = np.where(near, np.log(config.transition_weight), 0.0)
+    losses = []
+    with torch_threads(config.threads), _deterministic(config.seed):
+        network = build_network(spec)
+        optimiser = torch.optim.AdamW(network.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, T_max=max(config.epochs * steps_per_epoch, 1))
+        network.train()
+        with tqdm(total=config.epochs * steps_per_epoch, desc=desc, unit="batch", disable=not progress) as bar:
+            for epoch in range(config.epochs):
+                drawn = samples[_weighted_draw(rng, log_weight, per_epoch)]
+                total = 0.0
+                for start in range(0, per_epoch, config.batch_size):
+                    index, angle = drawn[start:start + config.batch_size].T
+                    windows = data.windows[index]
+                    if np.any(angles[angle] != 0.0):
+                        windows = rotate_vertical(windows, angles[angle])
+                    x = torch.from_numpy(to_network_input(windows, normalisation))
+                    y = torch.from_numpy(data.labels[index])
+                    loss = torch.nn.functional.cross_entropy(network(x), y)
+                    optimiser.zero_grad()
+                    loss.backward()
+                    optimiser.step()
+                    schedule.step()
+                    value = float(loss.detach())
+                    total += value * len(index)
+                    bar.update()
+                    bar.set_postfix(epoch=epoch + 1, loss=f"{value:.4f}")
+                losses.append(total / per_epoch)
+                log.debug("%s: epoch %d loss %.5f", desc, epoch + 1, losses[-1])
+    network.eval()
+    return network, losses
+
+
+# --------------------------------------------------------------------------------------------------
+# the classifiers
+
+
+@dataclass(frozen=True, eq=False)
+class _StgcnModel:
+    network: "torch.nn.Module"
+    """The trained StgcnNetwork, in eval mode."""
+    spec: NetworkSpec
+    normalisation: Normalisation
+    """c_min, c_max of the inputs (paper eq. n-map)."""
+    rate_hz: float
+    """The keyframe clock the windows are taken on."""
+    config_hash: str
+    """Hash of the training config that made it."""
+
+    kind = KIND
+    inputs = "joints"
+
+    def predict_windows(self, windows: np.ndarray, angles_rad: np.ndarray | None = None) -> np.ndarray:
+        """Codes (B,) of unscaled windows (B, T, N, C), each first rotated about the vertical by angles_rad (B,)."""
+        if angles_rad is not None:
+            windows = rotate_vertical(np.asarray(windows, dtype=np.float32), angles_rad)
+        return predict_logits(self.network, to_network_input(windows, self.normalisation)).argmax(axis=1)
+
+    def save(self, path: str | Path) -> Path:
+        """Write NAME.npz (header, partitions, c_min, c_max) and NAME.pt (the state_dict)."""
+        arrays = {"partitions": self.spec.partitions, "c_min": np.float64(self.normalisation.c_min),
+                  "c_max": np.float64(self.normalisation.c_max)}
+        state = {k: v.detach().clone() for k, v in self.network.state_dict().items()}
+        return save_torch_artifact(path, self.kind, VERSION, self.config_hash, state, arrays,
+                                   activities=list(ACTIVITIES), inputs=self.inputs, rate_hz=self.rate_hz,
+                                   **self.spec.header())
+
+    @classmethod
+    def _expected_partitions(cls) -> np.ndarray:
+        return skeleton_partitions()
+
+    @classmethod
+    def load(cls, path: str | Path):
+        """Read an artifact written by `save`; ArtifactError naming the file on any mismatch."""
+        artifact, state = load_torch_artifact(path, cls.kind, VERSION)
+        if tuple(artifact.header.get("activities", ())) != ACTIVITIES:
+            raise ArtifactError(artifact.path, f"activities {artifact.header.get('activities')}; expected "
+                                               f"{list(ACTIVITIES)}")
+        if artifact.header.get("inputs") != cls.inputs:
+            raise ArtifactError(artifact.path, f"a classifier of {artifact.header.get('inputs')!r}; expected "
+                                               f"{cls.inputs!r}")
+        partitions = artifact["partitions"]
+        if not np.array_equal(partitions, cls._expected_partitions()):
+            raise ArtifactError(artifact.path, "its graph partitions differ from this koopgait's graph")
+        try:
+            spec = NetworkSpec(partitions, artifact.field("alpha", float), artifact.field("in_channels", int),
+                               tuple(artifact.field("channels", list)), artifact.field("temporal_kernel", int),
+                               artifact.field("window", int))
+            network = build_network(spec)
+            network.load_state_dict(state, strict=True)
+        except (ValueError, TypeError, RuntimeError) as exc:
+            raise ArtifactError(state_dict_path(artifact.path), f"weights do not fit the network in the header ({exc})"
+                                ) from None
+        network.eval()
+        if not np.allclose(network.adjacency.numpy(), normalised_partitions(partitions, spec.alpha), atol=1e-6):
+            raise ArtifactError(state_dict_path(artifact.path), "its adjacency differs from its header's partitions")
+        normalisation = Normalisation(float(artifact["c_min"]), float(artifact["c_max"]))
+        return cls(network, spec, normalisation, artifact.field("rate_hz", float), artifact.field("config_hash", str))
+
+
+class ActivityClassifierModel(_StgcnModel):
+    """The skeleton ST-GCN behind the ActivityClassifier protocol (fusion.prior, learning.koopman)."""
+
+    def windows(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray | None:
+        """Centred windows (K, 13, 7, 3) ending at every keyframe, or None when a joint is never seen."""
+        joints = np.asarray(joints, dtype=float)
+        if joints.ndim != 3 or joints.shape[1:] != (N_JOINTS, 3):
+            raise ValueError(f"classify: joints must be (K, {N_JOINTS}, 3), found {joints.shape}")
+        filled, seen = fill_missing(joints)
+        if not seen.all():
+            return None
+        return keyframe_windows(centred_frames(filled).astype(np.float32), t_s, self.rate_hz, self.spec.window)
+
+    def logits(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """(K, 5) class scores; rows NaN where no joint of that kind was ever seen."""
+        windows = self.windows(joints, t_s)
+        if windows is None:
+            return np.full((len(joints), N_CLASSES), np.nan, np.float32)
+        return predict_logits(self.network, to_network_input(windows, self.normalisation))
+
+    def classify(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """(K,) int activity codes for joints (K, 7, 3) at t_s (K,), one window per keyframe, all in one pass.
+
+        Online: code k depends on keyframes 0..k only. Missing joints hold their last value (the first
+        value before it is seen); if a joint is never seen, every code is -1 (unknown).
+        """
+        if len(joints) == 0:
+            return np.zeros(0, np.int64)
+        windows = self.windows(joints, t_s)
+        if windows is None:
+            log.warning("stgcn: a joint is missing in every keyframe; activities unknown")
+            return np.full(len(joints), -1, np.int64)
+        return self.predict_windows(windows)
+
+
+class ImuActivityModel(_StgcnModel):
+    """The IMU-only ST-GCN baseline: activities from the four leg IMUs' pre-integrated angular velocity."""
+
+    kind = IMU_KIND
+    inputs = "imu_rates"
+
+    @classmethod
+    def _expected_partitions(cls) -> np.ndarray:
+        return imu_partitions()
+
+    def classify(self, streams: Sequence[ImuStream], t_s: np.ndarray, clock_offset_s: float = 0.0) -> np.ndarray:
+        """(K,) int activity codes at keyframe times t_s (K,) (camera clock) from the IMU streams."""
+        rates = imu_rates(streams, t_s, clock_offset_s, self.rate_hz).astype(np.float32)
+        return self.predict_windows(keyframe_windows(rates, t_s, self.rate_hz, self.spec.window))
+
+
+# --------------------------------------------------------------------------------------------------
+# fitting and scoring
+
+
+def fit_activity_classifier(data: WindowSet, config: "StgcnTrainingConfig", rate_hz: float, config_hash: str,
+                            samples: np.ndarray | None = None, progress: bool = False) -> ActivityClassifierModel:
+    """The skeleton ST-GCN from centred joint windows, with the rotation augmentation of `config`.
+
+    c_min, c_max span every coordinate of the training windows' last frames under every rotation.
+    `samples` (S, 2) restricts training to those (window, rotation) pairs (the paper's random split).
+    """
+    angles = rotation_angles(config.rotations, config.rotation_step_deg)
+    used = np.unique(samples[:, 0]) if samples is not None else slice(None)
+    normalisation = scale_of(data.windows[used, -1], angles)
+    spec = NetworkSpec(skeleton_partitions(), config.alpha, 3, tuple(config.channels), config.temporal_kernel,
+                       config.window)
+    network, losses = fit_network(data, spec, normalisation, config, angles, samples, progress, "stgcn")
+    log.info("stgcn: %d windows x %d rotations, final loss %.4f", len(data), len(angles), losses[-1])
+    return ActivityClassifierModel(network, spec, normalisation, float(rate_hz), config_hash)
+
+
+def fit_imu_classifier(data: WindowSet, config: "StgcnTrainingConfig", rate_hz: float, config_hash: str,
+                       progress: bool = False) -> ImuActivityModel:
+    """The IMU-only baseline from IMU-rate windows (M, T, 4, 3); no rotation copies (sensor frames)."""
+    values = data.windows[:, -1]
+    normalisation = Normalisation(float(values.min()), float(values.max()))
+    spec = NetworkSpec(imu_partitions(), config.alpha, 3, tuple(config.channels), config.temporal_kernel,
+                       config.window)
+    network, losses = fit_network(data, spec, normalisation, config, (0.0,), None, progress, "stgcn imu")
+    log.info("stgcn imu: %d windows, final loss %.4f", len(data), losses[-1])
+    return ImuActivityModel(network, spec, normalisation, float(rate_hz), config_hash)
+
+
+def imu_window_set(cases: Sequence[tuple["KeyframeSequence", Sequence[ImuStream], float]], rate_hz: float,
+                   window: int) -> WindowSet:
+    """Windows of IMU rates (M, T, 4, 3) at every labelled keyframe of (keyframes, streams, clock offset) cases."""
+    parts = []
+    for seq, streams, offset in cases:
+        rates = imu_rates(streams, seq.t_s, offset, rate_hz).astype(np.float32)
+        keep = np.asarray(seq.activity) >= 0
+        parts.append((keyframe_windows(rates, seq.t_s, rate_hz, window)[keep],
+                      np.asarray(seq.activity, dtype=np.int64)[keep], change_distance(seq.activity)[keep]))
+    return _concat(parts, (window, len(IMU_SENSORS), 3))
+
+
+def classifier_report(truth: np.ndarray, predicted: np.ndarray) -> ClassifierReport:
+    """Per-frame accuracy and the (5, 5) confusion (rows true, columns predicted) where both are known."""
+    truth, predicted = np.asarray(truth, dtype=np.int64), np.asarray(predicted, dtype=np.int64)
+    known = (truth >= 0) & (predicted >= 0)
+    confusion = np.zeros((N_CLASSES, N_CLASSES), np.int64)
+    np.add.at(confusion, (truth[known], predicted[known]), 1)
+    frames = int(confusion.sum())
+    return ClassifierReport(float(np.trace(confusion) / frames) if frames else float("nan"), confusion, frames)
+
+
+def format_confusion(confusion: np.ndarray) -> str:
+    """The confusion matrix as a plain-text table (rows true activity, columns predicted)."""
+    width = max(len(a) for a in ACTIVITIES) + 1
+    corner = "true \\ predicted"
+    lines = [f"{corner:<{width + 4}}" + "".join(f"{a:>{width}}" for a in ACTIVITIES)]
+    for name, row in zip(ACTIVITIES, np.asarray(confusion)):
+        lines.append(f"{name:<{width + 4}}" + "".join(f"{int(v):>{width}}" for v in row))
+    return "\n".join(lines)

@@ -1,0 +1,285 @@
+"""ST-GCN activity classifier: graph partitions, shapes, windows, a tiny model that learns, online labels,
+artifacts, determinism, the IMU-only baseline and the `models evaluate` hook."""
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from learning.artifacts import ArtifactError, state_dict_path  # noqa: E402
+from learning.stgcn import (IMU_KIND, KIND, VERSION, ActivityClassifierModel, ImuActivityModel,  # noqa: E402
+                            NetworkSpec, build_network, classifier_report, fill_missing, fit_activity_classifier,
+                            format_confusion, imu_partitions, imu_rates, joint_window_set, keyframe_windows,
+                            normalised_partitions, skeleton_partitions, to_network_input)
+from learning.koopman import Normalisation  # noqa: E402
+from pipeline.records import ACTIVITIES, ImuStream, JointTrack  # noqa: E402
+from pipeline.skeleton import LINKS, N_JOINTS  # noqa: E402
+
+RATE = 30.0
+
+
+@pytest.fixture(scope="module")
+def stgcn_config(tiny_config):
+    return tiny_config.learning.stgcn
+
+
+@pytest.fixture(scope="module")
+def train_windows(train_sequences):
+    return joint_window_set(train_sequences, RATE, 13)
+
+
+@pytest.fixture(scope="module")
+def model(train_windows, stgcn_config):
+    return fit_activity_classifier(train_windows, stgcn_config, RATE, "test")
+
+
+# --------------------------------------------------------------------------------------------------
+# graph
+
+
+def test_skeleton_partitions_split_neighbours_by_distance_to_the_sternum():
+    A = skeleton_partitions()
+    assert A.shape == (3, N_JOINTS, N_JOINTS)
+    np.testing.assert_array_equal(A[0], np.eye(N_JOINTS))  # on a tree only the joint itself is as far
+    centripetal = np.zeros((N_JOINTS, N_JOINTS))
+    for parent, child in LINKS:
+        centripetal[child, parent] = 1.0  # the parent is one hop closer to the sternum
+    np.testing.assert_array_equal(A[1], centripetal)
+    np.testing.assert_array_equal(A[2], centripetal.T)  # children are farther
+    assert A[1, 0].sum() == 0 and A[2, 3].sum() == 0 and A[2, 6].sum() == 0  # sternum, feet
+    adjacency = np.eye(N_JOINTS)
+    for a, b in LINKS:
+        adjacency[a, b] = adjacency[b, a] = 1.0
+    np.testing.assert_array_equal(A.sum(axis=0), adjacency)
+
+
+def test_lambda_normalisation_follows_the_paper():
+    A, alpha = skeleton_partitions(), 1e-3
+    N = normalised_partitions(A, alpha)
+    for j in range(3):
+        lam = np.diag(A[j].sum(axis=1) + alpha)
+        expected = np.diag(np.diag(lam) ** -0.5) @ A[j] @ np.diag(np.diag(lam) ** -0.5)
+        np.testing.assert_allclose(N[j], expected)
+    assert N[1, 1, 0] == pytest.approx(1.0 / np.sqrt((1.0 + alpha) * alpha))  # the sternum has no centripetal row
+    assert N[0, 2, 2] == pytest.approx(1.0 / (1.0 + alpha))
+
+
+def test_imu_graph_partitions():
+    A = imu_partitions()  # r_thigh, r_shank, l_thigh, l_shank; thighs 1 hop from the pelvis, shanks 2
+    assert A[0, 0, 2] == A[0, 2, 0] == 1.0  # thigh-thigh: the same distance
+    assert A[1, 1, 0] == A[1, 3, 2] == 1.0 and A[2, 0, 1] == A[2, 2, 3] == 1.0
+    assert A.sum() == 4 + 2 * 3
+
+
+# --------------------------------------------------------------------------------------------------
+# shapes and inputs
+
+
+def test_network_shapes():
+    spec = NetworkSpec(skeleton_partitions(), 1e-3, 3, (8, 16), 7, 13)
+    network = build_network(spec)
+    assert network(torch.zeros(5, 3, N_JOINTS, 13)).shape == (5, len(ACTIVITIES))
+    windows = np.zeros((5, 13, N_JOINTS, 3), np.float32)
+    x = to_network_input(windows, Normalisation(-1.0, 1.0))
+    assert x.shape == (5, 3, N_JOINTS, 13) and x.dtype == np.float32
+    with pytest.raises(ValueError, match="too short"):
+        NetworkSpec(skeleton_partitions(), 1e-3, 3, (8, 16), 7, 12)
+
+
+def test_windows_end_at_each_keyframe_and_repeat_the_first_frame():
+    values = np.arange(20, dtype=float)[:, None, None] * np.ones((1, 2, 3))
+    t = 0.5 + np.arange(20) / RATE
+    w = keyframe_windows(values, t, RATE, 13)
+    assert w.shape == (20, 13, 2, 3)
+    np.testing.assert_array_equal(w[15, :, 0, 0], np.arange(3, 16))
+    np.testing.assert_array_equal(w[4, :, 0, 0], [0] * 8 + [0, 1, 2, 3, 4])
+    # at twice the rate the window takes every other frame
+    fast = keyframe_windows(values, np.arange(20) / (2 * RATE), RATE, 5)
+    np.testing.assert_allclose(fast[19, :, 0, 0], [11, 13, 15, 17, 19])
+    with pytest.raises(ValueError, match="increasing"):
+        keyframe_windows(values, t[::-1], RATE, 13)
+
+
+def test_fill_missing_holds_the_last_value():
+    values = np.arange(6, dtype=float)[:, None, None] * np.ones((1, 2, 3))
+    values[[0, 1], 0] = np.nan
+    values[3, 0, 1] = np.nan
+    values[:, 1] = np.nan
+    filled, seen = fill_missing(values)
+    np.testing.assert_array_equal(filled[:, 0, 0], [2, 2, 2, 2, 4, 5])
+    np.testing.assert_array_equal(seen, [True, False])
+
+
+def test_imu_rates_recover_a_constant_rotation_rate():
+    w = np.array([0.3, -1.2, 0.5])
+    t = np.arange(0, 3.0, 1 / 120)
+    streams = [ImuStream(name, t, np.tile(w, (len(t), 1)), np.tile([0.0, 0.0, 9.81], (len(t), 1)))
+               for name in ("r_thigh", "r_shank", "l_thigh", "l_shank")]
+    keyframes = 0.5 + np.arange(30) / RATE
+    rates = imu_rates(streams, keyframes, clock_offset_s=0.1)
+    assert rates.shape == (30, 4, 3)
+    np.testing.assert_allclose(rates, np.broadcast_to(w, rates.shape), atol=1e-9)
+    with pytest.raises(ValueError, match="missing l_shank"):
+        imu_rates(streams[:3], keyframes)
+
+
+# --------------------------------------------------------------------------------------------------
+# a tiny model
+
+
+def _accuracy(model, sequences):
+    truth = np.concatenate([s.activity for s in sequences])
+    predicted = np.concatenate([model.classify(s.joints_world_m, s.t_s) for s in sequences])
+    return classifier_report(truth, predicted)
+
+
+def test_tiny_model_beats_chance_on_held_out_participants(model, held_out_sequences):
+    report = _accuracy(model, held_out_sequences)
+    labels = np.concatenate([s.activity for s in held_out_sequences])
+    majority = np.bincount(labels[labels >= 0]).max() / np.sum(labels >= 0)
+    assert report.frames == np.sum(labels >= 0)
+    assert report.accuracy > max(0.75, majority + 0.25)
+    assert report.confusion.shape == (5, 5) and report.confusion.sum() == report.frames
+    assert "sitting_down" in format_confusion(report.confusion)
+
+
+def test_labels_are_online(model, held_out_sequences):
+    seq = held_out_sequences[1]
+    joints, t = seq.joints_world_m, seq.t_s
+    codes = model.classify(joints, t)
+    assert codes.shape == (len(t),) and codes.dtype == np.int64
+    rng = np.random.default_rng(0)
+    for k in (0, 5, 100, len(t) // 2):
+        changed = joints.copy()
+        changed[k + 1:] = rng.normal(0.0, 1.0, changed[k + 1:].shape)
+        changed[k + 1::7, 2] = np.nan
+        np.testing.assert_array_equal(model.classify(changed, t)[:k + 1], codes[:k + 1])
+
+
+def test_missing_joints_are_held_and_a_lost_joint_gives_unknown(model, held_out_sequences):
+    seq = held_out_sequences[0]
+    joints = seq.joints_world_m.copy()
+    joints[50:60, 3] = np.nan  # the centring foot
+    codes = model.classify(joints, seq.t_s)
+    assert codes.shape == (len(joints),) and np.all(codes >= 0)
+    joints[:, 5] = np.nan
+    np.testing.assert_array_equal(model.classify(joints, seq.t_s), -1)
+    assert model.classify(joints[:0], seq.t_s[:0]).shape == (0,)
+    with pytest.raises(ValueError, match=r"\(K, 7, 3\)"):
+        model.classify(joints[:, :6], seq.t_s)
+
+
+def test_same_seed_same_weights(train_windows, stgcn_config, model):
+    small = replace(stgcn_config, epochs=1, samples_per_epoch=1024)
+    one = fit_activity_classifier(train_windows, small, RATE, "test").network.state_dict()
+    two = fit_activity_classifier(train_windows, small, RATE, "test").network.state_dict()
+    other = fit_activity_classifier(train_windows, replace(small, seed=1), RATE, "test").network.state_dict()
+    assert one.keys() == two.keys()
+    assert all(torch.equal(one[k], two[k]) for k in one)
+    assert not all(torch.equal(one[k], other[k]) for k in one)
+
+
+# --------------------------------------------------------------------------------------------------
+# artifacts
+
+
+def _rewrite_header(path, **changes):
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {name: data[name] for name in data.files}
+    header = json.loads(str(arrays["header"]))
+    header.update(changes)
+    arrays["header"] = np.array(json.dumps(header))
+    np.savez(path, **arrays)
+
+
+def test_artifact_round_trip(model, held_out_sequences, tmp_path):
+    path = model.save(tmp_path / "stgcn.npz")
+    assert state_dict_path(path).is_file()
+    again = model.save(tmp_path / "again" / "stgcn.npz")
+    assert path.read_bytes() == again.read_bytes()
+    assert state_dict_path(path).read_bytes() == state_dict_path(again).read_bytes()
+    loaded = ActivityClassifierModel.load(path)
+    assert loaded.config_hash == "test" and loaded.spec.channels == model.spec.channels
+    assert loaded.normalisation == model.normalisation and loaded.rate_hz == RATE
+    seq = held_out_sequences[0]
+    np.testing.assert_array_equal(loaded.classify(seq.joints_world_m, seq.t_s),
+                                  model.classify(seq.joints_world_m, seq.t_s))
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"version": VERSION + 1}, "format version"),
+    ({"skeleton_hash": "0123456789abcdef"}, "skeleton"),
+    ({"kind": IMU_KIND}, "expected a 'stgcn' model"),
+    ({"inputs": "imu_rates"}, "expected 'joints'"),
+    ({"channels": [16, 64]}, "weights do not fit"),
+])
+def test_wrong_artifacts_name_the_file(model, tmp_path, changes, message):
+    path = model.save(tmp_path / "bad.npz")
+    _rewrite_header(path, **changes)
+    with pytest.raises(ArtifactError, match=message) as info:
+        ActivityClassifierModel.load(path)
+    assert "bad." in str(info.value)
+
+
+def test_missing_weights_name_the_file(model, tmp_path):
+    path = model.save(tmp_path / "stgcn.npz")
+    state_dict_path(path).unlink()
+    with pytest.raises(ArtifactError, match="stgcn.pt"):
+        ActivityClassifierModel.load(path)
+
+
+# --------------------------------------------------------------------------------------------------
+# training entry points
+
+
+@pytest.fixture(scope="module")
+def trained(tiny_config, tmp_path_factory):
+    from learning.train import train_imu_baseline, train_stgcn
+
+    out = tmp_path_factory.mktemp("stgcn")
+    return train_stgcn(tiny_config, out / "stgcn.npz"), train_imu_baseline(tiny_config, out / "stgcn_imu.npz")
+
+
+def test_training_entry_points_write_models_and_reports(trained, tiny_config):
+    from learning.train import report_path, stgcn_config_hash, stgcn_imu_config_hash
+
+    skeleton, imu = trained
+    assert ActivityClassifierModel.load(skeleton.path).config_hash == stgcn_config_hash(tiny_config)
+    assert ImuActivityModel.load(imu.path).config_hash == stgcn_imu_config_hash(tiny_config)
+    for result, kind in ((skeleton, KIND), (imu, IMU_KIND)):
+        report = json.loads(report_path(result.path).read_text())
+        assert report["kind"] == kind and report["training_seconds"] == round(result.seconds, 2) > 0
+        assert report["learning"]["stgcn"]["channels"] == [16, 32]
+    assert skeleton.counts["windows"]["walking"] > 100
+    with pytest.raises(ArtifactError, match="expected a 'stgcn_imu' model"):
+        ImuActivityModel.load(skeleton.path)
+
+
+def test_held_out_evaluation_of_both_models(trained, tiny_config):
+    from learning.train import evaluate_imu_baseline, evaluate_stgcn
+
+    skeleton = evaluate_stgcn(tiny_config, trained[0].path)
+    imu = evaluate_imu_baseline(tiny_config, trained[1].path)
+    assert skeleton.frames == imu.frames > 1000
+    assert skeleton.accuracy > 0.75 and imu.accuracy > 0.6
+
+
+def test_models_evaluate_reports_the_classifier(trained, tiny_config, tmp_path):
+    from learning.datasets import simulated_sessions
+    from learning.train import evaluate_motion, train_koopman
+    from pipeline.config import GaitConfig
+    from pipeline.recording import write_motion_csv
+
+    session = next(simulated_sessions([1002], ["5xsts"], 1, 0, GaitConfig()))
+    body = session.motion.body.every(3)
+    csv = tmp_path / "sts.csv"
+    write_motion_csv(csv, JointTrack(body.t_s, body.joints_world_m, body.activity))
+    koopman = train_koopman(tiny_config, tmp_path / "koopman.npz").path
+    report = evaluate_motion(csv, koopman, horizons=(1,), classifier=trained[0].path)
+    assert report.classifier is not None and report.classifier.confusion.shape == (5, 5)
+    assert report.classifier.accuracy > 0.6
+    assert "activity classifier" in report.table()
+    assert json.dumps(report.to_dict())
