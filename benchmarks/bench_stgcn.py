@@ -45,6 +45,13 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "train" / 
 ONSETS = (("sitting", "standing_up"), ("standing", "sitting_down"), ("standing", "walking"))
 
 
+def _plain(value):
+    """numpy scalars for json.dumps."""
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
+
+
 def _report(report) -> dict:
     return {"accuracy": round(report.accuracy, 5), "frames": report.frames, "confusion": report.confusion.tolist()}
 
@@ -71,7 +78,7 @@ def _onset_frames(sequences, threshold_m: float = 1e-3) -> int:
             end = k
             while end < len(a) and a[end] == a[k] and np.abs(centred[end] - centred[k - 1]).max() < threshold_m:
                 end += 1
-            count += end - k
+            count += int(end - k)
     return count
 
 
@@ -197,9 +204,10 @@ def main() -> None:
     print("held-out participants:\n" + format_confusion(report.confusion))
     if imu is not None:
         print("\nIMU-only baseline, held-out participants:\n" + format_confusion(np.array(imu["confusion"])))
-    print(json.dumps(result, indent=2))
+    text = json.dumps(result, indent=2, default=_plain)
+    print(text)
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        args.json.write_text(text + "\n")
 
 
 if __name__ == "__main__":
