@@ -1,4 +1,5 @@
-# The two commands of the README: `make demo` (simulate a 10 m walk test and process it) and `make test`.
+# The two commands of the README: `make demo` (simulate a 10 m walk test and process it) and `make test`
+# (the test suite, then the quick benchmark suite into out/bench-quick).
 # Both do all set-up on a fresh machine: the system library libusb-1.0-0 (needed by open3d), a virtual
 # environment in .venv and the pinned Python dependencies.
 
@@ -35,6 +36,7 @@ test: setup
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq chromium >/dev/null; }
 	$(BIN)/python -m pytest -q
+	$(BIN)/koopgait bench --quick --out out/bench-quick
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -3,8 +3,10 @@
 For every simulated recording (tests x participants) the pipeline runs once on the clean recording and
 once per fault of pipeline.faults (dropped frames, IMU dropout, occlusion, keypoint swaps, flying
 pixels, clock offset, misaligned IMU), each through the real command line (`python -m pipeline.cli run`).
-The score is the skeleton form error median (pipeline.evaluate.evaluate_estimate) against the
-recording's truth; the table gives it per run and the ratio faulty / clean.
+The score is the skeleton form error median (pipeline.evaluate) against the recording's truth; the table
+gives it per run and the ratio faulty / clean. For the faults over a stretch of time (IMU dropout,
+occlusion) it also gives the form error median over the keyframes within AROUND_S of the stretch, in the
+faulty run and in the clean one (issue 5: 1 s of full occlusion keeps it under 5 cm).
 
 Usage: .venv/bin/python benchmarks/bench_faults.py [--resolution half] [--tests 10mwt tug]
        [--participants 1 2] [--seed 0] [--faults ...] [--method koopman] [--keep DIR] [--json FILE]
@@ -26,10 +28,11 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 from pipeline.config import load_config
-from pipeline.evaluate import evaluate_estimate
-from pipeline.faults import FAULTS, inject_fault
+from pipeline.evaluate import samples, scores
+from pipeline.faults import FAULT_FILE, FAULTS, inject_fault
 from pipeline.recording import load_recording
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.stages import load_stage
@@ -39,6 +42,10 @@ ROOT = Path(__file__).resolve().parents[1]
 RESOLUTIONS = {"full": 1, "half": 2, "quarter": 4}
 """Resolution name -> the factor by which width, height and focal length are divided."""
 TARGET_RATIO = 1.5
+AROUND_S = 0.5
+"""The stretch score covers the keyframes from this long before a faulty stretch to this long after it."""
+WINDOW_TARGET_M = 0.05
+"""Issue 5: the form error median around 1 s of full occlusion stays below this."""
 
 
 def camera_overrides(factor: int) -> list[str]:
@@ -61,7 +68,8 @@ def noise_model_file(factor: int, folder: Path) -> Path | None:
 
 
 def run_pipeline(recording: Path, out: Path, noise: Path | None, method: str) -> dict:
-    """`koopgait run` in a child process; completion, wall time, and the form error against truth."""
+    """`koopgait run` in a child process; completion, wall time, and the form error against truth (the
+    per-keyframe errors under "_form", (K, 7), with their times under "_t_s", for `window_median`)."""
     command = [sys.executable, "-m", "pipeline.cli", "run", str(recording), "--out", str(out), "--method", method]
     if noise is not None:
         command += ["--set", f"perception.depth.noise_model={noise}"]
@@ -74,12 +82,28 @@ def run_pipeline(recording: Path, out: Path, noise: Path | None, method: str) ->
         return row
     graph = load_stage(out, "graph")
     truth = load_recording(recording)
-    scores = evaluate_estimate(graph.arrays["t_s"], graph.arrays["joints_m"], truth.truth.joints,
-                               truth.meta.camera_pose)
-    row["form_median_cm"] = round(100 * scores["form_error_m"]["median"], 2)
-    row["form_p95_cm"] = round(100 * scores["form_error_m"]["p95"], 2)
-    row["jumps"] = scores["jumps"]
+    sample = samples(graph.arrays["t_s"], graph.arrays["joints_m"], truth.truth.joints, truth.meta.camera_pose)
+    score = scores([sample])
+    row["form_median_cm"] = round(100 * score["form_error_m"]["median"], 2)
+    row["form_p95_cm"] = round(100 * score["form_error_m"]["p95"], 2)
+    row["jumps"] = score["jumps"]
+    row["_t_s"], row["_form"] = graph.arrays["t_s"], sample.form_m
     return row
+
+
+def fault_stretch(faulty: Path) -> tuple[float, float] | None:
+    """[start, end) of the faulty stretch (s) from truth/fault.yaml, or None for a fault without one. The IMU
+    dropout's stretch is on the IMU clock, within the clock offset (<= 50 ms) of camera time."""
+    record = yaml.safe_load((faulty / FAULT_FILE).read_text())
+    stretch = record.get("t_s", record.get("imu_t_s"))
+    return None if stretch is None else (float(stretch[0]), float(stretch[1]))
+
+
+def window_median(row: dict, stretch: tuple[float, float]) -> float:
+    """Form error median (cm) over the keyframes of a run within AROUND_S of the stretch."""
+    t = row["_t_s"]
+    inside = (t >= stretch[0] - AROUND_S) & (t < stretch[1] + AROUND_S)
+    return round(100 * float(np.nanmedian(row["_form"][inside])), 2)
 
 
 def main() -> None:
@@ -118,6 +142,10 @@ def main() -> None:
                        **run_pipeline(faulty, work / name / f"out-{fault}", noise, args.method)}
                 if row.get("form_median_cm") is not None and base.get("form_median_cm"):
                     row["ratio"] = round(row["form_median_cm"] / base["form_median_cm"], 3)
+                stretch = fault_stretch(faulty)
+                if stretch is not None and row["completed"] and base["completed"]:
+                    row["window_median_cm"], row["clean_window_median_cm"] = (window_median(r, stretch)
+                                                                              for r in (row, base))
                 rows.append(row)
                 print(_line(row, base), flush=True)
 
@@ -129,10 +157,22 @@ def main() -> None:
                           "median_ratio": round(float(np.median(ratios)), 3) if ratios else None,
                           "max_ratio": round(float(np.max(ratios)), 3) if ratios else None,
                           "meets_target": bool(len(ratios) == len(mine) and max(ratios) <= TARGET_RATIO)}
+        windows = [r["window_median_cm"] for r in mine if "window_median_cm" in r]
+        if windows:
+            summary[fault]["window_median_cm_max"] = max(windows)
+            summary[fault]["clean_window_median_cm_max"] = max(r["clean_window_median_cm"] for r in mine
+                                                              if "clean_window_median_cm" in r)
+            summary[fault]["window_under_target"] = bool(len(windows) == len(mine)
+                                                         and max(windows) < 100 * WINDOW_TARGET_M)
     print(f"\n{'fault':<16} {'completed':>9} {'median ratio':>13} {'max ratio':>10}  target <= {TARGET_RATIO}")
     for fault, s in summary.items():
+        window = (f"  form median within {AROUND_S} s of the stretch: <= {s['window_median_cm_max']:.2f} cm "
+                  f"(clean <= {s['clean_window_median_cm_max']:.2f} cm)" if "window_median_cm_max" in s else "")
         print(f"{fault:<16} {s['completed']:>9} {_num(s['median_ratio']):>13} {_num(s['max_ratio']):>10}  "
-              f"{'met' if s['meets_target'] else 'NOT met'}")
+              f"{'met' if s['meets_target'] else 'NOT met'}{window}")
+    for row in rows:
+        row.pop("_t_s", None)
+        row.pop("_form", None)
     result = {"benchmark": "faults", "resolution": args.resolution, "method": args.method, "seed": args.seed,
               "tests": args.tests, "participants": args.participants, "rows": rows, "summary": summary,
               "work": str(work),
@@ -149,8 +189,10 @@ def _line(row: dict, base: dict) -> str:
     if not row["completed"]:
         return f"{row['recording']:<12} {row['fault']:<16} FAILED ({row['wall_s']} s): {row['error']}"
     ratio = f"ratio {row['ratio']:.2f}" if "ratio" in row else ""
+    window = (f"  stretch +-{AROUND_S} s: {row['window_median_cm']:.2f} cm (clean {row['clean_window_median_cm']:.2f})"
+              if "window_median_cm" in row else "")
     return (f"{row['recording']:<12} {row['fault']:<16} form median {row['form_median_cm']:6.2f} cm  "
-            f"p95 {row['form_p95_cm']:6.2f} cm  jumps {row['jumps']:3d}  {row['wall_s']:6.1f} s  {ratio}")
+            f"p95 {row['form_p95_cm']:6.2f} cm  jumps {row['jumps']:3d}  {row['wall_s']:6.1f} s  {ratio}{window}")
 
 
 if __name__ == "__main__":

@@ -4,8 +4,8 @@ Usage: .venv/bin/python benchmarks/bench_koopman.py [--config configs/train/defa
        [--noise-cm 1.0] [--json FILE]
 
 Trains both models with the config (timed; the fit of the five Koopman matrices separately, median of
---repeat fits, BLAS on one thread as in training), says whether the result is byte-identical to the shipped artifact in learning/models/,
-then evaluates on the config's held-out participants:
+--repeat fits, BLAS on one thread as in training), says whether the result is byte-identical to the
+shipped artifact in learning/models/, then evaluates on the config's held-out participants:
 - Koopman one-step and iterated 5- and 15-step mean joint error per activity (cm), next to the
   constant-position and constant-velocity predictors, on the clean ground truth and with Gaussian
   noise of --noise-cm per coordinate added to the inputs (scored against the clean truth);
@@ -28,9 +28,9 @@ import numpy as np
 from learning.contact import ContactModel, evaluate_contact
 from learning.datasets import KeyframeSequence, koopman_pairs
 from learning.koopman import KoopmanPrior, evaluate_koopman, fit_koopman
-from learning.train import (CONTACT_MODEL, KOOPMAN_MODEL, contact_cases, keyframe_sequences, koopman_config_hash,
-                            one_blas_thread, sessions, train_contact, train_koopman)
+from learning.train import CONTACT_MODEL, KOOPMAN_MODEL, koopman_config_hash, one_blas_thread
 from pipeline.config import load_config
+from pipeline.training_data import contact_cases, sessions, simulated_keyframes, train_model
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "train" / "default.yaml"
 
@@ -55,15 +55,15 @@ def main() -> None:
     config = load_config(args.config)
 
     with tempfile.TemporaryDirectory() as tmp:
-        koopman_run = train_koopman(config, Path(tmp) / "koopman.npz")
-        contact_run = train_contact(config, Path(tmp) / "contact.npz")
+        koopman_run = train_model("koopman", config, Path(tmp) / "koopman.npz")
+        contact_run = train_model("contact", config, Path(tmp) / "contact.npz")
         reproduced = {name: path.is_file() and path.read_bytes() == run.path.read_bytes()
                       for name, path, run in (("koopman", KOOPMAN_MODEL, koopman_run),
                                               ("contact", CONTACT_MODEL, contact_run))}
         prior = KoopmanPrior.load(koopman_run.path)
         contact = ContactModel.load(contact_run.path)
 
-    train = keyframe_sequences(config)
+    train = tuple(simulated_keyframes(config))
     pairs = koopman_pairs(train)
     digest = koopman_config_hash(config)
     fit_s, fit_cpu_s = [], []
@@ -74,7 +74,7 @@ def main() -> None:
         fit_s.append(time.perf_counter() - start)
         fit_cpu_s.append(time.process_time() - cpu)
 
-    held = keyframe_sequences(config, held_out=True)
+    held = tuple(simulated_keyframes(config, held_out=True))
     clean = evaluate_koopman(prior, held, (1, 5, 15))
     noisy = evaluate_koopman(prior, _noisy(held, args.noise_cm / 100.0, seed=1), (1, 5, 15), targets=held)
     start = time.perf_counter()

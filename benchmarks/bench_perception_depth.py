@@ -1,7 +1,7 @@
 """Depth stage benchmark (issue 3): speed per frame, joint depth error against truth, noise calibration.
 
 Usage: .venv/bin/python benchmarks/bench_perception_depth.py [--data DIR] [--participants 1,3,4]
-       [--seeds 1,2,3] [--json FILE]
+       [--seeds 1,2,3] [--json FILE] [--clock-offset TEST:P:S,...]
 
 (a) Perception time per 848x480 frame (median; depth PNGs decoded beforehand), the ROI path against the
     same Open3D filters (floor removal, statistical outliers, voxels) on the whole frame at every pixel.
@@ -14,6 +14,8 @@ Usage: .venv/bin/python benchmarks/bench_perception_depth.py [--data DIR] [--par
 (c) Calibration on simulated wall frames (a seed the packaged model was not fitted on) against the
     simulator's sigma over 1-10 m (target: within 10%).
 The recordings are simulated into --data (kept, and reused when present).
+With --clock-offset it runs the whole perception stage on the given simulated recordings instead (e.g.
+10mwt:1:1,tug:2:1) and reports the camera-IMU clock offset it estimates against truth/imu.yaml (issue 3).
 """
 
 from __future__ import annotations
@@ -47,19 +49,49 @@ def _ints(text: str) -> list[int]:
     return [int(v) for v in text.split(",") if v.strip()]
 
 
-def _recording(data: Path, participant: int, seed: int, config):
-    path = data / f"10mwt-p{participant}-s{seed}"
+def _recording(data: Path, participant: int, seed: int, config, test: str = "10mwt"):
+    path = data / f"{test}-p{participant}-s{seed}"
     if not (path / "recording.yaml").exists():
-        simulate_recording(path, "10mwt", participant, seed, config.simulator, overwrite=True)
+        simulate_recording(path, test, participant, seed, config.simulator, overwrite=True)
     return load_recording(path)
 
 
-def truth_depth_m(recording) -> np.ndarray:
-    """(F, 7) true joint-centre depth at the camera frame times."""
+def clock_offsets(data: Path, specs: list[str], config) -> list[dict]:
+    """The camera-IMU clock offset the perception stage estimates on each simulated recording (TEST:P:S)
+    against the simulator's truth/imu.yaml."""
+    import yaml
+
+    from perception.stage import perceive
+
+    rows = []
+    for spec in specs:
+        test, participant, seed = spec.split(":")
+        recording = _recording(data, int(participant), int(seed), config, test)
+        imu = perceive(recording, config.perception).imu
+        truth = yaml.safe_load((recording.path / "truth" / "imu.yaml").read_text())["clock_offset_s"]
+        rows.append({"recording": recording.meta.id, "truth_ms": round(1e3 * truth, 1),
+                     "estimated_ms": round(1e3 * imu.clock_offset_s, 1), "estimated": imu.offset_estimated,
+                     "error_ms": round(1e3 * (imu.clock_offset_s - truth), 1),
+                     "quality": round(imu.offset_quality, 2)})
+        print(rows[-1], flush=True)
+    return rows
+
+
+def truth_camera_m(recording) -> np.ndarray:
+    """(F, 7, 3) true joint centres in the camera frame at the camera frame times."""
     joints = recording.truth.joints
     at_frames = np.stack([[np.interp(recording.depth_t_s, joints.t_s, joints.joints_world_m[:, j, k])
                            for k in range(3)] for j in range(N_JOINTS)]).transpose(2, 0, 1)
-    return recording.meta.camera_pose.to_camera(at_frames)[..., 2]
+    return recording.meta.camera_pose.to_camera(at_frames)
+
+
+def in_image(recording, camera_m: np.ndarray) -> np.ndarray:
+    """(F, 7) the true joint centre projects inside the depth image (in front of the camera)."""
+    K = recording.meta.depth_intrinsics
+    with np.errstate(invalid="ignore", divide="ignore"):
+        uv = K.project(camera_m)
+        return ((camera_m[..., 2] > 0) & (uv[..., 0] >= 0) & (uv[..., 0] <= K.width_px - 1)
+                & (uv[..., 1] >= 0) & (uv[..., 1] <= K.height_px - 1))
 
 
 def detected(recording) -> np.ndarray:
@@ -92,21 +124,23 @@ def timing(recording, config, noise, every: int, whole_frames: int) -> dict:
 
 def accuracy(recordings, config, noise) -> tuple[list[dict], dict]:
     """Per distance bin over all recordings: errors of the stage and of the window baseline."""
-    errors, baseline_errors, depths, sigmas, valid, seen = [], [], [], [], [], []
+    errors, baseline_errors, depths, sigmas, valid, seen, visible = [], [], [], [], [], [], []
     for recording in recordings:
         jd = estimate_joint_depth(recording, config, noise=noise)
         kp = recording.keypoints
         baseline = np.stack([window_median_depth(recording.depth_m(i), kp.uv_px[i], BASELINE_HALF_WINDOW_PX)
                              for i in range(recording.n_frames)]) + np.asarray(config.surface_offset_m)
-        truth = truth_depth_m(recording)
+        camera = truth_camera_m(recording)
+        truth = camera[..., 2]
+        visible.append(in_image(recording, camera))
         errors.append(np.abs(jd.depth_m - truth))
         baseline_errors.append(np.abs(baseline - truth))
         depths.append(truth)
         sigmas.append(jd.sigma_m)
         valid.append(jd.valid)
         seen.append(detected(recording))
-    error, base, z, sigma, valid, seen = (np.concatenate(a) for a in (errors, baseline_errors, depths, sigmas,
-                                                                      valid, seen))
+    error, base, z, sigma, valid, seen, visible = (np.concatenate(a) for a in (
+        errors, baseline_errors, depths, sigmas, valid, seen, visible))
     rows = []
     for lo, hi in BINS_M:
         in_bin = (z >= lo) & (z < hi)
@@ -130,9 +164,15 @@ def accuracy(recordings, config, noise) -> tuple[list[dict], dict]:
         })
     up_to_10 = (z <= 10.0) & seen
     per_joint = [valid[:, j][up_to_10[:, j]].mean() for j in range(N_JOINTS)]
+    near = z <= 10.0
     validity = {"valid_of_detected_up_to_10m": round(float(valid[up_to_10].mean()), 3),
                 "valid_of_detected_up_to_10m_per_joint": [round(float(v), 3) for v in per_joint],
-                "valid_of_all_up_to_10m": round(float(valid[z <= 10.0].mean()), 3)}
+                "valid_of_all_up_to_10m": round(float(valid[near].mean()), 3),
+                "valid_of_in_image_up_to_10m": round(float(valid[near & visible].mean()), 3),
+                # where the joint-frames up to 10 m without valid depth went (fractions of all of them)
+                "outside_image_up_to_10m": round(float((near & ~visible).mean() / near.mean()), 4),
+                "in_image_not_detected_up_to_10m": round(float((near & visible & ~seen).mean() / near.mean()), 4),
+                "detected_no_depth_up_to_10m": round(float((up_to_10 & ~valid).mean() / near.mean()), 4)}
     return rows, validity
 
 
@@ -167,7 +207,10 @@ def markdown(result: dict) -> str:
               f"{r['median_abs_error_over_reported_sigma']} |" for r in result["accuracy_by_distance"]]
     v, c = result["validity"], result["calibration"]
     lines += [f"\nvalid joint depth up to 10 m: {v['valid_of_detected_up_to_10m']} of detected keypoints "
-              f"(per joint {v['valid_of_detected_up_to_10m_per_joint']}), {v['valid_of_all_up_to_10m']} of all",
+              f"(per joint {v['valid_of_detected_up_to_10m_per_joint']}), {v['valid_of_in_image_up_to_10m']} of "
+              f"those inside the image, {v['valid_of_all_up_to_10m']} of all; of all joint-frames up to 10 m "
+              f"{v['outside_image_up_to_10m']:.2%} lie outside the image, {v['in_image_not_detected_up_to_10m']:.2%} "
+              f"are in it but not detected, {v['detected_no_depth_up_to_10m']:.2%} detected without valid depth",
               f"calibration: c = {c['c_per_m']:.6f} /m (simulator {c['simulator_c_per_m']:.6f}), a = {c['a_m']:.2e} m, "
               f"b = {c['b']:.2e}; max relative error over 1-10 m: {c['max_relative_error_1_10m']:.2%}"]
     return "\n".join(lines)
@@ -182,10 +225,26 @@ def main() -> None:
     parser.add_argument("--whole-frames", type=int, default=12, help="frames timed on the whole-frame path")
     parser.add_argument("--wall-seed", type=int, default=11)
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--clock-offset", type=lambda text: text.split(","), metavar="TEST:P:S,...",
+                        help="instead: the camera-IMU clock offset perception estimates on these recordings")
     args = parser.parse_args()
     if len(args.participants) != len(args.seeds):
         parser.error("--participants and --seeds pair up: give as many of each")
     config = load_config()
+    if args.clock_offset:
+        with tempfile.TemporaryDirectory() as tmp:
+            data = args.data or Path(tmp)
+            data.mkdir(parents=True, exist_ok=True)
+            rows = clock_offsets(data, args.clock_offset, config)
+        errors = np.abs([r["error_ms"] for r in rows if r["estimated"]])
+        result = {"benchmark": "camera-IMU clock offset", "recordings": rows,
+                  "estimated": f"{sum(r['estimated'] for r in rows)}/{len(rows)}",
+                  "abs_error_ms_median": round(float(np.median(errors)), 1) if len(errors) else None,
+                  "abs_error_ms_max": round(float(np.max(errors)), 1) if len(errors) else None}
+        print(json.dumps(result, indent=2))
+        if args.json:
+            args.json.write_text(json.dumps(result, indent=2))
+        return
     depth_config = config.perception.depth
     noise = load_noise_model(depth_config.noise_model or None)
     with tempfile.TemporaryDirectory() as tmp:

@@ -36,10 +36,10 @@ import numpy as np
 from learning.datasets import KeyframeSequence, rotate_about_vertical, rotation_angles
 from learning.stgcn import (ActivityClassifierModel, classifier_report, fit_activity_classifier, format_confusion,
                             joint_window_set, torch_threads)
-from learning.train import (STGCN_MODEL, evaluate_imu_baseline, keyframe_sequences, one_blas_thread,
-                            stgcn_config_hash, train_imu_baseline, train_stgcn)
+from learning.train import STGCN_MODEL, evaluate_imu_baseline, one_blas_thread, stgcn_config_hash
 from pipeline.config import load_config
 from pipeline.records import ACTIVITIES
+from pipeline.training_data import imu_cases, simulated_keyframes, train_model
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "train" / "default.yaml"
 ONSETS = (("sitting", "standing_up"), ("standing", "sitting_down"), ("standing", "walking"))
@@ -100,7 +100,7 @@ def _random_split(config, test_cap: int, seed: int = 0) -> dict:
     """The paper's protocol: stratified 70/30 split of the augmented (window, rotation) samples."""
     c = config.learning.stgcn
     rate = config.learning.data.keyframe_rate_hz
-    data = joint_window_set(keyframe_sequences(config), rate, c.window)
+    data = joint_window_set(simulated_keyframes(config), rate, c.window)
     angles = rotation_angles(c.rotations, c.rotation_step_deg)
     samples = np.stack(np.meshgrid(np.arange(len(data)), np.arange(len(angles)), indexing="ij"), -1).reshape(-1, 2)
     rng = np.random.default_rng(seed)
@@ -151,21 +151,21 @@ def main() -> None:
     c = config.learning.stgcn
 
     with tempfile.TemporaryDirectory() as tmp:
-        run = train_stgcn(config, Path(tmp) / "stgcn.npz")
+        run = train_model("stgcn", config, Path(tmp) / "stgcn.npz")
         shipped = STGCN_MODEL.with_suffix(".pt")
         reproduced = (STGCN_MODEL.is_file() and shipped.is_file() and STGCN_MODEL.read_bytes() == run.path.read_bytes()
                       and shipped.read_bytes() == run.path.with_suffix(".pt").read_bytes())
         model = ActivityClassifierModel.load(run.path)
         imu = None
         if not args.skip_imu:
-            imu_run = train_imu_baseline(config, Path(tmp) / "stgcn_imu.npz")
+            imu_run = train_model("stgcn-imu", config, Path(tmp) / "stgcn_imu.npz")
             start = time.perf_counter()
             with torch_threads(c.threads):
-                imu_report = evaluate_imu_baseline(config, imu_run.path)
+                imu_report = evaluate_imu_baseline(imu_run.path, imu_cases(config, held_out=True))
             imu = {"training_s": round(imu_run.seconds, 1), "evaluation_s": round(time.perf_counter() - start, 1),
                    **_report(imu_report)}
 
-    held = keyframe_sequences(config, held_out=True)
+    held = tuple(simulated_keyframes(config, held_out=True))
     start = time.perf_counter()
     with torch_threads(c.threads):
         report, predicted = _held_out(model, held)

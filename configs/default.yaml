@@ -120,13 +120,14 @@ perception:
     gate_drift_fraction: 0.1
     min_person_px: 20.0
     max_lost_frames: 15
-    swap_switch_cost: 8.0
-    swap_flip_cost: 1.0
-    swap_context_frames: 15
+    swap_switch_cost: 5.0
+    swap_flip_cost: 2.0
+    swap_context_frames: 20
     swap_leave_out_frames: 3
-    swap_iterations: 2
+    swap_iterations: 4
     swap_accel_fraction: 0.04
     swap_residual_cap: 25.0
+    swap_visibility_cost: 3.0
     min_gap_s: 0.5
   imu:
     rate_hz: 120.0
@@ -143,6 +144,7 @@ perception:
     min_signal_rad_s: 0.1
     min_quality: 0.6
     min_overlap_s: 3.0
+    model_sigma_rad_s: 0.1
 learning:
   data:
     tests:
@@ -229,8 +231,10 @@ fusion:
     robust_loss: huber
     huber_k: 1.345
     min_depth_m: 0.1
+    depth_gate_sigma: 4.0
     gyro_noise_density_rad_s_rt_hz: 0.001
-    imu_sigma_rad: 0.01
+    imu_sigma_rad: 0.001
+    imu_rotation_sigma_fraction: 0.05
     contact_sigma_m: 0.02
     contact_min_probability: 0.5
     koopman_sigma_m: 0.03
@@ -238,6 +242,7 @@ fusion:
     first_root_sigma_m: 0.5
     first_rotation_sigma_rad: 0.5
     rotation_anchor_sigma_rad: 1.0
+    rotation_anchor_tilt_sigma_rad: 10.0
     max_iterations: 20
     relative_tolerance: 0.001
     lambda_initial: 0.001

@@ -468,15 +468,30 @@ def imu_factor(k: int, link: int, delta_R_link: np.ndarray, sigma_rad: float, hu
                                    _noise(sigma_rad, 3, huber_k))
 
 
+def finite_samples(stream: ImuStream) -> ImuStream:
+    """The stream without its samples that hold NaN (perception keeps an IMU gap as NaN samples on its
+    uniform clock): the gap then shows as two samples far apart, which the readers below treat as missing."""
+    keep = np.all(np.isfinite(stream.gyro_rad_s), axis=1) & np.all(np.isfinite(stream.acc_m_s2), axis=1)
+    if keep.all():
+        return stream
+    return ImuStream(stream.sensor, np.asarray(stream.t_s)[keep], np.asarray(stream.gyro_rad_s)[keep],
+                     np.asarray(stream.acc_m_s2)[keep])
+
+
 def integrate_gyro(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sensor-frame rotations between consecutive keyframes (K-1, 3, 3) and which are covered (K-1,) bool.
 
     Zero-order hold: sample i's rate (minus the bias) acts on [t_i, t_{i+1}); the rotation over
     [t_k, t_{k+1}] is the ordered product of Exp((w_i - b) dt_i) over the overlapping pieces. An
     interval is covered when it lies inside the stream and no sample gap inside it exceeds twice the
-    median sample period.
+    median sample period; NaN samples are missing ones (`finite_samples`). Uncovered intervals hold
+    the identity.
     """
+    stream = finite_samples(stream)
     t = np.asarray(stream.t_s, dtype=float)
+    delta = np.broadcast_to(np.eye(3), (max(len(t_s) - 1, 0), 3, 3)).copy()
+    if len(t) < 2:
+        return delta, np.zeros(len(delta), bool)
     w = np.asarray(stream.gyro_rad_s, dtype=float) - np.asarray(bias_rad_s, dtype=float)
     period = float(np.median(np.diff(t)))
     ends = np.append(t[1:], t[-1] + period)
@@ -484,7 +499,6 @@ def integrate_gyro(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.ndarray) -
     first = np.clip(np.searchsorted(t, a, side="right") - 1, 0, len(t) - 1)
     stop = np.searchsorted(t, b, side="left")
     n = stop - first
-    delta = np.broadcast_to(np.eye(3), (len(a), 3, 3)).copy()
     gap = np.zeros(len(a), bool)
     for m in range(int(n.max(initial=0))):
         i = np.minimum(first + m, len(t) - 1)
@@ -493,6 +507,7 @@ def integrate_gyro(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.ndarray) -
         gap |= live & (ends[i] - t[i] > 2.0 * period)
         delta = delta @ so3_exp(w[i] * d[:, None])
     covered = (a >= t[0]) & (b <= ends[-1]) & ~gap & (n > 0)
+    delta[~covered] = np.eye(3)
     return delta, covered
 
 
@@ -501,8 +516,11 @@ def gyro_bias_from_still(stream: ImuStream, window_s: float, max_std_rad_s: floa
 
     A window is still when the RMS deviation of its rates (all axes) stays below max_std_rad_s and
     below 1.5 x the quietest window's (the noise floor): standing sway moves a leg segment by a net
-    degree or so, which would otherwise pass for a bias of ~1 deg/s.
+    degree or so, which would otherwise pass for a bias of ~1 deg/s. NaN samples are left out.
     """
+    stream = finite_samples(stream)
+    if len(stream.t_s) == 0:
+        return None
     t = np.asarray(stream.t_s, dtype=float)
     w = np.asarray(stream.gyro_rad_s, dtype=float)
     index = np.floor((t - t[0]) / window_s).astype(int)
@@ -527,8 +545,10 @@ def keyframe_gravity(stream: ImuStream, t_s: np.ndarray, quiet_acc_m_s2: float, 
 
     The accelerometer (mean over the keyframe interval around t_k) reads +g up at rest; a keyframe is
     quiet when that mean's magnitude is within quiet_acc_m_s2 of g and the mean rate below
-    quiet_gyro_rad_s (little linear or centripetal acceleration).
+    quiet_gyro_rad_s (little linear or centripetal acceleration). NaN samples are left out; a keyframe
+    with no sample around it is not quiet.
     """
+    stream = finite_samples(stream)
     t = np.asarray(stream.t_s, dtype=float)
     half = 0.5 * float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.02
     first = np.searchsorted(t, t_s - half, side="left")
@@ -567,12 +587,15 @@ def calibrate_mounting(delta_R_sensor: np.ndarray, delta_R_link: np.ndarray, pai
     of the vision rotations. Gravity matters: walking rotates a leg segment about one axis, which
     leaves X about that axis nearly unobserved by the rotations alone. Pairs with either rotation
     below min_angle_rad are skipped. Returns X, the RMS axis residual (rad) and the number of pairs
-    used; raises ValueError with fewer than 3 pairs and no gravity directions.
+    used; raises ValueError with fewer than 3 pairs and no gravity directions. Pairs holding NaN
+    (an IMU gap) are skipped.
     """
-    a_s = so3_log(delta_R_sensor)
-    a_l = so3_log(delta_R_link)
-    ok = (np.linalg.norm(a_s, axis=1) > min_angle_rad) & (np.linalg.norm(a_l, axis=1) > min_angle_rad)
-    ok &= np.all(np.isfinite(a_s), axis=1) & np.all(np.isfinite(a_l), axis=1)
+    delta_R_sensor, delta_R_link = np.asarray(delta_R_sensor, dtype=float), np.asarray(delta_R_link, dtype=float)
+    finite = np.all(np.isfinite(delta_R_sensor), axis=(1, 2)) & np.all(np.isfinite(delta_R_link), axis=(1, 2))
+    a_s = np.zeros((len(finite), 3))
+    a_l = np.zeros((len(finite), 3))
+    a_s[finite], a_l[finite] = so3_log(delta_R_sensor[finite]), so3_log(delta_R_link[finite])
+    ok = finite & (np.linalg.norm(a_s, axis=1) > min_angle_rad) & (np.linalg.norm(a_l, axis=1) > min_angle_rad)
     w_pair = np.ones(len(a_s)) if pair_weight is None else np.asarray(pair_weight, dtype=float)
     ok &= np.isfinite(w_pair) & (w_pair > 0)
     a_s, a_l, w_pair = a_s[ok], a_l[ok], w_pair[ok]
@@ -616,7 +639,7 @@ class ImuCalibration(_Frozen):
     covered: np.ndarray
     """(K-1,) bool: the stream covers the interval."""
     sigma_rad: np.ndarray
-    """(K-1,) between-rotation sigma: sqrt(imu_sigma_rad^2 + density^2 dt)."""
+    """(K-1,) between-rotation sigma: sqrt(imu_sigma_rad^2 + density^2 dt + (imu_rotation_sigma_fraction angle)^2)."""
     residual_rad: float
     """RMS axis residual of the mounting calibration (NaN when the rotation was given)."""
 
@@ -662,7 +685,9 @@ def calibrate_imu(imu: ImuInput, t_s: np.ndarray, R_world_link: np.ndarray, conf
                   imu.stream.sensor, used, int(quiet.sum()), residual)
     delta_l = X @ delta_s @ X.T
     dt = np.diff(t_s)
-    sigma = np.sqrt(config.imu_sigma_rad**2 + config.gyro_noise_density_rad_s_rt_hz**2 * dt)
+    angle = np.linalg.norm(so3_log(delta_s), axis=-1)
+    sigma = np.sqrt(config.imu_sigma_rad**2 + config.gyro_noise_density_rad_s_rt_hz**2 * dt
+                    + (config.imu_rotation_sigma_fraction * angle) ** 2)
     return ImuCalibration(imu.stream.sensor, imu.link, X, bias, imu.R_link_sensor is None, source, delta_l, covered,
                           sigma, residual)
 
@@ -685,10 +710,16 @@ def keyframe_prior(k: int, root_m: np.ndarray, R_world_link: np.ndarray, root_si
     return factors
 
 
-def rotation_anchor(k: int, R_world_link: np.ndarray, sigma_rad: float, links=None) -> list:
-    """Weak PriorFactorRot3 on keyframe k's link rotations (6, 3, 3) (all, or `links`): fixes the unseen twists."""
+def rotation_anchor(k: int, R_world_link: np.ndarray, sigma_rad: float, links=None,
+                    tilt_sigma_rad: float | None = None) -> list:
+    """Weak PriorFactorRot3 on keyframe k's link rotations (6, 3, 3) (all, or `links`): fixes the unseen twists.
+
+    The prior's error is Log(R_guess^T R) in the link frame, whose z axis is the link: sigma_rad applies to
+    the twist about it and tilt_sigma_rad (default sigma_rad) to the two tilts of the link's direction.
+    """
     links = range(N_LINKS) if links is None else links
-    noise = gtsam.noiseModel.Isotropic.Sigma(3, float(sigma_rad))
+    tilt = float(sigma_rad if tilt_sigma_rad is None else tilt_sigma_rad)
+    noise = gtsam.noiseModel.Diagonal.Sigmas(np.array([tilt, tilt, float(sigma_rad)]))
     return [gtsam.PriorFactorRot3(rot_key(k, i), gtsam.Rot3(np.asarray(R_world_link[i])), noise) for i in links]
 
 

@@ -8,7 +8,10 @@ Python factors through a copy of the whole Values, which is far slower (DESIGN.m
 Before each linearisation or error evaluation the custom factors' residuals and Jacobians of all
 keyframes are computed in one vectorised batch (factors.BatchEvaluation), which the factors' error
 functions hand to gtsam. With a classifier, the Koopman factors' activities are classified once per
-outer iteration on the current estimate and held fixed while linearising (paper IV-B).
+outer iteration on the current estimate and held fixed while linearising (paper IV-B). After solving,
+depth samples further than depth_gate_sigma of their sigma from the solution are dropped and the graph
+solved again (at most twice): past ~12 m the few depth samples left are often another surface, and
+with nothing else placing the person in depth they would pull the whole body towards the camera.
 
 Fixed lag (online): gtsam's IncrementalFixedLagSmoother (iSAM2, relinearize threshold from the
 config) over a window of K keyframes; keyframe k is reported when it leaves the window, so every
@@ -72,6 +75,8 @@ class GraphResult(_Frozen):
     mode: str
     timings_s: dict = field(default_factory=dict)
     """Wall time of the parts: calibrate, build, linearize, solve, error, classify, total."""
+    depth_rejected: np.ndarray | None = None
+    """(K, 7) bool: depth samples the batch solver's gate dropped (None: no gate ran)."""
 
 
 # --- BLAS threads -------------------------------------------------------------------------------------
@@ -197,7 +202,8 @@ def prior_factors(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.nd
                                      config.first_rotation_sigma_rad)
     if config.rotation_anchor_sigma_rad > 0:
         for k in ks:
-            factors += fa.rotation_anchor(k, R_world_link[k], config.rotation_anchor_sigma_rad)
+            factors += fa.rotation_anchor(k, R_world_link[k], config.rotation_anchor_sigma_rad,
+                                          tilt_sigma_rad=config.rotation_anchor_tilt_sigma_rad)
     return factors
 
 
@@ -324,6 +330,14 @@ class _Problem:
         self.imu_graph = _graph(f for k in range(1, self.K) for f in imu_factors(imus, k, self.config))
         self.graph = self._assemble()
 
+    def drop_depth(self, rejected: np.ndarray) -> None:
+        """Zero the weight of the depth samples `rejected` (K, 7), restoring every other one. The per-keyframe
+        camera factors hold views (CameraMeasurement.at) of the batch's arrays, so the change reaches them."""
+        m = self.batch.measurement
+        if not hasattr(self, "_w_depth"):
+            self._w_depth = m.w_depth.copy()
+        m.w_depth[:] = np.where(rejected, 0.0, self._w_depth)
+
     def set_activities(self, codes: np.ndarray) -> None:
         if not self.koopman:
             return
@@ -346,6 +360,18 @@ class _Problem:
             self.batch.deactivate()
 
 
+GATE_TOLERANCE_FACTOR = 30.0
+"""With the depth gate on, the solve before the gate stops at this multiple of relative_tolerance."""
+
+
+def depth_outliers(inputs: FusionInputs, joints_m: np.ndarray, gate_sigma: float) -> np.ndarray:
+    """(K, 7) bool: depth samples further than gate_sigma of their sigma from the depth of joints (K, 7, 3)."""
+    offset = 0.0 if inputs.depth_surface_offset_m is None else inputs.depth_surface_offset_m
+    z = inputs.camera_pose.to_camera(joints_m)[..., 2] - offset
+    with np.errstate(invalid="ignore"):
+        return np.abs(z - inputs.depth_m) > gate_sigma * inputs.depth_sigma_m
+
+
 def _retract(values: gtsam.Values, state: tuple, delta: gtsam.VectorValues, K: int) -> tuple[gtsam.Values, tuple]:
     """values.retract(delta), and the same step on the arrays (root, R, L) that mirror values.
 
@@ -365,23 +391,27 @@ def _retract(values: gtsam.Values, state: tuple, delta: gtsam.VectorValues, K: i
     return new, read_estimate(new, range(K))
 
 
-def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphConfig, relabel, timings: dict
+def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphConfig, relabel, timings: dict,
+                         resumed: bool = False, tolerance: float | None = None
                          ) -> tuple[gtsam.Values, float, float, int, bool]:
     """LM from Python on gtsam's linearisation, with Nielsen's damping update.
 
     A step is accepted when the error falls; the damping then shrinks by max(1/3, 1 - (2 rho - 1)^3),
     rho being the actual over the linear model's predicted decrease, and a rejected step multiplies it
     by nu (2, doubling on every further rejection). relabel(state) -> True when the Koopman activities
-    changed (the error is then re-evaluated). Returns values, initial and final error, iterations,
-    converged.
+    changed (the error is then re-evaluated); it runs before every iteration but the first, and before
+    that one too when `resumed` (from an earlier solve's solution, whose last step relabel has not
+    seen). It stops when an accepted step lowers the error by less than `tolerance` (default
+    config.relative_tolerance). Returns values, initial and final error, iterations, converged.
     """
+    tolerance = config.relative_tolerance if tolerance is None else tolerance
     state = read_estimate(values, range(problem.K))
     error = initial_error = problem.evaluate(values, False, state)
     lam, nu = config.lambda_initial, 2.0
-    converged = False
+    converged = small_before = False
     iterations = 0
     for iterations in range(1, config.max_iterations + 1):
-        if iterations > 1:
+        if iterations > 1 or resumed:
             t = time.perf_counter()
             if relabel(state):
                 error = problem.evaluate(values, False, state)
@@ -404,6 +434,7 @@ def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphC
             trial_error = problem.evaluate(trial, False, trial_state)
             timings["error"] += time.perf_counter() - t
             if np.isfinite(trial_error) and trial_error < error:
+                step_lambda = lam
                 rho = (error - trial_error) / max(predicted, 1e-300)
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * min(rho, 1.0) - 1.0) ** 3)
                 lam, nu = problem.damping.snap(max(lam, 1e-9)), 2.0
@@ -417,9 +448,11 @@ def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphC
         decrease = (error - trial_error) / max(error, 1e-300)
         values, state, error = trial, trial_state, trial_error
         log.debug("LM iteration %d: error %.6g (-%.2e), lambda %.1e", iterations, error, decrease, lam)
-        if decrease < config.relative_tolerance:
+        # One heavily damped step that lowers the error little says nothing of convergence; two in a row do.
+        if decrease < tolerance and (step_lambda <= config.lambda_initial or small_before):
             converged = True
             break
+        small_before = decrease < tolerance
     return values, initial_error, error, iterations, converged
 
 
@@ -430,8 +463,9 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
     `initial` has root_m (K, 3), R_world_link (K, 6, 3, 3), lengths_m (6,) (an EkfResult; its
     joint_sigma_m weighs the IMU calibration). The Koopman factors need `prior` (and
     config.use_koopman); activities come from `classifier`, else inputs.activity, else 0. With
-    calibration_refinements, IMU mountings calibrated here are re-fitted on the solution and the
-    graph solved again from it.
+    depth_gate_sigma, depth samples far off the solution are dropped and the graph solved again
+    from it; with calibration_refinements, IMU mountings calibrated here are re-fitted on the
+    solution and the graph solved again from it.
     """
     start = time.perf_counter()
     timings = dict.fromkeys(("calibrate", "build", "linearize", "solve", "error", "classify"), 0.0)
@@ -465,8 +499,27 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             problem.set_activities(activity)
             return True
 
-        values, initial_error, error, iterations, converged = _levenberg_marquardt(problem, values, config, relabel,
-                                                                                  timings)
+        # With the depth gate, the first solve stops early (a tenth of the precision): the gate then drops
+        # the outliers and the solve goes on to full precision without them.
+        gate = config.depth_gate_sigma > 0 and config.use_depth and problem.batch.measurement is not None
+        values, initial_error, error, iterations, converged = _levenberg_marquardt(
+            problem, values, config, relabel, timings, tolerance=GATE_TOLERANCE_FACTOR * config.relative_tolerance
+            if gate else None)
+        rejected = np.zeros((K, N_JOINTS), bool) if gate else None
+        for _ in range(2 if gate else 0):
+            outliers = depth_outliers(inputs, forward_kinematics(*read_estimate(values, range(K))),
+                                      config.depth_gate_sigma)
+            if np.array_equal(outliers, rejected):
+                break
+            rejected = outliers
+            log.info("batch graph: %d depth samples off the solution by > %g sigma dropped; solving again",
+                     int(outliers.sum()), config.depth_gate_sigma)
+            problem.drop_depth(rejected)
+            values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
+            iterations += more
+        if gate and not rejected.any():  # nothing dropped: finish the first solve
+            values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
+            iterations += more
         for _ in range(config.calibration_refinements if any(c.mounting_calibrated for c in imus) else 0):
             t = time.perf_counter()
             root, R, L = read_estimate(values, range(K))
@@ -474,7 +527,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             imus = tuple(new if old.mounting_calibrated else old for old, new in zip(imus, refit, strict=True))
             problem.set_imus(imus)
             timings["calibrate"] += time.perf_counter() - t
-            values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings)
+            values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
             iterations += more
         root, R, L = read_estimate(values, range(K))
         sigma = _joint_sigmas(problem.graph, values, K) if compute_sigma else None
@@ -485,7 +538,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         t_s=inputs.t_s.copy(), root_m=root, R_world_link=R, lengths_m=L, joints_m=forward_kinematics(root, R, L),
         joint_sigma_m=sigma, activity=np.asarray(activity, dtype=int), imu=imus, iterations=iterations,
         initial_error=float(initial_error), final_error=float(error), converged=converged, mode="batch",
-        timings_s=timings,
+        timings_s=timings, depth_rejected=rejected,
     )
 
 

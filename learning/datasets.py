@@ -1,8 +1,8 @@
 """Training data for the learned priors: keyframe sequences, Koopman pairs, a split by participant.
 
-Sources are simulated clinical tests (`simulated_sessions`, seeded per participant, test and repeat)
-and any motion CSV (`keyframes_from_track` on a `JointTrack`). Every sequence is resampled to the
-keyframe clock (the camera's 30 Hz) with a per-frame activity label.
+Any joint track (a motion CSV, simulator truth: a `JointTrack`) becomes a keyframe sequence with
+`keyframes_from_track`, resampled to the keyframe clock (the camera's 30 Hz) with a per-frame activity
+label. Making the tracks (simulated clinical tests, reading motion CSVs) is pipeline.training_data's.
 
 Koopman pairs follow the paper (section "Koopman training"): consecutive keyframes (x_k, x_{k+1}),
 labelled with the activity of x_k, dropped where the label changes or a joint is missing, both centred
@@ -14,17 +14,12 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 
-from pipeline.config import GaitConfig
-from pipeline.errors import ConfigError
 from pipeline.records import ACTIVITIES, JointTrack, _Frozen
 from pipeline.skeleton import CENTRE_JOINT, N_JOINTS
-
-if TYPE_CHECKING:
-    from pipeline.simulator.clinical import ClinicalMotion
 
 log = logging.getLogger(__name__)
 
@@ -80,61 +75,6 @@ def keyframes_from_track(track: JointTrack, rate_hz: float = KEYFRAME_RATE_HZ, p
     resampled[(t[right] - t[left] > 2.0 / rate_hz) & ~exact] = np.nan
     activity = np.asarray(track.activity, dtype=np.int8)[near]
     return KeyframeSequence(grid, resampled, activity, participant, source)
-
-
-@dataclass(frozen=True)
-class SimulatedSession:
-    """One simulated clinical test: its dense motion and the seed for anything drawn from it (IMUs)."""
-
-    participant: int
-    test: str
-    repeat: int
-    motion: "ClinicalMotion"
-    imu_seed: np.random.SeedSequence
-
-    @property
-    def participant_id(self) -> str:
-        return f"P{self.participant:03d}"
-
-    @property
-    def source(self) -> str:
-        return f"sim:{self.test}:{self.participant_id}:{self.repeat}"
-
-    def keyframes(self, rate_hz: float = KEYFRAME_RATE_HZ) -> KeyframeSequence:
-        body = self.motion.body
-        track = JointTrack(body.t_s, body.joints_world_m, body.activity)
-        return keyframes_from_track(track, rate_hz, self.participant_id, self.source)
-
-
-def simulated_sessions(participants: Sequence[int], tests: Sequence[str], repeats: int, seed: int,
-                       gait: GaitConfig) -> Iterator[SimulatedSession]:
-    """Every (participant, test, repeat) as a simulated session, each from its own seeded stream.
-
-    The stream of a session depends only on (seed, participant, test, repeat), so adding participants
-    or tests leaves the others unchanged.
-    """
-    from pipeline.config import DepthCameraConfig
-    from pipeline.simulator.clinical import SIMULATED_TESTS, simulate_motion
-    from pipeline.simulator.motion import draw_participant
-
-    unknown = [t for t in tests if t not in SIMULATED_TESTS]
-    if unknown:
-        raise ConfigError(None, f"unknown simulated test {unknown[0]!r}; valid: {', '.join(SIMULATED_TESTS)}")
-    camera = DepthCameraConfig()  # only places the camera; the motion does not depend on it
-    for number in participants:
-        person = draw_participant(number, gait)
-        for test in tests:
-            for repeat in range(repeats):
-                key = [seed, number, SIMULATED_TESTS.index(test), repeat]
-                motion_seed, imu_seed = np.random.SeedSequence(key).spawn(2)
-                motion = simulate_motion(test, person, camera, np.random.default_rng(motion_seed))
-                yield SimulatedSession(number, test, repeat, motion, imu_seed)
-
-
-def simulated_sequences(participants: Sequence[int], tests: Sequence[str], repeats: int, seed: int,
-                        gait: GaitConfig, rate_hz: float = KEYFRAME_RATE_HZ) -> tuple[KeyframeSequence, ...]:
-    """Keyframe sequences of `simulated_sessions(...)`."""
-    return tuple(s.keyframes(rate_hz) for s in simulated_sessions(participants, tests, repeats, seed, gait))
 
 
 def split_by_participant(sequences: Sequence[KeyframeSequence], held_out_fraction: float, seed: int

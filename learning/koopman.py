@@ -375,12 +375,12 @@ class KoopmanEvaluation:
         out = {"rows": [vars(r) for r in self.rows]}
         if self.classifier is not None:
             out["classifier"] = {"accuracy": self.classifier.accuracy, "frames": self.classifier.frames,
-                                 "confusion": self.classifier.confusion.tolist()}
+                                 "activities": list(ACTIVITIES), "confusion": self.classifier.confusion.tolist()}
         return out
 
 
 class ActivityClassifier(Protocol):
-    """Per-keyframe activity codes of a joint trajectory (the ST-GCN, later; fusion.prior has the same)."""
+    """Per-keyframe activity codes of a joint trajectory (the ST-GCN; fusion.prior has the same)."""
 
     def classify(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
         """(K,) int codes (index into ACTIVITIES) for joints (K, 7, 3) at times t_s (K,)."""

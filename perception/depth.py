@@ -142,12 +142,20 @@ def ray_depth_on_plane(plane: np.ndarray, points_m: np.ndarray) -> np.ndarray:
 
 def _refine_plane(points_m: np.ndarray, inliers: np.ndarray, threshold_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Plane (4,) refitted to a RANSAC pick by iteratively reweighted least squares (Tukey weights, zero
-    beyond threshold_m) until it settles, and the indices of the points within threshold_m of it.
+    beyond threshold_m), and the indices of the points within threshold_m of it.
 
-    Open3D's RANSAC runs its iterations in parallel threads, so its pick varies from run to run; the
-    refit converges to the same plane from any pick near it.
+    Open3D's RANSAC runs its iterations in parallel threads, so its pick varies from run to run (also
+    with its seed set). The refit brings any pick near the plane to the same plane up to rounding (last
+    bits); it is then run once more, from the points within threshold_m of that plane, so the plane
+    returned is a function of that discrete set alone, bit for bit the same in every run.
     """
-    plane = fit_plane(points_m[inliers])
+    plane = _reweighted_fit(points_m, fit_plane(points_m[inliers]), threshold_m)
+    plane = _reweighted_fit(points_m, fit_plane(points_m[_within(points_m, plane, threshold_m)]), threshold_m)
+    return plane, _within(points_m, plane, threshold_m)
+
+
+def _reweighted_fit(points_m: np.ndarray, plane: np.ndarray, threshold_m: float) -> np.ndarray:
+    """Tukey-weighted least-squares refits of a plane (4,) to points (N, 3), from `plane`, until it settles."""
     for _ in range(REFINE_ITERATIONS):
         r = (points_m @ plane[:3] + plane[3]) / threshold_m
         near = np.abs(r) < 1.0
@@ -158,7 +166,12 @@ def _refine_plane(points_m: np.ndarray, inliers: np.ndarray, threshold_m: float)
         plane = new
         if converged:
             break
-    return plane, np.flatnonzero(np.abs(points_m @ plane[:3] + plane[3]) <= threshold_m)
+    return plane
+
+
+def _within(points_m: np.ndarray, plane: np.ndarray, threshold_m: float) -> np.ndarray:
+    """Indices (sorted) of the points (N, 3) within threshold_m of the plane (4,)."""
+    return np.flatnonzero(np.abs(points_m @ plane[:3] + plane[3]) <= threshold_m)
 
 
 def segment_planes(points_m: np.ndarray, threshold_m: float, max_planes: int, min_points: int,
@@ -398,9 +411,16 @@ def frame_joint_depth(depth_m: np.ndarray, uv_px: np.ndarray, confidence: np.nda
     ok = usable_keypoints(uv_px, confidence, intrinsics, config.min_keypoint_confidence)
     if not ok.any():
         return _invalid_frame()
-    box = _roi_box(uv_px[ok], intrinsics, config) if config.roi else None
-    points, stride = filtered_points(depth_m, intrinsics, box, floor_plane, noise, config)
+    points, stride = person_points(depth_m, uv_px[ok], intrinsics, floor_plane, noise, config)
     return sample_joint_depth(points, uv_px, ok, stride, intrinsics, noise, config)
+
+
+def person_points(depth_m: np.ndarray, uv_px: np.ndarray, intrinsics: CameraIntrinsics, floor_plane: np.ndarray,
+                  noise: DepthNoiseModel, config: DepthStageConfig) -> tuple[np.ndarray, int]:
+    """The filtered points (N, 3) (camera frame) of the person's region of interest, the padded box of the
+    detected keypoints uv_px (J, 2) (the whole frame without config.roi), and the pixel stride used."""
+    box = _roi_box(uv_px, intrinsics, config) if config.roi else None
+    return filtered_points(depth_m, intrinsics, box, floor_plane, noise, config)
 
 
 def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoints: Keypoints2D | None = None,

@@ -17,7 +17,10 @@ camera-IMU clock offset from vision.
    peak refined by a parabola. A gyro sample at t_i is taken as the mean rate over [t_i, t_i + 1/rate]
    (R_{i+1} = R_i Exp(w_i dt): the simulator's convention and gtsam's integration), so it is compared
    with vision at t_i + 0.5/rate. The gyro also sees the twist about the link, which vision cannot, but
-   leg segments turn mostly about axes across them. An offset is trusted only with moving sensors,
+   leg segments turn mostly about axes across them. Where vision comes with its joints' position
+   sigmas (the perception stage's pixel and depth sigmas), every frame weighs 1 / (noise^2 + model^2),
+   noise the sigma of vision's angular speed there: a 10MWT walking away is timed by its first metres,
+   where vision is precise, not drowned by the noise far away. An offset is trusted only with moving sensors,
    enough overlap, a peak inside the search range and a peak correlation of at least min_quality;
    otherwise the prior offset is kept and the result flagged (standing still has no timing in it).
 5. `clean_imu`: all of it, the clock shifted to camera time.
@@ -365,18 +368,42 @@ def link_angular_speed(t_s: np.ndarray, joints_m: np.ndarray, link: int, smoothi
         return np.linalg.norm(np.cross(u, du), axis=-1) / np.sum(u * u, axis=-1)
 
 
-def _normalised_xcorr(x: np.ndarray, y: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Pearson correlation per row of x (L, F) with y (F,) over mask (L, F); returns (L,), pairs (L,)."""
-    count = mask.sum(axis=1)
-    safe = np.maximum(count, 1)
-    xm = np.where(mask, x, 0.0)
-    ym = np.where(mask, y[None, :], 0.0)
-    x_mean, y_mean = xm.sum(axis=1) / safe, ym.sum(axis=1) / safe
+def link_speed_noise(t_s: np.ndarray, joints_m: np.ndarray, sigma_m: np.ndarray, link: int, smoothing_s: float
+                     ) -> np.ndarray:
+    """(F,) standard deviation (rad/s) of the noise in `link_angular_speed`, from each joint's position
+    sigma (F, 7) (metres per axis; NaN or inf: unknown): the link direction's sigma per frame,
+    (sigma_parent^2 + sigma_child^2) / length^2, through the local linear fit's weights (frames where
+    the link is seen but a sigma unknown make it inf)."""
+    parent, child = LINKS[link]
+    seen = np.all(np.isfinite(joints_m[:, [parent, child]]), axis=(1, 2))
+    length = np.median(np.linalg.norm(joints_m[seen, child] - joints_m[seen, parent], axis=-1)) if seen.any() else 1.0
+    variance = (sigma_m[:, parent] ** 2 + sigma_m[:, child] ** 2) / length**2
+    unknown = seen & ~np.isfinite(variance)
+    dt = float(np.median(np.diff(t_s)))
+    _, _, gk, gk2 = _gaussian_kernels(smoothing_s / dt)
+    # the slope of a weighted linear fit is sum g_k k y_k / sum g_k k^2: its variance sums (g_k k)^2 sigma_k^2
+    spread = correlate1d(seen.astype(float), gk2, mode="constant")
+    total = correlate1d(np.where(seen & ~unknown, variance, 0.0), gk**2, mode="constant")
+    ok = (spread > 0) & (correlate1d(unknown.astype(float), gk**2, mode="constant") == 0)
+    return np.where(ok, np.sqrt(total) / np.where(ok, spread, 1.0) / dt, np.inf)
+
+
+def _normalised_xcorr(x: np.ndarray, y: np.ndarray, mask: np.ndarray, weight: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted Pearson correlation per row of x (L, F) with y (F,) over mask (L, F), frame weights (F,);
+    returns (L,) and the effective number of pairs (L,), (sum w)^2 / sum w^2 (the count for equal weights)."""
+    w = np.where(mask, weight[None, :], 0.0)
+    total = w.sum(axis=1)
+    safe = np.maximum(total, 1e-300)
+    x_mean = np.sum(w * np.where(mask, x, 0.0), axis=1) / safe
+    y_mean = np.sum(w * y[None, :], axis=1) / safe
     dx, dy = np.where(mask, x - x_mean[:, None], 0.0), np.where(mask, y[None, :] - y_mean[:, None], 0.0)
-    denominator = np.sqrt(np.sum(dx**2, axis=1) * np.sum(dy**2, axis=1))
+    denominator = np.sqrt(np.sum(w * dx**2, axis=1) * np.sum(w * dy**2, axis=1))
     with np.errstate(invalid="ignore", divide="ignore"):
-        ncc = np.where((count > 2) & (denominator > 0), np.sum(dx * dy, axis=1) / denominator, np.nan)
-    return ncc, count
+        effective = np.where(total > 0, total**2 / np.sum(w**2, axis=1), 0.0)
+        ncc = np.where((mask.sum(axis=1) > 2) & (denominator > 0), np.sum(w * dx * dy, axis=1) / denominator,
+                       np.nan)
+    return ncc, effective
 
 
 def _parabolic_peak(curve: np.ndarray, lags_s: np.ndarray) -> tuple[float, float, bool]:
@@ -413,9 +440,15 @@ def _lagged_gyro_speed(imu: UniformImu, k: int, bias_rad_s: np.ndarray, t_camera
 
 
 def estimate_clock_offset(imu: UniformImu, bias: GyroBias, vision: JointTrack, links: Sequence[int],
-                          config: ImuStageConfig, prior_offset_s: float = 0.0) -> ClockOffset:
+                          config: ImuStageConfig, prior_offset_s: float = 0.0,
+                          vision_sigma_m: np.ndarray | None = None) -> ClockOffset:
     """Camera-IMU clock offset from vision joints (F, 7, 3) over camera time and each sensor's link
     (skeleton.LINKS index, one per sensor); falls back to prior_offset_s, flagged, where untrustworthy.
+
+    With `vision_sigma_m` (F, 7), each joint's position sigma per axis, every frame weighs
+    1 / (noise^2 + model_sigma_rad_s^2), noise the sigma of vision's angular speed there
+    (link_speed_noise): far from the camera vision's speed is mostly noise and barely counts. Without
+    it every frame weighs the same. The overlap is the weights' effective number of frames.
 
     Raises InputError where a sensor's gyro moves ~57 times faster than its link (deg/s, not rad/s).
     """
@@ -424,6 +457,8 @@ def estimate_clock_offset(imu: UniformImu, bias: GyroBias, vision: JointTrack, l
     if joints.shape != (len(t_camera), 7, 3) or len(t_camera) < 3 or np.any(np.diff(t_camera) <= 0):
         raise InputError(None, f"vision joints {joints.shape} at {len(t_camera)} times; expected (F, 7, 3), "
                                "F >= 3, at strictly increasing times")
+    if vision_sigma_m is not None and np.shape(vision_sigma_m) != (len(t_camera), 7):
+        raise InputError(None, f"vision joint sigmas {np.shape(vision_sigma_m)}; expected ({len(t_camera)}, 7)")
     max_steps = int(np.floor(config.max_lag_s * imu.rate_hz + 1e-9))
     lags = np.arange(-max_steps, max_steps + 1) / imu.rate_hz
     camera_dt = float(np.median(np.diff(t_camera)))
@@ -439,8 +474,13 @@ def estimate_clock_offset(imu: UniformImu, bias: GyroBias, vision: JointTrack, l
             reasons.append(f"{sensor} barely moves (angular speed std {spread:.3f} rad/s)")
             continue
         speed_vision = link_angular_speed(t_camera, joints, links[k], config.smoothing_s)
-        mask = known & np.isfinite(speed_vision)[None, :]
-        curve, count = _normalised_xcorr(speed_imu, np.nan_to_num(speed_vision), mask)
+        weight = np.ones(len(t_camera))
+        if vision_sigma_m is not None:
+            noise = link_speed_noise(t_camera, joints, np.asarray(vision_sigma_m, float), links[k],
+                                     config.smoothing_s)
+            weight = 1.0 / (noise**2 + config.model_sigma_rad_s**2)
+        mask = known & np.isfinite(speed_vision)[None, :] & (weight > 0)[None, :]
+        curve, count = _normalised_xcorr(speed_imu, np.nan_to_num(speed_vision), mask, weight)
         if count.min() * camera_dt < config.min_overlap_s or not np.any(np.isfinite(curve)):
             reasons.append(f"{sensor} overlaps vision for {count.min() * camera_dt:.1f} s only")
             continue
@@ -488,11 +528,13 @@ def _check_gyro_gain(sensor: str, speed_imu: np.ndarray, speed_vision: np.ndarra
 
 
 def clean_imu(streams: Sequence[ImuStream], config: ImuStageConfig, vision: JointTrack | None = None,
-              placements: Sequence[ImuPlacement] = (), prior_offset_s: float = 0.0) -> ImuClean:
-    """Check, resample, estimate the gyro bias and (with a vision estimate of the joints) the clock
-    offset; the result is on camera time. Sensors go on the links of `placements` where given, else
-    on their usual ones (records.SENSOR_LINK). Without vision, or where the estimate is not trusted,
-    `prior_offset_s` (e.g. RecordingMeta.imu_clock_offset_s) is applied and the result flagged."""
+              placements: Sequence[ImuPlacement] = (), prior_offset_s: float = 0.0,
+              vision_sigma_m: np.ndarray | None = None) -> ImuClean:
+    """Check, resample, estimate the gyro bias and (with a vision estimate of the joints, and optionally
+    their position sigmas (F, 7)) the clock offset; the result is on camera time. Sensors go on the
+    links of `placements` where given, else on their usual ones (records.SENSOR_LINK). Without vision,
+    or where the estimate is not trusted, `prior_offset_s` (e.g. RecordingMeta.imu_clock_offset_s) is
+    applied and the result flagged."""
     check_imu_units(streams)
     placed = {p.sensor: p.link for p in placements}
     unknown = [s.sensor for s in streams if s.sensor not in placed and s.sensor not in SENSOR_LINK]
@@ -505,7 +547,7 @@ def clean_imu(streams: Sequence[ImuStream], config: ImuStageConfig, vision: Join
         offset = ClockOffset.prior(prior_offset_s, "no vision estimate of the joints")
     else:
         links = [placed.get(s, SENSOR_LINK.get(s)) for s in imu.sensors]
-        offset = estimate_clock_offset(imu, bias, vision, links, config, prior_offset_s)
+        offset = estimate_clock_offset(imu, bias, vision, links, config, prior_offset_s, vision_sigma_m)
     return ImuClean(
         sensors=imu.sensors, t_s=imu.t_s + offset.offset_s, gyro_rad_s=imu.gyro_rad_s, acc_m_s2=imu.acc_m_s2,
         gyro_bias_rad_s=bias.bias_rad_s, bias_from_still=bias.from_still, clock_offset_s=offset.offset_s,

@@ -11,17 +11,24 @@ Three steps, each a function of plain arrays:
 3. `repair_swaps`: a label per frame, as reported or mirrored (skeleton.MIRROR), chosen by dynamic
    programming over the whole recording. Costs: the legs' second differences over every three
    consecutive frames (chi-square, sigma from step 2 plus an acceleration allowance that scales with
-   the leg's pixel length); `swap_switch_cost` per change of label and `swap_flip_cost` per mirrored
-   frame; then, for `swap_iterations` rounds, how well each frame's right-minus-left leg vectors agree
-   with their prediction from +-swap_context_frames around it under the labels so far (the frame's own
-   episode left out). A swap episode breaks the legs' trajectories at both of its ends and flips the
-   sign of the right-minus-left vectors; a genuine leg crossing (in a side view the legs pass each other
-   in the image) keeps every trajectory smooth as reported, so it is left alone.
+   the leg's pixel length); `swap_visibility_cost` per leg joint that appears or vanishes between
+   two frames (a swap while only one leg is in view makes it trade labels); `swap_switch_cost` per
+   change of label and `swap_flip_cost` per mirrored frame; and how well each frame's right-minus-left
+   leg vectors agree with their prediction from +-swap_context_frames around it (the frame's own
+   episode left out). That prediction depends on the neighbours' labels, so it is refined over
+   `swap_iterations` rounds, each neighbour entering with its posterior mean orientation
+   (forward-backward over the same costs, damped): an unsure neighbour, e.g. in a cluster of swap
+   episodes, does not mislead the frames around it, as taking the last labels for certain did. A swap
+   episode breaks the legs' trajectories at both of its ends and flips the sign of the right-minus-left
+   vectors; a genuine leg crossing (in a side view the legs pass each other in the image) keeps every
+   trajectory smooth as reported, so it is left alone.
 
    Limit: far from the camera the legs lie a few pixels apart, about the pixel noise, and a swap there
    can hardly be told from noise (benchmarks/bench_swap_repair.py breaks the repair rate down by
    distance); such swaps are left as reported, which costs little, since they move the joints by about
-   the noise.
+   the noise. Depth does not help there: sampled at the keypoints, the two legs' depths differ
+   measurably only within ~8 m of the camera (where the pixels already tell them apart), and in a side
+   view the far leg's keypoints sample the near leg's surface (measured: BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -32,6 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
+from scipy.special import logsumexp
 
 from pipeline.config import KeypointStageConfig
 from pipeline.errors import InputError
@@ -45,6 +53,9 @@ LAYOUTS = {25: BODY25, 18: COCO18}
 LEGS = np.array(SIDES["r"] + SIDES["l"])
 """The six leg joints: the ones a left/right swap moves."""
 MIRRORED_LEGS = np.array(MIRROR)[LEGS]
+DAMPING = 0.5
+"""Each round of the swap repair's context moves the orientations it uses this much less than its
+posterior says (the rounds would otherwise flip back and forth between two labellings)."""
 
 
 @dataclass(frozen=True)
@@ -201,11 +212,15 @@ def _leg_length_px(uv_px: np.ndarray, floor_px: float) -> np.ndarray:
 
 
 def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
-    """Smoothness cost (F-2, 2, 2, 2) of labels (a, b, c) for frames (f, f+1, f+2), 1 = mirrored.
+    """Cost (F-2, 2, 2, 2) of labels (a, b, c) for frames (f, f+1, f+2), 1 = mirrored.
 
-    Half the sum over the leg joints seen in all three frames of min(|x_{f+2} - 2 x_{f+1} + x_f|^2 / var,
-    cap), var = sigma_f^2 + 4 sigma_{f+1}^2 + sigma_{f+2}^2 + (swap_accel_fraction * leg length)^2; half,
-    since every frame enters three overlapping terms.
+    Smoothness: half the sum over the leg joints seen in all three frames of
+    min(|x_{f+2} - 2 x_{f+1} + x_f|^2 / var, cap), var = sigma_f^2 + 4 sigma_{f+1}^2 + sigma_{f+2}^2 +
+    (swap_accel_fraction * leg length)^2; half, since every frame enters three overlapping terms.
+    Visibility: swap_visibility_cost for every leg joint seen in one of two consecutive frames and
+    missed in the other. Mirroring a frame does not change how many joints it misses, but where only
+    one leg is in view (the person at the image's edge) a swap makes that leg vanish for the frames
+    of the episode and the other appear, which the smoothness terms, blind to missed joints, miss.
     """
     x = np.stack([uv_px[:, LEGS], uv_px[:, MIRRORED_LEGS]], axis=1)  # (F, 2, 6, 2)
     s2 = np.stack([sigma_px[:, LEGS], sigma_px[:, MIRRORED_LEGS]], axis=1) ** 2  # (F, 2, 6)
@@ -214,22 +229,27 @@ def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageCon
     var = (s2[:-2, :, None, None] + 4.0 * s2[1:-1, None, :, None] + s2[2:, None, None, :]
            + accel[1:-1, None, None, None, None] ** 2)
     chi2 = np.sum(second**2, axis=-1) / var  # (F-2, 2, 2, 2, 6), NaN where a joint is missed
-    return 0.5 * np.where(np.isfinite(chi2), np.minimum(chi2, config.swap_residual_cap), 0.0).sum(axis=-1)
+    cost = 0.5 * np.where(np.isfinite(chi2), np.minimum(chi2, config.swap_residual_cap), 0.0).sum(axis=-1)
+    seen = np.isfinite(x[..., 0])  # (F, 2, 6)
+    changes = config.swap_visibility_cost * np.sum(seen[:-1, :, None] != seen[1:, None, :], axis=-1)  # (F-1, 2, 2)
+    cost += changes[:-1, :, :, None]  # frames (f, f+1) of every triple
+    cost[-1] += changes[-1][None, :, :]  # and the last two frames
+    return cost
 
 
 def local_quadratic(y: np.ndarray, weight: np.ndarray, half_width: int, leave_out: int
                     ) -> tuple[np.ndarray, np.ndarray]:
-    """Leave-out local quadratic regression along axis 0: y (F, P, 2), weights (F, P) (0 = missing).
+    """Leave-out local quadratic regression along axis 0: y (F, P, C), weights (F, P) (0 = missing).
 
     Each frame's value is predicted from the frames within +-half_width (tricube kernel) but for the
-    frames within +-leave_out, which are left out. Returns the prediction (F, P, 2), NaN where there is
+    frames within +-leave_out, which are left out. Returns the prediction (F, P, C), NaN where there is
     too little data, and its variance in units of 1 / weight (F, P), inf there.
     """
     offsets = np.arange(-half_width, half_width + 1)
     kernel = (1.0 - (np.abs(offsets) / (half_width + 1.0)) ** 3) ** 3
     kernel[np.abs(offsets) <= leave_out] = 0.0
     pad = ((half_width, half_width),) + ((0, 0),) * (y.ndim - 1)
-    y_windows = sliding_window_view(np.pad(np.nan_to_num(y), pad), len(offsets), axis=0)  # (F, P, 2, W)
+    y_windows = sliding_window_view(np.pad(np.nan_to_num(y), pad), len(offsets), axis=0)  # (F, P, C, W)
     w_windows = sliding_window_view(np.pad(weight, pad[:2]), len(offsets), axis=0) * kernel  # (F, P, W)
     basis = np.stack([np.ones_like(offsets), offsets, offsets**2], axis=-1).astype(float)  # (W, 3)
     normal = np.einsum("fpw,wi,wj->fpij", w_windows, basis, basis)
@@ -242,11 +262,16 @@ def local_quadratic(y: np.ndarray, weight: np.ndarray, half_width: int, leave_ou
     return prediction, np.where(solvable, inverse[..., 0, 0], np.inf)
 
 
-def context_costs(uv_px: np.ndarray, sigma_px: np.ndarray, swapped: np.ndarray, config: KeypointStageConfig
+def context_costs(uv_px: np.ndarray, sigma_px: np.ndarray, sign: np.ndarray, config: KeypointStageConfig
                   ) -> np.ndarray:
     """Cost (F, 2) of each frame as reported (0) or mirrored (1), from its right-minus-left leg vectors
-    D (3 joint pairs) against their prediction from the surrounding frames (corrected by the current
-    labels `swapped` (F,), the frame's own episode left out): -log-likelihood ratio 2 D . D_hat / var.
+    D (3 joint pairs) against their prediction from the surrounding frames, the frame's own episode
+    left out: -log-likelihood ratio 2 D . D_hat / var, each pair's term clipped to +-swap_residual_cap
+    (one wild keypoint cannot decide).
+
+    The surrounding frames enter as D times `sign` (F,), their expected orientation under the labelling
+    so far: +1 as reported, -1 mirrored, in between for a frame whose label is uncertain (its mean over
+    the labels' posterior), so that a doubtful frame does not mislead its neighbours.
 
     A swap flips the sign of D and leaves the legs' sum alone, so D carries all the evidence; it varies
     slowly when the person walks in one direction, so a long context predicts it well even far away.
@@ -256,14 +281,19 @@ def context_costs(uv_px: np.ndarray, sigma_px: np.ndarray, swapped: np.ndarray, 
     var_d = sigma_px[:, right] ** 2 + sigma_px[:, left] ** 2  # (F, 3) per coordinate
     seen = np.all(np.isfinite(d), axis=-1) & np.isfinite(var_d)
     weight = np.where(seen, 1.0 / np.where(seen, var_d, 1.0), 0.0)
-    sign = np.where(swapped, -1.0, 1.0)[:, None, None]
-    predicted, var_predicted = local_quadratic(d * sign, weight, config.swap_context_frames,
-                                               config.swap_leave_out_frames)
+    predicted, var_predicted = local_quadratic(d * np.asarray(sign, dtype=float)[:, None, None], weight,
+                                               config.swap_context_frames, config.swap_leave_out_frames)
     model = (config.swap_accel_fraction * _leg_length_px(uv_px, config.min_person_px))[:, None] ** 2
     usable = seen & np.all(np.isfinite(predicted), axis=-1)
     llr = np.where(usable, 2.0 * np.sum(np.nan_to_num(d * predicted), axis=-1) / (var_d + var_predicted + model),
                    0.0)
+    llr = np.clip(llr, -config.swap_residual_cap, config.swap_residual_cap)
     return np.stack([np.zeros(len(uv_px)), llr.sum(axis=1)], axis=-1)
+
+
+def _chain_terms(switch_cost: float) -> tuple[np.ndarray, np.ndarray]:
+    """Per label change and at the recording's ends (which are as reported): costs (2, 2) and (2,)."""
+    return switch_cost * (1.0 - np.eye(2)), switch_cost * np.array([0.0, 1.0])
 
 
 def _viterbi(triple: np.ndarray, unary: np.ndarray, switch_cost: float) -> np.ndarray:
@@ -271,8 +301,7 @@ def _viterbi(triple: np.ndarray, unary: np.ndarray, switch_cost: float) -> np.nd
     switch_cost per label change, the recording starting and ending as reported. States are the pairs
     of consecutive labels, since the triple terms span three frames."""
     n = len(unary)
-    step = switch_cost * (1.0 - np.eye(2))  # (b, c): label c after label b
-    edge = switch_cost * np.array([0.0, 1.0])
+    step, edge = _chain_terms(switch_cost)  # step (b, c): label c after label b
     total = (edge + unary[0])[:, None] + step + unary[1][None, :]  # (a, b): labels of frames 0 and 1
     back = np.zeros((n - 2, 2, 2), dtype=np.int8)  # best label of frame f given labels (f+1, f+2)
     for f in range(n - 2):
@@ -286,24 +315,56 @@ def _viterbi(triple: np.ndarray, unary: np.ndarray, switch_cost: float) -> np.nd
     return labels.astype(bool)
 
 
+def swap_posterior(triple: np.ndarray, unary: np.ndarray, switch_cost: float) -> np.ndarray:
+    """(F,) probability that each frame is mirrored, the costs of `_viterbi` taken as negative
+    log-likelihoods (forward-backward over the same pairs of labels)."""
+    n = len(unary)
+    step, edge = _chain_terms(switch_cost)
+    forward = np.zeros((n - 1, 2, 2))  # cost of labels (a, b) at frames (f, f+1) and of all before
+    forward[0] = (edge + unary[0])[:, None] + step + unary[1][None, :]
+    for f in range(n - 2):
+        forward[f + 1] = -logsumexp(-(forward[f][:, :, None] + triple[f]), axis=0) + step + unary[f + 2][None, :]
+    backward = np.zeros((n - 1, 2, 2))  # cost of all after frames (f, f+1), given their labels (a, b)
+    backward[-1] = edge[None, :]
+    for f in range(n - 3, -1, -1):
+        after = step + unary[f + 2][None, :] + backward[f + 1]  # (b, c)
+        backward[f] = -logsumexp(-(triple[f] + after[None, :, :]), axis=2)
+    total = forward + backward
+    p = np.exp(-(total - total.min(axis=(1, 2), keepdims=True)))
+    p /= p.sum(axis=(1, 2), keepdims=True)
+    return np.concatenate([p[:, 1, :].sum(axis=1), [p[-1, :, 1].sum()]])
+
+
 def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
     """Frames (F,) bool whose legs are reported swapped, from uv (F, 7, 2) and sigma (F, 7).
 
-    The labelling of least total cost: smoothness over three frames (swap_costs), swap_switch_cost per
-    change between reported and mirrored (an episode of a few frames costs about as much as a single
-    one), swap_flip_cost per mirrored frame; then swap_iterations rounds adding the long-context
-    evidence (context_costs) of the labelling so far. Frames without leg keypoints are never marked.
+    Costs: smoothness and visibility over three frames (swap_costs), swap_switch_cost per change
+    between reported and mirrored (an episode of a few frames costs about as much as a single one),
+    swap_flip_cost per mirrored frame, and the long-context evidence (context_costs). The context
+    depends on the labels, so it is refined over swap_iterations rounds, each frame's neighbours
+    weighed by how sure their labels are (the posterior mean orientation by forward-backward, damped
+    by DAMPING); the labels are those of least total cost under the last round's context. Frames
+    without leg keypoints are never marked.
     """
     n = len(uv_px)
     if n < 3:
         return np.zeros(n, dtype=bool)
     triple = swap_costs(uv_px, sigma_px, config)
-    flip = np.tile([0.0, config.swap_flip_cost], (n, 1))
-    swapped = _viterbi(triple, flip, config.swap_switch_cost)
+    unary = flip = np.tile([0.0, config.swap_flip_cost], (n, 1))
+    sign = None
     for _ in range(config.swap_iterations):
-        unary = flip + context_costs(uv_px, sigma_px, swapped, config)
-        swapped = _viterbi(triple, unary, config.swap_switch_cost)
+        update = 1.0 - 2.0 * swap_posterior(triple, unary, config.swap_switch_cost)
+        sign = update if sign is None else DAMPING * sign + (1.0 - DAMPING) * update
+        unary = flip + context_costs(uv_px, sigma_px, sign, config)
+    swapped = _viterbi(triple, unary, config.swap_switch_cost)
     return swapped & np.isfinite(uv_px[:, LEGS, 0]).any(axis=1)
+
+
+def mirror_frames(values: np.ndarray, frames: np.ndarray) -> np.ndarray:
+    """Per-joint values (F, 7, ...) with the legs' left and right traded in `frames` (F,) bool."""
+    values = np.asarray(values)
+    frames = np.asarray(frames, dtype=bool).reshape((-1,) + (1,) * (values.ndim - 1))
+    return np.where(frames, values[:, list(MIRROR)], values)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -328,10 +389,7 @@ def _finish(t_s: np.ndarray, joints: np.ndarray, person: np.ndarray, config: Key
     uv, confidence = joints[..., :2], joints[..., 2]
     sigma = pixel_sigma(confidence, config)
     repaired = repair_swaps(uv, sigma, config)
-    mirror = list(MIRROR)
-    uv = np.where(repaired[:, None, None], uv[:, mirror], uv)
-    confidence = np.where(repaired[:, None], confidence[:, mirror], confidence)
-    sigma = np.where(repaired[:, None], sigma[:, mirror], sigma)
+    uv, confidence, sigma = (mirror_frames(a, repaired) for a in (uv, confidence, sigma))
     min_frames = int(np.ceil(config.min_gap_s / _frame_period_s(t_s) - 1e-9))
     gaps = missing_runs((confidence > 0).any(axis=1), min_frames)
     for first, stop in gaps:

@@ -10,17 +10,18 @@ The YAML is strict: keys a_m, b, c_per_m (required), range_m and source (optiona
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import yaml
 
-from pipeline.errors import ConfigError, atomic_file
+from pipeline.errors import ConfigError, atomic_file, finite_number, load_yaml, quote
 
 DEFAULT_NOISE_MODEL = Path(__file__).resolve().parent.parent / "configs" / "depth_noise.yaml"
 """The packaged D435 (848x480) model."""
+PACKAGED_FX_PX = 424.0
+"""Focal length (px) of the camera the packaged model was calibrated for (the simulator's D435 at 848x480)."""
 
 _REQUIRED = ("a_m", "b", "c_per_m")
 _OPTIONAL = ("range_m", "source")
@@ -53,43 +54,42 @@ class DepthNoiseModel:
             sigma = np.where(z > 0, self.a_m + self.b * z + self.c_per_m * z * z, np.nan)
         return float(sigma) if sigma.ndim == 0 else sigma
 
+    def for_focal_length(self, fx_px: float, calibrated_fx_px: float = PACKAGED_FX_PX) -> DepthNoiseModel:
+        """The model for the same stereo camera at another resolution: disparity noise in pixels stays,
+        so sigma_z scales as 1 / fx (a model calibrated at fx 424 px, used at fx 106 px: 4 times larger)."""
+        factor = calibrated_fx_px / fx_px
+        return DepthNoiseModel(factor * self.a_m, factor * self.b, factor * self.c_per_m, self.range_m,
+                               f"{self.source} (scaled from fx {calibrated_fx_px:g} px to {fx_px:g} px)")
+
 
 def _problem(a_m, b, c_per_m, range_m) -> str | None:
     """Why these numbers are not a noise model, or None."""
     values = {"a_m": a_m, "b": b, "c_per_m": c_per_m}
     for name, value in values.items():
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            return f"{name} must be a finite number, found {value!r}"
+        if finite_number(value) is None:
+            return f"{name} must be a finite number, found {quote(value)}"
         if value < 0:
-            return f"{name} must be >= 0 (noise never shrinks with distance), found {value!r}"
+            return f"{name} must be >= 0 (noise never shrinks with distance), found {quote(value)}"
     if a_m == b == c_per_m == 0:
         return "a_m, b and c_per_m are all zero (a noise-free camera)"
     if range_m is not None:
         ok = (isinstance(range_m, (list, tuple)) and len(range_m) == 2
-              and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in range_m)
-              and 0 <= range_m[0] < range_m[1])
+              and all(finite_number(v) is not None for v in range_m) and 0 <= range_m[0] < range_m[1])
         if not ok:
-            return f"range_m must be two increasing depths in metres [near, far], found {range_m!r}"
+            return f"range_m must be two increasing depths in metres [near, far], found {quote(range_m)}"
     return None
 
 
 def load_noise_model(path: str | Path | None = None) -> DepthNoiseModel:
     """Read a noise model YAML (default: configs/depth_noise.yaml); unknown or missing keys are errors."""
     path = Path(path) if path else DEFAULT_NOISE_MODEL
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(path, "depth noise model not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(path, f"unreadable depth noise model ({exc})") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    data = load_yaml(path, ConfigError, "depth noise model not found")
     expected = f"keys {', '.join(_REQUIRED)} (and optionally {', '.join(_OPTIONAL)})"
     if not isinstance(data, dict):
         raise ConfigError(path, f"expected a mapping with {expected}, found {type(data).__name__}")
     unknown = sorted(set(data) - set(_REQUIRED) - set(_OPTIONAL), key=str)
     if unknown:
-        raise ConfigError(path, f"unknown key {unknown[0]!r}; valid keys: {', '.join(_REQUIRED + _OPTIONAL)}")
+        raise ConfigError(path, f"unknown key {quote(unknown[0])}; valid keys: {', '.join(_REQUIRED + _OPTIONAL)}")
     missing = [k for k in _REQUIRED if k not in data]
     if missing:
         raise ConfigError(path, f"missing key {missing[0]!r}; expected {expected}")
@@ -99,7 +99,7 @@ def load_noise_model(path: str | Path | None = None) -> DepthNoiseModel:
         raise ConfigError(path, problem)
     source = data.get("source", "")
     if not isinstance(source, str):
-        raise ConfigError(path, f"source must be text, found {source!r}")
+        raise ConfigError(path, f"source must be text, found {quote(source)}")
     return DepthNoiseModel(float(data["a_m"]), float(data["b"]), float(data["c_per_m"]),
                            None if range_m is None else (float(range_m[0]), float(range_m[1])), source)
 

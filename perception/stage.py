@@ -37,6 +37,13 @@ def back_project(recording: Recording, uv_px: np.ndarray, depth_m: np.ndarray) -
     return recording.meta.camera_pose.to_world(camera)
 
 
+def vision_sigma_m(track: KeypointTrack, depth: JointDepth, fx_px: float) -> np.ndarray:
+    """(F, 7) position sigma of the back-projected joints, per axis (the RMS of the two sideways axes,
+    pixel sigma x depth / fx, and depth's own); NaN where either is missing."""
+    sideways = track.sigma_px * depth.depth_m / fx_px
+    return np.where(depth.valid, np.sqrt((2.0 * sideways**2 + depth.sigma_m**2) / 3.0), np.nan)
+
+
 def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseModel | None = None,
              progress: bool = False) -> Perception:
     """Run the perception stage on a loaded recording."""
@@ -56,7 +63,8 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
     if recording.imu:
         vision_track = JointTrack(recording.depth_t_s, vision, np.full(len(vision), -1, np.int8))
         imu = clean_imu(recording.imu, config.imu, vision_track, recording.meta.imus,
-                        recording.meta.imu_clock_offset_s)
+                        recording.meta.imu_clock_offset_s,
+                        vision_sigma_m(track, depth, recording.meta.depth_intrinsics.fx_px))
         log.info("camera-IMU clock offset %.1f ms (%s, quality %.2f)", 1e3 * imu.clock_offset_s,
                  "estimated" if imu.offset_estimated else "prior kept", imu.offset_quality)
     return Perception(track, depth, imu, vision)

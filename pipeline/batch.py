@@ -65,11 +65,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
-import yaml
-
 from pipeline import __version__
 from pipeline.config import Config, config_to_dict, load_config
-from pipeline.errors import ConfigError, InputError, KoopgaitError, atomic_file
+from pipeline.errors import ConfigError, InputError, KoopgaitError, atomic_file, load_yaml
 
 log = logging.getLogger(__name__)
 
@@ -227,12 +225,7 @@ def load_session(path: str | Path) -> Session:
     from the current folder, as everywhere else in koopgait.
     """
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise ConfigError(path, "session file not found") from None
-    except yaml.YAMLError as exc:
-        raise ConfigError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    data = load_yaml(path, ConfigError, "session file not found")
     if not isinstance(data, dict):
         raise ConfigError(path, "a session file is a mapping with a 'recordings' list")
     _check_keys(data, _SESSION_KEYS, "", path)

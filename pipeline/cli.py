@@ -14,7 +14,8 @@ from pipeline import __version__
 from pipeline.errors import InputError, run_cli
 
 STAGE_NAMES = ("perception", "init", "graph", "outputs")
-TRAINABLE = ("koopman", "contact")
+TRAINABLE = ("koopman", "contact", "stgcn", "stgcn-imu")
+"""`koopgait train` models (learning.train.ARTIFACTS), in the order `all` trains them."""
 TESTS_HELP = "10mwt (10 m walk), tug (Timed Up and Go), 5xsts (five-times sit-to-stand), gait4m, free"
 
 
@@ -62,6 +63,9 @@ def _parser() -> argparse.ArgumentParser:
                      help="skeleton estimate (default koopman; sets fusion.method)")
     run.add_argument("--imus", help="comma-separated IMUs the graph uses, e.g. r_shank,l_shank, or 'none' "
                                     "(sets fusion.imus)")
+    run.add_argument("--rrd", type=Path, metavar="FILE.rrd",
+                     help="also write a rerun recording (point clouds, keypoints, skeleton over time) for "
+                          "interactive 3-D viewing; needs the extra koopgait[viz]")
     _config_args(run)
     run.set_defaults(func=cmd_run)
 
@@ -81,8 +85,33 @@ def _parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", type=Path, help="also write the numbers as JSON")
     ev.set_defaults(func=cmd_evaluate)
 
+    cmp_ = sub.add_parser("compare", help="run all four methods (vision, ekf, baseline, koopman) on one recording "
+                                          "from one perception; side-by-side table and the paper's Figs. 4-6")
+    cmp_.add_argument("recording", type=Path)
+    cmp_.add_argument("--out", type=Path, required=True,
+                      help="output folder: OUT/<method>/, OUT/compare.csv|json|html, OUT/fig*.png")
+    cmp_.add_argument("--imus", help="comma-separated IMUs the graph uses, or 'none' (sets fusion.imus)")
+    _config_args(cmp_)
+    cmp_.set_defaults(func=cmd_compare)
+
+    bench = sub.add_parser("bench", help="the seeded benchmark suite of the paper's study (simulated): every "
+                                         "method, calibration, learned priors, outcomes, speed")
+    bench.add_argument("--quick", action="store_true",
+                       help="the small suite CI runs (participant 1, half-size camera, a few minutes)")
+    bench.add_argument("--out", type=Path, default=Path("out/bench"),
+                       help="folder for recordings, runs, bench.json, bench.md and figures (default out/bench)")
+    bench.add_argument("--update-benchmarks", type=Path, metavar="FILE.md",
+                       help="replace the generated section of this markdown file (BENCHMARKS.md) with the results")
+    bench.add_argument("--workers", type=int, help="worker processes (default: the number of cores)")
+    bench.add_argument("--tests", help="comma-separated simulated tests instead of the suite's (a smaller run)")
+    bench.add_argument("--participants", help="comma-separated participant numbers instead of the suite's")
+    _config_args(bench)
+    bench.set_defaults(func=cmd_bench)
+
     train = sub.add_parser("train", help="train the learned priors (Koopman matrices, contact classifier, ST-GCN)")
-    train.add_argument("model", choices=TRAINABLE + ("all",))
+    train.add_argument("model", choices=TRAINABLE + ("all",),
+                       help="koopman (EDMD matrices), contact (foot-contact classifier), stgcn (activity classifier), "
+                            "stgcn-imu (the paper's IMU-only baseline), all")
     train.add_argument("--out", type=Path, help="folder for the artifacts (default: the shipped learning/models/)")
     train.add_argument("--motion", type=Path, nargs="+", metavar="FILE.csv",
                        help="koopman: train on these motion CSVs (with an activity column) instead of simulation")
@@ -95,6 +124,8 @@ def _parser() -> argparse.ArgumentParser:
                                                       "on a motion CSV, next to constant-position/velocity")
     evaluate.add_argument("motion", type=Path, metavar="MOTION.csv")
     evaluate.add_argument("--koopman", type=Path, help="Koopman artifact (default: the shipped one)")
+    evaluate.add_argument("--stgcn", type=Path, help="ST-GCN activity classifier scored where the CSV has an activity "
+                                                     "column (default: the shipped one)")
     evaluate.add_argument("--json", type=Path, help="also write the numbers as JSON")
     evaluate.set_defaults(func=cmd_models_evaluate)
 
@@ -156,13 +187,21 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.method:
         overrides.append(f"fusion.method={args.method}")
     if args.imus:
-        names = [] if args.imus.strip() == "none" else [s.strip() for s in args.imus.split(",") if s.strip()]
-        overrides.append(f"fusion.imus=[{', '.join(names)}]")
+        overrides.append(_imus_override(args.imus))
     config = load_config(args.config, overrides)
+    if args.rrd:
+        from pipeline.rrd import check_rrd
+
+        check_rrd(args.rrd)
     result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage or "outputs",
                                progress=sys.stderr.isatty())
     for stage, seconds in result.timings_s.items():
         print(f"{stage:<12} {seconds:7.2f} s")
+    if args.rrd:
+        from pipeline.rrd import write_rrd
+        from pipeline.sources import open_recording
+
+        print(f"rerun recording: {write_rrd(open_recording(args.recording), args.out, args.rrd, config)}")
     print(f"output: {result.out_dir}")
     return 0
 
@@ -170,34 +209,32 @@ def cmd_run(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
 
+    from learning.train import ARTIFACTS
+    from pipeline.training_data import train_model
+
     config = load_config(args.config, args.set)
     names = TRAINABLE if args.model == "all" else (args.model,)
     if args.motion and names != ("koopman",):
         raise InputError(None, "--motion trains the Koopman matrices only: use 'koopgait train koopman --motion ...'")
     for name in names:
-        result = _train(name, config, args)
+        out = None if args.out is None else args.out / ARTIFACTS[name].name
+        result = train_model(name, config, out, progress=sys.stderr.isatty(), motion=args.motion or ())
         print(f"{name}: {result.path} ({result.seconds:.1f} s; report {result.report_path})")
     return 0
-
-
-def _train(name: str, config, args: argparse.Namespace):
-    from learning import train
-
-    trainer = {"koopman": train.train_koopman, "contact": train.train_contact}[name]
-    default = {"koopman": train.KOOPMAN_MODEL, "contact": train.CONTACT_MODEL}[name]
-    out = default if args.out is None else args.out / default.name
-    extra = {"motion": args.motion} if name == "koopman" and args.motion else {}
-    return trainer(config, out, progress=sys.stderr.isatty(), **extra)
 
 
 def cmd_models_evaluate(args: argparse.Namespace) -> int:
     import json
 
-    from learning.train import KOOPMAN_MODEL, evaluate_motion
+    from learning.stgcn import format_confusion
+    from learning.train import STGCN_MODEL
     from pipeline.errors import atomic_file
+    from pipeline.training_data import evaluate_motion_csv
 
-    evaluation = evaluate_motion(args.motion, args.koopman or KOOPMAN_MODEL)
+    evaluation = evaluate_motion_csv(args.motion, args.koopman, classifier=args.stgcn or STGCN_MODEL)
     print(evaluation.table())
+    if evaluation.classifier is not None:
+        print(format_confusion(evaluation.classifier.confusion))
     if args.json is not None:
         with atomic_file(args.json) as f:
             json.dump(evaluation.to_dict(), f, indent=2)
@@ -244,6 +281,45 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     if args.json is not None:
         with atomic_file(args.json) as f:
             json.dump(scores, f, indent=2)
+    return 0
+
+
+def _imus_override(text: str) -> str:
+    names = [] if text.strip() == "none" else [s.strip() for s in text.split(",") if s.strip()]
+    return f"fusion.imus=[{', '.join(names)}]"
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    from pipeline.compare import compare_recording
+    from pipeline.config import load_config
+
+    config = load_config(args.config, [*args.set, *([_imus_override(args.imus)] if args.imus else [])])
+    result = compare_recording(args.recording, args.out, config, progress=sys.stderr.isatty())
+    truth = result.summary["truth"]
+    print(f"{'method':<9} {'form error median/p95/max (cm)' if truth else '':<31} {'jumps':>5}")
+    for method, entry in result.summary["methods"].items():
+        form = entry["scores"].get("form_error_m", {})
+        text = " / ".join(f"{100 * form[k]:.1f}" for k in ("median", "p95", "max")) if form.get("n") else ""
+        print(f"{method:<9} {text:<31} {entry['scores']['jumps']:>5}")
+    print(f"output: {args.out} ({', '.join(p.name for p in result.files)})")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    import shlex
+
+    from pipeline.bench import parse_numbers, run_bench, suite_named
+
+    suite = suite_named("quick" if args.quick else "full", tests=args.tests,
+                        participants=None if args.participants is None else parse_numbers(args.participants))
+    words = ["koopgait", "bench", *(["--quick"] if args.quick else []), "--out", str(args.out)]
+    for flag, value in (("--update-benchmarks", args.update_benchmarks), ("--workers", args.workers),
+                        ("--tests", args.tests), ("--participants", args.participants), ("--config", args.config)):
+        words += [] if value is None else [flag, str(value)]
+    command = shlex.join(words + [w for item in args.set for w in ("--set", item)])
+    result = run_bench(suite, args.out, args.config, args.set, workers=args.workers, command=command,
+                       update=args.update_benchmarks, progress=sys.stderr.isatty())
+    print(result.describe())
     return 0
 
 

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import yaml
 
-from pipeline.errors import ConfigError
+from pipeline.errors import MAX_QUOTE, ConfigError, finite_number, load_yaml, quote
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
 
@@ -241,25 +241,28 @@ class KeypointStageConfig:
     """Floor of the person's pixel size used by the gate and the swap repair."""
     max_lost_frames: int = 15
     """After this many frames without a match the track restarts on the most confident person."""
-    swap_switch_cost: float = 8.0
+    swap_switch_cost: float = 5.0
     """Cost of each change between as-reported and mirrored legs (a swap episode has two), against
     the evidence (negative log-likelihood ratios) of the legs' smoothness; higher repairs fewer,
     surer swaps."""
-    swap_flip_cost: float = 1.0
+    swap_flip_cost: float = 2.0
     """Extra cost per mirrored frame, so that long mirrored stretches need strong evidence."""
-    swap_context_frames: int = 15
+    swap_context_frames: int = 20
     """Half-width of the window whose frames predict a frame's right-minus-left leg vectors."""
     swap_leave_out_frames: int = 3
     """Frames within this distance are left out of that prediction, so that a swap episode (up to
     4 frames) cannot predict itself."""
-    swap_iterations: int = 2
-    """Rounds of long-context evidence after the first, three-frame labelling."""
+    swap_iterations: int = 4
+    """Rounds of long-context evidence, each from the labels' posterior after the one before."""
     swap_accel_fraction: float = 0.04
     """Allowance for genuine leg acceleration: RMS second difference per frame, as a fraction of the
     leg's pixel length (hip-knee-foot)."""
     swap_residual_cap: float = 25.0
-    """Cap of one joint's normalised squared second difference, so one wild keypoint cannot force a
-    repair."""
+    """Cap of one joint's normalised squared second difference, and of one joint pair's long-context
+    evidence, so one wild keypoint cannot force a repair."""
+    swap_visibility_cost: float = 3.0
+    """Cost of a leg joint seen in one frame and missed in the next (or the other way round): a swap
+    where only one leg is in view makes it vanish and the other appear."""
     min_gap_s: float = 0.5
     """Stretches this long or longer without the tracked person are reported as gaps."""
 
@@ -298,7 +301,12 @@ class ImuStageConfig:
     min_quality: float = 0.6
     """Peak normalised cross-correlation needed to trust an estimated clock offset."""
     min_overlap_s: float = 3.0
-    """Vision and IMU must overlap for this long (valid samples) to estimate the clock offset."""
+    """Vision and IMU must overlap for this long (valid samples; where vision's joint sigmas are known,
+    the effective length of the weighted overlap) to estimate the clock offset."""
+    model_sigma_rad_s: float = 0.1
+    """Disagreement of vision's and the gyro's angular speeds that vision's noise does not explain (the
+    gyro sees the twist about the link, keypoints carry a bias): with that noise it sets each frame's
+    weight in the clock offset estimate."""
 
 
 @dataclass(frozen=True)
@@ -310,7 +318,7 @@ class PerceptionConfig:
 
 @dataclass(frozen=True)
 class TrainingDataConfig:
-    """Training data of the learned priors: simulated clinical tests, split by participant (learning/datasets.py)."""
+    """Training data of the learned priors: simulated clinical tests, split by participant (pipeline/training_data.py)."""
 
     tests: tuple[str, ...] = ("10mwt", "tug", "5xsts", "gait4m", "free")
     """Simulated tests every participant performs."""
@@ -455,10 +463,20 @@ class GraphConfig:
     rotation residuals) use the threshold of their norm with the same chi-square tail probability."""
     min_depth_m: float = 0.1
     """Joints nearer the camera plane than this (or behind it) contribute no image or depth rows."""
+    depth_gate_sigma: float = 4.0
+    """Batch: after solving, depth samples further than this many of their sigmas from the solution's joint
+    depth are dropped and the graph solved again (at most twice; a dropped sample comes back if it fits
+    again). Gross outliers (another surface seen at the joint's pixel) would otherwise pull a far person,
+    whom little else places in depth, towards them: the Huber loss bounds their pull but does not end it.
+    0 turns it off."""
     gyro_noise_density_rad_s_rt_hz: float = 1.0e-3
     """Gyro white noise (soft tissue included); a keyframe interval dt gets density sqrt(dt) of rotation."""
-    imu_sigma_rad: float = 0.01
-    """Floor of the between-rotation sigma per keyframe interval (mounting calibration, soft tissue)."""
+    imu_sigma_rad: float = 0.001
+    """Floor of the between-rotation sigma per keyframe interval (soft tissue, bias left over). Far from the
+    camera only the gyro chain carries the legs' tilt towards it: a loose chain lets the far skeleton lean."""
+    imu_rotation_sigma_fraction: float = 0.05
+    """Between-rotation sigma growing with the interval's rotation angle (this fraction of it): an error of the
+    calibrated mounting tilts the rotation axis, which errs in proportion to how far the segment turns."""
     contact_sigma_m: float = 0.02
     """How far a foot in contact may move between keyframes (one sigma, per axis)."""
     contact_min_probability: float = 0.5
@@ -474,6 +492,10 @@ class GraphConfig:
     rotation_anchor_sigma_rad: float = 1.0
     """Very weak prior of every link rotation on its initial guess; it fixes the twists about the link
     axes that no factor sees (pelvis links always, legs without an IMU). 0 turns it off."""
+    rotation_anchor_tilt_sigma_rad: float = 10.0
+    """The same anchor's sigma for the tilt of each link's direction, which the camera sees: the EKF's tilts
+    are poor where depth is missing (tens of degrees past 12 m), and a tighter anchor holds the far skeleton
+    to them."""
     max_iterations: int = 20
     """Levenberg-Marquardt outer iterations (batch), or iSAM2 updates per new keyframe (fixed lag)."""
     relative_tolerance: float = 1.0e-3
@@ -614,11 +636,11 @@ def _coerce(value, tp, where: str, source: str):
                 return _coerce(value, option, where, source)
             except ConfigError:
                 continue
-        raise ConfigError(source, f"{where}: {value!r} is not a {tp}")
+        raise ConfigError(source, f"{where}: {quote(value)} is not a {tp}")
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(source, f"{where}: expected a list, found {value!r}")
+            raise ConfigError(source, f"{where}: expected a list, found {quote(value)}")
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_coerce(v, args[0], f"{where}[{i}]", source) for i, v in enumerate(value))
         if len(value) != len(args):
@@ -626,23 +648,24 @@ def _coerce(value, tp, where: str, source: str):
         return tuple(_coerce(v, a, f"{where}[{i}]", source) for i, (v, a) in enumerate(zip(value, args)))
     if origin is typing.Literal:
         if value not in typing.get_args(tp):
-            raise ConfigError(source, f"{where}: {value!r} is not one of {typing.get_args(tp)}")
+            raise ConfigError(source, f"{where}: {quote(value)} is not one of {typing.get_args(tp)}")
         return value
     if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(source, f"{where}: expected a number, found {value!r}")
-        return float(value)
+        number = finite_number(value)
+        if number is None:
+            raise ConfigError(source, f"{where}: expected a finite number, found {quote(value)}")
+        return number
     if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(source, f"{where}: expected an integer, found {value!r}")
+        if isinstance(value, bool) or not isinstance(value, int) or not -2**63 <= value < 2**63:
+            raise ConfigError(source, f"{where}: expected an integer (64-bit), found {quote(value)}")
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            raise ConfigError(source, f"{where}: expected true or false, found {value!r}")
+            raise ConfigError(source, f"{where}: expected true or false, found {quote(value)}")
         return value
     if tp is str:
         if not isinstance(value, str):
-            raise ConfigError(source, f"{where}: expected text, found {value!r}")
+            raise ConfigError(source, f"{where}: expected text, found {quote(value)}")
         return value
     raise ConfigError(source, f"{where}: unsupported config type {_type_name(tp)}")
 
@@ -664,23 +687,27 @@ def _parse_override(text: str, source: str) -> tuple[list[str], object]:
     if "=" not in text:
         raise ConfigError(source, f"override {text!r} is not of the form key.sub=value")
     key, raw = text.split("=", 1)
-    return key.strip().split("."), yaml.safe_load(raw)
+    try:
+        value = yaml.safe_load(raw)
+    except (yaml.YAMLError, ValueError) as exc:
+        problem = str(exc).split("\n")[0][:MAX_QUOTE]
+        raise ConfigError(source, f"{text[:MAX_QUOTE]}: the value is not valid YAML ({problem})") from None
+    return key.strip().split("."), value
 
 
 def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] = ()) -> Config:
-    """The config tree from YAML (default: configs/default.yaml) plus `key.sub=value` overrides."""
+    """The config tree from YAML (default: configs/default.yaml) plus `key.sub=value` overrides. The file
+    is checked on its own first, so an error with the overrides applied is theirs (reported as --set)."""
     source = Path(path) if path is not None else DEFAULT_CONFIG
     if path is None and not source.exists():
         data: dict = {}
     else:
-        try:
-            data = yaml.safe_load(source.read_text()) or {}
-        except FileNotFoundError:
-            raise ConfigError(source, "config file not found") from None
-        except yaml.YAMLError as exc:
-            raise ConfigError(source, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+        data = load_yaml(source, ConfigError, "config file not found") or {}
     if not isinstance(data, dict):
         raise ConfigError(source, "the top level must be a mapping")
+    config = _build(Config, data, "", str(source))
+    if not overrides:
+        return config
     for text in overrides:
         keys, value = _parse_override(text, "--set")
         node = data
@@ -689,7 +716,7 @@ def load_config(path: str | Path | None = None, overrides: typing.Sequence[str] 
             if not isinstance(node, dict):
                 raise ConfigError("--set", f"{text}: {key} is not a section")
         node[keys[-1]] = value
-    return _build(Config, data, "", str(source))
+    return _build(Config, data, "", "--set")
 
 
 def config_to_dict(config) -> dict:

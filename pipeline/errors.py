@@ -1,11 +1,14 @@
 """Errors and data safety: one exception hierarchy, the one handler that turns it into a single line for the
-user, and the atomic file write every output goes through (a crash leaves the old file or none)."""
+user, the atomic file write every output goes through (a crash leaves the old file or none), and the small
+checks every reader validates with (a bounded quote of a bad value, finite numbers, small YAML files)."""
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import os
+import reprlib
 import sys
 import tempfile
 from pathlib import Path
@@ -37,6 +40,12 @@ class ConfigError(InputError):
 
 class RecordingError(InputError):
     """A recording folder violates the canonical format (DESIGN.md "The recording")."""
+
+
+class MissingExtraError(KoopgaitError):
+    """An option needs an optional dependency (a koopgait extra) that is not installed."""
+
+    exit_code = 3
 
 
 class NotImplementedStageError(KoopgaitError):
@@ -78,3 +87,80 @@ def atomic_file(path: str | Path, mode: str = "w") -> Iterator[IO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+# --------------------------------------------------------------------------------------------------
+# checks at the boundary
+
+
+MAX_YAML_BYTES = 1_000_000
+"""recording.yaml, a config, a rig or a noise model holds a few kB; a bigger file is refused before it is
+parsed (PyYAML's pure-Python parser takes about 0.4 s per MB)."""
+MAX_QUOTE = 100
+"""An error message quotes a bad value in at most about this many characters."""
+
+
+class _ShortRepr(reprlib.Repr):
+    """reprlib's bounded repr (it never builds the whole repr of a nested value), also for huge integers."""
+
+    def __init__(self):
+        super().__init__()
+        self.maxlevel, self.maxlist, self.maxtuple, self.maxdict, self.maxset = 3, 6, 6, 4, 4
+        self.maxstring, self.maxlong, self.maxother = 60, 40, 60
+
+    def repr_int(self, x, level):
+        if x.bit_length() > 128:  # repr() of a 5000-digit integer raises ValueError (int_max_str_digits)
+            return f"<an integer of about {round(x.bit_length() * math.log10(2))} digits>"
+        return super().repr_int(x, level)
+
+
+_SHORT_REPR = _ShortRepr()
+
+
+def quote(value) -> str:
+    """repr(value) for an error message, at most about MAX_QUOTE characters. A bad value can be huge: a
+    YAML alias bomb (a million strings from a 1 kB file), a 200 kB CSV cell, an integer of 400 digits."""
+    text = _SHORT_REPR.repr(value)
+    return text if len(text) <= MAX_QUOTE else text[:MAX_QUOTE - 3] + "..."
+
+
+def finite_number(value) -> float | None:
+    """A YAML or JSON number as a finite float; None for anything else: not a number (a bool is not one),
+    NaN or infinite, or an integer too large for a float (float() raises OverflowError)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:
+        return None
+    return number if math.isfinite(number) else None
+
+
+def load_yaml(path: str | Path, error: type[InputError] = InputError, missing: str = "not found"):
+    """yaml.safe_load of a small input file, or one `error` naming it: missing (the problem `missing`),
+    unreadable, bigger than MAX_YAML_BYTES, not UTF-8, or not valid YAML."""
+    import yaml
+
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_YAML_BYTES:
+            raise error(path, f"{size / 1e6:.1f} MB; expected a small YAML file (at most {MAX_YAML_BYTES / 1e6:g} "
+                              "MB)")
+        text = path.read_bytes().decode("utf-8")
+    except FileNotFoundError:
+        raise error(path, missing) from None
+    except UnicodeDecodeError as exc:
+        raise error(path, f"not UTF-8 text (byte 0x{exc.object[exc.start]:02x} at offset {exc.start}); "
+                          "expected a YAML file") from None
+    except OSError as exc:
+        raise error(path, f"unreadable ({exc.strerror or exc})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        first_line = str(exc).split("\n")[0][:MAX_QUOTE]
+        raise error(path, f"not valid YAML ({first_line})") from None
+    except ValueError as exc:  # a constructor: a date like 2001-13-45, an integer beyond int_max_str_digits
+        raise error(path, f"not valid YAML (a value that cannot be read: {str(exc)[:MAX_QUOTE]})") from None
+    except RecursionError:
+        raise error(path, "not valid YAML (nested too deeply)") from None

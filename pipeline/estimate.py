@@ -35,8 +35,13 @@ class Estimate:
 
 
 def fusion_inputs(recording: Recording, perception, config: Config, contact_probability=None):
-    """fusion.inputs.FusionInputs from the perception result, with the configured subset of IMUs."""
+    """fusion.inputs.FusionInputs from the perception result, with the configured subset of IMUs.
+
+    The contact probabilities (K, 2) come from the contact classifier, which reads all four leg IMUs: with
+    fewer configured they are left out, so a run with fewer sensors uses nothing of the others.
+    """
     from fusion.inputs import FusionInputs, ImuInput
+    from learning.contact import LEG_SENSORS
 
     unknown = [s for s in config.fusion.imus if s not in ("r_thigh", "r_shank", "l_thigh", "l_shank")]
     if unknown:
@@ -48,6 +53,8 @@ def fusion_inputs(recording: Recording, perception, config: Config, contact_prob
             if sensor in config.fusion.imus:
                 imus.append(ImuInput(perception.imu.stream(sensor), placements[sensor].link,
                                      placements[sensor].R_link_sensor, perception.imu.gyro_bias_rad_s[k]))
+    if not set(sum(LEG_SENSORS.values(), ())) <= set(config.fusion.imus):
+        contact_probability = None
     depth = perception.depth
     return FusionInputs(
         t_s=perception.keypoints.t_s, uv_px=perception.keypoints.uv_px,

@@ -4,9 +4,10 @@ Each `*_bytes` function renders one file in memory, so the outputs stage can bui
 writes any, and then write each through `pipeline.errors.atomic_file`.
 
 - joints.csv: the motion CSV (pipeline.recording.write_motion_csv): t_s, {joint}_{x,y,z} in metres, world
-  frame z up, and the activity per keyframe where known. It reads back with `read_motion_csv`, so it is
-  input to the simulator (--motion) and to model evaluation like any motion CSV.
-- joint_sigma.csv: t_s, {joint}_sigma_m: the 3-D position sigma sqrt(sx^2 + sy^2 + sz^2) per joint.
+  frame z up, {joint}_sigma_m (the 3-D position sigma sqrt(sx^2 + sy^2 + sz^2) per joint, where the
+  estimate has one) and the activity per keyframe where known. It reads back with `read_motion_csv` (and
+  the sigmas with `read_joint_sigma`), so it is input to the simulator (--motion) and to model evaluation
+  like any motion CSV.
 - angles.csv: t_s, {name}_deg for pipeline.outcomes.ANGLE_NAMES (degrees; definitions there).
 - events.csv: truth/events.csv's format, t_s, foot (r|l), event (heel_strike|toe_off).
 - joints.trc: OpenSim / Motion Analysis TRC, tab-separated: PathFileType line, the header names and values
@@ -45,7 +46,6 @@ UNEVEN_TOLERANCE = 0.01
 """Intervals deviating more than this fraction from the median count as uneven frames."""
 C3D_EVENTS = {"heel_strike": "Foot Strike", "toe_off": "Foot Off"}
 C3D_CONTEXT = {"r": "Right", "l": "Left"}
-SIGMA_COLUMNS = tuple(f"{joint}_sigma_m" for joint in JOINTS)
 
 
 def _via_file(write, name: str) -> bytes:
@@ -69,21 +69,18 @@ def _cells(values: np.ndarray, form: str = "{:.9g}") -> list[str]:
     return ["" if v != v else form.format(v) for v in np.asarray(values, dtype=float).tolist()]
 
 
-def motion_csv_bytes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray | None = None) -> bytes:
-    """joints.csv: the motion CSV of t_s (K,), joints_m (K, 7, 3) and activity codes (K,) (-1 unknown)."""
+def motion_csv_bytes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray | None = None,
+                     joint_sigma_m: np.ndarray | None = None) -> bytes:
+    """joints.csv: the motion CSV of t_s (K,), joints_m (K, 7, 3), activity codes (K,) (-1 unknown) and, when
+    given, per-axis sigmas (K, 7, 3) written as one 3-D sigma per joint."""
     from pipeline.recording import write_motion_csv
 
     activity = np.full(len(t_s), -1, np.int8) if activity is None else np.asarray(activity, dtype=np.int8)
     track = JointTrack(np.asarray(t_s, dtype=float), np.asarray(joints_m, dtype=float), activity)
-    return _via_file(lambda path: write_motion_csv(path, track), "joints.csv")
-
-
-def sigma_csv_bytes(t_s: np.ndarray, joint_sigma_m: np.ndarray) -> bytes:
-    """joint_sigma.csv from per-axis sigmas (K, 7, 3): one 3-D sigma per joint (metres)."""
-    from pipeline.recording import TIME_FORMAT
-
-    sigma = np.sqrt(np.sum(np.asarray(joint_sigma_m, dtype=float) ** 2, axis=-1))
-    return _table_bytes(["t_s", *SIGMA_COLUMNS], [_cells(t_s, TIME_FORMAT), *(_cells(c) for c in sigma.T)])
+    sigma = None
+    if joint_sigma_m is not None:
+        sigma = np.sqrt(np.sum(np.asarray(joint_sigma_m, dtype=float) ** 2, axis=-1))
+    return _via_file(lambda path: write_motion_csv(path, track, sigma), "joints.csv")
 
 
 def angles_csv_bytes(t_s: np.ndarray, angles_rad: np.ndarray, names: tuple[str, ...]) -> bytes:

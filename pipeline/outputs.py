@@ -5,9 +5,9 @@ Every file is rendered in memory first and only then written, each through `atom
 while computing leaves the folder as it was, and a crash while writing never leaves half a file. Output
 files of an earlier run that this run does not write (the report switched off, no sigma) are removed.
 
-    OUT/joints.csv       motion CSV (t_s, {joint}_{x,y,z}, activity), world frame, metres
-    OUT/joint_sigma.csv  t_s, {joint}_sigma_m: 3-D sigma per joint, the graph artifact's or else the EKF's
-                         (not for the vision method); outcomes.json says which
+    OUT/joints.csv       motion CSV (t_s, {joint}_{x,y,z}, {joint}_sigma_m, activity), world frame, metres;
+                         the 3-D sigma per joint is the graph artifact's or else the EKF's (none for the
+                         vision method); outcomes.json says which
     OUT/angles.csv       t_s, hip and knee flexion per side in degrees (pipeline.outcomes)
     OUT/events.csv       t_s, foot, event (heel strikes and toe-offs)
     OUT/outcomes.json    clinical outcomes with units and the times/keyframes they came from
@@ -33,7 +33,7 @@ from pipeline.stages import load_stage, stage_path
 
 log = logging.getLogger(__name__)
 
-OUTPUT_FILES = ("joints.csv", "joint_sigma.csv", "angles.csv", "events.csv", "outcomes.json", "joints.trc",
+OUTPUT_FILES = ("joints.csv", "angles.csv", "events.csv", "outcomes.json", "joints.trc",
                 "joints.c3d", "report.html")
 
 
@@ -94,15 +94,13 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config) -> 
     if sigma is not None:
         outcomes["joint_sigma"] = sigma_source
     files: dict[str, bytes] = {
-        "joints.csv": exports.motion_csv_bytes(t_s, joints, activity),
+        "joints.csv": exports.motion_csv_bytes(t_s, joints, activity, sigma),
         "angles.csv": exports.angles_csv_bytes(t_s, angles, ANGLE_NAMES),
         "events.csv": exports.events_csv_bytes(events),
         "outcomes.json": (json.dumps(_jsonable(outcomes), indent=2, allow_nan=False) + "\n").encode(),
         "joints.trc": exports.trc_bytes(t_s, joints, cfg.export_units, cfg.trc_axes),
         "joints.c3d": exports.c3d_bytes(t_s, joints, cfg.export_units, events),
     }
-    if sigma is not None:
-        files["joint_sigma.csv"] = exports.sigma_csv_bytes(t_s, sigma)
     if cfg.report:
         files["report.html"] = _report(recording, t_s, joints, activity, angles, events, outcomes, method,
                                        config).encode()

@@ -26,6 +26,7 @@ import math
 import os
 import shutil
 import uuid
+import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -33,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pipeline.errors import InputError, RecordingError
+from pipeline.errors import MAX_QUOTE, InputError, RecordingError, finite_number, load_yaml, quote
 from pipeline.records import (
     ACTIVITIES,
     FEET,
@@ -87,6 +88,8 @@ IMU_COLUMNS = ("t_s", "sensor", *(f"gyro_{a}" for a in IMU_AXES), *(f"acc_{a}" f
 JOINT_COLUMNS = tuple(f"{joint}_{axis}" for joint in JOINTS for axis in ("x", "y", "z"))
 MOTION_COLUMNS = ("t_s", *JOINT_COLUMNS)
 ACTIVITY_COLUMN = "activity"
+SIGMA_COLUMNS = tuple(f"{joint}_sigma_m" for joint in JOINTS)
+"""Optional motion CSV columns: the 3-D position sigma of each joint (koopgait's joints.csv writes them)."""
 CONTACT_COLUMNS = ("t_s", *(f"{foot}_contact" for foot in FEET))
 EVENT_COLUMNS = ("t_s", "foot", "event")
 KEYPOINT_COLUMNS = ("index", "t_s", *(f"{joint}_{c}" for joint in JOINTS for c in ("u", "v", "conf")))
@@ -154,61 +157,64 @@ class _YamlChecker:
 
     def mapping(self, value, where: str, required: Sequence[str], optional: Sequence[str] = ()) -> dict:
         if not isinstance(value, dict):
-            raise self.error(where, f"expected a mapping, found {value!r}")
+            raise self.error(where, f"expected a mapping, found {quote(value)}")
         valid = (*required, *optional)
         prefix = f"{where}." if where else ""
         unknown = [k for k in value if k not in valid]
         if unknown:
-            raise self.error("", f"unknown key {prefix}{unknown[0]}; valid keys here: {', '.join(valid)}")
+            key = unknown[0][:MAX_QUOTE] if isinstance(unknown[0], str) else quote(unknown[0])
+            raise self.error("", f"unknown key {prefix}{key}; valid keys here: {', '.join(valid)}")
         missing = [k for k in required if k not in value]
         if missing:
             raise self.error("", f"missing key {prefix}{missing[0]}; required here: {', '.join(required)}")
         return value
 
     def number(self, value, where: str) -> float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise self.error(where, f"expected a finite number, found {value!r}")
-        return float(value)
+        number = finite_number(value)
+        if number is None:
+            raise self.error(where, f"expected a finite number, found {quote(value)}")
+        return number
 
     def positive(self, value, where: str) -> float:
         number = self.number(value, where)
         if number <= 0:
-            raise self.error(where, f"expected a positive number, found {value!r}")
+            raise self.error(where, f"expected a positive number, found {quote(value)}")
         return number
 
     def integer(self, value, where: str, minimum: int | None = None) -> int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise self.error(where, f"expected an integer, found {value!r}")
+            raise self.error(where, f"expected an integer, found {quote(value)}")
         if minimum is not None and value < minimum:
-            raise self.error(where, f"expected an integer >= {minimum}, found {value}")
+            raise self.error(where, f"expected an integer >= {minimum}, found {quote(value)}")
         return value
 
     def text(self, value, where: str) -> str:
         if not isinstance(value, str) or not value.strip():
             hint = " (quote it in the YAML)" if isinstance(value, (int, float)) else ""
-            raise self.error(where, f"expected non-empty text, found {value!r}{hint}")
+            raise self.error(where, f"expected non-empty text, found {quote(value)}{hint}")
         return value
 
     def choice(self, value, where: str, valid: Sequence[str]) -> str:
         if value not in valid:
-            raise self.error(where, f"{value!r} is not one of {', '.join(valid)}")
+            raise self.error(where, f"{quote(value)} is not one of {', '.join(valid)}")
         return value
 
     def array(self, value, where: str, shape: tuple[int, ...]) -> np.ndarray:
         expected = f"{shape[0]} finite numbers" if len(shape) == 1 else f"a {'x'.join(map(str, shape))} matrix"
         try:
             array = np.asarray(value, dtype=float)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: an integer too large for a float
             array = None
         if array is None or array.shape != shape or not np.all(np.isfinite(array)):
-            raise self.error(where, f"expected {expected} (nested lists of finite numbers), found {value!r}")
+            raise self.error(where, f"expected {expected} (nested lists of finite numbers), found {quote(value)}")
         return array
 
     def rotation(self, value, where: str) -> np.ndarray:
         R = self.array(value, where, (3, 3))
-        orthonormality = float(np.max(np.abs(R.T @ R - np.eye(3))))
-        det = float(np.linalg.det(R))
-        if orthonormality > ROTATION_TOLERANCE or abs(det - 1.0) > ROTATION_TOLERANCE:
+        with np.errstate(over="ignore", invalid="ignore"):  # entries like 1e200: inf or NaN, refused below
+            orthonormality = float(np.max(np.abs(R.T @ R - np.eye(3))))
+            det = float(np.linalg.det(R))
+        if not (orthonormality <= ROTATION_TOLERANCE and abs(det - 1.0) <= ROTATION_TOLERANCE):
             raise self.error(where, f"not a proper rotation: max |R^T R - I| = {orthonormality:.2g}, "
                                     f"det = {det:.6g}; expected orthonormal with det +1 "
                                     f"(tolerance {ROTATION_TOLERANCE:g})")
@@ -265,14 +271,14 @@ def _meta_from_dict(path: Path, data) -> RecordingMeta:
     color = None if color is None else check.intrinsics(color, "color_intrinsics")
     imus = data.get("imus") or {}
     if not isinstance(imus, dict):
-        raise check.error("imus", f"expected a mapping sensor -> link, found {imus!r}")
+        raise check.error("imus", f"expected a mapping sensor -> link, found {quote(imus)}")
     placements = {s: check.placement(s, v, f"imus.{s}") for s, v in imus.items()}
     keypoints_in = check.choice(data.get("keypoints_in", "depth"), "keypoints_in", KEYPOINT_IMAGES)
     if keypoints_in == "color" and color is None:
         raise check.error("keypoints_in", "is color but recording.yaml has no color_intrinsics")
     course = data.get("course") or {}
     if not isinstance(course, dict):
-        raise check.error("course", f"expected a mapping, found {course!r}")
+        raise check.error("course", f"expected a mapping, found {quote(course)}")
     return RecordingMeta(
         id=check.text(data["id"], "id"),
         test=check.choice(data["test"], "test", TESTS),
@@ -300,16 +306,11 @@ def write_meta(path: str | Path, meta: RecordingMeta) -> None:
 def read_meta(path: str | Path) -> RecordingMeta:
     """Read and validate recording.yaml (strict: unknown keys, wrong types, bad rotations are errors)."""
     path = Path(path)
-    if not path.is_file():
-        raise RecordingError(path, "missing; every recording folder needs a recording.yaml")
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (yaml.YAMLError, UnicodeDecodeError) as exc:
-        raise RecordingError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    data = load_yaml(path, RecordingError, "missing; every recording folder needs a recording.yaml")
     if data is None:
         raise RecordingError(path, "empty file; expected the recording's keys (id, test, participant, ...)")
     if not isinstance(data, dict):
-        raise RecordingError(path, f"expected a mapping of keys at the top level, found {data!r}")
+        raise RecordingError(path, f"expected a mapping of keys at the top level, found {quote(data)}")
     return _meta_from_dict(path, data)
 
 
@@ -331,6 +332,38 @@ def write_depth_png(path: str | Path, counts: np.ndarray) -> None:
         raise OSError(f"could not write {path}")
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_problem(data: memoryview) -> str | None:
+    """What is wrong with the chunk structure of PNG bytes (signature, IHDR first, every chunk complete and
+    its CRC right, image data, IEND), or None. Checked before decoding because libpng prints its own
+    errors on stderr ('libpng error: IDAT: CRC error'), which OpenCV's log level does not silence."""
+    if bytes(data[:8]) != PNG_SIGNATURE:
+        return "no PNG signature"
+    pos, kinds = 8, []
+    while not kinds or kinds[-1] != b"IEND":
+        if pos + 12 > len(data):
+            return f"truncated after {len(kinds)} chunks, no IEND"
+        length = int.from_bytes(data[pos:pos + 4], "big")
+        kind = bytes(data[pos + 4:pos + 8])
+        if not kind.isalpha():
+            return f"damaged chunk header at byte {pos}"
+        name = kind.decode("ascii")
+        end = pos + 12 + length
+        if end > len(data):
+            return f"truncated inside chunk {name!r}"
+        if zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
+            return f"CRC error in chunk {name!r}"
+        if not kinds and kind != b"IHDR":
+            return f"first chunk {name!r}, expected 'IHDR'"
+        kinds.append(kind)
+        pos = end
+    if b"IDAT" not in kinds:
+        return "no image data (IDAT chunk)"
+    return None
+
+
 def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
     """Read a 16-bit depth PNG -> (H, W) uint16 counts; checks the size against `intrinsics` if given."""
     import cv2
@@ -339,9 +372,18 @@ def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None)
     expected = "a single-channel 16-bit depth PNG (uint16 counts, 0 = invalid)"
     if not path.is_file():
         raise RecordingError(path, f"missing; expected {expected}")
-    if path.stat().st_size == 0:
+    data = path.read_bytes()
+    if not data:
         raise RecordingError(path, f"empty file; expected {expected}")
-    counts = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    problem = _png_problem(memoryview(data))
+    if problem is not None:
+        raise RecordingError(path, f"unreadable or corrupt image ({problem}); expected {expected}")
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # the line below is koopgait's
+    try:
+        counts = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if counts is None:
         raise RecordingError(path, f"unreadable or corrupt image; expected {expected}")
     if counts.dtype == np.uint8:
@@ -387,7 +429,10 @@ def _person_keypoints(path: Path, i: int, person) -> np.ndarray:
     n = len(values) // 3
     if n not in KEYPOINT_LAYOUTS:
         raise RecordingError(path, f"{where} has {n} keypoints; expected 25 (BODY_25) or 18 (COCO-18)")
-    keypoints = np.asarray(values, dtype=float).reshape(n, 3)
+    try:
+        keypoints = np.asarray(values, dtype=float).reshape(n, 3)
+    except OverflowError:
+        raise RecordingError(path, f"{where} holds an integer too large for a float") from None
     if not np.all(np.isfinite(keypoints)):
         raise RecordingError(path, f"{where} holds NaN or inf; expected finite numbers "
                                    "(0 confidence for a miss)")
@@ -405,8 +450,10 @@ def read_openpose_json(path: str | Path) -> np.ndarray:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise RecordingError(path, "missing; expected OpenPose output") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise RecordingError(path, f"not valid JSON ({exc}); expected OpenPose output") from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, an integer beyond int_max_str_digits
+        raise RecordingError(path, f"not valid JSON ({str(exc)[:MAX_QUOTE]}); expected OpenPose output") from None
+    except RecursionError:
+        raise RecordingError(path, "not valid JSON (nested too deeply); expected OpenPose output") from None
     if not isinstance(data, dict) or not isinstance(data.get("people"), list):
         raise RecordingError(path, 'no "people" list; expected OpenPose output '
                                    '{"version": 1.3, "people": [...]}')
@@ -444,6 +491,36 @@ def keypoints_to_joints(people: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # CSV tables
 
 
+@dataclass(frozen=True)
+class _Cells:
+    """How the cells of one CSV column are read: "number" (float; where `empty_ok` an empty cell or 'nan' is
+    NaN, else an error; inf never), "index" (a non-negative integer, int64), or "choice" (one of `choices`,
+    stored as its position there; where `empty_ok` an empty cell is -1)."""
+
+    kind: str
+    empty_ok: bool = False
+    choices: tuple[str, ...] = ()
+
+
+_NUMBER, _NUMBER_OR_EMPTY = _Cells("number"), _Cells("number", empty_ok=True)
+_CELLS = {
+    "index": _Cells("index"), "t_s": _NUMBER, "sensor": _Cells("choice", choices=IMU_SENSORS),
+    **dict.fromkeys(IMU_COLUMNS[2:], _NUMBER),
+    **dict.fromkeys((*JOINT_COLUMNS, *SIGMA_COLUMNS), _NUMBER_OR_EMPTY),
+    ACTIVITY_COLUMN: _Cells("choice", empty_ok=True, choices=ACTIVITIES),
+    **dict.fromkeys(CONTACT_COLUMNS[1:], _Cells("choice", choices=("0", "1"))),
+    "foot": _Cells("choice", choices=FEET), "event": _Cells("choice", choices=GAIT_EVENT_KINDS),
+    **{f"{joint}_{c}": _NUMBER_OR_EMPTY for joint in JOINTS for c in ("u", "v")},
+    **{f"{joint}_conf": _NUMBER for joint in JOINTS},
+}
+"""Every CSV column koopgait reads, by name (a name means the same in every file)."""
+CHUNK_ROWS = 8192
+"""CSV rows are checked this many at a time while the file streams in, so a bad cell near the top of a
+million-row file is reported at once, and memory holds numbers, not the file's text."""
+INDEX_DIGITS = 18
+"""A frame index has at most this many digits (int64)."""
+
+
 def _is_float(text: str) -> bool:
     try:
         float(text)
@@ -452,61 +529,62 @@ def _is_float(text: str) -> bool:
     return True
 
 
-@dataclass(frozen=True)
-class _Table:
-    """A CSV file read as text cells, with typed column access that reports the spreadsheet row."""
+class _BadCell(Exception):
+    def __init__(self, i: int, problem: str):
+        self.i, self.problem = i, problem
 
-    path: Path
-    columns: tuple[str, ...]
-    rows: list[list[str]]
-    row_numbers: list[int]
 
-    def __len__(self) -> int:
-        return len(self.rows)
-
-    def error(self, problem: str, i: int | None = None) -> RecordingError:
-        return RecordingError(self.path, problem if i is None else f"row {self.row_numbers[i]}: {problem}")
-
-    def text(self, name: str) -> list[str]:
-        k = self.columns.index(name)
-        return [row[k].strip() for row in self.rows]
-
-    def floats(self, name: str, missing_ok: bool = False) -> np.ndarray:
-        """Column as floats; with missing_ok empty cells (and 'nan') are NaN, else NaN is an error."""
-        cells = self.text(name)
-        if missing_ok:
+def _parse_cells(name: str, rule: _Cells, cells: list[str]) -> np.ndarray:
+    """One column's stripped cells -> its values (see _Cells); _BadCell for the first bad one."""
+    if rule.kind == "number":
+        if rule.empty_ok:
             cells = [c or "nan" for c in cells]
         try:
             values = np.asarray(cells, dtype=float)
         except ValueError:
-            i = next(i for i, c in enumerate(cells) if not _is_float(c))
-            found = "empty" if not cells[i] else repr(cells[i])
-            raise self.error(f"{name} is {found}; expected a number", i) from None
-        bad = np.isinf(values) if missing_ok else ~np.isfinite(values)
+            i = next((i for i, c in enumerate(cells) if not _is_float(c)), 0)
+            raise _BadCell(i, f"{name} is {quote(cells[i]) if cells[i] else 'empty'}; expected a number") from None
+        bad = np.isinf(values) if rule.empty_ok else ~np.isfinite(values)
         if bad.any():
             i = int(np.argmax(bad))
-            kind = "NaN" if np.isnan(values[i]) else "inf"
-            raise self.error(f"{kind} in {name}; expected a finite number", i)
+            raise _BadCell(i, f"{'NaN' if np.isnan(values[i]) else 'inf'} in {name}; expected a finite number")
         return values
-
-    def integers(self, name: str) -> np.ndarray:
-        cells = self.text(name)
+    if rule.kind == "index":
         for i, cell in enumerate(cells):
-            if not (cell.isascii() and cell.isdigit()):
-                raise self.error(f"{name} is {cell!r}; expected a non-negative integer", i)
+            if not (cell.isascii() and cell.isdigit() and len(cell) <= INDEX_DIGITS):
+                raise _BadCell(i, f"{name} is {quote(cell)}; expected a non-negative integer (at most "
+                                  f"{INDEX_DIGITS} digits)")
         return np.asarray(cells, dtype=np.int64)
+    position = {c: k for k, c in enumerate(rule.choices)} | ({"": -1} if rule.empty_ok else {})
+    codes = np.asarray([position.get(c, -2) for c in cells], dtype=np.int16)
+    if np.any(codes == -2):
+        i = int(np.argmax(codes == -2))
+        raise _BadCell(i, f"{name} {quote(cells[i])} is not one of {', '.join(rule.choices)}")
+    return codes
 
-    def choices(self, name: str, valid: Sequence[str], missing_ok: bool = False) -> list[str]:
-        cells = self.text(name)
-        for i, cell in enumerate(cells):
-            if cell not in valid and not (missing_ok and not cell):
-                raise self.error(f"{name} {cell!r} is not one of {', '.join(valid)}", i)
-        return cells
+
+@dataclass(frozen=True)
+class _Table:
+    """A CSV file's columns, each read by its _CELLS rule, with the spreadsheet row of each data row."""
+
+    path: Path
+    columns: tuple[str, ...]
+    values: dict[str, np.ndarray]
+    row_numbers: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.row_numbers)
+
+    def __getitem__(self, name: str) -> np.ndarray:
+        return self.values[name]
+
+    def error(self, problem: str, i: int | None = None) -> RecordingError:
+        return RecordingError(self.path, problem if i is None else f"row {self.row_numbers[i]}: {problem}")
 
     def times(self, name: str = "t_s", strict: bool = True, rows: np.ndarray | None = None,
               label: str = "") -> np.ndarray:
         """Time column (or its `rows`), checked increasing (strictly unless strict=False)."""
-        t = self.floats(name)
+        t = self[name]
         rows = np.arange(len(t)) if rows is None else rows
         t = t[rows]
         step = np.diff(t)
@@ -522,40 +600,71 @@ class _Table:
 
 
 def _read_table(path: Path, required: Sequence[str], optional: Sequence[str] = (), min_rows: int = 1) -> _Table:
-    """Read a CSV with a header; the columns must be `required` plus any of `optional`, nothing else."""
+    """Read a CSV with a header; the columns must be `required` plus any of `optional`, nothing else. The
+    file streams in; its cells are checked CHUNK_ROWS rows at a time, so the first bad row (the one
+    reported) ends the read."""
     expected = ",".join((*required, *optional))
     if not path.is_file():
         raise RecordingError(path, f"missing; expected a CSV with columns {expected}")
+    reader = None
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        with path.open(encoding="utf-8-sig", newline="") as f:
+            reader = csv.reader(f)
+            return _stream_table(path, reader, required, optional, min_rows, expected)
     except UnicodeDecodeError:
-        raise RecordingError(path, f"not a text file; expected a CSV with columns {expected}") from None
-    reader = csv.reader(text.splitlines())
+        raise RecordingError(path, f"not a text file (not UTF-8); expected a CSV with columns {expected}") from None
+    except csv.Error as exc:  # a cell over csv.field_size_limit() (128 kB), or an unterminated quote
+        raise RecordingError(path, f"row {reader.line_num if reader else 1}: {str(exc)[:MAX_QUOTE]}; expected a "
+                                   f"CSV with columns {expected}") from None
+
+
+def _stream_table(path: Path, reader, required: Sequence[str], optional: Sequence[str], min_rows: int,
+                  expected: str) -> _Table:
     header = next(reader, None)
     if not header or not any(cell.strip() for cell in header):
         raise RecordingError(path, f"empty file; expected a header row {expected}")
-    columns = tuple(cell.strip() for cell in header)
+    columns = tuple(cell.strip()[:MAX_QUOTE] for cell in header)
     duplicated = sorted({c for c in columns if columns.count(c) > 1})
     missing = [c for c in required if c not in columns]
     unknown = [c for c in columns if c not in required and c not in optional]
-    if duplicated:
-        raise RecordingError(path, f"duplicated columns {', '.join(duplicated)}; expected {expected}")
-    if missing:
-        raise RecordingError(path, f"missing columns {', '.join(missing)}; expected {expected}")
-    if unknown:
-        raise RecordingError(path, f"unknown columns {', '.join(unknown)}; expected {expected}")
-    rows, numbers = [], []
+    for problem, names in (("duplicated", duplicated), ("missing", missing), ("unknown", unknown)):
+        if names:
+            more = f" and {len(names) - 5} more" if len(names) > 5 else ""
+            raise RecordingError(path, f"{problem} columns {', '.join(names[:5])}{more}; expected {expected}")
+    values: dict[str, list[np.ndarray]] = {name: [] for name in columns}
+    numbers: list[int] = []
+    rows: list[list[str]] = []
+
+    def check_rows() -> None:
+        """Parse the rows read since the last call; raise for the first bad cell (row, then column order)."""
+        problems = []
+        for k, name in enumerate(columns):
+            try:
+                values[name].append(_parse_cells(name, _CELLS[name], [row[k].strip() for row in rows]))
+            except _BadCell as bad:
+                problems.append((bad.i, bad.problem))
+        if problems:
+            i, problem = min(problems, key=lambda p: p[0])
+            raise RecordingError(path, f"row {numbers[len(numbers) - len(rows) + i]}: {problem}")
+        rows.clear()
+
     for row in reader:
-        if not any(cell.strip() for cell in row):
-            continue
-        if len(row) != len(columns):
-            raise RecordingError(path, f"row {reader.line_num}: {len(row)} fields; expected {len(columns)} "
-                                       f"({','.join(columns)})")
+        if len(row) != len(columns) or not row[0].strip():
+            if not any(cell.strip() for cell in row):
+                continue
+            if len(row) != len(columns):
+                check_rows()
+                raise RecordingError(path, f"row {reader.line_num}: {len(row)} fields; expected {len(columns)} "
+                                           f"({','.join(columns)})")
         rows.append(row)
         numbers.append(reader.line_num)
-    if len(rows) < min_rows:
-        raise RecordingError(path, f"{len(rows)} data rows below the header; expected at least {min_rows}")
-    return _Table(path, columns, rows, numbers)
+        if len(rows) == CHUNK_ROWS:
+            check_rows()
+    check_rows()
+    if len(numbers) < min_rows:
+        raise RecordingError(path, f"{len(numbers)} data rows below the header; expected at least {min_rows}")
+    return _Table(path, columns, {name: np.concatenate(parts) for name, parts in values.items()},
+                  np.asarray(numbers))
 
 
 def _format(values, form: str = VALUE_FORMAT) -> list[str]:
@@ -571,7 +680,7 @@ def _write_table(path: str | Path, header: Sequence[str], columns: Sequence[Sequ
 
 
 def _xyz(table: _Table, prefix: str) -> np.ndarray:
-    return np.stack([table.floats(f"{prefix}_{a}") for a in IMU_AXES], axis=1)
+    return np.stack([table[f"{prefix}_{a}"] for a in IMU_AXES], axis=1)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -586,7 +695,7 @@ def write_frames_csv(path: str | Path, index: np.ndarray, t_s: np.ndarray) -> No
 def read_frames_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read depth/frames.csv -> index (F,) int64 and t_s (F,), both strictly increasing."""
     table = _read_table(Path(path), FRAME_COLUMNS)
-    index = table.integers("index")
+    index = table["index"]
     step = np.diff(index)
     if np.any(step <= 0):
         k = int(np.argmax(step <= 0)) + 1
@@ -606,15 +715,15 @@ def write_keypoints_csv(path: str | Path, index: np.ndarray, keypoints: Keypoint
 def read_keypoints_csv(path: str | Path) -> tuple[np.ndarray, Keypoints2D]:
     """Read keypoints.csv -> frame index (F,) and Keypoints2D; u, v may be empty only where conf is 0."""
     table = _read_table(Path(path), KEYPOINT_COLUMNS)
-    index = table.integers("index")
+    index = table["index"]
     uv = np.full((len(table), N_JOINTS, 2), np.nan)
     confidence = np.zeros((len(table), N_JOINTS))
     for j, joint in enumerate(JOINTS):
-        conf = table.floats(f"{joint}_conf")
+        conf = table[f"{joint}_conf"]
         if np.any((conf < 0) | (conf > 1)):
             i = int(np.argmax((conf < 0) | (conf > 1)))
             raise table.error(f"{joint}_conf is {conf[i]:g}; expected a confidence in [0, 1]", i)
-        u, v = table.floats(f"{joint}_u", missing_ok=True), table.floats(f"{joint}_v", missing_ok=True)
+        u, v = table[f"{joint}_u"], table[f"{joint}_v"]
         seen = conf > 0
         unplaced = seen & (np.isnan(u) | np.isnan(v))
         if unplaced.any():
@@ -652,11 +761,11 @@ def _check_imu_units(table: _Table, stream: ImuStream) -> None:
 def read_imu_csv(path: str | Path) -> tuple[ImuStream, ...]:
     """Read imu.csv -> one stream per sensor present, in IMU_SENSORS order; checks time order and units."""
     table = _read_table(Path(path), IMU_COLUMNS)
-    sensor = np.asarray(table.choices("sensor", IMU_SENSORS))
+    sensor = table["sensor"]
     gyro, acc = _xyz(table, "gyro"), _xyz(table, "acc")
     streams = []
-    for name in IMU_SENSORS:
-        rows = np.flatnonzero(sensor == name)
+    for code, name in enumerate(IMU_SENSORS):
+        rows = np.flatnonzero(sensor == code)
         if len(rows) == 0:
             continue
         if len(rows) < 2:
@@ -672,13 +781,20 @@ def read_imu_csv(path: str | Path) -> tuple[ImuStream, ...]:
 # truth: motion CSV, contacts, events
 
 
-def write_motion_csv(path: str | Path, track: JointTrack) -> None:
-    """Write a motion CSV (t_s, {joint}_{x,y,z}, and activity when any is known); NaN as empty cells."""
+def write_motion_csv(path: str | Path, track: JointTrack, joint_sigma_m: np.ndarray | None = None) -> None:
+    """Write a motion CSV (t_s, {joint}_{x,y,z}, the {joint}_sigma_m columns when `joint_sigma_m` (K, 7) is
+    given, and activity when any is known); NaN as empty cells."""
     joints = np.asarray(track.joints_world_m, dtype=float)
     if joints.shape != (len(track.t_s), N_JOINTS, 3):
         raise ValueError(f"write_motion_csv: joints_world_m {joints.shape}; expected ({len(track.t_s)}, 7, 3)")
     columns = [_format(track.t_s, TIME_FORMAT)] + [_format(c) for c in joints.reshape(len(joints), -1).T]
     header = list(MOTION_COLUMNS)
+    if joint_sigma_m is not None:
+        sigma = np.asarray(joint_sigma_m, dtype=float)
+        if sigma.shape != (len(track.t_s), N_JOINTS):
+            raise ValueError(f"write_motion_csv: joint_sigma_m {sigma.shape}; expected ({len(track.t_s)}, 7)")
+        header.extend(SIGMA_COLUMNS)
+        columns.extend(_format(c) for c in sigma.T)
     if track.has_activity:
         header.append(ACTIVITY_COLUMN)
         columns.append([ACTIVITIES[a] if a >= 0 else "" for a in track.activity.tolist()])
@@ -688,11 +804,12 @@ def write_motion_csv(path: str | Path, track: JointTrack) -> None:
 def read_motion_csv(path: str | Path) -> JointTrack:
     """Read a motion CSV (truth/joints.csv, simulator --motion, evaluation) -> JointTrack.
 
-    A joint is all three coordinates or none (NaN); activity is optional, empty cells unknown (-1).
+    A joint is all three coordinates or none (NaN); activity is optional, empty cells unknown (-1); the
+    optional sigma columns are checked but not returned (read_joint_sigma reads them).
     """
-    table = _read_table(Path(path), MOTION_COLUMNS, (ACTIVITY_COLUMN,), min_rows=2)
+    table = _read_table(Path(path), MOTION_COLUMNS, (*SIGMA_COLUMNS, ACTIVITY_COLUMN), min_rows=2)
     t = table.times()
-    joints = np.stack([table.floats(c, missing_ok=True) for c in JOINT_COLUMNS], axis=1)
+    joints = np.stack([table[c] for c in JOINT_COLUMNS], axis=1)
     joints = joints.reshape(-1, N_JOINTS, 3)
     missing = np.isnan(joints)
     partial = missing.any(axis=2) & ~missing.all(axis=2)
@@ -700,11 +817,30 @@ def read_motion_csv(path: str | Path) -> JointTrack:
         i, j = np.argwhere(partial)[0]
         names = ", ".join(f"{JOINTS[j]}_{a}" for a in "xyz")
         raise table.error(f"{JOINTS[j]} has some but not all of {names}; expected all three or none", int(i))
+    _joint_sigma(table)
     activity = np.full(len(table), -1, dtype=np.int8)
     if ACTIVITY_COLUMN in table.columns:
-        names = table.choices(ACTIVITY_COLUMN, ACTIVITIES, missing_ok=True)
-        activity[:] = [ACTIVITIES.index(a) if a else -1 for a in names]
+        activity[:] = table[ACTIVITY_COLUMN]
     return JointTrack(t_s=t, joints_world_m=joints, activity=activity)
+
+
+def _joint_sigma(table: _Table) -> np.ndarray | None:
+    present = [c in table.columns for c in SIGMA_COLUMNS]
+    if not any(present):
+        return None
+    if not all(present):
+        missing = ", ".join(c for c, p in zip(SIGMA_COLUMNS, present) if not p)
+        raise table.error(f"has some sigma columns but not {missing}; expected all seven or none")
+    sigma = np.stack([table[c] for c in SIGMA_COLUMNS], axis=1)
+    if (sigma < 0).any():
+        i, j = np.argwhere(sigma < 0)[0]
+        raise table.error(f"{SIGMA_COLUMNS[j]} is negative; expected a sigma in metres", int(i))
+    return sigma
+
+
+def read_joint_sigma(path: str | Path) -> np.ndarray | None:
+    """The {joint}_sigma_m columns of a motion CSV as (K, 7) metres (NaN where empty), or None without them."""
+    return _joint_sigma(_read_table(Path(path), MOTION_COLUMNS, (*SIGMA_COLUMNS, ACTIVITY_COLUMN), min_rows=2))
 
 
 def write_contacts_csv(path: str | Path, contacts: Contacts) -> None:
@@ -717,7 +853,7 @@ def write_contacts_csv(path: str | Path, contacts: Contacts) -> None:
 def read_contacts_csv(path: str | Path) -> Contacts:
     """Read truth/contacts.csv -> Contacts (flags must be 0 or 1)."""
     table = _read_table(Path(path), CONTACT_COLUMNS)
-    flags = np.stack([np.asarray(table.choices(c, ("0", "1"))) == "1" for c in CONTACT_COLUMNS[1:]], axis=1)
+    flags = np.stack([table[c] == 1 for c in CONTACT_COLUMNS[1:]], axis=1)
     return Contacts(t_s=table.times(), contact=flags)
 
 
@@ -730,8 +866,7 @@ def write_events_csv(path: str | Path, events: GaitEvents) -> None:
 def read_events_csv(path: str | Path) -> GaitEvents:
     """Read truth/events.csv -> GaitEvents (may be empty; times non-decreasing)."""
     table = _read_table(Path(path), EVENT_COLUMNS, min_rows=0)
-    foot = np.asarray(table.choices("foot", FEET), dtype=str)
-    kind = np.asarray(table.choices("event", GAIT_EVENT_KINDS), dtype=str)
+    foot, kind = np.asarray(FEET)[table["foot"]], np.asarray(GAIT_EVENT_KINDS)[table["event"]]
     return GaitEvents(t_s=table.times(strict=False), foot=foot, kind=kind)
 
 

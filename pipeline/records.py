@@ -25,6 +25,8 @@ ACC_PLAUSIBLE_RANGE_M_S2 = (4.0, 20.0)
 """Median |acc| of a body-worn IMU with gravity included lies inside this."""
 GYRO_MAX_RAD_S = 35.0
 """2000 deg/s, the full scale of common MEMS gyros: a p99 above it means deg/s."""
+GYRO_DEG_S_MAX = 1e4
+"""No gyro reads beyond this many deg/s: a p99 above it is neither rad/s nor deg/s."""
 GAIT_EVENT_KINDS = ("heel_strike", "toe_off")
 
 
@@ -124,13 +126,16 @@ def imu_units_problem(sensor: str, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray)
 
     Every IMU reader calls this one check on finite samples (N, 3), so the limits and words agree.
     """
-    acc = float(np.median(np.linalg.norm(acc_m_s2, axis=-1)))
+    with np.errstate(over="ignore"):  # a finite 1e200 has an infinite norm; the order statistics below hold it
+        acc = float(np.median(np.linalg.norm(acc_m_s2, axis=-1)))
+        gyro = float(np.percentile(np.linalg.norm(gyro_rad_s, axis=-1), 99, method="higher"))
     if ACC_G_UNITS_RANGE[0] <= acc <= ACC_G_UNITS_RANGE[1]:
         return f"{sensor}: acc magnitude median {acc:.2f} looks like g units, expected m/s^2"
     if not ACC_PLAUSIBLE_RANGE_M_S2[0] <= acc <= ACC_PLAUSIBLE_RANGE_M_S2[1]:
-        return (f"{sensor}: acc magnitude median {acc:.2f} m/s^2 is far from gravity ({GRAVITY_M_S2}); "
+        return (f"{sensor}: acc magnitude median {acc:.3g} m/s^2 is far from gravity ({GRAVITY_M_S2}); "
                 f"expected specific force with gravity included, in m/s^2")
-    gyro = float(np.percentile(np.linalg.norm(gyro_rad_s, axis=-1), 99))
+    if gyro > GYRO_DEG_S_MAX:
+        return f"{sensor}: gyro magnitude p99 {gyro:.3g} is beyond any gyroscope's range, in rad/s or deg/s"
     if gyro > GYRO_MAX_RAD_S:
         return f"{sensor}: gyro magnitude p99 {gyro:.0f} looks like deg/s, expected rad/s"
     return None

@@ -63,14 +63,19 @@ class ReportData:
     """pipeline.evaluate.evaluate_estimate of the estimate against truth."""
 
 
-def _png(fig, dpi: int) -> str:
-    """The figure as a data: URI (base64 PNG); the figure is closed."""
+def png_bytes(fig, dpi: int) -> bytes:
+    """The figure as PNG bytes; the figure is closed."""
     import matplotlib.pyplot as plt
 
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=dpi)
     plt.close(fig)
-    return "data:image/png;base64," + base64.b64encode(buffer.getvalue()).decode("ascii")
+    return buffer.getvalue()
+
+
+def data_uri(png: bytes) -> str:
+    """PNG bytes as a data: URI (base64), to embed in a self-contained page."""
+    return "data:image/png;base64," + base64.b64encode(png).decode("ascii")
 
 
 def _depth_figure(data: ReportData, plt):
@@ -88,57 +93,73 @@ def _depth_figure(data: ReportData, plt):
     return fig
 
 
-def _side_window(data: ReportData) -> tuple[np.ndarray, bool]:
-    """Keyframes for the side views, and whether the body travels across them. Walking: consecutive
-    keyframes (as the paper's Fig. 6) where the pelvis, walking straight, is farthest from the camera;
-    otherwise (sit-to-stand) keyframes spread over the SIDE_VIEW_SPAN_S of the pelvis' largest rise or fall."""
+def side_view_keyframes(t_s: np.ndarray, joints_m: np.ndarray, pose: CameraPose,
+                        depth_m: float | None = None) -> tuple[np.ndarray, bool]:
+    """Keyframes for the side views of joints_m (K, 7, 3), and whether the body travels across them.
+    Walking: consecutive keyframes (as the paper's Fig. 6) where the pelvis, walking straight, is farthest
+    from the camera (or nearest `depth_m` from it); otherwise (sit-to-stand) keyframes spread over the
+    SIDE_VIEW_SPAN_S of the pelvis' largest rise or fall."""
     from pipeline.outcomes import fill_nan
 
-    pelvis = fill_nan(0.5 * (data.joints_m[:, 1] + data.joints_m[:, 4]))
-    dt = float(np.median(np.diff(data.t_s)))
-    span = min(max(int(round(SIDE_VIEW_SPAN_S / dt)), 1), len(data.t_s) - 1)
+    pelvis = fill_nan(0.5 * (joints_m[:, 1] + joints_m[:, 4]))
+    dt = float(np.median(np.diff(t_s)))
+    span = min(max(int(round(SIDE_VIEW_SPAN_S / dt)), 1), len(t_s) - 1)
     travel = np.linalg.norm(pelvis[span:, :2] - pelvis[:-span, :2], axis=-1)
     walking = np.flatnonzero(travel > SIDE_VIEW_MIN_TRAVEL_M)
     if len(walking):
-        depth = data.camera_pose.to_camera(pelvis[walking])[:, 2]
-        start = int(walking[np.argmax(depth)])
-        return np.arange(start, min(start + SIDE_VIEW_CONSECUTIVE, len(data.t_s))), True
+        depth = pose.to_camera(pelvis[walking])[:, 2]
+        start = int(walking[np.argmax(depth) if depth_m is None else np.argmin(np.abs(depth - depth_m))])
+        return np.arange(start, min(start + SIDE_VIEW_CONSECUTIVE, len(t_s))), True
     rise = np.abs(pelvis[span:, 2] - pelvis[:-span, 2])
     start = int(np.argmax(rise))
     return np.unique(np.linspace(start, start + span, SIDE_VIEW_KEYFRAMES).round().astype(int)), False
 
 
-def _skeleton_figure(data: ReportData, plt):
-    from pipeline.evaluate import truth_at
-
-    from pipeline.outcomes import body_forward_xy
-
-    keys, travels = _side_window(data)
-    poses = data.joints_m[keys]
-    pelvis = 0.5 * (poses[:, 1] + poses[:, 4])
-    forward = np.nanmean(body_forward_xy(data.t_s, data.joints_m)[keys], axis=0)
-    axis = forward / max(np.linalg.norm(forward), 1e-9)
+def side_view_figure(rows, t_keys: np.ndarray, travels: bool, forward_xy: np.ndarray, plt):
+    """Side views (the paper's Fig. 6), one row per (name, poses (N, 7, 3)) in `rows`, all at the keyframe
+    times t_keys (N,), seen across the walking direction forward_xy (2,); forward is measured in each row
+    from that row's mean pelvis (the rows compare the form and its change, not the position)."""
+    axis = forward_xy / max(np.linalg.norm(forward_xy), 1e-9)
     spread = 0.0 if travels else SIDE_VIEW_SPREAD_M  # in place (sit-to-stand): side by side
-    rows = [(data.method, poses)]
-    if data.truth is not None:
-        rows.append(("truth", truth_at(data.truth, data.t_s[keys])))
     fig, axes = plt.subplots(len(rows), 1, figsize=(10, 2.8 * len(rows)), squeeze=False, sharex=True)
-    origin = np.nanmean(pelvis[:, :2], axis=0)
     for ax, (name, skeletons) in zip(axes[:, 0], rows):
+        what = "consecutive keyframes" if travels else "keyframes"
+        ax.set_title(f"{name}: side view of {len(t_keys)} {what} (increasing opacity), "
+                     f"t = {t_keys[0]:.2f}-{t_keys[-1]:.2f} s (right leg red, left blue)")
+        pelvis = 0.5 * (skeletons[:, 1, :2] + skeletons[:, 4, :2])
+        if not np.isfinite(pelvis).any():
+            ax.text(0.5, 0.5, "no complete skeleton at these keyframes", transform=ax.transAxes, ha="center")
+            ax.set_yticks([])
+            continue
+        origin = np.nanmean(pelvis, axis=0)
         for i, pose in enumerate(skeletons):
             x = (pose[:, :2] - origin) @ axis + i * spread
             for (a, b), color in zip(LINKS, LINK_COLORS):
-                ax.plot(x[[a, b]], pose[[a, b], 2], color=color, lw=1.4, alpha=0.35 + 0.65 * i / len(keys))
+                ax.plot(x[[a, b]], pose[[a, b], 2], color=color, lw=1.4, alpha=0.35 + 0.65 * i / len(t_keys))
         ax.set_aspect("equal")
         ax.set_ylabel("z (m)")
-        what = "consecutive keyframes" if travels else "keyframes"
-        ax.set_title(f"{name}: side view of {len(keys)} {what} (increasing opacity), "
-                     f"t = {data.t_s[keys[0]]:.2f}-{data.t_s[keys[-1]]:.2f} s (right leg red, left blue)")
         ax.grid(alpha=0.3)
-    axes[-1, 0].set_xlabel("forward (m)" if travels else
+    axes[-1, 0].set_xlabel("forward from the row's mean pelvis (m)" if travels else
                            f"forward (m), keyframes side by side {SIDE_VIEW_SPREAD_M:g} m apart")
     fig.tight_layout()
     return fig
+
+
+def walking_direction(t_s: np.ndarray, joints_m: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """The body's mean forward direction (2,) in the world's xy plane over the keyframes `keys`."""
+    from pipeline.outcomes import body_forward_xy
+
+    return np.nanmean(body_forward_xy(t_s, joints_m)[keys], axis=0)
+
+
+def _skeleton_figure(data: ReportData, plt):
+    from pipeline.evaluate import truth_at
+
+    keys, travels = side_view_keyframes(data.t_s, data.joints_m, data.camera_pose)
+    rows = [(data.method, data.joints_m[keys])]
+    if data.truth is not None:
+        rows.append(("truth", truth_at(data.truth, data.t_s[keys])))
+    return side_view_figure(rows, data.t_s[keys], travels, walking_direction(data.t_s, data.joints_m, keys), plt)
 
 
 def _activity_figure(data: ReportData, plt):
@@ -184,13 +205,11 @@ def _angles_figure(data: ReportData, plt):
 
 
 def _form_error_figure(data: ReportData, plt):
-    from pipeline.evaluate import truth_at
+    from pipeline.evaluate import form_errors
 
-    true = truth_at(data.truth, data.t_s)
-    seen = np.all(np.isfinite(data.joints_m), axis=(1, 2)) & np.all(np.isfinite(true), axis=(1, 2))
-    est = data.joints_m[seen] - data.joints_m[seen].mean(axis=1, keepdims=True)
-    ref = true[seen] - true[seen].mean(axis=1, keepdims=True)
-    error_cm = 100 * np.linalg.norm(est - ref, axis=-1)
+    error_cm = 100 * form_errors(data.t_s, data.joints_m, data.truth)
+    seen = np.all(np.isfinite(error_cm), axis=1)
+    error_cm = error_cm[seen]
     fig, ax = plt.subplots(figsize=(10, 3.5))
     ax.boxplot([*error_cm.T, error_cm.ravel()], showfliers=False)
     ax.set_xticks(range(1, len(JOINTS) + 2), [*JOINTS, "all"])
@@ -282,9 +301,14 @@ def render_report(data: ReportData, dpi: int = 80) -> str:
         sections += ["<h2>Against truth</h2>", _scores_table(data.scores)]
     with plt.rc_context({"font.size": 9}):
         for title, draw in figures:
-            uri = _png(draw(data, plt), dpi)
+            uri = data_uri(png_bytes(draw(data, plt), dpi))
             sections += [f"<h2>{title}</h2>", f'<img alt="{html.escape(title)}" src="{uri}">']
     log.info("report: %d figures", len(figures))
+    return html_page(f"koopgait {data.recording_id}", sections)
+
+
+def html_page(title: str, sections) -> str:
+    """One self-contained HTML document of the body parts `sections` (HTML text), in the report's style."""
     return ("<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
-            f"<title>koopgait {html.escape(data.recording_id)}</title><style>{STYLE}</style></head>"
+            f"<title>{html.escape(title)}</title><style>{STYLE}</style></head>"
             "<body>\n" + "\n".join(sections) + "\n</body></html>\n")

@@ -51,16 +51,6 @@ MAX_LINE = 2000
 """An error line longer than this is a dump, not a clear message (a list of the valid keys fits)."""
 LOG_RECORD = re.compile(r"^(DEBUG|INFO|WARNING|ERROR|CRITICAL) [\w.]+: ")
 
-RUN_WRITES_FIRST = ("pipeline/run.py process_recording creates OUT and writes OUT/run.log and OUT/config.yaml "
-                    "(lines 49-56) before it opens the recording (line 59) or the previous stage's artifact, so a bad "
-                    "input leaves a half-made output folder (or rewrites config.yaml / appends to run.log of "
-                    "an existing one)")
-OPENCV_LOGS = ("pipeline/recording.py read_depth_png lets OpenCV log its own decoder error to stderr "
-               "('[ERROR:0@...] global grfmt_png.cpp:... readHeader ...' or a libpng warning) before koopgait's "
-               "line, so the user sees two lines; OpenCV's logging is not silenced around cv2.imread")
-HUGE_INT = ("a YAML integer too large for a float (400 digits) raises OverflowError: math.isfinite / "
-            "float() / np.asarray(dtype=float) on a Python int")
-
 
 # --------------------------------------------------------------------------------------------------
 # the shared inputs
@@ -114,7 +104,7 @@ class Inputs:
 
 @pytest.fixture(scope="module")
 def inputs(tmp_path_factory) -> Inputs:
-    from perception.noise import DepthNoiseModel, load_noise_model, save_noise_model
+    from perception.noise import load_noise_model, save_noise_model
     from pipeline.run import process_recording
 
     root = tmp_path_factory.mktemp("bad-inputs")
@@ -122,9 +112,8 @@ def inputs(tmp_path_factory) -> Inputs:
     simulate_recording(base, "gait4m", 3, 0, load_config(None, SMALL).simulator)
     _trim(base, BASE_FRAMES)
     rio.load_recording(base)
-    model = load_noise_model()  # the packaged model is for fx 424 px; sigma_z scales as 1 / fx
     noise = root / "noise.yaml"
-    save_noise_model(DepthNoiseModel(4 * model.a_m, 4 * model.b, 4 * model.c_per_m, source="test"), noise)
+    save_noise_model(load_noise_model().for_focal_length(106), noise)
     perceived = root / "perceived"
     process_recording(base, perceived, load_config(None, [f"perception.depth.noise_model={noise}"]),
                       to_stage="perception")
@@ -495,109 +484,78 @@ def _case_not_a_folder(s: Setup):
 
 CASES = [
     # recording.yaml
-    Case("empty_folder", _case_empty_folder, "missing; every recording folder needs a recording.yaml",
-         write_bug=RUN_WRITES_FIRST),
-    Case("not_a_folder", _case_not_a_folder, "not a folder", write_bug=RUN_WRITES_FIRST),
+    Case("empty_folder", _case_empty_folder, "missing; every recording folder needs a recording.yaml"),
+    Case("not_a_folder", _case_not_a_folder, "not a folder"),
     _recording_case("yaml_not_a_mapping", lambda p: p.write_text("- id\n- test\n"), rio.META_FILE,
-                    "expected a mapping of keys at the top level", write_bug=RUN_WRITES_FIRST),
+                    "expected a mapping of keys at the top level"),
     _recording_case("yaml_syntax", lambda p: p.write_text(p.read_text() + "id: [unclosed\n"), rio.META_FILE,
-                    "not valid YAML", write_bug=RUN_WRITES_FIRST),
+                    "not valid YAML"),
     _recording_case("yaml_unknown_key", lambda p: p.write_text(p.read_text() + "colour_intrinsics: {}\n"),
-                    rio.META_FILE, "unknown key colour_intrinsics", write_bug=RUN_WRITES_FIRST),
+                    rio.META_FILE, "unknown key colour_intrinsics"),
     _recording_case("yaml_missing_key", lambda p: p.write_text(re.sub(r"^camera_to_world:\n(  .*\n)*", "",
                                                                       p.read_text(), flags=re.M)),
-                    rio.META_FILE, "missing key camera_to_world", write_bug=RUN_WRITES_FIRST),
+                    rio.META_FILE, "missing key camera_to_world"),
     _recording_case("yaml_version", _yaml("version: 1", "version: 2"), rio.META_FILE,
-                    "version: found 2; this koopgait reads version 1", write_bug=RUN_WRITES_FIRST),
+                    "version: found 2; this koopgait reads version 1"),
     _recording_case("yaml_wrong_test", _yaml("test: gait4m", "test: marathon"), rio.META_FILE,
-                    "test: 'marathon' is not one of", write_bug=RUN_WRITES_FIRST),
+                    "test: 'marathon' is not one of"),
     _recording_case("yaml_not_a_rotation", _yaml("- [-1.0, -0.0, 0.0]", "- [-2.0, -0.0, 0.0]"), rio.META_FILE,
-                    "not a proper rotation", write_bug=RUN_WRITES_FIRST),
+                    "not a proper rotation"),
     _recording_case("yaml_huge_int", _yaml("depth_scale_m: 0.001", "depth_scale_m: " + "9" * 400), rio.META_FILE,
-                    "depth_scale_m: expected a finite number", write_bug=RUN_WRITES_FIRST,
-                    line_bug="pipeline/recording.py _YamlChecker.number (line ~169): " + HUGE_INT),
-    _recording_case("yaml_alias_bomb", _alias_bomb, rio.META_FILE, "participant: expected non-empty text",
-                    write_bug=RUN_WRITES_FIRST,
-                    line_bug="pipeline/recording.py _YamlChecker.text (and every other check) puts the whole "
-                             "value in the message ({value!r}): a 1 kB recording.yaml with nested aliases "
-                             "gives a 5 MB error line (one more level: 52 MB, 0.8 s; two: gigabytes)"),
+                    "depth_scale_m: expected a finite number"),
+    _recording_case("yaml_alias_bomb", _alias_bomb, rio.META_FILE, "participant: expected non-empty text"),
     _recording_case("yaml_50_MB", lambda p: p.write_text(p.read_text() + ("# " + "x" * 98 + "\n") * 500_000),
-                    rio.META_FILE, "", limit_s=3.0, write_bug=RUN_WRITES_FIRST,
-                    line_bug="pipeline/recording.py read_meta parses any size with PyYAML's pure-Python "
-                             "safe_load: a 50 MB recording.yaml (comments) takes ~22 s before it is refused "
-                             "(no size limit)"),
+                    rio.META_FILE, "50.5 MB; expected a small YAML file (at most 1 MB)", limit_s=3.0),
     # imu.csv
-    Case("imu_nan", _imu_case(lambda p: _set_cell(p, 9, "gyro_y", "nan")), "row 9: NaN in gyro_y",
-         write_bug=RUN_WRITES_FIRST),
-    Case("imu_inf", _imu_case(lambda p: _set_cell(p, 12, "acc_z", "-inf")), "row 12: inf in acc_z",
-         write_bug=RUN_WRITES_FIRST),
-    Case("imu_time_backwards", _imu_case(_swap_first_times), "t_s not increasing for sensor r_thigh",
-         write_bug=RUN_WRITES_FIRST),
-    Case("imu_time_duplicated", _imu_case(lambda p: _duplicate_row(p, 6)), "duplicated t_s",
-         write_bug=RUN_WRITES_FIRST),
-    Case("imu_g_units", _case_g_units, "looks like g units, expected m/s^2", write_bug=RUN_WRITES_FIRST),
-    Case("imu_deg_s", _case_deg_s, "looks like deg/s, expected rad/s", write_bug=RUN_WRITES_FIRST),
-    Case("imu_missing_sensor", _case_missing_sensor, "no samples for l_shank, listed in recording.yaml",
-         write_bug=RUN_WRITES_FIRST),
-    Case("imu_missing_file", _case_missing_imu_file, "imu.csv is missing", write_bug=RUN_WRITES_FIRST),
-    Case("imu_wrong_columns", _imu_case(lambda p: _replace(p, "gyro_x", "gx")), "missing columns gyro_x",
-         write_bug=RUN_WRITES_FIRST),
-    Case("imu_500k_rows", _imu_case(_huge_imu), "row 3: NaN in gyro_x", limit_s=1.5, max_rss_mb=250,
-         write_bug=RUN_WRITES_FIRST,
-         line_bug="pipeline/recording.py _read_table reads the whole CSV into memory (read_text, splitlines, "
-                  "a list of rows) before checking any cell: a 46 MB imu.csv with a NaN in row 3 takes ~2.3 s "
-                  "and ~500 MB peak (1M rows: ~6 s, ~950 MB; a child that stops at once: ~40 MB)"),
+    Case("imu_nan", _imu_case(lambda p: _set_cell(p, 9, "gyro_y", "nan")), "row 9: NaN in gyro_y"),
+    Case("imu_inf", _imu_case(lambda p: _set_cell(p, 12, "acc_z", "-inf")), "row 12: inf in acc_z"),
+    Case("imu_time_backwards", _imu_case(_swap_first_times), "t_s not increasing for sensor r_thigh"),
+    Case("imu_time_duplicated", _imu_case(lambda p: _duplicate_row(p, 6)), "duplicated t_s"),
+    Case("imu_g_units", _case_g_units, "looks like g units, expected m/s^2"),
+    Case("imu_deg_s", _case_deg_s, "looks like deg/s, expected rad/s"),
+    Case("imu_missing_sensor", _case_missing_sensor, "no samples for l_shank, listed in recording.yaml"),
+    Case("imu_missing_file", _case_missing_imu_file, "imu.csv is missing"),
+    Case("imu_wrong_columns", _imu_case(lambda p: _replace(p, "gyro_x", "gx")), "missing columns gyro_x"),
+    Case("imu_500k_rows", _imu_case(_huge_imu), "row 3: NaN in gyro_x", limit_s=1.5, max_rss_mb=250),
     # truth/joints.csv
     _recording_case("truth_partial_nan", lambda p: _set_cell(p, 5, "sternum_x", ""), rio.JOINTS_FILE,
-                    "row 5: sternum has some but not all of sternum_x", write_bug=RUN_WRITES_FIRST),
+                    "row 5: sternum has some but not all of sternum_x"),
     _recording_case("truth_inf", lambda p: _set_cell(p, 7, "r_knee_z", "inf"), rio.JOINTS_FILE,
-                    "row 7: inf in r_knee_z", write_bug=RUN_WRITES_FIRST),
+                    "row 7: inf in r_knee_z"),
     _recording_case("truth_time_duplicated", lambda p: _duplicate_row(p, 4), rio.JOINTS_FILE,
-                    "duplicated t_s", write_bug=RUN_WRITES_FIRST),
-    Case("contacts_without_joints", _case_contacts_without_joints, "missing, but truth/contacts.csv is present",
-         write_bug=RUN_WRITES_FIRST),
+                    "duplicated t_s"),
+    Case("contacts_without_joints", _case_contacts_without_joints, "missing, but truth/contacts.csv is present"),
     # depth/frames.csv and the depth PNGs
-    _recording_case("frames_nan", lambda p: _set_cell(p, 5, "t_s", "nan"), rio.FRAMES_FILE, "row 5: NaN in t_s",
-                    write_bug=RUN_WRITES_FIRST),
+    _recording_case("frames_nan", lambda p: _set_cell(p, 5, "t_s", "nan"), rio.FRAMES_FILE, "row 5: NaN in t_s"),
     _recording_case("frames_time_duplicated", lambda p: _set_cell(p, 6, "t_s", _lines(p)[4].split(",")[1]),
-                    rio.FRAMES_FILE, "row 6: duplicated t_s", write_bug=RUN_WRITES_FIRST),
+                    rio.FRAMES_FILE, "row 6: duplicated t_s"),
     _recording_case("frames_index_backwards", lambda p: _set_cell(p, 3, "index", "0"), rio.FRAMES_FILE,
-                    "expected increasing frame indices", write_bug=RUN_WRITES_FIRST),
-    Case("depth_png_missing", _case_missing_png, "depth/000007.png is missing", write_bug=RUN_WRITES_FIRST),
-    _recording_case("depth_png_8_bit", _eight_bit, "depth/000000.png", "8-bit image: wrong units",
-                    write_bug=RUN_WRITES_FIRST),
-    Case("depth_png_in_metres", _case_metres, "median valid depth is", write_bug=RUN_WRITES_FIRST),
+                    "expected increasing frame indices"),
+    Case("depth_png_missing", _case_missing_png, "depth/000007.png is missing"),
+    _recording_case("depth_png_8_bit", _eight_bit, "depth/000000.png", "8-bit image: wrong units"),
+    Case("depth_png_in_metres", _case_metres, "median valid depth is"),
     _recording_case("depth_png_corrupt", lambda p: p.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4),
-                    "depth/000000.png", "unreadable or corrupt image", write_bug=RUN_WRITES_FIRST,
-                    line_bug=OPENCV_LOGS),
-    _recording_case("depth_png_truncated_later", _truncate, "depth/000100.png", "unreadable or corrupt image",
-                    write_bug=RUN_WRITES_FIRST, line_bug=OPENCV_LOGS),
+                    "depth/000000.png", "unreadable or corrupt image (damaged chunk header at byte 8)"),
+    _recording_case("depth_png_truncated_later", _truncate, "depth/000100.png",
+                    "unreadable or corrupt image (truncated inside chunk 'IDAT')"),
     Case("depth_png_wrong_size", _case_wrong_size, "image is 100x50 px but recording.yaml depth_intrinsics say "
-                                                   "212x120", write_bug=RUN_WRITES_FIRST),
+                                                   "212x120"),
     # keypoints
-    _recording_case("keypoints_json_truncated", _truncate, "keypoints/000003_keypoints.json", "not valid JSON",
-                    write_bug=RUN_WRITES_FIRST),
+    _recording_case("keypoints_json_truncated", _truncate, "keypoints/000003_keypoints.json", "not valid JSON"),
     _recording_case("keypoints_json_nan", lambda p: p.write_text(re.sub(r'"pose_keypoints_2d": \[[^,]+,',
                                                                         '"pose_keypoints_2d": [NaN,', p.read_text())),
-                    "keypoints/000010_keypoints.json", "holds NaN or inf", write_bug=RUN_WRITES_FIRST),
-    Case("keypoints_json_missing", _case_missing_json, "keypoints/000004_keypoints.json is missing",
-         write_bug=RUN_WRITES_FIRST),
-    Case("keypoints_absent", _case_no_keypoints, "no keypoints", write_bug=RUN_WRITES_FIRST),
+                    "keypoints/000010_keypoints.json", "holds NaN or inf"),
+    Case("keypoints_json_missing", _case_missing_json, "keypoints/000004_keypoints.json is missing"),
+    Case("keypoints_absent", _case_no_keypoints, "no keypoints"),
     # camera files
-    Case("camera_db3_truncated", _case_db3, "truncated", write_bug=RUN_WRITES_FIRST),
-    Case("camera_bag_truncated", _case_bag, "truncated or damaged bag", write_bug=RUN_WRITES_FIRST),
+    Case("camera_db3_truncated", _case_db3, "truncated"),
+    Case("camera_bag_truncated", _case_bag, "truncated or damaged bag"),
     # configs
     Case("config_unknown_key", _case_config_unknown_key, "unknown key fusion.methd"),
-    Case("config_set_unknown_key", _case_set_unknown_key, "unknown key perception.depth.nosie_model",
-         line_bug="pipeline/config.py load_config merges --set overrides into the file's data and reports an "
-                  "unknown override key against the config file (configs/default.yaml: unknown key ...), "
-                  "which does not hold it; the line should name --set"),
-    Case("config_not_utf8", _case_config_not_utf8, "",
-         line_bug="pipeline/config.py load_config: source.read_text() raises UnicodeDecodeError (not caught; "
-                  "only FileNotFoundError and YAMLError are)"),
-    Case("config_huge_int", _case_config_huge_int, "voxel_size_m",
-         line_bug="pipeline/config.py _coerce (float branch): float() of " + HUGE_INT),
-    Case("noise_model_missing", _case_noise_model_missing, "depth noise model not found", write_bug=RUN_WRITES_FIRST),
+    Case("config_set_unknown_key", _case_set_unknown_key, "--set: unknown key perception.depth.nosie_model"),
+    Case("config_not_utf8", _case_config_not_utf8, "not UTF-8 text (byte 0xff at offset 18)"),
+    Case("config_huge_int", _case_config_huge_int, "voxel_size_m: expected a finite number"),
+    Case("noise_model_missing", _case_noise_model_missing, "depth noise model not found"),
     # models
     Case("model_wrong_kind", _models_case(None, contact=True), "holds a 'contact' model; expected a 'koopman' model"),
     Case("model_wrong_version", _models_case(lambda h: h.update(version=99)), "koopman model format version 99"),
@@ -607,20 +565,16 @@ CASES = [
     Case("motion_csv_inf", _case_motion_inf, "row 5: inf in r_knee_z"),
     # stage artifacts
     Case("stage_from_other_recording", _stage_case("other_recording"), "comes from recording 'gait4m-P003-s0', "
-                                                                        "not 'gait4m-P004-s0'",
-         write_bug=RUN_WRITES_FIRST),
-    Case("stage_truncated", _stage_case("truncated"), "not a readable stage artifact", write_bug=RUN_WRITES_FIRST),
-    Case("stage_missing", _case_stage_missing, "no perception artifact here", write_bug=RUN_WRITES_FIRST),
+                                                                        "not 'gait4m-P004-s0'"),
+    Case("stage_truncated", _stage_case("truncated"), "not a readable stage artifact"),
+    Case("stage_missing", _case_stage_missing, "no perception artifact here"),
     Case("stage_wrong_kind_for_evaluate", _case_evaluate_other_truth, "holds stage 'perception', expected 'graph'"),
     Case("evaluate_other_recording", _case_evaluate_other_recording,
          "was made from recording 'gait4m-P003-s0', not 'gait4m-P004-s0'"),
-    Case("run_into_existing_output", _case_run_into_existing_output, "row 9: NaN in gyro_y",
-         write_bug=RUN_WRITES_FIRST),
+    Case("run_into_existing_output", _case_run_into_existing_output, "row 9: NaN in gyro_y"),
     # simulate and calibrate-depth
     Case("simulate_motion_time_backwards", _case_simulate_bad_motion, "t_s not increasing"),
-    Case("simulate_rig_not_utf8", _case_simulate_rig_not_utf8, "",
-         line_bug="pipeline/simulator/recorder.py read_rig: path.read_text() raises UnicodeDecodeError (not "
-                  "caught; only FileNotFoundError and YAMLError are)"),
+    Case("simulate_rig_not_utf8", _case_simulate_rig_not_utf8, "not UTF-8 text (byte 0xb0 at offset 41)"),
     Case("simulate_into_existing_folder", _case_simulate_into_existing, "exists and is not empty"),
     Case("calibrate_empty_folder", _case_calibrate_empty, "missing; every recording folder needs a recording.yaml"),
 ]
@@ -863,18 +817,7 @@ def test_fault_refusals_leave_nothing(inputs, tmp_path):
     assert [p.name for p in (tmp_path / "kept").iterdir()] == ["notes.txt"]
 
 
-IMU_GAP_CRASH = ("fusion/factors.py integrate_gyro (line ~471) marks a keyframe interval 'covered' from the sample "
-                 "times alone, but perception's IMU streams are on a uniform clock with NaN samples in a gap "
-                 "(perception/imu.py resample): the NaN rates make NaN between-rotations that calibrate_mounting "
-                 "passes to so3_log, and scipy raises numpy.linalg.LinAlgError 'SVD did not converge' - `koopgait "
-                 "run` crashes with a traceback on any recording with an IMU gap longer than max_gap_s (50 ms)")
-
-
-@pytest.mark.parametrize("fault", [
-    "dropped_frames", "occlusion",
-    pytest.param("imu_dropout", marks=pytest.mark.xfail(strict=True, raises=np.linalg.LinAlgError,
-                                                        reason=IMU_GAP_CRASH)),
-])
+@pytest.mark.parametrize("fault", ["dropped_frames", "occlusion", "imu_dropout"])
 def test_pipeline_completes_on_a_faulty_recording(inputs, faulty, tmp_path, fault):
     """The graph runs to the end on the faulty copy (the others, and the scores: benchmarks/bench_faults.py)."""
     from pipeline.run import process_recording

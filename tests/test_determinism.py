@@ -2,10 +2,9 @@
 
 - `koopgait simulate` twice -> identical folders, file by file;
 - `koopgait run --to graph` twice on one recording -> identical stage artifacts: every array bit for bit
-  (dtype, shape and bytes) and the JSON header except its timing fields, and the same config.yaml. The
-  perception stage's floor plane is not reproducible today (Open3D's segment_plane ignores its seed, see
-  FLOOR_NOT_REPRODUCIBLE): when it differs the test XFAILs naming every array that differed, and
-  test_plane_segmentation_is_reproducible (xfail, strict) pins the cause;
+  (dtype, shape and bytes) and the JSON header except its timing fields, and the same config.yaml;
+- the floor plane (perception/depth.py segment_planes): Open3D's RANSAC pick varies between calls with
+  the same seed, the refined plane must not, 150 calls bit for bit;
 - init + graph run twice from one perception artifact (default threads, and one BLAS / OpenMP thread)
   -> identical init and graph artifacts, strictly;
 - `pipeline.faults.inject_fault` twice -> identical folders, and another seed damages other frames.
@@ -75,24 +74,15 @@ def test_simulate_twice_gives_identical_folders(simulated):
     assert _folder_differences(a, b) == []
 
 
-FLOOR_NOT_REPRODUCIBLE = (
-    "perception/depth.py segment_planes / fit_floor: Open3D's tensor PointCloud.segment_plane returns different "
-    "planes on repeated calls with the same points and o3d.utility.random.seed(seed) (also with OMP_NUM_THREADS=1), "
-    "and _refine_plane's reweighted refit stops at REFINE_TOLERANCE instead of a fixed point, so the perception "
-    "artifact's floor_plane differs between runs (seen: 1.6e-15 between two `koopgait run`s; up to 1.3e-2 between "
-    "repeated fit_floor calls in one process) and, through the floor clearance, can change every later array")
-
-
 @pytest.fixture(scope="module")
 def runs(simulated, tmp_path_factory) -> dict[str, Path]:
     """Two full runs (--to graph), and init + graph twice more from the first run's perception artifact
     (default threads, and one BLAS / OpenMP thread)."""
-    from perception.noise import DepthNoiseModel, load_noise_model, save_noise_model
+    from perception.noise import load_noise_model, save_noise_model
 
     root = tmp_path_factory.mktemp("runs")
-    model = load_noise_model()  # the packaged model is for fx 424 px; sigma_z scales as 1 / fx
     noise = root / "noise.yaml"
-    save_noise_model(DepthNoiseModel(4 * model.a_m, 4 * model.b, 4 * model.c_per_m, source="test"), noise)
+    save_noise_model(load_noise_model().for_focal_length(106), noise)
     outs = {name: root / name for name in ("first", "second", "fusion_again", "fusion_one_thread")}
     noise_set = f"perception.depth.noise_model={noise}"
     for name in ("first", "second"):
@@ -130,14 +120,11 @@ def _artifact_differences(a: Path, b: Path, stages=STAGES) -> list[str]:
 
 
 def test_run_twice_gives_identical_stage_artifacts(runs):
-    """Every array of every stage, unless the known floor-plane bug struck (then XFAIL with what differs)."""
+    """Every array of every stage, and every header field but the timings."""
     first, second = runs["first"], runs["second"]
     assert (first / "config.yaml").read_bytes() == (second / "config.yaml").read_bytes()
     assert load_stage(first, "graph").header["method"] == "koopman"
-    differences = _artifact_differences(first, second)
-    if any(d.startswith("perception.floor_plane ") for d in differences):
-        pytest.xfail(f"{FLOOR_NOT_REPRODUCIBLE}; this time: {'; '.join(differences)}")
-    assert differences == []
+    assert _artifact_differences(first, second) == []
 
 
 @pytest.mark.parametrize("again", ["fusion_again", "fusion_one_thread"])
@@ -146,11 +133,10 @@ def test_fusion_from_the_same_perception_is_identical(runs, again):
     assert _artifact_differences(runs["first"], runs[again], stages=("init", "graph")) == []
 
 
-# Not strict: Open3D's RANSAC differs between calls only some of the time, so a pass proves nothing.
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason=FLOOR_NOT_REPRODUCIBLE)
 def test_plane_segmentation_is_reproducible():
-    """segment_planes on the same points with the same seed, 150 times: one plane, bit for bit (each call
-    differs with a probability of roughly 5-20% today, so 150 calls all but surely show it)."""
+    """segment_planes on the same points with the same seed, 150 times: one plane, bit for bit. Open3D's
+    RANSAC pick differs between such calls with a probability of roughly 5-20% (its threads), so 150
+    calls all but surely contain different picks; _refine_plane must bring them to one plane."""
     from perception.depth import segment_planes
 
     rng = np.random.default_rng(0)

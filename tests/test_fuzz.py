@@ -3,17 +3,16 @@ returns a valid record or raises a koopgait error (pipeline.errors.KoopgaitError
 the file, never another exception, and never hangs (each call gets TIME_LIMIT_S).
 
 Hypothesis runs derandomized (a fixed sequence of examples, no example database), so the suite is
-reproducible. The mutations are general (cells, lines, tokens, bytes); the extreme values that are known
-to break parsers today (integers too large for a float, CSV fields over the csv module's limit, deep JSON
-nesting, non-UTF-8 bytes where the reader does not expect them) each have an explicit test at the
-bottom, marked xfail (strict) with the bug. The fuzz targets are strict; the two that fail on any
-non-UTF-8 byte today (load_config, read_rig) are xfailed for it and fuzzed again on UTF-8 text.
+reproducible. The mutations are general (cells, lines, tokens, bytes); the extreme values that broke
+parsers before (integers too large for a float, CSV fields over the csv module's limit, deep JSON
+nesting, non-UTF-8 bytes, an alias bomb, NaN in a config, an overflowing gyro) each have an explicit test
+at the bottom. The YAML parsers of configs and rigs are fuzzed again on UTF-8 text, so that more of the
+mutations reach the YAML parser rather than the UTF-8 check.
 """
 
 from __future__ import annotations
 
 import contextlib
-import csv
 import math
 import re
 import signal
@@ -24,7 +23,7 @@ from typing import Callable
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from perception.noise import DepthNoiseModel, load_noise_model
@@ -53,7 +52,6 @@ TIME_LIMIT_S = 10
 MAX_EXAMPLES = 200
 FUZZ = settings(max_examples=MAX_EXAMPLES, derandomize=True, database=None, deadline=None,
                 report_multiple_bugs=False, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
-NO_SHRINK = settings(FUZZ, phases=[Phase.explicit, Phase.reuse, Phase.generate])
 
 
 class Hang(BaseException):
@@ -317,9 +315,8 @@ def test_the_seeds_are_valid(folder):
         target.valid(target.parse(path))
 
 
-def _fuzz(name: str, known_bug: bool = False):
-    """The fuzz test of TARGETS[name]; with `known_bug` (an xfailed target) without shrinking, which only
-    costs time once the failure is known."""
+def _fuzz(name: str):
+    """The fuzz test of TARGETS[name]."""
     target = TARGETS[name]
 
     def fuzz(folder, data):
@@ -328,7 +325,7 @@ def _fuzz(name: str, known_bug: bool = False):
         check(target, path)
 
     fuzz.__name__ = fuzz.__qualname__ = f"test_fuzz_{name}"
-    return (NO_SHRINK if known_bug else FUZZ)(given(data=inputs(SEEDS[target.seed]))(fuzz))
+    return FUZZ(given(data=inputs(SEEDS[target.seed]))(fuzz))
 
 
 test_fuzz_read_meta = _fuzz("read_meta")
@@ -340,14 +337,13 @@ test_fuzz_read_contacts_csv = _fuzz("read_contacts_csv")
 test_fuzz_read_events_csv = _fuzz("read_events_csv")
 test_fuzz_read_keypoints_csv = _fuzz("read_keypoints_csv")
 test_fuzz_read_depth_png = _fuzz("read_depth_png")
-test_fuzz_load_config = _fuzz("load_config", known_bug=True)
-test_fuzz_read_rig = _fuzz("read_rig", known_bug=True)
+test_fuzz_load_config = _fuzz("load_config")
+test_fuzz_read_rig = _fuzz("read_rig")
 test_fuzz_load_noise_model = _fuzz("load_noise_model")
 
 
-def _fuzz_text(name: str, known_bug: bool = False):
-    """The same contract on valid UTF-8 text only, for the parsers whose non-UTF-8 bug is xfailed above,
-    so that the rest of their input space stays covered."""
+def _fuzz_text(name: str):
+    """The same contract on valid UTF-8 text only."""
     target = TARGETS[name]
     text = SEEDS[target.seed].decode("utf-8")
 
@@ -359,25 +355,15 @@ def _fuzz_text(name: str, known_bug: bool = False):
     fuzz.__name__ = fuzz.__qualname__ = f"test_fuzz_{name}_utf8"
     texts = st.one_of(st.text(st.characters(codec="utf-8"), max_size=300),
                       mutated(text.encode()).map(lambda b: b.decode("utf-8", "replace")))
-    return (NO_SHRINK if known_bug else FUZZ)(given(data=texts)(fuzz))
+    return FUZZ(given(data=texts)(fuzz))
 
 
-BEYOND_INT64 = ("pipeline/simulator/recorder.py _numbers (line ~64): np.isfinite of a Python int beyond int64 "
-                "(e.g. position_m: [20000000000000000000, 0, 0], found by the fuzz) raises TypeError "
-                "\"ufunc 'isfinite' not supported\"")
-NOT_UTF8 = ("{where}: path.read_text() raises UnicodeDecodeError on a file that is not UTF-8 (only "
-            "FileNotFoundError and yaml.YAMLError are caught), e.g. the single byte 0x80")
-test_fuzz_load_config = pytest.mark.xfail(strict=True, raises=UnicodeDecodeError, reason=NOT_UTF8.format(
-    where="pipeline/config.py load_config"))(test_fuzz_load_config)
-test_fuzz_read_rig = pytest.mark.xfail(strict=True, raises=UnicodeDecodeError, reason=NOT_UTF8.format(
-    where="pipeline/simulator/recorder.py read_rig"))(test_fuzz_read_rig)
 test_fuzz_load_config_utf8 = _fuzz_text("load_config")
-test_fuzz_read_rig_utf8 = pytest.mark.xfail(strict=True, raises=TypeError, reason=BEYOND_INT64)(
-    _fuzz_text("read_rig", known_bug=True))
+test_fuzz_read_rig_utf8 = _fuzz_text("read_rig")
 
 
 # --------------------------------------------------------------------------------------------------
-# extreme values, one explicit test each (xfail strict: a bug in the parser named in the reason)
+# extreme values, one explicit test each
 
 
 HUGE = "9" * 400
@@ -399,97 +385,93 @@ def _nested(depth: int) -> bytes:
     return ("[" * depth + "]" * depth).encode()
 
 
-HUGE_INT = "{where}: {call} of a Python int too large for a float raises {error}"
-CSV_LIMIT = ("pipeline/recording.py _read_table: csv.reader raises _csv.Error 'field larger than field limit "
-             "(131072)' for a longer cell (not caught)")
 def _noise_with_huge_a() -> bytes:
     text = SEEDS["noise.yaml"].decode()
     return re.sub(r"^a_m: .*$", f"a_m: {HUGE}", text, count=1, flags=re.M).encode()
 
 
-EXTREMES = [  # (test id, parser, file content, the exception raised today, the bug)
+TOO_BIG = "<an integer of about 400 digits>"
+EXTREMES = [  # (test id, parser, file content, the problem the error must state; None: a valid result)
     ("meta_huge_scalar", "read_meta",
-     lambda: _edit("recording.yaml", "depth_scale_m: 0.001", f"depth_scale_m: {HUGE}"), OverflowError,
-     HUGE_INT.format(where="pipeline/recording.py _YamlChecker.number", call="math.isfinite", error="OverflowError")),
+     lambda: _edit("recording.yaml", "depth_scale_m: 0.001", f"depth_scale_m: {HUGE}"),
+     f"depth_scale_m: expected a finite number, found {TOO_BIG}"),
     ("meta_huge_in_array", "read_meta",
-     lambda: _edit("recording.yaml", "t_world_camera_m: [0.0", f"t_world_camera_m: [{HUGE}"), OverflowError,
-     HUGE_INT.format(where="pipeline/recording.py _YamlChecker.array", call="np.asarray(dtype=float)",
-                     error="OverflowError (only TypeError and ValueError are caught)")),
-    ("config_huge_float", "load_config", lambda: f"fusion:\n  graph:\n    huber_k: {HUGE}\n".encode(), OverflowError,
-     HUGE_INT.format(where="pipeline/config.py _coerce", call="float()", error="OverflowError")),
-    ("noise_huge", "load_noise_model", _noise_with_huge_a, OverflowError,
-     HUGE_INT.format(where="perception/noise.py _problem", call="math.isfinite", error="OverflowError")),
+     lambda: _edit("recording.yaml", "t_world_camera_m: [0.0", f"t_world_camera_m: [{HUGE}"),
+     f"camera_to_world.t_world_camera_m: expected 3 finite numbers (nested lists of finite numbers), found [{TOO_BIG}"),
+    ("config_huge_float", "load_config", lambda: f"fusion:\n  graph:\n    huber_k: {HUGE}\n".encode(),
+     f"fusion.graph.huber_k: expected a finite number, found {TOO_BIG}"),
+    ("noise_huge", "load_noise_model", _noise_with_huge_a, f"a_m must be a finite number, found {TOO_BIG}"),
     ("rig_beyond_int64", "read_rig", lambda: _edit("rig.yaml", "[4.0, -4.0, 1.0]", "[20000000000000000000, -4.0, 1.0]"),
-     TypeError, BEYOND_INT64),
+     None),
+    ("rig_huge", "read_rig", lambda: _edit("rig.yaml", "[4.0, -4.0, 1.0]", f"[{HUGE}, -4.0, 1.0]"),
+     "camera.position_m must be three numbers"),
     ("openpose_huge", "read_openpose_json",
-     lambda: re.sub(rb"\[[-0-9.e]+,", b"[" + HUGE.encode() + b",", SEEDS["keypoints.json"], count=1), OverflowError,
-     HUGE_INT.format(where="pipeline/recording.py _person_keypoints", call="np.asarray(dtype=float)",
-                     error="OverflowError")),
-    ("openpose_deep_nesting", "read_openpose_json", lambda: _nested(100_000), RecursionError,
-     "pipeline/recording.py read_openpose_json: json.loads raises RecursionError on deeply nested arrays "
-     "(not caught)"),
+     lambda: re.sub(rb"\[[-0-9.e]+,", b"[" + HUGE.encode() + b",", SEEDS["keypoints.json"], count=1),
+     "people[0].pose_keypoints_2d holds an integer too large for a float"),
+    ("openpose_5000_digits", "read_openpose_json",
+     lambda: re.sub(rb"\[[-0-9.e]+,", b"[" + b"9" * 5000 + b",", SEEDS["keypoints.json"], count=1),
+     "not valid JSON (Exceeds the limit (4300 digits)"),
+    ("openpose_deep_nesting", "read_openpose_json", lambda: _nested(100_000), "not valid JSON (nested too deeply)"),
     ("frames_index_beyond_int64", "read_frames_csv", lambda: _edit("frames.csv", "\n1,", "\n" + "9" * 30 + ","),
-     OverflowError, "pipeline/recording.py _Table.integers: np.asarray(cells, dtype=np.int64) raises OverflowError "
-                    "for an index beyond int64 (the cell passes the isdigit check)"),
-    *((f"{seed.split('.')[0]}_field_too_large", name, (lambda seed=seed: _field_too_large(seed)), csv.Error, CSV_LIMIT)
+     "row 3: index is '" + "9" * 30 + "'; expected a non-negative integer (at most 18 digits)"),
+    *((f"{seed.split('.')[0]}_field_too_large", name, (lambda seed=seed: _field_too_large(seed)),
+       "row 2: field larger than field limit (131072)")
       for name, seed in (("read_imu_csv", "imu.csv"), ("read_motion_csv", "joints.csv"),
                          ("read_frames_csv", "frames.csv"), ("read_contacts_csv", "contacts.csv"),
                          ("read_events_csv", "events.csv"), ("read_keypoints_csv", "keypoints.csv"))),
-    ("config_not_utf8", "load_config", lambda: b"fusion:\n  method: \x80\n", UnicodeDecodeError,
-     NOT_UTF8.format(where="pipeline/config.py load_config")),
-    ("rig_not_utf8", "read_rig", lambda: b"camera: {position_m: [0, 0, 1], yaw_deg: \xb0}\n", UnicodeDecodeError,
-     NOT_UTF8.format(where="pipeline/simulator/recorder.py read_rig")),
+    ("meta_not_utf8", "read_meta", lambda: SEEDS["recording.yaml"].replace(b"P001", b"P\xff01"),
+     "not UTF-8 text (byte 0xff at offset"),
+    ("config_not_utf8", "load_config", lambda: b"fusion:\n  method: \x80\n", "not UTF-8 text (byte 0x80 at offset 18)"),
+    ("rig_not_utf8", "read_rig", lambda: b"camera: {position_m: [0, 0, 1], yaw_deg: \xb0}\n",
+     "not UTF-8 text (byte 0xb0 at offset 41)"),
+    ("meta_bad_date", "read_meta", lambda: _edit("recording.yaml", "participant: P001", "participant: 2001-13-45"),
+     "not valid YAML (a value that cannot be read: month must be in 1..12)"),
+    ("config_deep_nesting", "load_config", lambda: _nested(10_000), "not valid YAML"),
 ]
 
 
-@pytest.mark.parametrize("name, data", [
-    pytest.param(name, make, id=case, marks=pytest.mark.xfail(strict=True, raises=error, reason=reason))
-    for case, name, make, error, reason in EXTREMES])
-def test_extreme_value(folder, name, data):
+@pytest.mark.parametrize("name, data, problem", [pytest.param(name, make, problem, id=case)
+                                                 for case, name, make, problem in EXTREMES])
+def test_extreme_value(folder, name, data, problem):
     path = folder / f"extreme-{name}"
     path.write_bytes(data())
     check(TARGETS[name], path)
+    if problem is not None:
+        with pytest.raises(KoopgaitError) as info:
+            TARGETS[name].parse(path)
+        assert problem in str(info.value) and len(str(info.value)) < 1000, str(info.value)[:2000]
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError,
-                   reason="pipeline/recording.py _YamlChecker (text, mapping, array, ...) puts the whole "
-                          "value in the message ({value!r}): a 1 kB recording.yaml with 6 levels of "
-                          "aliases gives a 5 MB message, 7 levels 52 MB (a 'billion laughs' of the "
-                          "error text)")
-def test_alias_bomb_message_is_bounded(folder):
-    """A small recording.yaml whose bad value is an aliased structure must not give a megabyte message."""
+@pytest.mark.parametrize("depth", [6, 8])
+def test_alias_bomb_message_is_bounded(folder, depth):
+    """A small recording.yaml whose bad value is an aliased structure (6 levels: a million strings, 8: a
+    hundred million) gives a short message, at once: the value is quoted without building its repr."""
     levels = "\n".join(["  l0: &l0 [x, x, x, x, x, x, x, x, x, x]"] +
-                       [f"  l{i}: &l{i} [" + ", ".join([f"*l{i - 1}"] * 10) + "]" for i in range(1, 6)])
+                       [f"  l{i}: &l{i} [" + ", ".join([f"*l{i - 1}"] * 10) + "]" for i in range(1, depth)])
     text = re.sub(r"^participant: .*\n", "", SEEDS["recording.yaml"].decode(), flags=re.M)
     text = re.sub(r"^course:.*\n(  .*\n)*", "course:\n" + levels + "\n", text, flags=re.M)
     path = folder / "bomb.yaml"
-    path.write_text(text + "participant: *l5\n")
-    with pytest.raises(KoopgaitError) as info:
+    path.write_text(text + f"participant: *l{depth - 1}\n")
+    with time_limit(2), pytest.raises(KoopgaitError) as info:
         rio.read_meta(path)
-    assert len(str(info.value)) < 2000, f"{len(str(info.value))} characters"
+    assert "participant: expected non-empty text, found [[[" in str(info.value)
+    assert len(str(info.value)) < 500, f"{len(str(info.value))} characters"
 
 
-@pytest.mark.xfail(strict=True, raises=pytest.fail.Exception,
-                   reason="pipeline/config.py _coerce (float branch) accepts YAML .nan (and .inf) for "
-                          "every float field: load_config returns a Config with fusion.graph.huber_k = "
-                          "nan")
-def test_config_refuses_nan(folder):
+@pytest.mark.parametrize("value", [".nan", ".inf", "-.inf"])
+def test_config_refuses_nan(folder, value):
     path = folder / "nan.yaml"
-    path.write_text("fusion:\n  graph:\n    huber_k: .nan\n")
-    with pytest.raises(KoopgaitError, match="huber_k"):
+    path.write_text(f"fusion:\n  graph:\n    huber_k: {value}\n")
+    with pytest.raises(KoopgaitError, match="fusion.graph.huber_k: expected a finite number"):
         load_config(path)
 
 
-@pytest.mark.xfail(strict=True, raises=pytest.fail.Exception,
-                   reason="pipeline/records.py imu_units_problem: np.percentile of inf norms is NaN "
-                          "and 'NaN > GYRO_MAX_RAD_S' is False, so imu.csv with gyro 1e200 rad/s "
-                          "passes the units check (read_imu_csv returns it); the same for any p99 of "
-                          "NaN from an overflow")
 def test_imu_units_check_sees_overflowing_gyro(folder):
-    """A gyro of 1e200 rad/s is finite, but its norm overflows to inf and the p99 becomes NaN."""
+    """A gyro of 1e200 rad/s is finite, but its norm overflows to inf (the p99 of infs was NaN, which
+    passed the check)."""
     path = folder / "imu-1e200.csv"
     text = SEEDS["imu.csv"].decode().splitlines()
     rows = [text[0]] + [",".join(line.split(",")[:2] + ["1e200"] + line.split(",")[3:]) for line in text[1:]]
     path.write_text("\n".join(rows) + "\n")
-    with pytest.raises(KoopgaitError, match="gyro"):
+    with pytest.raises(KoopgaitError, match="gyro magnitude p99 inf is beyond any gyroscope's range"):
         rio.read_imu_csv(path)

@@ -12,10 +12,9 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-import yaml
 
 from pipeline.config import SimulatorConfig
-from pipeline.errors import InputError
+from pipeline.errors import InputError, finite_number, load_yaml, quote
 from pipeline.records import CameraPose, Contacts, JointTrack, RecordingMeta, Truth
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator.body import BodyShape, look_at_pose
@@ -37,19 +36,14 @@ class SimulationSummary:
 def read_rig(path: str | Path) -> CameraPose:
     """A rig file: `camera: {position_m: [x, y, z], yaw_deg: a, pitch_deg: b}` (world frame, z up)."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text())
-    except FileNotFoundError:
-        raise InputError(path, "rig file not found") from None
-    except yaml.YAMLError as exc:
-        raise InputError(path, f"not valid YAML ({str(exc).splitlines()[0]})") from None
+    data = load_yaml(path, InputError, "rig file not found")
     if not isinstance(data, dict) or set(data) != {"camera"} or not isinstance(data["camera"], dict):
         raise InputError(path, "expected exactly one section 'camera' (position_m, yaw_deg, pitch_deg)")
     cam = data["camera"]
     valid = {"position_m", "yaw_deg", "pitch_deg"}
     if set(cam) - valid or "position_m" not in cam:
-        raise InputError(path, f"camera: keys {sorted(cam)}; valid keys: {', '.join(sorted(valid))} "
-                               "(position_m required)")
+        raise InputError(path, f"camera: keys {', '.join(sorted(quote(k) for k in cam)[:6])}; valid keys: "
+                               f"{', '.join(sorted(valid))} (position_m required)")
     position = np.asarray(cam["position_m"], dtype=float) if _numbers(cam["position_m"], 3) else None
     if position is None:
         raise InputError(path, "camera.position_m must be three numbers (metres)")
@@ -60,8 +54,7 @@ def read_rig(path: str | Path) -> CameraPose:
 
 
 def _numbers(values, n: int) -> bool:
-    return (isinstance(values, list) and len(values) == n
-            and all(isinstance(v, (int, float)) and not isinstance(v, bool) and np.isfinite(v) for v in values))
+    return isinstance(values, list) and len(values) == n and all(finite_number(v) is not None for v in values)
 
 
 def _streams(seed: int, participant: int) -> dict[str, np.random.Generator | int]:

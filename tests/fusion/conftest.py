@@ -93,6 +93,18 @@ def window(inputs: FusionInputs, truth: SimTruth, first: int, stop: int, sensors
     return sub, t
 
 
+def with_imu_gap(inputs: FusionInputs, start_s: float, stop_s: float) -> FusionInputs:
+    """Every IMU's samples in [start_s, stop_s) set to NaN, as perception keeps a gap on its uniform clock."""
+    from dataclasses import replace
+
+    def gapped(stream: ImuStream) -> ImuStream:
+        gone = ((stream.t_s >= start_s) & (stream.t_s < stop_s))[:, None]
+        return ImuStream(stream.sensor, stream.t_s, np.where(gone, np.nan, stream.gyro_rad_s),
+                         np.where(gone, np.nan, stream.acc_m_s2))
+
+    return replace(inputs, imus=tuple(replace(imu, stream=gapped(imu.stream)) for imu in inputs.imus))
+
+
 def analytic_jacobian(factor, values: gtsam.Values) -> np.ndarray:
     """The factor's whitened Jacobian (rows, sum of key dims), keys in factor order."""
     A, _ = factor.linearize(values).jacobian()
@@ -139,8 +151,9 @@ def perturb(values: gtsam.Values, rng: np.random.Generator, scale: float = 0.05)
 
 @pytest.fixture(scope="session")
 def sim():
-    """sim.simulate(test, participant, seed, ...) -> (FusionInputs, SimTruth); sim.window(inputs, truth, a, b)."""
-    return SimpleNamespace(simulate=simulate, window=window)
+    """sim.simulate(test, participant, seed, ...) -> (FusionInputs, SimTruth); sim.window(inputs, truth, a, b);
+    sim.with_imu_gap(inputs, start_s, stop_s)."""
+    return SimpleNamespace(simulate=simulate, window=window, with_imu_gap=with_imu_gap)
 
 
 @pytest.fixture(scope="session")

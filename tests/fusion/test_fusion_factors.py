@@ -164,6 +164,19 @@ def test_imu_factor_and_priors(walk, jac):
     check_three_ways(jac, fa.length_prior(truth.lengths_m, 0.05), values, rng)
     for f in fa.keyframe_prior(0, truth.joints_m[0, 0], R[0], 0.5, 0.5):
         check_three_ways(jac, f, values, rng)
+    for f in fa.rotation_anchor(0, R[0], 1.0, tilt_sigma_rad=10.0):
+        check_three_ways(jac, f, values, rng)
+
+
+def test_rotation_anchor_weighs_twist_and_tilt_apart(walk):
+    """The anchor's twist about the link axis has sigma_rad, the tilts of the link's direction tilt_sigma_rad."""
+    _, truth = walk
+    R = truth.R_world_link[0]
+    (anchor,) = fa.rotation_anchor(0, R, 0.5, links=[2], tilt_sigma_rad=5.0)
+    for axis, sigma in ((2, 0.5), (0, 5.0), (1, 5.0)):
+        values = gtsam.Values()
+        values.insert(fa.rot_key(0, 2), gtsam.Rot3(R[2] @ Rotation.from_rotvec(0.2 * np.eye(3)[axis]).as_matrix()))
+        assert anchor.error(values) == pytest.approx(0.5 * (0.2 / sigma) ** 2, rel=1e-9)
 
 
 # --- IMU preprocessing --------------------------------------------------------------------------------
@@ -254,6 +267,48 @@ def test_keyframe_gravity_reads_the_accelerometer_at_rest():
     g, quiet = fa.keyframe_gravity(stream, np.arange(0.1, 1.9, 1 / 30), 0.3, 0.3)
     assert quiet[:20].all() and not quiet[-20:].any()
     np.testing.assert_allclose(g[:20], np.tile([0.0, 1.0, 0.0], (20, 1)), atol=1e-12)
+
+
+def test_an_imu_gap_leaves_its_keyframe_intervals_uncovered(sim):
+    """NaN samples (perception's IMU gap, 1 s here) are missing samples: the keyframe intervals that touch
+    them are not covered and hold the identity, every other interval integrates exactly as without the
+    gap, and the calibration ignores the gap (bias, mounting and gravity as on the clean stream)."""
+    inputs, truth = sim.simulate()
+    t = inputs.t_s
+    start, stop = t[300] + 0.01, t[300] + 1.01
+    gapped = sim.with_imu_gap(inputs, start, stop)
+    touching = (t[1:] > start) & (t[:-1] < stop)
+    for s, (imu, holed) in enumerate(zip(inputs.imus, gapped.imus, strict=True)):
+        assert np.isnan(holed.stream.gyro_rad_s).any()
+        clean, clean_covered = fa.integrate_gyro(imu.stream, t, np.zeros(3))
+        delta, covered = fa.integrate_gyro(holed.stream, t, np.zeros(3))
+        assert np.isfinite(delta).all() and not covered[touching].any()
+        lost = clean_covered & ~covered & ~touching
+        assert lost.sum() <= 1  # the last sample before the gap holds until the gap starts
+        np.testing.assert_array_equal(delta[covered], clean[covered])
+        np.testing.assert_array_equal(delta[~covered], np.broadcast_to(np.eye(3), delta[~covered].shape))
+        cal = fa.calibrate_imu(holed, t, truth.R_world_link, CONFIG)
+        assert np.array_equal(cal.covered, covered) and np.isfinite(cal.delta_R_link).all()
+        assert np.linalg.norm(cal.gyro_bias_rad_s - truth.imu.gyro_bias_mean_rad_s[s]) < 0.01
+        assert Rotation.from_matrix(cal.R_link_sensor.T @ truth.imu.R_link_sensor[s]).magnitude() < np.deg2rad(2.0)
+    g_clean, quiet_clean = fa.keyframe_gravity(inputs.imus[0].stream, t, 0.3, 0.3)
+    g, quiet = fa.keyframe_gravity(gapped.imus[0].stream, t, 0.3, 0.3)
+    after = t > stop + 0.1
+    np.testing.assert_allclose(g[after], g_clean[after])  # NaN stays inside the gap
+    assert np.array_equal(quiet[after], quiet_clean[after]) and np.isfinite(g[quiet]).all()
+
+
+def test_mounting_calibration_skips_pairs_with_nan():
+    rng = np.random.default_rng(11)
+    X = Rotation.from_rotvec([0.2, -0.1, 0.3]).as_matrix()
+    delta_l = Rotation.from_rotvec(rng.normal(0, 0.3, (40, 3))).as_matrix()
+    delta_s = X.T @ delta_l @ X
+    holed = delta_s.copy()
+    holed[5:15] = np.nan
+    X_all, _, used_all = fa.calibrate_mounting(delta_s[15:], delta_l[15:])
+    X_holed, _, used = fa.calibrate_mounting(np.concatenate([delta_s[:5], holed[5:]]), delta_l)
+    assert used == used_all + 5 and Rotation.from_matrix(X_holed.T @ X).magnitude() < 1e-6
+    assert Rotation.from_matrix(X_all.T @ X).magnitude() < 1e-6
 
 
 def test_batch_evaluation_hands_gtsam_the_same_rows(sim):

@@ -65,6 +65,32 @@ def test_any_subset_of_imus(walk, sensors):
     assert np.median(form_error(result.joints_m, truth.joints_m)) < 0.05
 
 
+def test_an_imu_gap_is_carried_by_the_other_factors(sim, walk):
+    """No IMU factor over a gap (NaN samples); the camera, contact and Koopman factors carry those keyframes."""
+    inputs, truth, ekf, prior = walk
+    gapped = sim.with_imu_gap(inputs, inputs.t_s[10], inputs.t_s[20])
+    result = gr.solve_batch(gapped, ekf, CONFIG, prior=prior)
+    assert len(result.imu) == 4 and all(not c.covered[9:20].any() and c.covered[:8].all() for c in result.imu)
+    assert np.isfinite(result.joints_m).all() and result.final_error < result.initial_error
+    assert np.median(form_error(result.joints_m[10:20], truth.joints_m[10:20])) < 0.05
+
+
+def test_depth_gate_drops_gross_outliers(walk):
+    """Depth samples far off the solution (another surface seen at the joint's pixel) are dropped and the
+    graph solved again: the result is that of the clean depths, and the gate leaves those alone."""
+    inputs, truth, ekf, prior = walk
+    bad = np.zeros(inputs.depth_m.shape, bool)
+    bad[5:25:2, 3] = bad[6:26:3, 0] = True  # the right foot and the sternum, seen 1.5 m too near
+    hit = replace(inputs, depth_m=np.where(bad, inputs.depth_m - 1.5, inputs.depth_m))
+    clean = gr.solve_batch(inputs, ekf, CONFIG, prior=prior)
+    gated = gr.solve_batch(hit, ekf, CONFIG, prior=prior)
+    ungated = gr.solve_batch(hit, ekf, replace(CONFIG, depth_gate_sigma=0.0), prior=prior)
+    assert ungated.depth_rejected is None and not clean.depth_rejected[np.isfinite(inputs.depth_m)].mean() > 0.01
+    assert np.array_equal(gated.depth_rejected & bad, bad & np.isfinite(hit.depth_m))
+    moved = lambda r: np.max(np.linalg.norm(r.joints_m - clean.joints_m, axis=-1))  # noqa: E731
+    assert moved(gated) < 0.01 < moved(ungated)
+
+
 def test_camera_and_prior_only(walk):
     """No IMUs, no contacts: the camera factors and the Koopman prior alone."""
     inputs, truth, ekf, prior = walk

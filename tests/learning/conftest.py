@@ -4,9 +4,10 @@ from dataclasses import replace
 
 import pytest
 
-from pipeline.config import GaitConfig, KoopmanTrainingConfig, load_config
-from learning.datasets import koopman_pairs, simulated_sequences
+from learning.datasets import koopman_pairs
 from learning.koopman import fit_koopman
+from pipeline.config import GaitConfig, KoopmanTrainingConfig, load_config
+from pipeline.training_data import simulated_sequences
 
 TINY_CONFIG = "configs/train/tiny.yaml"
 

@@ -7,11 +7,10 @@ import pytest
 
 from learning.contact import (ContactModel, _merge_short, contact_labels, evaluate_contact, fit_contact,
                               foot_features, match_events, n_features)
-from learning.datasets import simulated_sessions
-from learning.train import contact_cases
 from pipeline.config import ContactTrainingConfig, GaitConfig, ImuConfig
 from pipeline.errors import InputError
 from pipeline.records import GaitEvents
+from pipeline.training_data import contact_cases, simulated_sessions
 
 CONFIG = replace(ContactTrainingConfig(), max_samples=30000)
 

@@ -237,10 +237,11 @@ def test_missing_weights_name_the_file(model, tmp_path):
 
 @pytest.fixture(scope="module")
 def trained(tiny_config, tmp_path_factory):
-    from learning.train import train_imu_baseline, train_stgcn
+    from pipeline.training_data import train_model
 
     out = tmp_path_factory.mktemp("stgcn")
-    return train_stgcn(tiny_config, out / "stgcn.npz"), train_imu_baseline(tiny_config, out / "stgcn_imu.npz")
+    return (train_model("stgcn", tiny_config, out / "stgcn.npz"),
+            train_model("stgcn-imu", tiny_config, out / "stgcn_imu.npz"))
 
 
 def test_training_entry_points_write_models_and_reports(trained, tiny_config):
@@ -260,25 +261,25 @@ def test_training_entry_points_write_models_and_reports(trained, tiny_config):
 
 def test_held_out_evaluation_of_both_models(trained, tiny_config):
     from learning.train import evaluate_imu_baseline, evaluate_stgcn
+    from pipeline.training_data import imu_cases, simulated_keyframes
 
-    skeleton = evaluate_stgcn(tiny_config, trained[0].path)
-    imu = evaluate_imu_baseline(tiny_config, trained[1].path)
+    skeleton = evaluate_stgcn(trained[0].path, simulated_keyframes(tiny_config, held_out=True))
+    imu = evaluate_imu_baseline(trained[1].path, imu_cases(tiny_config, held_out=True))
     assert skeleton.frames == imu.frames > 1000
     assert skeleton.accuracy > 0.75 and imu.accuracy > 0.6
 
 
 def test_models_evaluate_reports_the_classifier(trained, tiny_config, tmp_path):
-    from learning.datasets import simulated_sessions
-    from learning.train import evaluate_motion, train_koopman
     from pipeline.config import GaitConfig
     from pipeline.recording import write_motion_csv
+    from pipeline.training_data import evaluate_motion_csv, simulated_sessions, train_model
 
     session = next(simulated_sessions([1002], ["5xsts"], 1, 0, GaitConfig()))
     body = session.motion.body.every(3)
     csv = tmp_path / "sts.csv"
     write_motion_csv(csv, JointTrack(body.t_s, body.joints_world_m, body.activity))
-    koopman = train_koopman(tiny_config, tmp_path / "koopman.npz").path
-    report = evaluate_motion(csv, koopman, horizons=(1,), classifier=trained[0].path)
+    koopman = train_model("koopman", tiny_config, tmp_path / "koopman.npz").path
+    report = evaluate_motion_csv(csv, koopman, horizons=(1,), classifier=trained[0].path)
     assert report.classifier is not None and report.classifier.confusion.shape == (5, 5)
     assert report.classifier.accuracy > 0.6
     assert "activity classifier" in report.table()

@@ -1,4 +1,5 @@
-"""Training entry points (seeded, byte-identical) and `models evaluate` on motion CSVs."""
+"""Training entry points (seeded, byte-identical) and `models evaluate` on motion CSVs (pipeline.training_data
+feeding learning.train)."""
 
 import json
 
@@ -6,19 +7,20 @@ import numpy as np
 import pytest
 
 from learning.contact import ContactModel
-from learning.datasets import simulated_sessions
 from learning.koopman import KoopmanPrior
-from learning.train import (evaluate_motion, koopman_config_hash, report_path, train_contact, train_koopman)
+from learning.train import koopman_config_hash, report_path
 from pipeline.config import GaitConfig
 from pipeline.errors import InputError, RecordingError
 from pipeline.records import ACTIVITIES, JointTrack
 from pipeline.recording import write_motion_csv
+from pipeline.training_data import evaluate_motion_csv, motion_sequence, simulated_sessions, train_model
 
 
 @pytest.fixture(scope="module")
 def trained(tiny_config, tmp_path_factory):
     out = tmp_path_factory.mktemp("models")
-    return (train_koopman(tiny_config, out / "koopman.npz"), train_contact(tiny_config, out / "contact.npz"))
+    return (train_model("koopman", tiny_config, out / "koopman.npz"),
+            train_model("contact", tiny_config, out / "contact.npz"))
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +49,8 @@ def test_training_writes_models_and_reports(trained, tiny_config):
 
 
 def test_same_config_gives_byte_identical_artifacts(trained, tiny_config, tmp_path):
-    again = train_koopman(tiny_config, tmp_path / "k.npz"), train_contact(tiny_config, tmp_path / "c.npz")
+    again = (train_model("koopman", tiny_config, tmp_path / "k.npz"),
+             train_model("contact", tiny_config, tmp_path / "c.npz"))
     for first, second in zip(trained, again):
         assert first.path.read_bytes() == second.path.read_bytes()
 
@@ -61,7 +64,7 @@ def test_a_different_config_gives_a_different_hash(tiny_config):
 
 
 def test_evaluate_with_activity_column(trained, motion_csv):
-    report = evaluate_motion(motion_csv[0], trained[0].path)
+    report = evaluate_motion_csv(motion_csv[0], trained[0].path)
     seen = {(r.activity, r.horizon) for r in report.rows}
     assert {("walking", 1), ("walking", 5), ("walking", 15), ("sitting", 1), ("standing_up", 1)} <= seen
     assert all(r.activity == r.model for r in report.rows)
@@ -72,7 +75,7 @@ def test_evaluate_with_activity_column(trained, motion_csv):
 
 
 def test_evaluate_without_activity_column_reports_every_model(trained, motion_csv):
-    report = evaluate_motion(motion_csv[1], trained[0].path, horizons=(1, 5))
+    report = evaluate_motion_csv(motion_csv[1], trained[0].path, horizons=(1, 5))
     assert {r.activity for r in report.rows} == {"unlabelled"}
     assert {(r.model, r.horizon) for r in report.rows} == {(a, h) for a in ACTIVITIES for h in (1, 5)}
     windows = {r.windows for r in report.rows if r.horizon == 1}
@@ -89,39 +92,45 @@ class TruthClassifier:
         return self.codes[: len(joints)]
 
 
-def test_evaluate_with_an_activity_classifier_hook(trained, motion_csv):
-    from learning.datasets import keyframes_from_track
-    from pipeline.recording import read_motion_csv
-
-    labels = keyframes_from_track(read_motion_csv(motion_csv[0])).activity
-    labelled = evaluate_motion(motion_csv[0], trained[0].path)
-    classified = evaluate_motion(motion_csv[0], trained[0].path, classifier=TruthClassifier(labels))
-    assert classified.classifier.accuracy == 1.0
+def test_evaluate_scores_an_activity_classifier_against_the_labels(trained, motion_csv):
+    labels = motion_sequence(motion_csv[0]).activity
+    labelled = evaluate_motion_csv(motion_csv[0], trained[0].path)
+    classified = evaluate_motion_csv(motion_csv[0], trained[0].path, classifier=TruthClassifier(labels))
+    assert classified.classifier.accuracy == 1.0 and classified.classifier.frames == len(labels)
     assert np.trace(classified.classifier.confusion) == classified.classifier.frames
     assert classified.rows == labelled.rows
-    wrong = evaluate_motion(motion_csv[0], trained[0].path, classifier=TruthClassifier(np.zeros_like(labels)))
-    assert wrong.classifier.accuracy < 0.9 and {r.model for r in wrong.rows} == {"walking"}
+    wrong = evaluate_motion_csv(motion_csv[0], trained[0].path, classifier=TruthClassifier(np.zeros_like(labels)))
+    walking = int(np.sum(labels == ACTIVITIES.index("walking")))
+    assert wrong.classifier.accuracy == pytest.approx(walking / len(labels))
+    np.testing.assert_array_equal(wrong.classifier.confusion[:, 0], np.bincount(labels, minlength=len(ACTIVITIES)))
+    assert wrong.rows == labelled.rows  # the Koopman rows use the labels, whatever the classifier says
+    unlabelled = evaluate_motion_csv(motion_csv[1], trained[0].path, classifier=TruthClassifier(labels))
+    assert unlabelled.classifier is None and {r.activity for r in unlabelled.rows} == {"unlabelled"}
 
 
 def test_train_koopman_on_motion_csvs(tiny_config, motion_csv, tmp_path):
-    result = train_koopman(tiny_config, tmp_path / "own.npz", motion=[motion_csv[0]])
+    result = train_model("koopman", tiny_config, tmp_path / "own.npz", motion=[motion_csv[0]])
     assert result.counts["walking"] > 0 and KoopmanPrior.load(result.path).fitted[0]
+    assert result.config_hash == koopman_config_hash(tiny_config, [motion_csv[0]]) != koopman_config_hash(tiny_config)
     with pytest.raises(InputError, match="training needs the activity column"):
-        train_koopman(tiny_config, tmp_path / "bad.npz", motion=[motion_csv[1]])
+        train_model("koopman", tiny_config, tmp_path / "bad.npz", motion=[motion_csv[1]])
+    with pytest.raises(InputError, match="Koopman matrices only"):
+        train_model("contact", tiny_config, tmp_path / "bad.npz", motion=[motion_csv[0]])
+    assert not (tmp_path / "bad.npz").exists()
 
 
 def test_bad_motion_csv_is_one_clear_error(tmp_path, trained):
     bad = tmp_path / "bad.csv"
     bad.write_text("t_s,sternum_x\n0,1\n")
     with pytest.raises(RecordingError) as info:
-        evaluate_motion(bad, trained[0].path)
+        evaluate_motion_csv(bad, trained[0].path)
     assert str(info.value).startswith(f"{bad}: missing columns")
     short = tmp_path / "short.csv"
     write_motion_csv(short, JointTrack(np.array([0.0, 0.01]), np.zeros((2, 7, 3)), np.zeros(2, np.int8)))
     with pytest.raises(InputError, match="need at least 3"):
-        evaluate_motion(short, trained[0].path)
+        evaluate_motion_csv(short, trained[0].path)
     with pytest.raises(InputError, match="koopman model not found"):
-        evaluate_motion(_any_csv(tmp_path), tmp_path / "none.npz")
+        evaluate_motion_csv(_any_csv(tmp_path), tmp_path / "none.npz")
 
 
 def _any_csv(folder):
@@ -158,7 +167,7 @@ def test_bad_training_data_config(tiny_config, tmp_path, data, message):
     config = replace(tiny_config, learning=replace(tiny_config.learning,
                                                    data=replace(tiny_config.learning.data, **data)))
     with pytest.raises(ConfigError, match=message.replace("[", r"\[")):
-        train_koopman(config, tmp_path / "k.npz")
+        train_model("koopman", config, tmp_path / "k.npz")
     assert not (tmp_path / "k.npz").exists()
 
 

@@ -4,9 +4,10 @@ import numpy as np
 import pytest
 
 from learning.datasets import (KeyframeSequence, keyframes_from_track, koopman_pairs, rotate_about_vertical,
-                               rotation_angles, simulated_sequences, split_by_participant)
+                               rotation_angles, split_by_participant)
 from pipeline.config import GaitConfig
 from pipeline.records import ACTIVITIES, JointTrack
+from pipeline.training_data import simulated_sequences
 
 WALK, STAND = ACTIVITIES.index("walking"), ACTIVITIES.index("standing")
 

@@ -14,6 +14,7 @@ from perception.imu import (
     clean_imu,
     estimate_gyro_bias,
     link_angular_speed,
+    link_speed_noise,
     resample,
 )
 from pipeline.config import ImuStageConfig, SimulatorConfig
@@ -224,6 +225,46 @@ def test_simulated_clock_offset_matches_truth_imu_yaml_convention():
     assert abs(truth.clock_offset_s) > 0.005
     clean = clean_imu(streams, STAGE, vision(body, 0.02))
     assert clean.clock_offset_s == pytest.approx(truth.clock_offset_s, abs=0.005)
+
+
+@pytest.mark.parametrize("participant, offset_s", [(1, -0.04), (2, 0.035), (3, 0.0)])
+def test_clock_offset_of_a_walk_away_from_the_camera_with_vision_sigmas(participant, offset_s):
+    """A 10MWT walking away: vision's noise grows with the square of the distance, as depth's does. Unweighted,
+    the far frames drown the correlation and the prior is kept; weighted by vision's sigmas, the first metres
+    time it."""
+    motion = simulate_motion("10mwt", draw_participant(participant, SIM.gait), SIM.camera,
+                             np.random.default_rng(participant))
+    frames = motion.body.every(CAMERA_STEP)
+    z = motion.camera_pose.to_camera(frames.joints_world_m)[..., 2]
+    sigma = 0.01 + 0.0015 * z**2  # per axis: 1.2 cm at 1.2 m, 5 cm at 5 m, 16 cm at 10 m
+    noisy = frames.joints_world_m + np.random.default_rng(1).normal(size=z.shape + (3,)) * sigma[..., None]
+    track = JointTrack(frames.t_s, noisy, frames.activity)
+    streams, _ = imus(motion.body, offset_s)
+    plain = clean_imu(streams, STAGE, track)
+    assert not plain.offset_estimated and plain.clock_offset_s == 0.0
+    weighted = clean_imu(streams, STAGE, track, vision_sigma_m=sigma)
+    assert weighted.offset_estimated and weighted.offset_quality > STAGE.min_quality
+    assert weighted.clock_offset_s == pytest.approx(offset_s, abs=0.005)
+    with pytest.raises(InputError, match="vision joint sigmas \\(10, 7\\)"):
+        clean_imu(streams, STAGE, track, vision_sigma_m=sigma[:10])
+
+
+def test_link_speed_noise_follows_the_joint_sigmas():
+    t = np.arange(120) / 30.0
+    joints = np.zeros((len(t), 7, 3))
+    joints[:, 3] = [0.0, 0.0, -0.4]  # a 0.4 m shank (link 2: knee 2 -> foot 3)
+    sigma = np.full((len(t), 7), 0.01)
+    sigma[60:] = 0.04
+    noise = link_speed_noise(t, joints, sigma, 2, STAGE.smoothing_s)
+    assert np.all(np.isfinite(noise)) and noise[90] == pytest.approx(4.0 * noise[30])
+    rng = np.random.default_rng(0)  # the prediction matches the spread of link_angular_speed's noise
+    speeds = [link_angular_speed(t, joints + rng.normal(size=joints.shape) * sigma[..., None], 2, STAGE.smoothing_s)
+              for _ in range(200)]
+    # the speed is the norm of a 2-D noise vector: RMS sqrt(2) sigma per component
+    assert np.sqrt(np.mean(np.square(speeds), axis=0))[30] == pytest.approx(np.sqrt(2.0) * noise[30], rel=0.15)
+    sigma[40, 2] = np.nan  # a seen joint without a sigma: the frames it smooths into weigh nothing
+    gap = link_speed_noise(t, joints, sigma, 2, STAGE.smoothing_s)
+    assert np.isinf(gap[39]) and np.isinf(gap[35]) and np.isfinite(gap[20])  # (the slope at 40 skips 40)
 
 
 def test_standing_still_gives_a_flagged_offset_not_a_confident_wrong_one():

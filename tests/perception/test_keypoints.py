@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from functools import cache
 
 import numpy as np
 import pytest
 
-from perception.keypoints import LEGS, pixel_sigma, track_keypoints, track_single
+from perception.keypoints import LEGS, _viterbi, pixel_sigma, swap_posterior, track_keypoints, track_single
 from pipeline.config import KeypointStageConfig, SimulatorConfig
 from pipeline.errors import InputError
 from pipeline.records import Keypoints2D
@@ -18,7 +19,7 @@ from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.depth_camera import depth_intrinsics
 from pipeline.simulator.keypoints import simulate_keypoints
 from pipeline.simulator.motion import draw_participant
-from pipeline.skeleton import BODY25, COCO18
+from pipeline.skeleton import BODY25, COCO18, MIRROR
 
 SIM = SimulatorConfig()
 STAGE = KeypointStageConfig()
@@ -79,9 +80,9 @@ def test_swap_repair_fixes_injected_swaps_with_few_false_repairs():
     swapped = sim.swapped & (~sim.missed[:, LEGS]).any(axis=1)
     assert swapped.sum() >= 20
     assert (track.repaired & swapped).sum() >= 0.95 * swapped.sum()
-    # The TUG is filmed from the side, where the legs genuinely cross in the image: 9 of 552 frames (1.6%)
-    # are repaired wrongly here, above the issue's 1% target (BENCHMARKS.md lists it as not met).
-    assert (track.repaired & ~swapped).sum() <= 0.02 * (~swapped).sum()
+    # The TUG is filmed from the side, where the legs genuinely cross in the image (0 of 552 frames are
+    # repaired wrongly; 9 before the context weighed neighbours by the posterior of their labels).
+    assert (track.repaired & ~swapped).sum() <= 0.01 * (~swapped).sum()
     reference = track_keypoints(t_s, clean.people, STAGE)
     fixed = track.repaired & swapped
     np.testing.assert_array_equal(track.uv_px[fixed], reference.uv_px[fixed])
@@ -98,6 +99,57 @@ def test_isolated_swaps_and_episodes_of_up_to_four_frames(test):
     swapped = sim.swapped & (~sim.missed[:, LEGS]).any(axis=1)
     assert (track.repaired & swapped & near).sum() >= 0.95 * (swapped & near).sum()
     assert (track.repaired & ~swapped).sum() <= 0.01 * (~swapped).sum()
+
+
+@pytest.mark.parametrize("test, participant", [("tug", 12), ("tug", 14), ("tug", 18)])
+def test_swap_episodes_close_together_are_all_repaired(test, participant):
+    """Seated or standing 3 m away, with the benchmark's draws (bench_swap_repair.py): episodes a few frames
+    apart. Their context holds the other episodes, which misled the labels when taken as certain."""
+    motion = simulate_motion(test, draw_participant(participant, SIM.gait), SIM.camera,
+                             np.random.default_rng([participant, 1]))
+    frames = motion.body.every(int(round(DENSE_RATE_HZ / SIM.camera.rate_hz)))
+    config = dataclasses.replace(SIM.keypoints, swap_probability=0.02)
+    sim = simulate_keypoints(frames.joints_world_m, depth_intrinsics(SIM.camera), motion.camera_pose, config,
+                             np.random.default_rng([participant, 2]))
+    track = track_keypoints(frames.t_s, sim.people, STAGE)
+    swapped = sim.swapped & (~sim.missed[:, LEGS]).any(axis=1)
+    starts = sim.swap_episodes[:, 0]
+    assert np.any(np.diff(starts) <= 6)  # episodes close together
+    assert (track.repaired & swapped).sum() >= 0.95 * swapped.sum()
+    assert (track.repaired & ~swapped).sum() <= 0.01 * (~swapped).sum()
+
+
+@pytest.mark.parametrize("participant, first, length", [(1, 656, 1), (1, 656, 3), (2, 123, 1), (3, 129, 1),
+                                                        (3, 129, 3)])
+def test_a_swap_with_one_leg_in_view_is_repaired(participant, first, length):
+    """Leaving or entering the side view, only the left leg is in the image; a swap moves it to the right
+    leg's labels. The smoothness and context terms see no pair of legs there; the visibility term does.
+    (Participant 2 enters showing one or two joints of the leg: a 3-frame swap at 123 costs about what it
+    explains and is left as reported.)"""
+    sim, t_s = detections("10mwt", participant, side=True, swap_probability=0.0)
+    confidence = np.stack([p[0, list(BODY25), 2] if len(p) else np.zeros(7) for p in sim.people])
+    window = slice(first - 3, first + length + 3)
+    assert np.all(confidence[window, 1:4] == 0) and np.all((confidence[window, 4:] > 0).any(axis=1))
+    frames = list(sim.people)
+    for f in range(first, first + length):
+        frames[f] = frames[f].copy()
+        frames[f][:, list(BODY25)] = frames[f][:, [BODY25[k] for k in MIRROR]]
+    assert np.flatnonzero(track_keypoints(t_s, frames, STAGE).repaired).tolist() == list(range(first, first + length))
+    blind = dataclasses.replace(STAGE, swap_visibility_cost=0.0)
+    assert not track_keypoints(t_s, frames, blind).repaired.any()
+
+
+def test_swap_posterior_and_labels_match_brute_force():
+    rng = np.random.default_rng(4)
+    n, switch = 7, 2.0
+    triple, unary = rng.uniform(0.0, 3.0, (n - 2, 2, 2, 2)), rng.uniform(0.0, 3.0, (n, 2))
+    labellings = np.array(list(itertools.product([0, 1], repeat=n)))
+    f = np.arange(n - 2)
+    cost = np.array([triple[f, l[:-2], l[1:-1], l[2:]].sum() + unary[np.arange(n), l].sum()
+                     + switch * np.abs(np.diff(np.concatenate([[0], l, [0]]))).sum() for l in labellings])
+    weight = np.exp(-(cost - cost.min()))
+    np.testing.assert_allclose(swap_posterior(triple, unary, switch), weight @ labellings / weight.sum())
+    np.testing.assert_array_equal(_viterbi(triple, unary, switch), labellings[np.argmin(cost)].astype(bool))
 
 
 def test_genuine_leg_crossings_in_a_side_view_are_not_repaired():

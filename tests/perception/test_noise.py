@@ -189,3 +189,13 @@ def test_calibration_refuses_noise_free_frames(tmp_path):
     write_synthetic_walls(tmp_path / "walls", [1, 3, 5], lambda z: 0.0 * z)
     with pytest.raises(InputError, match="no depth noise"):
         calibrate_depth_noise(load_recording(tmp_path / "walls"), DEPTH)
+
+
+def test_model_for_another_focal_length():
+    """Disparity noise stays in pixels: at a quarter of the focal length sigma_z is 4 times larger."""
+    model = DepthNoiseModel(0.001, 0.002, 0.0038, (1.0, 10.0), "wall frames")
+    quarter = model.for_focal_length(106.0)
+    assert quarter.sigma_m(np.array([1.0, 5.0])) == pytest.approx(4 * model.sigma_m(np.array([1.0, 5.0])))
+    assert quarter.range_m == model.range_m and "scaled from fx 424 px to 106 px" in quarter.source
+    assert model.for_focal_length(424.0) == DepthNoiseModel(0.001, 0.002, 0.0038, (1.0, 10.0),
+                                                             "wall frames (scaled from fx 424 px to 424 px)")

@@ -27,12 +27,11 @@ BAD = "p3/gait4m"
 
 @pytest.fixture(scope="module")
 def noise(tmp_path_factory):
-    """The packaged noise model is for fx = 424 px; at quarter resolution sigma_z is 4 times larger."""
-    from perception.noise import DepthNoiseModel, load_noise_model, save_noise_model
+    """The packaged noise model at quarter resolution (fx 106 px)."""
+    from perception.noise import load_noise_model, save_noise_model
 
-    model = load_noise_model()
     path = tmp_path_factory.mktemp("noise") / "noise.yaml"
-    save_noise_model(DepthNoiseModel(4 * model.a_m, 4 * model.b, 4 * model.c_per_m, source="test"), path)
+    save_noise_model(load_noise_model().for_focal_length(106), path)
     return path
 
 

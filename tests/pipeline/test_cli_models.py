@@ -1,4 +1,4 @@
-"""`koopgait train` and `koopgait models evaluate` end to end through the command line."""
+"""`koopgait train` and `koopgait models evaluate` end to end through the command line (tiny training config)."""
 
 import json
 import subprocess
@@ -6,51 +6,117 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from pipeline.recording import write_motion_csv
 from pipeline.records import ACTIVITIES, JointTrack
 
 ROOT = Path(__file__).resolve().parents[2]
+ARTIFACTS = {"koopman": "koopman.npz", "contact": "contact.npz", "stgcn": "stgcn.npz", "stgcn-imu": "stgcn_imu.npz"}
 
 
 def _cli(*args):
     return subprocess.run([sys.executable, "-m", "pipeline.cli", *args], capture_output=True, text=True, cwd=ROOT)
 
 
-def _walk_csv(path: Path, labelled: bool) -> Path:
+def _one_line_error(done) -> str:
+    lines = done.stderr.strip().splitlines()
+    assert done.returncode != 0 and len(lines) == 1 and lines[0].startswith("koopgait: error:"), done.stderr
+    return lines[0]
+
+
+def _walk_csv(path: Path, labelled: bool, test: str = "gait4m") -> Path:
     from pipeline.config import DepthCameraConfig, GaitConfig
     from pipeline.simulator.clinical import simulate_motion
     from pipeline.simulator.motion import draw_participant
 
-    body = simulate_motion("gait4m", draw_participant(5, GaitConfig()), DepthCameraConfig(),
+    body = simulate_motion(test, draw_participant(5, GaitConfig()), DepthCameraConfig(),
                            np.random.default_rng(0)).body.every(3)
     activity = body.activity if labelled else np.full(len(body.t_s), -1, np.int8)
     write_motion_csv(path, JointTrack(body.t_s, body.joints_world_m, activity))
     return path
 
 
-def test_train_then_evaluate_on_a_motion_csv(tmp_path):
-    done = _cli("train", "all", "--config", "configs/train/tiny.yaml", "--out", str(tmp_path / "models"))
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    """`koopgait train all` with the tiny config: every learned prior, in seconds."""
+    out = tmp_path_factory.mktemp("models")
+    done = _cli("train", "all", "--config", "configs/train/tiny.yaml", "--out", str(out))
     assert done.returncode == 0, done.stderr
-    assert (tmp_path / "models" / "koopman.npz").is_file() and (tmp_path / "models" / "contact.npz").is_file()
-    report = json.loads((tmp_path / "models" / "koopman.train.json").read_text())
-    assert report["kind"] == "koopman" and report["training_seconds"] > 0
-    csv = _walk_csv(tmp_path / "walk.csv", labelled=True)
-    done = _cli("models", "evaluate", str(csv), "--koopman", str(tmp_path / "models" / "koopman.npz"),
-                "--json", str(tmp_path / "eval.json"))
+    assert [line.split(":")[0] for line in done.stdout.splitlines()] == list(ARTIFACTS)
+    return out
+
+
+def test_train_all_writes_every_artifact_and_its_report(models):
+    for name, artifact in ARTIFACTS.items():
+        assert (models / artifact).is_file(), name
+        report = json.loads((models / artifact).with_suffix(".train.json").read_text())
+        assert report["kind"] == name.replace("-", "_") and report["training_seconds"] > 0
+        assert report["learning"]["data"]["train_participants"] == [1, 2]
+    assert (models / "stgcn.pt").is_file() and (models / "stgcn_imu.pt").is_file()
+
+
+def test_train_one_model_is_reproducible(models, tmp_path):
+    done = _cli("train", "stgcn-imu", "--config", "configs/train/tiny.yaml", "--out", str(tmp_path))
     assert done.returncode == 0, done.stderr
-    assert "const.vel" in done.stdout and "walking" in done.stdout
-    rows = json.loads((tmp_path / "eval.json").read_text())["rows"]
-    one_step = [r for r in rows if r["activity"] == "walking" and r["horizon"] == 1][0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["stgcn_imu.npz", "stgcn_imu.pt", "stgcn_imu.train.json"]
+    for name in ("stgcn_imu.npz", "stgcn_imu.pt"):
+        assert (tmp_path / name).read_bytes() == (models / name).read_bytes()
+
+
+def test_evaluate_with_activity_column_reports_the_classifier(models, tmp_path):
+    csv = _walk_csv(tmp_path / "tug.csv", labelled=True, test="tug")
+    done = _cli("models", "evaluate", str(csv), "--koopman", str(models / "koopman.npz"),
+                "--stgcn", str(models / "stgcn.npz"), "--json", str(tmp_path / "eval.json"))
+    assert done.returncode == 0, done.stderr
+    assert "const.vel" in done.stdout and "activity classifier:" in done.stdout and "true \\ predicted" in done.stdout
+    result = json.loads((tmp_path / "eval.json").read_text())
+    one_step = [r for r in result["rows"] if r["activity"] == "walking" and r["horizon"] == 1][0]
     assert 0 < one_step["koopman_cm"] < one_step["constant_position_cm"]
+    assert {r["horizon"] for r in result["rows"]} == {1, 5, 15}
+    assert all(r["activity"] == r["model"] for r in result["rows"])  # the labels pick the matrices
+    classifier = result["classifier"]
+    confusion = np.array(classifier["confusion"])
+    assert classifier["activities"] == list(ACTIVITIES) and confusion.shape == (5, 5)
+    assert confusion.sum() == classifier["frames"] > 300
+    assert classifier["accuracy"] == pytest.approx(np.trace(confusion) / confusion.sum())
+    assert classifier["accuracy"] > 0.6
+    assert (confusion.sum(axis=1) > 0).sum() == 5  # a TUG has every activity
+
+
+def test_evaluate_uses_the_shipped_classifier_by_default(tmp_path):
+    csv = _walk_csv(tmp_path / "walk.csv", labelled=True)
+    done = _cli("models", "evaluate", str(csv), "--json", str(tmp_path / "eval.json"))
+    assert done.returncode == 0, done.stderr
+    classifier = json.loads((tmp_path / "eval.json").read_text())["classifier"]
+    assert classifier["accuracy"] > 0.9 and classifier["frames"] > 100
 
 
 def test_evaluate_without_activity_column_scores_every_model(tmp_path):
     csv = _walk_csv(tmp_path / "unlabelled.csv", labelled=False)
-    done = _cli("models", "evaluate", str(csv))
+    done = _cli("models", "evaluate", str(csv), "--json", str(tmp_path / "eval.json"))
     assert done.returncode == 0, done.stderr
     for name in ACTIVITIES:
         assert name in done.stdout
+    assert "activity classifier" not in done.stdout
+    result = json.loads((tmp_path / "eval.json").read_text())
+    assert "classifier" not in result and {r["activity"] for r in result["rows"]} == {"unlabelled"}
+
+
+def test_bad_model_artifacts_give_one_line(models, tmp_path):
+    csv = _walk_csv(tmp_path / "w.csv", labelled=True)
+    text = tmp_path / "text.npz"
+    text.write_text("not a model\n")
+    no_weights = tmp_path / "stgcn.npz"
+    no_weights.write_bytes((models / "stgcn.npz").read_bytes())  # without its stgcn.pt
+    for option, path, message in (("--stgcn", text, "not a koopgait model file"),
+                                  ("--stgcn", models / "koopman.npz", "expected a 'stgcn' model"),
+                                  ("--stgcn", models / "stgcn_imu.npz", "expected a 'stgcn' model"),
+                                  ("--stgcn", tmp_path / "missing.npz", "stgcn model not found"),
+                                  ("--stgcn", no_weights, "stgcn weights not found"),
+                                  ("--koopman", models / "stgcn.npz", "expected a 'koopman' model")):
+        line = _one_line_error(_cli("models", "evaluate", str(csv), option, str(path)))
+        assert message in line and path.stem in line, line
 
 
 def test_bad_inputs_give_one_line(tmp_path):
@@ -59,11 +125,14 @@ def test_bad_inputs_give_one_line(tmp_path):
     for args in (["models", "evaluate", str(bad)],
                  ["train", "koopman", "--motion", str(bad), "--out", str(tmp_path / "m")],
                  ["train", "contact", "--motion", str(bad)],
+                 ["train", "stgcn", "--motion", str(bad)],
                  ["models", "evaluate", str(_walk_csv(tmp_path / "w.csv", True)), "--koopman", str(bad)]):
-        done = _cli(*args)
-        lines = done.stderr.strip().splitlines()
-        assert done.returncode != 0 and len(lines) == 1 and lines[0].startswith("koopgait: error:"), (args, done.stderr)
+        _one_line_error(_cli(*args))
     unlabelled = _walk_csv(tmp_path / "u.csv", labelled=False)
     done = _cli("train", "koopman", "--motion", str(unlabelled), "--out", str(tmp_path / "m"))
-    assert done.returncode != 0 and "activity column" in done.stderr
+    assert "activity column" in _one_line_error(done)
     assert not (tmp_path / "m" / "koopman.npz").exists()
+    done = _cli("train", "stgcn", "--config", "configs/train/tiny.yaml", "--set", "learning.data.tests=[marathon]",
+                "--out", str(tmp_path / "m"))
+    assert "unknown simulated test 'marathon'" in _one_line_error(done)
+    assert not (tmp_path / "m").exists() or not any((tmp_path / "m").iterdir())

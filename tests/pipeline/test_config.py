@@ -22,8 +22,14 @@ def test_override_and_round_trip(tmp_path):
 
 @pytest.mark.parametrize("text, message", [
     ("simulator:\n  camera:\n    max_depth: 3\n", "unknown key simulator.camera.max_depth; valid keys here: width_px"),
-    ("simulator:\n  camera:\n    fx_px: fast\n", "simulator.camera.fx_px: expected a number, found 'fast'"),
+    ("simulator:\n  camera:\n    fx_px: fast\n", "simulator.camera.fx_px: expected a finite number, found 'fast'"),
+    ("fusion:\n  graph:\n    huber_k: .nan\n", "fusion.graph.huber_k: expected a finite number, found nan"),
+    ("fusion:\n  graph:\n    huber_k: -.inf\n", "fusion.graph.huber_k: expected a finite number, found -inf"),
+    ("perception:\n  depth:\n    voxel_size_m: " + "9" * 400 + "\n",
+     "perception.depth.voxel_size_m: expected a finite number, found <an integer of about 400 digits>"),
     ("simulator:\n  camera:\n    width_px: 84.5\n", "expected an integer"),
+    ("simulator:\n  camera:\n    width_px: " + "9" * 30 + "\n", "width_px: expected an integer (64-bit), found 9999"),
+    ("simulator:\n  camera:\n    fx_px: [" + ", ".join(["x"] * 10_000) + "]\n", "found ['x', 'x', 'x', 'x', 'x', 'x', ...]"),
     ("simulator:\n  gait:\n    speed_m_s: [1]\n", "expected 2 values, found 1"),
     ("simulator: [1, 2]\n", "simulator: expected a mapping"),
     ("- a\n- b\n", "the top level must be a mapping"),
@@ -45,6 +51,36 @@ def test_missing_file_and_bad_override(tmp_path):
         load_config(None, ["simulator.camera.fx_px"])
     with pytest.raises(ConfigError, match="unknown key simulator.camera.fxx"):
         load_config(None, ["simulator.camera.fxx=3"])
+    with pytest.raises(ConfigError, match=r"^--set: simulator.camera.fx_px=\[1: the value is not valid YAML"):
+        load_config(None, ["simulator.camera.fx_px=[1"])
+
+
+def test_a_bad_override_is_blamed_on_set_not_on_the_file(tmp_path):
+    """The file is checked alone first: an error that appears with the overrides is theirs."""
+    path = tmp_path / "good.yaml"
+    path.write_text("fusion:\n  method: ekf\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(path, ["perception.depth.nosie_model=x.yaml"])
+    assert str(info.value).startswith("--set: unknown key perception.depth.nosie_model; valid keys here:")
+    with pytest.raises(ConfigError, match=r"^--set: fusion.graph.huber_k: expected a finite number, found nan"):
+        load_config(path, ["fusion.graph.huber_k=.nan"])
+    (tmp_path / "bad.yaml").write_text("fusion:\n  methd: ekf\n")
+    with pytest.raises(ConfigError, match=f"^{tmp_path / 'bad.yaml'}: unknown key fusion.methd"):
+        load_config(tmp_path / "bad.yaml", ["fusion.method=ekf"])
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"fusion:\n  method: \xff\xfe\n", "not UTF-8 text (byte 0xff at offset 18)"),
+    (b"# comment\n" * 200_000, "2.0 MB; expected a small YAML file (at most 1 MB)"),
+    (b"simulator: 2001-13-45\n", "not valid YAML (a value that cannot be read: month must be in 1..12)"),
+    (b"[" * 10_000 + b"]" * 10_000, "not valid YAML"),
+])
+def test_unreadable_config_files_give_one_config_error(tmp_path, content, message):
+    path = tmp_path / "bad.yaml"
+    path.write_bytes(content)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(info.value).startswith(f"{path}: ") and message in str(info.value) and len(str(info.value)) < 300
 
 
 def test_config_dict_is_plain_yaml():

@@ -2,13 +2,15 @@
 
 import csv
 import io
+import re
 
 import numpy as np
 import pytest
 
 from pipeline import exports
+from pipeline.errors import RecordingError
 from pipeline.outcomes import ANGLE_NAMES
-from pipeline.recording import read_events_csv, read_motion_csv
+from pipeline.recording import JOINT_COLUMNS, read_events_csv, read_joint_sigma, read_motion_csv
 from pipeline.records import ACTIVITIES, GaitEvents
 from pipeline.skeleton import JOINTS
 
@@ -46,19 +48,40 @@ def test_joints_csv_reads_back_as_a_motion_csv(tmp_path, track):
     assert not unlabelled.has_activity
 
 
-def test_sigma_and_angle_tables(tmp_path, track):
-    t, _, _ = track
+def test_sigma_columns_and_angle_table(tmp_path, track):
+    t, joints, activity = track
     sigma = np.full((len(t), 7, 3), 0.02)
     sigma[:, 2] = [0.03, 0.04, 0.12]
-    rows = list(csv.DictReader(io.StringIO(exports.sigma_csv_bytes(t, sigma).decode())))
-    assert list(rows[0]) == ["t_s", *(f"{j}_sigma_m" for j in JOINTS)] and len(rows) == len(t)
+    path = _write(tmp_path, "joints.csv", exports.motion_csv_bytes(t, joints, activity, sigma))
+    rows = list(csv.DictReader(io.StringIO(path.read_text())))
+    assert list(rows[0]) == ["t_s", *JOINT_COLUMNS, *(f"{j}_sigma_m" for j in JOINTS), "activity"]
     assert float(rows[5]["r_knee_sigma_m"]) == pytest.approx(0.13)
     assert float(rows[5]["sternum_sigma_m"]) == pytest.approx(0.02 * np.sqrt(3))
+    back = read_joint_sigma(path)
+    assert back.shape == (len(t), 7) and back[5, 2] == pytest.approx(0.13)
+    assert np.allclose(read_motion_csv(path).joints_world_m, joints, rtol=1e-8, equal_nan=True)
+    assert read_joint_sigma(_write(tmp_path, "plain.csv", exports.motion_csv_bytes(t, joints))) is None
     angles = np.deg2rad(np.arange(len(t) * 4, dtype=float).reshape(-1, 4))
     rows = list(csv.DictReader(io.StringIO(exports.angles_csv_bytes(t, angles, ANGLE_NAMES).decode())))
     assert list(rows[0]) == ["t_s", "r_hip_flexion_deg", "r_knee_flexion_deg", "l_hip_flexion_deg",
                              "l_knee_flexion_deg"]
     assert float(rows[3]["l_hip_flexion_deg"]) == pytest.approx(14.0)
+
+
+@pytest.mark.parametrize("damage, problem", [
+    (lambda rows: [r[:-1] for r in rows], "has some sigma columns but not l_foot_sigma_m"),
+    (lambda rows: rows[:3] + [rows[3][:-1] + ["-0.1"]] + rows[4:], "row 4: l_foot_sigma_m is negative"),
+    (lambda rows: rows[:3] + [rows[3][:-1] + ["x"]] + rows[4:], "row 4: l_foot_sigma_m is 'x'; expected a number"),
+])
+def test_bad_sigma_columns(tmp_path, track, damage, problem):
+    t, joints, _ = track
+    text = exports.motion_csv_bytes(t, joints, None, np.full((len(t), 7, 3), 0.01)).decode()
+    rows = [line.split(",") for line in text.splitlines()]
+    path = tmp_path / "joints.csv"
+    path.write_text("\n".join(",".join(r) for r in damage(rows)) + "\n")
+    with pytest.raises(RecordingError, match=re.escape(problem)) as error:
+        read_motion_csv(path)
+    assert str(path) in str(error.value)
 
 
 def test_events_csv_reads_back(tmp_path, events):

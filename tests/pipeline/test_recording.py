@@ -410,6 +410,14 @@ def write_bytes(rec: Path, relpath: str, content: bytes) -> None:
     (rec / relpath).write_bytes(content)
 
 
+def damage_png(rec: Path, relpath: str, keep: int | None = None) -> None:
+    """Cut the PNG to its first `keep` bytes, or (keep None) flip a byte of its image data."""
+    data = bytearray((rec / relpath).read_bytes())
+    if keep is None:
+        data[data.index(b"IDAT") + 4] ^= 0xFF
+    (rec / relpath).write_bytes(bytes(data[:keep]))
+
+
 def write_json(rec: Path, relpath: str, data) -> None:
     (rec / relpath).write_text(json.dumps(data))
 
@@ -468,6 +476,9 @@ CASES = [
     (lambda r: cv2.imwrite(str(r / PNG), np.zeros((HEIGHT, WIDTH, 3), np.uint16)), PNG, "3 channels; expected"),
     (lambda r: write_bytes(r, PNG, b"\x89PNG\r\n\x1a\n garbage"), PNG, "unreadable or corrupt image"),
     (lambda r: write_bytes(r, PNG, b""), PNG, "empty file; expected a single-channel 16-bit depth PNG"),
+    (lambda r: damage_png(r, PNG), PNG, "unreadable or corrupt image (CRC error in chunk 'IDAT')"),
+    (lambda r: damage_png(r, PNG, keep=60), PNG, "unreadable or corrupt image (truncated inside chunk 'IDAT')"),
+    (lambda r: write_bytes(r, PNG, b"GIF89a" + bytes(50)), PNG, "unreadable or corrupt image (no PNG signature)"),
     (lambda r: cv2.imwrite(str(r / PNG), np.zeros((HEIGHT, WIDTH - 1), np.uint16)), PNG,
      "image is 15x12 px but recording.yaml depth_intrinsics say 16x12"),
     # keypoints
@@ -496,6 +507,16 @@ CASES = [
     (lambda r: edit_csv(r, I, set_cell(5, "gyro_y", "")), I, "row 5: gyro_y is empty; expected a number"),
     (lambda r: edit_csv(r, I, set_cell(5, "acc_x", "fast")), I, "row 5: acc_x is 'fast'; expected a number"),
     (lambda r: edit_csv(r, I, set_cell(7, "sensor", "r_arm")), I, "row 7: sensor 'r_arm' is not one of r_thigh"),
+    (lambda r: (edit_csv(r, I, set_cell(9, "t_s", "x")), edit_csv(r, I, set_cell(5, "acc_z", "y"))), I,
+     "row 5: acc_z is 'y'; expected a number"),
+    (lambda r: edit_csv(r, I, set_cell(5, "gyro_x", "x" * 200)), I,
+     f"row 5: gyro_x is '{'x' * 27}...{'x' * 28}'; expected a number"),
+    (lambda r: edit_csv(r, I, set_cell(6, "gyro_x", "1e200")), I,
+     "sensor r_thigh: gyro magnitude p99 inf is beyond any gyroscope's range"),
+    (lambda r: edit_csv(r, I, set_cell(6, "gyro_x", "1e309")), I, "row 6: inf in gyro_x"),
+    (lambda r: write_bytes(r, I, (r / I).read_bytes().replace(b"r_shank", b"r_sh\xe4nk", 1)), I,
+     "not a text file (not UTF-8)"),
+    (lambda r: edit_csv(r, I, set_cell(4, "acc_y", "1" * 200_000)), I, "row 4: field larger than field limit"),
     (lambda r: edit_csv(r, I, set_cell(11, "t_s", "0.001")), I,
      "row 11: t_s not increasing for sensor r_shank (0.001000 after 0.058333)"),
     (lambda r: edit_csv(r, I, copy_cell(11, "t_s", 7)), I, "row 11: duplicated t_s 0.058333 for sensor r_shank"),
@@ -555,6 +576,22 @@ def test_keypoints_csv_validation_error(rec, edit, problem):
         rio.load_recording(rec)
     assert error.value.path == rec / "keypoints.csv"
     assert problem in error.value.problem
+
+
+@pytest.mark.parametrize("chunk_rows", [1, 3, 1000])
+def test_csv_is_checked_in_chunks_as_it_streams(tmp_path, sample, monkeypatch, chunk_rows):
+    """Whatever the chunk size: the same records, and a bad cell reported at its spreadsheet row (blank
+    lines count as rows)."""
+    monkeypatch.setattr(rio, "CHUNK_ROWS", chunk_rows)
+    path = tmp_path / "imu.csv"
+    rio.write_imu_csv(path, sample.imu)
+    assert_same(rio.read_imu_csv(path), sample.imu)
+    lines = path.read_text().splitlines()
+    lines.insert(4, "")
+    lines[10] = lines[10].replace(lines[10].split(",")[2], "nan", 1)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(RecordingError, match=r"imu.csv: row 11: NaN in gyro_x; expected a finite number$"):
+        rio.read_imu_csv(path)
 
 
 def test_not_a_folder(tmp_path):

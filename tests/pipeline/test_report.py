@@ -14,7 +14,7 @@ from pipeline.config import config_hash, load_config
 from pipeline.errors import InputError
 from pipeline.evaluate import truth_at
 from pipeline.outputs import OUTPUT_FILES, write_outputs
-from pipeline.recording import load_recording, read_events_csv, read_motion_csv
+from pipeline.recording import load_recording, read_events_csv, read_joint_sigma, read_motion_csv
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.stages import save_stage
 
@@ -64,6 +64,7 @@ def test_every_output_is_written(outputs, recording):
     assert _outputs_in(out) == sorted(OUTPUT_FILES)
     joints = read_motion_csv(out / "joints.csv")
     assert joints.joints_world_m.shape == (recording.n_frames, 7, 3) and joints.has_activity
+    assert np.allclose(read_joint_sigma(out / "joints.csv"), 0.02 * np.sqrt(3))  # the init stage's sigmas
     events = read_events_csv(out / "events.csv")
     assert np.sum(events.kind == "heel_strike") >= 6
     outcomes = json.loads((out / "outcomes.json").read_text())
@@ -196,7 +197,8 @@ def test_vision_estimate_with_missing_joints(recording, tmp_path):
     save_stage(tmp_path, "graph", {"t_s": t, "joints_m": joints, "activity": np.full(len(t), -1, np.int8)},
                "test", recording.meta.id, {"method": "vision"})
     paths = write_outputs(recording, tmp_path, load_config())
-    assert [p.name for p in paths] == [n for n in OUTPUT_FILES if n != "joint_sigma.csv"]
+    assert [p.name for p in paths] == list(OUTPUT_FILES)
+    assert read_joint_sigma(tmp_path / "joints.csv") is None  # the vision method has no sigma
     outcomes = json.loads((tmp_path / "outcomes.json").read_text())
     assert outcomes["events"]["source"] == "kinematics" and outcomes["gait_speed"]["value"] > 0.3
     assert np.isnan(read_motion_csv(tmp_path / "joints.csv").joints_world_m[::7, 2]).all()

@@ -1,5 +1,7 @@
 """The stage runner on a small simulated recording: perception artifact, resume, refusals."""
 
+import logging
+import shutil
 import subprocess
 import sys
 
@@ -93,6 +95,39 @@ def test_stages_of_another_recording_are_refused(perceived, tmp_path):
         process_recording(other, tmp_path, load_config(), from_stage="init", to_stage="init")
 
 
+def test_a_refused_run_writes_nothing(recording, tmp_path):
+    """A bad recording, or a missing artifact for --from, is refused before OUT, config.yaml or run.log
+    exist; an existing OUT keeps every byte."""
+    config = load_config()
+    with pytest.raises(InputError, match="not a folder"):
+        process_recording(tmp_path / "none", tmp_path / "new" / "out", config)
+    with pytest.raises(InputError, match="no perception artifact here"):
+        process_recording(recording, tmp_path / "new" / "out", config, from_stage="init", to_stage="init")
+    assert not (tmp_path / "new").exists()
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "run.log").write_text("before\n")
+    with pytest.raises(InputError, match="no perception artifact here"):
+        process_recording(recording, old, config, from_stage="init", to_stage="init")
+    assert [p.name for p in old.iterdir()] == ["run.log"] and (old / "run.log").read_text() == "before\n"
+    (tmp_path / "file").write_text("")
+    with pytest.raises(InputError, match="exists and is not a folder"):
+        process_recording(recording, tmp_path / "file", config)
+
+
+def test_run_log_keeps_the_records_from_before_out_existed(perceived, recording, tmp_path, caplog):
+    """Records logged while the inputs were checked (before OUT was opened) reach run.log, in order."""
+    caplog.set_level(logging.INFO)
+    out = tmp_path / "again"
+    (out / "stages").mkdir(parents=True)
+    shutil.copy(perceived[0] / "stages" / "perception.npz", out / "stages" / "perception.npz")
+    process_recording(recording, out, load_config(), from_stage="init", to_stage="init")
+    lines = (out / "run.log").read_text().splitlines()
+    loaded = next(i for i, line in enumerate(lines) if f"INFO pipeline.recording: loaded {recording}" in line)
+    assert loaded < next(i for i, line in enumerate(lines) if "INFO pipeline.run: stage init:" in line)
+    assert (out / "config.yaml").is_file()
+
+
 def test_inconsistent_stage_spans_are_refused(recording, tmp_path):
     config = load_config()
     with pytest.raises(InputError, match="unknown stage 'report'"):
@@ -134,10 +169,9 @@ def test_cli_run_then_evaluate(recording, tmp_path):
 
 
 def _half_resolution_noise_file(folder):
-    """The packaged noise model is for fx = 424 px; at half resolution sigma_z doubles (c doubles)."""
-    from perception.noise import DepthNoiseModel, load_noise_model, save_noise_model
+    """The packaged noise model at half resolution (fx 212 px)."""
+    from perception.noise import load_noise_model, save_noise_model
 
-    model = load_noise_model()
     path = folder / "noise.yaml"
-    save_noise_model(DepthNoiseModel(2 * model.a_m, 2 * model.b, 2 * model.c_per_m, source="test"), path)
+    save_noise_model(load_noise_model().for_focal_length(212), path)
     return path
