@@ -140,6 +140,10 @@ def ray_depth_on_plane(plane: np.ndarray, points_m: np.ndarray) -> np.ndarray:
     return np.where(z > 0, z, np.nan)
 
 
+PLANE_DECIMALS = 9
+"""Decimals a fitted plane's coefficients are rounded to (see _refine_plane)."""
+
+
 def _refine_plane(points_m: np.ndarray, inliers: np.ndarray, threshold_m: float) -> tuple[np.ndarray, np.ndarray]:
     """Plane (4,) refitted to a RANSAC pick by iteratively reweighted least squares (Tukey weights, zero
     beyond threshold_m), and the indices of the points within threshold_m of it.
@@ -147,10 +151,13 @@ def _refine_plane(points_m: np.ndarray, inliers: np.ndarray, threshold_m: float)
     Open3D's RANSAC runs its iterations in parallel threads, so its pick varies from run to run (also
     with its seed set). The refit brings any pick near the plane to the same plane up to rounding (last
     bits); it is then run once more, from the points within threshold_m of that plane, so the plane
-    returned is a function of that discrete set alone, bit for bit the same in every run.
+    returned is a function of that discrete set alone. Its coefficients are rounded to PLANE_DECIMALS
+    (1 nm, 1e-9 of the unit normal): runs in other processes were seen to differ by ~1e-15 still, and the
+    rounding makes them bit for bit the same (unless a value lies within 1e-15 of a rounding boundary).
     """
     plane = _reweighted_fit(points_m, fit_plane(points_m[inliers]), threshold_m)
     plane = _reweighted_fit(points_m, fit_plane(points_m[_within(points_m, plane, threshold_m)]), threshold_m)
+    plane = np.round(plane, PLANE_DECIMALS) + 0.0  # + 0.0: no negative zero
     return plane, _within(points_m, plane, threshold_m)
 
 
