@@ -1,6 +1,7 @@
 """Fusion speed and accuracy on a simulated 10MWT: EKF, batch graph, fixed-lag graph (issue 5).
 
-Usage: .venv/bin/python benchmarks/bench_fusion.py [--participant N] [--repeat N] [--json FILE]
+Usage: .venv/bin/python benchmarks/bench_fusion.py [--participant N] [--repeat N] [--against KEY=VALUE ...]
+       [--json FILE]
 
 Measurements come from truth through the simulator's sensor functions, without writing files:
 keypoints (simulate_keypoints: pixel noise, misses, leg swaps, markerless hip/knee bias), joint-centre
@@ -10,6 +11,8 @@ from the true contacts. The "test prior" stands in for the Koopman prior: a righ
 map per activity fitted on the truth of three other participants' 10MWTs (fusion.prior).
 Targets (issue 5): batch >= 300 keyframes/s, fixed lag K=20 >= 60 keyframes/s, EKF >= 2000 frames/s.
 Form error: every skeleton centred on its centroid per keyframe; median / p95 / max over all joints.
+--against runs the batch graph with all factors a second time, alternating with the first, on GraphConfig
+fields set as given (e.g. earlier defaults), for a speed ratio measured in one run.
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import argparse
 import json
 import platform
 import time
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -77,6 +80,18 @@ def form_error(joints: np.ndarray, truth: np.ndarray) -> dict:
             "max_cm": round(100 * float(e.max()), 2)}
 
 
+def graph_overrides(config: GraphConfig, items: list[str]) -> GraphConfig:
+    """config with the fields KEY=VALUE set (each VALUE read as its field's type)."""
+    types = {f.name: type(getattr(config, f.name)) for f in fields(config)}
+    changes = {}
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in types:
+            raise SystemExit(f"--against: unknown GraphConfig field {key!r}")
+        changes[key] = value.lower() in ("1", "true", "yes") if types[key] is bool else types[key](value)
+    return replace(config, **changes)
+
+
 def timed(fn, repeat: int):
     times, result = [], None
     for _ in range(repeat):
@@ -90,6 +105,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--participant", type=int, default=1)
     parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--against", nargs="+", default=[], metavar="KEY=VALUE",
+                        help="GraphConfig fields of a second batch configuration to time against the default")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
 
@@ -106,6 +123,17 @@ def main() -> None:
     koopman, koopman_s, koopman_runs = timed(lambda: solve_batch(inputs, ekf, graph_config, prior=prior), args.repeat)
     lag, lag_s, lag_runs = timed(lambda: solve_fixed_lag(inputs, causal, graph_config, prior=prior,
                                                          calibration_guess=ekf), 1)
+    against = None
+    if args.against:
+        other = graph_overrides(graph_config, args.against)
+        pair = [timed(lambda c=c: solve_batch(inputs, ekf, c, prior=prior), 1) for _ in range(args.repeat)
+                for c in (graph_config, other)]
+        mine, theirs = [p[1] for p in pair[0::2]], [p[1] for p in pair[1::2]]
+        against = {"config": args.against, "keyframes_per_s": round(K / float(np.median(theirs))),
+                   "iterations": pair[1][0].iterations, "default_keyframes_per_s": round(K / float(np.median(mine))),
+                   "speed_ratio_default_over_it": round(float(np.median(theirs)) / float(np.median(mine)), 3),
+                   "form_error": form_error(pair[1][0].joints_m, truth),
+                   "form_error_beyond_7m": form_error(pair[1][0].joints_m[distance > 7.0], truth[distance > 7.0])}
 
     far = distance > 7.0
     result = {
@@ -136,6 +164,7 @@ def main() -> None:
             "graph_without_koopman": form_error(baseline.joints_m[far], truth[far]),
             "graph_with_test_prior": form_error(koopman.joints_m[far], truth[far]),
         },
+        "against": against,
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, python {platform.python_version()}",
     }
     print(json.dumps(result, indent=2))

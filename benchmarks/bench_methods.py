@@ -1,8 +1,11 @@
-"""The four methods of the paper's comparison on one simulated recording, from one perception artifact.
+"""The four methods of the paper's comparison on simulated recordings, each from one perception artifact.
 
-Usage: .venv/bin/python benchmarks/bench_methods.py [--test 10mwt] [--participant 1] [--seed 0] [--imus ...]
-       [--json FILE]
-Prints form error (median/p95/max), sudden jumps, and per distance bin the centroid depth RMSE and jitter.
+Usage: .venv/bin/python benchmarks/bench_methods.py [--tests 10mwt] [--participants 1] [--seed 0] [--imus ...]
+       [--keep DIR] [--json FILE]
+Prints per recording and method, then per test and method pooled over the participants (pipeline.evaluate,
+as `koopgait evaluate` scores; vision is scored on the keyframes where it has all 7 joints): form error
+(median/p95/max), sudden jumps, and per distance bin the centroid depth RMSE and jitter. With --keep the
+recordings go to DIR/{test}-p{participant}/clean (the layout of bench_faults.py and bench_sensors.py).
 """
 
 from __future__ import annotations
@@ -15,10 +18,10 @@ import time
 from pathlib import Path
 
 from pipeline.config import load_config
-from pipeline.evaluate import evaluate_estimate
+from pipeline.evaluate import samples, scores
 from pipeline.run import process_recording
-from pipeline.sources import open_recording
 from pipeline.simulator.recorder import simulate_recording
+from pipeline.sources import open_recording
 from pipeline.stages import load_stage
 
 METHODS = ("vision", "ekf", "baseline", "koopman")
@@ -26,41 +29,55 @@ METHODS = ("vision", "ekf", "baseline", "koopman")
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--test", default="10mwt")
-    parser.add_argument("--participant", type=int, default=1)
+    parser.add_argument("--tests", nargs="+", default=["10mwt"])
+    parser.add_argument("--participants", nargs="+", type=int, default=[1])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--imus", default="r_thigh,r_shank,l_thigh,l_shank", help="comma-separated, or 'none'")
+    parser.add_argument("--keep", type=Path, help="keep recordings and outputs here (reused by a rerun)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
     imus = [] if args.imus == "none" else args.imus.split(",")
-    results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        rec = Path(tmp) / "rec"
-        simulate_recording(rec, args.test, args.participant, args.seed, load_config().simulator)
-        recording = open_recording(rec)
-        base = Path(tmp) / "base"
-        process_recording(rec, base, load_config(), to_stage="perception")
-        for method in METHODS:
-            out = Path(tmp) / method
-            (out / "stages").mkdir(parents=True)
-            shutil.copy(base / "stages" / "perception.npz", out / "stages" / "perception.npz")
-            config = load_config(None, [f"fusion.method={method}", f"fusion.imus=[{', '.join(imus)}]"])
-            start = time.perf_counter()
-            process_recording(rec, out, config, from_stage="init", to_stage="graph")
-            graph = load_stage(out, "graph")
-            scores = evaluate_estimate(graph.arrays["t_s"], graph.arrays["joints_m"], recording.truth.joints,
-                                       recording.meta.camera_pose)
-            scores["seconds_init_graph"] = time.perf_counter() - start
-            results[method] = scores
-    print(f"{args.test} participant {args.participant} seed {args.seed}, IMUs: {args.imus}")
-    for method, s in results.items():
-        f = s["form_error_m"]
-        bins = "  ".join(f"{name}: rmse {100 * b['depth_rmse_m']:.1f} jitter {100 * b['jitter_p95_m']:.1f} cm"
-                         for name, b in s["bins"].items() if b["depth_rmse_m"] is not None)
-        print(f"{method:<9} form {100 * f['median']:.1f} / {100 * f['p95']:.1f} / {100 * f['max']:.1f} cm, "
-              f"jumps {s['jumps']}, {s['seconds_init_graph']:.1f} s | {bins}")
+        work = args.keep or Path(tmp)
+        results, pooled = {}, {}
+        for test in args.tests:
+            for participant in args.participants:
+                name = f"{test}-p{participant}"
+                rec = work / name / "clean"
+                if not (rec / "recording.yaml").is_file():
+                    simulate_recording(rec, test, participant, args.seed, load_config().simulator)
+                recording = open_recording(rec)
+                base = work / name / "methods-perception"
+                if not (base / "stages" / "perception.npz").is_file():
+                    process_recording(rec, base, load_config(), to_stage="perception")
+                for method in METHODS:
+                    out = work / name / f"methods-{method}"
+                    (out / "stages").mkdir(parents=True, exist_ok=True)
+                    shutil.copy(base / "stages" / "perception.npz", out / "stages" / "perception.npz")
+                    config = load_config(None, [f"fusion.method={method}", f"fusion.imus=[{', '.join(imus)}]"])
+                    start = time.perf_counter()
+                    process_recording(rec, out, config, from_stage="init", to_stage="graph")
+                    graph = load_stage(out, "graph")
+                    sample = samples(graph.arrays["t_s"], graph.arrays["joints_m"], recording.truth.joints,
+                                     recording.meta.camera_pose)
+                    pooled.setdefault(f"{test} {method}", []).append(sample)
+                    results[f"{name} {method}"] = scores([sample]) | {"seconds_init_graph": time.perf_counter() - start}
+                    print(_line(f"{name} {method}", results[f"{name} {method}"]), flush=True)
+    summary = {key: scores(group) for key, group in pooled.items()}
+    print(f"\npooled over participants {args.participants}, seed {args.seed}, IMUs: {args.imus}")
+    for key, s in summary.items():
+        print(_line(key, s))
     if args.json:
-        args.json.write_text(json.dumps(results, indent=2))
+        args.json.write_text(json.dumps({"runs": results, "summary": summary}, indent=2))
+
+
+def _line(label: str, s: dict) -> str:
+    f = s["form_error_m"]
+    bins = "  ".join(f"{name}: rmse {100 * b['depth_rmse_m']:.1f} jitter {100 * b['jitter_p95_m']:.1f} cm"
+                     for name, b in s["bins"].items() if b["depth_rmse_m"] is not None)
+    seconds = f", {s['seconds_init_graph']:.1f} s" if "seconds_init_graph" in s else ""
+    return (f"{label:<20} form {100 * f['median']:.1f} / {100 * f['p95']:.1f} / {100 * f['max']:.1f} cm, "
+            f"jumps {s['jumps']}{seconds} | {bins}")
 
 
 if __name__ == "__main__":

@@ -30,7 +30,7 @@ import contextlib
 import ctypes
 import logging
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import NamedTuple
 
 import gtsam
@@ -579,6 +579,9 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
         smoother = gtsam.IncrementalFixedLagSmoother(float(window - 1), params)
         camera = fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m)
         koopman = config.use_koopman and prior is not None
+        # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
+        # towards the camera is barely observed, and an undamped step along it runs away).
+        anchor_config = replace(config, rotation_anchor_tilt_sigma_rad=config.rotation_anchor_sigma_rad)
         activity = np.full(K, -1)
         root_out = np.empty((K, 3))
         R_out = np.empty((K, N_LINKS, 3, 3))
@@ -586,7 +589,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
         for k in range(K):
             t = time.perf_counter()
             factors = keyframe_factors(inputs, k, config, imus, camera)
-            factors += prior_factors(root0, R0, L0, [k], k == 0, config)
+            factors += prior_factors(root0, R0, L0, [k], k == 0, anchor_config)
             new_values = gtsam.Values()
             if estimate is not None and k > 0:
                 # Start keyframe k from the guess, moved by how far the estimate of k - 1 is from its guess.

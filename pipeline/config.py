@@ -495,7 +495,7 @@ class GraphConfig:
     rotation_anchor_tilt_sigma_rad: float = 10.0
     """The same anchor's sigma for the tilt of each link's direction, which the camera sees: the EKF's tilts
     are poor where depth is missing (tens of degrees past 12 m), and a tighter anchor holds the far skeleton
-    to them."""
+    to them. Batch only: the fixed-lag smoother (no damping) anchors the tilts with rotation_anchor_sigma_rad."""
     max_iterations: int = 20
     """Levenberg-Marquardt outer iterations (batch), or iSAM2 updates per new keyframe (fixed lag)."""
     relative_tolerance: float = 1.0e-3
