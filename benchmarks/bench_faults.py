@@ -29,12 +29,12 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from _cache import graph_samples, simulated
 
 from pipeline.config import load_config
-from pipeline.evaluate import samples, scores
+from pipeline.evaluate import scores
 from pipeline.faults import FAULT_FILE, FAULTS, inject_fault
 from pipeline.recording import load_recording
-from pipeline.simulator.recorder import simulate_recording
 from pipeline.stages import load_stage
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,8 +81,7 @@ def run_pipeline(recording: Path, out: Path, noise: Path | None, method: str) ->
         row["error"] = (done.stderr.strip().splitlines() or ["(no message)"])[-1]
         return row
     graph = load_stage(out, "graph")
-    truth = load_recording(recording)
-    sample = samples(graph.arrays["t_s"], graph.arrays["joints_m"], truth.truth.joints, truth.meta.camera_pose)
+    sample = graph_samples(graph, load_recording(recording))
     score = scores([sample])
     row["form_median_cm"] = round(100 * score["form_error_m"]["median"], 2)
     row["form_p95_cm"] = round(100 * score["form_error_m"]["p95"], 2)
@@ -128,9 +127,7 @@ def main() -> None:
     for test in args.tests:
         for participant in args.participants:
             name = f"{test}-p{participant}"
-            clean = work / name / "clean"
-            if not (clean / "recording.yaml").is_file():
-                simulate_recording(clean, test, participant, args.seed, sim_config)
+            clean = simulated(work, test, participant, args.seed, sim_config)
             base = run_pipeline(clean, work / name / "out-clean", noise, args.method)
             rows.append({"recording": name, "fault": "clean", **base})
             print(_line(rows[-1], base), flush=True)

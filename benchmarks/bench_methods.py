@@ -5,24 +5,20 @@ Usage: .venv/bin/python benchmarks/bench_methods.py [--tests 10mwt] [--participa
 Prints per recording and method, then per test and method pooled over the participants (pipeline.evaluate,
 as `koopgait evaluate` scores; vision is scored on the keyframes where it has all 7 joints): form error
 (median/p95/max), sudden jumps, and per distance bin the centroid depth RMSE and jitter. With --keep the
-recordings go to DIR/{test}-p{participant}/clean (the layout of bench_faults.py and bench_sensors.py).
+recordings go to DIR/{test}-p{participant}/clean (benchmarks/_cache.py, the layout of bench_sensors.py).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import tempfile
-import time
 from pathlib import Path
 
-from pipeline.config import load_config
-from pipeline.evaluate import samples, scores
-from pipeline.run import process_recording
-from pipeline.simulator.recorder import simulate_recording
+from _cache import cached_perception, fuse, graph_samples
+
+from pipeline.evaluate import scores
 from pipeline.sources import open_recording
-from pipeline.stages import load_stage
 
 METHODS = ("vision", "ekf", "baseline", "koopman")
 
@@ -43,25 +39,14 @@ def main() -> None:
         for test in args.tests:
             for participant in args.participants:
                 name = f"{test}-p{participant}"
-                rec = work / name / "clean"
-                if not (rec / "recording.yaml").is_file():
-                    simulate_recording(rec, test, participant, args.seed, load_config().simulator)
+                rec, base = cached_perception(work, test, participant, args.seed)
                 recording = open_recording(rec)
-                base = work / name / "methods-perception"
-                if not (base / "stages" / "perception.npz").is_file():
-                    process_recording(rec, base, load_config(), to_stage="perception")
                 for method in METHODS:
-                    out = work / name / f"methods-{method}"
-                    (out / "stages").mkdir(parents=True, exist_ok=True)
-                    shutil.copy(base / "stages" / "perception.npz", out / "stages" / "perception.npz")
-                    config = load_config(None, [f"fusion.method={method}", f"fusion.imus=[{', '.join(imus)}]"])
-                    start = time.perf_counter()
-                    process_recording(rec, out, config, from_stage="init", to_stage="graph")
-                    graph = load_stage(out, "graph")
-                    sample = samples(graph.arrays["t_s"], graph.arrays["joints_m"], recording.truth.joints,
-                                     recording.meta.camera_pose)
+                    graph, seconds = fuse(rec, base, work / name / f"methods-{method}",
+                                          [f"fusion.method={method}", f"fusion.imus=[{', '.join(imus)}]"])
+                    sample = graph_samples(graph, recording)
                     pooled.setdefault(f"{test} {method}", []).append(sample)
-                    results[f"{name} {method}"] = scores([sample]) | {"seconds_init_graph": time.perf_counter() - start}
+                    results[f"{name} {method}"] = scores([sample]) | {"seconds_init_graph": seconds}
                     print(_line(f"{name} {method}", results[f"{name} {method}"]), flush=True)
     summary = {key: scores(group) for key, group in pooled.items()}
     print(f"\npooled over participants {args.participants}, seed {args.seed}, IMUs: {args.imus}")

@@ -7,8 +7,8 @@ Prints, per test and IMU set, pooled over the participants (pipeline.evaluate.sc
 evaluate` scores): the skeleton form error median / p95 / max and the centroid depth RMSE per distance bin,
 and the init + graph wall time. The IMUs are chosen with `fusion.imus` (`koopgait run --imus`); with fewer
 than four the graph also has no contact factors, because the contact classifier reads all four.
-Recordings are simulated at full resolution into DIR/{test}-p{participant}/clean (the layout of
-bench_faults.py, so one --keep folder serves both).
+Recordings are simulated at full resolution into DIR/{test}-p{participant}/clean (benchmarks/_cache.py: one
+--keep folder serves bench_methods.py, and bench_faults.py --resolution full).
 """
 
 from __future__ import annotations
@@ -16,18 +16,14 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import shutil
 import tempfile
-import time
 from pathlib import Path
 
-from pipeline.config import load_config
-from pipeline.evaluate import samples, scores
+from _cache import cached_perception, fuse, graph_samples
+
+from pipeline.evaluate import scores
 from pipeline.records import IMU_SENSORS
-from pipeline.run import process_recording
-from pipeline.simulator.recorder import simulate_recording
 from pipeline.sources import open_recording
-from pipeline.stages import load_stage
 
 IMU_SETS = {"4": IMU_SENSORS, "2 (shanks)": ("r_shank", "l_shank"), "0": ()}
 
@@ -47,24 +43,12 @@ def main() -> None:
     for test in args.tests:
         for participant in args.participants:
             name = f"{test}-p{participant}"
-            clean = work / name / "clean"
-            if not (clean / "recording.yaml").is_file():
-                simulate_recording(clean, test, participant, args.seed, load_config().simulator)
+            clean, base = cached_perception(work, test, participant, args.seed)
             recording = open_recording(clean)
-            base = work / name / "sensors-perception"
-            if not (base / "stages" / "perception.npz").is_file():
-                process_recording(clean, base, load_config(), to_stage="perception")
             for label, sensors in IMU_SETS.items():
-                out = work / name / f"sensors-{label.split()[0]}"
-                (out / "stages").mkdir(parents=True, exist_ok=True)
-                shutil.copy(base / "stages" / "perception.npz", out / "stages" / "perception.npz")
-                config = load_config(None, [f"fusion.method={args.method}", f"fusion.imus=[{', '.join(sensors)}]"])
-                start = time.perf_counter()
-                process_recording(clean, out, config, from_stage="init", to_stage="graph")
-                wall = time.perf_counter() - start
-                graph = load_stage(out, "graph")
-                sample = samples(graph.arrays["t_s"], graph.arrays["joints_m"], recording.truth.joints,
-                                 recording.meta.camera_pose)
+                graph, wall = fuse(clean, base, work / name / f"sensors-{label.split()[0]}",
+                                   [f"fusion.method={args.method}", f"fusion.imus=[{', '.join(sensors)}]"])
+                sample = graph_samples(graph, recording)
                 pooled.setdefault((test, label), []).append(sample)
                 mine = scores([sample])
                 runs.append({"recording": name, "imus": label, "wall_s": round(wall, 1), **mine})

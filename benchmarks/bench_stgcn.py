@@ -2,7 +2,8 @@
 IMU-only baseline, the confusion matrices, inference and training time.
 
 Usage: .venv/bin/python benchmarks/bench_stgcn.py [--config configs/train/default.yaml] [--skip-random]
-       [--skip-imu] [--random-test 20000] [--json FILE]
+       [--skip-imu] [--random-test 20000] [--shipped] [--json FILE]
+       --shipped: score the shipped learning/models/stgcn.npz (steps 2 and 5 only, no training).
 
 1. Trains the skeleton ST-GCN with the config (timed, as `train_stgcn` records it) and says whether the
    result is byte-identical to the shipped learning/models/stgcn.npz + .pt.
@@ -138,18 +139,9 @@ def _inference_time(model: ActivityClassifierModel, sequence: KeyframeSequence, 
     return times
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
-    parser.add_argument("--skip-random", action="store_true", help="skip the paper's random split (a second training)")
-    parser.add_argument("--skip-imu", action="store_true", help="skip the IMU-only baseline")
-    parser.add_argument("--random-test", type=int, default=20000, help="random-split test samples scored at most")
-    parser.add_argument("--threads", type=int, help="torch threads of the inference timing")
-    parser.add_argument("--json", type=Path)
-    args = parser.parse_args()
-    config = load_config(args.config)
+def _train(config, skip_imu: bool):
+    """Train the skeleton ST-GCN (and the IMU-only baseline, scored); whether it reproduces the shipped bytes."""
     c = config.learning.stgcn
-
     with tempfile.TemporaryDirectory() as tmp:
         run = train_model("stgcn", config, Path(tmp) / "stgcn.npz")
         shipped = STGCN_MODEL.with_suffix(".pt")
@@ -157,13 +149,34 @@ def main() -> None:
                       and shipped.read_bytes() == run.path.with_suffix(".pt").read_bytes())
         model = ActivityClassifierModel.load(run.path)
         imu = None
-        if not args.skip_imu:
+        if not skip_imu:
             imu_run = train_model("stgcn-imu", config, Path(tmp) / "stgcn_imu.npz")
             start = time.perf_counter()
             with torch_threads(c.threads):
                 imu_report = evaluate_imu_baseline(imu_run.path, imu_cases(config, held_out=True))
             imu = {"training_s": round(imu_run.seconds, 1), "evaluation_s": round(time.perf_counter() - start, 1),
                    **_report(imu_report)}
+    return run, reproduced, model, imu
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", type=Path, default=DEFAULT_CONFIG)
+    parser.add_argument("--skip-random", action="store_true", help="skip the paper's random split (a second training)")
+    parser.add_argument("--skip-imu", action="store_true", help="skip the IMU-only baseline")
+    parser.add_argument("--random-test", type=int, default=20000, help="random-split test samples scored at most")
+    parser.add_argument("--threads", type=int, help="torch threads of the inference timing")
+    parser.add_argument("--shipped", action="store_true",
+                        help="score the shipped model: no training, no random split, no IMU baseline")
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    config = load_config(args.config)
+    c = config.learning.stgcn
+    run = reproduced = imu = None
+    if args.shipped:
+        model, args.skip_random = ActivityClassifierModel.load(STGCN_MODEL), True
+    else:
+        run, reproduced, model, imu = _train(config, args.skip_imu)
 
     held = tuple(simulated_keyframes(config, held_out=True))
     start = time.perf_counter()
@@ -181,11 +194,12 @@ def main() -> None:
         "config": str(args.config),
         "train_participants": list(config.learning.data.train_participants),
         "held_out_participants": list(config.learning.data.held_out_participants),
-        "training_windows": run.counts["windows"],
-        "samples_drawn": run.counts["samples_drawn"],
-        "training_s": round(run.seconds, 1),
+        "model": str(STGCN_MODEL) if run is None else "trained by this run",
+        "training_windows": None if run is None else run.counts["windows"],
+        "samples_drawn": None if run is None else run.counts["samples_drawn"],
+        "training_s": None if run is None else round(run.seconds, 1),
         "training_threads": c.threads,
-        "shipped_artifact_reproduced": bool(reproduced),
+        "shipped_artifact_reproduced": None if run is None else bool(reproduced),
         "participant_split": {**_report(report),
                               "errors_by_keyframes_from_a_label_change": _lag_histogram(held, predicted),
                               "onset_frames_within_1mm_of_rest": onset,

@@ -93,6 +93,12 @@ perception:
     - 0.075
     - 0.04
     offset_sigma_m: 0.015
+    leg_overlap_m: 0.1
+    leg_separation_m: 0.17
+    leg_separation_sigma_m: 0.04
+    leg_order_sigmas: 2.0
+    leg_order_window_s: 1.5
+    leg_order_agreement: 0.5
     noise_correlation_px: 1.5
     min_keypoint_confidence: 0.0
     plausible_depth_m:

@@ -188,13 +188,39 @@ class KoopmanPrior:
 
     def jacobian(self, x: np.ndarray, activity: int | str) -> np.ndarray:
         """d xhat_{k+1} / d x_k (21, 21) at one skeleton (7, 3), joint-major order (x.reshape(21))."""
-        x = np.asarray(x, dtype=float).reshape(N_JOINTS, 3)
-        xbar = self.normalisation.forward(x).T  # (3, 7)
-        J = self._rows(activity) @ observables_jacobian(xbar)  # (3, 7, 7): d xbar_{k+1,i} / d xbar_{k,i}
+        return self._jacobians(np.asarray(x, dtype=float).reshape(1, N_JOINTS, 3), activity)[0]
+
+    def _jacobians(self, x: np.ndarray, activity: int | str) -> np.ndarray:
+        """d xhat_{k+1} / d x_k (P, 21, 21) at skeletons x (P, 7, 3), all with `activity`."""
+        xbar = np.swapaxes(self.normalisation.forward(x), -1, -2)  # (P, 3, 7)
+        rows = self._rows(activity)
+        # K^[7] dPsi/dxbar with dPsi/dxbar = [I; diag(-pi sin(pi C xbar)) C] (observables_jacobian), C = FREQUENCIES
+        sines = -np.pi * np.sin(np.pi * (xbar @ FREQUENCIES.T))  # (P, 3, 128)
+        J = rows[:, :N_JOINTS] + (rows[:, N_JOINTS:] * sines[..., None, :]) @ FREQUENCIES  # (P, 3, 7, 7)
         ones_e3 = np.zeros((N_JOINTS, N_JOINTS))
         ones_e3[:, CENTRE_JOINT] = 1.0  # 1 e_3^T: every joint moves with the centring foot
-        D = J @ (np.eye(N_JOINTS) - ones_e3) + ones_e3  # (3, 7, 7)
-        return np.einsum("ijm,ik->jimk", D, np.eye(3)).reshape(3 * N_JOINTS, 3 * N_JOINTS)
+        D = J @ (np.eye(N_JOINTS) - ones_e3) + ones_e3  # (P, 3, 7, 7): d xbar_{k+1,i} / d x_{k,i}
+        out = np.zeros((len(x), N_JOINTS, 3, N_JOINTS, 3))
+        for i in range(3):  # coordinates are decoupled: one 7 x 7 block per coordinate
+            out[:, :, i, :, i] = D[:, i]
+        return out.reshape(len(x), 3 * N_JOINTS, 3 * N_JOINTS)
+
+    def predict_many(self, x: np.ndarray, activity: np.ndarray) -> np.ndarray:
+        """predict for skeletons x (P, 7, 3), each with its own activity code (P,): one pass per activity."""
+        return self._per_activity(self.predict, x, activity, (N_JOINTS, 3))
+
+    def jacobian_many(self, x: np.ndarray, activity: np.ndarray) -> np.ndarray:
+        """jacobian (P, 21, 21) for skeletons x (P, 7, 3), each with its own activity code (P,)."""
+        return self._per_activity(self._jacobians, x, activity, (3 * N_JOINTS, 3 * N_JOINTS))
+
+    @staticmethod
+    def _per_activity(function, x: np.ndarray, activity: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+        x, activity = np.asarray(x, dtype=float), np.asarray(activity)
+        out = np.empty((len(x),) + shape)
+        for code in np.unique(activity):
+            rows = activity == code
+            out[rows] = function(x[rows], int(code))
+        return out
 
     def save(self, path: str | Path) -> Path:
         """Write the .npz artifact (deterministic bytes)."""

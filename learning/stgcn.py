@@ -85,6 +85,8 @@ IMU_EDGES = ((0, 1), (2, 3), (0, 2))
 IMU_DISTANCE = (1, 2, 1, 2)
 """Hop distance of each IMU to the pelvis (the IMU graph's centre)."""
 _INFERENCE_BATCH = 2048
+RUN_TOLERANCE = 1e-5
+"""Windows within this (metres, rad/s) of runs of keyframes are classified as runs (predict_keyframes)."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -304,6 +306,7 @@ def _network_class():
             self.spatial_norm = nn.BatchNorm2d(out_channels)
             self.temporal = nn.Conv2d(out_channels, out_channels, kernel_size=(1, kernel))
             self.temporal_norm = nn.BatchNorm2d(out_channels)
+            self.kernel = kernel
 
         def forward(self, x: "torch.Tensor", adjacency: "torch.Tensor") -> "torch.Tensor":
             b, _, n, t = x.shape
@@ -329,6 +332,16 @@ def _network_class():
             for layer in self.layers:
                 x = layer(x, self.adjacency)
             return self.classifier(x.mean(dim=(2, 3)))
+
+        def sliding(self, x: "torch.Tensor", window: int) -> "torch.Tensor":
+            """forward of every `window` consecutive keyframes of one long input (1, C, N, T) in one pass:
+            logits (T - window + 1, 5). Each layer works per keyframe or over unpadded keyframe runs, so
+            the windows share their keyframes' work; the same function as forward on each window."""
+            for layer in self.layers:
+                x = layer(x, self.adjacency)
+            remaining = window - sum(layer.kernel - 1 for layer in self.layers)  # keyframes left of a window
+            features = torch.nn.functional.avg_pool1d(x.mean(dim=2), remaining, stride=1)  # (1, C, positions)
+            return self.classifier(features[0].T)
 
     return StgcnNetwork
 
@@ -374,6 +387,22 @@ def predict_logits(network: "torch.nn.Module", inputs: np.ndarray, batch: int = 
     with torch.inference_mode():
         for start in range(0, len(inputs), batch):
             out.append(network(torch.from_numpy(inputs[start:start + batch])).numpy())
+    return np.concatenate(out) if out else np.zeros((0, N_CLASSES), np.float32)
+
+
+def sliding_logits(network: "torch.nn.Module", inputs: np.ndarray, window: int,
+                   batch: int = _INFERENCE_BATCH) -> np.ndarray:
+    """Logits (T - window + 1, 5) of every `window` consecutive keyframes of one input (1, C, N, T), in
+    chunks of `batch` windows (network.sliding)."""
+    import torch
+
+    network.eval()
+    out = []
+    positions = inputs.shape[-1] - window + 1
+    with torch.inference_mode():
+        for start in range(0, positions, batch):
+            chunk = np.ascontiguousarray(inputs[..., start:min(start + batch, positions) + window - 1])
+            out.append(network.sliding(torch.from_numpy(chunk), window).numpy())
     return np.concatenate(out) if out else np.zeros((0, N_CLASSES), np.float32)
 
 
@@ -531,6 +560,23 @@ class _StgcnModel:
             windows = rotate_vertical(np.asarray(windows, dtype=np.float32), angles_rad)
         return predict_logits(self.network, to_network_input(windows, self.normalisation)).argmax(axis=1)
 
+    def predict_keyframes(self, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """Codes (K,) of the window ending at every keyframe of unscaled values (K, N, C) at t_s (K,).
+
+        Where the keyframes keep the model's clock, the windows (keyframe_windows) are runs of keyframes
+        (the first repeated before the start), within RUN_TOLERANCE of microsecond timestamp rounding:
+        the network then runs once over the whole sequence (sliding_logits), a third of the work of
+        window by window on the shipped model. Otherwise (dropped frames, another rate) window by window.
+        """
+        length = self.spec.window
+        windows = keyframe_windows(values, t_s, self.rate_hz, length)
+        padded = np.concatenate([np.repeat(values[:1], length - 1, axis=0), values])
+        runs = np.lib.stride_tricks.sliding_window_view(padded, length, axis=0)  # (K, N, C, length)
+        if len(values) and np.allclose(runs.transpose(0, 3, 1, 2), windows, rtol=0.0, atol=RUN_TOLERANCE):
+            inputs = to_network_input(padded[None], self.normalisation)
+            return sliding_logits(self.network, inputs, length).argmax(axis=1)
+        return self.predict_windows(windows)
+
     def save(self, path: str | Path) -> Path:
         """Write NAME.npz (header, partitions, c_min, c_max) and NAME.pt (the state_dict)."""
         arrays = {"partitions": self.spec.partitions, "c_min": np.float64(self.normalisation.c_min),
@@ -576,36 +622,22 @@ class _StgcnModel:
 class ActivityClassifierModel(_StgcnModel):
     """The skeleton ST-GCN behind the ActivityClassifier protocol (fusion.prior, learning.koopman)."""
 
-    def windows(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray | None:
-        """Centred windows (K, 13, 7, 3) ending at every keyframe, or None when a joint is never seen."""
-        joints = np.asarray(joints, dtype=float)
-        if joints.ndim != 3 or joints.shape[1:] != (N_JOINTS, 3):
-            raise ValueError(f"classify: joints must be (K, {N_JOINTS}, 3), found {joints.shape}")
-        filled, seen = fill_missing(joints)
-        if not seen.all():
-            return None
-        return keyframe_windows(centred_frames(filled).astype(np.float32), t_s, self.rate_hz, self.spec.window)
-
-    def logits(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-        """(K, 5) class scores; rows NaN where no joint of that kind was ever seen."""
-        windows = self.windows(joints, t_s)
-        if windows is None:
-            return np.full((len(joints), N_CLASSES), np.nan, np.float32)
-        return predict_logits(self.network, to_network_input(windows, self.normalisation))
-
     def classify(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-        """(K,) int activity codes for joints (K, 7, 3) at t_s (K,), one window per keyframe, all in one pass.
+        """(K,) int activity codes for joints (K, 7, 3) at t_s (K,), one window per keyframe (predict_keyframes).
 
         Online: code k depends on keyframes 0..k only. Missing joints hold their last value (the first
         value before it is seen); if a joint is never seen, every code is -1 (unknown).
         """
+        joints = np.asarray(joints, dtype=float)
+        if joints.ndim != 3 or joints.shape[1:] != (N_JOINTS, 3):
+            raise ValueError(f"classify: joints must be (K, {N_JOINTS}, 3), found {joints.shape}")
         if len(joints) == 0:
             return np.zeros(0, np.int64)
-        windows = self.windows(joints, t_s)
-        if windows is None:
+        filled, seen = fill_missing(joints)
+        if not seen.all():
             log.warning("stgcn: a joint is missing in every keyframe; activities unknown")
             return np.full(len(joints), -1, np.int64)
-        return self.predict_windows(windows)
+        return self.predict_keyframes(centred_frames(filled).astype(np.float32), t_s)
 
 
 class ImuActivityModel(_StgcnModel):
@@ -621,7 +653,7 @@ class ImuActivityModel(_StgcnModel):
     def classify(self, streams: Sequence[ImuStream], t_s: np.ndarray, clock_offset_s: float = 0.0) -> np.ndarray:
         """(K,) int activity codes at keyframe times t_s (K,) (camera clock) from the IMU streams."""
         rates = imu_rates(streams, t_s, clock_offset_s, self.rate_hz).astype(np.float32)
-        return self.predict_windows(keyframe_windows(rates, t_s, self.rate_hz, self.spec.window))
+        return self.predict_keyframes(rates, t_s)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -6,7 +6,9 @@ removed (the floor plane is fitted once per recording) -> statistical outlier re
 downsampling -> for each keypoint, the points projecting within a radius of it: the median of their
 nearest substantial depth cluster is the depth of the body surface; the joint centre lies
 `surface_offset_m` behind it. The sigma combines the noise model, the cluster's spread, the number of independent noise
-samples in the window, and the uncertainty of the offset.
+samples in the window, and the uncertainty of the offset. Over the recording, a joint whose window
+holds only the other leg's surface (a side view) is put behind that leg, or made invalid
+(`hidden_leg_joints`).
 
 Depth is z along the optical axis of the depth camera (x right, y down, z forward), metres. Planes are
 (n_x, n_y, n_z, d) with n . p + d = 0, unit n, oriented so that the camera (p = 0) is on the positive
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+from contextlib import closing
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -27,7 +30,7 @@ import numpy as np
 from pipeline.config import DepthStageConfig
 from pipeline.errors import InputError, RecordingError
 from pipeline.records import CameraIntrinsics, Keypoints2D, Recording, _Frozen
-from pipeline.skeleton import N_JOINTS
+from pipeline.skeleton import N_JOINTS, SIDES
 from perception.noise import DepthNoiseModel, load_noise_model
 
 log = logging.getLogger(__name__)
@@ -58,7 +61,8 @@ class JointDepth(_Frozen):
     t_s: np.ndarray
     """(F,) camera frame times."""
     depth_m: np.ndarray
-    """(F, 7) depth of the joint centre along the optical axis (surface + offset); NaN where invalid."""
+    """(F, 7) depth of the joint centre along the optical axis (surface + offset; a joint the other leg
+    hides lies behind that leg's: hidden_leg_joints); NaN where invalid."""
     surface_depth_m: np.ndarray
     """(F, 7) depth of the body surface the camera sees at the keypoint; NaN where invalid."""
     sigma_m: np.ndarray
@@ -127,7 +131,8 @@ def fit_plane(points_m: np.ndarray, weights: np.ndarray | None = None) -> np.nda
     p = np.asarray(points_m, dtype=float)
     w = np.ones(len(p)) if weights is None else np.asarray(weights, dtype=float)
     centre = (w @ p) / w.sum()
-    normal = np.linalg.eigh(((p - centre) * w[:, None]).T @ (p - centre))[1][:, 0]
+    offset = p - centre
+    normal = np.linalg.eigh((offset * w[:, None]).T @ offset)[1][:, 0]
     d = -float(normal @ centre)
     return np.append(normal, d) * (1.0 if d >= 0 else -1.0)
 
@@ -155,6 +160,7 @@ def _refine_plane(points_m: np.ndarray, inliers: np.ndarray, threshold_m: float)
     (1 nm, 1e-9 of the unit normal): runs in other processes were seen to differ by ~1e-15 still, and the
     rounding makes them bit for bit the same (unless a value lies within 1e-15 of a rounding boundary).
     """
+    points_m = np.asarray(points_m, dtype=float)  # once, not in every refit (exact: float32 -> float64)
     plane = _reweighted_fit(points_m, fit_plane(points_m[inliers]), threshold_m)
     plane = _reweighted_fit(points_m, fit_plane(points_m[_within(points_m, plane, threshold_m)]), threshold_m)
     plane = np.round(plane, PLANE_DECIMALS) + 0.0  # + 0.0: no negative zero
@@ -410,6 +416,69 @@ def sample_joint_depth(points_m: np.ndarray, uv_px: np.ndarray, ok: np.ndarray, 
     return out
 
 
+LEG_PAIRS = tuple(zip(SIDES["r"], SIDES["l"]))
+"""(right, left) joint indices of the hips, knees and ankles."""
+
+
+def hidden_leg_joints(frames: FrameJointDepth, t_s: np.ndarray, uv_px: np.ndarray, fx_px: float,
+                      config: DepthStageConfig) -> FrameJointDepth:
+    """Joint depths (arrays (F, 7), as stacked from sample_joint_depth) with the joints the other leg hides
+    moved behind it, or made invalid; t_s (F,) frame times, uv_px (F, 7, 2) the keypoints sampled at.
+
+    Seen from the side, a left/right pair's keypoints lie on one spot of the image and both windows find
+    the nearer leg's surface (leg_overlap_m): one of the two is the nearer leg's joint, the other lies
+    sqrt(s^2 - d^2) behind it (s = leg_separation_m, d their distance across the ray). Which leg is
+    nearer comes from the pairs seen apart within leg_order_window_s (their depths tell, the same leg
+    staying nearer until the person turns); the hidden joint's depth is then the nearer one's plus that
+    distance, sigma leg_separation_sigma_m added. With no such pair, neither joint's depth is kept. Left
+    as measured: pairs whose depth sigma cannot tell the legs apart (above s / leg_order_sigmas), and
+    frames where the pairs seen apart disagree (fewer than leg_order_agreement of their votes net: the
+    legs take turns being nearer, as walking towards the camera, and are not one behind the other).
+    """
+    depth, surface, sigma = frames.depth_m.copy(), frames.surface_depth_m.copy(), frames.sigma_m.copy()
+    n_points, valid = frames.n_points.copy(), frames.valid.copy()
+    right, left = (list(side) for side in zip(*LEG_PAIRS))
+    both = valid[:, right] & valid[:, left]  # (F, 3)
+    across_m = (np.linalg.norm(uv_px[:, left] - uv_px[:, right], axis=-1)
+                * np.fmin(depth[:, right], depth[:, left]) / fx_px)
+    difference = depth[:, left] - depth[:, right]  # > 0: the left leg farther
+    pair_sigma = np.hypot(sigma[:, right], sigma[:, left])
+    with np.errstate(invalid="ignore"):
+        resolvable = both & (config.leg_order_sigmas * pair_sigma < config.leg_separation_m)
+        apart = resolvable & (across_m >= config.leg_overlap_m)
+        hidden = (resolvable & (across_m < config.leg_overlap_m)
+                  & (np.abs(difference) <= config.leg_order_sigmas * pair_sigma))
+        votes = np.where(apart & (np.abs(difference) > config.leg_order_sigmas * pair_sigma),
+                         np.sign(difference), 0.0)
+    if not hidden.any():
+        return frames
+    lo = np.searchsorted(t_s, t_s - config.leg_order_window_s, side="left")
+    hi = np.searchsorted(t_s, t_s + config.leg_order_window_s, side="right")
+
+    def window_sum(per_frame: np.ndarray) -> np.ndarray:
+        cumulative = np.concatenate([[0.0], np.cumsum(per_frame)])
+        return cumulative[hi] - cumulative[lo]
+
+    net, count = window_sum(votes.sum(axis=1)), window_sum(np.abs(votes).sum(axis=1))
+    left_farther = np.where(np.abs(net) >= config.leg_order_agreement * count, np.sign(net), np.nan)
+    hidden &= ~np.isnan(left_farther)[:, None]  # the legs take turns being nearer: not one behind the other
+    behind = np.sqrt(np.maximum(config.leg_separation_m**2 - across_m**2, 0.0))
+    for p, (r, l) in enumerate(LEG_PAIRS):
+        for j, nearer, sign in ((l, r, 1.0), (r, l, -1.0)):
+            moved = hidden[:, p] & (left_farther == sign)
+            depth[moved, j] = depth[moved, nearer] + behind[moved, p]
+            sigma[moved, j] = np.hypot(sigma[moved, nearer], config.leg_separation_sigma_m)
+        unknown = hidden[:, p] & (left_farther == 0)
+        for j in (r, l):
+            depth[unknown, j] = surface[unknown, j] = sigma[unknown, j] = np.nan
+            n_points[unknown, j] = 0
+            valid[unknown, j] = False
+    log.info("legs: %d joint-frames hidden by the other leg, %d moved behind it, %d left without depth",
+             int(hidden.sum()), int((hidden & (left_farther[:, None] != 0)).sum()),
+             int(2 * (hidden & (left_farther[:, None] == 0)).sum()))
+    return FrameJointDepth(depth, surface, sigma, n_points, valid)
+
+
 def frame_joint_depth(depth_m: np.ndarray, uv_px: np.ndarray, confidence: np.ndarray,
                       intrinsics: CameraIntrinsics, floor_plane: np.ndarray, noise: DepthNoiseModel,
                       config: DepthStageConfig) -> FrameJointDepth:
@@ -449,11 +518,13 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
     check_depth_units(recording, config)
     floor = fit_floor(recording, keypoints, config)
     K = recording.meta.depth_intrinsics
-    frames = [frame_joint_depth(recording.depth_m(i), keypoints.uv_px[i], keypoints.confidence[i], K, floor,
-                                noise, config)
-              for i in tqdm(range(recording.n_frames), desc="joint depth", unit="frame", disable=not progress)]
-    stacked = {name: np.stack(column) for name, column in zip(FrameJointDepth._fields, zip(*frames))}
-    result = JointDepth(t_s=recording.depth_t_s.copy(), floor_plane=floor, noise=noise, **stacked)
+    with closing(recording.depth_frames()) as depths:
+        frames = [frame_joint_depth(depth, keypoints.uv_px[i], keypoints.confidence[i], K, floor, noise, config)
+                  for i, depth in enumerate(tqdm(depths, desc="joint depth", unit="frame", total=recording.n_frames,
+                                                 disable=not progress))]
+    stacked = FrameJointDepth(*(np.stack(column) for column in zip(*frames)))
+    stacked = hidden_leg_joints(stacked, recording.depth_t_s, keypoints.uv_px, K.fx_px, config)
+    result = JointDepth(t_s=recording.depth_t_s.copy(), floor_plane=floor, noise=noise, **stacked._asdict())
     log.info("joint depth: %.1f%% of joints valid over %d frames", 100 * result.valid.mean(), recording.n_frames)
     return result
 

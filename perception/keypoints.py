@@ -39,7 +39,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
-from scipy.special import logsumexp
 
 from pipeline.config import KeypointStageConfig
 from pipeline.errors import InputError
@@ -315,6 +314,14 @@ def _viterbi(triple: np.ndarray, unary: np.ndarray, switch_cost: float) -> np.nd
     return labels.astype(bool)
 
 
+def _soft_min(costs: np.ndarray, axis: int) -> np.ndarray:
+    """-log(sum(exp(-costs))) over an axis of length 2: the same float operations as
+    -scipy.special.logsumexp(-costs, axis) (bit for bit), without its overhead (the forward-backward
+    passes call it twice per frame)."""
+    lo, hi = costs.min(axis=axis), costs.max(axis=axis)
+    return lo - np.log1p(np.exp(lo - hi))
+
+
 def swap_posterior(triple: np.ndarray, unary: np.ndarray, switch_cost: float) -> np.ndarray:
     """(F,) probability that each frame is mirrored, the costs of `_viterbi` taken as negative
     log-likelihoods (forward-backward over the same pairs of labels)."""
@@ -323,12 +330,12 @@ def swap_posterior(triple: np.ndarray, unary: np.ndarray, switch_cost: float) ->
     forward = np.zeros((n - 1, 2, 2))  # cost of labels (a, b) at frames (f, f+1) and of all before
     forward[0] = (edge + unary[0])[:, None] + step + unary[1][None, :]
     for f in range(n - 2):
-        forward[f + 1] = -logsumexp(-(forward[f][:, :, None] + triple[f]), axis=0) + step + unary[f + 2][None, :]
+        forward[f + 1] = _soft_min(forward[f][:, :, None] + triple[f], axis=0) + step + unary[f + 2][None, :]
     backward = np.zeros((n - 1, 2, 2))  # cost of all after frames (f, f+1), given their labels (a, b)
     backward[-1] = edge[None, :]
     for f in range(n - 3, -1, -1):
         after = step + unary[f + 2][None, :] + backward[f + 1]  # (b, c)
-        backward[f] = -logsumexp(-(triple[f] + after[None, :, :]), axis=2)
+        backward[f] = _soft_min(triple[f] + after[None, :, :], axis=2)
     total = forward + backward
     p = np.exp(-(total - total.min(axis=(1, 2), keepdims=True)))
     p /= p.sum(axis=(1, 2), keepdims=True)

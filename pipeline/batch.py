@@ -405,7 +405,7 @@ def run_batch(input_path: str | Path, out_dir: str | Path, config_path: str | Pa
             run = functools.partial(_run_dask, client)
         else:
             n = _worker_count(batch_config.workers if workers is None else workers, len(jobs))
-            threads = batch_config.threads_per_worker or max(1, _cpu_count() // n)
+            threads = batch_config.threads_per_worker or max(1, cpu_count() // n)
             executor = f"{n} local worker process{'es' if n != 1 else ''}"
             run = functools.partial(_run_local, workers=n, threads=threads)
         log.info("batch of %d recordings (%d excluded) on %s; stages %s", len(jobs), len(excluded), executor,
@@ -450,8 +450,24 @@ def _run_jobs(jobs: Sequence[_Job], out: Path, run: Callable, progress: bool) ->
             bar.set_postfix(failed=sum(s.status == "failed" for s in state.values()), refresh=False)
 
         if todo:
-            run(todo, finished=finished)
+            run(longest_first(todo), finished=finished)
     return tuple(state[job.name] for job in jobs)
+
+
+def longest_first(jobs: Sequence[_Job]) -> list[_Job]:
+    """The jobs by the bytes of their recording's depth frames (a recording file's size), most first, ties
+    in the order given: handing out the longest work first keeps every worker busy to the end (with the
+    recordings of a session lasting 6-19 s, name order left one worker idle for the last ~10 s)."""
+    def size(job: _Job) -> int:
+        try:
+            if job.recording.is_file():
+                return job.recording.stat().st_size
+            with os.scandir(job.recording / "depth") as entries:
+                return sum(entry.stat().st_size for entry in entries if entry.is_file())
+        except OSError:
+            return 0
+
+    return sorted(jobs, key=size, reverse=True)
 
 
 def _plan(input_path: Path, out: Path, config_path, overrides: tuple[str, ...]):
@@ -519,7 +535,8 @@ def _file_hash(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-def _cpu_count() -> int:
+def cpu_count() -> int:
+    """The cores this process may run on."""
     try:
         return len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
@@ -529,7 +546,7 @@ def _cpu_count() -> int:
 def _worker_count(workers: int, n_jobs: int) -> int:
     if workers < 0:
         raise ConfigError(None, f"workers must be 0 (automatic) or more, found {workers}")
-    return max(1, min(workers or min(_cpu_count(), 4), n_jobs or 1))
+    return max(1, min(workers or min(cpu_count(), 4), n_jobs or 1))
 
 
 def _read_marker(folder: Path) -> dict | None:
@@ -588,11 +605,9 @@ def _run_local(jobs: Sequence[_Job], workers: int, threads: int, finished: Calla
     task = task or _process_job
     failed = failed or _record_failure
     queue, suspects = deque(jobs), deque()
-    context = multiprocessing.get_context("spawn")
     while queue or suspects:
         alone = bool(suspects)
-        pool = concurrent.futures.ProcessPoolExecutor(1 if alone else workers, mp_context=context,
-                                                      initializer=_init_worker, initargs=(threads, os.getpid()))
+        pool = worker_pool(1 if alone else workers, threads)
         in_flight: dict[concurrent.futures.Future, _Job] = {}
         try:
             source = suspects if alone else queue
@@ -680,6 +695,13 @@ def _probe_cluster(client, scheduler: str, folders: Sequence[Path]) -> None:
 
 def _worker_view(paths: Sequence[str]) -> tuple[str, list[bool]]:
     return __version__, [os.path.isdir(p) for p in paths]
+
+
+def worker_pool(workers: int, threads: int) -> concurrent.futures.ProcessPoolExecutor:
+    """A pool of `workers` fresh (spawned) processes whose numeric libraries use `threads` threads each, and
+    which exit when this process is gone."""
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                                  initializer=_init_worker, initargs=(threads, os.getpid()))
 
 
 def _init_worker(threads: int, parent_pid: int) -> None:

@@ -38,7 +38,6 @@ import contextlib
 import functools
 import json
 import logging
-import multiprocessing
 import os
 import platform
 import time
@@ -47,7 +46,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Sequence
 
-from pipeline.batch import _cpu_count, _init_worker
+from pipeline.batch import cpu_count, worker_pool
 from pipeline.errors import InputError, KoopgaitError, atomic_file
 
 log = logging.getLogger(__name__)
@@ -167,7 +166,7 @@ def run_bench(suite: Suite, out_dir: str | Path, config_path: str | Path | None 
                                        "outputs.report=false"])  # validates the overrides before anything runs
     if workers is not None and workers < 1:
         raise InputError(None, f"--workers must be at least 1, found {workers}")
-    cores = _cpu_count()
+    cores = cpu_count()
     workers = min(workers or cores, len(suite.recordings()) + 1)
     with atomic_file(out / "config.yaml") as f:  # the workers read it (a config of their own code version)
         f.write(config_yaml(config))
@@ -224,13 +223,12 @@ class _Job:
 
 @contextlib.contextmanager
 def _pool(workers: int, threads: int):
-    """A pool of `workers` spawned processes whose numeric libraries use `threads` threads, which exit when
-    this process is gone (batch's worker start); None (run in this process) for one worker."""
+    """batch's worker_pool of `workers` processes at `threads` numeric threads each; None (run in this process)
+    for one worker."""
     if workers == 1:
         yield None
         return
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                                initializer=_init_worker, initargs=(threads, os.getpid())) as pool:
+    with worker_pool(workers, threads) as pool:
         yield pool
 
 
@@ -380,7 +378,7 @@ def machine() -> dict:
     with contextlib.suppress(OSError, ValueError, IndexError):
         memory = round(int(Path("/proc/meminfo").read_text().split()[1]) / 2**20, 1)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
-    return {"cores": _cpu_count(), "cpu": cpu, "memory_gib": memory, "python": platform.python_version(),
+    return {"cores": cpu_count(), "cpu": cpu, "memory_gib": memory, "python": platform.python_version(),
             "system": f"{platform.system()} {platform.machine()}", "load_average_1min": load}
 
 

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 from pipeline import __version__
-from pipeline.errors import InputError, run_cli
+from pipeline.errors import InputError, quote, run_cli
 
 STAGE_NAMES = ("perception", "init", "graph", "outputs")
 TRAINABLE = ("koopman", "contact", "stgcn", "stgcn-imu")
@@ -183,12 +183,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
     from pipeline.run import process_recording
 
-    overrides = list(args.set)
-    if args.method:
-        overrides.append(f"fusion.method={args.method}")
-    if args.imus:
-        overrides.append(_imus_override(args.imus))
-    config = load_config(args.config, overrides)
+    config = load_config(args.config, _fusion_overrides(args))
     if args.rrd:
         from pipeline.rrd import check_rrd
 
@@ -284,16 +279,35 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _imus_override(text: str) -> str:
-    names = [] if text.strip() == "none" else [s.strip() for s in text.split(",") if s.strip()]
-    return f"fusion.imus=[{', '.join(names)}]"
+def _fusion_overrides(args: argparse.Namespace) -> list[str]:
+    """--set, then --method and --imus as fusion overrides (they win). Their values are checked here, so a bad
+    one is reported as that option's, not as a --set error."""
+    from pipeline.records import IMU_SENSORS
+
+    overrides = list(args.set)
+    method = getattr(args, "method", None)  # argparse checks it against its choices
+    if method is not None:
+        overrides.append(f"fusion.method={method}")
+    if args.imus is not None:
+        names = [s.strip() for s in args.imus.split(",")]
+        if names == ["none"]:
+            names = []
+        elif not all(names):
+            raise InputError("--imus", f"{quote(args.imus)} has an empty name; expected comma-separated IMUs from "
+                                       f"{', '.join(IMU_SENSORS)}, or 'none'")
+        for name in names:
+            if name not in IMU_SENSORS or names.count(name) > 1:
+                raise InputError("--imus", f"{'repeated' if name in IMU_SENSORS else 'unknown'} IMU {quote(name)}; "
+                                           f"valid: {', '.join(IMU_SENSORS)}, or 'none'")
+        overrides.append(f"fusion.imus=[{', '.join(names)}]")
+    return overrides
 
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from pipeline.compare import compare_recording
     from pipeline.config import load_config
 
-    config = load_config(args.config, [*args.set, *([_imus_override(args.imus)] if args.imus else [])])
+    config = load_config(args.config, _fusion_overrides(args))
     result = compare_recording(args.recording, args.out, config, progress=sys.stderr.isatty())
     truth = result.summary["truth"]
     print(f"{'method':<9} {'form error median/p95/max (cm)' if truth else '':<31} {'jumps':>5}")

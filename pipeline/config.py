@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -210,6 +211,25 @@ class DepthStageConfig:
     adult, as the simulator's body has them."""
     offset_sigma_m: float = 0.015
     """Uncertainty of those offsets, added to every joint's depth sigma."""
+    leg_overlap_m: float = 0.1
+    """One leg hides the other at a left/right pair of hips, knees or ankles whose keypoints lie less than
+    this apart across the ray (metres at their depth, about a limb's diameter) and whose windows find the
+    same surface (within leg_order_sigmas of their sigmas): that surface is the nearer leg's."""
+    leg_separation_m: float = 0.17
+    """The hidden joint lies sqrt(s^2 - d^2) behind the nearer one (d: their distance across the ray), s
+    this: the hip-joint separation of a 1.7 m adult (0.1 of the stature, pipeline.skeleton), the legs
+    taken as parallel ..."""
+    leg_separation_sigma_m: float = 0.04
+    """... with this uncertainty added to its sigma."""
+    leg_order_sigmas: float = 2.0
+    """Which leg is nearer comes from the pairs seen apart (across the ray) whose depths differ by more
+    than this many sigmas; pairs whose sigma is above leg_separation_m / this are left as measured (the
+    depth cannot tell the legs apart there) ..."""
+    leg_order_window_s: float = 1.5
+    """... within this many seconds either side: the sum of their signs, when it is at least ..."""
+    leg_order_agreement: float = 0.5
+    """... this fraction of their number (else the legs take turns being nearer, as walking towards the
+    camera, and the pair is left as measured); with none there, both joints of a hidden pair are invalid."""
     noise_correlation_px: float = 1.5
     """Spatial correlation (Gaussian sigma, pixels) of the depth noise: a window holds area / (4 pi s^2)
     independent samples."""
@@ -579,7 +599,9 @@ class OutputsConfig:
     or from the changes of the activity labels."""
     transition_threshold: float = 0.05
     """A sit-to-stand starts (ends) where trunk lean and pelvis height leave (reach) their level by this
-    fraction of the transition's excursion."""
+    fraction of the transition's excursion. (0.1 is more robust to a fused skeleton's seated lean, which
+    settles ~1 deg slower than the truth's, but starts the transitions later and ends them earlier than
+    the simulator's motion labels: 0.35 s over a 5xSTS; BENCHMARKS.md, Outputs.)"""
     min_sit_stand_m: float = 0.15
     """The pelvis must rise at least this much from seated to standing for a sit-to-stand to count."""
     max_transition_s: float = 4.0
@@ -618,6 +640,10 @@ def _type_name(tp) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+_EXPONENT_NUMBER = re.compile(r"[-+]?(\d+(\.\d*)?|\.\d+)[eE][-+]?\d+")
+"""1e-6: a number to YAML 1.2 and to the user, a string to PyYAML's YAML 1.1 (which wants 1.0e-6)."""
+
+
 def _coerce(value, tp, where: str, source: str):
     """Check `value` against type `tp` (a dataclass, tuple, Union, scalar) and build the typed value."""
     origin = typing.get_origin(tp)
@@ -651,7 +677,8 @@ def _coerce(value, tp, where: str, source: str):
             raise ConfigError(source, f"{where}: {quote(value)} is not one of {typing.get_args(tp)}")
         return value
     if tp is float:
-        number = finite_number(value)
+        exponent = isinstance(value, str) and _EXPONENT_NUMBER.fullmatch(value)
+        number = finite_number(float(value) if exponent else value)
         if number is None:
             raise ConfigError(source, f"{where}: expected a finite number, found {quote(value)}")
         return number

@@ -29,9 +29,7 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
-import uuid
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -39,7 +37,7 @@ from typing import Callable
 import numpy as np
 import yaml
 
-from pipeline.errors import InputError, RecordingError
+from pipeline.errors import InputError, RecordingError, check_output_folder, replace_folder, temporary_sibling
 from pipeline.records import ImuStream, Keypoints2D, Recording
 
 log = logging.getLogger(__name__)
@@ -104,13 +102,13 @@ def inject_fault(recording_dir: str | Path, out_dir: str | Path, fault: str, see
     src, out = Path(recording_dir), Path(out_dir)
     if out.resolve() == src.resolve() or src.resolve() in out.resolve().parents:
         raise InputError(out, f"lies inside the recording {src}; write the faulty copy elsewhere")
-    _check_target(out, overwrite)
+    check_output_folder(out, overwrite)
     recording = open_recording(src)
     if recording.camera is not None:
         recording.camera.close()
     rng = np.random.default_rng([int(seed), list(FAULTS).index(fault)])
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    tmp = temporary_sibling(out, "partial")
     try:
         shutil.copytree(src, tmp)
         details = _APPLY[fault](recording, tmp, size, rng)
@@ -122,7 +120,7 @@ def inject_fault(recording_dir: str | Path, out_dir: str | Path, fault: str, see
         reloaded = open_recording(tmp)  # the faulty copy is still a valid recording
         if reloaded.camera is not None:
             reloaded.camera.close()
-        _commit(tmp, out, overwrite)
+        replace_folder(tmp, out, overwrite)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -132,29 +130,6 @@ def inject_fault(recording_dir: str | Path, out_dir: str | Path, fault: str, see
 
 # --------------------------------------------------------------------------------------------------
 # the copy
-
-
-def _check_target(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise InputError(out, "exists and is not a folder; refusing to replace it")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise InputError(out, "exists and is not empty; choose a new folder or allow overwrite")
-
-
-def _commit(tmp: Path, out: Path, overwrite: bool) -> None:
-    _check_target(out, overwrite)
-    old = None
-    if out.is_dir():
-        old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-        out.rename(old)
-    try:
-        tmp.rename(out)
-    except BaseException:
-        if old is not None:
-            old.rename(out)
-        raise
-    if old is not None:
-        shutil.rmtree(old)
 
 
 def _rename_recording(root: Path, recording: Recording, fault: str, seed: int) -> None:

@@ -19,9 +19,17 @@ Definitions (the pelvis is the midpoint of the two hip joints):
   stance. Step time and length run from the opposite foot's previous heel strike; length is measured
   along the line of progression, the current foot's stride (its previous footprint to this one). Step
   width is the distance of the opposite footprint from that line. Stride = two steps of the same foot.
-  Cadence = 60 / mean step time. Only steady gait counts: the steps inside the timed zone of a 10MWT or
+  Step and stride parameters count only steady gait: the steps inside the timed zone of a 10MWT or
   4MGS, else every walking bout without its first and last `bout_trim_steps` heel strikes and without
   steps whose stride turns more than `max_turn_deg`.
+- Cadence = steps per minute while walking (GAITRite: steps / ambulation time): 60 x the number of
+  steps counted / the time they span (heel strike to heel strike), i.e. 60 / their mean step time. It
+  counts every step of one stretch of walking, turns included, so that a mistimed heel strike inside
+  it moves only its two neighbouring steps and cancels: the steps inside the timed zone of a 10MWT or
+  4MGS; in a TUG the steps of its walk (walk out, turn, walk back: from the end of standing up to the
+  start of the turn-and-sit); else every walking bout without its first and last `bout_trim_steps`
+  heel strikes. (Straight steps only would cut a TUG into two runs of 2-4 steps whose ends, the steps
+  into and out of the turn, carry the event timing error in full.)
 - 10MWT (4MGS): time over the middle 6 m (4 m) of the walk: first crossings of the timed lines by the
   pelvis' progress along the course (course metadata from recording.yaml, else the longest walking bout,
   its start as the start line); speed = distance / time.
@@ -35,7 +43,8 @@ Definitions (the pelvis is the midpoint of the two hip joints):
 - TUG: from the start of the first stand-up to the end of the last sit-down (seated again). Phases:
   sit-to-stand (to the end of standing up), walk out (to the start of the turn farthest from the chair),
   turn, walk back (to the start of the next turn, or to the start of sitting down), turn-and-sit (to
-  seated). A turn is where the pelvis' direction of travel turns faster than `turn_rate_deg_s`.
+  seated). A turn is where the pelvis' direction of travel turns faster than `turn_rate_deg_s`. Its
+  walk: from the end of standing up to the start of the turn-and-sit (of sitting down without a turn).
 - 5xSTS: from the start of the first stand-up to the end of the fifth stand-up (standing fully for the
   fifth time); the clinical stopwatch convention that stops on standing after the fifth rise.
 
@@ -368,21 +377,39 @@ def steps_from_events(t_s: np.ndarray, joints_m: np.ndarray, events: GaitEvents,
     return Steps(t_hs, foot, prints, step_time, step_len, width, stride_time, stride_len, turn)
 
 
+def _steps_within(steps: Steps, window: tuple[float, float]) -> np.ndarray:
+    """Which heel strikes (S,) end a step that starts and ends inside the window (t_start_s, t_end_s)."""
+    lo, hi = window
+    prev = np.concatenate([[np.nan], steps.t_s[:-1]])
+    return (steps.t_s <= hi) & (prev >= lo) & np.isfinite(steps.step_time_s)
+
+
+def _bout_steps(steps: Steps, trim: int) -> np.ndarray:
+    """Which heel strikes (S,) end a step of a walking bout (a run of steps) without its first and last
+    `trim` heel strikes."""
+    keep = np.zeros(len(steps.t_s), bool)
+    for start, stop in _runs(np.isfinite(steps.step_time_s)):
+        first, last = start - 1, stop - 1  # heel-strike indices of the bout
+        lo, hi = first + trim, last - trim
+        if hi > lo:
+            keep[lo + 1:hi + 1] = True
+    return keep
+
+
 def _steady(steps: Steps, window: tuple[float, float] | None, config: OutputsConfig) -> np.ndarray:
     """Which heel strikes (S,) end a steady step: inside the timed window, or inside a walking bout
     without its first and last bout_trim_steps and without turning strides."""
     if window is not None:
-        lo, hi = window
-        prev = np.concatenate([[np.nan], steps.t_s[:-1]])
-        return (steps.t_s <= hi) & (prev >= lo) & np.isfinite(steps.step_time_s)
-    keep = np.zeros(len(steps.t_s), bool)
-    for start, stop in _runs(np.isfinite(steps.step_time_s)):
-        first, last = start - 1, stop - 1  # heel-strike indices of the bout
-        lo, hi = first + config.bout_trim_steps, last - config.bout_trim_steps
-        if hi > lo:
-            keep[lo + 1:hi + 1] = True
+        return _steps_within(steps, window)
     turning = np.nan_to_num(steps.turn_rad, nan=0.0) > np.deg2rad(config.max_turn_deg)
-    return keep & ~turning
+    return _bout_steps(steps, config.bout_trim_steps) & ~turning
+
+
+def _span(t_s: np.ndarray, steps: Steps, keep: np.ndarray) -> dict:
+    """Times and keyframes of the steps `keep` (S,): from the first one's start to the last heel strike."""
+    first, last = steps.t_s[np.flatnonzero(keep)[0] - 1], steps.t_s[keep][-1]
+    return {"t_start_s": round(float(first), 4), "t_end_s": round(float(last), 4),
+            "frames": [int(np.searchsorted(t_s, first)), int(min(np.searchsorted(t_s, last), len(t_s) - 1))]}
 
 
 def _summary(values: np.ndarray, unit: str, foot: np.ndarray | None = None, digits: int = 4) -> dict | None:
@@ -400,29 +427,29 @@ def _summary(values: np.ndarray, unit: str, foot: np.ndarray | None = None, digi
 
 
 def gait_parameters(t_s: np.ndarray, steps: Steps, window: tuple[float, float] | None,
-                    config: OutputsConfig = OutputsConfig()) -> dict:
-    """Cadence (steps/min), step and stride time (s) and length (m), step width (m) over steady steps;
-    each with mean ("value"), sd, n, the heel-strike times and the keyframes used."""
+                    config: OutputsConfig = OutputsConfig(), walk: tuple[float, float] | None = None) -> dict:
+    """Cadence (steps/min) over the steps of the walk, step and stride time (s) and length (m), step
+    width (m) over steady steps (module docstring); each with its n, the heel-strike times and the
+    keyframes used, the others also with mean ("value") and sd. window: the timed zone (t_start_s,
+    t_end_s) of a 10MWT / 4MGS; walk: the walk of a TUG (t_start_s, t_end_s), for the cadence."""
     keep = _steady(steps, window, config)
     if keep.sum() < 2:
         return {}
-    times = steps.t_s[keep]
-    first = steps.t_s[np.flatnonzero(keep)[0] - 1]
-    used = {"t_start_s": round(float(first), 4), "t_end_s": round(float(times[-1]), 4),
-            "frames": [int(np.searchsorted(t_s, first)), int(min(np.searchsorted(t_s, times[-1]), len(t_s) - 1))]}
+    counted = window if walk is None else walk
+    counted = _bout_steps(steps, config.bout_trim_steps) if counted is None else _steps_within(steps, counted)
+    out = {}
+    if counted.sum() >= 2:
+        out["cadence"] = {"value": round(60.0 / float(np.mean(steps.step_time_s[counted])), 3), "unit": "steps/min",
+                          "n": int(counted.sum()), **_span(t_s, steps, counted)}
     foot = steps.foot[keep]
-    step_time = steps.step_time_s[keep]
-    out = {"cadence": {"value": round(60.0 / float(np.mean(step_time)), 3), "unit": "steps/min",
-                       "n": int(len(step_time))}}
-    for name, values, unit in (("step_time", step_time, "s"), ("step_length", steps.step_length_m[keep], "m"),
+    for name, values, unit in (("step_time", steps.step_time_s[keep], "s"),
+                               ("step_length", steps.step_length_m[keep], "m"),
                                ("stride_time", steps.stride_time_s[keep], "s"),
                                ("stride_length", steps.stride_length_m[keep], "m"),
                                ("step_width", steps.step_width_m[keep], "m")):
         summary = _summary(values, unit, foot)
         if summary is not None:
-            out[name] = summary
-    for entry in out.values():
-        entry.update(used)
+            out[name] = {**summary, **_span(t_s, steps, keep)}
     return out
 
 
@@ -625,7 +652,8 @@ def _turns(t_s: np.ndarray, joints_m: np.ndarray, lo: int, hi: int, config: Outp
 
 def timed_up_and_go(t_s: np.ndarray, joints_m: np.ndarray, transitions: list[Transition],
                     config: OutputsConfig = OutputsConfig()) -> dict:
-    """TUG time (s) from the first stand-up's start to the last sit-down's end, and its five phases."""
+    """TUG time (s) from the first stand-up's start to the last sit-down's end, its five phases and its
+    walk (the steps of the cadence)."""
     ups = [tr for tr in transitions if tr.kind == "stand_up"]
     downs = [tr for tr in transitions if tr.kind == "sit_down"]
     if not ups or not downs or downs[-1].t_start_s <= ups[0].t_end_s:
@@ -637,12 +665,13 @@ def timed_up_and_go(t_s: np.ndarray, joints_m: np.ndarray, transitions: list[Tra
     pelvis = fill_nan(pelvis_m(joints_m)[:, :2])
     chair = pelvis[up.k_start]
     turns = _turns(t_s, fill_nan(joints_m), up.k_end, down.k_start, config)
+    k_back = down.k_start  # the start of the turn-and-sit: the end of the walk
     if len(turns):
         distance = np.linalg.norm(pelvis - chair, axis=-1)
         far = int(np.argmax([distance[a:b].max() for a, b in turns]))
         turn = turns[far]
         later = turns[far + 1:]
-        k_back = int(later[0, 0]) if len(later) else down.k_start
+        k_back = int(later[0, 0]) if len(later) else k_back
         bounds = [up.k_start, up.k_end, int(turn[0]), int(min(turn[1], len(t_s) - 1)), k_back, down.k_end]
         names = ("sit_to_stand", "walk_out", "turn", "walk_back", "turn_and_sit")
         out["phases"] = {name: {"value": round(float(t_s[b] - t_s[a]), 4), "unit": "s",
@@ -651,6 +680,10 @@ def timed_up_and_go(t_s: np.ndarray, joints_m: np.ndarray, transitions: list[Tra
                          for name, a, b in zip(names, bounds[:-1], bounds[1:])}
     else:
         out["phases_note"] = "no turn found between standing up and sitting down"
+    out["walk"] = {"t_start_s": round(up.t_end_s, 4), "t_end_s": round(float(t_s[k_back]), 4),
+                   "frames": [up.k_end, k_back],
+                   "definition": "walk out, turn and walk back: from the end of standing up to the start of the "
+                                 "turn-and-sit (of sitting down without a turn)"}
     return out
 
 
@@ -700,7 +733,9 @@ def clinical_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarra
     if test in GAIT_TESTS:
         events, source = gait_events(t_s, joints_m, contact, config)
         steps = steps_from_events(t_s, joints_m, events, config.max_step_time_s)
-        params = gait_parameters(t_s, steps, window, config)
+        walk = out.get("tug_time", {}).get("walk")
+        walk_s = None if walk is None else (walk["t_start_s"], walk["t_end_s"])
+        params = gait_parameters(t_s, steps, window, config, walk_s)
         if not params:
             notes.append("gait parameters: fewer than 2 steady steps")
         out.update(params)

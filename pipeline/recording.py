@@ -23,18 +23,18 @@ import dataclasses
 import json
 import logging
 import math
-import os
 import shutil
-import uuid
-import zlib
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import yaml
+from isal import isal_zlib
 
-from pipeline.errors import MAX_QUOTE, InputError, RecordingError, finite_number, load_yaml, quote
+from pipeline.errors import (MAX_QUOTE, RecordingError, check_output_folder, finite_number, load_yaml, quote,
+                             replace_folder, temporary_sibling)
 from pipeline.records import (
     ACTIVITIES,
     FEET,
@@ -335,33 +335,105 @@ def write_depth_png(path: str | Path, counts: np.ndarray) -> None:
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def _png_problem(data: memoryview) -> str | None:
-    """What is wrong with the chunk structure of PNG bytes (signature, IHDR first, every chunk complete and
-    its CRC right, image data, IEND), or None. Checked before decoding because libpng prints its own
-    errors on stderr ('libpng error: IDAT: CRC error'), which OpenCV's log level does not silence."""
+def _png_chunks(data: memoryview) -> tuple[list[tuple[bytes, memoryview]], str | None]:
+    """The chunks (kind, payload) of PNG bytes, and what is wrong with their structure (signature, IHDR
+    first, every chunk complete and its CRC right, image data, IEND), or None. Checked before decoding
+    because libpng prints its own errors on stderr ('libpng error: IDAT: CRC error'), which OpenCV's log
+    level does not silence."""
     if bytes(data[:8]) != PNG_SIGNATURE:
-        return "no PNG signature"
-    pos, kinds = 8, []
-    while not kinds or kinds[-1] != b"IEND":
+        return [], "no PNG signature"
+    pos, chunks = 8, []
+    while not chunks or chunks[-1][0] != b"IEND":
         if pos + 12 > len(data):
-            return f"truncated after {len(kinds)} chunks, no IEND"
+            return chunks, f"truncated after {len(chunks)} chunks, no IEND"
         length = int.from_bytes(data[pos:pos + 4], "big")
         kind = bytes(data[pos + 4:pos + 8])
         if not kind.isalpha():
-            return f"damaged chunk header at byte {pos}"
+            return chunks, f"damaged chunk header at byte {pos}"
         name = kind.decode("ascii")
         end = pos + 12 + length
         if end > len(data):
-            return f"truncated inside chunk {name!r}"
-        if zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
-            return f"CRC error in chunk {name!r}"
-        if not kinds and kind != b"IHDR":
-            return f"first chunk {name!r}, expected 'IHDR'"
-        kinds.append(kind)
+            return chunks, f"truncated inside chunk {name!r}"
+        if isal_zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
+            return chunks, f"CRC error in chunk {name!r}"
+        if not chunks and kind != b"IHDR":
+            return chunks, f"first chunk {name!r}, expected 'IHDR'"
+        chunks.append((kind, data[pos + 8:end - 4]))
         pos = end
-    if b"IDAT" not in kinds:
-        return "no image data (IDAT chunk)"
-    return None
+    if all(kind != b"IDAT" for kind, _ in chunks):
+        return chunks, "no image data (IDAT chunk)"
+    return chunks, None
+
+
+PNG_PLAIN_CHUNKS = frozenset({b"IHDR", b"IDAT", b"IEND", b"tEXt", b"zTXt", b"iTXt", b"tIME", b"pHYs"})
+"""Chunks that leave a greyscale PNG's pixels as stored; a PNG with others (sBIT, tRNS, gAMA, ...) goes to
+OpenCV."""
+PNG_GREY16_PLAIN = b"\x10\x00\x00\x00\x00"
+"""IHDR after width and height: 16 bits, greyscale, deflate, adaptive filters, not interlaced."""
+
+
+def _decode_grey16(chunks: list[tuple[bytes, memoryview]]) -> np.ndarray | None:
+    """(H, W) uint16 of a well-formed 16-bit greyscale PNG whose rows are all unfiltered or Sub-filtered
+    (what OpenCV's imwrite writes), decoded here: ISA-L's inflate, then the Sub filter undone in numpy,
+    3x faster than cv2.imdecode and bit for bit the same. None for any other PNG, or a zlib stream that
+    does not inflate to exactly the image: cv2.imdecode reads (or refuses) those."""
+    kinds = [kind for kind, _ in chunks]
+    ihdr = bytes(chunks[0][1])
+    if not set(kinds) <= PNG_PLAIN_CHUNKS or len(ihdr) != 13 or ihdr[8:] != PNG_GREY16_PLAIN:
+        return None
+    width, height = int.from_bytes(ihdr[:4], "big"), int.from_bytes(ihdr[4:8], "big")
+    idat = [i for i, kind in enumerate(kinds) if kind == b"IDAT"]
+    if width == 0 or height == 0 or idat[-1] - idat[0] + 1 != len(idat):
+        return None
+    size = height * (1 + 2 * width)
+    inflater = isal_zlib.decompressobj()
+    try:
+        raw = inflater.decompress(b"".join(chunks[i][1] for i in idat), size + 1)
+    except isal_zlib.error:
+        return None
+    if len(raw) != size or not inflater.eof or inflater.unused_data:
+        return None
+    rows = np.frombuffer(raw, np.uint8).reshape(height, 1 + 2 * width)
+    filters = rows[:, 0]
+    if np.any(filters > 1):
+        return None
+    stored = rows[:, 1:].reshape(height, width, 2)
+    pixels = np.cumsum(stored, axis=1, dtype=np.uint8)  # Sub: each byte plus the same byte of the pixel before
+    unfiltered = filters == 0
+    if unfiltered.any():
+        pixels[unfiltered] = stored[unfiltered]
+    return pixels.view(">u2")[..., 0].astype(np.uint16)
+
+
+class _QuietOpenCV:
+    """OpenCV's log silenced while any thread decodes a depth PNG. The log level is process-wide, so the
+    first decoder in saves and sets it and the last one out restores it (frames are read ahead in a
+    thread, see Recording.depth_frames)."""
+
+    def __init__(self):
+        self._lock = threading.Lock()
+        self._users = 0
+        self._level = None
+
+    def __enter__(self):
+        import cv2
+
+        with self._lock:
+            if self._users == 0:
+                self._level = cv2.utils.logging.getLogLevel()
+                cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+            self._users += 1
+
+    def __exit__(self, *exc_info):
+        import cv2
+
+        with self._lock:
+            self._users -= 1
+            if self._users == 0:
+                cv2.utils.logging.setLogLevel(self._level)
+
+
+_QUIET_OPENCV = _QuietOpenCV()
 
 
 def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
@@ -375,15 +447,13 @@ def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None)
     data = path.read_bytes()
     if not data:
         raise RecordingError(path, f"empty file; expected {expected}")
-    problem = _png_problem(memoryview(data))
+    chunks, problem = _png_chunks(memoryview(data))
     if problem is not None:
         raise RecordingError(path, f"unreadable or corrupt image ({problem}); expected {expected}")
-    level = cv2.utils.logging.getLogLevel()
-    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # the line below is koopgait's
-    try:
-        counts = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    finally:
-        cv2.utils.logging.setLogLevel(level)
+    counts = _decode_grey16(chunks)
+    if counts is None:
+        with _QUIET_OPENCV:  # the line below is koopgait's
+            counts = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if counts is None:
         raise RecordingError(path, f"unreadable or corrupt image; expected {expected}")
     if counts.dtype == np.uint8:
@@ -1024,10 +1094,6 @@ def _check_intrinsics(meta_path: Path, key: str, stated: CameraIntrinsics, camer
                                         f"({text(actual)}); copy the camera's values into recording.yaml")
 
 
-def _is_nonempty_dir(path: Path) -> bool:
-    return path.is_dir() and any(path.iterdir())
-
-
 class RecordingWriter:
     """Write a recording folder atomically.
 
@@ -1046,19 +1112,13 @@ class RecordingWriter:
     def __init__(self, out_dir: str | Path, overwrite: bool = False):
         self.out_dir = Path(out_dir)
         self.overwrite = overwrite
-        self._check_target()
+        check_output_folder(self.out_dir, overwrite)
         self.out_dir.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.out_dir.parent / f".{self.out_dir.name}.partial-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._tmp = temporary_sibling(self.out_dir, "partial")
         (self._tmp / "depth").mkdir(parents=True)
         self._index: list[int] = []
         self._t_s: list[float] = []
         self._open = True
-
-    def _check_target(self) -> None:
-        if self.out_dir.exists() and not self.out_dir.is_dir():
-            raise InputError(self.out_dir, "exists and is not a folder; refusing to replace it")
-        if _is_nonempty_dir(self.out_dir) and not self.overwrite:
-            raise InputError(self.out_dir, "exists and is not empty; choose a new folder or allow overwrite")
 
     def _path(self, relpath: str | Path) -> Path:
         if not self._open:
@@ -1117,7 +1177,7 @@ class RecordingWriter:
         try:
             write_frames_csv(self._path(FRAMES_FILE), np.asarray(self._index), np.asarray(self._t_s))
             self._validate()
-            self._commit()
+            replace_folder(self._tmp, self.out_dir, self.overwrite)
         except BaseException:
             self.abort()
             raise
@@ -1138,21 +1198,3 @@ class RecordingWriter:
             except (AttributeError, ValueError):
                 where = exc.path
             raise RecordingError(where, f"{exc.problem} (recording not written)") from None
-
-    def _commit(self) -> None:
-        self._check_target()
-        old = None
-        if self.out_dir.is_dir():
-            if _is_nonempty_dir(self.out_dir):
-                old = self.out_dir.parent / f".{self.out_dir.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-                self.out_dir.rename(old)
-            else:
-                self.out_dir.rmdir()
-        try:
-            self._tmp.rename(self.out_dir)
-        except BaseException:
-            if old is not None:
-                old.rename(self.out_dir)
-            raise
-        if old is not None:
-            shutil.rmtree(old)

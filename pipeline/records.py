@@ -5,6 +5,7 @@ Arrays inside records are made read-only, so a stage cannot mutate what it was g
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Protocol
@@ -28,6 +29,8 @@ GYRO_MAX_RAD_S = 35.0
 GYRO_DEG_S_MAX = 1e4
 """No gyro reads beyond this many deg/s: a p99 above it is neither rad/s nor deg/s."""
 GAIT_EVENT_KINDS = ("heel_strike", "toe_off")
+DEPTH_LOOKAHEAD_FRAMES = 4
+"""Depth frames Recording.depth_frames reads ahead of the caller (1.6 MB each at 848 x 480)."""
 
 
 def _freeze(record) -> None:
@@ -269,6 +272,33 @@ class Recording(_Frozen):
 
         counts = read_depth_png(self.depth_files[index], self.meta.depth_intrinsics)
         return counts.astype(np.float32) * np.float32(self.meta.depth_scale_m)
+
+    def depth_frames(self, indices: Iterable[int] | None = None,
+                     lookahead: int = DEPTH_LOOKAHEAD_FRAMES) -> Iterator[np.ndarray]:
+        """`depth_m(i)` for each index in order (default: every frame), read up to `lookahead` frames ahead
+        in a background thread: PNG decoding releases the GIL, so it runs while the caller works on the
+        frames before. The same arrays, and the same error at the same frame, as calling depth_m in a
+        loop; lookahead 0 reads in the caller's thread. Use it in a `with contextlib.closing(...)` (or
+        run it to its end), so that frames read ahead are dropped at once when the caller stops early."""
+        indices = list(range(self.n_frames) if indices is None else indices)
+        if lookahead <= 0:
+            yield from (self.depth_m(i) for i in indices)
+            return
+        from collections import deque
+        from concurrent.futures import ThreadPoolExecutor
+
+        pending: deque = deque()
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="depth-frames") as reader:
+            try:
+                for i in indices:
+                    pending.append(reader.submit(self.depth_m, i))
+                    if len(pending) > lookahead:
+                        yield pending.popleft().result()
+                while pending:
+                    yield pending.popleft().result()
+            finally:
+                for future in pending:
+                    future.cancel()
 
     def color_rgb(self, index: int) -> np.ndarray | None:
         """The color image paired with frame `index` (Hc, Wc, 3) uint8 RGB, where the camera file has one."""

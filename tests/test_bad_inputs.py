@@ -37,7 +37,7 @@ import pytest
 
 from pipeline import recording as rio
 from pipeline.config import load_config
-from pipeline.records import Contacts, GaitEvents, ImuStream, JointTrack
+from pipeline.records import IMU_SENSORS, Contacts, GaitEvents, ImuStream, JointTrack
 from pipeline.simulator.recorder import simulate_recording
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -188,28 +188,25 @@ def _replace(path: Path, old: str, new: str) -> None:
     path.write_text(text.replace(old, new, 1))
 
 
-def _edit_imu(rec: Path, gyro: float = 1.0, acc: float = 1.0, drop: str | None = None) -> Path:
-    path = rec / rio.IMU_FILE
+def _edit_imu(path: Path, gyro: float = 1.0, acc: float = 1.0, drop: str | None = None) -> None:
     streams = [ImuStream(s.sensor, s.t_s, s.gyro_rad_s * gyro, s.acc_m_s2 * acc)
                for s in rio.read_imu_csv(path) if s.sensor != drop]
     rio.write_imu_csv(path, streams)
-    return path
 
 
-def _imu_case(edit: Callable[[Path], None]) -> Callable[[Setup], tuple[list[str], Path]]:
-    def build(s: Setup):
-        rec = s.copy()
-        edit(rec / rio.IMU_FILE)
-        return s.run(rec), rec / rio.IMU_FILE
-    return build
-
-
-def _file_case(relpath: str, edit: Callable[[Path], None]) -> Callable[[Setup], tuple[list[str], Path]]:
+def _file_case(relpath: str, edit: Callable[[Path], object], names: str | None = None
+               ) -> Callable[[Setup], tuple[list[str], Path]]:
+    """`koopgait run` on a copy of the recording whose `relpath` (a file or folder) `edit` changed (or
+    removed); the message must name `names` (default: relpath; "." the recording folder)."""
     def build(s: Setup):
         rec = s.copy()
         edit(rec / relpath)
-        return s.run(rec), rec / relpath
+        return s.run(rec), rec / (relpath if names is None else names)
     return build
+
+
+def _imu_case(edit: Callable[[Path], object]) -> Callable[[Setup], tuple[list[str], Path]]:
+    return _file_case(rio.IMU_FILE, edit)
 
 
 def _swap_first_times(path: Path) -> None:
@@ -237,8 +234,8 @@ def _eight_bit(path: Path) -> None:
     cv2.imwrite(str(path), (counts // 40).clip(0, 255).astype(np.uint8))
 
 
-def _in_metres(rec: Path) -> None:
-    for png in sorted((rec / "depth").glob("*.png")):
+def _in_metres(depth: Path) -> None:
+    for png in sorted(depth.glob("*.png")):
         rio.write_depth_png(png, np.round(rio.read_depth_png(png) / 1000.0).astype(np.uint16))
 
 
@@ -256,8 +253,9 @@ def _alias_bomb(path: Path) -> None:
     path.write_text(text + "participant: *l5\n")
 
 
-def _recording_case(name: str, edit: Callable[[Path], None], relpath: str, problem: str, **kw) -> Case:
-    return Case(name, _file_case(relpath, edit), problem, **kw)
+def _recording_case(name: str, edit: Callable[[Path], object], relpath: str, problem: str,
+                    names: str | None = None, **kw) -> Case:
+    return Case(name, _file_case(relpath, edit, names), problem, **kw)
 
 
 def _yaml(old: str, new: str) -> Callable[[Path], None]:
@@ -281,63 +279,6 @@ def _case_empty_folder(s: Setup):
     return s.run(s.folder / "empty"), s.folder / "empty" / rio.META_FILE
 
 
-def _case_no_keypoints(s: Setup):
-    rec = s.copy()
-    shutil.rmtree(rec / rio.KEYPOINTS_DIR)
-    return s.run(rec), rec
-
-
-def _case_contacts_without_joints(s: Setup):
-    rec = s.copy()
-    (rec / rio.JOINTS_FILE).unlink()
-    return s.run(rec), rec / rio.JOINTS_FILE
-
-
-def _case_missing_png(s: Setup):
-    rec = s.copy()
-    (rec / "depth" / rio.depth_png_name(7)).unlink()
-    return s.run(rec), rec / rio.FRAMES_FILE
-
-
-def _case_missing_json(s: Setup):
-    rec = s.copy()
-    (rec / rio.KEYPOINTS_DIR / rio.keypoints_json_name(4)).unlink()
-    return s.run(rec), rec / rio.KEYPOINTS_DIR
-
-
-def _case_metres(s: Setup):
-    rec = s.copy()
-    _in_metres(rec)
-    return s.run(rec), rec / "depth"
-
-
-def _case_missing_sensor(s: Setup):
-    rec = s.copy()
-    return s.run(rec), _edit_imu(rec, drop="l_shank")
-
-
-def _case_missing_imu_file(s: Setup):
-    rec = s.copy()
-    (rec / rio.IMU_FILE).unlink()
-    return s.run(rec), rec / rio.IMU_FILE
-
-
-def _case_g_units(s: Setup):
-    rec = s.copy()
-    return s.run(rec), _edit_imu(rec, acc=1 / 9.81)
-
-
-def _case_deg_s(s: Setup):
-    rec = s.copy()
-    return s.run(rec), _edit_imu(rec, gyro=180 / np.pi)
-
-
-def _case_wrong_size(s: Setup):
-    rec = s.copy()
-    rio.write_depth_png(rec / "depth" / rio.depth_png_name(0), np.full((50, 100), 1000, np.uint16))
-    return s.run(rec), rec / "depth" / rio.depth_png_name(0)
-
-
 def _config_file(s: Setup, text: str | bytes) -> Path:
     path = s.folder / "config.yaml"
     path.write_bytes(text if isinstance(text, bytes) else text.encode())
@@ -359,8 +300,11 @@ def _case_config_huge_int(s: Setup):
     return s.run(s.inputs.base, "--config", str(path)), path
 
 
-def _case_set_unknown_key(s: Setup):
-    return s.run(s.inputs.base, "--set", "perception.depth.nosie_model=x.yaml"), Path("--set")
+def _options_case(*options: str) -> Callable[[Setup], tuple[list[str], Path]]:
+    """`koopgait run` on the good recording with bad `options`: the message must name the first option."""
+    def build(s: Setup):
+        return s.run(s.inputs.base, *options), Path(options[0])
+    return build
 
 
 def _case_noise_model_missing(s: Setup):
@@ -511,10 +455,11 @@ CASES = [
     Case("imu_inf", _imu_case(lambda p: _set_cell(p, 12, "acc_z", "-inf")), "row 12: inf in acc_z"),
     Case("imu_time_backwards", _imu_case(_swap_first_times), "t_s not increasing for sensor r_thigh"),
     Case("imu_time_duplicated", _imu_case(lambda p: _duplicate_row(p, 6)), "duplicated t_s"),
-    Case("imu_g_units", _case_g_units, "looks like g units, expected m/s^2"),
-    Case("imu_deg_s", _case_deg_s, "looks like deg/s, expected rad/s"),
-    Case("imu_missing_sensor", _case_missing_sensor, "no samples for l_shank, listed in recording.yaml"),
-    Case("imu_missing_file", _case_missing_imu_file, "imu.csv is missing"),
+    Case("imu_g_units", _imu_case(lambda p: _edit_imu(p, acc=1 / 9.81)), "looks like g units, expected m/s^2"),
+    Case("imu_deg_s", _imu_case(lambda p: _edit_imu(p, gyro=180 / np.pi)), "looks like deg/s, expected rad/s"),
+    Case("imu_missing_sensor", _imu_case(lambda p: _edit_imu(p, drop="l_shank")),
+         "no samples for l_shank, listed in recording.yaml"),
+    Case("imu_missing_file", _imu_case(Path.unlink), "imu.csv is missing"),
     Case("imu_wrong_columns", _imu_case(lambda p: _replace(p, "gyro_x", "gx")), "missing columns gyro_x"),
     Case("imu_500k_rows", _imu_case(_huge_imu), "row 3: NaN in gyro_x", limit_s=1.5, max_rss_mb=250),
     # truth/joints.csv
@@ -524,35 +469,47 @@ CASES = [
                     "row 7: inf in r_knee_z"),
     _recording_case("truth_time_duplicated", lambda p: _duplicate_row(p, 4), rio.JOINTS_FILE,
                     "duplicated t_s"),
-    Case("contacts_without_joints", _case_contacts_without_joints, "missing, but truth/contacts.csv is present"),
+    _recording_case("contacts_without_joints", Path.unlink, rio.JOINTS_FILE,
+                    "missing, but truth/contacts.csv is present"),
     # depth/frames.csv and the depth PNGs
     _recording_case("frames_nan", lambda p: _set_cell(p, 5, "t_s", "nan"), rio.FRAMES_FILE, "row 5: NaN in t_s"),
     _recording_case("frames_time_duplicated", lambda p: _set_cell(p, 6, "t_s", _lines(p)[4].split(",")[1]),
                     rio.FRAMES_FILE, "row 6: duplicated t_s"),
     _recording_case("frames_index_backwards", lambda p: _set_cell(p, 3, "index", "0"), rio.FRAMES_FILE,
                     "expected increasing frame indices"),
-    Case("depth_png_missing", _case_missing_png, "depth/000007.png is missing"),
+    _recording_case("depth_png_missing", Path.unlink, f"depth/{rio.depth_png_name(7)}", "depth/000007.png is missing",
+                    names=rio.FRAMES_FILE),
     _recording_case("depth_png_8_bit", _eight_bit, "depth/000000.png", "8-bit image: wrong units"),
-    Case("depth_png_in_metres", _case_metres, "median valid depth is"),
+    _recording_case("depth_png_in_metres", _in_metres, "depth", "median valid depth is"),
     _recording_case("depth_png_corrupt", lambda p: p.write_bytes(b"\x89PNG\r\n\x1a\n" + bytes(range(256)) * 4),
                     "depth/000000.png", "unreadable or corrupt image (damaged chunk header at byte 8)"),
     _recording_case("depth_png_truncated_later", _truncate, "depth/000100.png",
                     "unreadable or corrupt image (truncated inside chunk 'IDAT')"),
-    Case("depth_png_wrong_size", _case_wrong_size, "image is 100x50 px but recording.yaml depth_intrinsics say "
-                                                   "212x120"),
+    _recording_case("depth_png_wrong_size", lambda p: rio.write_depth_png(p, np.full((50, 100), 1000, np.uint16)),
+                    f"depth/{rio.depth_png_name(0)}", "image is 100x50 px but recording.yaml depth_intrinsics say "
+                                                      "212x120"),
     # keypoints
     _recording_case("keypoints_json_truncated", _truncate, "keypoints/000003_keypoints.json", "not valid JSON"),
     _recording_case("keypoints_json_nan", lambda p: p.write_text(re.sub(r'"pose_keypoints_2d": \[[^,]+,',
                                                                         '"pose_keypoints_2d": [NaN,', p.read_text())),
                     "keypoints/000010_keypoints.json", "holds NaN or inf"),
-    Case("keypoints_json_missing", _case_missing_json, "keypoints/000004_keypoints.json is missing"),
-    Case("keypoints_absent", _case_no_keypoints, "no keypoints"),
+    _recording_case("keypoints_json_missing", Path.unlink, f"{rio.KEYPOINTS_DIR}/{rio.keypoints_json_name(4)}",
+                    "keypoints/000004_keypoints.json is missing", names=rio.KEYPOINTS_DIR),
+    _recording_case("keypoints_absent", shutil.rmtree, rio.KEYPOINTS_DIR, "no keypoints", names="."),
     # camera files
     Case("camera_db3_truncated", _case_db3, "truncated"),
     Case("camera_bag_truncated", _case_bag, "truncated or damaged bag"),
     # configs
     Case("config_unknown_key", _case_config_unknown_key, "unknown key fusion.methd"),
-    Case("config_set_unknown_key", _case_set_unknown_key, "--set: unknown key perception.depth.nosie_model"),
+    Case("config_set_unknown_key", _options_case("--set", "perception.depth.nosie_model=x.yaml"),
+         "--set: unknown key perception.depth.nosie_model"),
+    # options that become config overrides: their errors name the option, not --set
+    Case("cli_imus_unknown", _options_case("--imus", "r_shank,r_foot"),
+         "--imus: unknown IMU 'r_foot'; valid: r_thigh, r_shank, l_thigh, l_shank, or 'none'"),
+    Case("cli_imus_not_yaml", _options_case("--imus", "r_shank]"), "--imus: unknown IMU 'r_shank]'"),
+    Case("cli_imus_empty_name", _options_case("--imus", "r_shank,,l_shank"), "--imus: 'r_shank,,l_shank' has an "
+                                                                               "empty name"),
+    Case("cli_imus_repeated", _options_case("--imus", "r_shank,r_shank"), "--imus: repeated IMU 'r_shank'"),
     Case("config_not_utf8", _case_config_not_utf8, "not UTF-8 text (byte 0xff at offset 18)"),
     Case("config_huge_int", _case_config_huge_int, "voxel_size_m: expected a finite number"),
     Case("noise_model_missing", _case_noise_model_missing, "depth noise model not found"),
@@ -707,6 +664,26 @@ def test_nothing_half_written(case, outcomes):
     assert o.after == o.before, (f"output changed: before {o.before and sorted(o.before)}, "
                                  f"after {o.after and sorted(o.after)}")
     assert not o.leftovers, o.leftovers
+
+
+def test_a_bad_method_names_the_option(inputs, tmp_path):
+    """--method is checked by the parser against the methods (its usage error, exit 2), never as --set."""
+    rc, _, stderr, _, _, _ = run_cli(Setup(inputs, tmp_path).run(inputs.base, "--method", "kooopman"), 30.0)
+    assert rc == 2 and not (tmp_path / "outputs").exists()
+    assert stderr.strip().splitlines()[-1] == ("koopgait run: error: argument --method: invalid choice: 'kooopman' "
+                                               "(choose from 'vision', 'ekf', 'baseline', 'koopman')")
+
+
+@pytest.mark.parametrize("imus, expected", [("none", ()), (" r_shank , l_shank", ("r_shank", "l_shank")),
+                                            ("r_thigh,r_shank,l_thigh,l_shank", IMU_SENSORS)])
+def test_good_imus_and_method_override_set(imus, expected):
+    import argparse
+
+    from pipeline.cli import _fusion_overrides
+
+    args = argparse.Namespace(set=["fusion.imus=[r_thigh]", "fusion.method=vision"], method="ekf", imus=imus)
+    fusion = load_config(None, _fusion_overrides(args)).fusion
+    assert (fusion.imus, fusion.method) == (expected, "ekf")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -177,6 +177,12 @@ def inputs(seed: bytes):
                      mutated(seed), mutated(seed), mutated(seed), mutated(seed))
 
 
+def utf8_inputs(seed: bytes):
+    """Valid UTF-8 only (as bytes): random text, or a mutated valid file with its bad bytes replaced."""
+    return st.one_of(st.text(st.characters(codec="utf-8"), max_size=300),
+                     mutated(seed).map(lambda b: b.decode("utf-8", "replace"))).map(lambda s: s.encode("utf-8"))
+
+
 # --------------------------------------------------------------------------------------------------
 # what a valid result is
 
@@ -315,51 +321,26 @@ def test_the_seeds_are_valid(folder):
         target.valid(target.parse(path))
 
 
-def _fuzz(name: str):
-    """The fuzz test of TARGETS[name]."""
+def _fuzz(name: str, utf8: bool = False):
+    """The fuzz test of TARGETS[name] on any bytes; with utf8, the same contract on valid UTF-8 text only."""
     target = TARGETS[name]
+    tag = "_utf8" if utf8 else ""
 
     def fuzz(folder, data):
-        path = folder / f"{name}-{target.seed}"
+        path = folder / f"{name}{tag}-{target.seed}"
         path.write_bytes(data)
         check(target, path)
 
-    fuzz.__name__ = fuzz.__qualname__ = f"test_fuzz_{name}"
-    return FUZZ(given(data=inputs(SEEDS[target.seed]))(fuzz))
+    fuzz.__name__ = fuzz.__qualname__ = f"test_fuzz_{name}{tag}"
+    return FUZZ(given(data=(utf8_inputs if utf8 else inputs)(SEEDS[target.seed]))(fuzz))
 
 
-test_fuzz_read_meta = _fuzz("read_meta")
-test_fuzz_read_imu_csv = _fuzz("read_imu_csv")
-test_fuzz_read_motion_csv = _fuzz("read_motion_csv")
-test_fuzz_read_frames_csv = _fuzz("read_frames_csv")
-test_fuzz_read_openpose_json = _fuzz("read_openpose_json")
-test_fuzz_read_contacts_csv = _fuzz("read_contacts_csv")
-test_fuzz_read_events_csv = _fuzz("read_events_csv")
-test_fuzz_read_keypoints_csv = _fuzz("read_keypoints_csv")
-test_fuzz_read_depth_png = _fuzz("read_depth_png")
-test_fuzz_load_config = _fuzz("load_config")
-test_fuzz_read_rig = _fuzz("read_rig")
-test_fuzz_load_noise_model = _fuzz("load_noise_model")
+TEXT_TARGETS = ("load_config", "read_rig")
+"""The parsers fuzzed on valid UTF-8 text too (test_fuzz_{name}_utf8), beside every target on any bytes."""
 
-
-def _fuzz_text(name: str):
-    """The same contract on valid UTF-8 text only."""
-    target = TARGETS[name]
-    text = SEEDS[target.seed].decode("utf-8")
-
-    def fuzz(folder, data):
-        path = folder / f"{name}-text-{target.seed}"
-        path.write_text(data, encoding="utf-8")
-        check(target, path)
-
-    fuzz.__name__ = fuzz.__qualname__ = f"test_fuzz_{name}_utf8"
-    texts = st.one_of(st.text(st.characters(codec="utf-8"), max_size=300),
-                      mutated(text.encode()).map(lambda b: b.decode("utf-8", "replace")))
-    return FUZZ(given(data=texts)(fuzz))
-
-
-test_fuzz_load_config_utf8 = _fuzz_text("load_config")
-test_fuzz_read_rig_utf8 = _fuzz_text("read_rig")
+for _name, _utf8 in [*((name, False) for name in TARGETS), *((name, True) for name in TEXT_TARGETS)]:
+    _test = _fuzz(_name, _utf8)  # test_fuzz_{name}[_utf8], a module-level test pytest collects
+    globals()[_test.__name__] = _test
 
 
 # --------------------------------------------------------------------------------------------------

@@ -51,6 +51,18 @@ def test_batched_prediction_equals_one_at_a_time(prior, held_out_sequences):
     np.testing.assert_allclose(steps[1], prior.predict(prior.predict(x, 3), 3), atol=1e-12)
 
 
+def test_mixed_activity_batches_equal_one_at_a_time(prior, held_out_sequences):
+    """predict_many / jacobian_many (what the batch solver calls) give each skeleton its own activity."""
+    x = _skeletons(held_out_sequences, 10)
+    codes = np.array([0, 3, 1, 0, 4, 2, 3, 1, 0, 4])
+    xhat, J = prior.predict_many(x, codes), prior.jacobian_many(x, codes)
+    assert xhat.shape == (10, 7, 3) and J.shape == (10, 21, 21)
+    for xi, a, pi, Ji in zip(x, codes, xhat, J):
+        np.testing.assert_allclose(pi, prior.predict(xi, int(a)), atol=1e-12)
+        np.testing.assert_allclose(Ji, prior.jacobian(xi, int(a)), atol=1e-12)
+    assert not np.allclose(J[0], J[1])  # the activities differ, so must the Jacobians
+
+
 def test_prediction_follows_a_translation(prior, held_out_sequences):
     """Centring on the right foot makes the prior translation-equivariant."""
     x = _skeletons(held_out_sequences, 3)

@@ -11,9 +11,10 @@ torch = pytest.importorskip("torch")
 
 from learning.artifacts import ArtifactError, state_dict_path  # noqa: E402
 from learning.stgcn import (IMU_KIND, KIND, VERSION, ActivityClassifierModel, ImuActivityModel,  # noqa: E402
-                            NetworkSpec, build_network, classifier_report, fill_missing, fit_activity_classifier,
-                            format_confusion, imu_partitions, imu_rates, joint_window_set, keyframe_windows,
-                            normalised_partitions, skeleton_partitions, to_network_input)
+                            NetworkSpec, build_network, centred_frames, classifier_report, fill_missing,
+                            fit_activity_classifier, format_confusion, imu_partitions, imu_rates, joint_window_set,
+                            keyframe_windows, normalised_partitions, predict_logits, skeleton_partitions,
+                            sliding_logits, to_network_input)
 from learning.koopman import Normalisation  # noqa: E402
 from pipeline.records import ACTIVITIES, ImuStream, JointTrack  # noqa: E402
 from pipeline.skeleton import LINKS, N_JOINTS  # noqa: E402
@@ -157,6 +158,26 @@ def test_labels_are_online(model, held_out_sequences):
         changed[k + 1:] = rng.normal(0.0, 1.0, changed[k + 1:].shape)
         changed[k + 1::7, 2] = np.nan
         np.testing.assert_array_equal(model.classify(changed, t)[:k + 1], codes[:k + 1])
+
+
+def test_one_pass_over_the_sequence_equals_window_by_window(model, held_out_sequences):
+    """classify runs the network once over keyframes on its clock; on dropped frames, window by window.
+    Both give what each window's own forward pass gives."""
+    seq = held_out_sequences[1]
+    frames = centred_frames(seq.joints_world_m).astype(np.float32)
+    windows = keyframe_windows(frames, seq.t_s, RATE, model.spec.window)
+    inputs = to_network_input(windows, model.normalisation)
+    padded = to_network_input(np.concatenate([np.repeat(frames[:1], 12, axis=0), frames])[None], model.normalisation)
+    np.testing.assert_allclose(sliding_logits(model.network, padded, 13, batch=100), predict_logits(model.network, inputs),
+                               atol=1e-4)
+    np.testing.assert_array_equal(model.classify(seq.joints_world_m, seq.t_s), model.predict_windows(windows))
+    kept = np.sort(np.random.default_rng(1).choice(len(seq.t_s), len(seq.t_s) * 4 // 5, replace=False))
+    irregular = keyframe_windows(frames[kept], seq.t_s[kept], RATE, 13)
+    runs = np.lib.stride_tricks.sliding_window_view(np.concatenate([np.repeat(frames[kept][:1], 12, axis=0),
+                                                                   frames[kept]]), 13, axis=0)
+    assert not np.allclose(runs.transpose(0, 3, 1, 2), irregular, atol=1e-3)  # resampled across the gaps: no runs
+    np.testing.assert_array_equal(model.classify(seq.joints_world_m[kept], seq.t_s[kept]),
+                                  model.predict_windows(irregular))
 
 
 def test_missing_joints_are_held_and_a_lost_joint_gives_unknown(model, held_out_sequences):

@@ -15,9 +15,10 @@ from pipeline.errors import InputError, RecordingError
 from pipeline.records import CameraIntrinsics, Keypoints2D
 from pipeline.recording import load_recording
 from pipeline.simulator.recorder import simulate_recording
-from pipeline.skeleton import N_JOINTS
-from perception.depth import (JointDepth, estimate_joint_depth, filtered_points, fit_floor, frame_joint_depth,
-                              point_cloud, positions, ray_depth_on_plane, usable_keypoints, window_median_depth)
+from pipeline.skeleton import MIRROR, N_JOINTS
+from perception.depth import (FrameJointDepth, JointDepth, estimate_joint_depth, filtered_points, fit_floor,
+                              frame_joint_depth, hidden_leg_joints, point_cloud, positions, ray_depth_on_plane,
+                              usable_keypoints, window_median_depth)
 from perception.noise import load_noise_model
 
 HALF_CAMERA = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
@@ -64,8 +65,15 @@ def test_the_record_is_complete_and_read_only(recording, joint_depth):
     assert jd.noise == NOISE
     assert np.all(np.isfinite(jd.depth_m[jd.valid])) and np.all(np.isnan(jd.depth_m[~jd.valid]))
     assert np.all(jd.sigma_m[jd.valid] > 0) and np.all(jd.n_points[jd.valid] >= CONFIG.min_points)
-    np.testing.assert_allclose(jd.depth_m - jd.surface_depth_m,
-                               np.broadcast_to(CONFIG.surface_offset_m, (F, N_JOINTS)) + 0 * jd.depth_m)
+    offset = np.broadcast_to(CONFIG.surface_offset_m, (F, N_JOINTS)) + 0 * jd.depth_m
+    behind = ~np.isclose(jd.depth_m - jd.surface_depth_m, offset) & jd.valid
+    # a joint hidden_leg_joints put behind the other leg (rare walking towards the camera) lies at most
+    # leg_separation_m behind that leg's joint
+    assert behind.mean() < 0.005
+    other = jd.depth_m[:, list(MIRROR)]
+    assert np.all((jd.depth_m - other)[behind] > 0)
+    assert np.all((jd.depth_m - other)[behind] <= CONFIG.leg_separation_m + 1e-9)
+    np.testing.assert_allclose(np.where(behind, offset, jd.depth_m - jd.surface_depth_m), offset)
 
 
 def test_joint_depth_is_accurate_near_the_camera(joint_depth, truth_depth_m):
@@ -242,3 +250,45 @@ def test_the_point_cloud_keeps_every_valid_pixel_at_any_depth():
     assert len(uv) >= 6 and np.all((uv >= (2, 1)) & (uv < (8, 6)))
     np.testing.assert_allclose(np.rint(uv), uv, atol=1e-4)  # pixel centres ...
     assert np.all(np.rint(uv - (2, 1)).astype(int) % 2 == 0)  # ... every second one from the box corner
+
+
+def _side_view_frame(left_foot_z_m: float) -> np.ndarray:
+    """A side view at 3 m, depth (480, 848): the person's right side towards the camera. The right leg's
+    flat patches (sternum, hip, knee, foot at 3 m) hide the left hip and knee, whose keypoints lie on the
+    same pixels; the left foot is seen apart, 60 px (0.42 m) ahead of the right one, at left_foot_z_m."""
+    depth = np.zeros((480, 848))
+    for (u, v), z in (((424, 100), 3.0), ((424, 200), 3.0), ((424, 300), 3.0), ((424, 400), 3.0),
+                      ((484, 400), left_foot_z_m)):
+        depth[v - 15:v + 16, u - 15:u + 16] = z
+    return depth
+
+
+SIDE_VIEW_UV = np.array([[424, 100], [424, 200], [424, 300], [424, 400], [424, 200], [424, 300], [484, 400]], float)
+"""Keypoints of _side_view_frame: sternum, right hip, knee, foot, left hip, knee, foot."""
+
+
+@pytest.mark.parametrize("left_foot_z_m", [3.17, 3.0])
+def test_a_joint_the_other_leg_hides_is_put_behind_it_or_left_without_depth(left_foot_z_m):
+    """Seen from the side, the far leg's hip and knee windows hold only the near leg's surface: sampling
+    alone gives them the near leg's depth; hidden_leg_joints moves them a hip width behind it where the
+    feet, seen apart, tell which leg is nearer, and makes both legs' hidden pairs invalid where nothing does
+    (the feet at one depth)."""
+    K = CameraIntrinsics(848, 480, 424.0, 424.0, 424.0, 240.0)
+    frames = [frame_joint_depth(_side_view_frame(left_foot_z_m), SIDE_VIEW_UV, np.ones(N_JOINTS), K,
+                                np.full(4, np.nan), load_noise_model(), CONFIG) for _ in range(3)]
+    sampled = FrameJointDepth(*(np.stack(column) for column in zip(*frames)))
+    assert sampled.valid.all()
+    offset = np.asarray(CONFIG.surface_offset_m)
+    np.testing.assert_allclose(sampled.depth_m[:, [4, 5]] - offset[[4, 5]], 3.0, atol=1e-6)  # the near leg's
+    out = hidden_leg_joints(sampled, np.arange(3) / 30.0, np.broadcast_to(SIDE_VIEW_UV, (3, N_JOINTS, 2)),
+                            K.fx_px, CONFIG)
+    np.testing.assert_array_equal(out.depth_m[:, [0, 3, 6]], sampled.depth_m[:, [0, 3, 6]])  # seen apart
+    if left_foot_z_m > 3.0:
+        np.testing.assert_array_equal(out.depth_m[:, [1, 2]], sampled.depth_m[:, [1, 2]])
+        np.testing.assert_allclose(out.depth_m[:, [4, 5]] - offset[[1, 2]], 3.0 + CONFIG.leg_separation_m,
+                                   atol=1e-6)
+        assert out.valid.all() and np.all(out.sigma_m[:, [4, 5]] >= CONFIG.leg_separation_sigma_m)
+    else:  # the feet at one depth: nothing tells which leg is nearer
+        hidden = [1, 2, 4, 5]
+        assert not out.valid[:, hidden].any() and np.isnan(out.depth_m[:, hidden]).all()
+        assert (out.n_points[:, hidden] == 0).all() and out.valid[:, [0, 3, 6]].all()

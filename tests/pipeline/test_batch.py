@@ -13,7 +13,7 @@ import time
 import pytest
 
 from pipeline.batch import (MARKER, _Job, _prepare_folder, _run_local, batch_config_hash, find_recordings,
-                            load_session, run_batch)
+                            load_session, longest_first, run_batch)
 from pipeline.config import load_config
 from pipeline.errors import ConfigError, InputError
 from pipeline.simulator.recorder import simulate_recording
@@ -226,6 +226,20 @@ def test_a_recording_that_kills_its_worker_fails_alone():
     assert sorted(o for o in outcomes if not isinstance(o, tuple)) == [2, 4, 6, 8]
     assert list(failures) == [jobs[1], "1 / 0"] or list(failures) == ["1 / 0", jobs[1]]
     assert "worker process died" in failures[jobs[1]] and failures["1 / 0"].startswith("ZeroDivisionError")
+
+
+def test_the_longest_recordings_are_handed_out_first(tmp_path):
+    """Longest-processing-time first: the depth bytes (a recording file's size) order the jobs, ties by name."""
+    sizes = {"a": 3, "b": 50, "c": 3, "d": 20}
+    for name, n in sizes.items():
+        (tmp_path / name / "depth").mkdir(parents=True)
+        for i in range(n):
+            (tmp_path / name / "depth" / f"{i:06d}.png").write_bytes(b"x" * 100)
+    (tmp_path / "e.db3").write_bytes(b"x" * 2500)  # a RealSense file: 25 frames' worth
+    names = [*sizes, "e.db3", "missing"]
+    jobs = [_Job(n, tmp_path / n, tmp_path / "out" / n, tmp_path / "lock", load_config(), "perception", "graph", {})
+            for n in names]
+    assert [job.name for job in longest_first(jobs)] == ["b", "e.db3", "d", "a", "c", "missing"]
 
 
 def test_only_koopgait_output_folders_are_cleared_for_a_redo(tmp_path):

@@ -20,6 +20,20 @@ def test_override_and_round_trip(tmp_path):
     assert config_hash(cfg) != config_hash(Config())
 
 
+def test_exponent_without_a_dot_is_a_number(tmp_path):
+    """PyYAML (YAML 1.1) reads 1e-6 as a string; a user means the number, in a file or with --set."""
+    assert yaml.safe_load("x: 1e-6")["x"] == "1e-6"
+    cfg = load_config(None, ["fusion.graph.relative_tolerance=1e-6", "fusion.graph.huber_k=2E+0"])
+    assert cfg.fusion.graph.relative_tolerance == 1e-6 and cfg.fusion.graph.huber_k == 2.0
+    path = tmp_path / "exp.yaml"
+    path.write_text("perception:\n  depth:\n    voxel_size_m: 5e-3\n")
+    assert load_config(path).perception.depth.voxel_size_m == 0.005
+    with pytest.raises(ConfigError, match="expected a finite number, found '1e999'"):
+        load_config(None, ["fusion.graph.huber_k=1e999"])
+    with pytest.raises(ConfigError, match="expected a finite number, found '1e-6x'"):
+        load_config(None, ["fusion.graph.huber_k=1e-6x"])
+
+
 @pytest.mark.parametrize("text, message", [
     ("simulator:\n  camera:\n    max_depth: 3\n", "unknown key simulator.camera.max_depth; valid keys here: width_px"),
     ("simulator:\n  camera:\n    fx_px: fast\n", "simulator.camera.fx_px: expected a finite number, found 'fast'"),

@@ -117,6 +117,33 @@ def test_tug_time_matches_the_label_changes(participant):
 
 
 @pytest.mark.parametrize("participant", [1, 2])
+def test_tug_cadence_counts_every_step_of_the_walk_and_is_robust_to_late_turn_steps(participant):
+    """TUG cadence: the steps from standing up to the turn-and-sit, turns included. A heel strike marked
+    0.1 s late inside the walk (as the IMU contact classifier does around turns on the bench) lengthens
+    one step and shortens the next by as much: the cadence does not move. Counting straight steps only
+    (the old definition) cut the walk at the turn, where such an error stays whole."""
+    p, sim, body = _simulate("tug", participant)
+    out = _outcomes(sim, body, test="tug")
+    walk, cadence = out["tug_time"]["walk"], out["cadence"]
+    assert walk["t_start_s"] == out["tug_time"]["phases"]["walk_out"]["t_start_s"]
+    assert walk["t_end_s"] == out["tug_time"]["phases"]["turn_and_sit"]["t_start_s"]
+    assert walk["t_start_s"] <= cadence["t_start_s"] < cadence["t_end_s"] <= walk["t_end_s"]
+    strikes = sim.events.t_s[sim.events.kind == "heel_strike"]
+    inside = strikes[(strikes >= walk["t_start_s"]) & (strikes <= walk["t_end_s"])]
+    assert cadence["n"] == len(inside) - 1  # every step of the walk, the turn's too
+    assert cadence["value"] == pytest.approx(p.cadence_steps_min, abs=0.2)
+    contact = body.contact.copy()
+    turn_start = out["tug_time"]["phases"]["turn"]["t_start_s"]  # the first heel strike into the turn, late
+    i = np.flatnonzero((sim.events.kind == "heel_strike") & (sim.events.t_s > turn_start))[0]
+    late = (body.t_s >= sim.events.t_s[i] - 0.01) & (body.t_s < sim.events.t_s[i] + 0.1)
+    contact[late, "rl".index(sim.events.foot[i])] = False
+    mistimed = _outcomes(sim, body, test="tug", contact=Contacts(body.t_s, contact))
+    assert mistimed["events"]["heel_strikes"] == out["events"]["heel_strikes"]
+    assert mistimed["cadence"]["n"] == cadence["n"]
+    assert mistimed["cadence"]["value"] == pytest.approx(cadence["value"], abs=0.05)
+
+
+@pytest.mark.parametrize("participant", [1, 2])
 def test_5xsts_time_matches_the_label_changes(participant):
     p, sim, body = _simulate("5xsts", participant)
     ups = _label_runs(body.t_s, body.activity, "standing_up")
