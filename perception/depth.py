@@ -101,7 +101,8 @@ class Plane(NamedTuple):
 
 def point_cloud(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tuple[int, int, int, int] | None = None,
                 stride: int = 1):
-    """Open3D tensor point cloud (camera frame) of the valid pixels of depth (H, W) metres inside `box`.
+    """Open3D tensor point cloud (camera frame) of the valid pixels of depth (H, W) metres inside `box`,
+    its points in sorted_points order.
 
     `box` = (u0, v0, u1, v1), end exclusive (default: the whole frame); every `stride`-th pixel along
     rows and columns. depth_max is set from the data (Open3D's default of 3 m drops everything beyond).
@@ -115,15 +116,23 @@ def point_cloud(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tuple[in
     K[1, 2] -= v0
     # Open3D keeps depth < depth_max, compared in float32: the next float32 above the largest depth.
     depth_max = float(np.nextafter(crop.max(initial=np.float32(0.0)), np.float32(np.inf)))
-    return o3d.t.geometry.PointCloud.create_from_depth_image(
+    pcd = o3d.t.geometry.PointCloud.create_from_depth_image(
         o3d.t.geometry.Image(o3d.core.Tensor.from_numpy(crop)), o3d.core.Tensor(K),
         depth_scale=1.0, depth_max=depth_max, stride=int(stride),
     )
+    return o3d.t.geometry.PointCloud(o3d.core.Tensor.from_numpy(np.ascontiguousarray(sorted_points(positions(pcd)))))
 
 
 def positions(pcd) -> np.ndarray:
     """(N, 3) float32 points of an Open3D tensor point cloud."""
     return pcd.point.positions.numpy().reshape(-1, 3)
+
+
+def sorted_points(points_m: np.ndarray) -> np.ndarray:
+    """Points (N, 3) sorted by x, then y, then z. Open3D builds a cloud (and downsamples one) in parallel
+    threads and hands its points out in an order that varies from run to run (40 of 50 clouds of one depth
+    frame): every order-dependent step after it (RANSAC's draws, neighbour ties, sums) would pass that on."""
+    return points_m[np.lexsort((points_m[:, 2], points_m[:, 1], points_m[:, 0]))]
 
 
 def fit_plane(points_m: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
@@ -187,21 +196,58 @@ def _within(points_m: np.ndarray, plane: np.ndarray, threshold_m: float) -> np.n
     return np.flatnonzero(np.abs(points_m @ plane[:3] + plane[3]) <= threshold_m)
 
 
-def segment_planes(points_m: np.ndarray, threshold_m: float, max_planes: int, min_points: int,
-                   iterations: int, seed: int) -> list[Plane]:
-    """Up to `max_planes` planes in points (N, 3), largest first, each RANSAC (Open3D `segment_plane`) on
-    the points the previous ones left, then refitted (`_refine_plane`); stops at a plane with fewer than
-    `min_points` inliers."""
+def open3d_ransac(points_m: np.ndarray, threshold_m: float, iterations: int, rng: np.random.Generator) -> np.ndarray:
+    """Inlier indices of Open3D's `segment_plane` RANSAC on points (N, 3) (its own random draws, seeded
+    from rng; its iterations run in parallel threads, so its pick varies from run to run)."""
     import open3d as o3d
 
-    o3d.utility.random.seed(int(seed))
+    o3d.utility.random.seed(int(rng.integers(2**31)))
+    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor.from_numpy(np.ascontiguousarray(points_m)))
+    _, inliers = pcd.segment_plane(distance_threshold=float(threshold_m), ransac_n=3, num_iterations=int(iterations))
+    return inliers.numpy().astype(np.int64)
+
+
+RANSAC_CHUNK = 64
+"""Plane hypotheses scored at once by seeded_ransac ..."""
+RANSAC_SCORED_POINTS = 4096
+"""... on at most this many of the points (every k-th), the inliers of the best then taken from all."""
+
+
+def seeded_ransac(points_m: np.ndarray, threshold_m: float, iterations: int, rng: np.random.Generator) -> np.ndarray:
+    """Inlier indices of the plane through 3 of the points (N, 3) that has the most points within
+    threshold_m (counted on every k-th point, at most RANSAC_SCORED_POINTS), over `iterations` triples
+    drawn from rng (the first best on a tie): the same points and rng state give the same plane in every
+    run, whatever the thread count."""
+    p = np.asarray(points_m, dtype=float)
+    scored = p[::max(1, -(-len(p) // RANSAC_SCORED_POINTS))]
+    triples = rng.integers(0, len(p), size=(int(iterations), 3))
+    a, b, c = p[triples[:, 0]], p[triples[:, 1]], p[triples[:, 2]]
+    normal = np.cross(b - a, c - a)
+    length = np.linalg.norm(normal, axis=1)
+    ok = length > 1e-12
+    normal, a = normal[ok] / length[ok, None], a[ok]
+    if not len(normal):
+        return np.zeros(0, np.int64)
+    d = -np.sum(normal * a, axis=1)
+    counts = np.concatenate([
+        (np.abs(scored[:, 0:1] * n[:, 0] + scored[:, 1:2] * n[:, 1] + scored[:, 2:3] * n[:, 2] + dd)
+         <= threshold_m).sum(axis=0)
+        for n, dd in ((normal[i:i + RANSAC_CHUNK], d[i:i + RANSAC_CHUNK])
+                      for i in range(0, len(normal), RANSAC_CHUNK))])
+    best = int(np.argmax(counts))
+    return np.flatnonzero(np.abs(p @ normal[best] + d[best]) <= threshold_m)
+
+
+def segment_planes(points_m: np.ndarray, threshold_m: float, max_planes: int, min_points: int,
+                   iterations: int, seed: int, ransac=open3d_ransac) -> list[Plane]:
+    """Up to `max_planes` planes in points (N, 3), largest first, each by `ransac` (Open3D's, or
+    seeded_ransac) on the points the previous ones left, then refitted (`_refine_plane`); stops at a
+    plane with fewer than `min_points` inliers."""
+    rng = np.random.default_rng(int(seed))
     remaining = np.arange(len(points_m))
     planes: list[Plane] = []
     while len(planes) < max_planes and len(remaining) >= max(min_points, 3):
-        pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor.from_numpy(np.ascontiguousarray(points_m[remaining])))
-        _, inliers = pcd.segment_plane(distance_threshold=float(threshold_m), ransac_n=3,
-                                       num_iterations=int(iterations))
-        inliers = inliers.numpy().astype(np.int64)
+        inliers = ransac(points_m[remaining], threshold_m, iterations, rng)
         if len(inliers) < min_points:
             break
         plane, inliers = _refine_plane(points_m[remaining], inliers, threshold_m)
@@ -268,8 +314,10 @@ def fit_floor(recording: Recording, keypoints: Keypoints2D, config: DepthStageCo
             clouds.append(positions(point_cloud(depth, K, stride=config.floor_stride)))
     points = np.concatenate(clouds) if clouds else np.empty((0, 3), np.float32)
     up = recording.meta.camera_pose.R_world_camera.T @ np.array([0.0, 0.0, 1.0])
+    # seeded, not Open3D's threaded RANSAC: on a sparse, noisy floor two planes 3 cm apart can tie (1661
+    # and 1672 inliers on a 212 x 120 gait4m), and Open3D's pick between them varied from run to run
     planes = segment_planes(points, config.floor_ransac_threshold_m, FLOOR_MAX_PLANES, FLOOR_MIN_POINTS,
-                            config.floor_ransac_iterations, config.seed)
+                            config.floor_ransac_iterations, config.seed, seeded_ransac)
     cos_tilt = np.cos(np.deg2rad(config.floor_max_tilt_deg))
     for plane, inliers in planes:
         if plane[:3] @ up >= cos_tilt:
@@ -316,7 +364,7 @@ def filtered_points(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tupl
         pcd, _ = pcd.remove_statistical_outliers(config.sor_neighbors, config.sor_std_ratio)
     if config.voxel_size_m > 0 and len(pcd.point.positions) > 0:
         pcd = pcd.voxel_down_sample(config.voxel_size_m)
-    return positions(pcd), stride
+    return sorted_points(positions(pcd)), stride
 
 
 def _sorted_median(sorted_rows: np.ndarray, start: np.ndarray, count: np.ndarray) -> np.ndarray:

@@ -25,7 +25,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.config import load_config
 from pipeline.faults import FAULTS, inject_fault
+from pipeline.recording import load_recording
 from pipeline.stages import load_stage
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -146,6 +148,25 @@ def test_plane_segmentation_is_reproducible():
     points = np.vstack([floor, rng.uniform(-3.0, 8.0, (n // 2, 3))]).astype(np.float32)
     planes = {segment_planes(points, 0.03, 1, 100, 200, seed=0)[0].plane.tobytes() for _ in range(150)}
     assert len(planes) == 1, f"{len(planes)} different planes from 150 identical calls"
+
+
+def test_the_floor_fit_is_reproducible_where_two_planes_tie(simulated):
+    """The determinism suite's own recording (212 x 120 px): its floor points hold two planes 3 cm apart
+    with nearly the same support. Open3D's clouds come in a varying point order and its RANSAC's threads
+    pick either plane; the floor fit (seeded RANSAC on sorted points) gives one plane, bit for bit."""
+    from perception.depth import fit_floor, point_cloud, positions, seeded_ransac
+
+    recording = load_recording(simulated[0])
+    config = load_config().perception.depth
+    floors = {fit_floor(recording, recording.keypoints, config).tobytes() for _ in range(30)}
+    assert len(floors) == 1, f"{len(floors)} different floor planes from 30 identical calls"
+    K = recording.meta.depth_intrinsics
+    depth = recording.depth_m(0)
+    clouds = {positions(point_cloud(depth, K, stride=4)).tobytes() for _ in range(20)}
+    assert len(clouds) == 1  # sorted: the same array every time (Open3D's own order varies)
+    points = positions(point_cloud(depth, K, stride=1))
+    picks = {seeded_ransac(points, 0.03, 200, np.random.default_rng(4)).tobytes() for _ in range(5)}
+    assert len(picks) == 1
 
 
 @pytest.mark.parametrize("fault", list(FAULTS))
