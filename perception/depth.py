@@ -162,9 +162,8 @@ def _refine_plane(points_m: np.ndarray, inliers: np.ndarray, threshold_m: float)
     """Plane (4,) refitted to a RANSAC pick by iteratively reweighted least squares (Tukey weights, zero
     beyond threshold_m), and the indices of the points within threshold_m of it.
 
-    Open3D's RANSAC runs its iterations in parallel threads, so its pick varies from run to run (also
-    with its seed set). The refit brings any pick near the plane to the same plane up to rounding (last
-    bits); it is then run once more, from the points within threshold_m of that plane, so the plane
+    The refit brings any RANSAC pick near the plane to the same plane up to rounding (last bits); it is
+    then run once more, from the points within threshold_m of that plane, so the plane
     returned is a function of that discrete set alone. Its coefficients are rounded to PLANE_DECIMALS
     (1 nm, 1e-9 of the unit normal): runs in other processes were seen to differ by ~1e-15 still, and the
     rounding makes them bit for bit the same (unless a value lies within 1e-15 of a rounding boundary).
@@ -194,17 +193,6 @@ def _reweighted_fit(points_m: np.ndarray, plane: np.ndarray, threshold_m: float)
 def _within(points_m: np.ndarray, plane: np.ndarray, threshold_m: float) -> np.ndarray:
     """Indices (sorted) of the points (N, 3) within threshold_m of the plane (4,)."""
     return np.flatnonzero(np.abs(points_m @ plane[:3] + plane[3]) <= threshold_m)
-
-
-def open3d_ransac(points_m: np.ndarray, threshold_m: float, iterations: int, rng: np.random.Generator) -> np.ndarray:
-    """Inlier indices of Open3D's `segment_plane` RANSAC on points (N, 3) (its own random draws, seeded
-    from rng; its iterations run in parallel threads, so its pick varies from run to run)."""
-    import open3d as o3d
-
-    o3d.utility.random.seed(int(rng.integers(2**31)))
-    pcd = o3d.t.geometry.PointCloud(o3d.core.Tensor.from_numpy(np.ascontiguousarray(points_m)))
-    _, inliers = pcd.segment_plane(distance_threshold=float(threshold_m), ransac_n=3, num_iterations=int(iterations))
-    return inliers.numpy().astype(np.int64)
 
 
 RANSAC_CHUNK = 64
@@ -239,15 +227,17 @@ def seeded_ransac(points_m: np.ndarray, threshold_m: float, iterations: int, rng
 
 
 def segment_planes(points_m: np.ndarray, threshold_m: float, max_planes: int, min_points: int,
-                   iterations: int, seed: int, ransac=open3d_ransac) -> list[Plane]:
-    """Up to `max_planes` planes in points (N, 3), largest first, each by `ransac` (Open3D's, or
-    seeded_ransac) on the points the previous ones left, then refitted (`_refine_plane`); stops at a
-    plane with fewer than `min_points` inliers."""
+                   iterations: int, seed: int) -> list[Plane]:
+    """Up to `max_planes` planes in points (N, 3), largest first, each by seeded_ransac on the points the
+    previous ones left, then refitted (`_refine_plane`); stops at a plane with fewer than `min_points`
+    inliers. (Open3D's `segment_plane` runs its iterations in parallel threads and its pick varied from
+    run to run: a floor with two planes 3 cm apart and nearly the same support took either, and the
+    wall calibration's noise model differed in its 4th digit between two runs of `koopgait bench`.)"""
     rng = np.random.default_rng(int(seed))
     remaining = np.arange(len(points_m))
     planes: list[Plane] = []
     while len(planes) < max_planes and len(remaining) >= max(min_points, 3):
-        inliers = ransac(points_m[remaining], threshold_m, iterations, rng)
+        inliers = seeded_ransac(points_m[remaining], threshold_m, iterations, rng)
         if len(inliers) < min_points:
             break
         plane, inliers = _refine_plane(points_m[remaining], inliers, threshold_m)
@@ -314,10 +304,8 @@ def fit_floor(recording: Recording, keypoints: Keypoints2D, config: DepthStageCo
             clouds.append(positions(point_cloud(depth, K, stride=config.floor_stride)))
     points = np.concatenate(clouds) if clouds else np.empty((0, 3), np.float32)
     up = recording.meta.camera_pose.R_world_camera.T @ np.array([0.0, 0.0, 1.0])
-    # seeded, not Open3D's threaded RANSAC: on a sparse, noisy floor two planes 3 cm apart can tie (1661
-    # and 1672 inliers on a 212 x 120 gait4m), and Open3D's pick between them varied from run to run
     planes = segment_planes(points, config.floor_ransac_threshold_m, FLOOR_MAX_PLANES, FLOOR_MIN_POINTS,
-                            config.floor_ransac_iterations, config.seed, seeded_ransac)
+                            config.floor_ransac_iterations, config.seed)
     cos_tilt = np.cos(np.deg2rad(config.floor_max_tilt_deg))
     for plane, inliers in planes:
         if plane[:3] @ up >= cos_tilt:

@@ -136,9 +136,7 @@ def test_fusion_from_the_same_perception_is_identical(runs, again):
 
 
 def test_plane_segmentation_is_reproducible():
-    """segment_planes on the same points with the same seed, 150 times: one plane, bit for bit. Open3D's
-    RANSAC pick differs between such calls with a probability of roughly 5-20% (its threads), so 150
-    calls all but surely contain different picks; _refine_plane must bring them to one plane."""
+    """segment_planes on the same points with the same seed, 150 times: one plane, bit for bit."""
     from perception.depth import segment_planes
 
     rng = np.random.default_rng(0)
@@ -152,8 +150,8 @@ def test_plane_segmentation_is_reproducible():
 
 def test_the_floor_fit_is_reproducible_where_two_planes_tie(simulated):
     """The determinism suite's own recording (212 x 120 px): its floor points hold two planes 3 cm apart
-    with nearly the same support. Open3D's clouds come in a varying point order and its RANSAC's threads
-    pick either plane; the floor fit (seeded RANSAC on sorted points) gives one plane, bit for bit."""
+    with nearly the same support. Open3D's clouds come in a varying point order and Open3D's RANSAC's
+    threads picked either plane; the floor fit (seeded RANSAC on sorted points) gives one, bit for bit."""
     from perception.depth import fit_floor, point_cloud, positions, seeded_ransac
 
     recording = load_recording(simulated[0])

@@ -134,6 +134,9 @@ def test_calibration_recovers_the_simulated_d435_within_10_percent(tmp_path):
     calibration = calibrate_depth_noise(load_recording(tmp_path / "wall"), DEPTH)
     z = np.linspace(1.0, 6.0, 11)
     np.testing.assert_allclose(calibration.model.sigma_m(z), noise_sigma_m(simulator.camera, z), rtol=0.10)
+    # the same frames give the same model, bit for bit (Open3D's threaded RANSAC did not: 4th digit of c)
+    again = [calibrate_depth_noise(load_recording(tmp_path / "wall"), DEPTH).model for _ in range(3)]
+    assert all(m == calibration.model for m in again)
 
 
 def test_calibration_refuses_a_short_span(tmp_path):
