@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.compare import truth_outcomes
+from pipeline.outcomes import truth_outcomes
 from pipeline.config import load_config
 from pipeline.outputs import write_outputs
 from pipeline.run import process_recording
@@ -77,7 +77,7 @@ def _rescore(bench_dir: Path, methods: list[str], overrides: list[str]) -> list[
     results = []
     for rec_dir in sorted(p for p in (bench_dir / "recordings").iterdir() if (p / "recording.yaml").exists()):
         recording = open_recording(rec_dir)
-        truth = truth_outcomes(recording, config)
+        truth = truth_outcomes(recording, config.outputs)
         for method in methods:
             stages = bench_dir / "runs" / rec_dir.name / method / "stages"
             if not (stages / "graph.npz").exists():
@@ -143,7 +143,7 @@ def main() -> None:
                 simulate_recording(rec_dir, test, participant, 0, sim_config)
             simulate_s = time.perf_counter() - start
             recording = open_recording(rec_dir)
-            truth = truth_outcomes(recording, load_config())
+            truth = truth_outcomes(recording)
             base_out = root / f"{test}-p{participant}-out"
             for method in methods:
                 estimate, wall = _run_method(rec_dir, base_out, method, [])

@@ -500,8 +500,8 @@ def _write_figures(jobs: Sequence[_Job], pooled: dict, out: Path, dpi: int) -> N
 # markdown
 
 
-def _cm(value, digits: int = 1) -> str:
-    return "-" if value is None else f"{100 * value:.{digits}f}"
+def _cm(value) -> str:
+    return "-" if value is None else f"{100 * value:.1f}"
 
 
 def _value(value, unit: str) -> str:

@@ -114,18 +114,6 @@ def method_estimates(out_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndar
     return estimates
 
 
-def truth_outcomes(recording, config: Config) -> dict | None:
-    """The clinical outcomes computed from the recording's truth (joints and contacts), None without truth."""
-    from pipeline.outcomes import clinical_outcomes
-
-    truth = recording.truth
-    if truth is None:
-        return None
-    j = truth.joints
-    return clinical_outcomes(j.t_s, j.joints_world_m, j.activity, recording.meta.test, recording.meta.course,
-                             truth.contacts, config.outputs)
-
-
 def outcome_rows(estimate: dict, truth: dict | None) -> dict:
     """Per top-level outcome (report.OUTCOME_ORDER) in the estimate or the truth: value, unit, and with
     truth the truth's value and the error (estimate - truth; None where the estimate has no value)."""
@@ -147,10 +135,11 @@ def outcome_rows(estimate: dict, truth: dict | None) -> dict:
 def summarise(recording, estimates: dict, outcomes: dict, timings: dict, config: Config) -> dict:
     """compare.json: the recording, and per method its scores, outcomes and stage times."""
     from pipeline.evaluate import evaluate_estimate, evaluate_motion
+    from pipeline.outcomes import truth_outcomes
     from pipeline.outputs import _jsonable
 
     meta, truth = recording.meta, recording.truth
-    true_outcomes = truth_outcomes(recording, config)
+    true_outcomes = truth_outcomes(recording, config.outputs)
     t_s = recording.depth_t_s
     summary = {"recording_id": meta.id, "test": meta.test, "participant": meta.participant,
                "duration_s": float(t_s[-1] - t_s[0]), "frames": int(len(t_s)), "truth": truth is not None,

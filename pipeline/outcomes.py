@@ -745,3 +745,13 @@ def clinical_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarra
     for note in notes:
         log.warning("%s: %s", test, note)
     return out
+
+
+def truth_outcomes(recording, config: OutputsConfig = OutputsConfig()) -> dict | None:
+    """clinical_outcomes of a recording's truth (joints, activity and contacts); None without truth."""
+    truth = recording.truth
+    if truth is None:
+        return None
+    j = truth.joints
+    return clinical_outcomes(j.t_s, j.joints_world_m, j.activity, recording.meta.test, recording.meta.course,
+                             truth.contacts, config)

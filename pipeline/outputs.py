@@ -122,17 +122,13 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config) -> 
 def _report(recording: Recording, t_s, joints, activity, angles, events, outcomes, method: str,
             config: Config) -> str:
     from pipeline.evaluate import evaluate_estimate
-    from pipeline.outcomes import ANGLE_NAMES, clinical_outcomes
+    from pipeline.outcomes import ANGLE_NAMES, truth_outcomes
     from pipeline.report import ReportData, render_report
 
     truth = recording.truth
-    truth_outcomes = scores = None
-    if truth is not None:
-        j = truth.joints
-        truth_outcomes = clinical_outcomes(j.t_s, j.joints_world_m, j.activity, recording.meta.test,
-                                           recording.meta.course, truth.contacts, config.outputs)
-        scores = evaluate_estimate(t_s, joints, j, recording.meta.camera_pose)
+    true_outcomes = truth_outcomes(recording, config.outputs)
+    scores = None if truth is None else evaluate_estimate(t_s, joints, truth.joints, recording.meta.camera_pose)
     data = ReportData(recording.meta.id, recording.meta.test, method, t_s, joints, activity, angles,
                       ANGLE_NAMES, events, outcomes, recording.meta.camera_pose,
-                      None if truth is None else truth.joints, truth_outcomes, scores)
+                      None if truth is None else truth.joints, true_outcomes, scores)
     return render_report(data, config.outputs.report_dpi)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import Config
-from pipeline.errors import InputError, MissingExtraError
+from pipeline.errors import InputError, MissingExtraError, temporary_sibling
 from pipeline.records import Recording
 from pipeline.skeleton import JOINTS, LINKS
 
@@ -39,11 +39,6 @@ def check_rrd(path: str | Path) -> None:
         raise InputError(path, "the rerun recording must be a .rrd file")
     if importlib.util.find_spec("rerun") is None:
         raise MissingExtraError(f"--rrd needs rerun-sdk, which is not installed: {VIZ_EXTRA}")
-
-
-def _to_world(recording: Recording, points_camera_m: np.ndarray) -> np.ndarray:
-    pose = recording.meta.camera_pose
-    return points_camera_m @ pose.R_world_camera.T + pose.t_world_camera_m
 
 
 def _links(joints_m: np.ndarray) -> list[np.ndarray]:
@@ -70,7 +65,7 @@ def write_rrd(recording: Recording, out_dir: str | Path, path: str | Path, confi
     pose = recording.meta.camera_pose
     t0 = float(recording.depth_t_s[0])
     path.parent.mkdir(parents=True, exist_ok=True)
-    partial = path.with_name(f".{path.name}.partial")
+    partial = temporary_sibling(path, "partial")
     stream = rr.RecordingStream("koopgait", recording_id=recording.meta.id)
     try:
         stream.save(partial)
@@ -91,7 +86,7 @@ def write_rrd(recording: Recording, out_dir: str | Path, path: str | Path, confi
             points, _ = person_points(recording.depth_m(i), keypoints.uv_px[i][ok], K, depth.floor_plane, depth.noise,
                                       depth_config)
             points = points[:: max(1, -(-len(points) // MAX_POINTS_PER_FRAME))]
-            stream.log("world/person_points", rr.Points3D(_to_world(recording, points.astype(float)), radii=0.01))
+            stream.log("world/person_points", rr.Points3D(pose.to_world(points), radii=0.01))
         skeletons = {method: np.asarray(graph.arrays["joints_m"], dtype=float)}
         t_keyframes = np.asarray(graph.arrays["t_s"], dtype=float)
         if recording.truth is not None:

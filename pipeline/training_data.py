@@ -107,14 +107,22 @@ def sessions(config: Config, held_out: bool = False) -> Iterator[SimulatedSessio
     return simulated_sessions(people, data.tests, data.repeats, data.seed, config.simulator.gait)
 
 
-def _progress(items: Iterator, config: Config, held_out: bool, progress: bool) -> Iterator:
-    """`items` (one per session) behind a 'simulating' progress bar."""
+def _sessions(config: Config, held_out: bool, progress: bool) -> Iterator[SimulatedSession]:
+    """`sessions(config, held_out)` behind a 'simulating' progress bar."""
     from tqdm import tqdm
 
+    items = sessions(config, held_out)
     data = config.learning.data
-    people = data.held_out_participants if held_out else data.train_participants
-    total = max(people[1] - people[0] + 1, 0) * len(data.tests) * data.repeats
+    total = (len(_participants(data.held_out_participants if held_out else data.train_participants, ""))
+             * len(data.tests) * data.repeats)
     return tqdm(items, desc="simulating", unit="session", total=total, disable=not progress)
+
+
+def _imus(session: SimulatedSession, imu_config: ImuConfig):
+    """The session's IMU streams and their truth, simulated from its own seed."""
+    from pipeline.simulator.imu import simulate_imus
+
+    return simulate_imus(session.motion.body, imu_config, np.random.default_rng(session.imu_seed))
 
 
 def simulated_keyframes(config: Config, held_out: bool = False, progress: bool = False
@@ -122,30 +130,26 @@ def simulated_keyframes(config: Config, held_out: bool = False, progress: bool =
     """Keyframe sequences of the simulated training (or held-out) participants, each simulated as it is
     consumed (`tuple(...)` them for more than one pass)."""
     rate = config.learning.data.keyframe_rate_hz
-    return (s.keyframes(rate) for s in _progress(sessions(config, held_out), config, held_out, progress))
+    return (s.keyframes(rate) for s in _sessions(config, held_out, progress))
 
 
 def contact_cases(items: Iterator[SimulatedSession], imu_config: ImuConfig) -> Iterator:
     """learning.contact.ContactCases of simulated sessions: IMUs simulated from each session's own seed."""
     from learning.contact import ContactCase
     from pipeline.records import Contacts
-    from pipeline.simulator.imu import simulate_imus
 
     for session in items:
         body = session.motion.body
-        streams, truth = simulate_imus(body, imu_config, np.random.default_rng(session.imu_seed))
+        streams, truth = _imus(session, imu_config)
         yield ContactCase(streams, truth.clock_offset_s, Contacts(body.t_s, body.contact), body.activity,
                           session.motion.events)
 
 
 def imu_cases(config: Config, held_out: bool = False, progress: bool = False) -> Iterator:
     """(keyframes, IMU streams, clock offset) of every simulated session, IMUs from each session's own seed."""
-    from pipeline.simulator.imu import simulate_imus
-
     rate = config.learning.data.keyframe_rate_hz
-    for session in _progress(sessions(config, held_out), config, held_out, progress):
-        rng = np.random.default_rng(session.imu_seed)
-        streams, truth = simulate_imus(session.motion.body, config.simulator.imu, rng)
+    for session in _sessions(config, held_out, progress):
+        streams, truth = _imus(session, config.simulator.imu)
         yield session.keyframes(rate), streams, truth.clock_offset_s
 
 
@@ -192,7 +196,7 @@ def train_model(name: str, config: Config, out_path: str | Path | None = None, p
                      else simulated_keyframes(config, progress=progress))
         return train.train_koopman(config, sequences, out, progress, motion=paths)
     if name == "contact":
-        cases = contact_cases(_progress(sessions(config), config, False, progress), config.simulator.imu)
+        cases = contact_cases(_sessions(config, False, progress), config.simulator.imu)
         return train.train_contact(config, cases, out)
     if name == "stgcn":
         return train.train_stgcn(config, simulated_keyframes(config, progress=progress), out, progress)
