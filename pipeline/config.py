@@ -599,9 +599,9 @@ class OutputsConfig:
     or from the changes of the activity labels."""
     transition_threshold: float = 0.05
     """A sit-to-stand starts (ends) where trunk lean and pelvis height leave (reach) their level by this
-    fraction of the transition's excursion. (0.1 is more robust to a fused skeleton's seated lean, which
-    settles ~1 deg slower than the truth's, but starts the transitions later and ends them earlier than
-    the simulator's motion labels: 0.35 s over a 5xSTS; BENCHMARKS.md, Outputs.)"""
+    fraction of the transition's excursion (the lean's level: the one it holds just before the start,
+    just after the end). Larger values start the transitions later and end them earlier than the
+    simulator's motion labels (0.1: 0.35 s over a 5xSTS)."""
     min_sit_stand_m: float = 0.15
     """The pelvis must rise at least this much from seated to standing for a sit-to-stand to count."""
     max_transition_s: float = 4.0

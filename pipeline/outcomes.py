@@ -36,9 +36,12 @@ Definitions (the pelvis is the midpoint of the two hip joints):
 - Sit-to-stand (kinematics): each rise of the pelvis through the middle of its seated and standing
   heights is one stand-up, each fall one sit-down. A transition starts where the first of trunk lean and
   pelvis height leaves its level before the transition by `transition_threshold` of its excursion, and
-  ends where the last of them reaches its level after it likewise. Motion starts smoothly, so this
-  marks the start a little later (and the end a little earlier) than a label of "any motion" would;
-  it is the same definition on estimate and truth. With `sit_stand_source: activity` the changes of the
+  ends where the last of them reaches its level after it likewise. The lean's level is the one it holds
+  just then (median of the `smoothing_s` before the start, after the end; found back from the lean's
+  half-way point), so a seated posture shifted a second earlier or a flexion held at its peak does
+  not move the time; the height's level is its 2nd/98th percentile around the transition. Motion
+  starts smoothly, so this marks the start a little later (and the end a little earlier) than a label
+  of "any motion" would; it is the same definition on estimate and truth. With `sit_stand_source: activity` the changes of the
   activity labels are used instead.
 - TUG: from the start of the first stand-up to the end of the last sit-down (seated again). Phases:
   sit-to-stand (to the end of standing up), walk out (to the start of the turn farthest from the chair),
@@ -556,6 +559,26 @@ def _first_within(x: np.ndarray, lo: int, hi: int, level: float, below: bool) ->
     return lo + int(hit[0]) if len(hit) else hi
 
 
+def _running_medians(x: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
+    """Medians of x over the `size` samples before each sample and over the `size` samples after it
+    (both ending / starting at the sample; shorter at the ends)."""
+    padded = np.concatenate([np.full(size - 1, np.nan), x, np.full(size - 1, np.nan)])
+    windows = np.lib.stride_tricks.sliding_window_view(padded, size)
+    return np.nanmedian(windows[:len(x)], axis=1), np.nanmedian(windows[size - 1:], axis=1)
+
+
+def _departure(x: np.ndarray, level: np.ndarray, lo: int, hi: int, peak: float, f: float, backward: bool
+               ) -> int:
+    """Where x stands within f of its excursion to `peak` from its local level: with backward, the last
+    such index in [lo, hi], else the first. The level is taken next to each index rather than once for
+    the whole window, so a shift of seated posture seconds before a transition does not move it."""
+    near = x[lo:hi + 1] - level[lo:hi + 1] <= f * (peak - level[lo:hi + 1])
+    hit = np.flatnonzero(near)
+    if not len(hit):
+        return lo if backward else hi
+    return lo + int(hit[-1] if backward else hit[0])
+
+
 def _transitions_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig
                                  ) -> list[Transition]:
     """Stand-ups and sit-downs from pelvis height and trunk lean (module docstring)."""
@@ -574,6 +597,7 @@ def _transitions_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: 
     crossings = np.flatnonzero(state[1:] != state[:-1]) + 1
     reach = _samples(t_s, config.max_transition_s)
     f = config.transition_threshold
+    lean_before, lean_after = _running_medians(lean, size)
     out = []
     for i, c in enumerate(crossings):
         rising = bool(state[c])
@@ -581,10 +605,14 @@ def _transitions_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: 
         hi = (c + crossings[i + 1]) // 2 if i + 1 < len(crossings) else min(c + reach, len(t_s) - 1)
         # the trunk's flexion peak: before the rise of a stand-up, after the fall of a sit-down
         peak = (lo + int(np.argmax(lean[lo:c + 1]))) if rising else (c + int(np.argmax(lean[c:hi + 1])))
-        # levels before and after: medians of the window's settled ends
+        # from the lean's half-way point back to where it leaves the level it holds over the `size` samples
+        # before (forward to where it reaches the level it holds over the `size` samples after)
+        top = lean[peak]
         before, after = np.median(lean[lo:lo + size]), np.median(lean[max(hi + 1 - size, 0):hi + 1])
-        lean_start = _last_within(lean, lo, peak, before + f * (lean[peak] - before), below=True)
-        lean_end = _first_within(lean, peak, hi, after + f * (lean[peak] - after), below=True)
+        half_up = _last_within(lean, lo, peak, 0.5 * (before + top), below=True)
+        half_down = _first_within(lean, peak, hi, 0.5 * (after + top), below=True)
+        lean_start = _departure(lean, lean_before, lo, half_up, top, f, backward=True)
+        lean_end = _departure(lean, lean_after, half_down, hi, top, f, backward=False)
         h_lo, h_hi = np.percentile(height[lo:hi + 1], [2, 98])
         h_thr = f * (h_hi - h_lo)
         if rising:

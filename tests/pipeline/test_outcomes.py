@@ -229,6 +229,46 @@ def test_sit_stand_transitions_come_in_pairs_in_time_order():
     assert np.all(np.diff(starts) > 0) and all(tr.t_end_s > tr.t_start_s for tr in transitions)
 
 
+def _ramp(t: np.ndarray, t0: float, duration: float, a: float, b: float) -> np.ndarray:
+    """a before t0, b after t0 + duration, a half-cosine between."""
+    u = np.clip((t - t0) / duration, 0.0, 1.0)
+    return a + (b - a) * 0.5 * (1.0 - np.cos(np.pi * u))
+
+
+def _sit_stand_joints(t: np.ndarray, lean_deg: np.ndarray, pelvis_z: np.ndarray) -> np.ndarray:
+    """Hips and sternum of a trunk leaning forward (+x) by lean_deg over a pelvis at pelvis_z; legs straight
+    down (they do not enter the sit-to-stand timing)."""
+    joints = np.zeros((len(t), 7, 3))
+    lean = np.deg2rad(lean_deg)
+    for side, (h, k, f) in ((-1, (1, 2, 3)), (1, (4, 5, 6))):
+        joints[:, h, 1], joints[:, h, 2] = 0.09 * side, pelvis_z
+        joints[:, k] = joints[:, h] - [0.0, 0.0, 0.25]
+        joints[:, f] = joints[:, k] - [0.0, 0.0, 0.25]
+    joints[:, 0, 0], joints[:, 0, 2] = 0.5 * np.sin(lean), pelvis_z + 0.5 * np.cos(lean)
+    return joints
+
+
+@pytest.mark.parametrize("early_lean_deg", [8.0, 4.0, 12.0])
+@pytest.mark.parametrize("hold_s", [0.0, 0.4])
+def test_transition_times_hold_against_earlier_posture_and_a_held_lean(early_lean_deg, hold_s):
+    """A stand-up and a sit-down with the trunk leaning from 8 deg seated to 40 deg and back to 3 deg
+    standing. Seated posture shifted 1-2 s away from the transition (a participant settling into the
+    chair) and the flexion held at its peak must not move the times: the start is where the lean first
+    leaves its level by 5% of the excursion, the end where it comes within 5% of its next level."""
+    t = np.arange(0.0, 12.0, 1 / 30)
+    rise, fall = 3.0, 7.0  # the trunk starts to lean forward here, for 0.6 s
+    lean = (_ramp(t, 1.0, 0.5, early_lean_deg, 8.0) + _ramp(t, rise, 0.6, 0.0, 32.0)
+            + _ramp(t, rise + 0.6 + hold_s, 0.8, 0.0, -37.0) + _ramp(t, fall, 0.8, 0.0, 37.0)
+            + _ramp(t, fall + 0.8 + hold_s, 0.6, 0.0, -32.0) + _ramp(t, 10.0, 0.5, 0.0, early_lean_deg - 8.0))
+    pelvis_z = _ramp(t, rise + 0.5 + hold_s, 1.0, 0.53, 0.9) + _ramp(t, fall + 0.2, 1.0, 0.0, -0.37)
+    transitions, _ = sit_stand_transitions(t, _sit_stand_joints(t, lean, pelvis_z), None)
+    assert [tr.kind for tr in transitions] == ["stand_up", "sit_down"]
+    u = np.arccos(0.9) / np.pi  # a half-cosine covers 5% of its way at this fraction of its duration
+    up, down = transitions
+    assert up.t_start_s == pytest.approx(rise + u * 0.6, abs=0.1)  # 3 keyframes: the 0.25 s smoothing
+    assert down.t_end_s == pytest.approx(fall + 0.8 + hold_s + (1 - u) * 0.6, abs=0.1)
+
+
 def _pose(hip_deg: float, knee_deg: float, lean_deg: float = 0.0, yaw_deg: float = 0.0) -> np.ndarray:
     """A skeleton facing +x (then turned by yaw): both legs with this hip and knee flexion."""
     lean, hip, knee = np.deg2rad([lean_deg, hip_deg, knee_deg])
