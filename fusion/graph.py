@@ -41,7 +41,7 @@ from fusion.inputs import FusionInputs
 from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
 from pipeline.config import GraphConfig
-from pipeline.records import _Frozen
+from pipeline.records import ACTIVITIES, _Frozen
 from pipeline.skeleton import LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
@@ -391,6 +391,49 @@ def _retract(values: gtsam.Values, state: tuple, delta: gtsam.VectorValues, K: i
     return new, read_estimate(new, range(K))
 
 
+class _Relabel:
+    """The Koopman factors' activities, classified again on each new estimate (paper IV-B).
+
+    Near an activity change a keyframe's label can flip back and forth from one iteration to the next
+    (with the estimate it moves), and every flip re-weights its Koopman factor, so the error rises again
+    and LM never meets its tolerance (on a 5xSTS 15 of 662 keyframes flipped in every iteration: 20
+    iterations a solve instead of 7). So within one solve a keyframe takes each label at most once: one
+    whose new label is one it held before keeps its current label for the rest of the solve.
+    """
+
+    def __init__(self, problem: _Problem, inputs: FusionInputs, classifier: ActivityClassifier | None,
+                 joints_m: np.ndarray):
+        self.problem, self.inputs, self.classifier = problem, inputs, classifier
+        self.activity = np.full(problem.K, -1)
+        self.held = np.zeros((problem.K, len(ACTIVITIES)), bool)
+        if problem.koopman:
+            self.activity = self._classify(joints_m)
+            problem.set_activities(self.activity)
+
+    def _classify(self, joints_m: np.ndarray) -> np.ndarray:
+        return _activities(self.inputs, joints_m, self.inputs.t_s, self.classifier, np.arange(self.problem.K))
+
+    def restart(self) -> None:
+        """A new solve: every keyframe may change its label again."""
+        self.held[:] = False
+        if self.problem.koopman:
+            self.held[np.arange(self.problem.K), self.activity] = True
+
+    def __call__(self, state: tuple) -> bool:
+        """Classify on state (root, R, L); True when the labels changed (and the factors with them)."""
+        if not self.problem.koopman or self.classifier is None:
+            return False
+        codes = self._classify(forward_kinematics(*state))
+        k = np.arange(self.problem.K)
+        codes = np.where(self.held[k, codes], self.activity, codes)  # back to a label held before: keep
+        if np.array_equal(codes, self.activity):
+            return False
+        self.held[k, codes] = True
+        self.activity = codes
+        self.problem.set_activities(codes)
+        return True
+
+
 def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphConfig, relabel, timings: dict,
                          resumed: bool = False, tolerance: float | None = None
                          ) -> tuple[gtsam.Values, float, float, int, bool]:
@@ -405,6 +448,7 @@ def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphC
     config.relative_tolerance). Returns values, initial and final error, iterations, converged.
     """
     tolerance = config.relative_tolerance if tolerance is None else tolerance
+    relabel.restart()
     state = read_estimate(values, range(problem.K))
     error = initial_error = problem.evaluate(values, False, state)
     lam, nu = config.lambda_initial, 2.0
@@ -480,24 +524,9 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         t = time.perf_counter()
         problem = _Problem(inputs, (root0, R0, L0), config, prior)
         problem.set_imus(imus)
-        activity = np.full(K, -1)
-        if problem.koopman:
-            activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier, np.arange(K))
-            problem.set_activities(activity)
+        relabel = _Relabel(problem, inputs, classifier, forward_kinematics(root0, R0, L0))
         values = _initial_values(root0, R0, L0, range(K))
         timings["build"] = time.perf_counter() - t
-
-        def relabel(state: tuple) -> bool:
-            nonlocal activity
-            if not problem.koopman or classifier is None:
-                return False
-            root, R, L = state
-            codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K))
-            if np.array_equal(codes, activity):
-                return False
-            activity = codes
-            problem.set_activities(activity)
-            return True
 
         # With the depth gate, the first solve stops early (a tenth of the precision): the gate then drops
         # the outliers and the solve goes on to full precision without them.
@@ -536,7 +565,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
              K, iterations, initial_error, error, timings["total"])
     return GraphResult(
         t_s=inputs.t_s.copy(), root_m=root, R_world_link=R, lengths_m=L, joints_m=forward_kinematics(root, R, L),
-        joint_sigma_m=sigma, activity=np.asarray(activity, dtype=int), imu=imus, iterations=iterations,
+        joint_sigma_m=sigma, activity=np.asarray(relabel.activity, dtype=int), imu=imus, iterations=iterations,
         initial_error=float(initial_error), final_error=float(error), converged=converged, mode="batch",
         timings_s=timings, depth_rejected=rejected,
     )

@@ -99,23 +99,30 @@ def test_camera_and_prior_only(walk):
     assert result.imu == () and np.median(form_error(result.joints_m, truth.joints_m)) < 0.04
 
 
-def test_activities_are_reclassified_once_per_iteration(walk):
+class _Scripted:
+    """A classifier whose labels for every keyframe follow a script, one entry per call."""
+
+    def __init__(self, script):
+        self.script, self.calls = script, 0
+
+    def classify(self, joints, t_s):
+        assert joints.shape == (len(t_s), 7, 3)
+        label = self.script[min(self.calls, len(self.script) - 1)]
+        self.calls += 1
+        return np.full(len(t_s), label)
+
+
+@pytest.mark.parametrize("script, final", [((0, 1, 2, 3, 4), 4), ((1, 0, 1, 0, 1), 0)])
+def test_activities_are_reclassified_once_per_iteration_and_a_flip_back_is_held(walk, script, final):
+    """New labels are taken at every iteration (0 -> 1 -> ... -> 4); a keyframe whose label comes back to
+    one it held before in this solve (1 -> 0 -> 1) keeps its current one, or LM would chase the flips."""
     inputs, truth, ekf, prior = walk
-
-    class Counting:
-        def __init__(self):
-            self.calls = 0
-
-        def classify(self, joints, t_s):
-            self.calls += 1
-            assert joints.shape == (len(t_s), 7, 3)
-            return np.full(len(t_s), self.calls % 2)  # flips every call: the Koopman factors are rebuilt
-
-    classifier = Counting()
-    result = gr.solve_batch(inputs, ekf, replace(CONFIG, max_iterations=4, relative_tolerance=0.0), prior=prior,
-                            classifier=classifier)
-    assert classifier.calls == result.iterations  # the start, then once per further outer iteration
-    assert np.all(result.activity == classifier.calls % 2)
+    classifier = _Scripted(script)
+    one_solve = replace(CONFIG, max_iterations=5, relative_tolerance=0.0, depth_gate_sigma=0.0,
+                        calibration_refinements=0)
+    result = gr.solve_batch(inputs, ekf, one_solve, prior=prior, classifier=classifier)
+    assert result.iterations == 5 and classifier.calls == result.iterations  # the start, then once per iteration
+    assert np.all(result.activity == final)
 
 
 def test_fixed_lag_matches_the_batch(walk):
