@@ -67,7 +67,7 @@ def plane_residuals(depth_m: np.ndarray, intrinsics: CameraIntrinsics, config: D
         return None
     z_ref = float(np.median(points[:, 2]))
     threshold = max(config.ransac_threshold_min_m, config.ransac_threshold_per_m * z_ref**2)
-    planes = segment_planes(points, threshold, config.max_planes, min_points, config.ransac_iterations, seed)
+    planes = list(segment_planes(points, threshold, config.max_planes, min_points, config.ransac_iterations, seed))
     facing = [float(np.median(np.abs(points[i] @ p[:3]) / np.linalg.norm(points[i], axis=1))) for p, i in planes]
     chosen = [k for k, cos in enumerate(facing) if cos >= config.min_facing_cos]
     if not chosen:

@@ -22,8 +22,8 @@ from __future__ import annotations
 import logging
 import math
 from contextlib import closing
-from dataclasses import dataclass
-from typing import NamedTuple
+from dataclasses import dataclass, replace
+from typing import Iterator, NamedTuple
 
 import numpy as np
 
@@ -227,23 +227,23 @@ def seeded_ransac(points_m: np.ndarray, threshold_m: float, iterations: int, rng
 
 
 def segment_planes(points_m: np.ndarray, threshold_m: float, max_planes: int, min_points: int,
-                   iterations: int, seed: int) -> list[Plane]:
-    """Up to `max_planes` planes in points (N, 3), largest first, each by seeded_ransac on the points the
-    previous ones left, then refitted (`_refine_plane`); stops at a plane with fewer than `min_points`
-    inliers. (Open3D's `segment_plane` runs its iterations in parallel threads and its pick varied from
+                   iterations: int, seed: int) -> Iterator[Plane]:
+    """Up to `max_planes` planes in points (N, 3), largest first (found as they are asked for: a caller
+    that stops at the first it wants pays for no more), each by seeded_ransac on the points the previous
+    ones left, then refitted (`_refine_plane`); stops at a plane with fewer than `min_points` inliers. (Open3D's `segment_plane` runs its iterations in parallel threads and its pick varied from
     run to run: a floor with two planes 3 cm apart and nearly the same support took either, and the
     wall calibration's noise model differed in its 4th digit between two runs of `koopgait bench`.)"""
     rng = np.random.default_rng(int(seed))
     remaining = np.arange(len(points_m))
-    planes: list[Plane] = []
-    while len(planes) < max_planes and len(remaining) >= max(min_points, 3):
+    for _ in range(max_planes):
+        if len(remaining) < max(min_points, 3):
+            return
         inliers = seeded_ransac(points_m[remaining], threshold_m, iterations, rng)
         if len(inliers) < min_points:
-            break
+            return
         plane, inliers = _refine_plane(points_m[remaining], inliers, threshold_m)
-        planes.append(Plane(plane, remaining[inliers]))
+        yield Plane(plane, remaining[inliers])
         remaining = np.delete(remaining, inliers)
-    return planes
 
 
 # --- the recording-level checks and the floor ---------------------------------------------------------
@@ -535,10 +535,38 @@ def person_points(depth_m: np.ndarray, uv_px: np.ndarray, intrinsics: CameraIntr
     return filtered_points(depth_m, intrinsics, box, floor_plane, noise, config)
 
 
+MIN_FRAMES_PER_PROCESS = 100
+"""Each process of the depth stage takes at least this many frames (a helper's start-up must pay)."""
+
+
+def _frames_joint_depth(recording: Recording, indices: range, uv_px: np.ndarray, confidence: np.ndarray,
+                        floor: np.ndarray, noise: DepthNoiseModel, config: DepthStageConfig,
+                        progress=None) -> list[FrameJointDepth]:
+    """frame_joint_depth of the frames `indices` (uv_px, confidence: theirs, in that order)."""
+    K = recording.meta.depth_intrinsics
+    out = []
+    with closing(recording.depth_frames(indices)) as depths:
+        for j, depth in enumerate(depths):
+            out.append(frame_joint_depth(depth, uv_px[j], confidence[j], K, floor, noise, config))
+            if progress is not None:
+                progress.update()
+    return out
+
+
+def _warm_up() -> None:
+    """Nothing: importing this module (numpy, Open3D) in a helper process while the caller fits the floor."""
+
+
 def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoints: Keypoints2D | None = None,
-                         noise: DepthNoiseModel | None = None, progress: bool = False) -> JointDepth:
+                         noise: DepthNoiseModel | None = None, progress: bool = False,
+                         processes: int = 1) -> JointDepth:
     """The depth stage over a whole recording: joint depths (F, 7) at the keypoints (default: the
-    recording's own), floor plane fitted once, sigmas from `noise` (default: config.noise_model)."""
+    recording's own), floor plane fitted once, sigmas from `noise` (default: config.noise_model).
+
+    With processes > 1 (depth frames in PNG files, at least MIN_FRAMES_PER_PROCESS for each) the later
+    frames go to helper processes (spawned), while this one works on the first: every frame's depth
+    depends on that frame alone, so the result is the same in every bit, and so is the error of a bad
+    frame (the first one's)."""
     from tqdm import tqdm
 
     keypoints = recording.keypoints if keypoints is None else keypoints
@@ -551,15 +579,40 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
         raise InputError(recording.path, f"keypoints have shape {keypoints.uv_px.shape}; expected "
                                          f"({recording.n_frames}, {N_JOINTS}, 2), one row per depth frame")
     noise = load_noise_model(config.noise_model or None) if noise is None else noise
-    check_depth_units(recording, config)
-    floor = fit_floor(recording, keypoints, config)
-    K = recording.meta.depth_intrinsics
-    with closing(recording.depth_frames()) as depths:
-        frames = [frame_joint_depth(depth, keypoints.uv_px[i], keypoints.confidence[i], K, floor, noise, config)
-                  for i, depth in enumerate(tqdm(depths, desc="joint depth", unit="frame", total=recording.n_frames,
-                                                 disable=not progress))]
+    F = recording.n_frames
+    processes = max(1, min(int(processes), F // MIN_FRAMES_PER_PROCESS))
+    if recording.camera is not None or not recording.depth_files:
+        processes = 1  # a camera file plays back in order: one reader
+    helpers, futures = None, []
+    if processes > 1:
+        import concurrent.futures
+        import multiprocessing
+
+        helpers = concurrent.futures.ProcessPoolExecutor(processes - 1, mp_context=multiprocessing.get_context("spawn"))
+        for _ in range(processes - 1):
+            helpers.submit(_warm_up)
+    try:
+        check_depth_units(recording, config)
+        floor = fit_floor(recording, keypoints, config)
+        bounds = np.linspace(0, F, processes + 1).round().astype(int)
+        if helpers is not None:
+            slim = replace(recording, keypoints=None, imu=(), truth=None, keypoint_people=None)
+            futures = [helpers.submit(_frames_joint_depth, slim, range(a, b), keypoints.uv_px[a:b],
+                                      keypoints.confidence[a:b], floor, noise, config)
+                       for a, b in zip(bounds[1:-1], bounds[2:])]
+        n = int(bounds[1])
+        with tqdm(desc="joint depth", unit="frame", total=F, disable=not progress) as bar:
+            frames = _frames_joint_depth(recording, range(n), keypoints.uv_px[:n], keypoints.confidence[:n],
+                                         floor, noise, config, bar)
+            for future in futures:
+                frames += future.result()
+                bar.update(len(frames) - bar.n)
+    finally:
+        if helpers is not None:
+            helpers.shutdown(wait=True, cancel_futures=True)
     stacked = FrameJointDepth(*(np.stack(column) for column in zip(*frames)))
-    stacked = hidden_leg_joints(stacked, recording.depth_t_s, keypoints.uv_px, K.fx_px, config)
+    stacked = hidden_leg_joints(stacked, recording.depth_t_s, keypoints.uv_px,
+                                recording.meta.depth_intrinsics.fx_px, config)
     result = JointDepth(t_s=recording.depth_t_s.copy(), floor_plane=floor, noise=noise, **stacked._asdict())
     log.info("joint depth: %.1f%% of joints valid over %d frames", 100 * result.valid.mean(), recording.n_frames)
     return result

@@ -45,8 +45,8 @@ def vision_sigma_m(track: KeypointTrack, depth: JointDepth, fx_px: float) -> np.
 
 
 def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseModel | None = None,
-             progress: bool = False) -> Perception:
-    """Run the perception stage on a loaded recording."""
+             progress: bool = False, processes: int = 1) -> Perception:
+    """Run the perception stage on a loaded recording (its depth frames on `processes` processes)."""
     if recording.keypoints is None:
         from pipeline.errors import RecordingError
 
@@ -57,7 +57,7 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
     else:
         track = track_single(recording.keypoints, config.keypoints)
     noise = noise or load_noise_model(config.depth.noise_model or None)
-    depth = estimate_joint_depth(recording, config.depth, track.to_keypoints2d(), noise, progress)
+    depth = estimate_joint_depth(recording, config.depth, track.to_keypoints2d(), noise, progress, processes)
     vision = back_project(recording, track.uv_px, np.where(depth.valid, depth.depth_m, np.nan))
     imu = None
     if recording.imu:

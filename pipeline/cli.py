@@ -66,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--rrd", type=Path, metavar="FILE.rrd",
                      help="also write a rerun recording (point clouds, keypoints, skeleton over time) for "
                           "interactive 3-D viewing; needs the extra koopgait[viz]")
+    _processes_arg(run)
     _config_args(run)
     run.set_defaults(func=cmd_run)
 
@@ -91,6 +92,7 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--out", type=Path, required=True,
                       help="output folder: OUT/<method>/, OUT/compare.csv|json|html, OUT/fig*.png")
     cmp_.add_argument("--imus", help="comma-separated IMUs the graph uses, or 'none' (sets fusion.imus)")
+    _processes_arg(cmp_)
     _config_args(cmp_)
     cmp_.set_defaults(func=cmd_compare)
 
@@ -151,6 +153,22 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _processes_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--processes", type=int, metavar="N",
+                   help="processes for the depth stage's frames (default: the cores, at most 4; the result is "
+                        "the same)")
+
+
+def _processes(args: argparse.Namespace) -> int:
+    from pipeline.batch import cpu_count
+
+    if args.processes is None:
+        return min(4, cpu_count())
+    if args.processes < 1:
+        raise InputError(None, f"--processes must be at least 1, found {args.processes}")
+    return args.processes
+
+
 def _config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, help="config YAML (default: configs/default.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -188,8 +206,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         from pipeline.rrd import check_rrd
 
         check_rrd(args.rrd)
+    processes = _processes(args)
     result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage or "outputs",
-                               progress=sys.stderr.isatty())
+                               progress=sys.stderr.isatty(), processes=processes)
     for stage, seconds in result.timings_s.items():
         print(f"{stage:<12} {seconds:7.2f} s")
     if args.rrd:
@@ -308,7 +327,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from pipeline.config import load_config
 
     config = load_config(args.config, _fusion_overrides(args))
-    result = compare_recording(args.recording, args.out, config, progress=sys.stderr.isatty())
+    result = compare_recording(args.recording, args.out, config, progress=sys.stderr.isatty(),
+                               processes=_processes(args))
     truth = result.summary["truth"]
     print(f"{'method':<9} {'form error median/p95/max (cm)' if truth else '':<31} {'jumps':>5}")
     for method, entry in result.summary["methods"].items():

@@ -50,15 +50,17 @@ class CompareResult:
 
 
 def compare_recording(recording_path: str | Path, out_dir: str | Path, config: Config, figures: bool = True,
-                      progress: bool = False) -> CompareResult:
-    """Perception and init once into out_dir, then every method of METHODS from them; tables and figures."""
+                      progress: bool = False, processes: int = 1) -> CompareResult:
+    """Perception (its depth frames on `processes` processes) and init once into out_dir, then every method
+    of METHODS from them; tables and figures."""
     from pipeline.run import process_recording
     from pipeline.sources import open_recording
     from pipeline.stages import stage_path
 
     recording = open_recording(recording_path)  # a bad recording is refused before OUT is made
     out = Path(out_dir)
-    shared = process_recording(recording_path, out, config, to_stage=SHARED_STAGES[-1], progress=progress)
+    shared = process_recording(recording_path, out, config, to_stage=SHARED_STAGES[-1], progress=progress,
+                                processes=processes)
     timings = {"shared": shared.timings_s}
     for method in METHODS:
         target = out / method

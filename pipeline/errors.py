@@ -36,6 +36,9 @@ class InputError(KoopgaitError):
         self.problem = problem
         super().__init__(problem if path is None else f"{path}: {problem}")
 
+    def __reduce__(self):  # pickled as its two arguments: it crosses from helper processes
+        return type(self), (self.path, self.problem)
+
 
 class ConfigError(InputError):
     """A configuration file or override is invalid (unknown key, wrong type, bad value)."""

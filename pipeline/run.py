@@ -8,6 +8,7 @@ result: a run refused for a bad recording or artifact leaves OUT as it was, or a
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass
@@ -41,8 +42,9 @@ def stage_span(from_stage: str, to_stage: str) -> tuple[str, ...]:
 
 def process_recording(recording_path: str | Path, out_dir: str | Path, config: Config,
                       from_stage: str = "perception", to_stage: str = "outputs",
-                      progress: bool = False) -> RunResult:
-    """Run the stages from `from_stage` to `to_stage` on one recording, writing into `out_dir`.
+                      progress: bool = False, processes: int = 1) -> RunResult:
+    """Run the stages from `from_stage` to `to_stage` on one recording, writing into `out_dir`; the depth
+    stage on `processes` processes (this one and helpers; the same result, sooner on idle cores).
 
     The recording, and for a later `from_stage` the artifact it reads, are checked before anything is
     written; `out_dir`, its config.yaml and run.log appear with the first stage's result."""
@@ -58,8 +60,9 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
         recording = open_recording(recording_path)
         if span[0] != STAGES[0]:  # the artifact the first stage reads: present, readable, of this recording
             _check_same_recording(output.path, STAGES[STAGES.index(span[0]) - 1], recording)
+        run_perception = functools.partial(_run_perception, processes=processes)
         for stage in span:
-            {"perception": _run_perception, "init": _run_init, "graph": _run_graph, "outputs": _run_outputs}[stage](
+            {"perception": run_perception, "init": _run_init, "graph": _run_graph, "outputs": _run_outputs}[stage](
                 recording, output, config, progress)
             timings[stage] = time.perf_counter() - start
             log.info("stage %s: %.2f s", stage, timings[stage])
@@ -123,10 +126,10 @@ class _Output:
         return self.path
 
 
-def _run_perception(recording, output: _Output, config: Config, progress: bool) -> None:
+def _run_perception(recording, output: _Output, config: Config, progress: bool, processes: int = 1) -> None:
     from perception.stage import perceive, perception_arrays
 
-    result = perceive(recording, config.perception, progress=progress)
+    result = perceive(recording, config.perception, progress=progress, processes=processes)
     arrays, header = perception_arrays(result)
     save_stage(output.open(), "perception", arrays, config_hash(config.perception), recording.meta.id, header)
 

@@ -144,7 +144,7 @@ def test_plane_segmentation_is_reproducible():
     xz = rng.uniform(-3.0, 3.0, (n, 2))
     floor = np.column_stack([xz[:, 0], 1.0 + rng.normal(0.0, 0.01, n), 5.0 + xz[:, 1]])
     points = np.vstack([floor, rng.uniform(-3.0, 8.0, (n // 2, 3))]).astype(np.float32)
-    planes = {segment_planes(points, 0.03, 1, 100, 200, seed=0)[0].plane.tobytes() for _ in range(150)}
+    planes = {next(segment_planes(points, 0.03, 1, 100, 200, seed=0)).plane.tobytes() for _ in range(150)}
     assert len(planes) == 1, f"{len(planes)} different planes from 150 identical calls"
 
 

@@ -237,6 +237,39 @@ def test_an_all_zero_recording_gives_invalid_depth_without_a_floor(recording, tm
     assert not result.valid.any() and np.isnan(result.floor_plane).all()
 
 
+@pytest.mark.parametrize("processes", [2, 3])
+def test_the_stage_on_several_processes_is_the_same_bit_for_bit(recording, joint_depth, monkeypatch, processes):
+    import perception.depth
+
+    monkeypatch.setattr(perception.depth, "MIN_FRAMES_PER_PROCESS", 10)  # split this short recording too
+    split = estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=processes)
+    for field in dataclasses.fields(JointDepth):
+        value = getattr(split, field.name)
+        if isinstance(value, np.ndarray):
+            assert np.array_equal(value, getattr(joint_depth, field.name), equal_nan=True), field.name
+
+
+def test_a_bad_frame_in_a_helpers_share_gives_the_error_of_one_process(recording, tmp_path, monkeypatch):
+    """A truncated PNG near the end (a helper process's frames) and one in the first share: the error of the
+    first bad frame, as with one process, in one line (the error crosses from the helper intact)."""
+    import perception.depth
+
+    monkeypatch.setattr(perception.depth, "MIN_FRAMES_PER_PROCESS", 10)
+    out = tmp_path / "bad"
+    shutil.copytree(recording.path, out)
+    pngs = sorted((out / "depth").glob("*.png"))
+    for first_bad in (len(pngs) - 5, 3):
+        data = pngs[first_bad].read_bytes()
+        pngs[first_bad].write_bytes(data[:len(data) // 2])
+        bad = load_recording(out)
+        errors = []
+        for processes in (1, 2):
+            with pytest.raises(RecordingError) as info:
+                estimate_joint_depth(bad, CONFIG, noise=NOISE, processes=processes)
+            errors.append(str(info.value))
+        assert errors[0] == errors[1] and pngs[first_bad].name in errors[0] and "\n" not in errors[0]
+
+
 def test_the_point_cloud_keeps_every_valid_pixel_at_any_depth():
     """Open3D drops depth at or beyond depth_max (3 m by default): it is set from the data."""
     K = CameraIntrinsics(20, 10, 10.0, 10.0, 10.0, 5.0)
