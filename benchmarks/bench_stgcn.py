@@ -101,7 +101,7 @@ def _random_split(config, test_cap: int, seed: int = 0) -> dict:
     """The paper's protocol: stratified 70/30 split of the augmented (window, rotation) samples."""
     c = config.learning.stgcn
     rate = config.learning.data.keyframe_rate_hz
-    data = joint_window_set(simulated_keyframes(config), rate, c.window)
+    data = joint_window_set(simulated_keyframes(config), rate, c.window, c.lookahead)
     angles = rotation_angles(c.rotations, c.rotation_step_deg)
     samples = np.stack(np.meshgrid(np.arange(len(data)), np.arange(len(angles)), indexing="ij"), -1).reshape(-1, 2)
     rng = np.random.default_rng(seed)

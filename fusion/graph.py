@@ -8,7 +8,8 @@ Python factors through a copy of the whole Values, which is far slower (DESIGN.m
 Before each linearisation or error evaluation the custom factors' residuals and Jacobians of all
 keyframes are computed in one vectorised batch (factors.BatchEvaluation), which the factors' error
 functions hand to gtsam. With a classifier, the Koopman factors' activities are classified once per
-outer iteration on the current estimate and held fixed while linearising (paper IV-B). After solving,
+outer iteration on the current estimate and held fixed while linearising (paper IV-B); within one solve
+a keyframe takes each label at most once, so labels that flip back and forth cannot stall it (_Relabel). After solving,
 depth samples further than depth_gate_sigma of their sigma from the solution are dropped and the graph
 solved again (at most twice): past ~12 m the few depth samples left are often another surface, and
 with nothing else placing the person in depth they would pull the whole body towards the camera.

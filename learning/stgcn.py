@@ -1,14 +1,18 @@
-"""Per-keyframe activity classifier: the ST-GCN of the paper (sections II, III-B and V-B), run online.
+"""Per-keyframe activity classifier: the ST-GCN of the paper (sections II, III-B and V-B).
 
-Input. The label of keyframe k comes from the window of the `window` (13) keyframes ending at k, so it
-depends on keyframes <= k only. Before the first keyframe the window repeats the first frame. Windows are
-taken on the model's keyframe clock (30 Hz) by time, t_k - i / rate_hz for i = 12..0, linearly
-interpolated between the keyframes around each time (for a recording at 30 Hz, these are the keyframes
-k-12..k themselves). Every frame is centred on its own right foot and scaled with the training set's
+Input. The label of keyframe k comes from the window of the `window` (13) keyframes ending `lookahead`
+keyframes after k (the model's; 3 for the shipped one; 0 labels online, from keyframes <= k only), so
+it depends on keyframes <= k + lookahead only. Before the first keyframe the
+window repeats the first frame, after the last the last. Windows are taken on the model's keyframe clock
+(30 Hz) by time, t_k + (lookahead - i) / rate_hz for i = 12..0, linearly interpolated between the
+keyframes around each time (for a recording at 30 Hz, these are the keyframes k+lookahead-12..k+lookahead
+themselves). The look ahead is what an activity change needs: its first keyframes (a start from rest)
+look like the activity before until the body has moved, and the graph is a smoother that has the
+keyframes after each one anyway. Every frame is centred on its own right foot and scaled with the training set's
 scalars c_min, c_max (paper eq. n-map, the map N of learning.koopman.Normalisation), so the network sees
 [B, 3, 7, 13]: coordinates x, y, z; 7 joints; 13 keyframes. A missing joint (NaN) holds its last value
-(before it is first seen, its first value), which keeps the labels online; a joint never seen at all
-makes every label -1 (unknown).
+(before it is first seen, its first value), so no label depends on more than its window; a joint never
+seen at all makes every label -1 (unknown).
 
 Graph. Spatial partitions (paper eq. spatial-convolution): the neighbours B(v_i) of joint i (itself and
 the joints one link away) split by their hop distance to the sternum: the root subset (the same distance,
@@ -31,7 +35,7 @@ Training (`fit_network`): every training window is copied `rotations` (8) times,
 vertical by multiples of 45 deg after the centring (the paper, section V-B); each epoch draws
 `samples_per_epoch` (window, rotation) samples from that set, seeded, without replacement, the windows
 near an activity change (`transition_frames`) `transition_weight` times as likely as the others: almost
-every error of an online classifier sits within a few keyframes of a change, and both sides of a change
+every error of the classifier sits within a few keyframes of a change, and both sides of a change
 are drawn alike, so the class odds of an ambiguous window stay as they are. AdamW, cross entropy, cosine
 learning-rate decay; torch seeded and in deterministic mode, so the same config and thread count give
 the same weights.
@@ -164,12 +168,15 @@ def fill_missing(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.take_along_axis(values, index[:, :, None], axis=0), seen
 
 
-def keyframe_windows(values: np.ndarray, t_s: np.ndarray, rate_hz: float, length: int) -> np.ndarray:
-    """The window ending at every frame: values (K, N, C) at t_s (K,) -> (K, length, N, C).
+def keyframe_windows(values: np.ndarray, t_s: np.ndarray, rate_hz: float, length: int,
+                     lookahead: int = 0) -> np.ndarray:
+    """The window of every frame, ending `lookahead` keyframes after it: values (K, N, C) at t_s (K,) ->
+    (K, length, N, C).
 
-    Window k samples the times t_k - (length - 1 - i) / rate_hz, i = 0..length-1, linearly between the
-    frames around each time and never from a frame after k; times before t_0 take frame 0 (the first
-    frame repeated). At the model's rate these are frames k-length+1 .. k exactly.
+    Window k samples the times t_k + (lookahead - (length - 1 - i)) / rate_hz, i = 0..length-1, linearly
+    between the frames around each time and never from a frame after t_k + lookahead / rate_hz; times
+    before t_0 take frame 0, times after the last frame take the last (the ends repeated). At the
+    model's rate these are frames k+lookahead-length+1 .. k+lookahead exactly.
     """
     t = np.asarray(t_s, dtype=float)
     values = np.asarray(values)
@@ -177,10 +184,11 @@ def keyframe_windows(values: np.ndarray, t_s: np.ndarray, rate_hz: float, length
         raise ValueError(f"keyframe_windows: {len(values)} frames but t_s of shape {t.shape}")
     if len(t) > 1 and not np.all(np.diff(t) > 0):
         raise ValueError("keyframe_windows: t_s must be strictly increasing")
-    k = np.arange(len(t))[:, None]
-    tau = t[:, None] - (length - 1 - np.arange(length))[None, :] / rate_hz  # (K, L)
-    left = np.minimum(np.clip(np.searchsorted(t, tau, side="right") - 1, 0, None), k)
-    right = np.minimum(left + 1, k)
+    end = t + lookahead / rate_hz  # (K,) the window's last time
+    last = np.maximum(np.searchsorted(t, end + RUN_TOLERANCE, side="right") - 1, np.arange(len(t)))[:, None]
+    tau = end[:, None] - (length - 1 - np.arange(length))[None, :] / rate_hz  # (K, length)
+    left = np.minimum(np.clip(np.searchsorted(t, tau, side="right") - 1, 0, None), last)
+    right = np.minimum(left + 1, last)
     span = t[right] - t[left]
     w = np.clip((tau - t[left]) / np.where(span > 0, span, 1.0), 0.0, 1.0)
     w = np.where(span > 0, w, 0.0)
@@ -270,12 +278,16 @@ class NetworkSpec:
     channels: tuple[int, ...]
     temporal_kernel: int
     window: int
+    lookahead: int = 0
+    """Keyframes the window runs past the keyframe it labels (0: online, the window ends at it)."""
 
     def __post_init__(self):
         remaining = self.window - len(self.channels) * (self.temporal_kernel - 1)
         if remaining < 1:
             raise ValueError(f"a window of {self.window} keyframes is too short for {len(self.channels)} unpadded "
                              f"temporal convolutions of kernel {self.temporal_kernel}")
+        if not 0 <= self.lookahead < self.window:
+            raise ValueError(f"lookahead {self.lookahead} must lie in [0, {self.window - 1}] (the window's keyframes)")
 
     @property
     def n_nodes(self) -> int:
@@ -283,7 +295,7 @@ class NetworkSpec:
 
     def header(self) -> dict:
         return {"alpha": self.alpha, "in_channels": self.in_channels, "channels": list(self.channels),
-                "temporal_kernel": self.temporal_kernel, "window": self.window}
+                "temporal_kernel": self.temporal_kernel, "window": self.window, "lookahead": self.lookahead}
 
 
 @functools.lru_cache(maxsize=None)
@@ -411,13 +423,15 @@ class WindowSet:
     """Labelled training or test windows (not yet rotated or scaled)."""
 
     windows: np.ndarray
-    """(M, T, N, C) float32: centred joints (or IMU rates) of the window ending at each labelled keyframe."""
+    """(M, T, N, C) float32: centred joints (or IMU rates) of the window of each labelled keyframe."""
     labels: np.ndarray
-    """(M,) int64 activity code of the window's last keyframe."""
+    """(M,) int64 activity code of the labelled keyframe."""
     groups: np.ndarray
     """(M,) int index of the sequence each window comes from."""
     change_distance: np.ndarray
-    """(M,) keyframes between the window's last keyframe and the nearest activity change of its sequence."""
+    """(M,) keyframes between the labelled keyframe and the nearest activity change of its sequence."""
+    lookahead: int = 0
+    """The windows end this many keyframes after the keyframe they label (keyframe_windows)."""
 
     def __len__(self) -> int:
         return len(self.labels)
@@ -439,17 +453,19 @@ def change_distance(activity: np.ndarray) -> np.ndarray:
     return np.minimum(np.abs(k - before), np.abs(k - after)).astype(np.int64)
 
 
-def _concat(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], shape: tuple[int, ...]) -> WindowSet:
+def _concat(parts: list[tuple[np.ndarray, np.ndarray, np.ndarray]], shape: tuple[int, ...], lookahead: int
+            ) -> WindowSet:
     if not parts:
         empty = np.zeros(0, np.int64)
-        return WindowSet(np.zeros((0, *shape), np.float32), empty, empty, empty)
+        return WindowSet(np.zeros((0, *shape), np.float32), empty, empty, empty, lookahead)
     return WindowSet(np.concatenate([w for w, _, _ in parts]).astype(np.float32),
                      np.concatenate([y for _, y, _ in parts]),
                      np.concatenate([np.full(len(y), i) for i, (_, y, _) in enumerate(parts)]),
-                     np.concatenate([d for _, _, d in parts]))
+                     np.concatenate([d for _, _, d in parts]), lookahead)
 
 
-def joint_window_set(sequences: Sequence["KeyframeSequence"], rate_hz: float, window: int) -> WindowSet:
+def joint_window_set(sequences: Sequence["KeyframeSequence"], rate_hz: float, window: int,
+                     lookahead: int = 0) -> WindowSet:
     """Windows of every complete, labelled keyframe of `sequences` (missing joints filled as `classify` does)."""
     parts = []
     for seq in sequences:
@@ -458,10 +474,10 @@ def joint_window_set(sequences: Sequence["KeyframeSequence"], rate_hz: float, wi
             log.warning("stgcn: %s lacks joints %s entirely; skipped", seq.source, np.flatnonzero(~seen).tolist())
             continue
         keep = seq.valid & (seq.activity >= 0)
-        windows = keyframe_windows(centred_frames(joints).astype(np.float32), seq.t_s, rate_hz, window)
+        windows = keyframe_windows(centred_frames(joints).astype(np.float32), seq.t_s, rate_hz, window, lookahead)
         parts.append((windows[keep], np.asarray(seq.activity, dtype=np.int64)[keep],
                       change_distance(seq.activity)[keep]))
-    return _concat(parts, (window, N_JOINTS, 3))
+    return _concat(parts, (window, N_JOINTS, 3), lookahead)
 
 
 def _weighted_draw(rng: np.random.Generator, log_weight: np.ndarray, n: int) -> np.ndarray:
@@ -561,20 +577,23 @@ class _StgcnModel:
         return predict_logits(self.network, to_network_input(windows, self.normalisation)).argmax(axis=1)
 
     def predict_keyframes(self, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-        """Codes (K,) of the window ending at every keyframe of unscaled values (K, N, C) at t_s (K,).
+        """Codes (K,) of the window of every keyframe (ending spec.lookahead keyframes after it) of unscaled
+        values (K, N, C) at t_s (K,).
 
         Where the keyframes keep the model's clock, the windows (keyframe_windows) are runs of keyframes
-        (the first repeated before the start), within RUN_TOLERANCE of microsecond timestamp rounding:
-        the network then runs once over the whole sequence (sliding_logits), a third of the work of
-        window by window on the shipped model. Otherwise (dropped frames, another rate) window by window.
+        (the first repeated before the start, the last after the end), within RUN_TOLERANCE of
+        microsecond timestamp rounding: the network then runs once over the whole sequence
+        (sliding_logits), a third of the work of window by window on the shipped model. Otherwise
+        (dropped frames, another rate) window by window.
         """
-        length = self.spec.window
-        windows = keyframe_windows(values, t_s, self.rate_hz, length)
-        padded = np.concatenate([np.repeat(values[:1], length - 1, axis=0), values])
-        runs = np.lib.stride_tricks.sliding_window_view(padded, length, axis=0)  # (K, N, C, length)
+        length, ahead = self.spec.window, self.spec.lookahead
+        windows = keyframe_windows(values, t_s, self.rate_hz, length, ahead)
+        padded = np.concatenate([np.repeat(values[:1], length - 1, axis=0), values,
+                                 np.repeat(values[-1:], ahead, axis=0)])
+        runs = np.lib.stride_tricks.sliding_window_view(padded, length, axis=0)[ahead:]  # (K, N, C, length)
         if len(values) and np.allclose(runs.transpose(0, 3, 1, 2), windows, rtol=0.0, atol=RUN_TOLERANCE):
             inputs = to_network_input(padded[None], self.normalisation)
-            return sliding_logits(self.network, inputs, length).argmax(axis=1)
+            return sliding_logits(self.network, inputs, length)[ahead:].argmax(axis=1)
         return self.predict_windows(windows)
 
     def save(self, path: str | Path) -> Path:
@@ -606,7 +625,7 @@ class _StgcnModel:
         try:
             spec = NetworkSpec(partitions, artifact.field("alpha", float), artifact.field("in_channels", int),
                                tuple(artifact.field("channels", list)), artifact.field("temporal_kernel", int),
-                               artifact.field("window", int))
+                               artifact.field("window", int), int(artifact.header.get("lookahead", 0)))
             network = build_network(spec)
             network.load_state_dict(state, strict=True)
         except (ValueError, TypeError, RuntimeError) as exc:
@@ -625,8 +644,8 @@ class ActivityClassifierModel(_StgcnModel):
     def classify(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
         """(K,) int activity codes for joints (K, 7, 3) at t_s (K,), one window per keyframe (predict_keyframes).
 
-        Online: code k depends on keyframes 0..k only. Missing joints hold their last value (the first
-        value before it is seen); if a joint is never seen, every code is -1 (unknown).
+        Code k depends on keyframes 0..k + spec.lookahead only. Missing joints hold their last value (the
+        first value before it is seen); if a joint is never seen, every code is -1 (unknown).
         """
         joints = np.asarray(joints, dtype=float)
         if joints.ndim != 3 or joints.shape[1:] != (N_JOINTS, 3):
@@ -671,7 +690,7 @@ def fit_activity_classifier(data: WindowSet, config: "StgcnTrainingConfig", rate
     used = np.unique(samples[:, 0]) if samples is not None else slice(None)
     normalisation = scale_of(data.windows[used, -1], angles)
     spec = NetworkSpec(skeleton_partitions(), config.alpha, 3, tuple(config.channels), config.temporal_kernel,
-                       config.window)
+                       config.window, data.lookahead)
     network, losses = fit_network(data, spec, normalisation, config, angles, samples, progress, "stgcn")
     log.info("stgcn: %d windows x %d rotations, final loss %.4f", len(data), len(angles), losses[-1])
     return ActivityClassifierModel(network, spec, normalisation, float(rate_hz), config_hash)
@@ -683,22 +702,22 @@ def fit_imu_classifier(data: WindowSet, config: "StgcnTrainingConfig", rate_hz: 
     values = data.windows[:, -1]
     normalisation = Normalisation(float(values.min()), float(values.max()))
     spec = NetworkSpec(imu_partitions(), config.alpha, 3, tuple(config.channels), config.temporal_kernel,
-                       config.window)
+                       config.window, data.lookahead)
     network, losses = fit_network(data, spec, normalisation, config, (0.0,), None, progress, "stgcn imu")
     log.info("stgcn imu: %d windows, final loss %.4f", len(data), losses[-1])
     return ImuActivityModel(network, spec, normalisation, float(rate_hz), config_hash)
 
 
 def imu_window_set(cases: Sequence[tuple["KeyframeSequence", Sequence[ImuStream], float]], rate_hz: float,
-                   window: int) -> WindowSet:
+                   window: int, lookahead: int = 0) -> WindowSet:
     """Windows of IMU rates (M, T, 4, 3) at every labelled keyframe of (keyframes, streams, clock offset) cases."""
     parts = []
     for seq, streams, offset in cases:
         rates = imu_rates(streams, seq.t_s, offset, rate_hz).astype(np.float32)
         keep = np.asarray(seq.activity) >= 0
-        parts.append((keyframe_windows(rates, seq.t_s, rate_hz, window)[keep],
+        parts.append((keyframe_windows(rates, seq.t_s, rate_hz, window, lookahead)[keep],
                       np.asarray(seq.activity, dtype=np.int64)[keep], change_distance(seq.activity)[keep]))
-    return _concat(parts, (window, len(IMU_SENSORS), 3))
+    return _concat(parts, (window, len(IMU_SENSORS), 3), lookahead)
 
 
 def classifier_report(truth: np.ndarray, predicted: np.ndarray) -> ClassifierReport:

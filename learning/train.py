@@ -195,7 +195,7 @@ def train_stgcn(config: Config, sequences: Iterable["KeyframeSequence"], out_pat
     start = time.perf_counter()
     digest = stgcn_config_hash(config)
     c, rate = config.learning.stgcn, config.learning.data.keyframe_rate_hz
-    data = joint_window_set(sequences, rate, c.window)
+    data = joint_window_set(sequences, rate, c.window, c.lookahead)
     if len(data) == 0:
         raise InputError(None, "stgcn: no labelled keyframes to train on")
     with one_blas_thread():
@@ -217,7 +217,7 @@ def train_imu_baseline(config: Config, cases: Iterable["ImuCase"], out_path: str
     start = time.perf_counter()
     digest = stgcn_imu_config_hash(config)
     c, rate = config.learning.stgcn, config.learning.data.keyframe_rate_hz
-    data = imu_window_set(list(cases), rate, c.window)
+    data = imu_window_set(list(cases), rate, c.window, c.lookahead)
     if len(data) == 0:
         raise InputError(None, "stgcn imu: no labelled keyframes to train on")
     with one_blas_thread():
@@ -233,7 +233,7 @@ def train_imu_baseline(config: Config, cases: Iterable["ImuCase"], out_path: str
 def evaluate_stgcn(model: "str | Path | ActivityClassifier", sequences: Iterable["KeyframeSequence"]
                    ) -> "ClassifierReport":
     """Per-frame accuracy and confusion of an activity classifier (an ST-GCN artifact path, or any
-    ActivityClassifier) on labelled keyframe sequences, each classified online from its start."""
+    ActivityClassifier) on labelled keyframe sequences, each classified whole."""
     from learning.stgcn import ActivityClassifierModel, classifier_report
 
     classifier = ActivityClassifierModel.load(model) if isinstance(model, (str, Path)) else model

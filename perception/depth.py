@@ -230,9 +230,10 @@ def segment_planes(points_m: np.ndarray, threshold_m: float, max_planes: int, mi
                    iterations: int, seed: int) -> Iterator[Plane]:
     """Up to `max_planes` planes in points (N, 3), largest first (found as they are asked for: a caller
     that stops at the first it wants pays for no more), each by seeded_ransac on the points the previous
-    ones left, then refitted (`_refine_plane`); stops at a plane with fewer than `min_points` inliers. (Open3D's `segment_plane` runs its iterations in parallel threads and its pick varied from
-    run to run: a floor with two planes 3 cm apart and nearly the same support took either, and the
-    wall calibration's noise model differed in its 4th digit between two runs of `koopgait bench`.)"""
+    ones left, then refitted (`_refine_plane`); stops at a plane with fewer than `min_points` inliers.
+    (Open3D's `segment_plane` runs its iterations in parallel threads and its pick varied from run to
+    run: a floor with two planes 3 cm apart and nearly the same support took either, and the wall
+    calibration's noise model differed in its 4th digit between two runs of `koopgait bench`.)"""
     rng = np.random.default_rng(int(seed))
     remaining = np.arange(len(points_m))
     for _ in range(max_planes):

@@ -38,11 +38,11 @@ Definitions (the pelvis is the midpoint of the two hip joints):
   pelvis height leaves its level before the transition by `transition_threshold` of its excursion, and
   ends where the last of them reaches its level after it likewise. The lean's level is the one it holds
   just then (median of the `smoothing_s` before the start, after the end; found back from the lean's
-  half-way point), so a seated posture shifted a second earlier or a flexion held at its peak does
-  not move the time; the height's level is its 2nd/98th percentile around the transition. Motion
-  starts smoothly, so this marks the start a little later (and the end a little earlier) than a label
-  of "any motion" would; it is the same definition on estimate and truth. With `sit_stand_source: activity` the changes of the
-  activity labels are used instead.
+  half-way point), so a seated posture shifted a second earlier or a flexion held at its peak does not
+  move the time; the height's level is its 2nd/98th percentile around the transition. Motion starts
+  smoothly, so this marks the start a little later (and the end a little earlier) than a label of "any
+  motion" would; it is the same definition on estimate and truth. With `sit_stand_source: activity`
+  the changes of the activity labels are used instead.
 - TUG: from the start of the first stand-up to the end of the last sit-down (seated again). Phases:
   sit-to-stand (to the end of standing up), walk out (to the start of the turn farthest from the chair),
   turn, walk back (to the start of the next turn, or to the start of sitting down), turn-and-sit (to

@@ -1,5 +1,5 @@
-"""ST-GCN activity classifier: graph partitions, shapes, windows, a tiny model that learns, online labels,
-artifacts, determinism, the IMU-only baseline and the `models evaluate` hook."""
+"""ST-GCN activity classifier: graph partitions, shapes, windows, a tiny model that learns, labels that depend
+on their windows only, artifacts, determinism, the IMU-only baseline and the `models evaluate` hook."""
 
 import json
 from dataclasses import replace
@@ -28,8 +28,8 @@ def stgcn_config(tiny_config):
 
 
 @pytest.fixture(scope="module")
-def train_windows(train_sequences):
-    return joint_window_set(train_sequences, RATE, 13)
+def train_windows(train_sequences, stgcn_config):
+    return joint_window_set(train_sequences, RATE, 13, stgcn_config.lookahead)
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +104,19 @@ def test_windows_end_at_each_keyframe_and_repeat_the_first_frame():
         keyframe_windows(values, t[::-1], RATE, 13)
 
 
+def test_windows_with_a_lookahead_end_after_the_keyframe_and_repeat_the_last_frame():
+    values = np.arange(20, dtype=float)[:, None, None] * np.ones((1, 2, 3))
+    t = 0.5 + np.arange(20) / RATE
+    w = keyframe_windows(values, t, RATE, 13, lookahead=6)
+    np.testing.assert_array_equal(w[10, :, 0, 0], np.arange(4, 17))  # centred on keyframe 10
+    np.testing.assert_array_equal(w[2, :, 0, 0], [0] * 4 + list(range(0, 9)))
+    np.testing.assert_array_equal(w[17, :, 0, 0], list(range(11, 20)) + [19] * 4)
+    later = np.concatenate([values, 100 + values])
+    np.testing.assert_array_equal(keyframe_windows(later, 0.5 + np.arange(40) / RATE, RATE, 13, 6)[:14], w[:14])
+    with pytest.raises(ValueError, match="lookahead 13"):
+        NetworkSpec(skeleton_partitions(), 1e-3, 3, (8, 16), 7, 13, lookahead=13)
+
+
 def test_fill_missing_holds_the_last_value():
     values = np.arange(6, dtype=float)[:, None, None] * np.ones((1, 2, 3))
     values[[0, 1], 0] = np.nan
@@ -147,16 +160,17 @@ def test_tiny_model_beats_chance_on_held_out_participants(model, held_out_sequen
     assert "sitting_down" in format_confusion(report.confusion)
 
 
-def test_labels_are_online(model, held_out_sequences):
+def test_a_label_depends_on_keyframes_up_to_its_lookahead_only(model, held_out_sequences):
     seq = held_out_sequences[1]
     joints, t = seq.joints_world_m, seq.t_s
     codes = model.classify(joints, t)
-    assert codes.shape == (len(t),) and codes.dtype == np.int64
+    assert codes.shape == (len(t),) and codes.dtype == np.int64 and model.spec.lookahead == 3
     rng = np.random.default_rng(0)
     for k in (0, 5, 100, len(t) // 2):
+        later = k + 1 + model.spec.lookahead  # keyframe k's window ends just before this one
         changed = joints.copy()
-        changed[k + 1:] = rng.normal(0.0, 1.0, changed[k + 1:].shape)
-        changed[k + 1::7, 2] = np.nan
+        changed[later:] = rng.normal(0.0, 1.0, changed[later:].shape)
+        changed[later::7, 2] = np.nan
         np.testing.assert_array_equal(model.classify(changed, t)[:k + 1], codes[:k + 1])
 
 
@@ -165,16 +179,19 @@ def test_one_pass_over_the_sequence_equals_window_by_window(model, held_out_sequ
     Both give what each window's own forward pass gives."""
     seq = held_out_sequences[1]
     frames = centred_frames(seq.joints_world_m).astype(np.float32)
-    windows = keyframe_windows(frames, seq.t_s, RATE, model.spec.window)
+    ahead = model.spec.lookahead
+    windows = keyframe_windows(frames, seq.t_s, RATE, model.spec.window, ahead)
     inputs = to_network_input(windows, model.normalisation)
-    padded = to_network_input(np.concatenate([np.repeat(frames[:1], 12, axis=0), frames])[None], model.normalisation)
-    np.testing.assert_allclose(sliding_logits(model.network, padded, 13, batch=100), predict_logits(model.network, inputs),
-                               atol=1e-4)
+    padded = to_network_input(np.concatenate([np.repeat(frames[:1], 12, axis=0), frames,
+                                              np.repeat(frames[-1:], ahead, axis=0)])[None], model.normalisation)
+    np.testing.assert_allclose(sliding_logits(model.network, padded, 13, batch=100)[ahead:],
+                               predict_logits(model.network, inputs), atol=1e-4)
     np.testing.assert_array_equal(model.classify(seq.joints_world_m, seq.t_s), model.predict_windows(windows))
     kept = np.sort(np.random.default_rng(1).choice(len(seq.t_s), len(seq.t_s) * 4 // 5, replace=False))
-    irregular = keyframe_windows(frames[kept], seq.t_s[kept], RATE, 13)
+    irregular = keyframe_windows(frames[kept], seq.t_s[kept], RATE, 13, ahead)
     runs = np.lib.stride_tricks.sliding_window_view(np.concatenate([np.repeat(frames[kept][:1], 12, axis=0),
-                                                                   frames[kept]]), 13, axis=0)
+                                                                   frames[kept], np.repeat(frames[kept][-1:], ahead, 0)]),
+                                                    13, axis=0)[ahead:]
     assert not np.allclose(runs.transpose(0, 3, 1, 2), irregular, atol=1e-3)  # resampled across the gaps: no runs
     np.testing.assert_array_equal(model.classify(seq.joints_world_m[kept], seq.t_s[kept]),
                                   model.predict_windows(irregular))
