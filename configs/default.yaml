@@ -189,7 +189,7 @@ learning:
     seed: 0
   stgcn:
     window: 13
-    lookahead: 3
+    lookahead: 0
     temporal_kernel: 7
     channels:
     - 128

@@ -8,8 +8,7 @@ Python factors through a copy of the whole Values, which is far slower (DESIGN.m
 Before each linearisation or error evaluation the custom factors' residuals and Jacobians of all
 keyframes are computed in one vectorised batch (factors.BatchEvaluation), which the factors' error
 functions hand to gtsam. With a classifier, the Koopman factors' activities are classified once per
-outer iteration on the current estimate and held fixed while linearising (paper IV-B); within one solve
-a keyframe takes each label at most once, so labels that flip back and forth cannot stall it (_Relabel). After solving,
+outer iteration on the current estimate and held fixed while linearising (paper IV-B). After solving,
 depth samples further than depth_gate_sigma of their sigma from the solution are dropped and the graph
 solved again (at most twice): past ~12 m the few depth samples left are often another surface, and
 with nothing else placing the person in depth they would pull the whole body towards the camera.
@@ -42,7 +41,7 @@ from fusion.inputs import FusionInputs
 from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
 from pipeline.config import GraphConfig
-from pipeline.records import ACTIVITIES, _Frozen
+from pipeline.records import _Frozen
 from pipeline.skeleton import LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
@@ -392,49 +391,6 @@ def _retract(values: gtsam.Values, state: tuple, delta: gtsam.VectorValues, K: i
     return new, read_estimate(new, range(K))
 
 
-class _Relabel:
-    """The Koopman factors' activities, classified again on each new estimate (paper IV-B).
-
-    Near an activity change a keyframe's label can flip back and forth from one iteration to the next
-    (with the estimate it moves), and every flip re-weights its Koopman factor, so the error rises again
-    and LM never meets its tolerance (on a 5xSTS 15 of 662 keyframes flipped in every iteration: 20
-    iterations a solve instead of 7). So within one solve a keyframe takes each label at most once: one
-    whose new label is one it held before keeps its current label for the rest of the solve.
-    """
-
-    def __init__(self, problem: _Problem, inputs: FusionInputs, classifier: ActivityClassifier | None,
-                 joints_m: np.ndarray):
-        self.problem, self.inputs, self.classifier = problem, inputs, classifier
-        self.activity = np.full(problem.K, -1)
-        self.held = np.zeros((problem.K, len(ACTIVITIES)), bool)
-        if problem.koopman:
-            self.activity = self._classify(joints_m)
-            problem.set_activities(self.activity)
-
-    def _classify(self, joints_m: np.ndarray) -> np.ndarray:
-        return _activities(self.inputs, joints_m, self.inputs.t_s, self.classifier, np.arange(self.problem.K))
-
-    def restart(self) -> None:
-        """A new solve: every keyframe may change its label again."""
-        self.held[:] = False
-        if self.problem.koopman:
-            self.held[np.arange(self.problem.K), self.activity] = True
-
-    def __call__(self, state: tuple) -> bool:
-        """Classify on state (root, R, L); True when the labels changed (and the factors with them)."""
-        if not self.problem.koopman or self.classifier is None:
-            return False
-        codes = self._classify(forward_kinematics(*state))
-        k = np.arange(self.problem.K)
-        codes = np.where(self.held[k, codes], self.activity, codes)  # back to a label held before: keep
-        if np.array_equal(codes, self.activity):
-            return False
-        self.held[k, codes] = True
-        self.activity = codes
-        self.problem.set_activities(codes)
-        return True
-
-
 def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphConfig, relabel, timings: dict,
                          resumed: bool = False, tolerance: float | None = None
                          ) -> tuple[gtsam.Values, float, float, int, bool]:
@@ -446,20 +402,24 @@ def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphC
     changed (the error is then re-evaluated); it runs before every iteration but the first, and before
     that one too when `resumed` (from an earlier solve's solution, whose last step relabel has not
     seen). It stops when an accepted step lowers the error by less than `tolerance` (default
-    config.relative_tolerance). Returns values, initial and final error, iterations, converged.
+    config.relative_tolerance), or when two steps together, relabellings included, move it by less than
+    that: labels flipping back and forth near an activity change re-weight the Koopman factors and raise
+    the error again at every iteration, so the steps alone kept lowering it by more and LM went on to
+    max_iterations. Returns values, initial and final error, iterations, converged.
     """
     tolerance = config.relative_tolerance if tolerance is None else tolerance
-    relabel.restart()
     state = read_estimate(values, range(problem.K))
     error = initial_error = problem.evaluate(values, False, state)
     lam, nu = config.lambda_initial, 2.0
     converged = small_before = False
     iterations = 0
+    settled = [error]  # the error after each step (and at the start)
     for iterations in range(1, config.max_iterations + 1):
+        relabelled = False
         if iterations > 1 or resumed:
             t = time.perf_counter()
             if relabel(state):
-                error = problem.evaluate(values, False, state)
+                error, relabelled = problem.evaluate(values, False, state), True
             timings["classify"] += time.perf_counter() - t
         t = time.perf_counter()
         linear = problem.evaluate(values, True, state)
@@ -490,11 +450,18 @@ def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphC
         if not accepted:
             converged = True  # no damping lowers the error: a (local) minimum
             break
-        decrease = (error - trial_error) / max(error, 1e-300)
+        decrease = (error - trial_error) / max(error, 1e-300)  # by this step, on the current labels
         values, state, error = trial, trial_state, trial_error
-        log.debug("LM iteration %d: error %.6g (-%.2e), lambda %.1e", iterations, error, decrease, lam)
+        settled.append(error)
+        # over the last two steps, relabellings included: labels that flip back and forth raise the error
+        # again at every relabelling (LM never stopped on its steps' decrease) and leave it where it was two
+        # steps before (a rise means the labels are still settling: go on)
+        progress = (settled[-3] - error) / max(settled[-3], 1e-300) if len(settled) >= 3 else np.inf
+        log.debug("LM iteration %d: error %.6g (-%.2e, over two steps -%.2e), lambda %.1e%s", iterations, error,
+                  decrease, progress, lam, ", relabelled" if relabelled else "")
         # One heavily damped step that lowers the error little says nothing of convergence; two in a row do.
-        if decrease < tolerance and (step_lambda <= config.lambda_initial or small_before):
+        settling = decrease < tolerance and (step_lambda <= config.lambda_initial or small_before)
+        if settling or abs(progress) < tolerance:
             converged = True
             break
         small_before = decrease < tolerance
@@ -525,9 +492,24 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         t = time.perf_counter()
         problem = _Problem(inputs, (root0, R0, L0), config, prior)
         problem.set_imus(imus)
-        relabel = _Relabel(problem, inputs, classifier, forward_kinematics(root0, R0, L0))
+        activity = np.full(K, -1)
+        if problem.koopman:
+            activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier, np.arange(K))
+            problem.set_activities(activity)
         values = _initial_values(root0, R0, L0, range(K))
         timings["build"] = time.perf_counter() - t
+
+        def relabel(state: tuple) -> bool:
+            nonlocal activity
+            if not problem.koopman or classifier is None:
+                return False
+            root, R, L = state
+            codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K))
+            if np.array_equal(codes, activity):
+                return False
+            activity = codes
+            problem.set_activities(activity)
+            return True
 
         # With the depth gate, the first solve stops early (a tenth of the precision): the gate then drops
         # the outliers and the solve goes on to full precision without them.
@@ -566,7 +548,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
              K, iterations, initial_error, error, timings["total"])
     return GraphResult(
         t_s=inputs.t_s.copy(), root_m=root, R_world_link=R, lengths_m=L, joints_m=forward_kinematics(root, R, L),
-        joint_sigma_m=sigma, activity=np.asarray(relabel.activity, dtype=int), imu=imus, iterations=iterations,
+        joint_sigma_m=sigma, activity=np.asarray(activity, dtype=int), imu=imus, iterations=iterations,
         initial_error=float(initial_error), final_error=float(error), converged=converged, mode="batch",
         timings_s=timings, depth_rejected=rejected,
     )

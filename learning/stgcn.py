@@ -1,15 +1,15 @@
 """Per-keyframe activity classifier: the ST-GCN of the paper (sections II, III-B and V-B).
 
 Input. The label of keyframe k comes from the window of the `window` (13) keyframes ending `lookahead`
-keyframes after k (the model's; 3 for the shipped one; 0 labels online, from keyframes <= k only), so
-it depends on keyframes <= k + lookahead only. Before the first keyframe the
-window repeats the first frame, after the last the last. Windows are taken on the model's keyframe clock
-(30 Hz) by time, t_k + (lookahead - i) / rate_hz for i = 12..0, linearly interpolated between the
-keyframes around each time (for a recording at 30 Hz, these are the keyframes k+lookahead-12..k+lookahead
-themselves). The look ahead is what an activity change needs: its first keyframes (a start from rest)
-look like the activity before until the body has moved, and the graph is a smoother that has the
-keyframes after each one anyway. Every frame is centred on its own right foot and scaled with the training set's
-scalars c_min, c_max (paper eq. n-map, the map N of learning.koopman.Normalisation), so the network sees
+keyframes after k (the model's; 0, online, from keyframes <= k only, for the shipped one), so it
+depends on keyframes <= k + lookahead only. Before the first keyframe the window repeats the first
+frame, after the last the last. Windows are taken on the model's keyframe clock (30 Hz) by time,
+t_k + (lookahead - i) / rate_hz for i = 12..0, linearly interpolated between the keyframes around each
+time (for a recording at 30 Hz, these are the keyframes k+lookahead-12..k+lookahead themselves). The
+look ahead is what an activity change needs: its first keyframes (a start from rest) look like the
+activity before until the body has moved, and the graph is a smoother that has the keyframes after each
+one anyway (pipeline.config.StgcnTrainingConfig.lookahead: why the shipped model does not). Every frame is centred on its own right foot and scaled with the training set's scalars
+c_min, c_max (paper eq. n-map, the map N of learning.koopman.Normalisation), so the network sees
 [B, 3, 7, 13]: coordinates x, y, z; 7 joints; 13 keyframes. A missing joint (NaN) holds its last value
 (before it is first seen, its first value), so no label depends on more than its window; a joint never
 seen at all makes every label -1 (unknown).

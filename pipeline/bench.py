@@ -154,6 +154,7 @@ def run_bench(suite: Suite, out_dir: str | Path, config_path: str | Path | None 
               update: str | Path | None = None, progress: bool = False) -> BenchResult:
     """Run `suite` into out_dir (see the module docstring); with `update`, rewrite that markdown file's
     generated section."""
+    from pipeline.compare import METHODS
     from pipeline.config import config_yaml, load_config
 
     if update is not None:
@@ -176,7 +177,7 @@ def run_bench(suite: Suite, out_dir: str | Path, config_path: str | Path | None 
         first = _run_all(pool, [(_wall_job, wall)] + [(_simulate_job, job) for job in jobs], progress, "simulate")
         second = _run_all(pool, [(_priors_job, replace(wall, name="priors"))] + [(_compare_job, job) for job in jobs],
                           progress, "compare")
-    pooled = _pooled_samples(jobs)
+    pooled = {method: [second[job.name]["samples"][method] for job in jobs] for method in METHODS}
     summary = _summarise(suite, jobs, first, second, pooled)
     summary |= {"command": command, "machine": machine(), "workers": workers,
                 "threads_per_worker": max(1, cores // workers), "started_utc": started.isoformat(timespec="seconds"),
@@ -331,9 +332,11 @@ def _wall_job(job: _Job) -> dict:
 
 
 def _compare_job(job: _Job) -> dict:
+    """compare.json's summary and the Samples its scores pool (the suite's tables pool them again)."""
     from pipeline.compare import compare_recording
 
-    return compare_recording(job.recording, job.run, job.config, figures=False).summary
+    result = compare_recording(job.recording, job.run, job.config, figures=False)
+    return {"summary": result.summary, "samples": result.samples}
 
 
 def _priors_job(job: _Job) -> dict:
@@ -382,20 +385,6 @@ def machine() -> dict:
             "system": f"{platform.system()} {platform.machine()}", "load_average_1min": load}
 
 
-def _pooled_samples(jobs: Sequence[_Job]) -> dict[str, list]:
-    """Per method, the pipeline.evaluate samples of every recording."""
-    from pipeline.compare import METHODS, method_estimates
-    from pipeline.evaluate import samples
-    from pipeline.sources import open_recording
-
-    pooled = {m: [] for m in METHODS}
-    for job in jobs:
-        recording = open_recording(job.recording)
-        for method, (t, joints) in method_estimates(job.run).items():
-            pooled[method].append(samples(t, joints, recording.truth.joints, recording.meta.camera_pose))
-    return pooled
-
-
 def _outcome_errors(comparisons: dict[str, dict]) -> dict:
     """Per method and outcome over the recordings: max and median |error|, count, and how many had no value."""
     import numpy as np
@@ -441,7 +430,7 @@ def _speed(comparisons: dict[str, dict], simulate: dict[str, dict]) -> dict:
 def _summarise(suite: Suite, jobs: Sequence[_Job], first: dict, second: dict, pooled: dict) -> dict:
     from pipeline.evaluate import scores
 
-    comparisons = {job.name: second[job.name] for job in jobs}
+    comparisons = {job.name: second[job.name]["summary"] for job in jobs}
     return {
         "suite": asdict(suite) | {"description": suite.describe()},
         "recordings": {name: {"test": c["test"], "duration_s": c["duration_s"], "frames": c["frames"],

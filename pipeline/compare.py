@@ -47,6 +47,9 @@ class CompareResult:
     summary: dict
     """What compare.json holds."""
     files: tuple[Path, ...]
+    samples: dict | None = None
+    """Per method the pipeline.evaluate.Samples its scores pool (None without truth): `koopgait bench`
+    pools them over recordings."""
 
 
 def compare_recording(recording_path: str | Path, out_dir: str | Path, config: Config, figures: bool = True,
@@ -71,8 +74,9 @@ def compare_recording(recording_path: str | Path, out_dir: str | Path, config: C
         timings[method] = run.timings_s
         log.info("compare: %s done (%s)", method, ", ".join(f"{k} {v:.1f} s" for k, v in run.timings_s.items()))
     estimates = method_estimates(out)
+    sampled = method_samples(recording, estimates)
     summary = summarise(recording, estimates, {m: json.loads((out / m / "outcomes.json").read_text())
-                                               for m in METHODS}, timings, config)
+                                               for m in METHODS}, timings, config, sampled)
     files = {"compare.json": (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode(),
              "compare.csv": compare_csv(summary).encode()}
     pngs = comparison_figures(recording, estimates, config.outputs.report_dpi) if figures else {}
@@ -88,7 +92,7 @@ def compare_recording(recording_path: str | Path, out_dir: str | Path, config: C
     for name in (*FIGURE_FILES.values(), "compare.html"):  # an earlier run's, no longer matching
         if name not in files:
             (out / name).unlink(missing_ok=True)
-    return CompareResult(out, summary, tuple(paths))
+    return CompareResult(out, summary, tuple(paths), sampled)
 
 
 def _link(source: Path, target: Path) -> None:
@@ -134,9 +138,21 @@ def outcome_rows(estimate: dict, truth: dict | None) -> dict:
     return rows
 
 
-def summarise(recording, estimates: dict, outcomes: dict, timings: dict, config: Config) -> dict:
-    """compare.json: the recording, and per method its scores, outcomes and stage times."""
-    from pipeline.evaluate import evaluate_estimate, evaluate_motion
+def method_samples(recording, estimates: dict) -> dict | None:
+    """Per method the pipeline.evaluate.Samples of its estimate against the recording's truth; None without."""
+    from pipeline.evaluate import samples
+
+    if recording.truth is None:
+        return None
+    return {method: samples(t, joints, recording.truth.joints, recording.meta.camera_pose)
+            for method, (t, joints) in estimates.items()}
+
+
+def summarise(recording, estimates: dict, outcomes: dict, timings: dict, config: Config,
+              sampled: dict | None = None) -> dict:
+    """compare.json: the recording, and per method its scores, outcomes and stage times (`sampled`: the
+    method_samples, computed here when not given)."""
+    from pipeline.evaluate import evaluate_motion, scores
     from pipeline.outcomes import truth_outcomes
     from pipeline.outputs import _jsonable
 
@@ -146,10 +162,10 @@ def summarise(recording, estimates: dict, outcomes: dict, timings: dict, config:
     summary = {"recording_id": meta.id, "test": meta.test, "participant": meta.participant,
                "duration_s": float(t_s[-1] - t_s[0]), "frames": int(len(t_s)), "truth": truth is not None,
                "timings_s": timings["shared"], "methods": {}}
+    sampled = method_samples(recording, estimates) if sampled is None else sampled
     for method, (t, joints) in estimates.items():
-        scores = (evaluate_estimate(t, joints, truth.joints, meta.camera_pose) if truth is not None
-                  else evaluate_motion(t, joints, meta.camera_pose))
-        summary["methods"][method] = {"scores": scores, "outcomes": outcome_rows(outcomes[method], true_outcomes),
+        scored = (scores([sampled[method]]) if truth is not None else evaluate_motion(t, joints, meta.camera_pose))
+        summary["methods"][method] = {"scores": scored, "outcomes": outcome_rows(outcomes[method], true_outcomes),
                                       "timings_s": timings[method]}
     return _jsonable(summary)
 

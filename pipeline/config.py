@@ -394,12 +394,12 @@ class StgcnTrainingConfig:
 
     window: int = 13
     """Keyframes per input window (the paper: T = 13)."""
-    lookahead: int = 3
-    """Keyframes the window runs past the keyframe it labels: 0 labels online, from the keyframes up to it;
-    6 would centre the window on it. The estimate is a smoother, so it can look ahead: a start of motion
-    is labelled from the motion it starts, which the frames before it cannot show (held out: 0 97.0%,
-    3 98.0%, 4 97.9%, 6 97.7%: more looks into the next activity too early; BENCHMARKS.md). The last
-    keyframes of a sequence see the last one repeated."""
+    lookahead: int = 0
+    """Keyframes the window runs past the keyframe it labels: 0 labels online, from the keyframes up to it.
+    The graph is a smoother and may look ahead, which labels a start of motion from the motion it starts
+    (held out: 0 97.0%, 3 98.0%, 4 97.9%, 6 97.7%), but the shipped model stays online: with 3 the graph
+    let one 10MWT's far end drift 1 m in depth (BENCHMARKS.md, Learned priors). The last keyframes of a
+    sequence see the last one repeated."""
     temporal_kernel: int = 7
     """Temporal kernel size Gamma of every layer (the paper: 7); unpadded, so 13 -> 7 -> 1 keyframes."""
     channels: tuple[int, ...] = (128, 256)

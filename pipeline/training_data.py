@@ -209,8 +209,8 @@ def evaluate_motion_csv(path: str | Path, koopman: str | Path | None = None, hor
 
     The CSV is resampled to the keyframe clock. With an activity column each window uses its label's
     matrix, and `classifier` (an ActivityClassifier, or the path of an ST-GCN artifact such as
-    learning.train.STGCN_MODEL) is scored against the labels: per-frame accuracy and confusion, online
-    from the first keyframe. Without one, every window is evaluated with each of the five matrices
+    learning.train.STGCN_MODEL) is scored against the labels: per-frame accuracy and confusion, every
+    keyframe from its own window. Without one, every window is evaluated with each of the five matrices
     (one row per model), so the user sees which model fits their data; the classifier is not used.
     Returns a learning.koopman.KoopmanEvaluation (`.table()` for the terminal, `.to_dict()` for JSON).
     """

@@ -24,7 +24,7 @@ learning:
     seed: 0
   stgcn:
     window: 13
-    lookahead: 3
+    lookahead: 0
     temporal_kernel: 7
     channels: [128, 256]
     alpha: 1.0e-3

@@ -100,7 +100,7 @@ def test_camera_and_prior_only(walk):
 
 
 class _Scripted:
-    """A classifier whose labels for every keyframe follow a script, one entry per call."""
+    """A classifier whose labels for every keyframe follow a script, one entry per call (then its last)."""
 
     def __init__(self, script):
         self.script, self.calls = script, 0
@@ -112,17 +112,25 @@ class _Scripted:
         return np.full(len(t_s), label)
 
 
-@pytest.mark.parametrize("script, final", [((0, 1, 2, 3, 4), 4), ((1, 0, 1, 0, 1), 0)])
-def test_activities_are_reclassified_once_per_iteration_and_a_flip_back_is_held(walk, script, final):
-    """New labels are taken at every iteration (0 -> 1 -> ... -> 4); a keyframe whose label comes back to
-    one it held before in this solve (1 -> 0 -> 1) keeps its current one, or LM would chase the flips."""
+def test_activities_are_reclassified_once_per_iteration(walk):
     inputs, truth, ekf, prior = walk
-    classifier = _Scripted(script)
-    one_solve = replace(CONFIG, max_iterations=5, relative_tolerance=0.0, depth_gate_sigma=0.0,
-                        calibration_refinements=0)
-    result = gr.solve_batch(inputs, ekf, one_solve, prior=prior, classifier=classifier)
+    classifier = _Scripted((0, 1, 2, 3, 4))
+    result = gr.solve_batch(inputs, ekf, replace(CONFIG, max_iterations=5, relative_tolerance=0.0,
+                                                 depth_gate_sigma=0.0, calibration_refinements=0),
+                            prior=prior, classifier=classifier)
     assert result.iterations == 5 and classifier.calls == result.iterations  # the start, then once per iteration
-    assert np.all(result.activity == final)
+    assert np.all(result.activity == 4)
+
+
+def test_labels_flipping_back_and_forth_do_not_keep_lm_going(walk):
+    """Every relabelling re-weights the Koopman factors and raises the error again, so each step lowers it
+    by much: LM also judges the progress of two steps together, relabellings included, and a classifier
+    that flips 0, 1, 0, 1, ... stops it once the estimate cycles, not at max_iterations."""
+    inputs, truth, ekf, prior = walk
+    config = replace(CONFIG, max_iterations=40, depth_gate_sigma=0.0, calibration_refinements=0)
+    steady = gr.solve_batch(inputs, ekf, config, prior=prior, classifier=_Scripted((0,)))
+    flipping = gr.solve_batch(inputs, ekf, config, prior=prior, classifier=_Scripted((0, 1) * 20))
+    assert steady.converged and flipping.converged and flipping.iterations <= steady.iterations + 2
 
 
 def test_fixed_lag_matches_the_batch(walk):

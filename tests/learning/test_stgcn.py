@@ -27,9 +27,13 @@ def stgcn_config(tiny_config):
     return tiny_config.learning.stgcn
 
 
+LOOKAHEAD = 3
+"""The tiny model's windows end this many keyframes after the keyframe they label (the shipped one's: 0)."""
+
+
 @pytest.fixture(scope="module")
-def train_windows(train_sequences, stgcn_config):
-    return joint_window_set(train_sequences, RATE, 13, stgcn_config.lookahead)
+def train_windows(train_sequences):
+    return joint_window_set(train_sequences, RATE, 13, LOOKAHEAD)
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +168,7 @@ def test_a_label_depends_on_keyframes_up_to_its_lookahead_only(model, held_out_s
     seq = held_out_sequences[1]
     joints, t = seq.joints_world_m, seq.t_s
     codes = model.classify(joints, t)
-    assert codes.shape == (len(t),) and codes.dtype == np.int64 and model.spec.lookahead == 3
+    assert codes.shape == (len(t),) and codes.dtype == np.int64 and model.spec.lookahead == LOOKAHEAD
     rng = np.random.default_rng(0)
     for k in (0, 5, 100, len(t) // 2):
         later = k + 1 + model.spec.lookahead  # keyframe k's window ends just before this one
