@@ -165,7 +165,7 @@ def _processes(args: argparse.Namespace) -> int:
     if args.processes is None:
         return min(4, cpu_count())
     if args.processes < 1:
-        raise InputError(None, f"--processes must be at least 1, found {args.processes}")
+        raise InputError("--processes", f"must be at least 1, found {args.processes}")
     return args.processes
 
 
