@@ -565,9 +565,9 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
     recording's own), floor plane fitted once, sigmas from `noise` (default: config.noise_model).
 
     With processes > 1 (depth frames in PNG files, at least MIN_FRAMES_PER_PROCESS for each) the later
-    frames go to helper processes (spawned), while this one works on the first: every frame's depth
-    depends on that frame alone, so the result is the same in every bit, and so is the error of a bad
-    frame (the first one's)."""
+    frames go to helper processes (pipeline.processes.worker_pool), while this one works on the first:
+    every frame's depth depends on that frame alone, so the result is the same in every bit, and so is
+    the error of a bad frame (the first one's)."""
     from tqdm import tqdm
 
     keypoints = recording.keypoints if keypoints is None else keypoints
@@ -586,10 +586,9 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
         processes = 1  # a camera file plays back in order: one reader
     helpers, futures = None, []
     if processes > 1:
-        import concurrent.futures
-        import multiprocessing
+        from pipeline.processes import cpu_count, worker_pool
 
-        helpers = concurrent.futures.ProcessPoolExecutor(processes - 1, mp_context=multiprocessing.get_context("spawn"))
+        helpers = worker_pool(processes - 1, max(1, cpu_count() // processes))
         for _ in range(processes - 1):
             helpers.submit(_warm_up)
     try:

@@ -52,10 +52,8 @@ import hashlib
 import json
 import logging
 import math
-import multiprocessing
 import os
 import shutil
-import threading
 import time
 import traceback
 import uuid
@@ -68,6 +66,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 from pipeline import __version__
 from pipeline.config import Config, config_to_dict, load_config
 from pipeline.errors import ConfigError, InputError, KoopgaitError, atomic_file, load_yaml
+from pipeline.processes import cpu_count, worker_pool
 
 log = logging.getLogger(__name__)
 
@@ -535,14 +534,6 @@ def _file_hash(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
-def cpu_count() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not Linux
-        return os.cpu_count() or 1
-
-
 def _worker_count(workers: int, n_jobs: int) -> int:
     if workers < 0:
         raise ConfigError(None, f"workers must be 0 (automatic) or more, found {workers}")
@@ -695,26 +686,6 @@ def _probe_cluster(client, scheduler: str, folders: Sequence[Path]) -> None:
 
 def _worker_view(paths: Sequence[str]) -> tuple[str, list[bool]]:
     return __version__, [os.path.isdir(p) for p in paths]
-
-
-def worker_pool(workers: int, threads: int) -> concurrent.futures.ProcessPoolExecutor:
-    """A pool of `workers` fresh (spawned) processes whose numeric libraries use `threads` threads each, and
-    which exit when this process is gone."""
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                                                  initializer=_init_worker, initargs=(threads, os.getpid()))
-
-
-def _init_worker(threads: int, parent_pid: int) -> None:
-    """Local worker start: numeric libraries to `threads` threads, and exit when the batch process is gone."""
-    for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        os.environ.setdefault(name, str(threads))
-
-    def watch() -> None:  # an orphaned worker (the batch was killed) stops; its recording is redone on resume
-        while os.getppid() == parent_pid:
-            time.sleep(1.0)
-        os._exit(1)
-
-    threading.Thread(target=watch, name="koopgait-parent-watch", daemon=True).start()
 
 
 # ---------------------------------------------------------------------------------------------------------

@@ -46,7 +46,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Sequence
 
-from pipeline.batch import cpu_count, worker_pool
+from pipeline.processes import cpu_count, worker_pool
 from pipeline.errors import InputError, KoopgaitError, atomic_file
 
 log = logging.getLogger(__name__)
@@ -224,7 +224,7 @@ class _Job:
 
 @contextlib.contextmanager
 def _pool(workers: int, threads: int):
-    """batch's worker_pool of `workers` processes at `threads` numeric threads each; None (run in this process)
+    """processes.worker_pool of `workers` processes at `threads` numeric threads each; None (run in this process)
     for one worker."""
     if workers == 1:
         yield None

@@ -160,7 +160,7 @@ def _processes_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _processes(args: argparse.Namespace) -> int:
-    from pipeline.batch import cpu_count
+    from pipeline.processes import cpu_count
 
     if args.processes is None:
         return min(4, cpu_count())
