@@ -126,13 +126,14 @@ perception:
     gate_drift_fraction: 0.1
     min_person_px: 20.0
     max_lost_frames: 15
-    swap_switch_cost: 5.0
-    swap_flip_cost: 2.0
+    swap_switch_cost: 2.0
+    swap_flip_cost: 1.0
     swap_context_frames: 20
     swap_leave_out_frames: 3
     swap_iterations: 4
     swap_accel_fraction: 0.04
     swap_residual_cap: 25.0
+    swap_noise_median: 0.9
     swap_visibility_cost: 3.0
     min_gap_s: 0.5
   imu:

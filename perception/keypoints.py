@@ -11,7 +11,8 @@ Three steps, each a function of plain arrays:
 3. `repair_swaps`: a label per frame, as reported or mirrored (skeleton.MIRROR), chosen by dynamic
    programming over the whole recording. Costs: the legs' second differences over every three
    consecutive frames (chi-square, sigma from step 2 plus an acceleration allowance that scales with
-   the leg's pixel length); `swap_visibility_cost` per leg joint that appears or vanishes between
+   the leg's pixel length, scaled down where the track is locally noisier than that sigma says: the
+   detector's confidence understates the pixel noise far away); `swap_visibility_cost` per leg joint that appears or vanishes between
    two frames (a swap while only one leg is in view makes it trade labels); `swap_switch_cost` per
    change of label and `swap_flip_cost` per mirrored frame; and how well each frame's right-minus-left
    leg vectors agree with their prediction from +-swap_context_frames around it (the frame's own
@@ -25,8 +26,9 @@ Three steps, each a function of plain arrays:
 
    Limit: far from the camera the legs lie a few pixels apart, about the pixel noise, and a swap there
    can hardly be told from noise (benchmarks/bench_swap_repair.py breaks the repair rate down by
-   distance); such swaps are left as reported, which costs little, since they move the joints by about
-   the noise. Depth does not help there: sampled at the keypoints, the two legs' depths differ
+   distance): past ~11 m about two thirds of the swaps are repaired and a few per cent of the other
+   frames are mirrored wrongly, either of which moves the joints by about the noise. Depth does not
+   help there: sampled at the keypoints, the two legs' depths differ
    measurably only within ~8 m of the camera (where the pixels already tell them apart), and in a side
    view the far leg's keypoints sample the near leg's surface (measured: BENCHMARKS.md).
 """
@@ -210,12 +212,30 @@ def _leg_length_px(uv_px: np.ndarray, floor_px: float) -> np.ndarray:
     return np.maximum(length, floor_px)
 
 
+def _noise_inflation(chi2_reported: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
+    """(T,) factor by which the legs' second differences around each triple of frames are noisier than
+    their variance says: the median of the as-reported chi-squares (T, 6) of the six leg joints over
+    the triples within +-swap_context_frames, over swap_noise_median, at least 1. The median ignores
+    the few triples a swap breaks, and the factor is never below 1, so it only weakens the smoothness
+    evidence where the track is noisier than the detector's confidence claims (far away)."""
+    h = config.swap_context_frames
+    padded = np.pad(chi2_reported, ((h, h), (0, 0)), constant_values=np.nan)
+    windows = sliding_window_view(padded, 2 * h + 1, axis=0).reshape(len(chi2_reported), -1)
+    seen = np.isfinite(windows)
+    if not seen.any():
+        return np.ones(len(chi2_reported))
+    local = np.nanmedian(np.where(seen.any(axis=1, keepdims=True), windows, 0.0), axis=1)
+    return np.maximum(local / config.swap_noise_median, 1.0)
+
+
 def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
     """Cost (F-2, 2, 2, 2) of labels (a, b, c) for frames (f, f+1, f+2), 1 = mirrored.
 
     Smoothness: half the sum over the leg joints seen in all three frames of
     min(|x_{f+2} - 2 x_{f+1} + x_f|^2 / var, cap), var = sigma_f^2 + 4 sigma_{f+1}^2 + sigma_{f+2}^2 +
     (swap_accel_fraction * leg length)^2; half, since every frame enters three overlapping terms.
+    Where the reported legs are noisier than that variance says, the chi-squares are scaled down by
+    the factor (_noise_inflation), so noise is not taken for swaps.
     Visibility: swap_visibility_cost for every leg joint seen in one of two consecutive frames and
     missed in the other. Mirroring a frame does not change how many joints it misses, but where only
     one leg is in view (the person at the image's edge) a swap makes that leg vanish for the frames
@@ -228,6 +248,7 @@ def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageCon
     var = (s2[:-2, :, None, None] + 4.0 * s2[1:-1, None, :, None] + s2[2:, None, None, :]
            + accel[1:-1, None, None, None, None] ** 2)
     chi2 = np.sum(second**2, axis=-1) / var  # (F-2, 2, 2, 2, 6), NaN where a joint is missed
+    chi2 /= _noise_inflation(chi2[:, 0, 0, 0], config)[:, None, None, None, None]
     cost = 0.5 * np.where(np.isfinite(chi2), np.minimum(chi2, config.swap_residual_cap), 0.0).sum(axis=-1)
     seen = np.isfinite(x[..., 0])  # (F, 2, 6)
     changes = config.swap_visibility_cost * np.sum(seen[:-1, :, None] != seen[1:, None, :], axis=-1)  # (F-1, 2, 2)

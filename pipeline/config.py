@@ -261,11 +261,11 @@ class KeypointStageConfig:
     """Floor of the person's pixel size used by the gate and the swap repair."""
     max_lost_frames: int = 15
     """After this many frames without a match the track restarts on the most confident person."""
-    swap_switch_cost: float = 5.0
+    swap_switch_cost: float = 2.0
     """Cost of each change between as-reported and mirrored legs (a swap episode has two), against
     the evidence (negative log-likelihood ratios) of the legs' smoothness; higher repairs fewer,
     surer swaps."""
-    swap_flip_cost: float = 2.0
+    swap_flip_cost: float = 1.0
     """Extra cost per mirrored frame, so that long mirrored stretches need strong evidence."""
     swap_context_frames: int = 20
     """Half-width of the window whose frames predict a frame's right-minus-left leg vectors."""
@@ -280,6 +280,11 @@ class KeypointStageConfig:
     swap_residual_cap: float = 25.0
     """Cap of one joint's normalised squared second difference, and of one joint pair's long-context
     evidence, so one wild keypoint cannot force a repair."""
+    swap_noise_median: float = 0.9
+    """Median of a leg joint's normalised squared second difference (2 degrees of freedom) above
+    which the track counts as noisier than its sigma says, and the smoothness costs around it are
+    scaled down by the ratio (tuned on simulated participants 1-8: the second differences are
+    heavier-tailed than Gaussian noise, whose chi-square would have median 1.39)."""
     swap_visibility_cost: float = 3.0
     """Cost of a leg joint seen in one frame and missed in the next (or the other way round): a swap
     where only one leg is in view makes it vanish and the other appear."""
