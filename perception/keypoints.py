@@ -11,8 +11,7 @@ Three steps, each a function of plain arrays:
 3. `repair_swaps`: a label per frame, as reported or mirrored (skeleton.MIRROR), chosen by dynamic
    programming over the whole recording. Costs: the legs' second differences over every three
    consecutive frames (chi-square, sigma from step 2 plus an acceleration allowance that scales with
-   the leg's pixel length, scaled down where the track is locally noisier than that sigma says: the
-   detector's confidence understates the pixel noise far away); `swap_visibility_cost` per leg joint that appears or vanishes between
+   the leg's pixel length); `swap_visibility_cost` per leg joint that appears or vanishes between
    two frames (a swap while only one leg is in view makes it trade labels); `swap_switch_cost` per
    change of label and `swap_flip_cost` per mirrored frame; and how well each frame's right-minus-left
    leg vectors agree with their prediction from +-swap_context_frames around it (the frame's own
@@ -22,14 +21,15 @@ Three steps, each a function of plain arrays:
    episodes, does not mislead the frames around it, as taking the last labels for certain did. A swap
    episode breaks the legs' trajectories at both of its ends and flips the sign of the right-minus-left
    vectors; a genuine leg crossing (in a side view the legs pass each other in the image) keeps every
-   trajectory smooth as reported, so it is left alone.
+   trajectory smooth as reported, so it is left alone. Where the track is locally noisier than its
+   sigma says (the detector's confidence understates the pixel noise far away), the smoothness costs
+   are scaled down and the flip cost up by that factor, so noise is not taken for swaps.
 
    Limit: far from the camera the legs lie a few pixels apart, about the pixel noise, and a swap there
    can hardly be told from noise (benchmarks/bench_swap_repair.py breaks the repair rate down by
-   distance): past ~11 m about two thirds of the swaps are repaired and a few per cent of the other
-   frames are mirrored wrongly, either of which moves the joints by about the noise. Depth does not
-   help there: sampled at the keypoints, the two legs' depths differ
-   measurably only within ~8 m of the camera (where the pixels already tell them apart), and in a side
+   distance): past ~11 m about half the swaps are repaired and ~2% of the other frames are mirrored
+   wrongly, either of which moves the joints by about the noise. Depth does not help there: sampled at
+   the keypoints, the two legs' depths differ measurably only within ~8 m of the camera (where the pixels already tell them apart), and in a side
    view the far leg's keypoints sample the near leg's surface (measured: BENCHMARKS.md).
 """
 
@@ -228,8 +228,10 @@ def _noise_inflation(chi2_reported: np.ndarray, config: KeypointStageConfig) -> 
     return np.maximum(local / config.swap_noise_median, 1.0)
 
 
-def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
-    """Cost (F-2, 2, 2, 2) of labels (a, b, c) for frames (f, f+1, f+2), 1 = mirrored.
+def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Cost (F-2, 2, 2, 2) of labels (a, b, c) for frames (f, f+1, f+2), 1 = mirrored, and the noise
+    inflation (F,) at each frame (_noise_inflation of the triple centred there).
 
     Smoothness: half the sum over the leg joints seen in all three frames of
     min(|x_{f+2} - 2 x_{f+1} + x_f|^2 / var, cap), var = sigma_f^2 + 4 sigma_{f+1}^2 + sigma_{f+2}^2 +
@@ -248,13 +250,14 @@ def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageCon
     var = (s2[:-2, :, None, None] + 4.0 * s2[1:-1, None, :, None] + s2[2:, None, None, :]
            + accel[1:-1, None, None, None, None] ** 2)
     chi2 = np.sum(second**2, axis=-1) / var  # (F-2, 2, 2, 2, 6), NaN where a joint is missed
-    chi2 /= _noise_inflation(chi2[:, 0, 0, 0], config)[:, None, None, None, None]
+    inflation = _noise_inflation(chi2[:, 0, 0, 0], config)
+    chi2 /= inflation[:, None, None, None, None]
     cost = 0.5 * np.where(np.isfinite(chi2), np.minimum(chi2, config.swap_residual_cap), 0.0).sum(axis=-1)
     seen = np.isfinite(x[..., 0])  # (F, 2, 6)
     changes = config.swap_visibility_cost * np.sum(seen[:-1, :, None] != seen[1:, None, :], axis=-1)  # (F-1, 2, 2)
     cost += changes[:-1, :, :, None]  # frames (f, f+1) of every triple
     cost[-1] += changes[-1][None, :, :]  # and the last two frames
-    return cost
+    return cost, np.concatenate([inflation[:1], inflation, inflation[-1:]])
 
 
 def local_quadratic(y: np.ndarray, weight: np.ndarray, half_width: int, leave_out: int
@@ -368,7 +371,8 @@ def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageC
 
     Costs: smoothness and visibility over three frames (swap_costs), swap_switch_cost per change
     between reported and mirrored (an episode of a few frames costs about as much as a single one),
-    swap_flip_cost per mirrored frame, and the long-context evidence (context_costs). The context
+    swap_flip_cost per mirrored frame times the noise inflation there (where the track is noisier than
+    its sigma says, far away, a mirrored frame needs that much more evidence), and the long-context evidence (context_costs). The context
     depends on the labels, so it is refined over swap_iterations rounds, each frame's neighbours
     weighed by how sure their labels are (the posterior mean orientation by forward-backward, damped
     by DAMPING); the labels are those of least total cost under the last round's context. Frames
@@ -377,8 +381,8 @@ def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageC
     n = len(uv_px)
     if n < 3:
         return np.zeros(n, dtype=bool)
-    triple = swap_costs(uv_px, sigma_px, config)
-    unary = flip = np.tile([0.0, config.swap_flip_cost], (n, 1))
+    triple, inflation = swap_costs(uv_px, sigma_px, config)
+    unary = flip = np.stack([np.zeros(n), config.swap_flip_cost * inflation], axis=-1)
     sign = None
     for _ in range(config.swap_iterations):
         update = 1.0 - 2.0 * swap_posterior(triple, unary, config.swap_switch_cost)

@@ -266,7 +266,9 @@ class KeypointStageConfig:
     the evidence (negative log-likelihood ratios) of the legs' smoothness; higher repairs fewer,
     surer swaps."""
     swap_flip_cost: float = 1.0
-    """Extra cost per mirrored frame, so that long mirrored stretches need strong evidence."""
+    """Extra cost per mirrored frame, so that long mirrored stretches need strong evidence; times the
+    track's noise inflation there (see swap_noise_median), so that noisy stretches far away are
+    mirrored no more readily than before the inflation scaled their evidence down."""
     swap_context_frames: int = 20
     """Half-width of the window whose frames predict a frame's right-minus-left leg vectors."""
     swap_leave_out_frames: int = 3
@@ -282,8 +284,8 @@ class KeypointStageConfig:
     evidence, so one wild keypoint cannot force a repair."""
     swap_noise_median: float = 0.9
     """Median of a leg joint's normalised squared second difference (2 degrees of freedom) above
-    which the track counts as noisier than its sigma says, and the smoothness costs around it are
-    scaled down by the ratio (tuned on simulated participants 1-8: the second differences are
+    which the track counts as noisier than its sigma says: the smoothness costs around it are
+    scaled down by the ratio, the flip cost up (tuned on simulated participants 1-8: the second differences are
     heavier-tailed than Gaussian noise, whose chi-square would have median 1.39)."""
     swap_visibility_cost: float = 3.0
     """Cost of a leg joint seen in one frame and missed in the next (or the other way round): a swap

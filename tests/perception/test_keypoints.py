@@ -99,12 +99,24 @@ def test_isolated_swaps_and_episodes_of_up_to_four_frames(test):
     near, far = distance < 5.0, distance >= 11.0
     swapped = sim.swapped & (~sim.missed[:, LEGS]).any(axis=1)
     assert (track.repaired & swapped & near).sum() >= 0.95 * (swapped & near).sum()
-    assert (track.repaired & ~swapped & ~far).sum() <= 0.01 * (~swapped & ~far).sum()
+    assert (track.repaired & ~swapped).sum() <= 0.01 * (~swapped).sum()
     # Past 11 m the legs lie about the pixel noise apart: some repairs there are wrong, but fewer frames
     # are left wrong than were.
     if test == "10mwt":
         assert (swapped & far).sum() >= 10
         assert ((track.repaired ^ swapped) & far).sum() < (swapped & far).sum()
+
+
+@pytest.mark.parametrize("participant", [1, 2, 3])
+def test_noise_beyond_the_sigma_is_not_taken_for_swaps(participant):
+    """Far away the detector's confidence claims less pixel noise than there is (sigma 3 px / ~0.7 against
+    the simulated 5 px, here 8 px): without swaps, every repair is false. Scaling the smoothness by the
+    track's local noise inflation (and the flip cost with it) keeps them rare."""
+    sim, t_s = detections("10mwt", participant, swap_probability=0.0, pixel_noise_far_px=8.0)
+    scaled = track_keypoints(t_s, sim.people, STAGE).repaired.sum()
+    unscaled = track_keypoints(t_s, sim.people, dataclasses.replace(STAGE, swap_noise_median=np.inf)).repaired.sum()
+    assert scaled <= 0.025 * len(t_s)
+    assert scaled <= 0.25 * unscaled
 
 
 @pytest.mark.parametrize("test, participant", [("tug", 12), ("tug", 14), ("tug", 18)])
