@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+from concurrent.futures.process import BrokenProcessPool
 from contextlib import closing
 from dataclasses import dataclass, replace
 from typing import Iterator, NamedTuple
@@ -28,7 +29,7 @@ from typing import Iterator, NamedTuple
 import numpy as np
 
 from pipeline.config import DepthStageConfig
-from pipeline.errors import InputError, RecordingError
+from pipeline.errors import HelperProcessError, InputError, RecordingError
 from pipeline.records import CameraIntrinsics, Keypoints2D, Recording, _Frozen
 from pipeline.skeleton import N_JOINTS, SIDES
 from perception.noise import DepthNoiseModel, load_noise_model
@@ -567,7 +568,8 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
     With processes > 1 (depth frames in PNG files, at least MIN_FRAMES_PER_PROCESS for each) the later
     frames go to helper processes (pipeline.processes.worker_pool), while this one works on the first:
     every frame's depth depends on that frame alone, so the result is the same in every bit, and so is
-    the error of a bad frame (the first one's)."""
+    the error of a bad frame (the first one's). A helper that dies (killed, out of memory) is a
+    HelperProcessError naming its frames."""
     from tqdm import tqdm
 
     keypoints = recording.keypoints if keypoints is None else keypoints
@@ -604,8 +606,13 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
         with tqdm(desc="joint depth", unit="frame", total=F, disable=not progress) as bar:
             frames = _frames_joint_depth(recording, range(n), keypoints.uv_px[:n], keypoints.confidence[:n],
                                          floor, noise, config, bar)
-            for future in futures:
-                frames += future.result()
+            for future, a, b in zip(futures, bounds[1:-1], bounds[2:]):
+                try:
+                    frames += future.result()
+                except BrokenProcessPool:
+                    raise HelperProcessError(
+                        f"{recording.path}: the depth stage's helper process for frames {a}-{b - 1} died "
+                        "(killed or out of memory?); run again, or with --processes 1") from None
                 bar.update(len(frames) - bar.n)
     finally:
         if helpers is not None:

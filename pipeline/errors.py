@@ -48,6 +48,10 @@ class RecordingError(InputError):
     """A recording folder violates the canonical format (DESIGN.md "The recording")."""
 
 
+class HelperProcessError(KoopgaitError):
+    """A helper process died (killed, out of memory, crashed) before it returned its share of the work."""
+
+
 class MissingExtraError(KoopgaitError):
     """An option needs an optional dependency (a koopgait extra) that is not installed."""
 

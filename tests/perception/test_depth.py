@@ -4,6 +4,7 @@ depth-unit checks, and the numpy window baseline."""
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import shutil
 
 import numpy as np
@@ -268,6 +269,35 @@ def test_a_bad_frame_in_a_helpers_share_gives_the_error_of_one_process(recording
                 estimate_joint_depth(bad, CONFIG, noise=NOISE, processes=processes)
             errors.append(str(info.value))
         assert errors[0] == errors[1] and pngs[first_bad].name in errors[0] and "\n" not in errors[0]
+
+
+def test_a_helper_process_that_dies_is_one_error_naming_its_frames(recording, monkeypatch, capsys):
+    """A helper killed mid-stage (here it exits at once instead of working, as one killed for memory
+    would): one line naming the recording and the frames, not a BrokenProcessPool traceback."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    import perception.depth
+    import pipeline.processes
+    from pipeline.errors import HelperProcessError, run_cli
+
+    class DyingPool(ProcessPoolExecutor):
+        def submit(self, fn, *args, **kwargs):
+            if fn is perception.depth._frames_joint_depth:
+                return super().submit(os._exit, 9)
+            return super().submit(fn, *args, **kwargs)
+
+    def dying_pool(workers, threads):
+        return DyingPool(workers, mp_context=multiprocessing.get_context("spawn"))
+
+    monkeypatch.setattr(perception.depth, "MIN_FRAMES_PER_PROCESS", 10)
+    monkeypatch.setattr(pipeline.processes, "worker_pool", dying_pool)
+    F = recording.n_frames
+    with pytest.raises(HelperProcessError, match=rf"frames {round(F / 2)}-{F - 1} died"):
+        estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=2)
+    assert run_cli(lambda: estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=2), debug=False) == 1
+    error = capsys.readouterr().err
+    assert error.count("\n") == 1 and str(recording.path) in error and "--processes 1" in error
 
 
 def test_the_point_cloud_keeps_every_valid_pixel_at_any_depth():
