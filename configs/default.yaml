@@ -246,6 +246,8 @@ fusion:
     contact_sigma_m: 0.02
     contact_min_probability: 0.5
     koopman_sigma_m: 0.03
+    trunk_tilt_rate_rad_s: 0.3
+    trunk_twist_rate_rad_s: 1.5
     length_prior_sigma_m: 0.05
     first_root_sigma_m: 0.5
     first_rotation_sigma_rad: 0.5

@@ -12,8 +12,8 @@ their noise model is the unit one; built-in factors use gtsam's Robust(Huber) no
 
 Factors: `camera_factor` (image reprojection + joint depth of one keyframe), `imu_factor` (native
 BetweenFactorRot3 from integrated gyro), `contact_factor` (a foot stays put), `koopman_factor`
-(r_k = xhat_{k+1}(S_k) - x_{k+1}), and weak priors (`length_prior`, `keyframe_prior`,
-`rotation_anchor`).
+(r_k = xhat_{k+1}(S_k) - x_{k+1}), `trunk_factors` (the trunk turns slowly while walking or
+standing), and weak priors (`length_prior`, `keyframe_prior`, `rotation_anchor`).
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ from fusion.kinematics import (
 )
 from fusion.prior import MotionPrior, checked_predictions
 from pipeline.config import GraphConfig
-from pipeline.records import CameraIntrinsics, CameraPose, ImuStream, _Frozen
-from pipeline.skeleton import CHAIN_MASK, CHAINS, N_JOINTS, N_LINKS
+from pipeline.records import ACTIVITIES, CameraIntrinsics, CameraPose, ImuStream, _Frozen
+from pipeline.skeleton import CHAIN_MASK, CHAINS, LINK_NAMES, N_JOINTS, N_LINKS
 
 log = logging.getLogger(__name__)
 
@@ -69,9 +69,13 @@ def _robust_k(config: GraphConfig) -> float:
     return config.huber_k if config.robust_loss == "huber" else 0.0
 
 
-def _noise(sigma: float, dim: int, huber_k: float) -> gtsam.noiseModel.Base:
-    """Isotropic noise, wrapped in gtsam's Robust(Huber) at the block threshold when huber_k > 0."""
-    base = gtsam.noiseModel.Isotropic.Sigma(dim, float(sigma))
+def _noise(sigma: float | np.ndarray, dim: int, huber_k: float) -> gtsam.noiseModel.Base:
+    """Isotropic noise (or diagonal, for `dim` sigmas), wrapped in gtsam's Robust(Huber) at the block
+    threshold when huber_k > 0."""
+    if np.ndim(sigma):
+        base = gtsam.noiseModel.Diagonal.Sigmas(np.asarray(sigma, dtype=float))
+    else:
+        base = gtsam.noiseModel.Isotropic.Sigma(dim, float(sigma))
     if huber_k <= 0:
         return base
     return gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(block_threshold(huber_k, dim)), base)
@@ -466,6 +470,30 @@ def imu_factor(k: int, link: int, delta_R_link: np.ndarray, sigma_rad: float, hu
     """R_k^T R_{k+1} of `link` equals the gyro's rotation in the link frame (native BetweenFactorRot3)."""
     return gtsam.BetweenFactorRot3(rot_key(k, link), rot_key(k + 1, link), gtsam.Rot3(np.asarray(delta_R_link)),
                                    _noise(sigma_rad, 3, huber_k))
+
+
+TRUNK_LINKS = (LINK_NAMES.index("r_pelvis"), LINK_NAMES.index("l_pelvis"))
+"""The links from the sternum to the hips: no IMU is on them."""
+TRUNK_ACTIVITIES = (ACTIVITIES.index("walking"), ACTIVITIES.index("standing"))
+"""The activities in which the trunk's orientation changes slowly (not sitting down or standing up,
+where it flexes by ~40 deg in under a second)."""
+
+
+def trunk_factors(k: int, dt_s: float, activity: int, config: GraphConfig, huber_k: float) -> list:
+    """R_k^T R_{k+1} of each trunk link is about the identity when keyframe k is walking or standing
+    (native BetweenFactorRot3; none otherwise, or with trunk_tilt_rate_rad_s = 0).
+
+    The sigmas, in the link's frame (z along the link, near vertical), are dt_s times
+    trunk_tilt_rate_rad_s for its two tilts and trunk_twist_rate_rad_s for the turn about it. Without
+    an IMU on the trunk and, far from the camera, without depth, nothing else holds the trunk's lean
+    towards or away from the camera, which the image does not show."""
+    if activity not in TRUNK_ACTIVITIES or config.trunk_tilt_rate_rad_s <= 0:
+        return []
+    sigmas = float(dt_s) * np.array([config.trunk_tilt_rate_rad_s, config.trunk_tilt_rate_rad_s,
+                                     config.trunk_twist_rate_rad_s])
+    noise = _noise(sigmas, 3, huber_k)
+    return [gtsam.BetweenFactorRot3(rot_key(k, link), rot_key(k + 1, link), gtsam.Rot3(), noise)
+            for link in TRUNK_LINKS]
 
 
 def finite_samples(stream: ImuStream) -> ImuStream:

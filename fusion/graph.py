@@ -8,7 +8,8 @@ Python factors through a copy of the whole Values, which is far slower (DESIGN.m
 Before each linearisation or error evaluation the custom factors' residuals and Jacobians of all
 keyframes are computed in one vectorised batch (factors.BatchEvaluation), which the factors' error
 functions hand to gtsam. With a classifier, the Koopman factors' activities are classified once per
-outer iteration on the current estimate and held fixed while linearising (paper IV-B). After solving,
+outer iteration on the current estimate and held fixed while linearising (paper IV-B); the same labels
+switch the trunk factors on where the body walks or stands (factors.trunk_factors). After solving,
 depth samples further than depth_gate_sigma of their sigma from the solution are dropped and the graph
 solved again (at most twice): past ~12 m the few depth samples left are often another surface, and
 with nothing else placing the person in depth they would pull the whole body towards the camera.
@@ -289,7 +290,7 @@ class _Damping:
 
 class _Problem:
     """The batch graph: custom factors batched, the IMU factors rebuilt per calibration, the Koopman
-    factors rebuilt per activity labelling."""
+    and trunk factors rebuilt per activity labelling."""
 
     def __init__(self, inputs: FusionInputs, initial_state, config: GraphConfig, prior: MotionPrior | None):
         K = inputs.n_keyframes
@@ -304,8 +305,10 @@ class _Problem:
         factors += prior_factors(root0, R0, L0, list(range(K)), True, config)
         self.static = _graph(factors)
         self.native_static = _graph(f for f in factors if not isinstance(f, gtsam.CustomFactor))
+        self.dt_s = np.diff(inputs.t_s)
         self.imu_graph = gtsam.NonlinearFactorGraph()
         self.koopman_graph = gtsam.NonlinearFactorGraph()
+        self.trunk_graph = gtsam.NonlinearFactorGraph()
         self.koopman = config.use_koopman and prior is not None
         self.ordering = gtsam.Ordering()
         dims = {}
@@ -322,8 +325,10 @@ class _Problem:
         graph = gtsam.NonlinearFactorGraph(self.static)
         graph.push_back(self.imu_graph)
         graph.push_back(self.koopman_graph)
+        graph.push_back(self.trunk_graph)
         self.native = gtsam.NonlinearFactorGraph(self.native_static)
         self.native.push_back(self.imu_graph)
+        self.native.push_back(self.trunk_graph)
         return graph
 
     def set_imus(self, imus: tuple[fa.ImuCalibration, ...]) -> None:
@@ -346,6 +351,9 @@ class _Problem:
                                config.huber_k if config.robust_loss == "huber" else 0.0)
         self.koopman_graph = _graph(fa.koopman_factor(k, self.prior, codes[k], config, self.batch)
                                     for k in range(self.K - 1))
+        huber = config.huber_k if config.robust_loss == "huber" else 0.0
+        self.trunk_graph = _graph(f for k in range(self.K - 1)
+                                  for f in fa.trunk_factors(k, self.dt_s[k], codes[k], config, huber))
         self.graph = self._assemble()
 
     def evaluate(self, values: gtsam.Values, jacobian: bool, state=None):
@@ -620,6 +628,8 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
                                     np.arange(first, k))
                 activity[k - 1] = codes[-1]
                 factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config))
+                factors += fa.trunk_factors(k - 1, inputs.t_s[k] - inputs.t_s[k - 1], activity[k - 1], config,
+                                            config.huber_k if config.robust_loss == "huber" else 0.0)
                 timings["classify"] += time.perf_counter() - t
             stamps = {key: float(k) for key in fa.keyframe_keys(k)}
             stamps[fa.LENGTHS_KEY] = float(k)

@@ -516,6 +516,13 @@ class GraphConfig:
     """Contact factors only where P(contact) exceeds this; their information is scaled by P."""
     koopman_sigma_m: float = 0.03
     """Sigma of the Koopman prediction residual, per joint coordinate."""
+    trunk_tilt_rate_rad_s: float = 0.3
+    """With the Koopman factor, whose activities it uses: while walking or standing the trunk links
+    (sternum to hips) tilt by about this angular speed (one sigma of their rotation between keyframes,
+    times the interval); 0 turns the trunk factors off. No IMU is on the trunk and, far from the camera,
+    no depth: without them the far trunk leant towards or away from the camera unseen."""
+    trunk_twist_rate_rad_s: float = 1.5
+    """The same about each trunk link's own axis (near vertical: the body turning as it walks)."""
     length_prior_sigma_m: float = 0.05
     """Weak prior of the link lengths on the initial guess."""
     first_root_sigma_m: float = 0.5

@@ -357,3 +357,33 @@ def test_calibrate_imu_on_the_recording(sim):
     given = fa.calibrate_imu(replace(inputs.imus[0], R_link_sensor=np.eye(3), gyro_bias_rad_s=np.zeros(3)),
                              inputs.t_s, truth.R_world_link, CONFIG)
     assert not given.mounting_calibrated and given.bias_source == "given" and np.isnan(given.residual_rad)
+
+
+def test_trunk_factors_hold_the_trunk_while_walking_or_standing_only():
+    from pipeline.records import ACTIVITIES
+
+    walking, standing, sitting, up, down = range(len(ACTIVITIES))
+    assert ACTIVITIES[walking] == "walking" and ACTIVITIES[standing] == "standing"
+    assert all(len(fa.trunk_factors(0, 1 / 30, a, CONFIG, 0.0)) == 2 for a in (walking, standing))
+    assert not any(fa.trunk_factors(0, 1 / 30, a, CONFIG, 0.0) for a in (sitting, up, down))
+    assert not fa.trunk_factors(0, 1 / 30, walking, replace(CONFIG, trunk_tilt_rate_rad_s=0.0), 0.0)
+
+    dt = 0.05
+    for factor, link in zip(fa.trunk_factors(3, dt, walking, CONFIG, 0.0), fa.TRUNK_LINKS, strict=True):
+        assert set(factor.keys()) == {fa.rot_key(3, link), fa.rot_key(4, link)}
+        R = gtsam.Rot3(Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix())
+
+        def error(step: gtsam.Rot3) -> float:
+            values = gtsam.Values()
+            values.insert(fa.rot_key(3, link), R)
+            values.insert(fa.rot_key(4, link), R.compose(step))
+            return factor.error(values)
+
+        assert error(gtsam.Rot3()) == pytest.approx(0.0, abs=1e-18)
+        one_sigma = CONFIG.trunk_tilt_rate_rad_s * dt
+        # The link's frame has z along the link: a tilt of one sigma costs 1/2, the same turn about the
+        # link (a twist) (tilt rate / twist rate)^2 as much.
+        assert error(gtsam.Rot3.Rx(one_sigma)) == pytest.approx(0.5, rel=1e-6)
+        assert error(gtsam.Rot3.Ry(one_sigma)) == pytest.approx(0.5, rel=1e-6)
+        ratio = (CONFIG.trunk_tilt_rate_rad_s / CONFIG.trunk_twist_rate_rad_s) ** 2
+        assert error(gtsam.Rot3.Rz(one_sigma)) == pytest.approx(0.5 * ratio, rel=1e-6)

@@ -32,6 +32,29 @@ def walk(sim):
     return inputs, truth, run_ekf(inputs, EkfConfig()), prior
 
 
+def test_trunk_factors_hold_the_far_trunk(sim, walk):
+    """Walking from 8 to 13.7 m and standing there: past 12 m there is no depth and the trunk carries no
+    IMU, so the trunk links' lean towards the camera is unseen; the trunk factors (on while walking or
+    standing) carry it from nearer keyframes."""
+    inputs, truth = sim.window(*sim.simulate(), 450, 835)
+    prior = walk[3]
+    ekf = run_ekf(inputs, EkfConfig())
+    far = inputs.camera_pose.to_camera(truth.joints_m.mean(axis=1))[:, 2] > 12.0
+    assert far.sum() >= 100 and np.all(np.isnan(inputs.depth_m[far]))
+
+    def trunk_error_deg(config: GraphConfig) -> float:
+        joints = gr.solve_batch(inputs, ekf, config, prior=prior).joints_m[far]
+        errors = []
+        for hip in (1, 4):
+            est, true = joints[:, hip] - joints[:, 0], truth.joints_m[far, hip] - truth.joints_m[far, 0]
+            cos = np.sum(est * true, axis=-1) / np.linalg.norm(est, axis=-1) / np.linalg.norm(true, axis=-1)
+            errors.append(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+        return float(np.median(errors))
+
+    held, free = trunk_error_deg(CONFIG), trunk_error_deg(replace(CONFIG, trunk_tilt_rate_rad_s=0.0))
+    assert held < 0.85 * free
+
+
 def test_batch_improves_on_the_ekf(walk):
     inputs, truth, ekf, prior = walk
     result = gr.solve_batch(inputs, ekf, CONFIG)
