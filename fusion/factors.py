@@ -479,7 +479,7 @@ TRUNK_ACTIVITIES = (ACTIVITIES.index("walking"), ACTIVITIES.index("standing"))
 where it flexes by ~40 deg in under a second)."""
 
 
-def trunk_factors(k: int, dt_s: float, activity: int, config: GraphConfig, huber_k: float) -> list:
+def trunk_factors(k: int, dt_s: float, activity: int, config: GraphConfig) -> list:
     """R_k^T R_{k+1} of each trunk link is about the identity when keyframe k is walking or standing
     (native BetweenFactorRot3; none otherwise, or with trunk_tilt_rate_rad_s = 0).
 
@@ -491,7 +491,7 @@ def trunk_factors(k: int, dt_s: float, activity: int, config: GraphConfig, huber
         return []
     sigmas = float(dt_s) * np.array([config.trunk_tilt_rate_rad_s, config.trunk_tilt_rate_rad_s,
                                      config.trunk_twist_rate_rad_s])
-    noise = _noise(sigmas, 3, huber_k)
+    noise = _noise(sigmas, 3, _robust_k(config))
     return [gtsam.BetweenFactorRot3(rot_key(k, link), rot_key(k + 1, link), gtsam.Rot3(), noise)
             for link in TRUNK_LINKS]
 

@@ -351,9 +351,7 @@ class _Problem:
                                config.huber_k if config.robust_loss == "huber" else 0.0)
         self.koopman_graph = _graph(fa.koopman_factor(k, self.prior, codes[k], config, self.batch)
                                     for k in range(self.K - 1))
-        huber = config.huber_k if config.robust_loss == "huber" else 0.0
-        self.trunk_graph = _graph(f for k in range(self.K - 1)
-                                  for f in fa.trunk_factors(k, self.dt_s[k], codes[k], config, huber))
+        self.trunk_graph = _graph(f for k in range(self.K - 1) for f in fa.trunk_factors(k, self.dt_s[k], codes[k], config))
         self.graph = self._assemble()
 
     def evaluate(self, values: gtsam.Values, jacobian: bool, state=None):
@@ -628,8 +626,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
                                     np.arange(first, k))
                 activity[k - 1] = codes[-1]
                 factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config))
-                factors += fa.trunk_factors(k - 1, inputs.t_s[k] - inputs.t_s[k - 1], activity[k - 1], config,
-                                            config.huber_k if config.robust_loss == "huber" else 0.0)
+                factors += fa.trunk_factors(k - 1, inputs.t_s[k] - inputs.t_s[k - 1], activity[k - 1], config)
                 timings["classify"] += time.perf_counter() - t
             stamps = {key: float(k) for key in fa.keyframe_keys(k)}
             stamps[fa.LENGTHS_KEY] = float(k)

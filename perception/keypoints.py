@@ -29,8 +29,9 @@ Three steps, each a function of plain arrays:
    can hardly be told from noise (benchmarks/bench_swap_repair.py breaks the repair rate down by
    distance): past ~11 m about half the swaps are repaired and ~2% of the other frames are mirrored
    wrongly, either of which moves the joints by about the noise. Depth does not help there: sampled at
-   the keypoints, the two legs' depths differ measurably only within ~8 m of the camera (where the pixels already tell them apart), and in a side
-   view the far leg's keypoints sample the near leg's surface (measured: BENCHMARKS.md).
+   the keypoints, the two legs' depths differ measurably only within ~8 m of the camera (where the
+   pixels already tell them apart), and in a side view the far leg's keypoints sample the near leg's
+   surface (measured: BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -372,8 +373,8 @@ def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageC
     Costs: smoothness and visibility over three frames (swap_costs), swap_switch_cost per change
     between reported and mirrored (an episode of a few frames costs about as much as a single one),
     swap_flip_cost per mirrored frame times the noise inflation there (where the track is noisier than
-    its sigma says, far away, a mirrored frame needs that much more evidence), and the long-context evidence (context_costs). The context
-    depends on the labels, so it is refined over swap_iterations rounds, each frame's neighbours
+    its sigma says, far away, a mirrored frame needs that much more evidence), and the long-context
+    evidence (context_costs). The context depends on the labels, so it is refined over swap_iterations rounds, each frame's neighbours
     weighed by how sure their labels are (the posterior mean orientation by forward-backward, damped
     by DAMPING); the labels are those of least total cost under the last round's context. Frames
     without leg keypoints are never marked.

@@ -285,8 +285,8 @@ class KeypointStageConfig:
     swap_noise_median: float = 0.9
     """Median of a leg joint's normalised squared second difference (2 degrees of freedom) above
     which the track counts as noisier than its sigma says: the smoothness costs around it are
-    scaled down by the ratio, the flip cost up (tuned on simulated participants 1-8: the second differences are
-    heavier-tailed than Gaussian noise, whose chi-square would have median 1.39)."""
+    scaled down by the ratio, the flip cost up (tuned on simulated participants 1-8: the second
+    differences are heavier-tailed than Gaussian noise, whose chi-square would have median 1.39)."""
     swap_visibility_cost: float = 3.0
     """Cost of a leg joint seen in one frame and missed in the next (or the other way round): a swap
     where only one leg is in view makes it vanish and the other appear."""
