@@ -42,10 +42,12 @@ from fusion.inputs import FusionInputs
 from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
 from pipeline.config import GraphConfig
-from pipeline.records import _Frozen
-from pipeline.skeleton import LINKS, N_JOINTS, N_LINKS, forward_kinematics
+from pipeline.records import ACTIVITIES, _Frozen
+from pipeline.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
+
+WALKING, STANDING, SITTING = (ACTIVITIES.index(a) for a in ("walking", "standing", "sitting"))
 
 
 @dataclass(frozen=True)
@@ -215,16 +217,41 @@ def _graph(factors) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
+def standing_still(inputs: FusionInputs, imus: tuple[fa.ImuCalibration, ...], config: GraphConfig) -> np.ndarray:
+    """(K,) bool: keyframes where every IMU is quiet (factors.keyframe_gravity with
+    standing_quiet_acc_m_s2 and calibration_quiet_gyro_rad_s) and both thighs lie within
+    config.standing_max_thigh_tilt_deg of vertical (the accelerometer's up through the calibrated
+    mounting against the link, which points from hip to knee). All False without both thigh IMUs."""
+    K = inputs.n_keyframes
+    thighs = {LINK_NAMES.index("r_thigh"), LINK_NAMES.index("l_thigh")}
+    if config.standing_max_thigh_tilt_deg <= 0 or not thighs <= {imu.link for imu in imus}:
+        return np.zeros(K, bool)
+    streams = {imu.stream.sensor: imu.stream for imu in inputs.imus}
+    still = np.ones(K, bool)
+    for imu in imus:
+        up_sensor, quiet = fa.keyframe_gravity(streams[imu.sensor], inputs.t_s, config.standing_quiet_acc_m_s2,
+                                               config.calibration_quiet_gyro_rad_s)
+        still &= quiet
+        if imu.link in thighs:
+            down_along_link = -(up_sensor @ imu.R_link_sensor.T)[:, 2]
+            still &= down_along_link >= np.cos(np.deg2rad(config.standing_max_thigh_tilt_deg))
+    return still
+
+
 def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, classifier: ActivityClassifier | None,
-                index: np.ndarray) -> np.ndarray:
-    """Activity codes for keyframes `index`: the classifier's on joints (n, 7, 3), else the inputs', else 0."""
+                index: np.ndarray, still: np.ndarray | None = None) -> np.ndarray:
+    """Activity codes for keyframes `index`: the classifier's on joints (n, 7, 3), else the inputs', else 0;
+    walking or sitting where `still` (K,) (standing_still) says the body stands still is standing."""
     if classifier is not None:
         codes = checked_activities(classifier, joints, t_s)
     elif inputs.activity is not None:
         codes = inputs.activity[index]
     else:
         codes = np.zeros(len(index), int)
-    return np.where(codes < 0, 0, codes)
+    codes = np.where(codes < 0, 0, codes)
+    if still is not None:
+        codes = np.where(still[index] & np.isin(codes, (WALKING, SITTING)), STANDING, codes)
+    return codes
 
 
 def read_estimate(values: gtsam.Values, ks) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -499,8 +526,10 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         problem = _Problem(inputs, (root0, R0, L0), config, prior)
         problem.set_imus(imus)
         activity = np.full(K, -1)
+        still = standing_still(inputs, imus, config)
         if problem.koopman:
-            activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier, np.arange(K))
+            activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier, np.arange(K),
+                                   still)
             problem.set_activities(activity)
         values = _initial_values(root0, R0, L0, range(K))
         timings["build"] = time.perf_counter() - t
@@ -510,7 +539,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             if not problem.koopman or classifier is None:
                 return False
             root, R, L = state
-            codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K))
+            codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K), still)
             if np.array_equal(codes, activity):
                 return False
             activity = codes
@@ -590,6 +619,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
     with single_threaded_blas():
         t = time.perf_counter()
         imus = calibrate_imus(inputs, guess, config)
+        still = standing_still(inputs, imus, config)
         timings["calibrate"] = time.perf_counter() - t
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(config.relinearize_threshold)
@@ -623,7 +653,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
                 ks = list(range(first, k))
                 root, R, L = read_estimate(estimate, ks)
                 codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], classifier,
-                                    np.arange(first, k))
+                                    np.arange(first, k), still)
                 activity[k - 1] = codes[-1]
                 factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config))
                 factors += fa.trunk_factors(k - 1, inputs.t_s[k] - inputs.t_s[k - 1], activity[k - 1], config)

@@ -523,6 +523,15 @@ class GraphConfig:
     no depth: without them the far trunk leant towards or away from the camera unseen."""
     trunk_twist_rate_rad_s: float = 1.5
     """The same about each trunk link's own axis (near vertical: the body turning as it walks)."""
+    standing_max_thigh_tilt_deg: float = 30.0
+    """A keyframe where every IMU is quiet (calibration_quiet_*) and both thighs lie within this angle
+    of vertical, by their accelerometers and calibrated mountings, is standing, whatever the classifier
+    says of the skeleton (walking or sitting): it cannot walk with its legs still, nor sit with its
+    thighs upright. Far away the classifier called the standing end of a 10MWT walking, and the walking
+    Koopman matrix then leant the still body. 0 turns it off; needs both thigh IMUs."""
+    standing_quiet_acc_m_s2: float = 0.5
+    """Quiet, for the standing test above: every accelerometer's mean within this of g over the keyframe
+    (and its gyro below calibration_quiet_gyro_rad_s)."""
     length_prior_sigma_m: float = 0.05
     """Weak prior of the link lengths on the initial guess."""
     first_root_sigma_m: float = 0.5

@@ -55,6 +55,25 @@ def test_trunk_factors_hold_the_far_trunk(sim, walk):
     assert held < 0.85 * free
 
 
+@pytest.mark.parametrize("test", ["10mwt", "tug"])
+def test_a_still_body_with_upright_thighs_is_standing(sim, test):
+    """Every IMU quiet and both thighs within 30 deg of vertical: standing, whatever the skeleton's label
+    (far away the classifier called the 10MWT's standing end walking). Seated (thighs level) never."""
+    inputs, truth = sim.simulate(test)
+    imus = gr.calibrate_imus(inputs, run_ekf(inputs, EkfConfig()), CONFIG)
+    still = gr.standing_still(inputs, imus, CONFIG)
+    walking, standing, sitting = (truth.activity == a for a in (gr.WALKING, gr.STANDING, gr.SITTING))
+    assert still[standing].mean() >= 0.9
+    assert not still[sitting].any() and still[walking].mean() <= 0.03  # the walks' first and last steps
+    labelled = replace(inputs, activity=np.where(truth.activity == gr.STANDING, gr.WALKING, truth.activity))
+    codes = gr._activities(labelled, None, inputs.t_s, None, np.arange(inputs.n_keyframes), still)
+    np.testing.assert_array_equal(codes, np.where(still & np.isin(labelled.activity, (gr.WALKING, gr.SITTING)),
+                                                  gr.STANDING, labelled.activity))
+    one_thigh = replace(inputs, imus=tuple(imu for imu in inputs.imus if imu.stream.sensor != "l_thigh"))
+    assert not gr.standing_still(one_thigh, tuple(i for i in imus if i.sensor != "l_thigh"), CONFIG).any()
+    assert not gr.standing_still(inputs, imus, replace(CONFIG, standing_max_thigh_tilt_deg=0.0)).any()
+
+
 def test_batch_improves_on_the_ekf(walk):
     inputs, truth, ekf, prior = walk
     result = gr.solve_batch(inputs, ekf, CONFIG)
