@@ -507,7 +507,8 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
 
     `initial` has root_m (K, 3), R_world_link (K, 6, 3, 3), lengths_m (6,) (an EkfResult; its
     joint_sigma_m weighs the IMU calibration). The Koopman factors need `prior` (and
-    config.use_koopman); activities come from `classifier`, else inputs.activity, else 0. With
+    config.use_koopman); activities come from `classifier`, else inputs.activity, else 0, and are
+    standing where the IMUs say the body stands still (standing_still). With
     depth_gate_sigma, depth samples far off the solution are dropped and the graph solved again
     from it; with calibration_refinements, IMU mountings calibrated here are re-fitted on the
     solution and the graph solved again from it.
