@@ -527,7 +527,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         problem = _Problem(inputs, (root0, R0, L0), config, prior)
         problem.set_imus(imus)
         activity = np.full(K, -1)
-        still = standing_still(inputs, imus, config)
+        still = standing_still(inputs, imus, config) if problem.koopman else None
         if problem.koopman:
             activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier, np.arange(K),
                                    still)
@@ -620,7 +620,6 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
     with single_threaded_blas():
         t = time.perf_counter()
         imus = calibrate_imus(inputs, guess, config)
-        still = standing_still(inputs, imus, config)
         timings["calibrate"] = time.perf_counter() - t
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(config.relinearize_threshold)
@@ -628,6 +627,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
         smoother = gtsam.IncrementalFixedLagSmoother(float(window - 1), params)
         camera = fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m)
         koopman = config.use_koopman and prior is not None
+        still = standing_still(inputs, imus, config) if koopman else None
         # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
         # towards the camera is barely observed, and an undamped step along it runs away).
         anchor_config = replace(config, rotation_anchor_tilt_sigma_rad=config.rotation_anchor_sigma_rad)

@@ -8,8 +8,9 @@ t_k + (lookahead - i) / rate_hz for i = 12..0, linearly interpolated between the
 time (for a recording at 30 Hz, these are the keyframes k+lookahead-12..k+lookahead themselves). The
 look ahead is what an activity change needs: its first keyframes (a start from rest) look like the
 activity before until the body has moved, and the graph is a smoother that has the keyframes after each
-one anyway (pipeline.config.StgcnTrainingConfig.lookahead: why the shipped model does not). Every frame is centred on its own right foot and scaled with the training set's scalars
-c_min, c_max (paper eq. n-map, the map N of learning.koopman.Normalisation), so the network sees
+one anyway (pipeline.config.StgcnTrainingConfig.lookahead: why the shipped model does not). Every
+frame is centred on its own right foot and scaled with the training set's scalars c_min, c_max (paper
+eq. n-map, the map N of learning.koopman.Normalisation), so the network sees
 [B, 3, 7, 13]: coordinates x, y, z; 7 joints; 13 keyframes. A missing joint (NaN) holds its last value
 (before it is first seen, its first value), so no label depends on more than its window; a joint never
 seen at all makes every label -1 (unknown).

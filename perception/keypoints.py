@@ -222,10 +222,8 @@ def _noise_inflation(chi2_reported: np.ndarray, config: KeypointStageConfig) -> 
     h = config.swap_context_frames
     padded = np.pad(chi2_reported, ((h, h), (0, 0)), constant_values=np.nan)
     windows = sliding_window_view(padded, 2 * h + 1, axis=0).reshape(len(chi2_reported), -1)
-    seen = np.isfinite(windows)
-    if not seen.any():
-        return np.ones(len(chi2_reported))
-    local = np.nanmedian(np.where(seen.any(axis=1, keepdims=True), windows, 0.0), axis=1)
+    seen = np.isfinite(windows).any(axis=1, keepdims=True)  # a window without any: factor 1
+    local = np.nanmedian(np.where(seen, windows, 0.0), axis=1)
     return np.maximum(local / config.swap_noise_median, 1.0)
 
 

@@ -149,9 +149,9 @@ def method_samples(recording, estimates: dict) -> dict | None:
 
 
 def summarise(recording, estimates: dict, outcomes: dict, timings: dict, config: Config,
-              sampled: dict | None = None) -> dict:
-    """compare.json: the recording, and per method its scores, outcomes and stage times (`sampled`: the
-    method_samples, computed here when not given)."""
+              sampled: dict | None) -> dict:
+    """compare.json: the recording, and per method its scores (from `sampled`, the method_samples),
+    outcomes and stage times."""
     from pipeline.evaluate import evaluate_motion, scores
     from pipeline.outcomes import truth_outcomes
     from pipeline.outputs import _jsonable
@@ -162,7 +162,6 @@ def summarise(recording, estimates: dict, outcomes: dict, timings: dict, config:
     summary = {"recording_id": meta.id, "test": meta.test, "participant": meta.participant,
                "duration_s": float(t_s[-1] - t_s[0]), "frames": int(len(t_s)), "truth": truth is not None,
                "timings_s": timings["shared"], "methods": {}}
-    sampled = method_samples(recording, estimates) if sampled is None else sampled
     for method, (t, joints) in estimates.items():
         scored = (scores([sampled[method]]) if truth is not None else evaluate_motion(t, joints, meta.camera_pose))
         summary["methods"][method] = {"scores": scored, "outcomes": outcome_rows(outcomes[method], true_outcomes),

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from pipeline.compare import (FIGURE_FILES, METHODS, compare_csv, compare_html, comparison_figures,
-                              method_estimates, summarise)
+                              method_estimates, method_samples, summarise)
 from pipeline.config import load_config
 from pipeline.evaluate import evaluate_estimate
 from pipeline.recording import load_recording
@@ -114,7 +114,7 @@ def test_without_truth_only_what_needs_no_truth(compared):
     outcomes = {m: json.loads((out / m / "outcomes.json").read_text()) for m in METHODS}
     timings = {"shared": {"perception": 1.0, "init": 0.1}} | {m: {"graph": 1.0, "outputs": 0.1} for m in METHODS}
     estimates = method_estimates(out)
-    summary = summarise(recording, estimates, outcomes, timings, load_config())
+    summary = summarise(recording, estimates, outcomes, timings, load_config(), method_samples(recording, estimates))
     assert not summary["truth"]
     for method, entry in summary["methods"].items():
         assert "form_error_m" not in entry["scores"] and "jitter_p95_m" in entry["scores"]["bins"]["0-3 m"]
