@@ -84,6 +84,7 @@ perception:
     cluster_band_sigmas: 3.0
     cluster_min_fraction: 0.25
     min_points: 3
+    min_cluster_px: 20.0
     surface_offset_m:
     - 0.14
     - 0.11

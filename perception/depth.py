@@ -444,7 +444,7 @@ def sample_joint_depth(points_m: np.ndarray, uv_px: np.ndarray, ok: np.ndarray, 
     covered_px = np.minimum(n * stride**2, np.pi * radius**2)
     independent = np.maximum(1.0, covered_px / (4 * np.pi * config.noise_correlation_px**2))
     sigma = np.sqrt(MEDIAN_VARIANCE_FACTOR * pixel_sigma**2 / independent + config.offset_sigma_m**2)
-    valid = n >= config.min_points
+    valid = (n >= config.min_points) & (covered_px >= config.min_cluster_px)
     joints, surface, sigma, n = joints[valid], surface[valid], sigma[valid], n[valid]
     out.surface_depth_m[joints] = surface
     out.depth_m[joints] = surface + np.asarray(config.surface_offset_m)[joints]

@@ -203,7 +203,11 @@ class DepthStageConfig:
     """... and a joint's depth is that of the nearest cluster holding this fraction of its window's weight
     (points weigh less the farther they project from the keypoint)."""
     min_points: int = 3
-    """A joint's depth is valid with at least this many points in its cluster."""
+    """A joint's depth is valid with at least this many points in its cluster ..."""
+    min_cluster_px: float = 20.0
+    """... covering at least this many pixels (points times the pixel stride squared): far away the body's
+    own points are too noisy to survive the outlier filter, and a few floor points left over in front of a
+    foot form the nearest cluster, a metre or more too near (10MWT past 12 m)."""
     surface_offset_m: tuple[float, float, float, float, float, float, float] = (
         0.14, 0.11, 0.075, 0.04, 0.11, 0.075, 0.04)
     """Depth of each joint centre behind the body surface the camera sees (sternum, r hip, knee, foot, l hip,

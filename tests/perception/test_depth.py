@@ -19,7 +19,7 @@ from pipeline.simulator.recorder import simulate_recording
 from pipeline.skeleton import MIRROR, N_JOINTS
 from perception.depth import (FrameJointDepth, JointDepth, estimate_joint_depth, filtered_points, fit_floor,
                               frame_joint_depth, hidden_leg_joints, point_cloud, positions, ray_depth_on_plane,
-                              usable_keypoints, window_median_depth)
+                              sample_joint_depth, usable_keypoints, window_median_depth)
 from perception.noise import load_noise_model
 
 HALF_CAMERA = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
@@ -127,9 +127,11 @@ def test_a_missing_keypoint_or_an_all_zero_frame_is_invalid(recording, joint_dep
 
 def test_roi_equals_the_whole_frame_on_the_body(recording, joint_depth):
     """The same points reach the joints either way, except that outlier removal's statistics are global:
-    over the whole frame it drops a few other points, which now and then tips a window to another cluster."""
+    over the whole frame it drops a few other points, which now and then tips a window to another cluster
+    (the cluster-size threshold is off: at half resolution many clusters lie near it, and those few points
+    would flip them)."""
     K, kp = recording.meta.depth_intrinsics, recording.keypoints
-    roi = dataclasses.replace(CONFIG, max_points=0)
+    roi = dataclasses.replace(CONFIG, max_points=0, min_cluster_px=0.0)
     whole = dataclasses.replace(roi, roi=False)
     frames = np.flatnonzero(joint_depth.valid.sum(axis=1) >= 5)[::30]
     assert len(frames) >= 8
@@ -355,3 +357,30 @@ def test_a_joint_the_other_leg_hides_is_put_behind_it_or_left_without_depth(left
         hidden = [1, 2, 4, 5]
         assert not out.valid[:, hidden].any() and np.isnan(out.depth_m[:, hidden]).all()
         assert (out.n_points[:, hidden] == 0).all() and out.valid[:, [0, 3, 6]].all()
+
+
+def _pixels_at(K: CameraIntrinsics, centre_px, half_px: int, z_m: float, step: int = 1) -> np.ndarray:
+    """Points (N, 3) at depth z_m back-projected from every step-th pixel of a square around centre_px."""
+    u, v = np.meshgrid(*(np.arange(c - half_px, c + half_px + 1, step) for c in centre_px))
+    uv = np.stack([u.ravel(), v.ravel()], -1).astype(float)
+    return K.back_project(uv, np.full(len(uv), z_m))
+
+
+def test_a_cluster_of_a_few_pixels_gives_no_depth_but_a_few_points_at_a_stride_do():
+    """13 m away: the sternum on an 11 x 11 px patch has depth; a foot whose window holds 6 stray points
+    2.5 m nearer (floor points left over) has none, though with min_cluster_px = 0 it takes their depth.
+    Near the camera, 9 points at stride 4 stand for 144 pixels: valid."""
+    K = CameraIntrinsics(848, 480, 420.0, 420.0, 424.0, 240.0)
+    uv = np.full((N_JOINTS, 2), np.nan)
+    uv[0], uv[3] = (424.0, 200.0), (424.0, 260.0)
+    ok = np.isfinite(uv).all(axis=1)
+    stray = K.back_project(np.array([[420.0, 262], [422, 263], [425, 263], [427, 262], [423, 264], [426, 264]]),
+                           np.full(6, 10.5))
+    points = np.concatenate([_pixels_at(K, (424, 200), 5, 13.0), stray])
+    far = sample_joint_depth(points, uv, ok, 1, K, NOISE, CONFIG)
+    assert far.valid[0] and not far.valid[3]
+    np.testing.assert_allclose(far.surface_depth_m[0], 13.0, atol=1e-6)
+    loose = sample_joint_depth(points, uv, ok, 1, K, NOISE, dataclasses.replace(CONFIG, min_cluster_px=0.0))
+    assert loose.valid[3] and loose.surface_depth_m[3] < 11.0
+    near = sample_joint_depth(_pixels_at(K, (424, 260), 4, 2.0, step=4), uv, ok, 4, K, NOISE, CONFIG)
+    assert near.valid[3] and near.n_points[3] < CONFIG.min_cluster_px
