@@ -65,7 +65,8 @@ def read_keyframe(values: gtsam.Values, keys) -> tuple[np.ndarray, np.ndarray]:
     return values.atPoint3(keys[0]), np.array([values.atRot3(keys[1 + i]).matrix() for i in range(N_LINKS)])
 
 
-def _robust_k(config: GraphConfig) -> float:
+def robust_k(config: GraphConfig) -> float:
+    """The Huber threshold of the robust residuals (0: plain least squares)."""
     return config.huber_k if config.robust_loss == "huber" else 0.0
 
 
@@ -153,7 +154,7 @@ def camera_measurements(inputs: FusionInputs, config: GraphConfig, ks: slice | N
     w_z = np.where(has_z, np.sqrt(config.depth_weight) / np.where(has_z, inputs.depth_sigma_m[ks], 1.0), 0.0)
     offset = np.zeros(N_JOINTS) if inputs.depth_surface_offset_m is None else inputs.depth_surface_offset_m
     return CameraMeasurement(np.where(seen[..., None], uv, 0.0), np.where(has_z, z, 0.0), w_uv, w_z,
-                             np.asarray(offset, dtype=float), _robust_k(config))
+                             np.asarray(offset, dtype=float), robust_k(config))
 
 
 def camera_measurement_at(inputs: FusionInputs, k: int, config: GraphConfig) -> CameraMeasurement:
@@ -411,7 +412,7 @@ def contact_factor(k: int, foot: int, probability: float, config: GraphConfig, b
     keys = ([root_key(k)] + [rot_key(k, i) for i in chain] + [root_key(k + 1)] + [rot_key(k + 1, i) for i in chain]
             + [LENGTHS_KEY])
     weight = float(np.sqrt(config.contact_weight * probability) / config.contact_sigma_m)
-    measurement = ContactMeasurement(joint, weight, _robust_k(config))
+    measurement = ContactMeasurement(joint, weight, robust_k(config))
     slot = None if batch is None else _Slot(batch, batch.add_contact(k, joint, weight, measurement.huber_k))
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3), keys, partial(_contact_error, measurement, slot, k))
 
@@ -455,7 +456,7 @@ def koopman_factor(k: int, prior: MotionPrior, activity: int, config: GraphConfi
                    batch: BatchEvaluation | None = None) -> gtsam.CustomFactor:
     """The Koopman factor between keyframes k and k + 1 for a fixed activity a_k (21 rows, 15 keys)."""
     weight = float(np.sqrt(config.koopman_weight) / config.koopman_sigma_m)
-    measurement = KoopmanMeasurement(prior, int(activity), weight, _robust_k(config))
+    measurement = KoopmanMeasurement(prior, int(activity), weight, robust_k(config))
     slot = None if batch is None else _Slot(batch, k)
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * N_JOINTS),
                               keyframe_keys(k) + keyframe_keys(k + 1) + [LENGTHS_KEY],
@@ -491,7 +492,7 @@ def trunk_factors(k: int, dt_s: float, activity: int, config: GraphConfig) -> li
         return []
     sigmas = float(dt_s) * np.array([config.trunk_tilt_rate_rad_s, config.trunk_tilt_rate_rad_s,
                                      config.trunk_twist_rate_rad_s])
-    noise = _noise(sigmas, 3, _robust_k(config))
+    noise = _noise(sigmas, 3, robust_k(config))
     return [gtsam.BetweenFactorRot3(rot_key(k, link), rot_key(k + 1, link), gtsam.Rot3(), noise)
             for link in TRUNK_LINKS]
 

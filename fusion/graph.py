@@ -167,9 +167,8 @@ def calibrate_imus(inputs: FusionInputs, initial, config: GraphConfig) -> tuple[
 
 def imu_factors(imus: tuple[fa.ImuCalibration, ...], k: int, config: GraphConfig) -> list:
     """The IMU between-rotation factors from keyframe k - 1 to k."""
-    huber = config.huber_k if config.robust_loss == "huber" else 0.0
     return [fa.imu_factor(k - 1, imu.link, imu.delta_R_link[k - 1], imu.sigma_rad[k - 1] / np.sqrt(config.imu_weight),
-                          huber) for imu in imus if imu.covered[k - 1]]
+                          fa.robust_k(config)) for imu in imus if imu.covered[k - 1]]
 
 
 def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tuple[fa.ImuCalibration, ...],
@@ -375,7 +374,7 @@ class _Problem:
             return
         config = self.config
         self.batch.set_koopman(self.prior, codes, np.sqrt(config.koopman_weight) / config.koopman_sigma_m,
-                               config.huber_k if config.robust_loss == "huber" else 0.0)
+                               fa.robust_k(config))
         self.koopman_graph = _graph(fa.koopman_factor(k, self.prior, codes[k], config, self.batch)
                                     for k in range(self.K - 1))
         self.trunk_graph = _graph(f for k in range(self.K - 1) for f in fa.trunk_factors(k, self.dt_s[k], codes[k], config))

@@ -597,12 +597,15 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
         check_depth_units(recording, config)
         floor = fit_floor(recording, keypoints, config)
         bounds = np.linspace(0, F, processes + 1).round().astype(int)
+        n = int(bounds[1])
         if helpers is not None:
             slim = replace(recording, keypoints=None, imu=(), truth=None, keypoint_people=None)
-            futures = [helpers.submit(_frames_joint_depth, slim, range(a, b), keypoints.uv_px[a:b],
-                                      keypoints.confidence[a:b], floor, noise, config)
-                       for a, b in zip(bounds[1:-1], bounds[2:])]
-        n = int(bounds[1])
+            try:
+                futures = [helpers.submit(_frames_joint_depth, slim, range(a, b), keypoints.uv_px[a:b],
+                                          keypoints.confidence[a:b], floor, noise, config)
+                           for a, b in zip(bounds[1:-1], bounds[2:])]
+            except BrokenProcessPool:  # a helper died starting (or warming up): its frames are not known
+                raise _helper_died(recording, n, F) from None
         with tqdm(desc="joint depth", unit="frame", total=F, disable=not progress) as bar:
             frames = _frames_joint_depth(recording, range(n), keypoints.uv_px[:n], keypoints.confidence[:n],
                                          floor, noise, config, bar)
@@ -610,9 +613,7 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
                 try:
                     frames += future.result()
                 except BrokenProcessPool:
-                    raise HelperProcessError(
-                        f"{recording.path}: the depth stage's helper process for frames {a}-{b - 1} died "
-                        "(killed or out of memory?); run again, or with --processes 1") from None
+                    raise _helper_died(recording, a, b) from None
                 bar.update(len(frames) - bar.n)
     finally:
         if helpers is not None:
@@ -623,6 +624,11 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
     result = JointDepth(t_s=recording.depth_t_s.copy(), floor_plane=floor, noise=noise, **stacked._asdict())
     log.info("joint depth: %.1f%% of joints valid over %d frames", 100 * result.valid.mean(), recording.n_frames)
     return result
+
+
+def _helper_died(recording: Recording, first: int, end: int) -> HelperProcessError:
+    return HelperProcessError(f"{recording.path}: the depth stage's helper process for frames {first}-{end - 1} "
+                              "died (killed or out of memory?); run again, or with --processes 1")
 
 
 # --- baseline ------------------------------------------------------------------------------------------------

@@ -273,9 +273,11 @@ def test_a_bad_frame_in_a_helpers_share_gives_the_error_of_one_process(recording
         assert errors[0] == errors[1] and pngs[first_bad].name in errors[0] and "\n" not in errors[0]
 
 
-def test_a_helper_process_that_dies_is_one_error_naming_its_frames(recording, monkeypatch, capsys):
-    """A helper killed mid-stage (here it exits at once instead of working, as one killed for memory
-    would): one line naming the recording and the frames, not a BrokenProcessPool traceback."""
+@pytest.mark.parametrize("dies_in", ["_frames_joint_depth", "_warm_up"])
+def test_a_helper_process_that_dies_is_one_error_naming_its_frames(recording, monkeypatch, capsys, dies_in):
+    """A helper killed mid-stage or while it starts (here it exits at once instead of working, as one
+    killed for memory would): one line naming the recording and the frames, not a BrokenProcessPool
+    traceback (dying at start, the pool is broken before the frames are handed out)."""
     import os
     from concurrent.futures import ProcessPoolExecutor
 
@@ -285,7 +287,7 @@ def test_a_helper_process_that_dies_is_one_error_naming_its_frames(recording, mo
 
     class DyingPool(ProcessPoolExecutor):
         def submit(self, fn, *args, **kwargs):
-            if fn is perception.depth._frames_joint_depth:
+            if fn is getattr(perception.depth, dies_in):
                 return super().submit(os._exit, 9)
             return super().submit(fn, *args, **kwargs)
 
