@@ -172,10 +172,12 @@ def imu_factors(imus: tuple[fa.ImuCalibration, ...], k: int, config: GraphConfig
 
 
 def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tuple[fa.ImuCalibration, ...],
-                     camera: fa.Camera, batch: fa.BatchEvaluation | None = None) -> list:
+                     camera: fa.Camera, contact: np.ndarray | None, batch: fa.BatchEvaluation | None = None
+                     ) -> list:
     """The factors that arrive with keyframe k: its camera factor, and the IMU and contact factors
-    from k - 1 to k (the Koopman factor and the priors are added apart). With `batch`, the custom
-    factors read their rows from it (its measurement covers all keyframes)."""
+    from k - 1 to k (the Koopman factor and the priors are added apart); `contact` holds the contact
+    factors' weights (contact_weights). With `batch`, the custom factors read their rows from it (its
+    measurement covers all keyframes)."""
     factors = []
     if config.use_image or config.use_depth:
         if batch is None:
@@ -185,13 +187,33 @@ def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tu
     if k == 0:
         return factors
     factors += imu_factors(imus, k, config)
-    p = inputs.contact_probability
-    if config.use_contact and p is not None:
+    if config.use_contact and contact is not None:
         for foot in range(2):
-            both = min(p[k - 1, foot], p[k, foot])
-            if np.isfinite(both) and both > config.contact_min_probability:
+            both = min(contact[k - 1, foot], contact[k, foot])
+            if both > 0:
                 factors.append(fa.contact_factor(k - 1, foot, float(both), config, batch))
     return factors
+
+
+def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, config: GraphConfig
+                    ) -> np.ndarray | None:
+    """The contact factors' weights (K, 2): P(contact) above contact_min_probability (else 0), and in the
+    last contact_roll_s of each contact that ends, where the heel rolls off and the ankle (the skeleton's
+    foot joint) moves forward and up, scaled to a sigma of contact_roll_sigma_m instead of contact_sigma_m."""
+    if contact_probability is None:
+        return None
+    p = np.nan_to_num(np.asarray(contact_probability, dtype=float))
+    on = p > config.contact_min_probability
+    weight = np.where(on, p, 0.0)
+    if config.contact_roll_s > 0:
+        scale = (config.contact_sigma_m / config.contact_roll_sigma_m) ** 2
+        for foot in range(p.shape[1]):
+            edges = np.diff(np.concatenate([[0], on[:, foot].astype(int), [0]]))
+            for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):  # keyframes a .. b - 1
+                if b < len(p):  # one that lasts to the end has not ended
+                    rolling = t_s[a:b] > t_s[b - 1] - config.contact_roll_s
+                    weight[a:b, foot] = np.where(rolling, scale * weight[a:b, foot], weight[a:b, foot])
+    return weight
 
 
 def prior_factors(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, ks, first: bool,
@@ -325,9 +347,10 @@ class _Problem:
         camera = fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m)
         uses_camera = config.use_image or config.use_depth
         self.batch = fa.BatchEvaluation(camera, fa.camera_measurements(inputs, config) if uses_camera else None)
+        contact = contact_weights(inputs.contact_probability, inputs.t_s, config)
         factors = []
         for k in range(K):
-            factors += keyframe_factors(inputs, k, config, (), camera, self.batch)
+            factors += keyframe_factors(inputs, k, config, (), camera, contact, self.batch)
         factors += prior_factors(root0, R0, L0, list(range(K)), True, config)
         self.static = _graph(factors)
         self.native_static = _graph(f for f in factors if not isinstance(f, gtsam.CustomFactor))
@@ -630,13 +653,15 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
         # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
         # towards the camera is barely observed, and an undamped step along it runs away).
         anchor_config = replace(config, rotation_anchor_tilt_sigma_rad=config.rotation_anchor_sigma_rad)
+        # a contact's end (its heel roll) is seen only after the keyframes that need it: no roll here
+        contact = contact_weights(inputs.contact_probability, inputs.t_s, replace(config, contact_roll_s=0.0))
         activity = np.full(K, -1)
         root_out = np.empty((K, 3))
         R_out = np.empty((K, N_LINKS, 3, 3))
         estimate = None
         for k in range(K):
             t = time.perf_counter()
-            factors = keyframe_factors(inputs, k, config, imus, camera)
+            factors = keyframe_factors(inputs, k, config, imus, camera, contact)
             factors += prior_factors(root0, R0, L0, [k], k == 0, anchor_config)
             new_values = gtsam.Values()
             if estimate is not None and k > 0:

@@ -518,6 +518,13 @@ class GraphConfig:
     """How far a foot in contact may move between keyframes (one sigma, per axis)."""
     contact_min_probability: float = 0.5
     """Contact factors only where P(contact) exceeds this; their information is scaled by P."""
+    contact_roll_s: float = 0.2
+    """Batch: in the last this many seconds of each contact the heel rolls off before toe-off, and the
+    ankle, the skeleton's foot joint, moves forward and up with the toes still down (terminal stance
+    and pre-swing, ~0.2 s at a normal pace): there its contact factors have contact_roll_sigma_m ...
+    (0: contact_sigma_m throughout; the fixed-lag smoother, which has not seen the contact end, too)."""
+    contact_roll_sigma_m: float = 0.05
+    """... about twice the ankle's largest step between keyframes while it rolls (~2.4 cm at 30 Hz)."""
     koopman_sigma_m: float = 0.03
     """Sigma of the Koopman prediction residual, per joint coordinate."""
     trunk_tilt_rate_rad_s: float = 0.3

@@ -219,3 +219,47 @@ def test_batched_error_equals_the_graph_error(walk):
     problem.set_activities(np.zeros(inputs.n_keyframes, int))
     values = gr._initial_values(ekf.root_m, ekf.R_world_link, ekf.lengths_m, range(inputs.n_keyframes))
     assert problem.evaluate(values, False) == pytest.approx(problem.graph.error(values), rel=1e-12)
+
+
+def test_the_heel_roll_weighs_less(sim):
+    """The heel rolls off before toe-off: the ankle (the skeleton's foot joint) moves with the toes still
+    down. In the last contact_roll_s of each contact that ends the contact factors' sigma is
+    contact_roll_sigma_m: on the simulated 10MWT the ankle barely moves where the full weight stays and
+    moves at walking pace where it is cut. Below contact_min_probability: no factor."""
+    inputs, truth = sim.simulate()
+    p = inputs.contact_probability
+    weight = gr.contact_weights(p, inputs.t_s, CONFIG)
+    contact = p > CONFIG.contact_min_probability
+    assert np.all(weight[~contact] == 0.0)
+    rolling = contact & (weight < p)
+    np.testing.assert_allclose(weight[rolling], p[rolling] * (CONFIG.contact_sigma_m / CONFIG.contact_roll_sigma_m) ** 2)
+    assert np.array_equal(weight[contact & ~rolling], p[contact & ~rolling])
+    starts = np.flatnonzero(contact[1:, 0] & ~contact[:-1, 0]) + 1
+    end = np.flatnonzero(~contact[1:, 0] & contact[:-1, 0])[2] + 1
+    start = starts[starts < end][-1]  # one stance of the right foot, keyframes start .. end - 1
+    assert rolling[start:end, 0].sum() == 6 and rolling[end - 6:end, 0].all()  # 0.2 s at 30 Hz
+    last = np.flatnonzero(contact[:, 1])[-1]
+    assert last == len(p) - 1 and not rolling[last, 1]  # still standing at the end: no roll
+    speed = np.linalg.norm(np.diff(truth.joints_m[:, [3, 6]], axis=0), axis=-1) / np.diff(inputs.t_s)[:, None]
+    held = contact[1:] & contact[:-1]  # the steps a contact factor spans
+    assert np.median(speed[held & ~rolling[1:]]) < 0.02 and np.median(speed[held & rolling[1:]]) > 0.3
+    whole = gr.contact_weights(p, inputs.t_s, replace(CONFIG, contact_roll_s=0.0))
+    assert np.array_equal(whole, np.where(contact, p, 0.0))
+
+
+def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(sim, walk):
+    """Walking away from 8 to 13.7 m, past 12 m without depth: contact factors that held the rolling
+    ankle as still as the planted one held every step back, and the far end came out too near the camera (with the shipped
+    priors through perception: 10MWT participants 1-3, RMSE past 10 m 9.2 -> 6.7 cm, BENCHMARKS.md)."""
+    inputs, truth = sim.simulate()
+    inputs, truth = sim.window(inputs, truth, 450, 835)
+    ekf = run_ekf(inputs, EkfConfig())
+    camera = lambda joints: inputs.camera_pose.to_camera(joints.mean(axis=1))[:, 2]  # noqa: E731
+    far = camera(truth.joints_m) > 12.0
+
+    def far_bias_m(config: GraphConfig) -> float:
+        return float(np.mean(camera(gr.solve_batch(inputs, ekf, config, prior=walk[3]).joints_m)[far]
+                             - camera(truth.joints_m)[far]))
+
+    rolled, held = far_bias_m(CONFIG), far_bias_m(replace(CONFIG, contact_roll_s=0.0))
+    assert held < -0.1 and abs(rolled) < 0.85 * abs(held)  # -0.26 against -0.33 m with this test prior
