@@ -246,6 +246,8 @@ fusion:
     imu_rotation_sigma_fraction: 0.05
     contact_sigma_m: 0.02
     contact_min_probability: 0.5
+    contact_roll_s: 0.2
+    contact_roll_sigma_m: 0.05
     koopman_sigma_m: 0.03
     trunk_tilt_rate_rad_s: 0.3
     trunk_twist_rate_rad_s: 1.5
