@@ -480,6 +480,11 @@ class EkfConfig:
 class GraphConfig:
     """Fusion: the factor graph and its solvers (fusion/factors.py, fusion/graph.py)."""
 
+    POSITIVE: typing.ClassVar[tuple[str, ...]] = (
+        "contact_sigma_m", "contact_roll_sigma_m", "koopman_sigma_m", "length_prior_sigma_m",
+        "first_root_sigma_m", "first_rotation_sigma_rad")
+    """Sigmas the factors divide by: a config file must give them > 0."""
+
     mode: typing.Literal["batch", "fixed_lag"] = "batch"
     """Batch over the whole recording (offline), or a fixed-lag window (online)."""
     use_image: bool = True
@@ -747,6 +752,8 @@ def _build(cls, data: dict, where: str, source: str):
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _coerce(value, hints[name], f"{where}.{name}" if where else name, source)
+        if name in getattr(cls, "POSITIVE", ()) and not kwargs[name] > 0:
+            raise ConfigError(source, f"{where}.{name}: must be greater than 0, found {quote(value)}")
     return cls(**kwargs)
 
 
