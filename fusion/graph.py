@@ -400,7 +400,8 @@ class _Problem:
                                fa.robust_k(config))
         self.koopman_graph = _graph(fa.koopman_factor(k, self.prior, codes[k], config, self.batch)
                                     for k in range(self.K - 1))
-        self.trunk_graph = _graph(f for k in range(self.K - 1) for f in fa.trunk_factors(k, self.dt_s[k], codes[k], config))
+        self.trunk_graph = _graph(f for k in range(self.K - 1)
+                                  for f in fa.trunk_factors(k, self.dt_s[k], codes[k], config))
         self.graph = self._assemble()
 
     def evaluate(self, values: gtsam.Values, jacobian: bool, state=None):

@@ -372,10 +372,10 @@ def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageC
     between reported and mirrored (an episode of a few frames costs about as much as a single one),
     swap_flip_cost per mirrored frame times the noise inflation there (where the track is noisier than
     its sigma says, far away, a mirrored frame needs that much more evidence), and the long-context
-    evidence (context_costs). The context depends on the labels, so it is refined over swap_iterations rounds, each frame's neighbours
-    weighed by how sure their labels are (the posterior mean orientation by forward-backward, damped
-    by DAMPING); the labels are those of least total cost under the last round's context. Frames
-    without leg keypoints are never marked.
+    evidence (context_costs). The context depends on the labels, so it is refined over swap_iterations
+    rounds, each frame's neighbours weighed by how sure their labels are (the posterior mean
+    orientation by forward-backward, damped by DAMPING); the labels are those of least total cost
+    under the last round's context. Frames without leg keypoints are never marked.
     """
     n = len(uv_px)
     if n < 3:

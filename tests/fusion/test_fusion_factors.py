@@ -364,12 +364,13 @@ def test_trunk_factors_hold_the_trunk_while_walking_or_standing_only():
 
     walking, standing, sitting, up, down = range(len(ACTIVITIES))
     assert ACTIVITIES[walking] == "walking" and ACTIVITIES[standing] == "standing"
-    assert all(len(fa.trunk_factors(0, 1 / 30, a, replace(CONFIG, robust_loss="none"))) == 2 for a in (walking, standing))
-    assert not any(fa.trunk_factors(0, 1 / 30, a, replace(CONFIG, robust_loss="none")) for a in (sitting, up, down))
+    plain = replace(CONFIG, robust_loss="none")
+    assert all(len(fa.trunk_factors(0, 1 / 30, a, plain)) == 2 for a in (walking, standing))
+    assert not any(fa.trunk_factors(0, 1 / 30, a, plain) for a in (sitting, up, down))
     assert not fa.trunk_factors(0, 1 / 30, walking, replace(CONFIG, trunk_tilt_rate_rad_s=0.0))
 
     dt = 0.05
-    for factor, link in zip(fa.trunk_factors(3, dt, walking, replace(CONFIG, robust_loss="none")), fa.TRUNK_LINKS, strict=True):
+    for factor, link in zip(fa.trunk_factors(3, dt, walking, plain), fa.TRUNK_LINKS, strict=True):
         assert set(factor.keys()) == {fa.rot_key(3, link), fa.rot_key(4, link)}
         R = gtsam.Rot3(Rotation.from_rotvec([0.3, -0.2, 0.1]).as_matrix())
 

@@ -32,15 +32,21 @@ def walk(sim):
     return inputs, truth, run_ekf(inputs, EkfConfig()), prior
 
 
-def test_trunk_factors_hold_the_far_trunk(sim, walk):
-    """Walking from 8 to 13.7 m and standing there: past 12 m there is no depth and the trunk carries no
-    IMU, so the trunk links' lean towards the camera is unseen; the trunk factors (on while walking or
-    standing) carry it from nearer keyframes."""
+@pytest.fixture(scope="module")
+def far_walk(sim):
+    """The 10MWT from 8 m on, walking to 13.7 m and standing there: inputs, truth, EKF guess, and the
+    keyframes past 12 m (no depth there)."""
     inputs, truth = sim.window(*sim.simulate(), 450, 835)
-    prior = walk[3]
-    ekf = run_ekf(inputs, EkfConfig())
     far = inputs.camera_pose.to_camera(truth.joints_m.mean(axis=1))[:, 2] > 12.0
     assert far.sum() >= 100 and np.all(np.isnan(inputs.depth_m[far]))
+    return inputs, truth, run_ekf(inputs, EkfConfig()), far
+
+
+def test_trunk_factors_hold_the_far_trunk(far_walk, walk):
+    """Past 12 m there is no depth and the trunk carries no IMU, so the trunk links' lean towards the
+    camera is unseen; the trunk factors (on while walking or standing) carry it from nearer keyframes."""
+    inputs, truth, ekf, far = far_walk
+    prior = walk[3]
 
     def trunk_error_deg(config: GraphConfig) -> float:
         joints = gr.solve_batch(inputs, ekf, config, prior=prior).joints_m[far]
@@ -232,7 +238,8 @@ def test_the_heel_roll_weighs_less(sim):
     contact = p > CONFIG.contact_min_probability
     assert np.all(weight[~contact] == 0.0)
     rolling = contact & (weight < p)
-    np.testing.assert_allclose(weight[rolling], p[rolling] * (CONFIG.contact_sigma_m / CONFIG.contact_roll_sigma_m) ** 2)
+    scale = (CONFIG.contact_sigma_m / CONFIG.contact_roll_sigma_m) ** 2
+    np.testing.assert_allclose(weight[rolling], p[rolling] * scale)
     assert np.array_equal(weight[contact & ~rolling], p[contact & ~rolling])
     starts = np.flatnonzero(contact[1:, 0] & ~contact[:-1, 0]) + 1
     end = np.flatnonzero(~contact[1:, 0] & contact[:-1, 0])[2] + 1
@@ -247,15 +254,12 @@ def test_the_heel_roll_weighs_less(sim):
     assert np.array_equal(whole, np.where(contact, p, 0.0))
 
 
-def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(sim, walk):
-    """Walking away from 8 to 13.7 m, past 12 m without depth: contact factors that held the rolling
-    ankle as still as the planted one held every step back, and the far end came out too near the camera (with the shipped
+def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(far_walk, walk):
+    """Walking away, past 12 m without depth: contact factors that held the rolling ankle as still as the
+    planted one held every step back, and the far end came out too near the camera (with the shipped
     priors through perception: 10MWT participants 1-3, RMSE past 10 m 9.2 -> 6.7 cm, BENCHMARKS.md)."""
-    inputs, truth = sim.simulate()
-    inputs, truth = sim.window(inputs, truth, 450, 835)
-    ekf = run_ekf(inputs, EkfConfig())
+    inputs, truth, ekf, far = far_walk
     camera = lambda joints: inputs.camera_pose.to_camera(joints.mean(axis=1))[:, 2]  # noqa: E731
-    far = camera(truth.joints_m) > 12.0
 
     def far_bias_m(config: GraphConfig) -> float:
         return float(np.mean(camera(gr.solve_batch(inputs, ekf, config, prior=walk[3]).joints_m)[far]
