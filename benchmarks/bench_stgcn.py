@@ -18,8 +18,8 @@ Usage: .venv/bin/python benchmarks/bench_stgcn.py [--config configs/train/defaul
    the paper reports (99.97 %), not a test on new people.
 4. IMU-only baseline (the paper: 92 %), trained with the same config on the simulated leg IMUs and scored
    on the held-out participants.
-5. Inference: `classify` on 600 keyframes (one pass over all windows), median of 5, at the torch thread
-   count given by --threads (default: the training threads).
+5. Inference: `classify` on 600 keyframes (one pass over all windows; numpy, BLAS at its own thread
+   count), median of 5.
 Target (issue 4): >= 99 % per-frame accuracy on held-out participants; classify(600 keyframes) <= 1 s.
 """
 
@@ -36,7 +36,7 @@ import numpy as np
 
 from learning.datasets import KeyframeSequence, rotate_about_vertical, rotation_angles
 from learning.stgcn import (ActivityClassifierModel, classifier_report, fit_activity_classifier, format_confusion,
-                            joint_window_set, torch_threads)
+                            joint_window_set)
 from learning.train import STGCN_MODEL, evaluate_imu_baseline, one_blas_thread, stgcn_config_hash
 from pipeline.config import load_config
 from pipeline.records import ACTIVITIES
@@ -119,29 +119,25 @@ def _random_split(config, test_cap: int, seed: int = 0) -> dict:
     if len(test_idx) > test_cap:
         test_idx = rng.choice(test_idx, test_cap, replace=False)
     index, angle = samples[test_idx].T
-    with torch_threads(c.threads):
-        predicted = model.predict_windows(data.windows[index], angles[angle])
+    predicted = model.predict_windows(data.windows[index], angles[angle])
     report = classifier_report(data.labels[index], predicted)
     return {"train_samples": int(len(train_idx)), "test_samples_scored": int(len(test_idx)),
             "training_s": round(seconds, 1), **_report(report)}
 
 
-def _inference_time(model: ActivityClassifierModel, sequence: KeyframeSequence, threads: int, repeat: int = 5
-                    ) -> list[float]:
+def _inference_time(model: ActivityClassifierModel, sequence: KeyframeSequence, repeat: int = 5) -> list[float]:
     joints, t = sequence.joints_world_m[:600], sequence.t_s[:600]
     times = []
-    with torch_threads(threads):
-        model.classify(joints, t)  # warm-up
-        for _ in range(repeat):
-            start = time.perf_counter()
-            model.classify(joints, t)
-            times.append(time.perf_counter() - start)
+    model.classify(joints, t)  # warm-up
+    for _ in range(repeat):
+        start = time.perf_counter()
+        model.classify(joints, t)
+        times.append(time.perf_counter() - start)
     return times
 
 
 def _train(config, skip_imu: bool):
     """Train the skeleton ST-GCN (and the IMU-only baseline, scored); whether it reproduces the shipped bytes."""
-    c = config.learning.stgcn
     with tempfile.TemporaryDirectory() as tmp:
         run = train_model("stgcn", config, Path(tmp) / "stgcn.npz")
         shipped = STGCN_MODEL.with_suffix(".pt")
@@ -152,8 +148,7 @@ def _train(config, skip_imu: bool):
         if not skip_imu:
             imu_run = train_model("stgcn-imu", config, Path(tmp) / "stgcn_imu.npz")
             start = time.perf_counter()
-            with torch_threads(c.threads):
-                imu_report = evaluate_imu_baseline(imu_run.path, imu_cases(config, held_out=True))
+            imu_report = evaluate_imu_baseline(imu_run.path, imu_cases(config, held_out=True))
             imu = {"training_s": round(imu_run.seconds, 1), "evaluation_s": round(time.perf_counter() - start, 1),
                    **_report(imu_report)}
     return run, reproduced, model, imu
@@ -165,7 +160,6 @@ def main() -> None:
     parser.add_argument("--skip-random", action="store_true", help="skip the paper's random split (a second training)")
     parser.add_argument("--skip-imu", action="store_true", help="skip the IMU-only baseline")
     parser.add_argument("--random-test", type=int, default=20000, help="random-split test samples scored at most")
-    parser.add_argument("--threads", type=int, help="torch threads of the inference timing")
     parser.add_argument("--shipped", action="store_true",
                         help="score the shipped model: no training, no random split, no IMU baseline")
     parser.add_argument("--json", type=Path)
@@ -180,14 +174,12 @@ def main() -> None:
 
     held = tuple(simulated_keyframes(config, held_out=True))
     start = time.perf_counter()
-    with torch_threads(c.threads):
-        report, predicted = _held_out(model, held)
-        rotated, _ = _held_out(model, held, np.deg2rad(22.5))
+    report, predicted = _held_out(model, held)
+    rotated, _ = _held_out(model, held, np.deg2rad(22.5))
     evaluation_s = time.perf_counter() - start
     onset = _onset_frames(held)
     longest = max(held, key=len)
-    threads = args.threads or c.threads
-    inference = _inference_time(model, longest, threads)
+    inference = _inference_time(model, longest)
 
     result = {
         "benchmark": "ST-GCN activity classifier",
@@ -210,7 +202,6 @@ def main() -> None:
         "imu_baseline": imu,
         "inference_600_keyframes_s": [round(t, 3) for t in inference],
         "inference_median_s": round(float(np.median(inference)), 3),
-        "inference_threads": threads,
         "targets": {"held_out_accuracy_ge_99": bool(report.accuracy >= 0.99),
                     "inference_600_le_1s": bool(np.median(inference) <= 1.0)},
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, python {platform.python_version()}",

@@ -112,28 +112,39 @@ def _openblas_handles() -> list[tuple[ctypes._CFuncPtr, ctypes._CFuncPtr]]:
 
 
 @contextlib.contextmanager
-def single_threaded_blas():
-    """Pin BLAS to one thread inside the block (threadpoolctl if installed, else OpenBLAS via ctypes).
-
-    Measured in this project: two BLAS threads on two shared cores made banded solves 5x slower.
-    """
+def blas_threads(threads: int | None):
+    """BLAS on `threads` threads inside the block (None: unchanged; threadpoolctl if installed, else
+    OpenBLAS via ctypes); yields the thread count before it (None where no BLAS was found)."""
+    if threads is None:
+        yield None
+        return
     try:
         from threadpoolctl import threadpool_limits
     except ImportError:
         threadpool_limits = None
     if threadpool_limits is not None:
-        with threadpool_limits(limits=1, user_api="blas"):
-            yield
+        with threadpool_limits(limits=threads, user_api="blas") as limiter:
+            yield limiter.get_original_num_threads().get("blas")
         return
     handles = _openblas_handles()
     previous = [get() for get, _ in handles]
     for _, put in handles:
-        put(1)
+        put(threads)
     try:
-        yield
+        yield max(previous, default=None)
     finally:
         for (_, put), n in zip(handles, previous, strict=True):
             put(n)
+
+
+def single_threaded_blas():
+    """BLAS pinned to one thread inside the block (blas_threads(1)).
+
+    Measured in this project: two BLAS threads on two shared cores made banded solves 5x slower. The
+    ST-GCN's relabelling inside the solve is the exception: its large matrix products run 1.4x faster on
+    two (solve_batch gives it the threads from before the block).
+    """
+    return blas_threads(1)
 
 
 # --- building ----------------------------------------------------------------------------------------
@@ -542,7 +553,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
     root0, R0, L0 = (np.asarray(initial.root_m), np.asarray(initial.R_world_link), np.asarray(initial.lengths_m))
     if root0.shape != (K, 3) or R0.shape != (K, N_LINKS, 3, 3) or L0.shape != (N_LINKS,):
         raise ValueError(f"solve_batch: initial guess shapes {root0.shape}, {R0.shape}, {L0.shape} do not fit K={K}")
-    with single_threaded_blas():
+    with single_threaded_blas() as threads_before:
         t = time.perf_counter()
         imus = calibrate_imus(inputs, initial, config)
         timings["calibrate"] = time.perf_counter() - t
@@ -552,8 +563,9 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         activity = np.full(K, -1)
         still = standing_still(inputs, imus, config) if problem.koopman else None
         if problem.koopman:
-            activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier, np.arange(K),
-                                   still)
+            with blas_threads(threads_before):
+                activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier,
+                                       np.arange(K), still)
             problem.set_activities(activity)
         values = _initial_values(root0, R0, L0, range(K))
         timings["build"] = time.perf_counter() - t
@@ -563,7 +575,9 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             if not problem.koopman or classifier is None:
                 return False
             root, R, L = state
-            codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K), still)
+            with blas_threads(threads_before):
+                codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K),
+                                    still)
             if np.array_equal(codes, activity):
                 return False
             activity = codes

@@ -7,8 +7,9 @@ Layout of an artifact `NAME.npz`:
   config_hash (of the training config), plus kind-specific fields;
 - the model's arrays, plain float/int arrays only.
 
-Torch models (the ST-GCN) keep their weights next to the header file, in `NAME.pt` (`state_dict_path`),
-a state_dict saved with torch.save and read back with `torch.load(..., weights_only=True)`.
+Torch models (the ST-GCN) keep their state_dict twice: as arrays in the .npz, which is what inference
+reads (numpy, without importing torch), and next to it in `NAME.pt` (`state_dict_path`) for torch, saved
+with torch.save and read back with `torch.load(..., weights_only=True)`.
 
 Writing is deterministic (fixed zip timestamps, sorted members) and atomic (a temporary file renamed
 into place), so the same training config gives byte-identical files and a crash leaves no half file.

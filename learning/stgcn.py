@@ -49,9 +49,13 @@ average of the four IMUs; here the subsets are fixed by hop distance to the pelv
 so the thigh-thigh edge joins the root subset. The inputs live in the sensor frames, which do not turn
 with the heading, so the baseline is trained without the rotation copies.
 
+Inference (`predict_logits`, `sliding_logits`) is the torch module's eval-mode forward pass written in
+numpy (tested equal): importing torch takes ~1.5 s, a sixth of a 10MWT's whole run, while the
+inference takes ~0.2 s. torch is imported only to train, and inside the functions that need it.
+
 Artifacts: NAME.npz (header: kind, version, skeleton hash, training-config hash, the network's shape;
-arrays: the unnormalised partitions A, c_min, c_max) plus the state_dict NAME.pt, loaded with
-weights_only=True (learning/artifacts.py). torch is imported inside the functions that need it.
+arrays: the unnormalised partitions A, c_min, c_max and the state_dict's arrays) plus the same state_dict
+as NAME.pt for torch, loaded with weights_only=True (`load_torch_network`; learning/artifacts.py).
 """
 
 from __future__ import annotations
@@ -61,11 +65,12 @@ import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator, Sequence
+from typing import TYPE_CHECKING, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from learning.artifacts import ArtifactError, load_torch_artifact, save_torch_artifact, state_dict_path
+from learning.artifacts import (ArtifactError, load_artifact, load_torch_artifact, save_torch_artifact,
+                                state_dict_path)
 from learning.datasets import rotation_angles
 from learning.koopman import ClassifierReport, Normalisation
 from pipeline.records import ACTIVITIES, IMU_SENSORS, ImuStream
@@ -81,15 +86,24 @@ log = logging.getLogger(__name__)
 
 KIND = "stgcn"
 IMU_KIND = "stgcn_imu"
-VERSION = 1
-"""Format version of stgcn and stgcn_imu artifacts; bump when the layout or the model's meaning changes."""
+VERSION = 2
+"""Format version of stgcn and stgcn_imu artifacts; bump when the layout or the model's meaning changes (2: the
+weights in the .npz too)."""
 PARTITIONS = ("root", "centripetal", "centrifugal")
 N_CLASSES = len(ACTIVITIES)
 IMU_EDGES = ((0, 1), (2, 3), (0, 2))
 """Edges of the IMU graph over records.IMU_SENSORS (r_thigh, r_shank, l_thigh, l_shank)."""
 IMU_DISTANCE = (1, 2, 1, 2)
 """Hop distance of each IMU to the pelvis (the IMU graph's centre)."""
-_INFERENCE_BATCH = 2048
+_INFERENCE_BATCH = 256
+"""Windows per chunk of predict_logits (its largest array ~40 MB at 256)."""
+_SLIDING_BATCH = 4096
+"""Windows per chunk of sliding_logits (its largest array ~90 MB at 4096; a 10MWT has ~830)."""
+_NORM_ARRAYS = ("weight", "bias", "running_mean", "running_var")
+_NORM_EPS = 1e-5
+"""torch.nn.BatchNorm2d's default eps, which the network's norms keep."""
+WEIGHTS_PREFIX = "weights."
+"""The state_dict's arrays sit in the artifact's .npz under this prefix."""
 RUN_TOLERANCE = 1e-5
 """Windows within this (metres, rad/s) of runs of keyframes are classified as runs (predict_keyframes)."""
 
@@ -391,32 +405,94 @@ def _deterministic(seed: int) -> Iterator[None]:
         torch.use_deterministic_algorithms(before)
 
 
-def predict_logits(network: "torch.nn.Module", inputs: np.ndarray, batch: int = _INFERENCE_BATCH) -> np.ndarray:
-    """Logits (B, 5) of network inputs (B, C, N, T), in eval mode, without autograd, in chunks of `batch`."""
+def weight_shapes(spec: NetworkSpec, n_classes: int = N_CLASSES) -> dict[str, tuple[int, ...]]:
+    """The name and shape of every entry of the network's state_dict (what build_network's module holds)."""
+    k, n, g = len(spec.partitions), spec.n_nodes, spec.temporal_kernel
+    shapes: dict[str, tuple[int, ...]] = {"adjacency": (k, n, n)}
+    widths = (spec.in_channels, *spec.channels)
+    for i, (a, b) in enumerate(zip(widths[:-1], widths[1:])):
+        shapes.update({f"layers.{i}.edge_mask": (k, n, n), f"layers.{i}.spatial.weight": (k * b, a, 1, 1),
+                       f"layers.{i}.spatial.bias": (k * b,), f"layers.{i}.temporal.weight": (b, b, 1, g),
+                       f"layers.{i}.temporal.bias": (b,)})
+        for norm in ("spatial_norm", "temporal_norm"):
+            shapes.update({f"layers.{i}.{norm}.{name}": (b,) for name in _NORM_ARRAYS})
+            shapes[f"layers.{i}.{norm}.num_batches_tracked"] = ()
+    shapes.update({"classifier.weight": (n_classes, widths[-1]), "classifier.bias": (n_classes,)})
+    return shapes
+
+
+def torch_network(weights: Mapping[str, np.ndarray], spec: NetworkSpec) -> "torch.nn.Module":
+    """The torch module (eval mode) holding `weights` (a state_dict as numpy arrays, weight_shapes(spec))."""
     import torch
 
-    network.eval()
-    out = []
-    with torch.inference_mode():
-        for start in range(0, len(inputs), batch):
-            out.append(network(torch.from_numpy(inputs[start:start + batch])).numpy())
-    return np.concatenate(out) if out else np.zeros((0, N_CLASSES), np.float32)
+    network = build_network(spec)
+    network.load_state_dict({name: torch.from_numpy(np.array(value)) for name, value in weights.items()}, strict=True)
+    return network.eval()
 
 
-def sliding_logits(network: "torch.nn.Module", inputs: np.ndarray, window: int,
+def state_arrays(network: "torch.nn.Module") -> dict[str, np.ndarray]:
+    """A torch module's state_dict as numpy arrays (copies)."""
+    return {name: value.detach().cpu().numpy().copy() for name, value in network.state_dict().items()}
+
+
+def _batch_norm_relu(x: np.ndarray, weights: Mapping[str, np.ndarray], name: str) -> np.ndarray:
+    """ReLU of the eval-mode batch norm `name` over the last axis (channels)."""
+    scale = weights[f"{name}.weight"] / np.sqrt(weights[f"{name}.running_var"] + _NORM_EPS)
+    return np.maximum(x * scale + (weights[f"{name}.bias"] - weights[f"{name}.running_mean"] * scale), 0.0)
+
+
+def _features(weights: Mapping[str, np.ndarray], spec: NetworkSpec, x: np.ndarray) -> np.ndarray:
+    """The ST layers of the torch module (SpatioTemporalLayer) in numpy, channels last:
+    (B, N, T, C_in) -> (B, N, T - layers (G - 1), C_out)."""
+    n_partitions = len(spec.partitions)
+    for i in range(len(spec.channels)):
+        layer = f"layers.{i}"
+        w = weights[f"{layer}.spatial.weight"][:, :, 0, 0]  # (K C, C_in): W_j of every partition j
+        b, n, t, _ = x.shape
+        h = (x @ w.T + weights[f"{layer}.spatial.bias"]).reshape(b, n, t, n_partitions, -1)
+        mixing = weights["adjacency"] * weights[f"{layer}.edge_mask"]  # (K, i, m): A_j o M_j
+        h = _batch_norm_relu(np.einsum("bmtkc,kim->bitc", h, mixing, optimize=True), weights, f"{layer}.spatial_norm")
+        # the unpadded temporal convolution: one product per kernel tap, each on contiguous keyframe runs
+        kernel = np.ascontiguousarray(weights[f"{layer}.temporal.weight"][:, :, 0, :].transpose(2, 1, 0))  # (G, C, O)
+        out_t = t - spec.temporal_kernel + 1
+        conv = h[:, :, :out_t] @ kernel[0]
+        for g in range(1, spec.temporal_kernel):
+            conv += h[:, :, g:g + out_t] @ kernel[g]
+        x = _batch_norm_relu(conv + weights[f"{layer}.temporal.bias"], weights, f"{layer}.temporal_norm")
+    return x
+
+
+def _classify_features(weights: Mapping[str, np.ndarray], features: np.ndarray) -> np.ndarray:
+    return features @ weights["classifier.weight"].T + weights["classifier.bias"]
+
+
+def predict_logits(weights: Mapping[str, np.ndarray], spec: NetworkSpec, inputs: np.ndarray,
                    batch: int = _INFERENCE_BATCH) -> np.ndarray:
-    """Logits (T - window + 1, 5) of every `window` consecutive keyframes of one input (1, C, N, T), in
-    chunks of `batch` windows (network.sliding)."""
-    import torch
+    """Logits (B, 5) of network inputs (B, C, N, T = spec.window): the torch module's forward (eval mode)
+    in numpy float32, in chunks of `batch` windows. No torch import: it costs more than the inference."""
+    out = [np.zeros((0, N_CLASSES), np.float32)]
+    for start in range(0, len(inputs), batch):
+        x = np.ascontiguousarray(inputs[start:start + batch].transpose(0, 2, 3, 1), dtype=np.float32)
+        out.append(_classify_features(weights, _features(weights, spec, x).mean(axis=(1, 2))))
+    return np.concatenate(out)
 
-    network.eval()
-    out = []
+
+def sliding_logits(weights: Mapping[str, np.ndarray], spec: NetworkSpec, inputs: np.ndarray,
+                   batch: int = _SLIDING_BATCH) -> np.ndarray:
+    """Logits (T - window + 1, 5) of every spec.window consecutive keyframes of one input (1, C, N, T), in
+    chunks of `batch` windows. Each layer works per keyframe or over unpadded keyframe runs, so the
+    windows share their keyframes' work; the same function as predict_logits on each window."""
+    window = spec.window
+    remaining = window - len(spec.channels) * (spec.temporal_kernel - 1)  # keyframes left of a window
     positions = inputs.shape[-1] - window + 1
-    with torch.inference_mode():
-        for start in range(0, positions, batch):
-            chunk = np.ascontiguousarray(inputs[..., start:min(start + batch, positions) + window - 1])
-            out.append(network.sliding(torch.from_numpy(chunk), window).numpy())
-    return np.concatenate(out) if out else np.zeros((0, N_CLASSES), np.float32)
+    out = [np.zeros((0, N_CLASSES), np.float32)]
+    for start in range(0, positions, batch):
+        chunk = inputs[0, ..., start:min(start + batch, positions) + window - 1]
+        x = np.ascontiguousarray(chunk.transpose(1, 2, 0)[None], dtype=np.float32)
+        per_keyframe = _features(weights, spec, x)[0].mean(axis=0)  # (T', C)
+        pooled = np.lib.stride_tricks.sliding_window_view(per_keyframe, remaining, axis=0).mean(axis=-1)
+        out.append(_classify_features(weights, pooled))
+    return np.concatenate(out)
 
 
 @dataclass(frozen=True)
@@ -558,8 +634,8 @@ def fit_network(data: WindowSet, spec: NetworkSpec, normalisation: Normalisation
 
 @dataclass(frozen=True, eq=False)
 class _StgcnModel:
-    network: "torch.nn.Module"
-    """The trained StgcnNetwork, in eval mode."""
+    weights: Mapping[str, np.ndarray]
+    """The trained network's state_dict as numpy arrays (float32; weight_shapes(spec))."""
     spec: NetworkSpec
     normalisation: Normalisation
     """c_min, c_max of the inputs (paper eq. n-map)."""
@@ -575,7 +651,7 @@ class _StgcnModel:
         """Codes (B,) of unscaled windows (B, T, N, C), each first rotated about the vertical by angles_rad (B,)."""
         if angles_rad is not None:
             windows = rotate_vertical(np.asarray(windows, dtype=np.float32), angles_rad)
-        return predict_logits(self.network, to_network_input(windows, self.normalisation)).argmax(axis=1)
+        return predict_logits(self.weights, self.spec, to_network_input(windows, self.normalisation)).argmax(axis=1)
 
     def predict_keyframes(self, values: np.ndarray, t_s: np.ndarray) -> np.ndarray:
         """Codes (K,) of the window of every keyframe (ending spec.lookahead keyframes after it) of unscaled
@@ -594,14 +670,18 @@ class _StgcnModel:
         runs = np.lib.stride_tricks.sliding_window_view(padded, length, axis=0)[ahead:]  # (K, N, C, length)
         if len(values) and np.allclose(runs.transpose(0, 3, 1, 2), windows, rtol=0.0, atol=RUN_TOLERANCE):
             inputs = to_network_input(padded[None], self.normalisation)
-            return sliding_logits(self.network, inputs, length)[ahead:].argmax(axis=1)
+            return sliding_logits(self.weights, self.spec, inputs)[ahead:].argmax(axis=1)
         return self.predict_windows(windows)
 
     def save(self, path: str | Path) -> Path:
-        """Write NAME.npz (header, partitions, c_min, c_max) and NAME.pt (the state_dict)."""
+        """Write NAME.npz (header, partitions, c_min, c_max, the weights) and NAME.pt (the same state_dict
+        for torch, load_torch_network)."""
+        import torch
+
         arrays = {"partitions": self.spec.partitions, "c_min": np.float64(self.normalisation.c_min),
-                  "c_max": np.float64(self.normalisation.c_max)}
-        state = {k: v.detach().clone() for k, v in self.network.state_dict().items()}
+                  "c_max": np.float64(self.normalisation.c_max),
+                  **{WEIGHTS_PREFIX + name: value for name, value in self.weights.items()}}
+        state = {name: torch.from_numpy(np.array(value)) for name, value in self.weights.items()}
         return save_torch_artifact(path, self.kind, VERSION, self.config_hash, state, arrays,
                                    activities=list(ACTIVITIES), inputs=self.inputs, rate_hz=self.rate_hz,
                                    **self.spec.header())
@@ -612,8 +692,9 @@ class _StgcnModel:
 
     @classmethod
     def load(cls, path: str | Path):
-        """Read an artifact written by `save`; ArtifactError naming the file on any mismatch."""
-        artifact, state = load_torch_artifact(path, cls.kind, VERSION)
+        """Read the .npz written by `save` (numpy only: the .pt is not needed); ArtifactError naming the
+        file on any mismatch."""
+        artifact = load_artifact(path, cls.kind, VERSION)
         if tuple(artifact.header.get("activities", ())) != ACTIVITIES:
             raise ArtifactError(artifact.path, f"activities {artifact.header.get('activities')}; expected "
                                                f"{list(ACTIVITIES)}")
@@ -627,16 +708,33 @@ class _StgcnModel:
             spec = NetworkSpec(partitions, artifact.field("alpha", float), artifact.field("in_channels", int),
                                tuple(artifact.field("channels", list)), artifact.field("temporal_kernel", int),
                                artifact.field("window", int), int(artifact.header.get("lookahead", 0)))
-            network = build_network(spec)
-            network.load_state_dict(state, strict=True)
-        except (ValueError, TypeError, RuntimeError) as exc:
-            raise ArtifactError(state_dict_path(artifact.path), f"weights do not fit the network in the header ({exc})"
-                                ) from None
-        network.eval()
-        if not np.allclose(network.adjacency.numpy(), normalised_partitions(partitions, spec.alpha), atol=1e-6):
-            raise ArtifactError(state_dict_path(artifact.path), "its adjacency differs from its header's partitions")
+        except (ValueError, TypeError) as exc:
+            raise ArtifactError(artifact.path, f"its network shape does not hold ({exc})") from None
+        weights = {name[len(WEIGHTS_PREFIX):]: value for name, value in artifact.arrays.items()
+                   if name.startswith(WEIGHTS_PREFIX)}
+        expected = weight_shapes(spec)
+        wrong = sorted(set(expected) ^ set(weights)) or [name for name in expected
+                                                          if weights[name].shape != expected[name]]
+        if wrong:
+            raise ArtifactError(artifact.path, f"weights do not fit the network in the header ({wrong[0]}: "
+                                               f"{tuple(weights[wrong[0]].shape) if wrong[0] in weights else 'missing'}"
+                                               f", expected {expected.get(wrong[0], 'none')})")
+        if not np.allclose(weights["adjacency"], normalised_partitions(partitions, spec.alpha), atol=1e-6):
+            raise ArtifactError(artifact.path, "its adjacency differs from its header's partitions")
         normalisation = Normalisation(float(artifact["c_min"]), float(artifact["c_max"]))
-        return cls(network, spec, normalisation, artifact.field("rate_hz", float), artifact.field("config_hash", str))
+        return cls(weights, spec, normalisation, artifact.field("rate_hz", float), artifact.field("config_hash", str))
+
+    @classmethod
+    def load_torch_network(cls, path: str | Path) -> "torch.nn.Module":
+        """The torch module (eval mode) of the artifact `path`, from its .pt state_dict, loaded with
+        weights_only=True; ArtifactError if it is not the network of the .npz beside it."""
+        model = cls.load(path)
+        artifact, state = load_torch_artifact(path, cls.kind, VERSION)
+        weights = state_dict_path(artifact.path)
+        if state.keys() != model.weights.keys() or not all(
+                np.array_equal(state[name].numpy(), model.weights[name]) for name in state):
+            raise ArtifactError(weights, f"its weights are not those of {artifact.path.name}")
+        return torch_network(model.weights, model.spec)
 
 
 class ActivityClassifierModel(_StgcnModel):
@@ -694,7 +792,7 @@ def fit_activity_classifier(data: WindowSet, config: "StgcnTrainingConfig", rate
                        config.window, data.lookahead)
     network, losses = fit_network(data, spec, normalisation, config, angles, samples, progress, "stgcn")
     log.info("stgcn: %d windows x %d rotations, final loss %.4f", len(data), len(angles), losses[-1])
-    return ActivityClassifierModel(network, spec, normalisation, float(rate_hz), config_hash)
+    return ActivityClassifierModel(state_arrays(network), spec, normalisation, float(rate_hz), config_hash)
 
 
 def fit_imu_classifier(data: WindowSet, config: "StgcnTrainingConfig", rate_hz: float, config_hash: str,
@@ -706,7 +804,7 @@ def fit_imu_classifier(data: WindowSet, config: "StgcnTrainingConfig", rate_hz: 
                        config.window, data.lookahead)
     network, losses = fit_network(data, spec, normalisation, config, (0.0,), None, progress, "stgcn imu")
     log.info("stgcn imu: %d windows, final loss %.4f", len(data), losses[-1])
-    return ImuActivityModel(network, spec, normalisation, float(rate_hz), config_hash)
+    return ImuActivityModel(state_arrays(network), spec, normalisation, float(rate_hz), config_hash)
 
 
 def imu_window_set(cases: Sequence[tuple["KeyframeSequence", Sequence[ImuStream], float]], rate_hz: float,

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from contextlib import closing
 from dataclasses import dataclass, replace
@@ -539,6 +541,8 @@ def person_points(depth_m: np.ndarray, uv_px: np.ndarray, intrinsics: CameraIntr
 
 MIN_FRAMES_PER_PROCESS = 100
 """Each process of the depth stage takes at least this many frames (a helper's start-up must pay)."""
+PIECE_FRAMES = 30
+"""The depth stage's processes share the frames in pieces of this many (_shared_frames)."""
 
 
 def _frames_joint_depth(recording: Recording, indices: range, uv_px: np.ndarray, confidence: np.ndarray,
@@ -556,20 +560,47 @@ def _frames_joint_depth(recording: Recording, indices: range, uv_px: np.ndarray,
 
 
 def _warm_up() -> None:
-    """Nothing: importing this module (numpy, Open3D) in a helper process while the caller fits the floor."""
+    """Open3D imported in a helper process (~1 s) while the caller does other work."""
+    import open3d  # noqa: F401
+
+
+@dataclass(frozen=True)
+class DepthHelpers:
+    """Helper processes of the depth stage (estimate_joint_depth), `count` of them."""
+
+    pool: ProcessPoolExecutor
+    count: int
+
+    def shutdown(self) -> None:
+        self.pool.shutdown(wait=True, cancel_futures=True)
+
+
+def start_helpers(processes: int) -> DepthHelpers | None:
+    """The processes - 1 helpers of a depth stage on `processes` processes (None for one), started now:
+    started before the recording is loaded, their start-up (~1 s, Open3D's import) overlaps this
+    process's. The caller shuts them down."""
+    if processes <= 1:
+        return None
+    from pipeline.processes import cpu_count, worker_pool
+
+    pool = worker_pool(processes - 1, max(1, cpu_count() // processes))
+    for _ in range(processes - 1):
+        pool.submit(_warm_up)
+    return DepthHelpers(pool, processes - 1)
 
 
 def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoints: Keypoints2D | None = None,
                          noise: DepthNoiseModel | None = None, progress: bool = False,
-                         processes: int = 1) -> JointDepth:
+                         processes: int = 1, helpers: DepthHelpers | None = None) -> JointDepth:
     """The depth stage over a whole recording: joint depths (F, 7) at the keypoints (default: the
     recording's own), floor plane fitted once, sigmas from `noise` (default: config.noise_model).
 
-    With processes > 1 (depth frames in PNG files, at least MIN_FRAMES_PER_PROCESS for each) the later
-    frames go to helper processes (pipeline.processes.worker_pool), while this one works on the first:
+    With processes > 1 (depth frames in PNG files, at least MIN_FRAMES_PER_PROCESS for each) this process
+    shares the frames with helper processes (pipeline.processes.worker_pool) in pieces (_shared_frames):
     every frame's depth depends on that frame alone, so the result is the same in every bit, and so is
     the error of a bad frame (the first one's). A helper that dies (killed, out of memory) is a
-    HelperProcessError naming its frames."""
+    HelperProcessError naming its frames. `helpers` (start_helpers): helpers started earlier, used
+    instead of starting processes - 1 new ones (and left to the caller to shut down)."""
     from tqdm import tqdm
 
     keypoints = recording.keypoints if keypoints is None else keypoints
@@ -583,47 +614,80 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
                                          f"({recording.n_frames}, {N_JOINTS}, 2), one row per depth frame")
     noise = load_noise_model(config.noise_model or None) if noise is None else noise
     F = recording.n_frames
-    processes = max(1, min(int(processes), F // MIN_FRAMES_PER_PROCESS))
+    processes = max(1, min(helpers.count + 1 if helpers else int(processes), F // MIN_FRAMES_PER_PROCESS))
     if recording.camera is not None or not recording.depth_files:
         processes = 1  # a camera file plays back in order: one reader
-    helpers, futures = None, []
-    if processes > 1:
-        from pipeline.processes import cpu_count, worker_pool
-
-        helpers = worker_pool(processes - 1, max(1, cpu_count() // processes))
-        for _ in range(processes - 1):
-            helpers.submit(_warm_up)
+    own = helpers is None and processes > 1
+    if own:
+        helpers = start_helpers(processes)
     try:
         check_depth_units(recording, config)
         floor = fit_floor(recording, keypoints, config)
-        bounds = np.linspace(0, F, processes + 1).round().astype(int)
-        n = int(bounds[1])
-        if helpers is not None:
-            slim = replace(recording, keypoints=None, imu=(), truth=None, keypoint_people=None)
-            try:
-                futures = [helpers.submit(_frames_joint_depth, slim, range(a, b), keypoints.uv_px[a:b],
-                                          keypoints.confidence[a:b], floor, noise, config)
-                           for a, b in zip(bounds[1:-1], bounds[2:])]
-            except BrokenProcessPool:  # a helper died starting (or warming up): its frames are not known
-                raise _helper_died(recording, n, F) from None
         with tqdm(desc="joint depth", unit="frame", total=F, disable=not progress) as bar:
-            frames = _frames_joint_depth(recording, range(n), keypoints.uv_px[:n], keypoints.confidence[:n],
-                                         floor, noise, config, bar)
-            for future, a, b in zip(futures, bounds[1:-1], bounds[2:]):
-                try:
-                    frames += future.result()
-                except BrokenProcessPool:
-                    raise _helper_died(recording, a, b) from None
-                bar.update(len(frames) - bar.n)
+            if processes > 1:
+                frames = _shared_frames(recording, keypoints, floor, noise, config, helpers, bar)
+            else:
+                frames = _frames_joint_depth(recording, range(F), keypoints.uv_px, keypoints.confidence, floor,
+                                             noise, config, bar)
     finally:
-        if helpers is not None:
-            helpers.shutdown(wait=True, cancel_futures=True)
+        if own:
+            helpers.shutdown()
     stacked = FrameJointDepth(*(np.stack(column) for column in zip(*frames)))
     stacked = hidden_leg_joints(stacked, recording.depth_t_s, keypoints.uv_px,
                                 recording.meta.depth_intrinsics.fx_px, config)
     result = JointDepth(t_s=recording.depth_t_s.copy(), floor_plane=floor, noise=noise, **stacked._asdict())
     log.info("joint depth: %.1f%% of joints valid over %d frames", 100 * result.valid.mean(), recording.n_frames)
     return result
+
+
+def _shared_frames(recording: Recording, keypoints: Keypoints2D, floor: np.ndarray, noise: DepthNoiseModel,
+                   config: DepthStageConfig, helpers: DepthHelpers, bar) -> list[FrameJointDepth]:
+    """_frames_joint_depth of every frame, in pieces of PIECE_FRAMES shared with the helpers: this process
+    takes pieces from the start, the helpers from the end (each two ahead), until none is left, so the
+    process that starts late (Open3D's import, the floor fit) or runs slower does fewer. A bad frame's
+    error is the first bad frame's, as on one process: this process's pieces all come before the
+    helpers', and a helper's error waits until every piece before it is done."""
+    F = recording.n_frames
+    pieces = deque(range(a, min(a + PIECE_FRAMES, F)) for a in range(0, F, PIECE_FRAMES))
+    slim = replace(recording, keypoints=None, imu=(), truth=None, keypoint_people=None)
+    done: dict[int, list[FrameJointDepth]] = {}
+    sent: dict = {}  # future -> its piece
+    failed: dict[int, BaseException] = {}  # a helper's piece -> the error of its bad frame
+
+    def send() -> None:
+        while pieces and not failed and len(sent) < 2 * helpers.count:
+            piece = pieces.pop()
+            try:
+                future = helpers.pool.submit(_frames_joint_depth, slim, piece, keypoints.uv_px[piece.start:piece.stop],
+                                             keypoints.confidence[piece.start:piece.stop], floor, noise, config)
+            except BrokenProcessPool:  # a helper died starting (or warming up)
+                raise _helper_died(recording, piece.start, piece.stop) from None
+            sent[future] = piece
+
+    def collect(wait: bool) -> None:
+        for future in [f for f in sent if wait or f.done()]:
+            piece = sent.pop(future)
+            try:
+                done[piece.start] = future.result()
+            except BrokenProcessPool:
+                lost = [piece, *sent.values()]
+                raise _helper_died(recording, min(p.start for p in lost), max(p.stop for p in lost)) from None
+            except Exception as exc:  # noqa: BLE001 - a bad frame's error, raised once the pieces before are done
+                failed[piece.start] = exc
+            bar.update(len(piece))
+
+    send()
+    while pieces:
+        piece = pieces.popleft()
+        done[piece.start] = _frames_joint_depth(recording, piece, keypoints.uv_px[piece.start:piece.stop],
+                                                keypoints.confidence[piece.start:piece.stop], floor, noise,
+                                                config, bar)
+        collect(wait=False)
+        send()
+    collect(wait=True)
+    if failed:
+        raise failed[min(failed)]
+    return [frame for start in sorted(done) for frame in done[start]]
 
 
 def _helper_died(recording: Recording, first: int, end: int) -> HelperProcessError:

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.depth import JointDepth, estimate_joint_depth
+from perception.depth import DepthHelpers, JointDepth, estimate_joint_depth
 from perception.imu import ImuClean, ImuGap, clean_imu
 from perception.keypoints import KeypointTrack, track_keypoints, track_single
 from perception.noise import DepthNoiseModel, load_noise_model
@@ -45,8 +45,9 @@ def vision_sigma_m(track: KeypointTrack, depth: JointDepth, fx_px: float) -> np.
 
 
 def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseModel | None = None,
-             progress: bool = False, processes: int = 1) -> Perception:
-    """Run the perception stage on a loaded recording (its depth frames on `processes` processes)."""
+             progress: bool = False, processes: int = 1, helpers: DepthHelpers | None = None) -> Perception:
+    """Run the perception stage on a loaded recording (its depth frames on `processes` processes, or
+    on this one and `helpers`, started earlier: perception.depth.start_helpers)."""
     if recording.keypoints is None:
         from pipeline.errors import RecordingError
 
@@ -57,7 +58,8 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
     else:
         track = track_single(recording.keypoints, config.keypoints)
     noise = noise or load_noise_model(config.depth.noise_model or None)
-    depth = estimate_joint_depth(recording, config.depth, track.to_keypoints2d(), noise, progress, processes)
+    depth = estimate_joint_depth(recording, config.depth, track.to_keypoints2d(), noise, progress, processes,
+                                 helpers)
     vision = back_project(recording, track.uv_px, np.where(depth.valid, depth.depth_m, np.nan))
     imu = None
     if recording.imu:

@@ -21,6 +21,8 @@ from __future__ import annotations
 import json
 import logging
 import math
+from concurrent.futures import Future
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -60,8 +62,9 @@ def _on_keyframes(t_s: np.ndarray, source_t_s: np.ndarray, values: np.ndarray) -
     return out.reshape((len(t_s),) + values.shape[1:])
 
 
-def write_outputs(recording: Recording, out_dir: str | Path, config: Config) -> tuple[Path, ...]:
-    """Compute every output of one processed recording and write them into out_dir; returns their paths."""
+def write_outputs(recording: Recording, out_dir: str | Path, config: Config, renderer=None) -> tuple[Path, ...]:
+    """Compute every output of one processed recording and write them into out_dir; returns their paths.
+    The report is rendered by `renderer` (report.start_renderer) while the rest is computed, if given."""
     from pipeline import exports
     from pipeline.outcomes import ANGLE_NAMES, clinical_outcomes, gait_events, joint_angles
 
@@ -93,6 +96,8 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config) -> 
                 "koopgait_version": __version__, "config_hash": config_hash(cfg), **outcomes}
     if sigma is not None:
         outcomes["joint_sigma"] = sigma_source
+    report = _report(recording, t_s, joints, activity, angles, events, outcomes, method, config,
+                     renderer) if cfg.report else None
     files: dict[str, bytes] = {
         "joints.csv": exports.motion_csv_bytes(t_s, joints, activity, sigma),
         "angles.csv": exports.angles_csv_bytes(t_s, angles, ANGLE_NAMES),
@@ -101,9 +106,8 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config) -> 
         "joints.trc": exports.trc_bytes(t_s, joints, cfg.export_units, cfg.trc_axes),
         "joints.c3d": exports.c3d_bytes(t_s, joints, cfg.export_units, events),
     }
-    if cfg.report:
-        files["report.html"] = _report(recording, t_s, joints, activity, angles, events, outcomes, method,
-                                       config).encode()
+    if report is not None:
+        files["report.html"] = report().encode()
     paths = []
     for name in OUTPUT_FILES:
         if name in files:
@@ -120,7 +124,8 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config) -> 
 
 
 def _report(recording: Recording, t_s, joints, activity, angles, events, outcomes, method: str,
-            config: Config) -> str:
+            config: Config, renderer=None):
+    """A function that returns the report's HTML: rendered here when called, or by `renderer`, started now."""
     from pipeline.evaluate import evaluate_estimate
     from pipeline.outcomes import ANGLE_NAMES, truth_outcomes
     from pipeline.report import ReportData, render_report
@@ -131,4 +136,21 @@ def _report(recording: Recording, t_s, joints, activity, angles, events, outcome
     data = ReportData(recording.meta.id, recording.meta.test, method, t_s, joints, activity, angles,
                       ANGLE_NAMES, events, outcomes, recording.meta.camera_pose,
                       None if truth is None else truth.joints, true_outcomes, scores)
-    return render_report(data, config.outputs.report_dpi)
+    dpi = config.outputs.report_dpi
+    future = None
+    if renderer is not None:
+        try:
+            future = renderer.submit(render_report, data, dpi)
+        except BrokenProcessPool as exc:  # it died before: rendered here, as when it dies rendering
+            future = Future()
+            future.set_exception(exc)
+
+    def result() -> str:
+        if future is not None:
+            try:
+                return future.result()
+            except BrokenProcessPool:
+                log.warning("the report's renderer process died (killed or out of memory?); rendering here")
+        return render_report(data, dpi)
+
+    return result

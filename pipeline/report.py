@@ -282,13 +282,46 @@ table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #ccc;paddin
 tr.phase td{color:#555}img{max-width:100%;display:block;margin:0.5em 0}.notes{color:#a33}"""
 
 
-def render_report(data: ReportData, dpi: int = 80) -> str:
-    """The report as one HTML document (text)."""
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    return plt
+
+
+def _warm_up() -> None:
+    """What render_report imports, imported, and a first figure drawn (its fonts loaded): ~0.7 s, in a
+    renderer process while the caller works."""
+    import matplotlib.patches  # noqa: F401
+    import scipy.ndimage  # noqa: F401  (outcomes.body_forward_xy)
+
+    import pipeline.evaluate  # noqa: F401
+    import pipeline.outcomes  # noqa: F401
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(2, 1))
+    ax.plot([0, 1], [0, 1], label="warm-up")
+    ax.legend()
+    ax.set_title("warm-up")
+    png_bytes(fig, 20)
+
+
+def start_renderer():
+    """A spawned process that renders reports (`renderer.submit(render_report, data, dpi)`), its
+    matplotlib imported at once: started a stage ahead, it takes the import and the figures off this
+    process's path (on a spare core). The caller shuts it down."""
+    from pipeline.processes import worker_pool
+
+    renderer = worker_pool(1, 1)
+    renderer.submit(_warm_up)
+    return renderer
+
+
+def render_report(data: ReportData, dpi: int = 80) -> str:
+    """The report as one HTML document (text)."""
+    plt = _pyplot()
     figures = [("Centroid depth", _depth_figure), ("Side views", _skeleton_figure),
                ("Activity", _activity_figure), ("Joint angles", _angles_figure)]
     if data.truth is not None:

@@ -54,21 +54,39 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
     output = _Output(Path(out_dir), config)
     root = logging.getLogger()
     root.addHandler(output.log)
+    renderer = helpers = None
     try:
         timings: dict[str, float] = {}
         start = time.perf_counter()
+        if span[0] == "perception" and processes > 1:
+            from perception.depth import start_helpers
+
+            helpers = start_helpers(processes)  # before the recording loads: their start-up overlaps it
         recording = open_recording(recording_path)
         if span[0] != STAGES[0]:  # the artifact the first stage reads: present, readable, of this recording
             _check_same_recording(output.path, STAGES[STAGES.index(span[0]) - 1], recording)
-        run_perception = functools.partial(_run_perception, processes=processes)
         for stage in span:
-            {"perception": run_perception, "init": _run_init, "graph": _run_graph, "outputs": _run_outputs}[stage](
-                recording, output, config, progress)
+            if stage == "perception":
+                _run_perception(recording, output, config, progress, processes, helpers)
+                if helpers is not None:
+                    helpers.shutdown()
+                    helpers = None
+            else:
+                if renderer is None and processes > 1 and span[-1] == "outputs" and config.outputs.report:
+                    from pipeline.report import start_renderer
+
+                    renderer = start_renderer()  # stages ahead of the report: its imports on a spare core
+                {"init": _run_init, "graph": _run_graph, "outputs": functools.partial(_run_outputs, renderer=renderer)
+                 }[stage](recording, output, config, progress)
             timings[stage] = time.perf_counter() - start
             log.info("stage %s: %.2f s", stage, timings[stage])
             start = time.perf_counter()
         return RunResult(output.path, span, timings)
     finally:
+        if helpers is not None:
+            helpers.shutdown()
+        if renderer is not None:
+            renderer.shutdown(wait=True, cancel_futures=True)
         root.removeHandler(output.log)
         output.log.close()
 
@@ -126,10 +144,11 @@ class _Output:
         return self.path
 
 
-def _run_perception(recording, output: _Output, config: Config, progress: bool, processes: int = 1) -> None:
+def _run_perception(recording, output: _Output, config: Config, progress: bool, processes: int = 1,
+                    helpers=None) -> None:
     from perception.stage import perceive, perception_arrays
 
-    result = perceive(recording, config.perception, progress=progress, processes=processes)
+    result = perceive(recording, config.perception, progress=progress, processes=processes, helpers=helpers)
     arrays, header = perception_arrays(result)
     save_stage(output.open(), "perception", arrays, config_hash(config.perception), recording.meta.id, header)
 
@@ -177,11 +196,12 @@ def _run_graph(recording, output: _Output, config: Config, progress: bool) -> No
     save_stage(output.open(), "graph", arrays, config_hash(config.fusion), recording.meta.id, header)
 
 
-def _run_outputs(recording, output: _Output, config: Config, progress: bool) -> None:
-    """joints.csv, angles.csv, events.csv, outcomes.json, joints.trc/.c3d and report.html."""
+def _run_outputs(recording, output: _Output, config: Config, progress: bool, renderer=None) -> None:
+    """joints.csv, angles.csv, events.csv, outcomes.json, joints.trc/.c3d and report.html (rendered by
+    `renderer`, a report.start_renderer process, if given)."""
     from pipeline.outputs import write_outputs
 
-    write_outputs(recording, output.open(), config)
+    write_outputs(recording, output.open(), config, renderer)
 
 
 @dataclass(frozen=True)

@@ -2,6 +2,8 @@
 on their windows only, artifacts, determinism, the IMU-only baseline and the `models evaluate` hook."""
 
 import json
+import subprocess
+import sys
 from dataclasses import replace
 
 import numpy as np
@@ -14,7 +16,7 @@ from learning.stgcn import (IMU_KIND, KIND, VERSION, ActivityClassifierModel, Im
                             NetworkSpec, build_network, centred_frames, classifier_report, fill_missing,
                             fit_activity_classifier, format_confusion, imu_partitions, imu_rates, joint_window_set,
                             keyframe_windows, normalised_partitions, predict_logits, skeleton_partitions,
-                            sliding_logits, to_network_input)
+                            sliding_logits, state_arrays, to_network_input, torch_network, weight_shapes)
 from learning.koopman import Normalisation  # noqa: E402
 from pipeline.records import ACTIVITIES, ImuStream, JointTrack  # noqa: E402
 from pipeline.skeleton import LINKS, N_JOINTS  # noqa: E402
@@ -87,11 +89,34 @@ def test_network_shapes():
     spec = NetworkSpec(skeleton_partitions(), 1e-3, 3, (8, 16), 7, 13)
     network = build_network(spec)
     assert network(torch.zeros(5, 3, N_JOINTS, 13)).shape == (5, len(ACTIVITIES))
+    assert weight_shapes(spec) == {name: tuple(value.shape) for name, value in network.state_dict().items()}
     windows = np.zeros((5, 13, N_JOINTS, 3), np.float32)
     x = to_network_input(windows, Normalisation(-1.0, 1.0))
     assert x.shape == (5, 3, N_JOINTS, 13) and x.dtype == np.float32
     with pytest.raises(ValueError, match="too short"):
         NetworkSpec(skeleton_partitions(), 1e-3, 3, (8, 16), 7, 12)
+
+
+def test_the_numpy_forward_pass_is_the_torch_modules(model):
+    """Inference runs in numpy (no torch import at run time); it computes what the torch module computes,
+    on the trained tiny model and on a network whose norms and masks are far from their initial values."""
+    rng = np.random.default_rng(0)
+    inputs = rng.uniform(-1.0, 1.0, (40, 3, N_JOINTS, 13)).astype(np.float32)
+    with torch.inference_mode():
+        expected = torch_network(model.weights, model.spec)(torch.from_numpy(inputs)).numpy()
+    np.testing.assert_allclose(predict_logits(model.weights, model.spec, inputs, batch=7), expected, atol=1e-4)
+    spec = NetworkSpec(skeleton_partitions(), 1e-3, 3, (8, 16), 3, 9)
+    weights = {name: (value if name == "adjacency" or value.ndim == 0 else
+                      rng.uniform(0.5, 1.5, value.shape).astype(np.float32) if "running_var" in name else
+                      rng.normal(0.0, 1.0, value.shape).astype(np.float32))
+               for name, value in state_arrays(build_network(spec)).items()}
+    long = rng.uniform(-1.0, 1.0, (1, 3, N_JOINTS, 30)).astype(np.float32)
+    with torch.inference_mode():
+        network = torch_network(weights, spec)
+        expected = network(torch.from_numpy(inputs[:, :, :, :9])).numpy()
+        sliding = network.sliding(torch.from_numpy(long), 9).numpy()
+    np.testing.assert_allclose(predict_logits(weights, spec, inputs[:, :, :, :9]), expected, rtol=1e-4, atol=1e-3)
+    np.testing.assert_allclose(sliding_logits(weights, spec, long, batch=5), sliding, rtol=1e-4, atol=1e-3)
 
 
 def test_windows_end_at_each_keyframe_and_repeat_the_first_frame():
@@ -188,8 +213,8 @@ def test_one_pass_over_the_sequence_equals_window_by_window(model, held_out_sequ
     inputs = to_network_input(windows, model.normalisation)
     padded = to_network_input(np.concatenate([np.repeat(frames[:1], 12, axis=0), frames,
                                               np.repeat(frames[-1:], ahead, axis=0)])[None], model.normalisation)
-    np.testing.assert_allclose(sliding_logits(model.network, padded, 13, batch=100)[ahead:],
-                               predict_logits(model.network, inputs), atol=1e-4)
+    np.testing.assert_allclose(sliding_logits(model.weights, model.spec, padded, batch=100)[ahead:],
+                               predict_logits(model.weights, model.spec, inputs), atol=1e-4)
     np.testing.assert_array_equal(model.classify(seq.joints_world_m, seq.t_s), model.predict_windows(windows))
     kept = np.sort(np.random.default_rng(1).choice(len(seq.t_s), len(seq.t_s) * 4 // 5, replace=False))
     irregular = keyframe_windows(frames[kept], seq.t_s[kept], RATE, 13, ahead)
@@ -216,12 +241,12 @@ def test_missing_joints_are_held_and_a_lost_joint_gives_unknown(model, held_out_
 
 def test_same_seed_same_weights(train_windows, stgcn_config, model):
     small = replace(stgcn_config, epochs=1, samples_per_epoch=1024)
-    one = fit_activity_classifier(train_windows, small, RATE, "test").network.state_dict()
-    two = fit_activity_classifier(train_windows, small, RATE, "test").network.state_dict()
-    other = fit_activity_classifier(train_windows, replace(small, seed=1), RATE, "test").network.state_dict()
+    one = fit_activity_classifier(train_windows, small, RATE, "test").weights
+    two = fit_activity_classifier(train_windows, small, RATE, "test").weights
+    other = fit_activity_classifier(train_windows, replace(small, seed=1), RATE, "test").weights
     assert one.keys() == two.keys()
-    assert all(torch.equal(one[k], two[k]) for k in one)
-    assert not all(torch.equal(one[k], other[k]) for k in one)
+    assert all(np.array_equal(one[k], two[k]) for k in one)
+    assert not all(np.array_equal(one[k], other[k]) for k in one)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -266,11 +291,50 @@ def test_wrong_artifacts_name_the_file(model, tmp_path, changes, message):
     assert "bad." in str(info.value)
 
 
-def test_missing_weights_name_the_file(model, tmp_path):
-    path = model.save(tmp_path / "stgcn.npz")
-    state_dict_path(path).unlink()
-    with pytest.raises(ArtifactError, match="stgcn.pt"):
+def _rewrite_arrays(path, change):
+    with np.load(path, allow_pickle=False) as data:
+        arrays = {name: data[name] for name in data.files}
+    change(arrays)
+    np.savez(path, **arrays)
+
+
+@pytest.mark.parametrize("change, message", [
+    (lambda a: a.pop("weights.classifier.bias"), r"classifier.bias: missing"),
+    (lambda a: a.update({"weights.layers.1.temporal.bias": np.zeros(3, np.float32)}), r"\(3,\), expected"),
+    (lambda a: a.update({"weights.adjacency": a["weights.adjacency"] * 2}), "adjacency differs"),
+])
+def test_weights_that_do_not_fit_name_the_file(model, tmp_path, change, message):
+    path = model.save(tmp_path / "bad.npz")
+    _rewrite_arrays(path, change)
+    with pytest.raises(ArtifactError, match=message) as info:
         ActivityClassifierModel.load(path)
+    assert "bad.npz" in str(info.value)
+
+
+def test_the_torch_state_dict_is_the_same_network(model, tmp_path):
+    """NAME.pt holds the .npz's weights for torch users (weights_only=True); inference does not need it."""
+    path = model.save(tmp_path / "stgcn.npz")
+    network = ActivityClassifierModel.load_torch_network(path)
+    assert all(np.array_equal(network.state_dict()[k].numpy(), v) for k, v in model.weights.items())
+    state = torch.load(state_dict_path(path), weights_only=True)
+    state["classifier.bias"] += 1.0
+    torch.save(state, state_dict_path(path))
+    with pytest.raises(ArtifactError, match=r"stgcn.pt.*not those of stgcn.npz"):
+        ActivityClassifierModel.load_torch_network(path)
+    state_dict_path(path).unlink()
+    assert ActivityClassifierModel.load(path).spec.channels == model.spec.channels
+    with pytest.raises(ArtifactError, match="stgcn.pt"):
+        ActivityClassifierModel.load_torch_network(path)
+
+
+def test_classifying_with_the_shipped_model_does_not_import_torch():
+    """Importing torch takes ~1.5 s, a sixth of a 10MWT's run: the shipped classifier runs without it."""
+    code = ("import sys, numpy as np; from learning.stgcn import ActivityClassifierModel; "
+            "from learning.train import STGCN_MODEL; m = ActivityClassifierModel.load(STGCN_MODEL); "
+            "t = np.arange(60) / 30.0; j = np.zeros((60, 7, 3)) + np.arange(7)[:, None] * 0.1; "
+            "c = m.classify(j, t); print(len(c), int(c.min()) >= 0, 'torch' in sys.modules)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.split() == ["60", "True", "False"]
 
 
 # --------------------------------------------------------------------------------------------------

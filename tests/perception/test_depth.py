@@ -240,12 +240,21 @@ def test_an_all_zero_recording_gives_invalid_depth_without_a_floor(recording, tm
     assert not result.valid.any() and np.isnan(result.floor_plane).all()
 
 
-@pytest.mark.parametrize("processes", [2, 3])
-def test_the_stage_on_several_processes_is_the_same_bit_for_bit(recording, joint_depth, monkeypatch, processes):
+@pytest.mark.parametrize("processes, started", [(2, False), (3, False), (2, True)])
+def test_the_stage_on_several_processes_is_the_same_bit_for_bit(recording, joint_depth, monkeypatch, processes,
+                                                                started):
+    """Shared in pieces of 7 frames (several each), on helpers it starts or on helpers started before."""
     import perception.depth
 
     monkeypatch.setattr(perception.depth, "MIN_FRAMES_PER_PROCESS", 10)  # split this short recording too
-    split = estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=processes)
+    monkeypatch.setattr(perception.depth, "PIECE_FRAMES", 7)
+    helpers = perception.depth.start_helpers(processes) if started else None
+    try:
+        split = estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=1 if started else processes,
+                                     helpers=helpers)
+    finally:
+        if helpers is not None:
+            helpers.shutdown()
     for field in dataclasses.fields(JointDepth):
         value = getattr(split, field.name)
         if isinstance(value, np.ndarray):
@@ -258,6 +267,7 @@ def test_a_bad_frame_in_a_helpers_share_gives_the_error_of_one_process(recording
     import perception.depth
 
     monkeypatch.setattr(perception.depth, "MIN_FRAMES_PER_PROCESS", 10)
+    monkeypatch.setattr(perception.depth, "PIECE_FRAMES", 7)
     out = tmp_path / "bad"
     shutil.copytree(recording.path, out)
     pngs = sorted((out / "depth").glob("*.png"))
@@ -297,7 +307,7 @@ def test_a_helper_process_that_dies_is_one_error_naming_its_frames(recording, mo
     monkeypatch.setattr(perception.depth, "MIN_FRAMES_PER_PROCESS", 10)
     monkeypatch.setattr(pipeline.processes, "worker_pool", dying_pool)
     F = recording.n_frames
-    with pytest.raises(HelperProcessError, match=rf"frames {round(F / 2)}-{F - 1} died"):
+    with pytest.raises(HelperProcessError, match=rf"frames \d+-{F - 1} died"):  # the helper's pieces: the last
         estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=2)
     assert run_cli(lambda: estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=2), debug=False) == 1
     error = capsys.readouterr().err

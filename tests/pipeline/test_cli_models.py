@@ -107,13 +107,14 @@ def test_bad_model_artifacts_give_one_line(models, tmp_path):
     csv = _walk_csv(tmp_path / "w.csv", labelled=True)
     text = tmp_path / "text.npz"
     text.write_text("not a model\n")
-    no_weights = tmp_path / "stgcn.npz"
-    no_weights.write_bytes((models / "stgcn.npz").read_bytes())  # without its stgcn.pt
+    no_weights = tmp_path / "stgcn.npz"  # a weight missing from the .npz (inference does not read the .pt)
+    with np.load(models / "stgcn.npz", allow_pickle=False) as data:
+        np.savez(no_weights, **{name: data[name] for name in data.files if name != "weights.classifier.weight"})
     for option, path, message in (("--stgcn", text, "not a koopgait model file"),
                                   ("--stgcn", models / "koopman.npz", "expected a 'stgcn' model"),
                                   ("--stgcn", models / "stgcn_imu.npz", "expected a 'stgcn' model"),
                                   ("--stgcn", tmp_path / "missing.npz", "stgcn model not found"),
-                                  ("--stgcn", no_weights, "stgcn weights not found"),
+                                  ("--stgcn", no_weights, "classifier.weight: missing"),
                                   ("--koopman", models / "stgcn.npz", "expected a 'koopman' model")):
         line = _one_line_error(_cli("models", "evaluate", str(csv), option, str(path)))
         assert message in line and path.stem in line, line

@@ -202,3 +202,25 @@ def test_vision_estimate_with_missing_joints(recording, tmp_path):
     outcomes = json.loads((tmp_path / "outcomes.json").read_text())
     assert outcomes["events"]["source"] == "kinematics" and outcomes["gait_speed"]["value"] > 0.3
     assert np.isnan(read_motion_csv(tmp_path / "joints.csv").joints_world_m[::7, 2]).all()
+
+
+def test_a_renderer_process_writes_the_same_report(outputs, recording, tmp_path, caplog):
+    """`koopgait run` on several cores renders the report in a process started stages ahead (its imports
+    off this process's path): the same bytes. If that process has died, the report is rendered here."""
+    import os
+
+    from pipeline.report import start_renderer
+
+    out, _ = outputs
+    _stages(recording, tmp_path)
+    renderer = start_renderer()
+    try:
+        write_outputs(recording, tmp_path, load_config(), renderer)
+        assert (tmp_path / "report.html").read_bytes() == (out / "report.html").read_bytes()
+        (tmp_path / "report.html").unlink()
+        renderer.submit(os._exit, 9)  # killed (for memory, say) before the report
+        write_outputs(recording, tmp_path, load_config(), renderer)
+    finally:
+        renderer.shutdown()
+    assert (tmp_path / "report.html").read_bytes() == (out / "report.html").read_bytes()
+    assert "renderer process died" in caplog.text

@@ -175,3 +175,19 @@ def _half_resolution_noise_file(folder):
     path = folder / "noise.yaml"
     save_noise_model(load_noise_model().for_focal_length(212), path)
     return path
+
+
+def test_a_run_on_two_processes_writes_the_same_files(recording, tmp_path):
+    """--processes 2: depth helpers started before the recording loads, the report rendered in a process
+    started two stages ahead; every file as on one process."""
+    noise = _half_resolution_noise_file(tmp_path)
+    config = load_config(None, ["perception.depth.noise_model=" + str(noise), "fusion.method=ekf"])
+    one, two = tmp_path / "one", tmp_path / "two"
+    process_recording(recording, one, config, processes=1)
+    result = process_recording(recording, two, config, processes=2)
+    assert result.stages == ("perception", "init", "graph", "outputs")
+    for name in ("joints.csv", "events.csv", "outcomes.json", "report.html", "joints.c3d"):
+        assert (one / name).read_bytes() == (two / name).read_bytes(), name
+    a, b = load_stage(one, "perception"), load_stage(two, "perception")
+    assert a.arrays.keys() == b.arrays.keys()
+    assert all(np.array_equal(a.arrays[k], b.arrays[k], equal_nan=a.arrays[k].dtype.kind == "f") for k in a.arrays)
