@@ -571,8 +571,9 @@ class DepthHelpers:
     pool: ProcessPoolExecutor
     count: int
 
-    def shutdown(self) -> None:
-        self.pool.shutdown(wait=True, cancel_futures=True)
+    def shutdown(self, wait: bool = True) -> None:
+        """Stop them; wait=False returns at once, the processes exiting on their own (~0.2 s)."""
+        self.pool.shutdown(wait=wait, cancel_futures=True)
 
 
 def start_helpers(processes: int) -> DepthHelpers | None:

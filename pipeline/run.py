@@ -58,7 +58,7 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
     try:
         timings: dict[str, float] = {}
         start = time.perf_counter()
-        if span[0] == "perception" and processes > 1:
+        if span[0] == "perception" and processes > 1 and Path(recording_path).exists():
             from perception.depth import start_helpers
 
             helpers = start_helpers(processes)  # before the recording loads: their start-up overlaps it
@@ -69,7 +69,7 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
             if stage == "perception":
                 _run_perception(recording, output, config, progress, processes, helpers)
                 if helpers is not None:
-                    helpers.shutdown()
+                    helpers.shutdown(wait=False)  # their exit (~0.2 s) off this process's path
                     helpers = None
             else:
                 if renderer is None and processes > 1 and span[-1] == "outputs" and config.outputs.report:
@@ -83,10 +83,10 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
             start = time.perf_counter()
         return RunResult(output.path, span, timings)
     finally:
-        if helpers is not None:
+        if helpers is not None:  # the run failed: wait, or a helper still starting outlives this process
             helpers.shutdown()
         if renderer is not None:
-            renderer.shutdown(wait=True, cancel_futures=True)
+            renderer.shutdown(wait=False, cancel_futures=True)
         root.removeHandler(output.log)
         output.log.close()
 

@@ -137,11 +137,14 @@ def test_inconsistent_stage_spans_are_refused(recording, tmp_path):
 
 
 def test_cli_run_reports_bad_input_in_one_line(tmp_path):
-    done = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(tmp_path / "none"), "--out",
-                           str(tmp_path / "o"), "--to", "perception"], capture_output=True, text=True)
-    assert done.returncode == 2
-    lines = done.stderr.strip().splitlines()
-    assert len(lines) == 1 and "not a folder" in lines[0]
+    """Also with depth helpers started (a folder that exists) and stopped again: no traceback of theirs."""
+    (tmp_path / "empty").mkdir()
+    for name, message in (("none", "not a folder"), ("empty", "recording.yaml")):
+        done = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(tmp_path / name), "--out",
+                               str(tmp_path / "o"), "--processes", "2"], capture_output=True, text=True)
+        assert done.returncode == 2
+        lines = done.stderr.strip().splitlines()
+        assert len(lines) == 1 and message in lines[0], done.stderr
 
 
 def test_cli_run_then_evaluate(recording, tmp_path):
