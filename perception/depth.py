@@ -531,6 +531,19 @@ def frame_joint_depth(depth_m: np.ndarray, uv_px: np.ndarray, confidence: np.nda
     return sample_joint_depth(points, uv_px, ok, stride, intrinsics, noise, config)
 
 
+def needed_rows(uv_px: np.ndarray, confidence: np.ndarray, intrinsics: CameraIntrinsics,
+                config: DepthStageConfig) -> tuple[int, int] | None:
+    """The rows (v0, v1) of a frame's depth that frame_joint_depth reads for keypoints (7, 2), confidence
+    (7,): its region of interest's; (0, 0) without usable keypoints; None (all) without config.roi."""
+    if not config.roi:
+        return None
+    ok = usable_keypoints(uv_px, confidence, intrinsics, config.min_keypoint_confidence)
+    if not ok.any():
+        return (0, 0)
+    _, v0, _, v1 = _roi_box(uv_px[ok], intrinsics, config)
+    return (v0, v1)
+
+
 def person_points(depth_m: np.ndarray, uv_px: np.ndarray, intrinsics: CameraIntrinsics, floor_plane: np.ndarray,
                   noise: DepthNoiseModel, config: DepthStageConfig) -> tuple[np.ndarray, int]:
     """The filtered points (N, 3) (camera frame) of the person's region of interest, the padded box of the
@@ -548,10 +561,12 @@ PIECE_FRAMES = 30
 def _frames_joint_depth(recording: Recording, indices: range, uv_px: np.ndarray, confidence: np.ndarray,
                         floor: np.ndarray, noise: DepthNoiseModel, config: DepthStageConfig,
                         progress=None) -> list[FrameJointDepth]:
-    """frame_joint_depth of the frames `indices` (uv_px, confidence: theirs, in that order)."""
+    """frame_joint_depth of the frames `indices` (uv_px, confidence: theirs, in that order), each frame's
+    depth decoded only over the rows it reads (needed_rows: a third of them on a 10MWT)."""
     K = recording.meta.depth_intrinsics
     out = []
-    with closing(recording.depth_frames(indices)) as depths:
+    rows = [needed_rows(uv_px[j], confidence[j], K, config) for j in range(len(indices))]
+    with closing(recording.depth_frames(indices, rows=rows)) as depths:
         for j, depth in enumerate(depths):
             out.append(frame_joint_depth(depth, uv_px[j], confidence[j], K, floor, noise, config))
             if progress is not None:

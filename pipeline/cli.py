@@ -6,9 +6,7 @@ Heavy libraries are imported inside the subcommands, so `koopgait --help` is ins
 from __future__ import annotations
 
 import argparse
-import atexit
 import logging
-import os
 import sys
 from pathlib import Path
 
@@ -406,19 +404,5 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(lambda: args.func(args), args.debug)
 
 
-def entry() -> None:
-    """The `koopgait` command: main, then the exit handlers (worker processes joined, logging flushed),
-    then an exit that skips the interpreter's teardown of its modules (Open3D's, gtsam's, scipy's,
-    matplotlib's: ~0.4 s of every run). Every file is written and closed by then. In-process callers
-    (tests) use main."""
-    code = main()
-    sys.stdout.flush()
-    sys.stderr.flush()
-    atexit._run_exitfuncs()  # what a normal exit runs first: the pools' joins, multiprocessing's finalizers
-    sys.stdout.flush()
-    sys.stderr.flush()
-    os._exit(code)
-
-
 if __name__ == "__main__":
-    entry()
+    sys.exit(main())

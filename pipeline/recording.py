@@ -372,11 +372,16 @@ PNG_GREY16_PLAIN = b"\x10\x00\x00\x00\x00"
 """IHDR after width and height: 16 bits, greyscale, deflate, adaptive filters, not interlaced."""
 
 
-def _decode_grey16(chunks: list[tuple[bytes, memoryview]]) -> np.ndarray | None:
+def _decode_grey16(chunks: list[tuple[bytes, memoryview]], rows: tuple[int, int] | None = None
+                   ) -> np.ndarray | None:
     """(H, W) uint16 of a well-formed 16-bit greyscale PNG whose rows are all unfiltered or Sub-filtered
     (what OpenCV's imwrite writes), decoded here: ISA-L's inflate, then the Sub filter undone in numpy,
     3x faster than cv2.imdecode and bit for bit the same. None for any other PNG, or a zlib stream that
-    does not inflate to exactly the image: cv2.imdecode reads (or refuses) those."""
+    does not inflate to exactly the image: cv2.imdecode reads (or refuses) those.
+
+    `rows` (v0, v1): only rows v0..v1-1 are decoded, the others are 0. The stream is inflated up to row
+    v1 only and the filter undone on those rows only (a Sub-filtered row needs no other row); the rest of
+    the stream is then not inflated, so a zlib error there goes unseen (the chunks' CRCs are checked)."""
     kinds = [kind for kind, _ in chunks]
     ihdr = bytes(chunks[0][1])
     if not set(kinds) <= PNG_PLAIN_CHUNKS or len(ihdr) != 13 or ihdr[8:] != PNG_GREY16_PLAIN:
@@ -385,24 +390,32 @@ def _decode_grey16(chunks: list[tuple[bytes, memoryview]]) -> np.ndarray | None:
     idat = [i for i, kind in enumerate(kinds) if kind == b"IDAT"]
     if width == 0 or height == 0 or idat[-1] - idat[0] + 1 != len(idat):
         return None
-    size = height * (1 + 2 * width)
+    v0, v1 = (0, height) if rows is None else (min(max(int(rows[0]), 0), height), min(max(int(rows[1]), 0), height))
+    if v1 <= v0:  # no row needed (and a max_length of 0 would inflate everything)
+        return np.zeros((height, width), np.uint16)
+    size = v1 * (1 + 2 * width)
+    whole = v1 == height
     inflater = isal_zlib.decompressobj()
     try:
-        raw = inflater.decompress(b"".join(chunks[i][1] for i in idat), size + 1)
+        raw = inflater.decompress(b"".join(chunks[i][1] for i in idat), size + 1 if whole else size)
     except isal_zlib.error:
         return None
-    if len(raw) != size or not inflater.eof or inflater.unused_data:
+    if len(raw) != size or (whole and (not inflater.eof or inflater.unused_data)):
         return None
-    rows = np.frombuffer(raw, np.uint8).reshape(height, 1 + 2 * width)
-    filters = rows[:, 0]
+    lines = np.frombuffer(raw, np.uint8).reshape(v1, 1 + 2 * width)[v0:]
+    filters = lines[:, 0]
     if np.any(filters > 1):
         return None
-    stored = rows[:, 1:].reshape(height, width, 2)
+    stored = lines[:, 1:].reshape(v1 - v0, width, 2)
     pixels = np.cumsum(stored, axis=1, dtype=np.uint8)  # Sub: each byte plus the same byte of the pixel before
     unfiltered = filters == 0
     if unfiltered.any():
         pixels[unfiltered] = stored[unfiltered]
-    return pixels.view(">u2")[..., 0].astype(np.uint16)
+    if v0 == 0 and whole:
+        return pixels.view(">u2")[..., 0].astype(np.uint16)
+    counts = np.zeros((height, width), np.uint16)
+    counts[v0:v1] = pixels.view(">u2")[..., 0]
+    return counts
 
 
 class _QuietOpenCV:
@@ -436,8 +449,10 @@ class _QuietOpenCV:
 _QUIET_OPENCV = _QuietOpenCV()
 
 
-def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None) -> np.ndarray:
-    """Read a 16-bit depth PNG -> (H, W) uint16 counts; checks the size against `intrinsics` if given."""
+def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None,
+                   rows: tuple[int, int] | None = None) -> np.ndarray:
+    """Read a 16-bit depth PNG -> (H, W) uint16 counts; checks the size against `intrinsics` if given.
+    With `rows` (v0, v1) only those rows are needed: the others may read as 0 (not decoded)."""
     import cv2
 
     path = Path(path)
@@ -450,7 +465,7 @@ def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None)
     chunks, problem = _png_chunks(memoryview(data))
     if problem is not None:
         raise RecordingError(path, f"unreadable or corrupt image ({problem}); expected {expected}")
-    counts = _decode_grey16(chunks)
+    counts = _decode_grey16(chunks, rows)
     if counts is None:
         with _QUIET_OPENCV:  # the line below is koopgait's
             counts = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)

@@ -5,7 +5,7 @@ Arrays inside records are made read-only, so a stage cannot mutate what it was g
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Protocol
@@ -264,25 +264,34 @@ class Recording(_Frozen):
     def n_frames(self) -> int:
         return len(self.depth_t_s)
 
-    def depth_m(self, index: int) -> np.ndarray:
-        """Depth frame `index` in metres (H, W) float32, 0 where invalid."""
+    def depth_m(self, index: int, rows: tuple[int, int] | None = None) -> np.ndarray:
+        """Depth frame `index` in metres (H, W) float32, 0 where invalid. With `rows` (v0, v1) only those
+        rows are needed: the others may read as 0 (a depth PNG is then decoded up to row v1 only)."""
         if self.camera is not None:
             return self.camera.depth_m(index)
         from pipeline.recording import read_depth_png
 
-        counts = read_depth_png(self.depth_files[index], self.meta.depth_intrinsics)
-        return counts.astype(np.float32) * np.float32(self.meta.depth_scale_m)
+        counts = read_depth_png(self.depth_files[index], self.meta.depth_intrinsics, rows)
+        if rows is None:
+            return counts.astype(np.float32) * np.float32(self.meta.depth_scale_m)
+        depth = np.zeros(counts.shape, np.float32)
+        depth[rows[0]:rows[1]] = counts[rows[0]:rows[1]] * np.float32(self.meta.depth_scale_m)
+        return depth
 
-    def depth_frames(self, indices: Iterable[int] | None = None,
-                     lookahead: int = DEPTH_LOOKAHEAD_FRAMES) -> Iterator[np.ndarray]:
+    def depth_frames(self, indices: Iterable[int] | None = None, lookahead: int = DEPTH_LOOKAHEAD_FRAMES,
+                     rows: Sequence[tuple[int, int] | None] | None = None) -> Iterator[np.ndarray]:
         """`depth_m(i)` for each index in order (default: every frame), read up to `lookahead` frames ahead
         in a background thread: PNG decoding releases the GIL, so it runs while the caller works on the
         frames before. The same arrays, and the same error at the same frame, as calling depth_m in a
-        loop; lookahead 0 reads in the caller's thread. Use it in a `with contextlib.closing(...)` (or
-        run it to its end), so that frames read ahead are dropped at once when the caller stops early."""
+        loop; lookahead 0 reads in the caller's thread. `rows`: depth_m's rows for each index. Use it in
+        a `with contextlib.closing(...)` (or run it to its end), so that frames read ahead are dropped
+        at once when the caller stops early."""
         indices = list(range(self.n_frames) if indices is None else indices)
+        rows = [None] * len(indices) if rows is None else list(rows)
+        if len(rows) != len(indices):
+            raise ValueError(f"depth_frames: {len(rows)} row spans for {len(indices)} frames")
         if lookahead <= 0:
-            yield from (self.depth_m(i) for i in indices)
+            yield from (self.depth_m(i, r) for i, r in zip(indices, rows))
             return
         from collections import deque
         from concurrent.futures import ThreadPoolExecutor
@@ -290,8 +299,8 @@ class Recording(_Frozen):
         pending: deque = deque()
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="depth-frames") as reader:
             try:
-                for i in indices:
-                    pending.append(reader.submit(self.depth_m, i))
+                for i, r in zip(indices, rows):
+                    pending.append(reader.submit(self.depth_m, i, r))
                     if len(pending) > lookahead:
                         yield pending.popleft().result()
                 while pending:

@@ -261,6 +261,26 @@ def test_the_stage_on_several_processes_is_the_same_bit_for_bit(recording, joint
             assert np.array_equal(value, getattr(joint_depth, field.name), equal_nan=True), field.name
 
 
+def test_decoding_only_the_rows_of_interest_changes_nothing(recording, joint_depth, monkeypatch):
+    """Each frame's depth is decoded over its region of interest's rows only; decoding every row gives
+    the same result bit for bit, and the rows are the box's."""
+    import perception.depth
+
+    K = recording.meta.depth_intrinsics
+    i = recording.n_frames // 2
+    uv, conf = recording.keypoints.uv_px[i], recording.keypoints.confidence[i]
+    v0, v1 = perception.depth.needed_rows(uv, conf, K, CONFIG)
+    ok = perception.depth.usable_keypoints(uv, conf, K, CONFIG.min_keypoint_confidence)
+    assert 0 <= v0 < uv[ok, 1].min() and uv[ok, 1].max() < v1 <= K.height_px
+    assert perception.depth.needed_rows(uv, np.zeros(7), K, CONFIG) == (0, 0)
+    monkeypatch.setattr(perception.depth, "needed_rows", lambda *args: None)
+    whole = estimate_joint_depth(recording, CONFIG, noise=NOISE)
+    for field in dataclasses.fields(JointDepth):
+        value = getattr(whole, field.name)
+        if isinstance(value, np.ndarray):
+            assert np.array_equal(value, getattr(joint_depth, field.name), equal_nan=True), field.name
+
+
 def test_a_bad_frame_in_a_helpers_share_gives_the_error_of_one_process(recording, tmp_path, monkeypatch):
     """A truncated PNG near the end (a helper process's frames) and one in the first share: the error of the
     first bad frame, as with one process, in one line (the error crosses from the helper intact)."""

@@ -137,6 +137,26 @@ def test_rows_unfiltered_and_sub_filtered_mixed_decode_right(tmp_path):
     np.testing.assert_array_equal(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), counts)
 
 
+@pytest.mark.parametrize("png_filter", [None, cv2.IMWRITE_PNG_FILTER_PAETH])
+def test_a_span_of_rows_decodes_those_rows_as_the_whole_image_does(tmp_path, png_filter):
+    """The depth stage decodes a frame only over the rows of its region of interest: those rows as in the
+    whole image, the others 0 (the fast decoder, and any PNG for no rows) or as decoded (a PNG that goes
+    to OpenCV)."""
+    rng = np.random.default_rng(5)
+    counts = rng.integers(0, 65536, (HEIGHT, WIDTH)).astype(np.uint16)
+    path = tmp_path / "frame.png"
+    assert cv2.imwrite(str(path), counts, [] if png_filter is None else [cv2.IMWRITE_PNG_FILTER, png_filter])
+    for v0, v1 in ((3, 11), (0, HEIGHT), (5, HEIGHT + 40), (-4, 2), (7, 7), (0, 0)):
+        part = rio.read_depth_png(path, rows=(v0, v1))
+        inside = slice(max(v0, 0), min(v1, HEIGHT))
+        assert part.shape == counts.shape and part.dtype == np.uint16
+        np.testing.assert_array_equal(part[inside], counts[inside])
+        outside = np.ones(HEIGHT, bool)
+        outside[inside] = False
+        zeros = png_filter is None or inside.start >= inside.stop
+        np.testing.assert_array_equal(part[outside], 0 if zeros else counts[outside])
+
+
 def test_a_png_whose_stream_does_not_fit_its_header_goes_to_opencv(tmp_path):
     counts = np.full((HEIGHT, WIDTH), 1000, np.uint16)
     data = _png(counts, np.ones(HEIGHT, int))
