@@ -21,8 +21,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-from concurrent.futures import Future
-from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -125,7 +123,7 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
 
 def _report(recording: Recording, t_s, joints, activity, angles, events, outcomes, method: str,
             config: Config, renderer=None):
-    """A function that returns the report's HTML: rendered here when called, or by `renderer`, started now."""
+    """A function that returns the report's HTML (report.render_report: drawn by `renderer` if given)."""
     from pipeline.evaluate import evaluate_estimate
     from pipeline.outcomes import ANGLE_NAMES, truth_outcomes
     from pipeline.report import ReportData, render_report
@@ -136,21 +134,4 @@ def _report(recording: Recording, t_s, joints, activity, angles, events, outcome
     data = ReportData(recording.meta.id, recording.meta.test, method, t_s, joints, activity, angles,
                       ANGLE_NAMES, events, outcomes, recording.meta.camera_pose,
                       None if truth is None else truth.joints, true_outcomes, scores)
-    dpi = config.outputs.report_dpi
-    future = None
-    if renderer is not None:
-        try:
-            future = renderer.submit(render_report, data, dpi)
-        except BrokenProcessPool as exc:  # it died before: rendered here, as when it dies rendering
-            future = Future()
-            future.set_exception(exc)
-
-    def result() -> str:
-        if future is not None:
-            try:
-                return future.result()
-            except BrokenProcessPool:
-                log.warning("the report's renderer process died (killed or out of memory?); rendering here")
-        return render_report(data, dpi)
-
-    return result
+    return render_report(data, config.outputs.report_dpi, renderer)

@@ -12,6 +12,7 @@ import base64
 import html
 import io
 import logging
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
 import numpy as np
@@ -292,7 +293,7 @@ def _pyplot():
 
 
 def _warm_up() -> None:
-    """What render_report imports, imported, and a first figure drawn (its fonts loaded): ~0.7 s, in a
+    """What figure_png imports, imported, and a first figure drawn (its fonts loaded): ~0.7 s, in a
     renderer process while the caller works."""
     import matplotlib.patches  # noqa: F401
     import scipy.ndimage  # noqa: F401  (outcomes.body_forward_xy)
@@ -308,36 +309,68 @@ def _warm_up() -> None:
     png_bytes(fig, 20)
 
 
+RENDERERS = 1
+"""Processes of start_renderer. Two drew the figures (~0.5 s) in half the time, but their start-up slowed
+the stages before as much (`koopgait run` on a 10MWT, three runs each: 9.2 s with one, 9.4 s with two)."""
+
+
 def start_renderer():
-    """A spawned process that renders reports (`renderer.submit(render_report, data, dpi)`), its
-    matplotlib imported at once: started a stage ahead, it takes the import and the figures off this
-    process's path (on a spare core). The caller shuts it down."""
+    """Spawned processes that draw the report's figures (render_report's `renderer`), their matplotlib
+    imported at once: started stages ahead, they take the import and the figures off this process's
+    path (on spare cores). The caller shuts them down."""
     from pipeline.processes import worker_pool
 
-    renderer = worker_pool(1, 1)
-    renderer.submit(_warm_up)
+    renderer = worker_pool(RENDERERS, 1)
+    for _ in range(RENDERERS):
+        renderer.submit(_warm_up)
     return renderer
 
 
-def render_report(data: ReportData, dpi: int = 80) -> str:
-    """The report as one HTML document (text)."""
+FIGURES = {"Centroid depth": "_depth_figure", "Side views": "_skeleton_figure", "Activity": "_activity_figure",
+           "Joint angles": "_angles_figure", "Form error": "_form_error_figure"}
+"""The report's figures by title (the form error only with truth), in their order, and what draws each."""
+
+
+def figure_png(title: str, data: ReportData, dpi: int) -> bytes:
+    """The report's figure `title` (FIGURES) as PNG bytes."""
     plt = _pyplot()
-    figures = [("Centroid depth", _depth_figure), ("Side views", _skeleton_figure),
-               ("Activity", _activity_figure), ("Joint angles", _angles_figure)]
-    if data.truth is not None:
-        figures.append(("Form error", _form_error_figure))
-    sections = [f"<h1>koopgait report: {html.escape(data.recording_id)}</h1>",
-                f"<p>Test {html.escape(data.test)}, method {html.escape(data.method)}, "
-                f"{len(data.t_s)} keyframes over {data.t_s[-1] - data.t_s[0]:.1f} s.</p>",
-                "<h2>Outcomes</h2>", _outcomes_table(data)]
-    if data.scores is not None:
-        sections += ["<h2>Against truth</h2>", _scores_table(data.scores)]
     with plt.rc_context({"font.size": 9}):
-        for title, draw in figures:
-            uri = data_uri(png_bytes(draw(data, plt), dpi))
-            sections += [f"<h2>{title}</h2>", f'<img alt="{html.escape(title)}" src="{uri}">']
-    log.info("report: %d figures", len(figures))
-    return html_page(f"koopgait {data.recording_id}", sections)
+        return png_bytes(globals()[FIGURES[title]](data, plt), dpi)
+
+
+def render_report(data: ReportData, dpi: int = 80, renderer=None):
+    """A function that returns the report as one HTML document (text). Its figures are drawn when it is
+    called, or by `renderer` (start_renderer) from now on, while the caller goes on; if the renderer has
+    died they are drawn here, with a warning."""
+    titles = [title for title in FIGURES if title != "Form error" or data.truth is not None]
+    futures = None
+    if renderer is not None:
+        try:
+            futures = [renderer.submit(figure_png, title, data, dpi) for title in titles]
+        except BrokenProcessPool:
+            log.warning("the report's renderer process died (killed or out of memory?); drawing here")
+
+    def html_text() -> str:
+        pngs = None
+        if futures is not None:
+            try:
+                pngs = [future.result() for future in futures]
+            except BrokenProcessPool:
+                log.warning("the report's renderer process died (killed or out of memory?); drawing here")
+        if pngs is None:
+            pngs = [figure_png(title, data, dpi) for title in titles]
+        sections = [f"<h1>koopgait report: {html.escape(data.recording_id)}</h1>",
+                    f"<p>Test {html.escape(data.test)}, method {html.escape(data.method)}, "
+                    f"{len(data.t_s)} keyframes over {data.t_s[-1] - data.t_s[0]:.1f} s.</p>",
+                    "<h2>Outcomes</h2>", _outcomes_table(data)]
+        if data.scores is not None:
+            sections += ["<h2>Against truth</h2>", _scores_table(data.scores)]
+        for title, png in zip(titles, pngs):
+            sections += [f"<h2>{title}</h2>", f'<img alt="{html.escape(title)}" src="{data_uri(png)}">']
+        log.info("report: %d figures", len(titles))
+        return html_page(f"koopgait {data.recording_id}", sections)
+
+    return html_text
 
 
 def html_page(title: str, sections) -> str:

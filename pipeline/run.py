@@ -72,7 +72,8 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
                     helpers.shutdown(wait=False)  # their exit (~0.2 s) off this process's path
                     helpers = None
             else:
-                if renderer is None and processes > 1 and span[-1] == "outputs" and config.outputs.report:
+                if renderer is None and processes > 1 and span[-1] == "outputs" \
+                        and config.outputs.report:
                     from pipeline.report import start_renderer
 
                     renderer = start_renderer()  # stages ahead of the report: its imports on a spare core
