@@ -19,6 +19,7 @@ side: d is the camera's distance from the plane.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections import deque
@@ -102,6 +103,20 @@ class Plane(NamedTuple):
 # --- point clouds and planes ----------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=None)
+def _open3d():
+    """The open3d module, imported on first use; in a worker process (pipeline.processes) its thread pool
+    (TBB, which takes every core by default) capped to the worker's share of the cores."""
+    import open3d as o3d
+
+    from pipeline.processes import worker_threads
+
+    threads = worker_threads()
+    if threads is not None:
+        o3d.utility.set_max_threads(threads)
+    return o3d
+
+
 def point_cloud(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tuple[int, int, int, int] | None = None,
                 stride: int = 1):
     """Open3D tensor point cloud (camera frame) of the valid pixels of depth (H, W) metres inside `box`,
@@ -110,7 +125,7 @@ def point_cloud(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tuple[in
     `box` = (u0, v0, u1, v1), end exclusive (default: the whole frame); every `stride`-th pixel along
     rows and columns. depth_max is set from the data (Open3D's default of 3 m drops everything beyond).
     """
-    import open3d as o3d
+    o3d = _open3d()
 
     u0, v0, u1, v1 = box if box is not None else (0, 0, depth_m.shape[1], depth_m.shape[0])
     crop = np.ascontiguousarray(depth_m[v0:v1, u0:u1], dtype=np.float32)
@@ -345,8 +360,7 @@ def filtered_points(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tupl
     stride = max(1, math.ceil(math.sqrt(n_valid / config.max_points))) if config.max_points > 0 else 1
     pcd = point_cloud(depth_m, intrinsics, box, stride)
     if np.all(np.isfinite(floor_plane)):
-        import open3d as o3d
-
+        o3d = _open3d()
         points = positions(pcd).astype(float)
         along_normal = points @ floor_plane[:3]
         across_sigma = noise.sigma_m(points[:, 2]) * np.abs(along_normal) / points[:, 2]
@@ -576,7 +590,7 @@ def _frames_joint_depth(recording: Recording, indices: range, uv_px: np.ndarray,
 
 def _warm_up() -> None:
     """Open3D imported in a helper process (~1 s) while the caller does other work."""
-    import open3d  # noqa: F401
+    _open3d()
 
 
 @dataclass(frozen=True)

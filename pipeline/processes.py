@@ -26,10 +26,21 @@ def worker_pool(workers: int, threads: int) -> concurrent.futures.ProcessPoolExe
                                                   initializer=_init_worker, initargs=(threads, os.getpid()))
 
 
+WORKER_THREADS = "KOOPGAIT_WORKER_THREADS"
+"""Environment variable: a worker's share of the cores (worker_threads)."""
+
+
+def worker_threads() -> int | None:
+    """The threads a worker process's numeric libraries may use; None outside a worker."""
+    value = os.environ.get(WORKER_THREADS)
+    return int(value) if value else None
+
+
 def _init_worker(threads: int, parent_pid: int) -> None:
     """Worker start: numeric libraries to `threads` threads, and exit when the process that started it is gone."""
     for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(name, str(threads))
+    os.environ[WORKER_THREADS] = str(threads)
 
     def watch() -> None:  # an orphaned worker (its parent was killed) stops: a batch redoes its recording on resume
         while os.getppid() == parent_pid:

@@ -416,3 +416,24 @@ def test_a_cluster_of_a_few_pixels_gives_no_depth_but_a_few_points_at_a_stride_d
     assert loose.valid[3] and loose.surface_depth_m[3] < 11.0
     near = sample_joint_depth(_pixels_at(K, (424, 260), 4, 2.0, step=4), uv, ok, 4, K, NOISE, CONFIG)
     assert near.valid[3] and near.n_points[3] < CONFIG.min_cluster_px
+
+
+def test_open3d_keeps_to_a_worker_processs_share_of_the_cores(monkeypatch):
+    """Open3D's thread pool takes every core by default: in a worker (batch, depth helper) it takes the
+    worker's share, which pipeline.processes sets."""
+    import open3d as o3d
+
+    import perception.depth
+    from pipeline.processes import WORKER_THREADS
+
+    before = o3d.utility.get_max_threads()
+    monkeypatch.setenv(WORKER_THREADS, "1")
+    perception.depth._open3d.cache_clear()
+    try:
+        assert perception.depth._open3d() is o3d and o3d.utility.get_max_threads() == 1
+    finally:
+        o3d.utility.set_max_threads(before)
+        perception.depth._open3d.cache_clear()
+    monkeypatch.delenv(WORKER_THREADS)
+    perception.depth._open3d()
+    assert o3d.utility.get_max_threads() == before
