@@ -562,10 +562,14 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         problem.set_imus(imus)
         activity = np.full(K, -1)
         still = standing_still(inputs, imus, config) if problem.koopman else None
+
+        def classify(root: np.ndarray, R: np.ndarray, L: np.ndarray) -> np.ndarray:
+            with blas_threads(threads_before):  # the ST-GCN's products: faster on the threads from before
+                return _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K),
+                                   still)
+
         if problem.koopman:
-            with blas_threads(threads_before):
-                activity = _activities(inputs, forward_kinematics(root0, R0, L0), inputs.t_s, classifier,
-                                       np.arange(K), still)
+            activity = classify(root0, R0, L0)
             problem.set_activities(activity)
         values = _initial_values(root0, R0, L0, range(K))
         timings["build"] = time.perf_counter() - t
@@ -574,10 +578,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             nonlocal activity
             if not problem.koopman or classifier is None:
                 return False
-            root, R, L = state
-            with blas_threads(threads_before):
-                codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K),
-                                    still)
+            codes = classify(*state)
             if np.array_equal(codes, activity):
                 return False
             activity = codes

@@ -326,8 +326,8 @@ def start_renderer():
     return renderer
 
 
-FIGURES = {"Centroid depth": "_depth_figure", "Side views": "_skeleton_figure", "Activity": "_activity_figure",
-           "Joint angles": "_angles_figure", "Form error": "_form_error_figure"}
+FIGURES = {"Centroid depth": _depth_figure, "Side views": _skeleton_figure, "Activity": _activity_figure,
+           "Joint angles": _angles_figure, "Form error": _form_error_figure}
 """The report's figures by title (the form error only with truth), in their order, and what draws each."""
 
 
@@ -335,7 +335,7 @@ def figure_png(title: str, data: ReportData, dpi: int) -> bytes:
     """The report's figure `title` (FIGURES) as PNG bytes."""
     plt = _pyplot()
     with plt.rc_context({"font.size": 9}):
-        return png_bytes(globals()[FIGURES[title]](data, plt), dpi)
+        return png_bytes(FIGURES[title](data, plt), dpi)
 
 
 def render_report(data: ReportData, dpi: int = 80, renderer=None):
@@ -343,22 +343,24 @@ def render_report(data: ReportData, dpi: int = 80, renderer=None):
     called, or by `renderer` (start_renderer) from now on, while the caller goes on; if the renderer has
     died they are drawn here, with a warning."""
     titles = [title for title in FIGURES if title != "Form error" or data.truth is not None]
+
+    def drawn_here() -> list[bytes]:
+        if renderer is not None:
+            log.warning("the report's renderer process died (killed or out of memory?); drawing here")
+        return [figure_png(title, data, dpi) for title in titles]
+
     futures = None
     if renderer is not None:
         try:
             futures = [renderer.submit(figure_png, title, data, dpi) for title in titles]
         except BrokenProcessPool:
-            log.warning("the report's renderer process died (killed or out of memory?); drawing here")
+            pass  # drawn here when asked for
 
     def html_text() -> str:
-        pngs = None
-        if futures is not None:
-            try:
-                pngs = [future.result() for future in futures]
-            except BrokenProcessPool:
-                log.warning("the report's renderer process died (killed or out of memory?); drawing here")
-        if pngs is None:
-            pngs = [figure_png(title, data, dpi) for title in titles]
+        try:
+            pngs = drawn_here() if futures is None else [future.result() for future in futures]
+        except BrokenProcessPool:
+            pngs = drawn_here()
         sections = [f"<h1>koopgait report: {html.escape(data.recording_id)}</h1>",
                     f"<p>Test {html.escape(data.test)}, method {html.escape(data.method)}, "
                     f"{len(data.t_s)} keyframes over {data.t_s[-1] - data.t_s[0]:.1f} s.</p>",

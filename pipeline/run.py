@@ -8,7 +8,6 @@ result: a run refused for a bad recording or artifact leaves OUT as it was, or a
 
 from __future__ import annotations
 
-import functools
 import logging
 import time
 from dataclasses import dataclass
@@ -66,19 +65,20 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
         if span[0] != STAGES[0]:  # the artifact the first stage reads: present, readable, of this recording
             _check_same_recording(output.path, STAGES[STAGES.index(span[0]) - 1], recording)
         for stage in span:
+            if stage != "perception" and renderer is None and processes > 1 and span[-1] == "outputs" \
+                    and config.outputs.report:
+                from pipeline.report import start_renderer
+
+                renderer = start_renderer()  # stages ahead of the report: its imports on a spare core
             if stage == "perception":
                 _run_perception(recording, output, config, progress, processes, helpers)
                 if helpers is not None:
                     helpers.shutdown(wait=False)  # their exit (~0.2 s) off this process's path
                     helpers = None
+            elif stage == "outputs":
+                _run_outputs(recording, output, config, progress, renderer)
             else:
-                if renderer is None and processes > 1 and span[-1] == "outputs" \
-                        and config.outputs.report:
-                    from pipeline.report import start_renderer
-
-                    renderer = start_renderer()  # stages ahead of the report: its imports on a spare core
-                {"init": _run_init, "graph": _run_graph, "outputs": functools.partial(_run_outputs, renderer=renderer)
-                 }[stage](recording, output, config, progress)
+                {"init": _run_init, "graph": _run_graph}[stage](recording, output, config, progress)
             timings[stage] = time.perf_counter() - start
             log.info("stage %s: %.2f s", stage, timings[stage])
             start = time.perf_counter()
