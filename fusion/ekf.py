@@ -26,14 +26,12 @@ import logging
 import time
 import warnings
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Callable
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter
-from scipy.stats import chi2
-
 from fusion.inputs import FusionInputs
-from fusion.kinematics import camera_measurement
+from fusion.kinematics import camera_measurement, chi2_ppf
 from pipeline.config import EkfConfig
 from pipeline.errors import InputError
 from pipeline.records import CameraIntrinsics, CameraPose, _Frozen
@@ -111,44 +109,50 @@ def _back_project(uv: np.ndarray, z: np.ndarray, sigma: np.ndarray, intrinsics: 
     return p_w, G @ (sigma[:, :, None] ** 2 * np.swapaxes(G, -1, -2))
 
 
-class _JointFilter(ExtendedKalmanFilter):
-    """filterpy's EKF with a plain transition f; only `build_filter` makes one, fully configured."""
+@lru_cache(maxsize=1)
+def _joint_filter_class() -> type:
+    """filterpy's EKF with a plain transition f; only `build_filter` makes one, fully configured. Defined
+    on first use: filterpy imports scipy.stats (~0.35 s), which the vectorised backend does not need."""
+    from filterpy.kalman import ExtendedKalmanFilter
 
-    def predict_x(self, u=0):
-        self.x = self._f(self.x, self._dt)
+    class JointFilter(ExtendedKalmanFilter):
+        def predict_x(self, u=0):
+            self.x = self._f(self.x, self._dt)
 
-    def step(self, dt_s: float) -> None:
-        """Predict over dt: x <- f(x), P <- F P F^T + Q."""
-        self._dt = dt_s
-        self.F, self.Q = self._F(dt_s), self._Q(dt_s)
-        self.predict()
+        def step(self, dt_s: float) -> None:
+            """Predict over dt: x <- f(x), P <- F P F^T + Q."""
+            self._dt = dt_s
+            self.F, self.Q = self._F(dt_s), self._Q(dt_s)
+            self.predict()
 
-    def gated_update(self, z: np.ndarray, sigma: np.ndarray) -> int:
-        """Update with (u, v, z), else (u, v), each only inside its gate; returns FULL, PIXELS or NONE."""
-        rows_options = ((FULL, [0, 1, 2]), (PIXELS, [0, 1])) if np.isfinite(z[2]) else ((PIXELS, [0, 1]),)
-        for code, rows in rows_options:
-            x, P = self.x.copy(), self.P.copy()
-            self.update(z[rows].reshape(-1, 1), self._H_rows, self._h_rows, R=np.diag(sigma[rows] ** 2),
-                        args=(rows,), hx_args=(rows,))
-            if self.mahalanobis**2 <= self._gate[code]:
-                return code
-            self.x, self.P = x, P
-        return NONE
+        def gated_update(self, z: np.ndarray, sigma: np.ndarray) -> int:
+            """Update with (u, v, z), else (u, v), each only inside its gate; returns FULL, PIXELS or NONE."""
+            rows_options = ((FULL, [0, 1, 2]), (PIXELS, [0, 1])) if np.isfinite(z[2]) else ((PIXELS, [0, 1]),)
+            for code, rows in rows_options:
+                x, P = self.x.copy(), self.P.copy()
+                self.update(z[rows].reshape(-1, 1), self._H_rows, self._h_rows, R=np.diag(sigma[rows] ** 2),
+                            args=(rows,), hx_args=(rows,))
+                if self.mahalanobis**2 <= self._gate[code]:
+                    return code
+                self.x, self.P = x, P
+            return NONE
 
-    def _h_rows(self, x, rows):
-        return self._h(x)[rows].reshape(-1, 1)
+        def _h_rows(self, x, rows):
+            return self._h(x)[rows].reshape(-1, 1)
 
-    def _H_rows(self, x, rows):
-        return self._H(x)[rows]
+        def _H_rows(self, x, rows):
+            return self._H(x)[rows]
+
+    return JointFilter
 
 
 def build_filter(f: Callable, F: Callable, Q: Callable, h: Callable, H: Callable, x0: np.ndarray,
-                 P0: np.ndarray, gate_chi2: dict[int, float]) -> _JointFilter:
+                 P0: np.ndarray, gate_chi2: dict[int, float]):
     """A filterpy ExtendedKalmanFilter for one joint, complete: f(x, dt), F(dt), Q(dt), h(x), H(x).
 
     x0 (6,), P0 (6, 6); gate_chi2 maps FULL and PIXELS to the squared-Mahalanobis gates.
     """
-    ekf = _JointFilter(dim_x=6, dim_z=3)
+    ekf = _joint_filter_class()(dim_x=6, dim_z=3)
     ekf._f, ekf._F, ekf._Q, ekf._h, ekf._H = f, F, Q, h, H
     ekf._gate = dict(gate_chi2)
     ekf._dt = 0.0
@@ -239,7 +243,7 @@ def _measurements(inputs: FusionInputs, config: EkfConfig) -> tuple[np.ndarray, 
 
 
 def _gates(config: EkfConfig) -> dict[int, float]:
-    return {FULL: float(chi2.ppf(config.gate_probability, 3)), PIXELS: float(chi2.ppf(config.gate_probability, 2))}
+    return {FULL: chi2_ppf(config.gate_probability, 3), PIXELS: chi2_ppf(config.gate_probability, 2)}
 
 
 def _empty_tracks(K: int) -> _Tracks:
@@ -267,7 +271,7 @@ def _forward_filterpy(inputs: FusionInputs, config: EkfConfig) -> _Tracks:
 
     gates = _gates(config)
     tracks = _empty_tracks(K)
-    filters: list[_JointFilter | None] = [None] * N_JOINTS
+    filters: list = [None] * N_JOINTS
     rejects = np.zeros(N_JOINTS, int)
     for k in range(K):
         dt = inputs.t_s[k] - inputs.t_s[k - 1] if k else 0.0

@@ -1,7 +1,8 @@
 """The factors of the graph (DESIGN.md "Factor graph"; paper sections II-C and IV-D), and IMU calibration.
 
 Variables, keyed with gtsam.symbol: per keyframe k the root n0_k (Point3, `root_key`) and six link
-rotations R_k^i (Rot3, `rot_key`); one shared lengths vector L (6,) (`LENGTHS_KEY`).
+rotations R_k^i (Rot3, `rot_key`); one shared lengths vector L (6,) (`LENGTHS_KEY`); with the Koopman
+factor, one shared progression scale s (1-vector, `PROGRESSION_KEY`, see `progression_steps`).
 
 Each custom factor is a small error function, measurement first, bound with functools.partial; it
 fills its Jacobians only when gtsam asks, each of the shape (rows, dim of its key), because a
@@ -39,6 +40,8 @@ from pipeline.skeleton import CHAIN_MASK, CHAINS, LINK_NAMES, N_JOINTS, N_LINKS
 log = logging.getLogger(__name__)
 
 LENGTHS_KEY = gtsam.symbol("l", 0)
+PROGRESSION_KEY = gtsam.symbol("s", 0)
+"""The Koopman factors' shared progression scale s (1-vector): see progression_steps."""
 GRAVITY_M_S2 = 9.81
 """What an accelerometer at rest reads (upwards)."""
 FEET = (3, 6)
@@ -205,28 +208,53 @@ _AHEAD = np.array([0.0, 0.0, 1.0])
 """Stand-in camera point for joints behind the camera (their rows are zeroed)."""
 
 
+PROGRESSION_MATRIX = np.kron(np.full((N_JOINTS, N_JOINTS), 1.0 / N_JOINTS), np.diag([1.0, 1.0, 0.0]))
+"""(21, 21): vec of the horizontal centroid step of a joint displacement, repeated for every joint."""
+
+
+def progression_steps(x0: np.ndarray, xhat: np.ndarray) -> np.ndarray:
+    """D (P, 7, 3): the horizontal step of the predicted centroid, xhat (P, 7, 3) against x0, for every joint.
+
+    The Koopman map sees one pose, not how fast its owner walks: trained on many participants, it predicts
+    their mean progression for that pose (the suite's 10MWTs: 0.75-1.11 of the true step). The factor
+    predicts xhat + (s - 1) D, with s (PROGRESSION_KEY) estimated with the skeleton: the near keyframes,
+    which the camera measures well, tell the graph the participant's pace, which then carries the far ones.
+    """
+    return ((xhat - x0).reshape(len(x0), -1) @ PROGRESSION_MATRIX.T).reshape(x0.shape)
+
+
 def koopman_residuals(prior: MotionPrior, activity: np.ndarray, weight: float, huber_k: float, x0: np.ndarray,
-                      x1: np.ndarray, J0x: np.ndarray | None, J1x: np.ndarray | None
-                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """r_k = xhat_{k+1}(x_k) - x_{k+1} (P, 21), whitened and robustified per joint, for P pairs of keyframes;
-    d r / d tangent_k and d r / d tangent_{k+1} (P, 21, 27) each (the length columns of both add up).
+                      x1: np.ndarray, J0x: np.ndarray | None, J1x: np.ndarray | None, scale: float | None = None
+                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """r_k = xhat_{k+1}(x_k) + (s - 1) D_k - x_{k+1} (P, 21), whitened and robustified per joint, for P pairs
+    of keyframes; d r / d tangent_k and d r / d tangent_{k+1} (P, 21, 27) each (the length columns of both
+    add up), and d r / d s (P, 21, 1) (None without a progression scale: s = 1, the paper's factor).
 
     Paper eq. (jacobian-wrt-general): d r / d S_k = (d xhat / d x_k)(d x_k / d S_k), the prior's
     Jacobian carrying N, K_a and N^-1, and d r / d S_{k+1} = -d x_{k+1} / d S_{k+1}, where d x / d S
-    are eqs. (derivatives-joint-R) and (jac-links). The activity of each pair is held fixed.
+    are eqs. (derivatives-joint-R) and (jac-links). D_k is linear in xhat - x_k (progression_steps), so
+    with s the prediction's Jacobian becomes J + (s - 1) Pi (J - I). The activity of each pair is held fixed.
     """
     jacobian = J0x is not None
     P = len(x0)
     xhat, Jp = checked_predictions(prior, x0, activity, jacobian)
+    if scale is not None:
+        D = progression_steps(x0, xhat)
+        xhat = xhat + (scale - 1.0) * D
+        if jacobian:
+            Jp = Jp + (scale - 1.0) * (PROGRESSION_MATRIX @ (Jp - np.eye(3 * N_JOINTS)))
     e, J_rob = huber_residual((xhat - x1) * weight, huber_k, lazy=True)  # (P, 7, 3), (P, 7, 3, 3) or None
     r = e.reshape(P, 3 * N_JOINTS)
     if not jacobian:
-        return r, None, None
+        return r, None, None, None
     J0 = weight * (Jp @ J0x).reshape(P, N_JOINTS, 3, TANGENT_DIM)
     J1 = -weight * J1x.reshape(P, N_JOINTS, 3, TANGENT_DIM)
+    Js = None if scale is None else weight * D[..., None]  # (P, 7, 3, 1)
     if J_rob is not None:
         J0, J1 = J_rob @ J0, J_rob @ J1
-    return r, J0.reshape(P, 3 * N_JOINTS, TANGENT_DIM), J1.reshape(P, 3 * N_JOINTS, TANGENT_DIM)
+        Js = None if Js is None else J_rob @ Js
+    return (r, J0.reshape(P, 3 * N_JOINTS, TANGENT_DIM), J1.reshape(P, 3 * N_JOINTS, TANGENT_DIM),
+            None if Js is None else Js.reshape(P, 3 * N_JOINTS, 1))
 
 
 def contact_residuals(joint: np.ndarray, weight: np.ndarray, huber_k: float, x0: np.ndarray, x1: np.ndarray,
@@ -264,6 +292,7 @@ class BatchEvaluation:
         self.contact_huber_k = 0.0
         self.active = False
         self.root: np.ndarray | None = None
+        self.scale: float | None = None
         self.out: dict[str, tuple] = {}
 
     def set_koopman(self, prior: MotionPrior, activity: np.ndarray, weight: float, huber_k: float) -> None:
@@ -278,8 +307,10 @@ class BatchEvaluation:
         self.contact_huber_k = huber_k
         return row
 
-    def evaluate(self, root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, jacobian: bool) -> None:
-        """Compute every registered residual at the state (K, 3), (K, 6, 3, 3), (6,) and activate the cache."""
+    def evaluate(self, root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, jacobian: bool,
+                 scale: float | None = None) -> None:
+        """Compute every registered residual at the state (K, 3), (K, 6, 3, 3), (6,) and progression scale
+        (None: the Koopman factors have none) and activate the cache."""
         x, Jx = keyframe_state(root_m, R_world_link, lengths_m, jacobian)
         out = {}
         if self.measurement is not None:
@@ -287,12 +318,13 @@ class BatchEvaluation:
         if self.koopman is not None and len(x) > 1:
             prior, weight, huber_k = self.koopman
             out["koopman"] = koopman_residuals(prior, self.activity[:-1], weight, huber_k, x[:-1], x[1:],
-                                               None if Jx is None else Jx[:-1], None if Jx is None else Jx[1:])
+                                               None if Jx is None else Jx[:-1], None if Jx is None else Jx[1:],
+                                               scale)
         if len(self.contacts):
             k, joint = self.contacts[:, 0], self.contacts[:, 1]
             out["contact"] = contact_residuals(joint, self.contact_weight, self.contact_huber_k, x[k], x[k + 1],
                                                None if Jx is None else Jx[k], None if Jx is None else Jx[k + 1])
-        self.out, self.jacobian, self.active = out, jacobian, True
+        self.out, self.jacobian, self.active, self.scale = out, jacobian, True, scale
         self.root = [tuple(r) for r in np.asarray(root_m).tolist()]
 
     def error(self) -> float:
@@ -303,10 +335,14 @@ class BatchEvaluation:
         self.active = False
         self.out = {}
 
-    def lookup(self, kind: str, index: int, roots: tuple[tuple[int, np.ndarray], ...], jacobian: bool):
+    def lookup(self, kind: str, index: int, roots: tuple[tuple[int, np.ndarray], ...], jacobian: bool,
+               scale: float | None = None):
         """The cached (residual, Jacobians...) of factor `index` of `kind`, or None unless active and the
-        factor's keyframes (k, root at k) all match the cached state."""
+        factor's keyframes (k, root at k), and the progression scale of a factor that has one, all match
+        the cached state."""
         if not self.active or (jacobian and not self.jacobian) or kind not in self.out:
+            return None
+        if scale is not None and scale != self.scale:
             return None
         if any(self.root[k] != tuple(root) for k, root in roots):
             return None
@@ -434,33 +470,42 @@ def _koopman_error(measurement: KoopmanMeasurement, slot: _Slot | None, k: int, 
                    values: gtsam.Values, H: list | None) -> np.ndarray:
     keys = this.keys()
     jacobian = H is not None
+    scale = float(values.atVector(keys[15])[0]) if len(keys) > 15 else None
     hit = None
     if slot is not None and slot.batch.activity is not None and slot.batch.activity[k] == measurement.activity:
         roots = ((k, values.atPoint3(keys[0])), (k + 1, values.atPoint3(keys[7])))
-        hit = slot.batch.lookup("koopman", slot.index, roots, jacobian)
+        hit = slot.batch.lookup("koopman", slot.index, roots, jacobian, scale)
     if hit is None:
         root0, R0 = read_keyframe(values, keys[0:7])
         root1, R1 = read_keyframe(values, keys[7:14])
         x, Jx = keyframe_state(np.array([root0, root1]), np.array([R0, R1]), values.atVector(keys[14]), jacobian)
-        r, J0, J1 = koopman_residuals(measurement.prior, np.array([measurement.activity]), measurement.weight,
-                                      measurement.huber_k, x[:1], x[1:], None if Jx is None else Jx[:1],
-                                      None if Jx is None else Jx[1:])
-        hit = (r[0], None if J0 is None else J0[0], None if J1 is None else J1[0])
-    r, J0, J1 = hit
+        r, J0, J1, Js = koopman_residuals(measurement.prior, np.array([measurement.activity]), measurement.weight,
+                                          measurement.huber_k, x[:1], x[1:], None if Jx is None else Jx[:1],
+                                          None if Jx is None else Jx[1:], scale)
+        hit = tuple(None if a is None else a[0] for a in (r, J0, J1, Js))
+    r, J0, J1, Js = hit
     if jacobian:
-        _fill(H, _split_state(J0) + _split_state(J1) + [J0[:, LENGTH_COLS] + J1[:, LENGTH_COLS]], len(r))
+        blocks = _split_state(J0) + _split_state(J1) + [J0[:, LENGTH_COLS] + J1[:, LENGTH_COLS]]
+        _fill(H, blocks + ([] if scale is None else [Js]), len(r))
     return r
 
 
 def koopman_factor(k: int, prior: MotionPrior, activity: int, config: GraphConfig,
                    batch: BatchEvaluation | None = None) -> gtsam.CustomFactor:
-    """The Koopman factor between keyframes k and k + 1 for a fixed activity a_k (21 rows, 15 keys)."""
+    """The Koopman factor between keyframes k and k + 1 for a fixed activity a_k (21 rows; 15 keys, and
+    PROGRESSION_KEY with config.koopman_progression_sigma > 0)."""
     weight = float(np.sqrt(config.koopman_weight) / config.koopman_sigma_m)
     measurement = KoopmanMeasurement(prior, int(activity), weight, robust_k(config))
     slot = None if batch is None else _Slot(batch, k)
+    keys = keyframe_keys(k) + keyframe_keys(k + 1) + [LENGTHS_KEY]
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * N_JOINTS),
-                              keyframe_keys(k) + keyframe_keys(k + 1) + [LENGTHS_KEY],
+                              keys + ([PROGRESSION_KEY] if config.koopman_progression_sigma > 0 else []),
                               partial(_koopman_error, measurement, slot, k))
+
+
+def progression_prior(sigma: float) -> gtsam.PriorFactorVector:
+    """The progression scale's prior: s = 1 (the Koopman map's own pace) give or take sigma."""
+    return gtsam.PriorFactorVector(PROGRESSION_KEY, np.ones(1), gtsam.noiseModel.Isotropic.Sigma(1, float(sigma)))
 
 
 # --- IMU ----------------------------------------------------------------------------------------------

@@ -80,6 +80,8 @@ class GraphResult(_Frozen):
     """Wall time of the parts: calibrate, build, linearize, solve, error, classify, total."""
     depth_rejected: np.ndarray | None = None
     """(K, 7) bool: depth samples the batch solver's gate dropped (None: no gate ran)."""
+    progression_scale: float | None = None
+    """The Koopman factors' estimated progression scale s (fusion.factors.progression_steps); None: none."""
 
 
 # --- BLAS threads -------------------------------------------------------------------------------------
@@ -150,12 +152,24 @@ def single_threaded_blas():
 # --- building ----------------------------------------------------------------------------------------
 
 
-def _initial_values(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, ks) -> gtsam.Values:
+def _initial_values(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, ks,
+                    progression: bool) -> gtsam.Values:
     values = gtsam.Values()
     for k in ks:
         fa.insert_keyframe(values, k, root_m[k], R_world_link[k])
     values.insert(fa.LENGTHS_KEY, np.asarray(lengths_m, dtype=float))
+    if progression:
+        values.insert(fa.PROGRESSION_KEY, np.ones(1))
     return values
+
+
+def progression_used(config: GraphConfig, prior: MotionPrior | None) -> bool:
+    """Whether the graph estimates a progression scale for its Koopman factors."""
+    return config.use_koopman and prior is not None and config.koopman_progression_sigma > 0
+
+
+def read_progression(values: gtsam.Values) -> float:
+    return float(values.atVector(fa.PROGRESSION_KEY)[0])
 
 
 def calibrate_imus(inputs: FusionInputs, initial, config: GraphConfig) -> tuple[fa.ImuCalibration, ...]:
@@ -370,6 +384,10 @@ class _Problem:
         self.koopman_graph = gtsam.NonlinearFactorGraph()
         self.trunk_graph = gtsam.NonlinearFactorGraph()
         self.koopman = config.use_koopman and prior is not None
+        self.progression = progression_used(config, prior)
+        if self.progression:
+            self.static.add(fa.progression_prior(config.koopman_progression_sigma))
+            self.native_static.add(fa.progression_prior(config.koopman_progression_sigma))
         self.ordering = gtsam.Ordering()
         dims = {}
         for k in range(K):
@@ -378,6 +396,9 @@ class _Problem:
                 dims[key] = 3
         self.ordering.push_back(fa.LENGTHS_KEY)
         dims[fa.LENGTHS_KEY] = N_LINKS
+        if self.progression:
+            self.ordering.push_back(fa.PROGRESSION_KEY)
+            dims[fa.PROGRESSION_KEY] = 1
         self.damping = _Damping(dims)
         self.graph = self._assemble()
 
@@ -418,7 +439,8 @@ class _Problem:
     def evaluate(self, values: gtsam.Values, jacobian: bool, state=None):
         """graph.linearize (jacobian) or graph.error at values (whose arrays `state` mirrors, when given),
         the custom factors batched: their error is summed from the batch, the built-in factors' by gtsam."""
-        self.batch.evaluate(*(read_estimate(values, range(self.K)) if state is None else state), jacobian)
+        self.batch.evaluate(*(read_estimate(values, range(self.K)) if state is None else state), jacobian,
+                            read_progression(values) if self.progression else None)
         try:
             if jacobian:
                 return self.graph.linearize(values)
@@ -443,15 +465,17 @@ def _retract(values: gtsam.Values, state: tuple, delta: gtsam.VectorValues, K: i
     """values.retract(delta), and the same step on the arrays (root, R, L) that mirror values.
 
     The VectorValues stacks its keys in key order: L ('l'), the roots ('n'), the rotations ('r', keyframe
-    by keyframe), which the arrays follow; a check on two roots falls back to reading the values.
+    by keyframe), which the arrays follow, and the progression scale ('s') when there is one; a check on
+    two roots falls back to reading the values.
     """
     new = values.retract(delta)
     v = delta.vector()
     root, R, L = state
-    if v.size == N_LINKS + 3 * K + 3 * N_LINKS * K:
+    n_state = N_LINKS + 3 * K + 3 * N_LINKS * K
+    if v.size == n_state + int(new.exists(fa.PROGRESSION_KEY)):
         L = L + v[:N_LINKS]
         root = root + v[N_LINKS:N_LINKS + 3 * K].reshape(K, 3)
-        R = R @ so3_exp(v[N_LINKS + 3 * K:].reshape(K, N_LINKS, 3))
+        R = R @ so3_exp(v[N_LINKS + 3 * K:n_state].reshape(K, N_LINKS, 3))
         ends = (0, K - 1)
         if all(np.array_equal(root[k], new.atPoint3(fa.root_key(k))) for k in ends):
             return new, (root, R, L)
@@ -571,7 +595,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         if problem.koopman:
             activity = classify(root0, R0, L0)
             problem.set_activities(activity)
-        values = _initial_values(root0, R0, L0, range(K))
+        values = _initial_values(root0, R0, L0, range(K), problem.progression)
         timings["build"] = time.perf_counter() - t
 
         def relabel(state: tuple) -> bool:
@@ -617,14 +641,15 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             iterations += more
         root, R, L = read_estimate(values, range(K))
         sigma = _joint_sigmas(problem.graph, values, K) if compute_sigma else None
+        scale = read_progression(values) if problem.progression else None
     timings["total"] = time.perf_counter() - start
-    log.info("batch graph: %d keyframes, %d iterations, error %.6g -> %.6g in %.2f s",
-             K, iterations, initial_error, error, timings["total"])
+    log.info("batch graph: %d keyframes, %d iterations, error %.6g -> %.6g in %.2f s%s", K, iterations,
+             initial_error, error, timings["total"], "" if scale is None else f", progression scale {scale:.3f}")
     return GraphResult(
         t_s=inputs.t_s.copy(), root_m=root, R_world_link=R, lengths_m=L, joints_m=forward_kinematics(root, R, L),
         joint_sigma_m=sigma, activity=np.asarray(activity, dtype=int), imu=imus, iterations=iterations,
         initial_error=float(initial_error), final_error=float(error), converged=converged, mode="batch",
-        timings_s=timings, depth_rejected=rejected,
+        timings_s=timings, depth_rejected=rejected, progression_scale=scale,
     )
 
 
@@ -665,6 +690,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
         smoother = gtsam.IncrementalFixedLagSmoother(float(window - 1), params)
         camera = fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m)
         koopman = config.use_koopman and prior is not None
+        progression = progression_used(config, prior)
         still = standing_still(inputs, imus, config) if koopman else None
         # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
         # towards the camera is barely observed, and an undamped step along it runs away).
@@ -687,6 +713,9 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
             else:
                 fa.insert_keyframe(new_values, k, root0[k], R0[k])
                 new_values.insert(fa.LENGTHS_KEY, L0.astype(float))
+                if progression:
+                    new_values.insert(fa.PROGRESSION_KEY, np.ones(1))
+                    factors.append(fa.progression_prior(config.koopman_progression_sigma))
             timings["build"] += time.perf_counter() - t
             if koopman and k > 0:
                 t = time.perf_counter()
@@ -701,6 +730,8 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
                 timings["classify"] += time.perf_counter() - t
             stamps = {key: float(k) for key in fa.keyframe_keys(k)}
             stamps[fa.LENGTHS_KEY] = float(k)
+            if progression:
+                stamps[fa.PROGRESSION_KEY] = float(k)
             t = time.perf_counter()
             smoother.update(_graph(factors), new_values, stamps)
             estimate = smoother.calculateEstimate()
@@ -713,13 +744,15 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
         root_out[last], R_out[last], L = read_estimate(estimate, last)
         graph = smoother.getFactors()
         final_error = float(graph.error(estimate))
+        scale = read_progression(estimate) if progression else None
     timings["total"] = time.perf_counter() - start
-    log.info("fixed-lag graph: %d keyframes, window %d, in %.2f s", K, window, timings["total"])
+    log.info("fixed-lag graph: %d keyframes, window %d, in %.2f s%s", K, window, timings["total"],
+             "" if scale is None else f", progression scale {scale:.3f}")
     return GraphResult(
         t_s=inputs.t_s.copy(), root_m=root_out, R_world_link=R_out, lengths_m=L,
         joints_m=forward_kinematics(root_out, R_out, L), joint_sigma_m=None, activity=activity, imu=imus,
         iterations=K, initial_error=float("nan"), final_error=final_error, converged=True,
-        mode="fixed_lag", timings_s=timings,
+        mode="fixed_lag", timings_s=timings, progression_scale=scale,
     )
 
 

@@ -12,7 +12,7 @@ from functools import lru_cache
 
 import numpy as np
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
+from scipy.special import gammainc, gammaincinv
 
 from pipeline.records import CameraIntrinsics, CameraPose
 from pipeline.skeleton import CHAIN_MASK, N_JOINTS, N_LINKS
@@ -99,7 +99,18 @@ def block_threshold(k: float, dim: int) -> float:
     Without it most Gaussian pixel pairs and joint residuals would fall in the linear tail."""
     if k <= 0 or dim == 1:
         return float(k)
-    return float(np.sqrt(chi2.ppf(chi2.cdf(k * k, 1), dim)))
+    return float(np.sqrt(chi2_ppf(chi2_cdf(k * k, 1), dim)))
+
+
+def chi2_cdf(x: float, dof: int) -> float:
+    """The chi-square distribution function (scipy.stats.chi2.cdf, without scipy.stats: its import costs
+    ~0.35 s of every run)."""
+    return float(gammainc(dof / 2.0, x / 2.0))
+
+
+def chi2_ppf(q: float, dof: int) -> float:
+    """The chi-square quantile function (scipy.stats.chi2.ppf, without scipy.stats)."""
+    return float(2.0 * gammaincinv(dof / 2.0, q))
 
 
 def huber_residual(e: np.ndarray, k: float, lazy: bool = False) -> tuple[np.ndarray, np.ndarray | None]:

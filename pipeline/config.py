@@ -484,6 +484,8 @@ class GraphConfig:
         "contact_sigma_m", "contact_roll_sigma_m", "koopman_sigma_m", "length_prior_sigma_m",
         "first_root_sigma_m", "first_rotation_sigma_rad")
     """Sigmas the factors divide by: a config file must give them > 0."""
+    NON_NEGATIVE: typing.ClassVar[tuple[str, ...]] = ("koopman_progression_sigma",)
+    """0 switches these off; a config file must not give them < 0."""
 
     mode: typing.Literal["batch", "fixed_lag"] = "batch"
     """Batch over the whole recording (offline), or a fixed-lag window (online)."""
@@ -532,6 +534,10 @@ class GraphConfig:
     """... about twice the ankle's largest step between keyframes while it rolls (~2.4 cm at 30 Hz)."""
     koopman_sigma_m: float = 0.03
     """Sigma of the Koopman prediction residual, per joint coordinate."""
+    koopman_progression_sigma: float = 0.3
+    """Prior sigma of the progression scale s (fusion.factors.progression_steps), around 1: the Koopman
+    factors' predicted horizontal step is scaled by s, estimated with the skeleton; 0: no scale (s = 1,
+    the paper's factor)."""
     trunk_tilt_rate_rad_s: float = 0.3
     """With the Koopman factor, whose activities it uses: while walking or standing the trunk links
     (sternum to hips) tilt by about this angular speed (one sigma of their rotation between keyframes,
@@ -754,6 +760,8 @@ def _build(cls, data: dict, where: str, source: str):
         kwargs[name] = _coerce(value, hints[name], f"{where}.{name}" if where else name, source)
         if name in getattr(cls, "POSITIVE", ()) and not kwargs[name] > 0:
             raise ConfigError(source, f"{where}.{name}: must be greater than 0, found {quote(value)}")
+        if name in getattr(cls, "NON_NEGATIVE", ()) and not kwargs[name] >= 0:
+            raise ConfigError(source, f"{where}.{name}: must be 0 or more, found {quote(value)}")
     return cls(**kwargs)
 
 

@@ -777,9 +777,12 @@ def clinical_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarra
 
 def truth_outcomes(recording, config: OutputsConfig = OutputsConfig()) -> dict | None:
     """clinical_outcomes of a recording's truth (joints, activity and contacts); None without truth."""
-    truth = recording.truth
-    if truth is None:
+    if recording.truth is None:
         return None
+    return outcomes_of_truth(recording.truth, recording.meta.test, recording.meta.course, config)
+
+
+def outcomes_of_truth(truth, test: str, course, config: OutputsConfig = OutputsConfig()) -> dict:
+    """clinical_outcomes of a recording's truth (records.Truth: joints, activity and contacts)."""
     j = truth.joints
-    return clinical_outcomes(j.t_s, j.joints_world_m, j.activity, recording.meta.test, recording.meta.course,
-                             truth.contacts, config)
+    return clinical_outcomes(j.t_s, j.joints_world_m, j.activity, test, course, truth.contacts, config)

@@ -64,7 +64,8 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     """Compute every output of one processed recording and write them into out_dir; returns their paths.
     The report is rendered by `renderer` (report.start_renderer) while the rest is computed, if given."""
     from pipeline import exports
-    from pipeline.outcomes import ANGLE_NAMES, clinical_outcomes, gait_events, joint_angles
+    from pipeline.outcomes import ANGLE_NAMES
+    from pipeline.report import computed_in
 
     out = Path(out_dir)
     cfg = config.outputs
@@ -87,14 +88,14 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
         sigma_source = "EKF initial guess (init stage); the graph's own marginals are not computed"
 
     meta = recording.meta
-    angles = joint_angles(t_s, joints, cfg.angle_lowpass_hz, cfg)
-    events, event_source = gait_events(t_s, joints, contact, cfg)
-    outcomes = clinical_outcomes(t_s, joints, activity, meta.test, meta.course, contact, cfg)
+    truth = recording.truth if cfg.report else None
+    angles, (events, event_source), outcomes, true_outcomes = computed_in(
+        renderer, _outcome_products, t_s, joints, activity, contact, meta.test, meta.course, truth, cfg)
     outcomes = {"recording_id": meta.id, "participant": meta.participant, "method": method,
                 "koopgait_version": __version__, "config_hash": config_hash(cfg), **outcomes}
     if sigma is not None:
         outcomes["joint_sigma"] = sigma_source
-    report = _report(recording, t_s, joints, activity, angles, events, outcomes, method, config,
+    report = _report(recording, t_s, joints, activity, angles, events, outcomes, true_outcomes, method, config,
                      renderer) if cfg.report else None
     files: dict[str, bytes] = {
         "joints.csv": exports.motion_csv_bytes(t_s, joints, activity, sigma),
@@ -121,15 +122,25 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     return tuple(paths)
 
 
-def _report(recording: Recording, t_s, joints, activity, angles, events, outcomes, method: str,
-            config: Config, renderer=None):
+def _outcome_products(t_s, joints, activity, contact, test: str, course, truth, cfg):
+    """Joint angles, (gait events, their source), clinical outcomes of the estimate, and those of `truth`
+    (a recording's truth, or None): what the outputs compute from the skeleton (scipy.signal's filters and
+    peaks)."""
+    from pipeline.outcomes import clinical_outcomes, gait_events, joint_angles, outcomes_of_truth
+
+    return (joint_angles(t_s, joints, cfg.angle_lowpass_hz, cfg), gait_events(t_s, joints, contact, cfg),
+            clinical_outcomes(t_s, joints, activity, test, course, contact, cfg),
+            None if truth is None else outcomes_of_truth(truth, test, course, cfg))
+
+
+def _report(recording: Recording, t_s, joints, activity, angles, events, outcomes, true_outcomes,
+            method: str, config: Config, renderer=None):
     """A function that returns the report's HTML (report.render_report: drawn by `renderer` if given)."""
     from pipeline.evaluate import evaluate_estimate
-    from pipeline.outcomes import ANGLE_NAMES, truth_outcomes
+    from pipeline.outcomes import ANGLE_NAMES
     from pipeline.report import ReportData, render_report
 
     truth = recording.truth
-    true_outcomes = truth_outcomes(recording, config.outputs)
     scores = None if truth is None else evaluate_estimate(t_s, joints, truth.joints, recording.meta.camera_pose)
     data = ReportData(recording.meta.id, recording.meta.test, method, t_s, joints, activity, angles,
                       ANGLE_NAMES, events, outcomes, recording.meta.camera_pose,

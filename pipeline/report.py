@@ -293,10 +293,11 @@ def _pyplot():
 
 
 def _warm_up() -> None:
-    """What figure_png imports, imported, and a first figure drawn (its fonts loaded): ~0.7 s, in a
-    renderer process while the caller works."""
+    """What figure_png and the outputs' outcome computations import, imported, and a first figure drawn
+    (its fonts loaded): ~1 s, in a renderer process while the caller works."""
     import matplotlib.patches  # noqa: F401
     import scipy.ndimage  # noqa: F401  (outcomes.body_forward_xy)
+    import scipy.signal  # noqa: F401  (outcomes: the angles' low-pass, the gait events' peaks)
 
     import pipeline.evaluate  # noqa: F401
     import pipeline.outcomes  # noqa: F401
@@ -315,9 +316,10 @@ the stages before as much (`koopgait run` on a 10MWT, three runs each: 9.2 s wit
 
 
 def start_renderer():
-    """Spawned processes that draw the report's figures (render_report's `renderer`), their matplotlib
-    imported at once: started stages ahead, they take the import and the figures off this process's
-    path (on spare cores). The caller shuts them down."""
+    """Spawned processes that draw the report's figures (render_report's `renderer`) and compute the
+    outcomes (computed_in), their matplotlib and scipy.signal imported at once: started stages ahead,
+    they take the imports and the figures off this process's path (on spare cores). The caller shuts
+    them down."""
     from pipeline.processes import worker_pool
 
     renderer = worker_pool(RENDERERS, 1)
@@ -336,6 +338,17 @@ def figure_png(title: str, data: ReportData, dpi: int) -> bytes:
     plt = _pyplot()
     with plt.rc_context({"font.size": 9}):
         return png_bytes(FIGURES[title](data, plt), dpi)
+
+
+def computed_in(renderer, function, *args):
+    """function(*args), computed by `renderer` (start_renderer), whose imports are warm, if given and alive;
+    else here."""
+    if renderer is not None:
+        try:
+            return renderer.submit(function, *args).result()
+        except BrokenProcessPool:
+            log.warning("the report's renderer process died (killed or out of memory?); computing here")
+    return function(*args)
 
 
 def render_report(data: ReportData, dpi: int = 80, renderer=None):

@@ -193,7 +193,8 @@ def _run_graph(recording, output: _Output, config: Config, progress: bool) -> No
         arrays = {"t_s": result.t_s, "joints_m": result.joints_m, "root_m": result.root_m,
                   "R_world_link": result.R_world_link, "lengths_m": result.lengths_m, "activity": result.activity}
         header |= {"iterations": result.iterations, "final_error": result.final_error,
-                   "converged": result.converged, "timings_s": result.timings_s}
+                   "converged": result.converged, "timings_s": result.timings_s,
+                   "progression_scale": result.progression_scale}
     save_stage(output.open(), "graph", arrays, config_hash(config.fusion), recording.meta.id, header)
 
 

@@ -25,11 +25,12 @@ def walk(sim):
     return sim.window(inputs, truth, 200, 203)
 
 
-def truth_values(truth, ks=(0, 1, 2)) -> gtsam.Values:
+def truth_values(truth, ks=(0, 1, 2), progression: float = 1.0) -> gtsam.Values:
     values = gtsam.Values()
     for k in ks:
         fa.insert_keyframe(values, k, truth.joints_m[k, 0], truth.R_world_link[k])
     values.insert(fa.LENGTHS_KEY, np.array(truth.lengths_m, dtype=float))
+    values.insert(fa.PROGRESSION_KEY, np.array([progression]))
     return values
 
 
@@ -124,6 +125,31 @@ def test_koopman_factor_with_a_centred_linear_prior(walk, jac):
     factor = fa.koopman_factor(0, prior, 0, CONFIG)
     check_three_ways(jac, factor, truth_values(truth, ks=(0, 1)), rng)
     assert fa.koopman_factor(0, prior, 1, CONFIG).error(truth_values(truth, ks=(0, 1))) > 0  # activity matters
+
+
+def test_koopman_factor_progression_scale(walk, jac):
+    """A prior exact on the true pair once its predicted horizontal centroid step is scaled by s = 1.25:
+    zero there, not at s = 1; the scale's Jacobian column matches the numerical one; without a
+    progression sigma the factor has no scale key and is the paper's (s = 1)."""
+    _, truth = walk
+    rng = np.random.default_rng(6)
+    A = np.eye(21) + 0.1 * rng.normal(size=(21, 21))
+    x0, x1 = truth.joints_m[0], truth.joints_m[1]
+    foot = x0[CENTRE_JOINT]
+    pi = fa.PROGRESSION_MATRIX
+    step = np.linalg.solve(np.eye(21) + 0.25 * pi, (x1 - x0).reshape(-1))  # xhat - x0 for s = 1
+    assert np.linalg.norm(pi @ (x1 - x0).reshape(-1)) > 0.02  # the pair does progress
+    np.testing.assert_allclose(fa.progression_steps(x0[None], x1[None]).reshape(-1), pi @ (x1 - x0).reshape(-1))
+    b = (x0 - foot).reshape(-1) + step - A @ (x0 - foot).reshape(-1)
+    prior = CentredLinearPrior(A=A[None], b=b[None])
+    factor = fa.koopman_factor(0, prior, 0, CONFIG)
+    assert fa.PROGRESSION_KEY in factor.keys()
+    check_three_ways(jac, factor, truth_values(truth, ks=(0, 1), progression=1.25), rng)
+    assert factor.error(truth_values(truth, ks=(0, 1))) > 0.01
+    plain = fa.koopman_factor(0, prior, 0, replace(CONFIG, koopman_progression_sigma=0.0))
+    assert fa.PROGRESSION_KEY not in plain.keys()
+    assert plain.error(truth_values(truth, ks=(0, 1), progression=1.25)) == pytest.approx(
+        factor.error(truth_values(truth, ks=(0, 1))), rel=1e-12)
 
 
 def test_koopman_factor_constant_position(walk, jac):
@@ -326,12 +352,18 @@ def test_batch_evaluation_hands_gtsam_the_same_rows(sim):
         (fa.koopman_factor(3, prior, 0, CONFIG, batch), fa.koopman_factor(3, prior, 0, CONFIG)),
         (fa.contact_factor(1, 1, 0.7, CONFIG, batch), fa.contact_factor(1, 1, 0.7, CONFIG)),
     ]
-    values = jac_values = truth_values(truth, ks=range(6))
+    values = jac_values = truth_values(truth, ks=range(6), progression=1.2)
     moved = gtsam.Values(values)
     moved.update(fa.root_key(2), values.atPoint3(fa.root_key(2)) + 0.01)
+    rescaled = gtsam.Values(values)
+    rescaled.update(fa.PROGRESSION_KEY, np.array([1.1]))
     from fusion.graph import read_estimate
 
-    batch.evaluate(*read_estimate(values, range(6)), jacobian=True)
+    batch.evaluate(*read_estimate(values, range(6)), jacobian=True, scale=1.2)
+    assert batch.lookup("koopman", 3, ((3, values.atPoint3(fa.root_key(3))),), True, 1.2) is not None
+    assert batch.lookup("koopman", 3, ((3, values.atPoint3(fa.root_key(3))),), True, 1.1) is None
+    assert batch.lookup("camera", 2, ((2, values.atPoint3(fa.root_key(2))),), True) is not None  # has no scale
+    np.testing.assert_allclose(pairs[1][0].error(rescaled), pairs[1][1].error(rescaled), rtol=1e-12)
     for cached, direct in pairs:
         A1, b1 = cached.linearize(jac_values).jacobian()
         A2, b2 = direct.linearize(jac_values).jacobian()

@@ -8,6 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from fusion import factors as fa
 from fusion import graph as gr
 from fusion.ekf import run_ekf
 from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
@@ -223,7 +224,10 @@ def test_batched_error_equals_the_graph_error(walk):
     problem = gr._Problem(inputs, (ekf.root_m, ekf.R_world_link, ekf.lengths_m), CONFIG, prior)
     problem.set_imus(gr.calibrate_imus(inputs, ekf, CONFIG))
     problem.set_activities(np.zeros(inputs.n_keyframes, int))
-    values = gr._initial_values(ekf.root_m, ekf.R_world_link, ekf.lengths_m, range(inputs.n_keyframes))
+    values = gr._initial_values(ekf.root_m, ekf.R_world_link, ekf.lengths_m, range(inputs.n_keyframes),
+                                problem.progression)
+    assert problem.progression
+    values.update(fa.PROGRESSION_KEY, np.array([1.2]))  # the factors' scale, and its prior, off their start
     assert problem.evaluate(values, False) == pytest.approx(problem.graph.error(values), rel=1e-12)
 
 
@@ -267,3 +271,34 @@ def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(far_walk, wa
 
     rolled, held = far_bias_m(CONFIG), far_bias_m(replace(CONFIG, contact_roll_s=0.0))
     assert held < -0.1 and abs(rolled) < 0.85 * abs(held)  # -0.26 against -0.33 m with this test prior
+
+
+class _Slowed:
+    """A prior whose predicted horizontal centroid step is `factor` of `prior`'s (a model of slower walkers)."""
+
+    def __init__(self, prior, factor: float):
+        self.prior, self.factor = prior, factor
+
+    def predict(self, x, activity):
+        xhat = self.prior.predict(x, activity)
+        return xhat + (self.factor - 1.0) * fa.progression_steps(x[None], xhat[None])[0]
+
+    def jacobian(self, x, activity):
+        J = self.prior.jacobian(x, activity)
+        return J + (self.factor - 1.0) * fa.PROGRESSION_MATRIX @ (J - np.eye(21))
+
+
+@pytest.mark.parametrize("mode", ["batch", "fixed_lag"])
+def test_the_progression_scale_absorbs_a_prior_s_pace(far_walk, walk, mode):
+    """A Koopman map sees a pose, not its owner's pace. Given the same prior slowed to 0.75 of its steps,
+    the graph's progression scale grows by about 1 / 0.75 and the skeleton stays where it was; with the
+    scale held at 1 the slowed prior holds the walk back."""
+    inputs, truth, ekf, far = far_walk
+    config = replace(CONFIG, mode=mode)
+    held = replace(config, koopman_progression_sigma=0.0)
+    plain, slowed = (gr.solve(inputs, ekf, config, prior=p) for p in (walk[3], _Slowed(walk[3], 0.75)))
+    held_plain, held_slowed = (gr.solve(inputs, ekf, held, prior=p) for p in (walk[3], _Slowed(walk[3], 0.75)))
+    assert held_plain.progression_scale is None
+    assert slowed.progression_scale / plain.progression_scale == pytest.approx(1 / 0.75, rel=0.05)  # 1.30
+    moved = lambda a, b: float(np.median(np.linalg.norm(a.joints_m - b.joints_m, axis=-1)[far]))  # noqa: E731
+    assert moved(plain, slowed) < 0.3 * moved(held_plain, held_slowed)  # 1.1 and 2.1 cm against 9 cm

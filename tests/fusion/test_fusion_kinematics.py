@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from fusion.kinematics import (
-    LENGTH_COLS, ROOT_COLS, TANGENT_DIM, block_threshold, camera_measurement, huber_residual, keyframe_joints,
-    rotation_cols, so3_exp, so3_log, state_jacobian,
+    LENGTH_COLS, ROOT_COLS, TANGENT_DIM, block_threshold, camera_measurement, chi2_cdf, chi2_ppf, huber_residual,
+    keyframe_joints, rotation_cols, so3_exp, so3_log, state_jacobian,
 )
 from pipeline.records import CameraIntrinsics, CameraPose
 from pipeline.skeleton import fk_jacobians, forward_kinematics
@@ -81,6 +81,16 @@ def test_so3_exp_log_round_trip():
     w = np.random.default_rng(1).normal(size=(5, 2, 3))
     w = w / np.linalg.norm(w, axis=-1, keepdims=True) * 0.9
     np.testing.assert_allclose(so3_log(so3_exp(w)), w, atol=1e-12)
+
+
+def test_chi_square_functions_equal_scipy_stats():
+    from scipy.stats import chi2
+
+    for dof in (1, 2, 3, 6):
+        for x in (0.01, 1.809, 7.8, 40.0):
+            assert chi2_cdf(x, dof) == pytest.approx(chi2.cdf(x, dof), rel=1e-12, abs=1e-300)
+        for q in (0.001, 0.5, 0.999):
+            assert chi2_ppf(q, dof) == pytest.approx(chi2.ppf(q, dof), rel=1e-10)
 
 
 def test_block_thresholds_keep_the_scalar_tail_probability():

@@ -205,22 +205,28 @@ def test_vision_estimate_with_missing_joints(recording, tmp_path):
 
 
 def test_a_renderer_process_writes_the_same_report(outputs, recording, tmp_path, caplog):
-    """`koopgait run` on several cores renders the report in a process started stages ahead (its imports
-    off this process's path): the same bytes. If that process has died, the report is rendered here."""
+    """`koopgait run` on several cores renders the report and computes the outcomes in a process started
+    stages ahead (its imports off this process's path): the same bytes in every output. If that process
+    has died, they are computed and rendered here."""
     import os
 
     from pipeline.report import start_renderer
 
     out, _ = outputs
     _stages(recording, tmp_path)
+
+    def same_files() -> bool:
+        return all((tmp_path / name).read_bytes() == (out / name).read_bytes() for name in OUTPUT_FILES)
+
     renderer = start_renderer()
     try:
         write_outputs(recording, tmp_path, load_config(), renderer)
-        assert (tmp_path / "report.html").read_bytes() == (out / "report.html").read_bytes()
-        (tmp_path / "report.html").unlink()
-        renderer.submit(os._exit, 9)  # killed (for memory, say) before the report
+        assert same_files()
+        for name in OUTPUT_FILES:
+            (tmp_path / name).unlink()
+        renderer.submit(os._exit, 9)  # killed (for memory, say) before the outputs
         write_outputs(recording, tmp_path, load_config(), renderer)
     finally:
         renderer.shutdown()
-    assert (tmp_path / "report.html").read_bytes() == (out / "report.html").read_bytes()
-    assert "renderer process died" in caplog.text
+    assert same_files()
+    assert "renderer process died (killed or out of memory?); computing here" in caplog.text

@@ -83,6 +83,8 @@ def test_every_method_runs_from_the_saved_perception(perceived, recording, tmp_p
     if method in ("baseline", "koopman"):
         lengths = np.linalg.norm(np.diff(graph.arrays["joints_m"][:, [1, 2]], axis=1), axis=-1)
         assert np.ptp(lengths) < 1e-6  # the graph's skeleton keeps its link lengths
+        scale = graph.header["progression_scale"]
+        assert (scale is None) == (method == "baseline") and (scale is None or 0.5 < scale < 2.0)
 
 
 def test_stages_of_another_recording_are_refused(perceived, tmp_path):
