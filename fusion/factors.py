@@ -216,7 +216,7 @@ def progression_steps(x0: np.ndarray, xhat: np.ndarray) -> np.ndarray:
     """D (P, 7, 3): the horizontal step of the predicted centroid, xhat (P, 7, 3) against x0, for every joint.
 
     The Koopman map sees one pose, not how fast its owner walks: trained on many participants, it predicts
-    their mean progression for that pose (the suite's 10MWTs: 0.75-1.11 of the true step). The factor
+    their mean progression for that pose (on the suite's 10MWTs the true step is 0.72-1.24 of it). The factor
     predicts xhat + (s - 1) D, with s (PROGRESSION_KEY) estimated with the skeleton: the near keyframes,
     which the camera measures well, tell the graph the participant's pace, which then carries the far ones.
     """

@@ -2,14 +2,16 @@
 
 Batch (offline default): Levenberg-Marquardt driven from Python on gtsam's linearisation: linearise,
 add damping lambda I on every variable, solve (multifrontal Cholesky in keyframe order, the lengths
-last), retract, accept the step if the error fell, with Nielsen's damping update; stop when an
+and the progression scale last), retract, accept the step if the error fell, with Nielsen's damping update; stop when an
 accepted step lowers the error by less than relative_tolerance. gtsam's own optimizers call the
 Python factors through a copy of the whole Values, which is far slower (DESIGN.md "Factor graph").
 Before each linearisation or error evaluation the custom factors' residuals and Jacobians of all
 keyframes are computed in one vectorised batch (factors.BatchEvaluation), which the factors' error
 functions hand to gtsam. With a classifier, the Koopman factors' activities are classified once per
 outer iteration on the current estimate and held fixed while linearising (paper IV-B); the same labels
-switch the trunk factors on where the body walks or stands (factors.trunk_factors). After solving,
+switch the trunk factors on where the body walks or stands (factors.trunk_factors). The Koopman
+factors share one progression scale (factors.progression_steps), a variable like the lengths: the
+keyframes the camera measures well set the participant's pace, which carries the far ones. After solving,
 depth samples further than depth_gate_sigma of their sigma from the solution are dropped and the graph
 solved again (at most twice): past ~12 m the few depth samples left are often another surface, and
 with nothing else placing the person in depth they would pull the whole body towards the camera.
