@@ -65,7 +65,7 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     The report is rendered by `renderer` (report.start_renderer) while the rest is computed, if given."""
     from pipeline import exports
     from pipeline.outcomes import ANGLE_NAMES
-    from pipeline.report import computed_in
+    from pipeline.report import in_renderer
 
     out = Path(out_dir)
     cfg = config.outputs
@@ -89,8 +89,8 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
 
     meta = recording.meta
     truth = recording.truth if cfg.report else None
-    angles, (events, event_source), outcomes, true_outcomes = computed_in(
-        renderer, _outcome_products, t_s, joints, activity, contact, meta.test, meta.course, truth, cfg)
+    angles, (events, event_source), outcomes, true_outcomes = in_renderer(
+        renderer, _outcome_products, t_s, joints, activity, contact, meta.test, meta.course, truth, cfg)()
     outcomes = {"recording_id": meta.id, "participant": meta.participant, "method": method,
                 "koopgait_version": __version__, "config_hash": config_hash(cfg), **outcomes}
     if sigma is not None:

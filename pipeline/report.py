@@ -12,6 +12,7 @@ import base64
 import html
 import io
 import logging
+import weakref
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass
 
@@ -317,7 +318,7 @@ the stages before as much (`koopgait run` on a 10MWT, three runs each: 9.2 s wit
 
 def start_renderer():
     """Spawned processes that draw the report's figures (render_report's `renderer`) and compute the
-    outcomes (computed_in), their matplotlib and scipy.signal imported at once: started stages ahead,
+    outcomes (in_renderer), their matplotlib and scipy.signal imported at once: started stages ahead,
     they take the imports and the figures off this process's path (on spare cores). The caller shuts
     them down."""
     from pipeline.processes import worker_pool
@@ -340,40 +341,43 @@ def figure_png(title: str, data: ReportData, dpi: int) -> bytes:
         return png_bytes(FIGURES[title](data, plt), dpi)
 
 
-def computed_in(renderer, function, *args):
-    """function(*args), computed by `renderer` (start_renderer), whose imports are warm, if given and alive;
-    else here."""
+_DEAD_RENDERERS: "weakref.WeakSet" = weakref.WeakSet()
+"""Renderers found dead: each is warned of once."""
+
+
+def in_renderer(renderer, function, *args):
+    """A function that returns function(*args): computed by `renderer` (start_renderer, whose imports are
+    warm) from now on, while the caller goes on, if given; else when called, here, and here too (with a
+    warning) if the renderer has died."""
+    future = None
     if renderer is not None:
         try:
-            return renderer.submit(function, *args).result()
+            future = renderer.submit(function, *args)
         except BrokenProcessPool:
+            pass  # computed here when asked for
+
+    def result():
+        if future is not None:
+            try:
+                return future.result()
+            except BrokenProcessPool:
+                pass
+        if renderer is not None and renderer not in _DEAD_RENDERERS:
+            _DEAD_RENDERERS.add(renderer)
             log.warning("the report's renderer process died (killed or out of memory?); computing here")
-    return function(*args)
+        return function(*args)
+
+    return result
 
 
 def render_report(data: ReportData, dpi: int = 80, renderer=None):
     """A function that returns the report as one HTML document (text). Its figures are drawn when it is
-    called, or by `renderer` (start_renderer) from now on, while the caller goes on; if the renderer has
-    died they are drawn here, with a warning."""
+    called, or by `renderer` (start_renderer) from now on, while the caller goes on (in_renderer)."""
     titles = [title for title in FIGURES if title != "Form error" or data.truth is not None]
-
-    def drawn_here() -> list[bytes]:
-        if renderer is not None:
-            log.warning("the report's renderer process died (killed or out of memory?); drawing here")
-        return [figure_png(title, data, dpi) for title in titles]
-
-    futures = None
-    if renderer is not None:
-        try:
-            futures = [renderer.submit(figure_png, title, data, dpi) for title in titles]
-        except BrokenProcessPool:
-            pass  # drawn here when asked for
+    figures = [in_renderer(renderer, figure_png, title, data, dpi) for title in titles]
 
     def html_text() -> str:
-        try:
-            pngs = drawn_here() if futures is None else [future.result() for future in futures]
-        except BrokenProcessPool:
-            pngs = drawn_here()
+        pngs = [figure() for figure in figures]
         sections = [f"<h1>koopgait report: {html.escape(data.recording_id)}</h1>",
                     f"<p>Test {html.escape(data.test)}, method {html.escape(data.method)}, "
                     f"{len(data.t_s)} keyframes over {data.t_s[-1] - data.t_s[0]:.1f} s.</p>",
