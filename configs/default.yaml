@@ -94,6 +94,7 @@ perception:
     - 0.075
     - 0.04
     offset_sigma_m: 0.015
+    mixed_pair_overlap: 1.0
     leg_overlap_m: 0.1
     leg_separation_m: 0.17
     leg_separation_sigma_m: 0.04
@@ -240,6 +241,7 @@ fusion:
     robust_loss: huber
     huber_k: 1.345
     min_depth_m: 0.1
+    mixed_pairs: hips_mean
     depth_gate_sigma: 4.0
     gyro_noise_density_rad_s_rt_hz: 0.001
     imu_sigma_rad: 0.001

@@ -35,7 +35,7 @@ from fusion.kinematics import (
 from fusion.prior import MotionPrior, checked_predictions
 from pipeline.config import GraphConfig
 from pipeline.records import ACTIVITIES, CameraIntrinsics, CameraPose, ImuStream, _Frozen
-from pipeline.skeleton import CHAIN_MASK, CHAINS, LINK_NAMES, N_JOINTS, N_LINKS
+from pipeline.skeleton import CHAIN_MASK, CHAINS, LEG_PAIRS, LINK_NAMES, N_JOINTS, N_LINKS
 
 log = logging.getLogger(__name__)
 
@@ -139,11 +139,17 @@ class CameraMeasurement(NamedTuple):
     depth_offset_m: np.ndarray
     """(7,) joint centre behind the seen surface: the model is z_joint - offset."""
     huber_k: float
+    pair_mixed: np.ndarray
+    """(B, 3) bool per LEG_PAIRS: the pair's depths measure its mean depth only (FusionInputs.depth_pair_mixed)."""
 
     def at(self, k: int) -> "CameraMeasurement":
         """Keyframe k alone (a batch of one)."""
         return CameraMeasurement(self.uv_px[k:k + 1], self.depth_m[k:k + 1], self.w_uv[k:k + 1],
-                                 self.w_depth[k:k + 1], self.depth_offset_m, self.huber_k)
+                                 self.w_depth[k:k + 1], self.depth_offset_m, self.huber_k, self.pair_mixed[k:k + 1])
+
+
+HIP_PAIR = 0
+"""The hips' index in LEG_PAIRS."""
 
 
 def camera_measurements(inputs: FusionInputs, config: GraphConfig, ks: slice | None = None) -> CameraMeasurement:
@@ -156,8 +162,16 @@ def camera_measurements(inputs: FusionInputs, config: GraphConfig, ks: slice | N
     w_uv = np.where(seen, np.sqrt(config.image_weight) / np.where(seen, inputs.pixel_sigma_px[ks], 1.0), 0.0)
     w_z = np.where(has_z, np.sqrt(config.depth_weight) / np.where(has_z, inputs.depth_sigma_m[ks], 1.0), 0.0)
     offset = np.zeros(N_JOINTS) if inputs.depth_surface_offset_m is None else inputs.depth_surface_offset_m
+    right, left = (list(side) for side in zip(*LEG_PAIRS))
+    mixed = has_z[:, right] & has_z[:, left] & (config.mixed_pairs != "keep")
+    mixed &= False if inputs.depth_pair_mixed is None else inputs.depth_pair_mixed[ks]
+    if config.mixed_pairs == "hips_mean":  # a mixed knee or foot pair gives no depth
+        legs = mixed & (np.arange(len(LEG_PAIRS)) != HIP_PAIR)
+        w_z[:, right] = np.where(legs, 0.0, w_z[:, right])
+        w_z[:, left] = np.where(legs, 0.0, w_z[:, left])
+        mixed = mixed & ~legs
     return CameraMeasurement(np.where(seen[..., None], uv, 0.0), np.where(has_z, z, 0.0), w_uv, w_z,
-                             np.asarray(offset, dtype=float), robust_k(config))
+                             np.asarray(offset, dtype=float), robust_k(config), mixed)
 
 
 def camera_measurement_at(inputs: FusionInputs, k: int, config: GraphConfig) -> CameraMeasurement:
@@ -171,8 +185,10 @@ def camera_residuals(m: CameraMeasurement, camera: Camera, x: np.ndarray, Jx: np
 
     Image: (u, v)(n^j) - (u, v)_meas over sigma_px (paper II-C, item 2); depth: z(n^j) - offset - z_meas
     over sigma(z) (item 3). Each joint's pixel pair and its depth get their own Huber loss. Joints with
-    no measurement, or nearer the camera plane than min_depth_m, give zero rows. x (B, 7, 3) and
-    Jx (B, 21, 27) come from `keyframe_state`.
+    no measurement, or nearer the camera plane than min_depth_m, give zero rows. A mixed pair (m.pair_mixed)
+    has one depth row, in its right joint's place, on the pair's mean: (z_r + z_l) / 2 - offsets - the mean
+    measured depth, over the mean of their sigmas (the two are one measurement); its left joint's row is 0.
+    x (B, 7, 3) and Jx (B, 21, 27) come from `keyframe_state`.
     """
     p_c = (x - camera.pose.t_world_camera_m) @ camera.pose.R_world_camera
     valid = p_c[..., 2] > camera.min_depth_m
@@ -185,7 +201,18 @@ def camera_residuals(m: CameraMeasurement, camera: Camera, x: np.ndarray, Jx: np
     w_z = np.where(valid, m.w_depth, 0.0)
     e_uv, J_uv = huber_residual(np.stack([u - m.uv_px[..., 0], v - m.uv_px[..., 1]], axis=-1) * w_uv[..., None],
                                 m.huber_k, lazy=True)
-    e_z, J_z = huber_residual(((p_c[..., 2] - m.depth_offset_m - m.depth_m) * w_z)[..., None], m.huber_k, lazy=True)
+    raw_z = p_c[..., 2] - m.depth_offset_m - m.depth_m
+    mixed = np.nonzero(m.pair_mixed)  # (keyframes, pairs)
+    if len(mixed[0]):
+        right, left = (np.array(side)[mixed[1]] for side in zip(*LEG_PAIRS))
+        b = mixed[0]
+        w_r, w_l = w_z[b, right], w_z[b, left]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w_pair = np.where(w_r * w_l > 0, 2 * w_r * w_l / (w_r + w_l), 0.0)  # over the mean sigma
+        raw_z[b, right] = 0.5 * (raw_z[b, right] + raw_z[b, left])
+        w_z = w_z.copy()
+        w_z[b, right], w_z[b, left] = w_pair, 0.0
+    e_z, J_z = huber_residual((raw_z * w_z)[..., None], m.huber_k, lazy=True)
     r = np.concatenate([e_uv, e_z], axis=-1).reshape(len(x), 3 * N_JOINTS)
     if Jx is None:
         return r, None
@@ -200,7 +227,10 @@ def camera_residuals(m: CameraMeasurement, camera: Camera, x: np.ndarray, Jx: np
         D[..., :2, :] = J_uv @ D[..., :2, :]
     D[..., 2, 2] = w_z if J_z is None else J_z[..., 0, 0] * w_z
     M = D @ camera.pose.R_world_camera.T  # (B, 7, 3, 3)
-    J = M @ Jx.reshape(len(x), N_JOINTS, 3, TANGENT_DIM)
+    Jn = Jx.reshape(len(x), N_JOINTS, 3, TANGENT_DIM)
+    J = M @ Jn
+    if len(mixed[0]):  # the mean's row also moves with the left joint: half of its z
+        J[b, right, 2] = 0.5 * (J[b, right, 2] + (M[b, right, 2, None, :] @ Jn[b, left])[:, 0])
     return r, J.reshape(len(x), 3 * N_JOINTS, TANGENT_DIM)
 
 

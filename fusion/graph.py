@@ -45,7 +45,7 @@ from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
 from pipeline.config import GraphConfig
 from pipeline.records import ACTIVITIES, _Frozen
-from pipeline.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
+from pipeline.skeleton import LEG_PAIRS, LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
 
@@ -455,12 +455,21 @@ GATE_TOLERANCE_FACTOR = 30.0
 """With the depth gate on, the solve before the gate stops at this multiple of relative_tolerance."""
 
 
-def depth_outliers(inputs: FusionInputs, joints_m: np.ndarray, gate_sigma: float) -> np.ndarray:
-    """(K, 7) bool: depth samples further than gate_sigma of their sigma from the depth of joints (K, 7, 3)."""
+def depth_outliers(inputs: FusionInputs, joints_m: np.ndarray, gate_sigma: float,
+                   pair_mean: np.ndarray | None = None) -> np.ndarray:
+    """(K, 7) bool: depth samples further than gate_sigma of their sigma from the depth of joints (K, 7, 3);
+    of a pair whose depths measure its mean only (pair_mean (K, 3), CameraMeasurement.pair_mixed) both,
+    when their mean is that far from the joints'."""
     offset = 0.0 if inputs.depth_surface_offset_m is None else inputs.depth_surface_offset_m
-    z = inputs.camera_pose.to_camera(joints_m)[..., 2] - offset
+    error = inputs.camera_pose.to_camera(joints_m)[..., 2] - offset - inputs.depth_m
+    sigma = inputs.depth_sigma_m.copy()
+    if pair_mean is not None:
+        for p, (r, l) in enumerate(LEG_PAIRS):
+            mixed = pair_mean[:, p]
+            error[mixed, r] = error[mixed, l] = 0.5 * (error[mixed, r] + error[mixed, l])
+            sigma[mixed, r] = sigma[mixed, l] = 0.5 * (sigma[mixed, r] + sigma[mixed, l])
     with np.errstate(invalid="ignore"):
-        return np.abs(z - inputs.depth_m) > gate_sigma * inputs.depth_sigma_m
+        return np.abs(error) > gate_sigma * sigma
 
 
 def _retract(values: gtsam.Values, state: tuple, delta: gtsam.VectorValues, K: int) -> tuple[gtsam.Values, tuple]:
@@ -620,7 +629,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         rejected = np.zeros((K, N_JOINTS), bool) if gate else None
         for _ in range(2 if gate else 0):
             outliers = depth_outliers(inputs, forward_kinematics(*read_estimate(values, range(K))),
-                                      config.depth_gate_sigma)
+                                      config.depth_gate_sigma, problem.batch.measurement.pair_mixed)
             if np.array_equal(outliers, rejected):
                 break
             rejected = outliers

@@ -66,6 +66,9 @@ class FusionInputs(_Frozen):
     depth_surface_offset_m: np.ndarray | None = None
     """(7,) when depth_m is the surface depth: how far each joint centre lies behind the surface the
     camera sees (about the limb radius); the depth model is then z_joint - offset. None: zeros."""
+    depth_pair_mixed: np.ndarray | None = None
+    """(K, 3) bool per left/right pair (skeleton.LEG_PAIRS: hips, knees, feet): the pair's two depths measure
+    its mean depth only (perception.depth.JointDepth.pair_mixed). None: no pair is mixed."""
 
     def __post_init__(self):
         def as_float(name, shape):
@@ -90,6 +93,11 @@ class FusionInputs(_Frozen):
         as_float("depth_sigma_m", (K, N_JOINTS))
         as_float("contact_probability", (K, 2))
         as_float("depth_surface_offset_m", (N_JOINTS,))
+        if self.depth_pair_mixed is not None:
+            mixed = np.array(self.depth_pair_mixed)
+            if mixed.shape != (K, 3) or mixed.dtype != bool:
+                raise _problem(f"depth_pair_mixed must be ({K}, 3) booleans, found {mixed.shape} {mixed.dtype}")
+            object.__setattr__(self, "depth_pair_mixed", mixed)
         if self.activity is not None:
             activity = np.array(self.activity)
             if activity.shape != (K,) or not np.issubdtype(activity.dtype, np.integer):

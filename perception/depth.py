@@ -34,7 +34,7 @@ import numpy as np
 from pipeline.config import DepthStageConfig
 from pipeline.errors import HelperProcessError, InputError, RecordingError
 from pipeline.records import CameraIntrinsics, Keypoints2D, Recording, _Frozen
-from pipeline.skeleton import N_JOINTS, SIDES
+from pipeline.skeleton import LEG_PAIRS, N_JOINTS
 from perception.noise import DepthNoiseModel, load_noise_model
 
 log = logging.getLogger(__name__)
@@ -79,16 +79,20 @@ class JointDepth(_Frozen):
     """(4,) the floor (n, d) in the camera frame, n up; NaN where no floor was found."""
     noise: DepthNoiseModel
     """The noise model the sigmas come from."""
+    pair_mixed: np.ndarray | None = None
+    """(F, 3) bool per LEG_PAIRS (hips, knees, ankles): both joints' windows took in both legs
+    (mixed_pair_overlap), so their depths measure the pair's mean depth, not each joint's. None: none."""
 
 
 class FrameJointDepth(NamedTuple):
-    """One frame's joint depths, all (7,); see JointDepth."""
+    """One frame's joint depths, all (7,) but pair_mixed (3,); see JointDepth."""
 
     depth_m: np.ndarray
     surface_depth_m: np.ndarray
     sigma_m: np.ndarray
     n_points: np.ndarray
     valid: np.ndarray
+    pair_mixed: np.ndarray
 
 
 class Plane(NamedTuple):
@@ -341,7 +345,8 @@ def fit_floor(recording: Recording, keypoints: Keypoints2D, config: DepthStageCo
 
 def _invalid_frame() -> FrameJointDepth:
     nan = np.full(N_JOINTS, np.nan)
-    return FrameJointDepth(nan, nan.copy(), nan.copy(), np.zeros(N_JOINTS, np.int32), np.zeros(N_JOINTS, bool))
+    return FrameJointDepth(nan, nan.copy(), nan.copy(), np.zeros(N_JOINTS, np.int32), np.zeros(N_JOINTS, bool),
+                           np.zeros(len(LEG_PAIRS), bool))
 
 
 def filtered_points(depth_m: np.ndarray, intrinsics: CameraIntrinsics, box: tuple[int, int, int, int] | None,
@@ -437,6 +442,7 @@ def sample_joint_depth(points_m: np.ndarray, uv_px: np.ndarray, ok: np.ndarray, 
     Each window has radius clip(fx sample_radius_m / z, sample_radius_min_px, sample_radius_max_px)
     pixels, z the person's depth (the median depth of the points inside the keypoints' box): a fixed
     size on the body near the camera, and never smaller than the keypoints' own pixel noise far away.
+    A left/right pair whose windows overlap (mixed_pair_overlap) is marked mixed.
     """
     out = _invalid_frame()
     joints = np.flatnonzero(ok)
@@ -467,11 +473,12 @@ def sample_joint_depth(points_m: np.ndarray, uv_px: np.ndarray, ok: np.ndarray, 
     out.sigma_m[joints] = sigma
     out.n_points[joints] = n
     out.valid[joints] = True
+    right, left = (list(side) for side in zip(*LEG_PAIRS))
+    apart_px = np.linalg.norm(uv_px[right] - uv_px[left], axis=-1)
+    with np.errstate(invalid="ignore"):
+        out.pair_mixed[:] = out.valid[right] & out.valid[left] & (apart_px < config.mixed_pair_overlap * 2 * radius)
     return out
 
-
-LEG_PAIRS = tuple(zip(SIDES["r"], SIDES["l"]))
-"""(right, left) joint indices of the hips, knees and ankles."""
 
 
 def hidden_leg_joints(frames: FrameJointDepth, t_s: np.ndarray, uv_px: np.ndarray, fx_px: float,
@@ -490,7 +497,7 @@ def hidden_leg_joints(frames: FrameJointDepth, t_s: np.ndarray, uv_px: np.ndarra
     legs take turns being nearer, as walking towards the camera, and are not one behind the other).
     """
     depth, surface, sigma = frames.depth_m.copy(), frames.surface_depth_m.copy(), frames.sigma_m.copy()
-    n_points, valid = frames.n_points.copy(), frames.valid.copy()
+    n_points, valid, mixed = frames.n_points.copy(), frames.valid.copy(), frames.pair_mixed.copy()
     right, left = (list(side) for side in zip(*LEG_PAIRS))
     both = valid[:, right] & valid[:, left]  # (F, 3)
     across_m = (np.linalg.norm(uv_px[:, left] - uv_px[:, right], axis=-1)
@@ -517,6 +524,7 @@ def hidden_leg_joints(frames: FrameJointDepth, t_s: np.ndarray, uv_px: np.ndarra
     left_farther = np.where(np.abs(net) >= config.leg_order_agreement * count, np.sign(net), np.nan)
     hidden &= ~np.isnan(left_farther)[:, None]  # the legs take turns being nearer: not one behind the other
     behind = np.sqrt(np.maximum(config.leg_separation_m**2 - across_m**2, 0.0))
+    mixed &= ~hidden  # the hidden joint's depth is now its own (behind the nearer leg), or none
     for p, (r, l) in enumerate(LEG_PAIRS):
         for j, nearer, sign in ((l, r, 1.0), (r, l, -1.0)):
             moved = hidden[:, p] & (left_farther == sign)
@@ -530,7 +538,7 @@ def hidden_leg_joints(frames: FrameJointDepth, t_s: np.ndarray, uv_px: np.ndarra
     log.info("legs: %d joint-frames hidden by the other leg, %d moved behind it, %d left without depth",
              int(hidden.sum()), int((hidden & (left_farther[:, None] != 0)).sum()),
              int(2 * (hidden & (left_farther[:, None] == 0)).sum()))
-    return FrameJointDepth(depth, surface, sigma, n_points, valid)
+    return FrameJointDepth(depth, surface, sigma, n_points, valid, mixed)
 
 
 def frame_joint_depth(depth_m: np.ndarray, uv_px: np.ndarray, confidence: np.ndarray,

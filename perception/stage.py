@@ -80,6 +80,7 @@ def perception_arrays(p: Perception) -> tuple[dict[str, np.ndarray], dict]:
         "repaired": k.repaired, "person": k.person, "keypoint_gaps": k.gaps,
         "depth_m": d.depth_m, "surface_depth_m": d.surface_depth_m, "depth_sigma_m": d.sigma_m,
         "n_points": d.n_points, "depth_valid": d.valid, "floor_plane": d.floor_plane,
+        "depth_pair_mixed": np.zeros((len(d.t_s), 3), bool) if d.pair_mixed is None else d.pair_mixed,
         "vision_world_m": p.vision_world_m,
     }
     header = {"noise_model": {"a_m": d.noise.a_m, "b": d.noise.b, "c_per_m": d.noise.c_per_m,
@@ -105,7 +106,8 @@ def perception_from_arrays(arrays: dict[str, np.ndarray], header: dict) -> Perce
     n = header["noise_model"]
     depth = JointDepth(a["t_s"], a["depth_m"], a["surface_depth_m"], a["depth_sigma_m"], a["n_points"],
                        a["depth_valid"], a["floor_plane"], DepthNoiseModel(
-                           n["a_m"], n["b"], n["c_per_m"], tuple(n["range_m"]) if n["range_m"] else None, n["source"]))
+                           n["a_m"], n["b"], n["c_per_m"], tuple(n["range_m"]) if n["range_m"] else None, n["source"]),
+                       a.get("depth_pair_mixed"))  # artifacts before it have none
     imu = None
     if "imu" in header:
         h = header["imu"]

@@ -127,6 +127,8 @@ class SimulatorConfig:
 class DepthStageConfig:
     """Perception: the Open3D depth stages and joint depth sampling (perception/depth.py)."""
 
+    NON_NEGATIVE: typing.ClassVar[tuple[str, ...]] = ("mixed_pair_overlap",)
+
     @dataclass(frozen=True)
     class Calibration:
         """`koopgait calibrate-depth`: the noise model from frames of a flat wall (perception/calibrate.py)."""
@@ -215,6 +217,11 @@ class DepthStageConfig:
     adult, as the simulator's body has them."""
     offset_sigma_m: float = 0.015
     """Uncertainty of those offsets, added to every joint's depth sigma."""
+    mixed_pair_overlap: float = 1.0
+    """A left/right pair of hips, knees or ankles whose keypoints lie less than this times the sum of their
+    windows' radii apart (the windows overlap: far away, both take in both legs) is marked mixed: its two
+    depths are then one measurement of the pair's mean depth, and the graph uses that mean alone (its
+    depths alone see the stride 10-25% of its size past 8 m). 0: no pair is mixed."""
     leg_overlap_m: float = 0.1
     """One leg hides the other at a left/right pair of hips, knees or ankles whose keypoints lie less than
     this apart across the ray (metres at their depth, about a limb's diameter) and whose windows find the
@@ -507,6 +514,12 @@ class GraphConfig:
     rotation residuals) use the threshold of their norm with the same chi-square tail probability."""
     min_depth_m: float = 0.1
     """Joints nearer the camera plane than this (or behind it) contribute no image or depth rows."""
+    mixed_pairs: typing.Literal["hips_mean", "mean", "keep"] = "hips_mean"
+    """The depths of a left/right pair whose windows took in both legs (perception.depth.mixed_pair_overlap):
+    hips_mean: the hips' two give one row on their mean depth (the pelvis, seen from behind or in front,
+    lies at one depth), a knee or foot pair none (its windows blend two limbs swinging in opposite
+    directions with the thighs' and calves' bulk: past 8 m their mean is 3-8 cm too near); mean: every
+    mixed pair one row on its mean; keep: every depth its own row, as measured."""
     depth_gate_sigma: float = 4.0
     """Batch: after solving, depth samples further than this many of their sigmas from the solution's joint
     depth are dropped and the graph solved again (at most twice; a dropped sample comes back if it fits

@@ -61,7 +61,7 @@ def fusion_inputs(recording: Recording, perception, config: Config, contact_prob
         pixel_sigma_px=perception.keypoints.sigma_px,
         depth_m=np.where(depth.valid, depth.depth_m, np.nan), depth_sigma_m=np.where(depth.valid, depth.sigma_m, np.nan),
         intrinsics=recording.meta.depth_intrinsics, camera_pose=recording.meta.camera_pose,
-        imus=tuple(imus), contact_probability=contact_probability,
+        imus=tuple(imus), contact_probability=contact_probability, depth_pair_mixed=depth.pair_mixed,
     )
 
 

@@ -24,6 +24,8 @@ CENTRE_JOINT = 3
 """The right foot: centre of the Koopman normalisation."""
 SIDES = {"r": (1, 2, 3), "l": (4, 5, 6)}
 """Joint indices of each leg (hip, knee, foot)."""
+LEG_PAIRS = tuple(zip(SIDES["r"], SIDES["l"]))
+"""(right, left) joint indices of the hips, knees and feet."""
 MIRROR = (0, 4, 5, 6, 1, 2, 3)
 """Joint permutation that swaps left and right legs."""
 

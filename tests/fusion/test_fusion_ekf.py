@@ -109,4 +109,6 @@ def test_inputs_are_validated(walk):
     sigma[np.isfinite(inputs.depth_m)] = 0.0
     with pytest.raises(InputError, match="depth_sigma_m must be positive"):
         replace(inputs, depth_sigma_m=sigma)
+    with pytest.raises(InputError, match=r"depth_pair_mixed must be \(\d+, 3\) booleans"):
+        replace(inputs, depth_pair_mixed=np.zeros((len(inputs.t_s), 3)))  # floats
     assert isinstance(inputs, FusionInputs) and not inputs.uv_px.flags.writeable

@@ -102,6 +102,43 @@ def test_camera_factor_switches_and_behind_camera(walk):
     assert A.shape == (21, 27) and np.all(A == 0)
 
 
+@pytest.mark.parametrize("mode", ["hips_mean", "mean", "keep"])
+def test_a_mixed_pair_gives_one_depth_row_on_its_mean(walk, jac, mode):
+    """Knee depths 6 cm too near and 6 cm too far (their mean right), the pair marked mixed: `mean` gives the
+    right knee's row the pair's mean (zero at truth) and the left knee's none, with exact Jacobians;
+    `hips_mean` drops a mixed knee pair's depth; `keep` uses each depth as measured."""
+    inputs, truth = walk
+    exact = exact_camera(inputs, truth, 0)
+    depth = exact.depth_m.copy()
+    depth[0, 2] -= 0.06
+    depth[0, 5] += 0.06
+    mixed = np.zeros((len(depth), 3), bool)
+    mixed[0, 1] = True
+    measured = replace(exact, depth_m=depth, depth_pair_mixed=mixed)
+    camera = fa.Camera(inputs.intrinsics, inputs.camera_pose)
+    m = fa.camera_measurement_at(measured, 0, replace(CONFIG, mixed_pairs=mode))
+    factor = fa.camera_factor(0, m, camera)
+    values = truth_values(truth)
+    r = factor.whitenedError(values).reshape(7, 3)
+    assert np.all(r[:, :2] == 0) and np.all(r[[0, 1, 3, 4, 6], 2] == 0)  # only the knees' depths are off
+    if mode == "keep":
+        w = np.sqrt(CONFIG.depth_weight) / inputs.depth_sigma_m[0, [2, 5]]
+        np.testing.assert_allclose(r[[2, 5], 2], [0.06 * w[0], -0.06 * w[1]], rtol=1e-6)  # within Huber's k
+    else:
+        assert r[2, 2] == pytest.approx(0.0, abs=1e-9) and r[5, 2] == 0
+        assert m.pair_mixed[0, 1] == (mode == "mean") and (m.w_depth[0, [2, 5]] == 0).all() == (mode == "hips_mean")
+    moved = jac.perturb(values, np.random.default_rng(3), 0.02)
+    if mode == "mean":  # the row moves with both knees' depths, half each
+        z = inputs.camera_pose.to_camera(forward_kinematics(
+            moved.atPoint3(fa.root_key(0)), np.array([moved.atRot3(fa.rot_key(0, i)).matrix() for i in range(6)]),
+            moved.atVector(fa.LENGTHS_KEY)))[:, 2]
+        w_pair = 2 / (1 / m.w_depth[0, 2] + 1 / m.w_depth[0, 5])
+        expected = 0.5 * (z[2] + z[5] - depth[0, 2] - depth[0, 5]) * w_pair
+        assert abs(expected) < CONFIG.huber_k
+        assert factor.whitenedError(moved).reshape(7, 3)[2, 2] == pytest.approx(expected, rel=1e-9)
+    jac.assert_match(factor, moved, atol=1e-6)
+
+
 @pytest.mark.parametrize("foot", [0, 1])
 def test_contact_factor(walk, jac, foot):
     _, truth = walk

@@ -14,6 +14,7 @@ from fusion.ekf import run_ekf
 from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
 from pipeline.config import EkfConfig, GraphConfig
 from pipeline.records import IMU_SENSORS
+from pipeline.skeleton import LEG_PAIRS
 
 CONFIG = GraphConfig()
 
@@ -302,3 +303,28 @@ def test_the_progression_scale_absorbs_a_prior_s_pace(far_walk, walk, mode):
     assert slowed.progression_scale / plain.progression_scale == pytest.approx(1 / 0.75, rel=0.05)  # 1.30
     moved = lambda a, b: float(np.median(np.linalg.norm(a.joints_m - b.joints_m, axis=-1)[far]))  # noqa: E731
     assert moved(plain, slowed) < 0.3 * moved(held_plain, held_slowed)  # 1.1 and 2.1 cm against 9 cm
+
+
+def test_mixed_leg_pairs_give_no_depth_and_the_far_end_holds(far_walk, walk):
+    """Where both legs fill both windows (8-12 m), a depth stage reads a knee or foot pair at its mean, and
+    nearer (the thighs' and calves' bulk). Taken as measured, those depths draw the legs towards the camera
+    and the skeleton past 12 m, where no depth is left, ends nearer; marked mixed, with mixed_pairs =
+    hips_mean they are left out, and the far end lies closer to the truth (both from the same guess)."""
+    inputs, truth, ekf, far = far_walk
+    prior = walk[3]
+    true_z = inputs.camera_pose.to_camera(truth.joints_m)[..., 2]
+    span = (true_z.mean(axis=1) > 8.0) & (true_z.mean(axis=1) < 12.0)
+    depth, mixed = inputs.depth_m.copy(), np.zeros((len(true_z), 3), bool)
+    for p, (r, l) in enumerate(LEG_PAIRS[1:], start=1):
+        both = span & np.isfinite(depth[:, r]) & np.isfinite(depth[:, l])
+        depth[both, r] = depth[both, l] = 0.5 * (depth[both, r] + depth[both, l]) - 0.04
+        mixed[both, p] = True
+    assert mixed[span, 1:].mean() > 0.3
+    blended = replace(inputs, depth_m=depth, depth_pair_mixed=mixed)
+
+    def far_depth_rmse_m(mode: str) -> float:
+        joints = gr.solve_batch(blended, ekf, replace(CONFIG, mixed_pairs=mode), prior=prior).joints_m
+        z = inputs.camera_pose.to_camera(joints.mean(axis=1))[:, 2]
+        return float(np.sqrt(np.mean((z - true_z.mean(axis=1))[far] ** 2)))
+
+    assert far_depth_rmse_m("hips_mean") < 0.9 * far_depth_rmse_m("keep")

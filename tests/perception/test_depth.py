@@ -377,8 +377,10 @@ def test_a_joint_the_other_leg_hides_is_put_behind_it_or_left_without_depth(left
     assert sampled.valid.all()
     offset = np.asarray(CONFIG.surface_offset_m)
     np.testing.assert_allclose(sampled.depth_m[:, [4, 5]] - offset[[4, 5]], 3.0, atol=1e-6)  # the near leg's
+    np.testing.assert_array_equal(sampled.pair_mixed, [[True, True, False]] * 3)  # the feet 60 px apart
     out = hidden_leg_joints(sampled, np.arange(3) / 30.0, np.broadcast_to(SIDE_VIEW_UV, (3, N_JOINTS, 2)),
                             K.fx_px, CONFIG)
+    assert not out.pair_mixed.any()  # a hidden joint's depth is its own again, or none
     np.testing.assert_array_equal(out.depth_m[:, [0, 3, 6]], sampled.depth_m[:, [0, 3, 6]])  # seen apart
     if left_foot_z_m > 3.0:
         np.testing.assert_array_equal(out.depth_m[:, [1, 2]], sampled.depth_m[:, [1, 2]])
@@ -389,6 +391,22 @@ def test_a_joint_the_other_leg_hides_is_put_behind_it_or_left_without_depth(left
         hidden = [1, 2, 4, 5]
         assert not out.valid[:, hidden].any() and np.isnan(out.depth_m[:, hidden]).all()
         assert (out.n_points[:, hidden] == 0).all() and out.valid[:, [0, 3, 6]].all()
+
+
+@pytest.mark.parametrize("apart_px, mixed", [(10.0, True), (15.0, True), (17.0, False), (30.0, False)])
+def test_a_pair_whose_windows_overlap_is_marked_mixed(apart_px, mixed):
+    """11 m away the windows have their smallest radius (8 px): knees less than two radii apart are one
+    measurement (marked mixed), further apart two; with mixed_pair_overlap = 0 no pair is."""
+    K = CameraIntrinsics(848, 480, 420.0, 420.0, 424.0, 240.0)
+    uv = np.full((N_JOINTS, 2), np.nan)
+    uv[0], uv[2], uv[5] = (424.0, 200.0), (424.0 - apart_px / 2, 250.0), (424.0 + apart_px / 2, 250.0)
+    ok = np.isfinite(uv).all(axis=1)
+    points = np.concatenate([_pixels_at(K, (424, 200), 6, 11.0), _pixels_at(K, (424, 250), 20, 11.1)])
+    out = sample_joint_depth(points, uv, ok, 1, K, NOISE, CONFIG)
+    assert out.valid[[0, 2, 5]].all() and not out.valid[[1, 3, 4, 6]].any()
+    np.testing.assert_array_equal(out.pair_mixed, [False, mixed, False])
+    never = sample_joint_depth(points, uv, ok, 1, K, NOISE, dataclasses.replace(CONFIG, mixed_pair_overlap=0.0))
+    assert not never.pair_mixed.any()
 
 
 def _pixels_at(K: CameraIntrinsics, centre_px, half_px: int, z_m: float, step: int = 1) -> np.ndarray:

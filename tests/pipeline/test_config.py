@@ -52,6 +52,9 @@ def test_exponent_without_a_dot_is_a_number(tmp_path):
     ("fusion:\n  graph:\n    koopman_sigma_m: -0.03\n", "fusion.graph.koopman_sigma_m: must be greater than 0"),
     ("fusion:\n  graph:\n    koopman_progression_sigma: -0.3\n",
      "fusion.graph.koopman_progression_sigma: must be 0 or more, found -0.3"),
+    ("perception:\n  depth:\n    mixed_pair_overlap: -1\n",
+     "perception.depth.mixed_pair_overlap: must be 0 or more, found -1"),
+    ("fusion:\n  graph:\n    mixed_pairs: drop\n", "fusion.graph.mixed_pairs"),
 ])
 def test_bad_config_files_name_file_and_problem(tmp_path, text, message):
     path = tmp_path / "bad.yaml"

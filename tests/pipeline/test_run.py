@@ -8,6 +8,7 @@ import sys
 import numpy as np
 import pytest
 
+from perception.stage import perception_from_arrays
 from pipeline.config import load_config
 from pipeline.evaluate import evaluate_estimate
 from pipeline.errors import InputError
@@ -48,6 +49,12 @@ def test_perception_artifact_and_outputs(perceived, recording):
     assert art.arrays["uv_px"].shape == (rec.n_frames, 7, 2)
     p = load_perception(out)
     assert p.imu is not None and p.imu.sensors == ("r_thigh", "r_shank", "l_thigh", "l_shank")
+    mixed = art.arrays["depth_pair_mixed"]
+    assert mixed.shape == (rec.n_frames, 3) and mixed.dtype == bool
+    np.testing.assert_array_equal(p.depth.pair_mixed, mixed)
+    assert not (mixed & ~(p.depth.valid[:, [1, 2, 3]] & p.depth.valid[:, [4, 5, 6]])).any()  # both seen
+    older = {k: v for k, v in art.arrays.items() if k != "depth_pair_mixed"}  # an artifact from before it
+    assert perception_from_arrays(older, art.header).depth.pair_mixed is None
     # the perceived joints lie near the truth (TUG stays within ~6 m of the camera)
     truth = rec.truth.joints
     k = np.searchsorted(truth.t_s, rec.depth_t_s).clip(0, len(truth.t_s) - 1)
