@@ -163,8 +163,9 @@ def camera_measurements(inputs: FusionInputs, config: GraphConfig, ks: slice | N
     w_z = np.where(has_z, np.sqrt(config.depth_weight) / np.where(has_z, inputs.depth_sigma_m[ks], 1.0), 0.0)
     offset = np.zeros(N_JOINTS) if inputs.depth_surface_offset_m is None else inputs.depth_surface_offset_m
     right, left = (list(side) for side in zip(*LEG_PAIRS))
-    mixed = has_z[:, right] & has_z[:, left] & (config.mixed_pairs != "keep")
-    mixed &= False if inputs.depth_pair_mixed is None else inputs.depth_pair_mixed[ks]
+    mixed = np.zeros((len(z), len(LEG_PAIRS)), bool)
+    if inputs.depth_pair_mixed is not None and config.mixed_pairs != "keep":
+        mixed = inputs.depth_pair_mixed[ks] & has_z[:, right] & has_z[:, left]
     if config.mixed_pairs == "hips_mean":  # a mixed knee or foot pair gives no depth
         legs = mixed & (np.arange(len(LEG_PAIRS)) != HIP_PAIR)
         w_z[:, right] = np.where(legs, 0.0, w_z[:, right])
