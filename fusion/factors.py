@@ -152,6 +152,15 @@ HIP_PAIR = 0
 """The hips' index in LEG_PAIRS."""
 
 
+def pair_means(a: np.ndarray, mixed: np.ndarray) -> np.ndarray:
+    """a (K, 7) with both joints of every mixed pair (mixed (K, 3), per LEG_PAIRS) holding the pair's mean."""
+    out = np.array(a, dtype=float)
+    for p, (r, l) in enumerate(LEG_PAIRS):
+        both = mixed[:, p]
+        out[both, r] = out[both, l] = 0.5 * (out[both, r] + out[both, l])
+    return out
+
+
 def camera_measurements(inputs: FusionInputs, config: GraphConfig, ks: slice | None = None) -> CameraMeasurement:
     """The CameraMeasurement of keyframes ks (all by default) from the inputs, switches and weights."""
     ks = slice(None) if ks is None else ks
@@ -202,7 +211,7 @@ def camera_residuals(m: CameraMeasurement, camera: Camera, x: np.ndarray, Jx: np
     w_z = np.where(valid, m.w_depth, 0.0)
     e_uv, J_uv = huber_residual(np.stack([u - m.uv_px[..., 0], v - m.uv_px[..., 1]], axis=-1) * w_uv[..., None],
                                 m.huber_k, lazy=True)
-    raw_z = p_c[..., 2] - m.depth_offset_m - m.depth_m
+    raw_z = pair_means(p_c[..., 2] - m.depth_offset_m - m.depth_m, m.pair_mixed)
     mixed = np.nonzero(m.pair_mixed)  # (keyframes, pairs)
     if len(mixed[0]):
         right, left = (np.array(side)[mixed[1]] for side in zip(*LEG_PAIRS))
@@ -210,9 +219,8 @@ def camera_residuals(m: CameraMeasurement, camera: Camera, x: np.ndarray, Jx: np
         w_r, w_l = w_z[b, right], w_z[b, left]
         with np.errstate(invalid="ignore", divide="ignore"):
             w_pair = np.where(w_r * w_l > 0, 2 * w_r * w_l / (w_r + w_l), 0.0)  # over the mean sigma
-        raw_z[b, right] = 0.5 * (raw_z[b, right] + raw_z[b, left])
         w_z = w_z.copy()
-        w_z[b, right], w_z[b, left] = w_pair, 0.0
+        w_z[b, right], w_z[b, left] = w_pair, 0.0  # one row: the right joint's
     e_z, J_z = huber_residual((raw_z * w_z)[..., None], m.huber_k, lazy=True)
     r = np.concatenate([e_uv, e_z], axis=-1).reshape(len(x), 3 * N_JOINTS)
     if Jx is None:

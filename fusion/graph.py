@@ -45,7 +45,7 @@ from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
 from pipeline.config import GraphConfig
 from pipeline.records import ACTIVITIES, _Frozen
-from pipeline.skeleton import LEG_PAIRS, LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
+from pipeline.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
 
@@ -462,12 +462,9 @@ def depth_outliers(inputs: FusionInputs, joints_m: np.ndarray, gate_sigma: float
     when their mean is that far from the joints'."""
     offset = 0.0 if inputs.depth_surface_offset_m is None else inputs.depth_surface_offset_m
     error = inputs.camera_pose.to_camera(joints_m)[..., 2] - offset - inputs.depth_m
-    sigma = inputs.depth_sigma_m.copy()
+    sigma = inputs.depth_sigma_m
     if pair_mean is not None:
-        for p, (r, l) in enumerate(LEG_PAIRS):
-            mixed = pair_mean[:, p]
-            error[mixed, r] = error[mixed, l] = 0.5 * (error[mixed, r] + error[mixed, l])
-            sigma[mixed, r] = sigma[mixed, l] = 0.5 * (sigma[mixed, r] + sigma[mixed, l])
+        error, sigma = fa.pair_means(error, pair_mean), fa.pair_means(sigma, pair_mean)
     with np.errstate(invalid="ignore"):
         return np.abs(error) > gate_sigma * sigma
 
