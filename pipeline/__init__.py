@@ -4,4 +4,4 @@
 the stage runner and the command line.
 """
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"

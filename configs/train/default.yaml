@@ -30,7 +30,7 @@ learning:
     alpha: 1.0e-3
     rotations: 8
     rotation_step_deg: 45.0
-    epochs: 8
+    epochs: 16
     samples_per_epoch: 16384
     transition_frames: 15
     transition_weight: 5.0

@@ -27,6 +27,10 @@ LEG_REACH = 0.997
 """Fraction of thigh + shank the hip-ankle distance may reach (keeps the knee a little bent)."""
 SOFTMIN_M = 0.01
 """Temperature of the soft minimum that keeps the pelvis within reach of both ankles."""
+LABEL_ONSET_M = 0.01
+"""A moving activity's label starts once a joint has moved this far and ends once no joint has this far
+left to move (`label_visible_motion`): about what a person labelling the video can see (~1.5 px at 3 m)."""
+STILL = (ACT["standing"], ACT["sitting"])
 
 
 @dataclass(frozen=True)
@@ -183,14 +187,16 @@ PELVIS_RISE_M = 0.045
 def _walking_height(p: Participant, pelvis_xy, heading, ankles, speed_ratio) -> np.ndarray:
     """Pelvis height while walking: within reach of both legs, and at most PELVIS_RISE_M above its
     double-support lows, so the knee stays a little flexed in mid-stance; back to the standing height
-    as the bout slows to a stop."""
+    as the bout slows to a stop. At rest it is the standing height itself (the soft minimum with the cap
+    would drop the pelvis up to SOFTMIN_M ln 2 in one sample, and the knees with it by a centimetre)."""
     reach = _standing_height(p, pelvis_xy, heading, ankles)
     stand = reach.max()
     lows = np.percentile(reach[speed_ratio > 0.9], 5) if np.any(speed_ratio > 0.9) else stand
     cap = stand - (stand - min(lows + PELVIS_RISE_M, stand)) * speed_ratio
     both = np.stack([reach, cap], -1)
     m = both.min(-1, keepdims=True)
-    return (m - SOFTMIN_M * np.log(np.exp(-(both - m) / SOFTMIN_M).sum(-1, keepdims=True)))[..., 0]
+    capped = (m - SOFTMIN_M * np.log(np.exp(-(both - m) / SOFTMIN_M).sum(-1, keepdims=True)))[..., 0]
+    return reach - speed_ratio * (reach - capped)
 
 
 def _toes(p: Participant, ankles: np.ndarray, heading: np.ndarray, pitch: np.ndarray | float = 0.0) -> np.ndarray:
@@ -529,4 +535,29 @@ def assemble_body(p: Participant, drive: Drive) -> BodyMotion:
     sternum = drive.pelvis_m + p.trunk_m * trunk
     joints = np.stack([sternum, hips[:, 0], knees[:, 0], ankles[:, 0], hips[:, 1], knees[:, 1], ankles[:, 1]], 1)
     _, R, lengths = skeleton.inverse_kinematics(joints)
-    return BodyMotion(drive.t_s, joints, R, drive.toes_m, drive.activity, drive.contact, lengths)
+    activity = label_visible_motion(joints, drive.activity)
+    return BodyMotion(drive.t_s, joints, R, drive.toes_m, activity, drive.contact, lengths)
+
+
+def label_visible_motion(joints: np.ndarray, activity: np.ndarray, onset_m: float = LABEL_ONSET_M) -> np.ndarray:
+    """Activity labels (n,) that follow the visible motion.
+
+    The phases label a walk, a stand-up or a sit-down from the instant its motion is planned to start
+    until the instant it is planned to end, but the motion eases in and out: for the first and last
+    few keyframes the body has moved less than a millimetre, and no one watching (and no classifier)
+    can tell them from the still activity beside them. Frames of a moving phase before any joint
+    (n, 7, 3) has moved `onset_m` from the pose it started from take the still label before it; frames
+    after which no joint moves `onset_m` more before the phase ends take the still label after it.
+    """
+    out = activity.copy()
+    change = np.flatnonzero(np.diff(activity)) + 1
+    for start, stop in zip(np.r_[0, change], np.r_[change, len(activity)]):
+        if activity[start] in STILL:
+            continue
+        if start > 0 and activity[start - 1] in STILL:
+            moved = np.linalg.norm(joints[start:stop] - joints[start - 1], axis=-1).max(-1) > onset_m
+            out[start:start + (np.argmax(moved) if moved.any() else stop - start)] = activity[start - 1]
+        if stop < len(activity) and activity[stop] in STILL:
+            left = np.linalg.norm(joints[start:stop] - joints[stop], axis=-1).max(-1) > onset_m
+            out[start + (len(left) - np.argmax(left[::-1]) if left.any() else 0):stop] = activity[stop]
+    return out

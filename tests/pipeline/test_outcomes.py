@@ -97,9 +97,9 @@ def test_tug_time_matches_the_label_changes(participant):
     end = _label_runs(body.t_s, body.activity, "sitting_down")[-1][1]
     out = _outcomes(sim, body, test="tug")
     tug = out["tug_time"]
-    # the kinematic start lags the label's first sample, the end leads its last: 3-8 % of a transition
-    assert start < tug["t_start_s"] < start + 0.1 * p.transition_s
-    assert end - 0.1 * p.transition_s < tug["t_end_s"] < end
+    # the kinematic start and end lie within 5 % of a transition of the labels' (which follow the motion)
+    assert tug["t_start_s"] == pytest.approx(start, abs=0.05 * p.transition_s)
+    assert tug["t_end_s"] == pytest.approx(end, abs=0.05 * p.transition_s)
     assert tug["value"] == pytest.approx(end - start, abs=0.2 * p.transition_s)
     labelled = _outcomes(sim, body, test="tug", config=OutputsConfig(sit_stand_source="activity"))["tug_time"]
     assert labelled["value"] == pytest.approx(end - start, abs=1e-9) and labelled["source"] == "activity labels"
@@ -153,8 +153,9 @@ def test_5xsts_time_matches_the_label_changes(participant):
     assert sts["value"] == pytest.approx(ups[4][1] - ups[0][0], abs=0.3)
     assert sts["unit"] == "s" and len(sts["stands"]) == 5 and "fifth" in sts["convention"]
     quick = 0.6 * p.transition_s  # the simulator's 5xSTS stand-up
-    for found, (a, b) in zip(sts["stands"], ups):  # starts late, ends early, by < 10 % of a transition
-        assert a < found["t_start_s"] < a + 0.1 * quick and b - 0.1 * quick < found["t_end_s"] < b
+    for found, (a, b) in zip(sts["stands"], ups):  # within 5 % of a transition of the labels' start and end
+        assert found["t_start_s"] == pytest.approx(a, abs=0.05 * quick)
+        assert found["t_end_s"] == pytest.approx(b, abs=0.05 * quick)
     labelled = _outcomes(sim, body, test="5xsts", config=OutputsConfig(sit_stand_source="activity"))
     assert labelled["five_times_sit_to_stand_time"]["value"] == pytest.approx(ups[4][1] - ups[0][0], abs=1e-9)
     assert "cadence" not in out and "gait_speed" not in out and "events" not in out

@@ -115,6 +115,56 @@ def test_tug_and_sts_sequences(tests_by_name):
     assert sts.body.joints_world_m[standing][:, 0, 2].min() > sts.body.joints_world_m[seated][:, 0, 2].max()
 
 
+def test_labels_follow_the_visible_motion():
+    """A moving phase's label starts when a joint has moved LABEL_ONSET_M and ends when none has that much
+    left to move; a phase between two moving ones keeps its boundary with them."""
+    x = np.r_[np.zeros(10), np.linspace(0.0, 0.1, 11), np.full(10, 0.1)]  # still, a 10 cm move, still
+    joints = np.zeros((len(x), 7, 3))
+    joints[:, 3, 0] = x
+    planned = np.r_[np.full(8, ACT["sitting"]), np.full(15, ACT["standing_up"]), np.full(8, ACT["standing"])]
+    labels = mo.label_visible_motion(joints, planned.astype(np.int8), onset_m=0.015)
+    moving = np.flatnonzero(labels == ACT["standing_up"])
+    assert (moving[0], moving[-1]) == (12, 18)  # x: 2 cm at 12 (1 cm at 11), 9 cm at 18 (9.5+ after)
+    assert np.all(labels[:12] == ACT["sitting"]) and np.all(labels[19:] == ACT["standing"])
+    walk_then_sit = np.r_[np.full(8, ACT["walking"]), np.full(23, ACT["sitting_down"])].astype(np.int8)
+    np.testing.assert_array_equal(mo.label_visible_motion(joints, walk_then_sit, 0.015)[:8], ACT["walking"])
+    # a moving phase in which nothing moves is the still activity around it
+    still = np.r_[np.full(8, ACT["standing"]), np.full(8, ACT["walking"]), np.full(8, ACT["standing"])]
+    np.testing.assert_array_equal(mo.label_visible_motion(np.zeros((24, 7, 3)), still.astype(np.int8)),
+                                  ACT["standing"])
+
+
+def test_simulated_labels_change_where_the_motion_is_visible():
+    """Sit, stand up, stand, walk 2 m, stand: each moving label starts where a joint has moved
+    LABEL_ONSET_M from the planned start's pose and ends where none has that much left to move."""
+    p = mo.draw_participant(1, GaitConfig())
+    rng = np.random.default_rng(0)
+    seat, heading = np.array([0.0, 0.0]), 0.0
+    feet = mo.seated_ankles(p, seat, heading)
+    clock = lambda t0, s: t0 + np.arange(int(s * DENSE_RATE_HZ)) / DENSE_RATE_HZ  # noqa: E731
+    parts = [mo.still(p, clock(0.0, 1.0), feet, heading, "sitting", rng, pelvis=mo.seated_pelvis(p, seat)),
+             mo.transition(p, clock(1.0, 2.0), seat, heading, standing_up=True),
+             mo.still(p, clock(3.0, 1.0), feet, heading, "standing", rng)]
+    path = mo.build_path(feet.mean(0)[:2], heading, [("line", 2.0, 0.0)])
+    bout = mo.walk_duration(p, path, feet) + 0.3
+    parts.append(mo.walk(p, clock(4.0, bout), path, feet)[0])
+    drive = mo.Drive.concat(parts)
+    body = mo.assemble_body(p, drive)
+    planned, labels, joints = drive.activity, body.activity, body.joints_world_m
+    step = np.linalg.norm(np.diff(joints, axis=0), axis=-1).max(-1)
+    walk_start = np.argmax(planned == ACT["walking"])
+    assert step[walk_start - 5:walk_start + 5].max() < 1e-3  # the walk starts from the standing pose
+    for name in ("standing_up", "walking"):
+        plan, seen = np.flatnonzero(planned == ACT[name]), np.flatnonzero(labels == ACT[name])
+        assert plan[0] < seen[0] and seen[-1] < plan[-1]
+        moved = np.linalg.norm(joints - joints[plan[0] - 1], axis=-1).max(-1)
+        assert moved[seen[0] - 1] <= mo.LABEL_ONSET_M < moved[seen[0]]
+        left = np.linalg.norm(joints - joints[plan[-1] + 1], axis=-1).max(-1)
+        assert left[seen[-1]] > mo.LABEL_ONSET_M >= left[seen[-1] + 1]
+        assert np.all(labels[plan[0]:seen[0]] == planned[plan[0] - 1])
+        assert np.all(labels[seen[-1] + 1:plan[-1] + 1] == planned[plan[-1] + 1])
+
+
 def test_motion_is_deterministic_per_seed():
     p = mo.draw_participant(2, GaitConfig())
     a = simulate_motion("free", p, DepthCameraConfig(), np.random.default_rng(5))
