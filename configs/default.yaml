@@ -251,6 +251,7 @@ fusion:
     contact_roll_s: 0.2
     contact_roll_sigma_m: 0.05
     koopman_sigma_m: 0.03
+    min_transition_s: 0.4
     koopman_progression_sigma: 0.3
     trunk_tilt_rate_rad_s: 0.3
     trunk_twist_rate_rad_s: 1.5

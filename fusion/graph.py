@@ -50,6 +50,7 @@ from pipeline.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kine
 log = logging.getLogger(__name__)
 
 WALKING, STANDING, SITTING = (ACTIVITIES.index(a) for a in ("walking", "standing", "sitting"))
+TRANSITIONS = (ACTIVITIES.index("standing_up"), ACTIVITIES.index("sitting_down"))
 
 
 @dataclass(frozen=True)
@@ -287,9 +288,10 @@ def standing_still(inputs: FusionInputs, imus: tuple[fa.ImuCalibration, ...], co
 
 
 def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, classifier: ActivityClassifier | None,
-                index: np.ndarray, still: np.ndarray | None = None) -> np.ndarray:
+                index: np.ndarray, still: np.ndarray | None = None, min_transition_s: float = 0.0) -> np.ndarray:
     """Activity codes for keyframes `index`: the classifier's on joints (n, 7, 3), else the inputs', else 0;
-    walking or sitting where `still` (K,) (standing_still) says the body stands still is standing."""
+    walking or sitting where `still` (K,) (standing_still) says the body stands still is standing; no
+    stand-up or sit-down shorter than min_transition_s (drop_short_transitions)."""
     if classifier is not None:
         codes = checked_activities(classifier, joints, t_s)
     elif inputs.activity is not None:
@@ -299,7 +301,19 @@ def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, class
     codes = np.where(codes < 0, 0, codes)
     if still is not None:
         codes = np.where(still[index] & np.isin(codes, (WALKING, SITTING)), STANDING, codes)
-    return codes
+    return drop_short_transitions(codes, t_s, min_transition_s)
+
+
+def drop_short_transitions(codes: np.ndarray, t_s: np.ndarray, min_s: float) -> np.ndarray:
+    """Codes (n,) with every run of standing_up or sitting_down that lasts less than min_s seconds (its
+    first keyframe to the next run's) relabelled with the run after it. The last run is kept: it may
+    still be going on (a fixed-lag window's end)."""
+    out = np.array(codes)
+    change = np.flatnonzero(np.diff(out)) + 1
+    for start, stop in zip(np.r_[0, change[:-1]], change):
+        if out[start] in TRANSITIONS and t_s[stop] - t_s[start] < min_s:
+            out[start:stop] = out[stop]
+    return out
 
 
 def read_estimate(values: gtsam.Values, ks) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -598,7 +612,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         def classify(root: np.ndarray, R: np.ndarray, L: np.ndarray) -> np.ndarray:
             with blas_threads(threads_before):  # the ST-GCN's products: faster on the threads from before
                 return _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K),
-                                   still)
+                                   still, config.min_transition_s)
 
         if problem.koopman:
             activity = classify(root0, R0, L0)

@@ -415,9 +415,9 @@ class StgcnTrainingConfig:
     lookahead: int = 0
     """Keyframes the window runs past the keyframe it labels: 0 labels online, from the keyframes up to it.
     The graph is a smoother and may look ahead, which labels a start of motion from the motion it starts
-    (held out: 0 97.0%, 3 98.0%, 4 97.9%, 6 97.7%), but the shipped model stays online: with 3 the graph
-    let one 10MWT's far end drift 1 m in depth (BENCHMARKS.md, Learned priors). The last keyframes of a
-    sequence see the last one repeated."""
+    (held out, on session 4's labels: 0 97.0%, 3 98.0%, 4 97.9%, 6 97.7%), but the shipped model stays
+    online: with 3 the graph let one 10MWT's far end drift 1 m in depth (BENCHMARKS.md, Learned priors).
+    The last keyframes of a sequence see the last one repeated."""
     temporal_kernel: int = 7
     """Temporal kernel size Gamma of every layer (the paper: 7); unpadded, so 13 -> 7 -> 1 keyframes."""
     channels: tuple[int, ...] = (128, 256)
@@ -429,7 +429,7 @@ class StgcnTrainingConfig:
     rotation_step_deg: float = 45.0
     """Angle between consecutive copies (the paper: 45 deg)."""
     epochs: int = 8
-    """Passes of `samples_per_epoch` drawn samples."""
+    """Passes of `samples_per_epoch` drawn samples (the shipped model: 16, configs/train/default.yaml)."""
     samples_per_epoch: int = 16384
     """(window, rotation) samples drawn per epoch, seeded, without replacement, from the augmented set."""
     transition_frames: int = 15
@@ -491,7 +491,7 @@ class GraphConfig:
         "contact_sigma_m", "contact_roll_sigma_m", "koopman_sigma_m", "length_prior_sigma_m",
         "first_root_sigma_m", "first_rotation_sigma_rad")
     """Sigmas the factors divide by: a config file must give them > 0."""
-    NON_NEGATIVE: typing.ClassVar[tuple[str, ...]] = ("koopman_progression_sigma",)
+    NON_NEGATIVE: typing.ClassVar[tuple[str, ...]] = ("koopman_progression_sigma", "min_transition_s")
     """0 switches these off; a config file must not give them < 0."""
 
     mode: typing.Literal["batch", "fixed_lag"] = "batch"
@@ -547,6 +547,11 @@ class GraphConfig:
     """... about twice the ankle's largest step between keyframes while it rolls (~2.4 cm at 30 Hz)."""
     koopman_sigma_m: float = 0.03
     """Sigma of the Koopman prediction residual, per joint coordinate."""
+    min_transition_s: float = 0.4
+    """A stand-up or sit-down the classifier labels for less than this takes the label after it: no one
+    stands up or sits down that fast, but the ST-GCN on a poor far skeleton calls a walk's stride one
+    for a few keyframes (suite 10MWT 1006 at 8-11 m: 0.2 s each, once a stride), and that activity's
+    Koopman matrix then bends the legs (form error 19 cm). 0 keeps every label."""
     koopman_progression_sigma: float = 0.3
     """Prior sigma of the progression scale s (fusion.factors.progression_steps), around 1: the Koopman
     factors' predicted horizontal step is scaled by s, estimated with the skeleton; 0: no scale (s = 1,

@@ -8,6 +8,8 @@ the pelvis, the sternum above it, and each knee from the two-link leg between hi
 Feet never slide: in stance an ankle is fixed to its footprint, and from heel-off to toe-off it rolls
 about the fixed toe. The pelvis height follows from the legs (it is kept within reach of both ankles),
 so the pelvis rises and falls with each step as an inverted pendulum does.
+
+The phases' activity labels are trimmed to the visible motion (`label_visible_motion`).
 """
 
 from __future__ import annotations

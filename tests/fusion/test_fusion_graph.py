@@ -183,6 +183,35 @@ def test_labels_flipping_back_and_forth_do_not_keep_lm_going(walk):
     assert steady.converged and flipping.converged and flipping.iterations <= steady.iterations + 2
 
 
+def test_short_stand_ups_and_sit_downs_take_the_label_after_them():
+    W, S, SU, SD = gr.WALKING, gr.STANDING, gr.TRANSITIONS[0], gr.TRANSITIONS[1]
+    t = np.arange(40) / 30.0
+    codes = np.array([W] * 10 + [S] * 5 + [SD] * 6 + [W] * 10 + [SU] * 9)  # a 0.2 s sit-down in a walk
+    out = gr.drop_short_transitions(codes, t, 0.4)
+    np.testing.assert_array_equal(out, [W] * 10 + [S] * 5 + [W] * 16 + [SU] * 9)  # the last run is kept
+    real = np.array([S] * 10 + [SD] * 13 + [2] * 17)  # a 0.43 s sit-down stays
+    np.testing.assert_array_equal(gr.drop_short_transitions(real, t, 0.4), real)
+    np.testing.assert_array_equal(gr.drop_short_transitions(codes, t, 0.0), codes)
+
+
+class _Blip(_Scripted):
+    """Walking, with a 0.2 s sit-down in the middle."""
+
+    def classify(self, joints, t_s):
+        self.calls += 1
+        codes = np.full(len(t_s), gr.WALKING)
+        codes[len(t_s) // 2:len(t_s) // 2 + 6] = gr.TRANSITIONS[1]
+        return codes
+
+
+def test_the_graph_drops_a_sit_down_too_short_to_be_one(walk):
+    inputs, truth, ekf, prior = walk
+    config = replace(CONFIG, max_iterations=3, depth_gate_sigma=0.0, calibration_refinements=0)
+    kept = gr.solve_batch(inputs, ekf, replace(config, min_transition_s=0.0), prior=prior, classifier=_Blip(()))
+    dropped = gr.solve_batch(inputs, ekf, config, prior=prior, classifier=_Blip(()))
+    assert np.sum(kept.activity == gr.TRANSITIONS[1]) == 6 and np.all(dropped.activity == gr.WALKING)
+
+
 def test_fixed_lag_matches_the_batch(walk):
     inputs, truth, ekf, prior = walk
     causal = run_ekf(inputs, EkfConfig(smooth=False))
