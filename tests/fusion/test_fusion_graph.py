@@ -194,11 +194,10 @@ def test_short_stand_ups_and_sit_downs_take_the_label_after_them():
     np.testing.assert_array_equal(gr.drop_short_transitions(codes, t, 0.0), codes)
 
 
-class _Blip(_Scripted):
+class _Blip:
     """Walking, with a 0.2 s sit-down in the middle."""
 
     def classify(self, joints, t_s):
-        self.calls += 1
         codes = np.full(len(t_s), gr.WALKING)
         codes[len(t_s) // 2:len(t_s) // 2 + 6] = gr.TRANSITIONS[1]
         return codes
@@ -207,8 +206,8 @@ class _Blip(_Scripted):
 def test_the_graph_drops_a_sit_down_too_short_to_be_one(walk):
     inputs, truth, ekf, prior = walk
     config = replace(CONFIG, max_iterations=3, depth_gate_sigma=0.0, calibration_refinements=0)
-    kept = gr.solve_batch(inputs, ekf, replace(config, min_transition_s=0.0), prior=prior, classifier=_Blip(()))
-    dropped = gr.solve_batch(inputs, ekf, config, prior=prior, classifier=_Blip(()))
+    kept = gr.solve_batch(inputs, ekf, replace(config, min_transition_s=0.0), prior=prior, classifier=_Blip())
+    dropped = gr.solve_batch(inputs, ekf, config, prior=prior, classifier=_Blip())
     assert np.sum(kept.activity == gr.TRANSITIONS[1]) == 6 and np.all(dropped.activity == gr.WALKING)
 
 
