@@ -306,13 +306,17 @@ def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, class
 
 def drop_short_transitions(codes: np.ndarray, t_s: np.ndarray, min_s: float) -> np.ndarray:
     """Codes (n,) with every run of standing_up or sitting_down that lasts less than min_s seconds (its
-    first keyframe to the next run's) relabelled with the run after it. The last run is kept: it may
-    still be going on (a fixed-lag window's end)."""
+    first keyframe to the next run's) relabelled with the first run after it that stays. The last run
+    stays: it may still be going on (a fixed-lag window's end)."""
     out = np.array(codes)
     change = np.flatnonzero(np.diff(out)) + 1
-    for start, stop in zip(np.r_[0, change[:-1]], change):
+    starts, stops = np.r_[0, change], np.r_[change, len(out)]
+    label = out[-1]
+    for start, stop in zip(starts[-2::-1], stops[-2::-1]):  # backwards, so `label` is the next run that stays
         if out[start] in TRANSITIONS and t_s[stop] - t_s[start] < min_s:
-            out[start:stop] = out[stop]
+            out[start:stop] = label
+        else:
+            label = out[start]
     return out
 
 

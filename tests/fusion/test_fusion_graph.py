@@ -192,6 +192,9 @@ def test_short_stand_ups_and_sit_downs_take_the_label_after_them():
     real = np.array([S] * 10 + [SD] * 13 + [2] * 17)  # a 0.43 s sit-down stays
     np.testing.assert_array_equal(gr.drop_short_transitions(real, t, 0.4), real)
     np.testing.assert_array_equal(gr.drop_short_transitions(codes, t, 0.0), codes)
+    # a short sit-down, then a short stand-up, then the sit-down goes on: both take the sit-down after them
+    chain = np.array([SD] * 15 + [W] + [SD] * 8 + [SU] + [SD] * 15)
+    np.testing.assert_array_equal(gr.drop_short_transitions(chain, t, 0.4), [SD] * 15 + [W] + [SD] * 24)
 
 
 class _Blip:
