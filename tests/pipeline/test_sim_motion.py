@@ -141,7 +141,10 @@ def test_simulated_labels_change_where_the_motion_is_visible():
     rng = np.random.default_rng(0)
     seat, heading = np.array([0.0, 0.0]), 0.0
     feet = mo.seated_ankles(p, seat, heading)
-    clock = lambda t0, s: t0 + np.arange(int(s * DENSE_RATE_HZ)) / DENSE_RATE_HZ  # noqa: E731
+
+    def clock(t0, seconds):
+        return t0 + np.arange(int(seconds * DENSE_RATE_HZ)) / DENSE_RATE_HZ
+
     parts = [mo.still(p, clock(0.0, 1.0), feet, heading, "sitting", rng, pelvis=mo.seated_pelvis(p, seat)),
              mo.transition(p, clock(1.0, 2.0), seat, heading, standing_up=True),
              mo.still(p, clock(3.0, 1.0), feet, heading, "standing", rng)]
