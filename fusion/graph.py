@@ -45,6 +45,7 @@ from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
 from pipeline.config import GraphConfig
 from pipeline.records import ACTIVITIES, _Frozen
+from pipeline.runs import runs
 from pipeline.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
@@ -309,8 +310,7 @@ def drop_short_transitions(codes: np.ndarray, t_s: np.ndarray, min_s: float) -> 
     first keyframe to the next run's) relabelled with the first run after it that stays. The last run
     stays: it may still be going on (a fixed-lag window's end)."""
     out = np.array(codes)
-    change = np.flatnonzero(np.diff(out)) + 1
-    starts, stops = np.r_[0, change], np.r_[change, len(out)]
+    starts, stops = runs(out)
     label = out[-1]
     for start, stop in zip(starts[-2::-1], stops[-2::-1]):  # backwards, so `label` is the next run that stays
         if out[start] in TRANSITIONS and t_s[stop] - t_s[start] < min_s:

@@ -26,6 +26,7 @@ import numpy as np
 from learning.artifacts import load_artifact, save_artifact
 from pipeline.errors import InputError
 from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents, ImuStream
+from pipeline.runs import merge_short_runs
 
 if TYPE_CHECKING:
     from pipeline.config import ContactTrainingConfig
@@ -152,7 +153,8 @@ class ContactModel:
     def contacts(self, t_s: np.ndarray, probability: np.ndarray) -> Contacts:
         """Contacts (T, 2) from probabilities (T, 2): thresholded, short phases merged."""
         dt = float(np.median(np.diff(t_s)))
-        flags = np.stack([_merge_short(p > self.threshold, max(int(round(self.min_phase_s / dt)), 1))
+        min_len = max(int(round(self.min_phase_s / dt)), 1)
+        flags = np.stack([merge_short_runs(p > self.threshold, lambda a, b: b - a, min_len)
                           for p in np.asarray(probability).T], -1)
         return Contacts(np.asarray(t_s, dtype=float), flags)
 
@@ -200,21 +202,6 @@ class ContactModel:
 
 def _sigmoid(z: np.ndarray) -> np.ndarray:
     return 0.5 * (1.0 + np.tanh(0.5 * z))
-
-
-def _merge_short(flags: np.ndarray, min_len: int) -> np.ndarray:
-    """Flip runs shorter than `min_len` (shortest first, not the two end runs) into their neighbours."""
-    flags = flags.copy()
-    while True:
-        change = np.flatnonzero(np.diff(flags.astype(np.int8))) + 1
-        starts = np.concatenate([[0], change])
-        lengths = np.diff(np.concatenate([starts, [len(flags)]]))
-        inner = np.arange(1, len(starts) - 1)
-        short = inner[lengths[inner] < min_len]
-        if len(short) == 0:
-            return flags
-        run = short[np.argmin(lengths[short])]
-        flags[starts[run]:starts[run] + lengths[run]] = ~flags[starts[run]]
 
 
 def fit_contact(features: np.ndarray, labels: np.ndarray, config: "ContactTrainingConfig", config_hash: str

@@ -64,6 +64,7 @@ import numpy as np
 
 from pipeline.config import OutputsConfig
 from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents
+from pipeline.runs import merge_short_runs, true_runs
 from pipeline.skeleton import SIDES
 
 log = logging.getLogger(__name__)
@@ -197,29 +198,6 @@ def _lowpass(t_s: np.ndarray, x: np.ndarray, cutoff_hz: float) -> np.ndarray:
 # Gait events
 
 
-def _runs(mask: np.ndarray) -> np.ndarray:
-    """(R, 2) [start, stop) of the runs of True in a bool vector."""
-    padded = np.concatenate([[False], mask, [False]])
-    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
-    return edges.reshape(-1, 2)
-
-
-def _merge_short_phases(on: np.ndarray, t_s: np.ndarray, min_s: float) -> np.ndarray:
-    """Flip interior runs (of either value) shorter than min_s, shortest first, until none is left."""
-    on = on.copy()
-    while True:
-        change = np.flatnonzero(on[1:] != on[:-1]) + 1
-        bounds = np.concatenate([[0], change, [len(on)]])
-        if len(bounds) <= 3:
-            return on
-        starts, stops = bounds[1:-2], bounds[2:-1]  # interior runs only
-        length = t_s[stops - 1] - t_s[starts - 1]
-        shortest = int(np.argmin(length))
-        if length[shortest] >= min_s:
-            return on
-        on[starts[shortest]:stops[shortest]] = ~on[starts[shortest]]
-
-
 def _event_record(times: list[np.ndarray], feet: list[np.ndarray], kinds: list[np.ndarray]) -> GaitEvents:
     t = np.concatenate(times) if times else np.zeros(0)
     foot = np.concatenate(feet) if feet else np.zeros(0, "<U1")
@@ -240,7 +218,8 @@ def events_from_contacts(t_s: np.ndarray, contact: np.ndarray, threshold: float 
     p = fill_nan(np.asarray(contact, dtype=float))
     times, feet, kinds = [], [], []
     for f, foot in enumerate(FEET):
-        on = _merge_short_phases(p[:, f] >= threshold, t_s, min_phase_s)
+        # a phase lasts from the crossing before its first sample to the crossing before the next phase's
+        on = merge_short_runs(p[:, f] >= threshold, lambda a, b: t_s[b - 1] - t_s[a - 1], min_phase_s)
         k = np.flatnonzero(on[1:] != on[:-1])
         p0, p1 = p[k, f], p[k + 1, f]
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -391,7 +370,7 @@ def _bout_steps(steps: Steps, trim: int) -> np.ndarray:
     """Which heel strikes (S,) end a step of a walking bout (a run of steps) without its first and last
     `trim` heel strikes."""
     keep = np.zeros(len(steps.t_s), bool)
-    for start, stop in _runs(np.isfinite(steps.step_time_s)):
+    for start, stop in true_runs(np.isfinite(steps.step_time_s)):
         first, last = start - 1, stop - 1  # heel-strike indices of the bout
         lo, hi = first + trim, last - trim
         if hi > lo:
@@ -469,7 +448,7 @@ def _course_line(test: str, course: dict, t_s: np.ndarray, joints_m: np.ndarray,
         return (np.asarray(course["start_xy_m"], dtype=float), np.array([np.cos(angle), np.sin(angle)]),
                 (float(course["timed_from_m"]), float(course["timed_to_m"])), "recording course")
     moving, _ = _walking_mask(t_s, joints_m, config)
-    runs = _runs(moving)
+    runs = true_runs(moving)
     if not len(runs):
         raise _Absent("no walking found (the pelvis never moves faster than "
                       f"{config.walk_speed_min_m_s} m/s)")
@@ -541,7 +520,7 @@ class Transition:
 def _transitions_from_activity(t_s: np.ndarray, activity: np.ndarray) -> list[Transition]:
     out = []
     for code, kind in ((_STANDING_UP, "stand_up"), (_SITTING_DOWN, "sit_down")):
-        for start, stop in _runs(activity == code):
+        for start, stop in true_runs(activity == code):
             end = min(stop, len(t_s) - 1)
             out.append(Transition(kind, float(t_s[start]), float(t_s[end]), int(start), int(end)))
     return sorted(out, key=lambda tr: tr.t_start_s)
@@ -670,11 +649,11 @@ def _turns(t_s: np.ndarray, joints_m: np.ndarray, lo: int, hi: int, config: Outp
     turning = walking & (np.abs(rate) > np.deg2rad(config.turn_rate_deg_s))
     turning[:lo], turning[hi:] = False, False
     gap = _samples(t_s, 0.5)
-    runs = _runs(turning)
+    runs = true_runs(turning)
     for a, b in zip(runs[:-1], runs[1:]):
         if b[0] - a[1] < gap:
             turning[a[1]:b[0]] = True
-    runs = _runs(turning)
+    runs = true_runs(turning)
     return runs[(t_s[np.minimum(runs[:, 1], len(t_s) - 1)] - t_s[runs[:, 0]]) >= 0.2] if len(runs) else runs
 
 

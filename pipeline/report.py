@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.records import ACTIVITIES, CameraPose, GaitEvents, JointTrack
+from pipeline.runs import runs
 from pipeline.skeleton import JOINTS, LINKS
 
 log = logging.getLogger(__name__)
@@ -174,8 +175,7 @@ def _activity_figure(data: ReportData, plt):
     colors = np.array([*ACTIVITY_COLORS, "#dddddd"])
     for r, (_, t, codes) in enumerate(rows):
         codes = np.asarray(codes).astype(int)
-        change = np.flatnonzero(np.diff(codes)) + 1
-        starts, stops = np.concatenate([[0], change]), np.concatenate([change, [len(codes)]])
+        starts, stops = runs(codes)
         edges = np.concatenate([t, [t[-1] + (t[-1] - t[-2] if len(t) > 1 else 0.0)]])
         spans = [(edges[a], edges[b] - edges[a]) for a, b in zip(starts, stops)]
         ax.broken_barh(spans, (r - 0.4, 0.8), facecolors=colors[codes[starts]])

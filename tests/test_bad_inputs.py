@@ -156,6 +156,9 @@ class Case:
     """Text the error line must hold."""
     limit_s: float = 60.0
     """The child must be done within this (it is killed 3 s later)."""
+    quick_as: str | None = None
+    """A case running the same command on a small file: this one may take at most 40% and 0.3 s longer
+    (it must stop at the start of its big file; both pay the same start-up)."""
     max_rss_mb: float = MAX_RSS_MB
     line_bug: str | None = None
     """xfail reason of test_one_clear_line (a known bug elsewhere)."""
@@ -449,7 +452,7 @@ CASES = [
                     "depth_scale_m: expected a finite number"),
     _recording_case("yaml_alias_bomb", _alias_bomb, rio.META_FILE, "participant: expected non-empty text"),
     _recording_case("yaml_50_MB", lambda p: p.write_text(p.read_text() + ("# " + "x" * 98 + "\n") * 500_000),
-                    rio.META_FILE, "50.5 MB; expected a small YAML file (at most 1 MB)", limit_s=3.0),
+                    rio.META_FILE, "50.5 MB; expected a small YAML file (at most 1 MB)", quick_as="yaml_version"),
     # imu.csv
     Case("imu_nan", _imu_case(lambda p: _set_cell(p, 9, "gyro_y", "nan")), "row 9: NaN in gyro_y"),
     Case("imu_inf", _imu_case(lambda p: _set_cell(p, 12, "acc_z", "-inf")), "row 12: inf in acc_z"),
@@ -461,7 +464,8 @@ CASES = [
          "no samples for l_shank, listed in recording.yaml"),
     Case("imu_missing_file", _imu_case(Path.unlink), "imu.csv is missing"),
     Case("imu_wrong_columns", _imu_case(lambda p: _replace(p, "gyro_x", "gx")), "missing columns gyro_x"),
-    Case("imu_500k_rows", _imu_case(_huge_imu), "row 3: NaN in gyro_x", limit_s=1.5, max_rss_mb=250),
+    Case("imu_500k_rows", _imu_case(_huge_imu), "row 3: NaN in gyro_x", quick_as="imu_nan",
+         max_rss_mb=250),
     # truth/joints.csv
     _recording_case("truth_partial_nan", lambda p: _set_cell(p, 5, "sternum_x", ""), rio.JOINTS_FILE,
                     "row 5: sternum has some but not all of sternum_x"),
@@ -655,6 +659,9 @@ def test_one_clear_line(case, outcomes):
     assert case.problem in line, line
     assert o.returncode == 2, (o.returncode, line)
     assert o.seconds <= case.limit_s, f"{o.seconds:.1f} s for: {line}"
+    if case.quick_as is not None:
+        small = outcomes(next(c for c in CASES if c.name == case.quick_as)).seconds
+        assert o.seconds <= 1.4 * small + 0.3, f"{o.seconds:.2f} s against {small:.2f} s for: {line}"
     assert o.max_rss_mb <= case.max_rss_mb, f"{o.max_rss_mb:.0f} MB for: {line}"
 
 

@@ -22,6 +22,7 @@ from scipy.interpolate import PchipInterpolator
 from pipeline import skeleton
 from pipeline.config import GaitConfig
 from pipeline.records import ACTIVITIES, GaitEvents
+from pipeline.runs import runs
 from pipeline.simulator.body import BodyMotion, BodyShape
 
 ACT = {name: code for code, name in enumerate(ACTIVITIES)}
@@ -552,8 +553,7 @@ def label_visible_motion(joints: np.ndarray, activity: np.ndarray, onset_m: floa
     after which no joint moves `onset_m` more before the phase ends take the still label after it.
     """
     out = activity.copy()
-    change = np.flatnonzero(np.diff(activity)) + 1
-    for start, stop in zip(np.r_[0, change], np.r_[change, len(activity)]):
+    for start, stop in zip(*runs(activity)):
         if activity[start] in STILL:
             continue
         if start > 0 and activity[start - 1] in STILL:

@@ -5,7 +5,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from learning.contact import (ContactModel, _merge_short, contact_labels, evaluate_contact, fit_contact,
+from learning.contact import (ContactModel, contact_labels, evaluate_contact, fit_contact,
                               foot_features, match_events, n_features)
 from pipeline.config import ContactTrainingConfig, GaitConfig, ImuConfig
 from pipeline.errors import InputError
@@ -59,11 +59,6 @@ def test_events_from_a_known_probability(model):
     timing = match_events(events, GaitEvents(np.array([0.51, 1.19]), np.array(["r", "r"]),
                                              np.array(["heel_strike", "toe_off"])))
     np.testing.assert_allclose(np.sort(timing.errors_s), [-0.005, 0.005], atol=1e-9)
-
-
-def test_merge_short_keeps_the_ends():
-    flags = np.array([1, 0, 1, 1, 1, 0, 0, 0, 1, 0], bool)
-    np.testing.assert_array_equal(_merge_short(flags, 2), [1, 1, 1, 1, 1, 0, 0, 0, 0, 0])
 
 
 def test_probability_at_keyframes(model):

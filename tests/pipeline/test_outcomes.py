@@ -16,6 +16,7 @@ from pipeline.outcomes import (
     sit_stand_transitions,
 )
 from pipeline.records import ACTIVITIES, Contacts
+from pipeline.runs import true_runs
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.motion import draw_participant
 
@@ -37,10 +38,7 @@ def _outcomes(sim, body, **kwargs):
 
 
 def _label_runs(t_s, activity, name):
-    code = ACTIVITIES.index(name)
-    padded = np.concatenate([[False], activity == code, [False]])
-    edges = np.flatnonzero(np.diff(padded.astype(int))).reshape(-1, 2)
-    return [(t_s[a], t_s[min(b, len(t_s) - 1)]) for a, b in edges]
+    return [(t_s[a], t_s[min(b, len(t_s) - 1)]) for a, b in true_runs(activity == ACTIVITIES.index(name))]
 
 
 @pytest.mark.parametrize("participant", [1, 2, 4])
