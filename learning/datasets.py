@@ -63,7 +63,15 @@ def keyframes_from_track(track: JointTrack, rate_hz: float = KEYFRAME_RATE_HZ, p
     if len(t) < 2:
         raise ValueError(f"keyframes_from_track: need at least two samples, found {len(t)}")
     n = int(np.floor((t[-1] - t[0]) * rate_hz + 1e-6)) + 1
-    grid = t[0] + np.arange(n) / rate_hz
+    return track_at(track, t[0] + np.arange(n) / rate_hz, 2.0 / rate_hz, participant, source)
+
+
+def track_at(track: JointTrack, grid: np.ndarray, max_gap_s: float, participant: str = "", source: str = ""
+             ) -> KeyframeSequence:
+    """A joint track (at least two samples) at the times `grid`, as keyframes_from_track resamples it:
+    NaN where the two samples around a time lie more than max_gap_s apart, or outside the track."""
+    t = np.asarray(track.t_s, dtype=float)
+    grid = np.asarray(grid, dtype=float)
     right = np.clip(np.searchsorted(t, grid, side="left"), 1, len(t) - 1)
     left = right - 1
     w = np.clip((grid - t[left]) / (t[right] - t[left]), 0.0, 1.0)
@@ -72,7 +80,8 @@ def keyframes_from_track(track: JointTrack, rate_hz: float = KEYFRAME_RATE_HZ, p
     exact = np.minimum(w, 1.0 - w) < 1e-9  # on a sample: take it, whatever its neighbour holds
     mixed = (1.0 - w)[:, None, None] * joints[left] + w[:, None, None] * joints[right]
     resampled = np.where(exact[:, None, None], joints[near], mixed)
-    resampled[(t[right] - t[left] > 2.0 / rate_hz) & ~exact] = np.nan
+    outside = (grid < t[0] - 1e-6) | (grid > t[-1] + 1e-6)
+    resampled[((t[right] - t[left] > max_gap_s) & ~exact) | outside] = np.nan
     activity = np.asarray(track.activity, dtype=np.int8)[near]
     return KeyframeSequence(grid, resampled, activity, participant, source)
 

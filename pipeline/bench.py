@@ -22,12 +22,12 @@ Written into DIR (default out/bench):
 
 Numbers: form error median/p95/max per method over every joint of every keyframe of the suite; per
 distance bin the centroid-depth RMSE and jitter p95 (pooled over the suite, pipeline.evaluate.scores);
-Koopman one-step error (next to constant position and velocity) and ST-GCN per-frame accuracy on the
-suite's truth; the wall calibration against the simulator's noise; clinical outcome errors against the
+Koopman one-step error (next to constant position and velocity) on the suite's truth and from the
+baseline's estimates, and ST-GCN per-frame accuracy on the suite's truth; the wall calibration against the simulator's noise; clinical outcome errors against the
 outcomes of truth; the time of every stage and its ratio to the recording's duration.
 
 Recordings run on a pool of worker processes (spawned, numeric libraries at cores/workers threads each),
-two phases: simulate (and calibrate the wall), then compare (and score the priors). The numbers depend
+three phases: simulate (and calibrate the wall), compare, then score the priors. The numbers depend
 only on the seeds, not on the pool; the times were measured with the workers running side by side.
 """
 
@@ -56,6 +56,9 @@ BENCH_END = "<!-- koopgait bench: end -->"
 SMALL_CAMERA = ("simulator.camera.width_px=424", "simulator.camera.height_px=240", "simulator.camera.fx_px=212",
                 "simulator.camera.fy_px=212")
 """The D435 at half size (quick suite): a quarter of the pixels, sigma_z doubles."""
+ESTIMATES_SCORED = "baseline"
+"""The method whose estimates the priors are also scored from: the graph without the Koopman factor (the
+paper trained and tested its matrices on such estimates)."""
 OUTCOME_TARGETS = {"gait_speed": 0.02, "tug_time": 0.3, "five_times_sit_to_stand_time": 0.5, "cadence": 2.0,
                    "step_length": 0.03}
 """Issue 6: the largest acceptable |estimate - truth| per outcome, in the outcome's unit."""
@@ -175,8 +178,8 @@ def run_bench(suite: Suite, out_dir: str | Path, config_path: str | Path | None 
     jobs = [_Job(name, test, p, suite, out) for name, test, p in suite.recordings()]
     with _pool(workers, max(1, cores // workers)) as pool:
         first = _run_all(pool, [(_wall_job, wall)] + [(_simulate_job, job) for job in jobs], progress, "simulate")
-        second = _run_all(pool, [(_priors_job, replace(wall, name="priors"))] + [(_compare_job, job) for job in jobs],
-                          progress, "compare")
+        second = _run_all(pool, [(_compare_job, job) for job in jobs], progress, "compare")
+        second |= _run_all(pool, [(_priors_job, replace(wall, name="priors"))], progress, "score the priors")
     pooled = {method: [second[job.name]["samples"][method] for job in jobs] for method in METHODS}
     summary = _summarise(suite, jobs, first, second, pooled)
     summary |= {"command": command, "machine": machine(), "workers": workers,
@@ -340,22 +343,30 @@ def _compare_job(job: _Job) -> dict:
 
 
 def _priors_job(job: _Job) -> dict:
-    """Koopman one-step errors (labelled matrices) and ST-GCN accuracy on the truth of every suite recording."""
-    from learning.datasets import keyframes_from_track
+    """Koopman one-step errors (labelled matrices) and ST-GCN accuracy on the truth of every suite recording,
+    and the Koopman one-step errors with the baseline's estimates as inputs, scored against the truth (the
+    compare jobs must have run)."""
+    from learning.datasets import KEYFRAME_RATE_HZ, KeyframeSequence, keyframes_from_track, track_at
     from learning.koopman import KoopmanPrior, evaluate_koopman
     from learning.train import KOOPMAN_MODEL
+    from pipeline.compare import method_estimates
     from pipeline.estimate import activity_classifier
     from pipeline.sources import open_recording
 
     start = time.perf_counter()
-    sequences = []
+    sequences, estimates, truth_there = [], [], []
     for name, _, participant in job.suite.recordings():
         truth = open_recording(job.out / "recordings" / name).truth.joints
         sequences.append(keyframes_from_track(truth, participant=f"P{participant:03d}", source=name))
+        t_s, joints = method_estimates(job.out / "runs" / name)[ESTIMATES_SCORED]
+        truth_there.append(track_at(truth, t_s, 2.0 / KEYFRAME_RATE_HZ, f"P{participant:03d}", name))
+        estimates.append(KeyframeSequence(t_s, joints, truth_there[-1].activity, f"P{participant:03d}", name))
     prior = KoopmanPrior.load(KOOPMAN_MODEL)
     labelled = evaluate_koopman(prior, sequences, (1,))
+    on_estimates = evaluate_koopman(prior, estimates, (1,), targets=truth_there)
     classifier = activity_classifier()
-    result = {"one_step": [asdict(r) for r in labelled.rows], "stgcn": None}
+    result = {"one_step": [asdict(r) for r in labelled.rows], "stgcn": None,
+              "one_step_on_estimates": {"method": ESTIMATES_SCORED, "rows": [asdict(r) for r in on_estimates.rows]}}
     if classifier is not None:
         report = evaluate_koopman(prior, sequences, (1,), classifier).classifier
         if report is not None:
@@ -551,13 +562,21 @@ def _reused(summary: dict) -> str:
 
 
 def _priors_lines(priors: dict) -> list[str]:
+    estimates = priors["one_step_on_estimates"]
     lines = ["### Learned priors on the suite's truth (paper section V-B, V-C)", "",
              "Koopman one-step prediction with the matrix of the true activity, mean joint error (cm), next to "
-             "constant position and constant velocity:", "",
-             "| activity | windows | Koopman | const. position | const. velocity |", "|---|---|---|---|---|"]
+             f"constant position and constant velocity; from the truth, and from the {estimates['method']} graph's "
+             "estimates (the skeletons a prior works on; scored against the truth at k+1, so the estimate's own "
+             "error is in every column):", "",
+             "| activity | windows | Koopman | const. position | const. velocity | from estimates: Koopman | "
+             "const. position | const. velocity |", "|---|---|---|---|---|---|---|---|"]
+    on_estimates = {r["activity"]: r for r in estimates["rows"]}
     for r in priors["one_step"]:
+        e = on_estimates.get(r["activity"])
+        cells = ([f"{e[k]:.2f}" for k in ("koopman_cm", "constant_position_cm", "constant_velocity_cm")] if e
+                 else ["-"] * 3)
         lines.append(f"| {r['activity']} | {r['windows']} | {r['koopman_cm']:.2f} | {r['constant_position_cm']:.2f} | "
-                     f"{r['constant_velocity_cm']:.2f} |")
+                     f"{r['constant_velocity_cm']:.2f} | {' | '.join(cells)} |")
     stgcn = priors["stgcn"]
     lines += ["", (f"ST-GCN per-frame activity accuracy on the suite's truth: {100 * stgcn['accuracy']:.2f}% of "
                    f"{stgcn['frames']} labelled keyframes." if stgcn else "No ST-GCN classifier is shipped."), ""]

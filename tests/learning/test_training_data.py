@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from learning.datasets import (KeyframeSequence, keyframes_from_track, koopman_pairs, rotate_about_vertical,
-                               rotation_angles, split_by_participant)
+                               rotation_angles, split_by_participant, track_at)
 from pipeline.config import GaitConfig
 from pipeline.records import ACTIVITIES, JointTrack
 from pipeline.training_data import simulated_sequences
@@ -41,6 +41,19 @@ def test_resampling_keeps_gaps_missing():
     assert missing[(seq.t_s > 0.21) & (seq.t_s < 0.29)].all()
     assert missing[(seq.t_s > 0.61) & (seq.t_s < 0.79)].all()
     assert seq.valid[seq.t_s < 0.19].all() and seq.valid[seq.t_s > 0.81].all()
+
+
+def test_a_track_at_any_times():
+    """At an estimate's own clock: exact on linear motion, nearest labels, NaN outside the track."""
+    track, base = _linear_track()
+    t = np.array([-0.1, 0.0, 0.1234, 0.4, 0.6, 1.0, 1.2])
+    seq = track_at(track, t, 0.07, "P1", "est")
+    assert seq.participant == "P1" and seq.source == "est"
+    inside = (t >= 0) & (t <= 1)
+    np.testing.assert_array_equal(seq.valid, inside)
+    expected = base[None] + t[inside, None, None] * np.array([1.0, -0.5, 0.2])
+    np.testing.assert_allclose(seq.joints_world_m[inside], expected, atol=1e-12)
+    assert seq.activity[1:4].tolist() == [WALK] * 3 and seq.activity[4:6].tolist() == [STAND] * 2
 
 
 def test_simulated_sequences_are_seeded_and_labelled():

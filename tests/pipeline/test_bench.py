@@ -5,11 +5,12 @@ import json
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from pipeline.bench import (BENCH_END, BENCH_START, SMALL_CAMERA, SUITES, parse_numbers, suite_named,
                             update_markdown)
-from pipeline.compare import METHODS
+from pipeline.compare import METHODS, method_estimates
 from pipeline.config import load_config
 from pipeline.errors import InputError
 from pipeline.simulator.depth_camera import noise_sigma_m
@@ -44,6 +45,11 @@ def test_bench_json_holds_every_part_of_the_study(bench):
     walking = next(r for r in summary["priors"]["one_step"] if r["activity"] == "walking")
     assert walking["windows"] > 100 and walking["koopman_cm"] < walking["constant_position_cm"]
     assert summary["priors"]["stgcn"]["accuracy"] > 0.8
+    estimated = summary["priors"]["one_step_on_estimates"]
+    assert estimated["method"] == "baseline"
+    walking_from_estimates = next(r for r in estimated["rows"] if r["activity"] == "walking")
+    assert walking_from_estimates["windows"] > 100
+    assert walking_from_estimates["koopman_cm"] > walking["koopman_cm"]  # the estimate's own error comes in
     calibration = summary["calibration"]
     simulator_c = noise_sigma_m(load_config(None, list(SMALL_CAMERA)).simulator.camera, 1.0)
     assert calibration["simulator_c_per_m"] == pytest.approx(simulator_c)
@@ -62,6 +68,29 @@ def test_pooled_numbers_agree_with_the_recordings_compare(bench):
     assert (out / "noise_model.yaml").is_file()
     assert load_config(out / "runs" / "gait4m-p1001" / "config.yaml").perception.depth.noise_model == \
         str(out / "noise_model.yaml")  # the suite's perception uses its own wall calibration
+
+
+def test_priors_from_estimates_score_the_baseline_against_the_truth(bench):
+    """Constant position from the baseline's estimates, recomputed here: mean |x^_k - x_{k+1}| over the windows
+    k-1 .. k+1 of one true activity."""
+    from pipeline.evaluate import truth_at
+    from pipeline.records import ACTIVITIES
+    from pipeline.sources import open_recording
+
+    out, _, _ = bench
+    summary = json.loads((out / "bench.json").read_text())
+    t_s, joints = method_estimates(out / "runs" / "gait4m-p1001")["baseline"]
+    truth = open_recording(out / "recordings" / "gait4m-p1001").truth.joints
+    target = truth_at(truth, t_s)
+    label = truth.activity[np.abs(truth.t_s[None, :] - t_s[:, None]).argmin(axis=1)]
+    ok = np.isfinite(joints).all(axis=(1, 2)) & np.isfinite(target).all(axis=(1, 2))
+    for row in summary["priors"]["one_step_on_estimates"]["rows"]:
+        code = ACTIVITIES.index(row["activity"])
+        k = np.arange(1, len(t_s) - 1)
+        k = k[(label[k - 1] == code) & (label[k] == code) & (label[k + 1] == code) & ok[k - 1] & ok[k] & ok[k + 1]]
+        assert row["windows"] == len(k)
+        error = np.linalg.norm(joints[k] - target[k + 1], axis=-1).mean()
+        assert row["constant_position_cm"] == pytest.approx(100 * error, rel=1e-6)
 
 
 def test_markdown_section_figures_and_the_rest_of_the_file(bench):
