@@ -263,7 +263,8 @@ def progression_steps(x0: np.ndarray, xhat: np.ndarray) -> np.ndarray:
 
 
 def koopman_residuals(prior: MotionPrior, activity: np.ndarray, weight: float, huber_k: float, x0: np.ndarray,
-                      x1: np.ndarray, J0x: np.ndarray | None, J1x: np.ndarray | None, scale: float | None = None
+                      x1: np.ndarray, J0x: np.ndarray | None, J1x: np.ndarray | None, scale: float | None = None,
+                      steps: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
     """r_k = xhat_{k+1}(x_k) + (s - 1) D_k - x_{k+1} (P, 21), whitened and robustified per joint, for P pairs
     of keyframes; d r / d tangent_k and d r / d tangent_{k+1} (P, 21, 27) each (the length columns of both
@@ -273,10 +274,22 @@ def koopman_residuals(prior: MotionPrior, activity: np.ndarray, weight: float, h
     Jacobian carrying N, K_a and N^-1, and d r / d S_{k+1} = -d x_{k+1} / d S_{k+1}, where d x / d S
     are eqs. (derivatives-joint-R) and (jac-links). D_k is linear in xhat - x_k (progression_steps), so
     with s the prediction's Jacobian becomes J + (s - 1) Pi (J - I). The activity of each pair is held fixed.
+
+    The map predicts one camera frame period ahead (it is trained on the camera's clock). A pair `steps`
+    n > 1 periods apart (records.frame_steps: frames were dropped; default 1) is predicted by iterating it n times
+    (its Jacobian the product of the steps' Jacobians) and weighs 1/n: the iterated map's error grows
+    about linearly with the steps (Koopman errors at 1, 5 and 15 steps in BENCHMARKS.md).
     """
     jacobian = J0x is not None
     P = len(x0)
     xhat, Jp = checked_predictions(prior, x0, activity, jacobian)
+    steps = np.ones(P, int) if steps is None else np.asarray(steps, dtype=int)
+    for n in range(2, int(steps.max(initial=1)) + 1):
+        more = np.flatnonzero(steps >= n)
+        xhat[more], J_step = checked_predictions(prior, xhat[more], activity[more], jacobian)
+        if jacobian:
+            Jp[more] = J_step @ Jp[more]
+    weight = (weight / steps)[:, None, None]  # (P, 1, 1)
     if scale is not None:
         D = progression_steps(x0, xhat)
         xhat = xhat + (scale - 1.0) * D
@@ -286,9 +299,9 @@ def koopman_residuals(prior: MotionPrior, activity: np.ndarray, weight: float, h
     r = e.reshape(P, 3 * N_JOINTS)
     if not jacobian:
         return r, None, None, None
-    J0 = weight * (Jp @ J0x).reshape(P, N_JOINTS, 3, TANGENT_DIM)
-    J1 = -weight * J1x.reshape(P, N_JOINTS, 3, TANGENT_DIM)
-    Js = None if scale is None else weight * D[..., None]  # (P, 7, 3, 1)
+    J0 = (weight * (Jp @ J0x)).reshape(P, N_JOINTS, 3, TANGENT_DIM)
+    J1 = (-weight * J1x).reshape(P, N_JOINTS, 3, TANGENT_DIM)
+    Js = None if scale is None else weight[..., None] * D[..., None]  # (P, 7, 3, 1)
     if J_rob is not None:
         J0, J1 = J_rob @ J0, J_rob @ J1
         Js = None if Js is None else J_rob @ Js
@@ -324,7 +337,7 @@ class BatchEvaluation:
     def __init__(self, camera: Camera, measurement: CameraMeasurement | None):
         self.camera = camera
         self.measurement = measurement
-        self.koopman: tuple[MotionPrior, float, float] | None = None
+        self.koopman: tuple[MotionPrior, float, float, np.ndarray] | None = None
         self.activity: np.ndarray | None = None
         self.contacts = np.zeros((0, 3), int)  # (C, 3): k, foot joint, row
         self.contact_weight = np.zeros(0)
@@ -334,8 +347,10 @@ class BatchEvaluation:
         self.scale: float | None = None
         self.out: dict[str, tuple] = {}
 
-    def set_koopman(self, prior: MotionPrior, activity: np.ndarray, weight: float, huber_k: float) -> None:
-        self.koopman = (prior, weight, huber_k)
+    def set_koopman(self, prior: MotionPrior, activity: np.ndarray, weight: float, huber_k: float,
+                    steps: np.ndarray) -> None:
+        """The Koopman factors of every pair k, k + 1: activity (K,) (of k), steps (K-1,) (records.frame_steps)."""
+        self.koopman = (prior, weight, huber_k, np.asarray(steps, dtype=int))
         self.activity = np.asarray(activity, dtype=int).copy()
 
     def add_contact(self, k: int, joint: int, weight: float, huber_k: float) -> int:
@@ -355,10 +370,10 @@ class BatchEvaluation:
         if self.measurement is not None:
             out["camera"] = camera_residuals(self.measurement, self.camera, x, Jx)
         if self.koopman is not None and len(x) > 1:
-            prior, weight, huber_k = self.koopman
+            prior, weight, huber_k, steps = self.koopman
             out["koopman"] = koopman_residuals(prior, self.activity[:-1], weight, huber_k, x[:-1], x[1:],
                                                None if Jx is None else Jx[:-1], None if Jx is None else Jx[1:],
-                                               scale)
+                                               scale, steps)
         if len(self.contacts):
             k, joint = self.contacts[:, 0], self.contacts[:, 1]
             out["contact"] = contact_residuals(joint, self.contact_weight, self.contact_huber_k, x[k], x[k + 1],
@@ -503,6 +518,8 @@ class KoopmanMeasurement(NamedTuple):
     weight: float
     """sqrt(koopman_weight) / sigma_m."""
     huber_k: float
+    steps: int = 1
+    """Frame periods from keyframe k to k + 1 (records.frame_steps)."""
 
 
 def _koopman_error(measurement: KoopmanMeasurement, slot: _Slot | None, k: int, this: gtsam.CustomFactor,
@@ -520,7 +537,7 @@ def _koopman_error(measurement: KoopmanMeasurement, slot: _Slot | None, k: int, 
         x, Jx = keyframe_state(np.array([root0, root1]), np.array([R0, R1]), values.atVector(keys[14]), jacobian)
         r, J0, J1, Js = koopman_residuals(measurement.prior, np.array([measurement.activity]), measurement.weight,
                                           measurement.huber_k, x[:1], x[1:], None if Jx is None else Jx[:1],
-                                          None if Jx is None else Jx[1:], scale)
+                                          None if Jx is None else Jx[1:], scale, np.array([measurement.steps]))
         hit = tuple(None if a is None else a[0] for a in (r, J0, J1, Js))
     r, J0, J1, Js = hit
     if jacobian:
@@ -530,11 +547,11 @@ def _koopman_error(measurement: KoopmanMeasurement, slot: _Slot | None, k: int, 
 
 
 def koopman_factor(k: int, prior: MotionPrior, activity: int, config: GraphConfig,
-                   batch: BatchEvaluation | None = None) -> gtsam.CustomFactor:
-    """The Koopman factor between keyframes k and k + 1 for a fixed activity a_k (21 rows; 15 keys, and
-    PROGRESSION_KEY with config.koopman_progression_sigma > 0)."""
+                   batch: BatchEvaluation | None = None, steps: int = 1) -> gtsam.CustomFactor:
+    """The Koopman factor between keyframes k and k + 1 for a fixed activity a_k, `steps` frame periods apart
+    (21 rows; 15 keys, and PROGRESSION_KEY with config.koopman_progression_sigma > 0)."""
     weight = float(np.sqrt(config.koopman_weight) / config.koopman_sigma_m)
-    measurement = KoopmanMeasurement(prior, int(activity), weight, robust_k(config))
+    measurement = KoopmanMeasurement(prior, int(activity), weight, robust_k(config), int(steps))
     slot = None if batch is None else _Slot(batch, k)
     keys = keyframe_keys(k) + keyframe_keys(k + 1) + [LENGTHS_KEY]
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * N_JOINTS),

@@ -44,7 +44,7 @@ from fusion.inputs import FusionInputs
 from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
 from pipeline.config import GraphConfig
-from pipeline.records import ACTIVITIES, _Frozen
+from pipeline.records import ACTIVITIES, _Frozen, frame_steps
 from pipeline.runs import runs
 from pipeline.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
@@ -400,6 +400,7 @@ class _Problem:
         self.static = _graph(factors)
         self.native_static = _graph(f for f in factors if not isinstance(f, gtsam.CustomFactor))
         self.dt_s = np.diff(inputs.t_s)
+        self.koopman_steps = frame_steps(inputs.t_s)
         self.imu_graph = gtsam.NonlinearFactorGraph()
         self.koopman_graph = gtsam.NonlinearFactorGraph()
         self.trunk_graph = gtsam.NonlinearFactorGraph()
@@ -449,9 +450,9 @@ class _Problem:
             return
         config = self.config
         self.batch.set_koopman(self.prior, codes, np.sqrt(config.koopman_weight) / config.koopman_sigma_m,
-                               fa.robust_k(config))
-        self.koopman_graph = _graph(fa.koopman_factor(k, self.prior, codes[k], config, self.batch)
-                                    for k in range(self.K - 1))
+                               fa.robust_k(config), self.koopman_steps)
+        self.koopman_graph = _graph(fa.koopman_factor(k, self.prior, codes[k], config, self.batch,
+                                                      self.koopman_steps[k]) for k in range(self.K - 1))
         self.trunk_graph = _graph(f for k in range(self.K - 1)
                                   for f in fa.trunk_factors(k, self.dt_s[k], codes[k], config))
         self.graph = self._assemble()
@@ -724,6 +725,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
         # a contact's end (its heel roll) is seen only after the keyframes that need it: no roll here
         contact = contact_weights(inputs.contact_probability, inputs.t_s, replace(config, contact_roll_s=0.0))
         activity = np.full(K, -1)
+        steps = frame_steps(inputs.t_s)
         root_out = np.empty((K, 3))
         R_out = np.empty((K, N_LINKS, 3, 3))
         estimate = None
@@ -751,7 +753,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
                 codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], classifier,
                                     np.arange(first, k), still)
                 activity[k - 1] = codes[-1]
-                factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config))
+                factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config, steps=steps[k - 1]))
                 factors += fa.trunk_factors(k - 1, inputs.t_s[k] - inputs.t_s[k - 1], activity[k - 1], config)
                 timings["classify"] += time.perf_counter() - t
             stamps = {key: float(k) for key in fa.keyframe_keys(k)}

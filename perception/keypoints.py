@@ -23,7 +23,10 @@ Three steps, each a function of plain arrays:
    vectors; a genuine leg crossing (in a side view the legs pass each other in the image) keeps every
    trajectory smooth as reported, so it is left alone. Where the track is locally noisier than its
    sigma says (the detector's confidence understates the pixel noise far away), the smoothness costs
-   are scaled down and the flip cost up by that factor, so noise is not taken for swaps.
+   are scaled down and the flip cost up by that factor, so noise is not taken for swaps. Both the
+   second differences and the context count frame periods (records.frame_steps), not frames: where
+   frames were dropped, the frames left are not taken as consecutive (in a side view that made genuine
+   leg crossings pass for swaps).
 
    Limit: far from the camera the legs lie a few pixels apart, about the pixel noise, and a swap there
    can hardly be told from noise (benchmarks/bench_swap_repair.py breaks the repair rate down by
@@ -45,7 +48,7 @@ from numpy.lib.stride_tricks import sliding_window_view
 
 from pipeline.config import KeypointStageConfig
 from pipeline.errors import InputError
-from pipeline.records import Keypoints2D, _Frozen
+from pipeline.records import Keypoints2D, _Frozen, frame_steps
 from pipeline.skeleton import BODY25, COCO18, MIRROR, N_JOINTS, SIDES
 
 log = logging.getLogger(__name__)
@@ -227,14 +230,23 @@ def _noise_inflation(chi2_reported: np.ndarray, config: KeypointStageConfig) -> 
     return np.maximum(local / config.swap_noise_median, 1.0)
 
 
-def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig
-               ) -> tuple[np.ndarray, np.ndarray]:
+def second_difference_weights(steps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(a, c) (F-2,) of the second difference a x_f - (a + c) x_{f+1} + c x_{f+2} over frames `steps`
+    (F-1,) frame periods apart (records.frame_steps): the second derivative at f+1 times the period
+    squared, so that dropped frames do not pass for acceleration. (1, 1) where no frame was dropped."""
+    d1, d2 = np.asarray(steps[:-1], dtype=float), np.asarray(steps[1:], dtype=float)
+    return 2.0 / (d1 * (d1 + d2)), 2.0 / (d2 * (d1 + d2))
+
+
+def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig,
+               steps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Cost (F-2, 2, 2, 2) of labels (a, b, c) for frames (f, f+1, f+2), 1 = mirrored, and the noise
     inflation (F,) at each frame (_noise_inflation of the triple centred there).
 
-    Smoothness: half the sum over the leg joints seen in all three frames of
-    min(|x_{f+2} - 2 x_{f+1} + x_f|^2 / var, cap), var = sigma_f^2 + 4 sigma_{f+1}^2 + sigma_{f+2}^2 +
-    (swap_accel_fraction * leg length)^2; half, since every frame enters three overlapping terms.
+    Smoothness: half the sum over the leg joints seen in all three frames of min(|a x_f - (a + c) x_{f+1}
+    + c x_{f+2}|^2 / var, cap), var = a^2 sigma_f^2 + (a + c)^2 sigma_{f+1}^2 + c^2 sigma_{f+2}^2 +
+    (swap_accel_fraction * leg length)^2, with (a, c) = second_difference_weights(steps) ((1, 1) on a
+    regular clock, the default); half, since every frame enters three overlapping terms.
     Where the reported legs are noisier than that variance says, the chi-squares are scaled down by
     the factor (_noise_inflation), so noise is not taken for swaps.
     Visibility: swap_visibility_cost for every leg joint seen in one of two consecutive frames and
@@ -245,8 +257,11 @@ def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageCon
     x = np.stack([uv_px[:, LEGS], uv_px[:, MIRRORED_LEGS]], axis=1)  # (F, 2, 6, 2)
     s2 = np.stack([sigma_px[:, LEGS], sigma_px[:, MIRRORED_LEGS]], axis=1) ** 2  # (F, 2, 6)
     accel = config.swap_accel_fraction * _leg_length_px(uv_px, config.min_person_px)  # (F,)
-    second = x[:-2, :, None, None] - 2.0 * x[1:-1, None, :, None] + x[2:, None, None, :]  # (F-2, 2, 2, 2, 6, 2)
-    var = (s2[:-2, :, None, None] + 4.0 * s2[1:-1, None, :, None] + s2[2:, None, None, :]
+    a, c = second_difference_weights(np.ones(len(uv_px) - 1, int) if steps is None else steps)
+    a, c = (w.reshape(-1, 1, 1, 1, 1) for w in (a, c))  # against (F-2, 2, 2, 2, 6)
+    second = (a[..., None] * x[:-2, :, None, None] - (a + c)[..., None] * x[1:-1, None, :, None]
+              + c[..., None] * x[2:, None, None, :])  # (F-2, 2, 2, 2, 6, 2)
+    var = (a**2 * s2[:-2, :, None, None] + (a + c) ** 2 * s2[1:-1, None, :, None] + c**2 * s2[2:, None, None, :]
            + accel[1:-1, None, None, None, None] ** 2)
     chi2 = np.sum(second**2, axis=-1) / var  # (F-2, 2, 2, 2, 6), NaN where a joint is missed
     inflation = _noise_inflation(chi2[:, 0, 0, 0], config)
@@ -259,33 +274,42 @@ def swap_costs(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageCon
     return cost, np.concatenate([inflation[:1], inflation, inflation[-1:]])
 
 
-def local_quadratic(y: np.ndarray, weight: np.ndarray, half_width: int, leave_out: int
-                    ) -> tuple[np.ndarray, np.ndarray]:
+def local_quadratic(y: np.ndarray, weight: np.ndarray, half_width: int, leave_out: int,
+                    steps: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Leave-out local quadratic regression along axis 0: y (F, P, C), weights (F, P) (0 = missing).
 
-    Each frame's value is predicted from the frames within +-half_width (tricube kernel) but for the
-    frames within +-leave_out, which are left out. Returns the prediction (F, P, C), NaN where there is
-    too little data, and its variance in units of 1 / weight (F, P), inf there.
+    Each frame's value is predicted from the frames within +-half_width frame periods (tricube kernel)
+    but for those within +-leave_out, which are left out; the frames lie `steps` (F-1,) periods apart
+    (records.frame_steps; default 1: every frame is there). Returns the prediction (F, P, C), NaN where
+    there is too little data, and its variance in units of 1 / weight (F, P), inf there.
     """
-    offsets = np.arange(-half_width, half_width + 1)
-    kernel = (1.0 - (np.abs(offsets) / (half_width + 1.0)) ** 3) ** 3
-    kernel[np.abs(offsets) <= leave_out] = 0.0
+    offsets = np.arange(-half_width, half_width + 1)  # the window in frames; >= half_width periods
     pad = ((half_width, half_width),) + ((0, 0),) * (y.ndim - 1)
+    if steps is None or np.all(steps == 1):
+        periods = offsets[None].astype(float)  # (1, W): the same for every frame
+    else:  # dropped frames: each window's frames at their own distance in periods, inf past either end
+        position = np.pad(np.concatenate([[0.0], np.cumsum(steps)]), half_width, constant_values=np.inf)
+        periods = sliding_window_view(position, len(offsets)) - position[half_width:-half_width, None]  # (F, W)
+        periods = np.where(np.isfinite(periods), periods, 2.0 * half_width)
+    kernel = np.where(np.abs(periods) <= half_width, (1.0 - (np.abs(periods) / (half_width + 1.0)) ** 3) ** 3, 0.0)
+    kernel[np.abs(periods) <= leave_out] = 0.0
     y_windows = sliding_window_view(np.pad(np.nan_to_num(y), pad), len(offsets), axis=0)  # (F, P, C, W)
-    w_windows = sliding_window_view(np.pad(weight, pad[:2]), len(offsets), axis=0) * kernel  # (F, P, W)
-    basis = np.stack([np.ones_like(offsets), offsets, offsets**2], axis=-1).astype(float)  # (W, 3)
-    normal = np.einsum("fpw,wi,wj->fpij", w_windows, basis, basis)
+    w_windows = sliding_window_view(np.pad(weight, pad[:2]), len(offsets), axis=0) * kernel[:, None]  # (F, P, W)
+    basis = np.stack([np.ones_like(periods), periods, periods**2], axis=-1)  # (1 or F, W, 3)
+    normal = np.einsum("fpw,fwi,fwj->fpij", w_windows, basis, basis) if len(basis) > 1 else \
+        np.einsum("fpw,wi,wj->fpij", w_windows, basis[0], basis[0])
     solvable = np.linalg.cond(normal) < 1e8
     normal = np.where(solvable[..., None, None], normal, np.eye(3))
     inverse = np.linalg.inv(normal)
-    moments = np.einsum("fpw,wj,fpcw->fpcj", w_windows, basis, y_windows)
+    moments = np.einsum("fpw,fwj,fpcw->fpcj", w_windows, basis, y_windows) if len(basis) > 1 else \
+        np.einsum("fpw,wj,fpcw->fpcj", w_windows, basis[0], y_windows)
     coef = np.einsum("fpij,fpcj->fpci", inverse, moments)
     prediction = np.where(solvable[..., None], coef[..., 0], np.nan)
     return prediction, np.where(solvable, inverse[..., 0, 0], np.inf)
 
 
-def context_costs(uv_px: np.ndarray, sigma_px: np.ndarray, sign: np.ndarray, config: KeypointStageConfig
-                  ) -> np.ndarray:
+def context_costs(uv_px: np.ndarray, sigma_px: np.ndarray, sign: np.ndarray, config: KeypointStageConfig,
+                  steps: np.ndarray | None = None) -> np.ndarray:
     """Cost (F, 2) of each frame as reported (0) or mirrored (1), from its right-minus-left leg vectors
     D (3 joint pairs) against their prediction from the surrounding frames, the frame's own episode
     left out: -log-likelihood ratio 2 D . D_hat / var, each pair's term clipped to +-swap_residual_cap
@@ -297,6 +321,7 @@ def context_costs(uv_px: np.ndarray, sigma_px: np.ndarray, sign: np.ndarray, con
 
     A swap flips the sign of D and leaves the legs' sum alone, so D carries all the evidence; it varies
     slowly when the person walks in one direction, so a long context predicts it well even far away.
+    The frames lie `steps` (F-1,) frame periods apart (records.frame_steps; default 1).
     """
     right, left = list(SIDES["r"]), list(SIDES["l"])
     d = uv_px[:, right] - uv_px[:, left]  # (F, 3, 2)
@@ -304,7 +329,7 @@ def context_costs(uv_px: np.ndarray, sigma_px: np.ndarray, sign: np.ndarray, con
     seen = np.all(np.isfinite(d), axis=-1) & np.isfinite(var_d)
     weight = np.where(seen, 1.0 / np.where(seen, var_d, 1.0), 0.0)
     predicted, var_predicted = local_quadratic(d * np.asarray(sign, dtype=float)[:, None, None], weight,
-                                               config.swap_context_frames, config.swap_leave_out_frames)
+                                               config.swap_context_frames, config.swap_leave_out_frames, steps)
     model = (config.swap_accel_fraction * _leg_length_px(uv_px, config.min_person_px))[:, None] ** 2
     usable = seen & np.all(np.isfinite(predicted), axis=-1)
     llr = np.where(usable, 2.0 * np.sum(np.nan_to_num(d * predicted), axis=-1) / (var_d + var_predicted + model),
@@ -365,8 +390,10 @@ def swap_posterior(triple: np.ndarray, unary: np.ndarray, switch_cost: float) ->
     return np.concatenate([p[:, 1, :].sum(axis=1), [p[-1, :, 1].sum()]])
 
 
-def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig) -> np.ndarray:
-    """Frames (F,) bool whose legs are reported swapped, from uv (F, 7, 2) and sigma (F, 7).
+def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageConfig,
+                 steps: np.ndarray | None = None) -> np.ndarray:
+    """Frames (F,) bool whose legs are reported swapped, from uv (F, 7, 2) and sigma (F, 7), the frames
+    `steps` (F-1,) frame periods apart (records.frame_steps; default 1).
 
     Costs: smoothness and visibility over three frames (swap_costs), swap_switch_cost per change
     between reported and mirrored (an episode of a few frames costs about as much as a single one),
@@ -380,13 +407,13 @@ def repair_swaps(uv_px: np.ndarray, sigma_px: np.ndarray, config: KeypointStageC
     n = len(uv_px)
     if n < 3:
         return np.zeros(n, dtype=bool)
-    triple, inflation = swap_costs(uv_px, sigma_px, config)
+    triple, inflation = swap_costs(uv_px, sigma_px, config, steps)
     unary = flip = np.stack([np.zeros(n), config.swap_flip_cost * inflation], axis=-1)
     sign = None
     for _ in range(config.swap_iterations):
         update = 1.0 - 2.0 * swap_posterior(triple, unary, config.swap_switch_cost)
         sign = update if sign is None else DAMPING * sign + (1.0 - DAMPING) * update
-        unary = flip + context_costs(uv_px, sigma_px, sign, config)
+        unary = flip + context_costs(uv_px, sigma_px, sign, config, steps)
     swapped = _viterbi(triple, unary, config.swap_switch_cost)
     return swapped & np.isfinite(uv_px[:, LEGS, 0]).any(axis=1)
 
@@ -419,7 +446,7 @@ def _finish(t_s: np.ndarray, joints: np.ndarray, person: np.ndarray, config: Key
     """Sigma, swap repair and gaps for the chosen joints (F, 7, 3) [u, v, confidence]."""
     uv, confidence = joints[..., :2], joints[..., 2]
     sigma = pixel_sigma(confidence, config)
-    repaired = repair_swaps(uv, sigma, config)
+    repaired = repair_swaps(uv, sigma, config, frame_steps(t_s))
     uv, confidence, sigma = (mirror_frames(a, repaired) for a in (uv, confidence, sigma))
     min_frames = int(np.ceil(config.min_gap_s / _frame_period_s(t_s) - 1e-9))
     gaps = missing_runs((confidence > 0).any(axis=1), min_frames)

@@ -124,6 +124,16 @@ class ImuStream(_Frozen):
     """(N, 3) specific force, gravity included (reads +9.81 up when at rest)."""
 
 
+def frame_steps(t_s: np.ndarray) -> np.ndarray:
+    """(F-1,) int: each interval between consecutive frames (F,) in frame periods (the median interval),
+    rounded, at least 1: 1 where the camera's clock ticked once, n where n - 1 frames were dropped (a
+    timestamp's jitter does not count)."""
+    dt = np.diff(np.asarray(t_s, dtype=float))
+    if len(dt) == 0:
+        return np.zeros(0, int)
+    return np.maximum(1, np.rint(dt / np.median(dt))).astype(int)
+
+
 def imu_units_problem(sensor: str, gyro_rad_s: np.ndarray, acc_m_s2: np.ndarray) -> str | None:
     """What is wrong with an IMU's units (g for m/s^2, deg/s for rad/s, no gravity), or None.
 

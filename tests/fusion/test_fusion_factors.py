@@ -13,6 +13,7 @@ from fusion import factors as fa
 from fusion.kinematics import block_threshold
 from fusion.prior import CentredLinearPrior, ConstantPositionPrior
 from pipeline.config import GraphConfig
+from pipeline.records import frame_steps
 from pipeline.skeleton import CENTRE_JOINT, forward_kinematics
 
 CONFIG = GraphConfig()
@@ -187,6 +188,49 @@ def test_koopman_factor_progression_scale(walk, jac):
     assert fa.PROGRESSION_KEY not in plain.keys()
     assert plain.error(truth_values(truth, ks=(0, 1), progression=1.25)) == pytest.approx(
         factor.error(truth_values(truth, ks=(0, 1))), rel=1e-12)
+
+
+def _pair(truth, a: int, b: int, progression: float = 1.0) -> gtsam.Values:
+    """Keyframes 0 and 1 of the values at truth keyframes a and b (the frames between dropped)."""
+    values = gtsam.Values()
+    for k, t in enumerate((a, b)):
+        fa.insert_keyframe(values, k, truth.joints_m[t, 0], truth.R_world_link[t])
+    values.insert(fa.LENGTHS_KEY, np.array(truth.lengths_m, dtype=float))
+    values.insert(fa.PROGRESSION_KEY, np.array([progression]))
+    return values
+
+
+def test_frame_steps_count_frame_periods():
+    t = np.array([0.0, 1, 2, 4, 5, 8, 9, 10.4, 11, 12]) / 30  # periods 1 1 2 1 3 1 1.4 0.6 1, median 1
+    np.testing.assert_array_equal(frame_steps(t), [1, 1, 2, 1, 3, 1, 1, 1, 1])
+    np.testing.assert_array_equal(frame_steps(1000 + t), [1, 1, 2, 1, 3, 1, 1, 1, 1])
+    assert len(frame_steps(t[:1])) == 0
+
+
+@pytest.mark.parametrize("steps", [2, 3])
+def test_koopman_factor_over_dropped_frames(walk, jac, steps):
+    """Across `steps` frame periods the map is iterated `steps` times and weighs 1/steps: a prior that moves
+    every joint by a constant b per step, b a `steps`-th of the true motion, is exact there (and not in
+    one step); with a random linear prior the residual is the iterated prediction's, and the chain rule
+    of the Jacobian matches the numerical one (keyframes 0 and 2 of the walk stand for both ends)."""
+    _, truth = walk
+    x0, xn = truth.joints_m[0], truth.joints_m[2]
+    b = ((xn - x0) / steps).reshape(-1)
+    drift = CentredLinearPrior(A=np.eye(21)[None], b=b[None])
+    values = _pair(truth, 0, 2)
+    check_three_ways(jac, fa.koopman_factor(0, drift, 0, CONFIG, steps=steps), values, np.random.default_rng(7))
+    assert fa.koopman_factor(0, drift, 0, CONFIG).error(values) > 0.1
+    rng = np.random.default_rng(8)
+    A = np.eye(21) + 0.05 * rng.normal(size=(21, 21))
+    prior = CentredLinearPrior(A=A[None], b=(0.01 * rng.normal(size=21))[None])
+    plain = replace(CONFIG, robust_loss="none", koopman_progression_sigma=0.0)
+    factor = fa.koopman_factor(0, prior, 0, plain, steps=steps)
+    xhat = x0
+    for _ in range(steps):
+        xhat = prior.predict(xhat, 0)
+    weight = np.sqrt(plain.koopman_weight) / plain.koopman_sigma_m / steps
+    np.testing.assert_allclose(factor.whitenedError(values), weight * (xhat - xn).reshape(-1), rtol=1e-9)
+    jac.assert_match(fa.koopman_factor(0, prior, 0, CONFIG, steps=steps), _pair(truth, 0, 2, 1.2), atol=1e-6)
 
 
 def test_koopman_factor_constant_position(walk, jac):
@@ -383,10 +427,11 @@ def test_batch_evaluation_hands_gtsam_the_same_rows(sim):
     measurement = fa.camera_measurements(inputs, CONFIG)
     batch = fa.BatchEvaluation(camera, measurement)
     prior = CentredLinearPrior(A=np.eye(21)[None] + 0.05 * rng.normal(size=(1, 21, 21)), b=np.zeros((1, 21)))
-    batch.set_koopman(prior, np.zeros(6, int), np.sqrt(CONFIG.koopman_weight) / CONFIG.koopman_sigma_m, CONFIG.huber_k)
+    batch.set_koopman(prior, np.zeros(6, int), np.sqrt(CONFIG.koopman_weight) / CONFIG.koopman_sigma_m, CONFIG.huber_k,
+                      np.array([1, 1, 1, 2, 1]))  # a frame dropped between keyframes 3 and 4
     pairs = [
         (fa.camera_factor(2, measurement, camera, batch), fa.camera_factor(2, measurement.at(2), camera)),
-        (fa.koopman_factor(3, prior, 0, CONFIG, batch), fa.koopman_factor(3, prior, 0, CONFIG)),
+        (fa.koopman_factor(3, prior, 0, CONFIG, batch, 2), fa.koopman_factor(3, prior, 0, CONFIG, steps=2)),
         (fa.contact_factor(1, 1, 0.7, CONFIG, batch), fa.contact_factor(1, 1, 0.7, CONFIG)),
     ]
     values = jac_values = truth_values(truth, ks=range(6), progression=1.2)

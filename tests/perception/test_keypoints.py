@@ -9,7 +9,8 @@ from functools import cache
 import numpy as np
 import pytest
 
-from perception.keypoints import LEGS, _viterbi, pixel_sigma, swap_posterior, track_keypoints, track_single
+from perception.keypoints import (LEGS, _viterbi, local_quadratic, pixel_sigma, second_difference_weights,
+                                  swap_posterior, track_keypoints, track_single)
 from pipeline.config import KeypointStageConfig, SimulatorConfig
 from pipeline.errors import InputError
 from pipeline.records import Keypoints2D
@@ -86,6 +87,44 @@ def test_swap_repair_fixes_injected_swaps_with_few_false_repairs():
     reference = track_keypoints(t_s, clean.people, STAGE)
     fixed = track.repaired & swapped
     np.testing.assert_array_equal(track.uv_px[fixed], reference.uv_px[fixed])
+
+
+def test_swap_repair_with_dropped_frames():
+    """20% of a side-view TUG's frames dropped: the smoothness and the context count frame periods, not
+    frames. Taking the frames left as consecutive (the times lost) repairs fewer swaps and marks
+    genuine leg crossings as swaps."""
+    sim, t_s = detections("tug", 2, swap_probability=0.02)
+    keep = np.union1d(np.random.default_rng(5).choice(len(t_s), int(0.8 * len(t_s)), replace=False), [0, len(t_s) - 1])
+    people = [sim.people[i] for i in keep]
+    swapped = (sim.swapped & (~sim.missed[:, LEGS]).any(axis=1))[keep]
+    track = track_keypoints(t_s[keep], people, STAGE)
+    assert swapped.sum() >= 20
+    assert (track.repaired & swapped).sum() >= 0.95 * swapped.sum()
+    assert (track.repaired & ~swapped).sum() <= 0.005 * (~swapped).sum()  # 0 of 442
+    as_if_consecutive = track_keypoints(np.arange(len(keep)) / 30.0, people, STAGE)  # 30 of 32, 7 false
+    assert (as_if_consecutive.repaired & ~swapped).sum() > (track.repaired & ~swapped).sum()
+    assert (as_if_consecutive.repaired & swapped).sum() < (track.repaired & swapped).sum()
+
+
+def test_second_differences_and_the_local_fit_count_frame_periods():
+    """Frames at periods 0, 1, 3, 4, 5, 8, ...: a quadratic in time has the same weighted second
+    difference (its second derivative) at every triple, and the leave-out local quadratic predicts it
+    exactly; on the frame index (the dropped frames ignored) it does not."""
+    steps = np.array([1, 2, 1, 1, 3, 1, 1, 2, 1, 1, 1, 2, 1, 1, 1, 1, 3, 1, 1, 1])
+    position = np.concatenate([[0], np.cumsum(steps)]).astype(float)
+    y = 0.3 * position**2 - 2.0 * position + 1.0
+    a, c = second_difference_weights(steps)
+    np.testing.assert_allclose(a * y[:-2] - (a + c) * y[1:-1] + c * y[2:], 0.6, rtol=1e-12)
+    np.testing.assert_array_equal(second_difference_weights(np.ones(5, int)), np.ones((2, 4)))
+    weight = np.ones((len(y), 1))
+    predicted, variance = local_quadratic(y[:, None, None], weight, 6, 1, steps)
+    inner = slice(3, -3)  # enough frames on both sides
+    np.testing.assert_allclose(predicted[inner, 0, 0], y[inner], rtol=1e-9, atol=1e-9)
+    assert np.all(variance[inner] > 0) and np.all(np.isfinite(variance[inner]))
+    by_index, _ = local_quadratic(y[:, None, None], weight, 6, 1)
+    assert np.nanmax(np.abs(by_index[inner, 0, 0] - y[inner])) > 0.1
+    regular = np.ones(len(y) - 1, int)  # all frames there: the same numbers as without steps
+    np.testing.assert_array_equal(local_quadratic(y[:, None, None], weight, 6, 1, regular)[0], by_index)
 
 
 @pytest.mark.parametrize("test", ["10mwt", "5xsts"])
