@@ -31,7 +31,17 @@ demo: setup
 	$(BIN)/koopgait evaluate $(OUT)/run --truth $(OUT)/recording --json $(OUT)/run/evaluation.json
 	@echo "demo output: $(OUT)/recording (simulated recording), $(OUT)/overview.png, $(OUT)/run (stage artifacts, config, log, evaluation.json)"
 
-test: setup
+# The test-only pykoopman cross-check (tests/learning/test_pykoopman_crosscheck.py): every pykoopman release
+# pins numpy <= 1.26, scipy <= 1.11.2 and torch 2.1, so it goes in without its declared dependencies and
+# these beside the current ones (pip reports the pins as conflicts; the cross-check passes with these).
+CROSSCHECK := scikit-learn==1.9.1 pydmd==2025.8.1 derivative==0.6.3 optht==0.2.0 prettytable==3.19.0 lightning==2.6.6
+
+$(VENV)/.crosscheck: $(VENV)/.installed
+	$(BIN)/pip install -q --no-deps pykoopman==1.2.1
+	$(BIN)/pip install -q $(CROSSCHECK)
+	touch $@
+
+test: setup $(VENV)/.crosscheck
 	@command -v chromium >/dev/null || { echo "installing chromium (the report test renders report.html)"; \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq chromium >/dev/null; }

@@ -1,7 +1,8 @@
 """Our EDMD against pykoopman's on the same observables, data and ridge.
 
-pykoopman is a test-only extra. Every release pins numpy <= 1.26, scipy <= 1.11.2 and torch 2.1 in its
-metadata, so it is installed without its declared dependencies, beside current ones:
+pykoopman is a test-only extra that `make test` installs (the Makefile's CROSSCHECK). Every release pins
+numpy <= 1.26, scipy <= 1.11.2 and torch 2.1 in its metadata, so it is installed without its declared
+dependencies, beside current ones:
 
     pip install --no-deps pykoopman==1.2.1
     pip install scikit-learn==1.9.1 pydmd==2025.8.1 derivative==0.6.3 optht==0.2.0 prettytable==3.19.0 \
