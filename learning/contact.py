@@ -25,8 +25,7 @@ import numpy as np
 
 from learning.artifacts import load_artifact, save_artifact
 from pipeline.errors import InputError
-from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents, ImuStream
-from pipeline.runs import merge_short_runs
+from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents, ImuStream, merge_short_runs
 
 if TYPE_CHECKING:
     from pipeline.config import ContactTrainingConfig

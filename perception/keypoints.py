@@ -287,7 +287,7 @@ def local_quadratic(y: np.ndarray, weight: np.ndarray, half_width: int, leave_ou
     pad = ((half_width, half_width),) + ((0, 0),) * (y.ndim - 1)
     if steps is None or np.all(steps == 1):
         periods = offsets[None].astype(float)  # (1, W): the same for every frame
-    else:  # dropped frames: each window's frames at their own distance in periods, inf past either end
+    else:  # dropped frames: each window's frames at their own distance in periods; none past either end
         position = np.pad(np.concatenate([[0.0], np.cumsum(steps)]), half_width, constant_values=np.inf)
         periods = sliding_window_view(position, len(offsets)) - position[half_width:-half_width, None]  # (F, W)
         periods = np.where(np.isfinite(periods), periods, 2.0 * half_width)

@@ -63,8 +63,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.config import OutputsConfig
-from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents
-from pipeline.runs import merge_short_runs, true_runs
+from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents, merge_short_runs, true_runs
 from pipeline.skeleton import SIDES
 
 log = logging.getLogger(__name__)

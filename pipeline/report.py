@@ -18,8 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.records import ACTIVITIES, CameraPose, GaitEvents, JointTrack
-from pipeline.runs import runs
+from pipeline.records import ACTIVITIES, CameraPose, GaitEvents, JointTrack, runs
 from pipeline.skeleton import JOINTS, LINKS
 
 log = logging.getLogger(__name__)

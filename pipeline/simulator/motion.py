@@ -21,8 +21,7 @@ from scipy.interpolate import PchipInterpolator
 
 from pipeline import skeleton
 from pipeline.config import GaitConfig
-from pipeline.records import ACTIVITIES, GaitEvents
-from pipeline.runs import runs
+from pipeline.records import ACTIVITIES, GaitEvents, runs
 from pipeline.simulator.body import BodyMotion, BodyShape
 
 ACT = {name: code for code, name in enumerate(ACTIVITIES)}

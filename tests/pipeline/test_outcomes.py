@@ -15,8 +15,7 @@ from pipeline.outcomes import (
     joint_angles,
     sit_stand_transitions,
 )
-from pipeline.records import ACTIVITIES, Contacts
-from pipeline.runs import true_runs
+from pipeline.records import ACTIVITIES, Contacts, true_runs
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.motion import draw_participant
 
