@@ -262,6 +262,12 @@ def progression_steps(x0: np.ndarray, xhat: np.ndarray) -> np.ndarray:
     return ((xhat - x0).reshape(len(x0), -1) @ PROGRESSION_MATRIX.T).reshape(x0.shape)
 
 
+MAX_KOOPMAN_STEPS = 15
+"""Frame periods (0.5 s at 30 Hz) beyond which an interval, a gap in the recording, has no Koopman factor:
+the map iterated that far predicts little (walking: 13 cm at 15 steps, BENCHMARKS.md), and a long gap
+would cost one iteration per period at every linearisation."""
+
+
 def koopman_residuals(prior: MotionPrior, activity: np.ndarray, weight: float, huber_k: float, x0: np.ndarray,
                       x1: np.ndarray, J0x: np.ndarray | None, J1x: np.ndarray | None, scale: float | None = None,
                       steps: np.ndarray | None = None
@@ -278,18 +284,20 @@ def koopman_residuals(prior: MotionPrior, activity: np.ndarray, weight: float, h
     The map predicts one camera frame period ahead (it is trained on the camera's clock). A pair `steps`
     n > 1 periods apart (records.frame_steps: frames were dropped; default 1) is predicted by iterating it n times
     (its Jacobian the product of the steps' Jacobians) and weighs 1/n: the iterated map's error grows
-    about linearly with the steps (Koopman errors at 1, 5 and 15 steps in BENCHMARKS.md).
+    about linearly with the steps (Koopman errors at 1, 5 and 15 steps in BENCHMARKS.md). A pair more
+    than MAX_KOOPMAN_STEPS apart has no factor; its rows here are zero.
     """
     jacobian = J0x is not None
     P = len(x0)
     xhat, Jp = checked_predictions(prior, x0, activity, jacobian)
     steps = np.ones(P, int) if steps is None else np.asarray(steps, dtype=int)
-    for n in range(2, int(steps.max(initial=1)) + 1):
-        more = np.flatnonzero(steps >= n)
+    used = steps <= MAX_KOOPMAN_STEPS
+    for n in range(2, int(steps[used].max(initial=1)) + 1):
+        more = np.flatnonzero(used & (steps >= n))
         xhat[more], J_step = checked_predictions(prior, xhat[more], activity[more], jacobian)
         if jacobian:
             Jp[more] = J_step @ Jp[more]
-    weight = (weight / steps)[:, None, None]  # (P, 1, 1)
+    weight = np.where(used, weight / steps, 0.0)[:, None, None]  # (P, 1, 1)
     if scale is not None:
         D = progression_steps(x0, xhat)
         xhat = xhat + (scale - 1.0) * D

@@ -451,7 +451,8 @@ class _Problem:
         self.batch.set_koopman(self.prior, codes, np.sqrt(config.koopman_weight) / config.koopman_sigma_m,
                                fa.robust_k(config), self.koopman_steps)
         self.koopman_graph = _graph(fa.koopman_factor(k, self.prior, codes[k], config, self.batch,
-                                                      self.koopman_steps[k]) for k in range(self.K - 1))
+                                                      self.koopman_steps[k]) for k in range(self.K - 1)
+                                    if self.koopman_steps[k] <= fa.MAX_KOOPMAN_STEPS)
         self.trunk_graph = _graph(f for k in range(self.K - 1)
                                   for f in fa.trunk_factors(k, self.dt_s[k], codes[k], config))
         self.graph = self._assemble()
@@ -752,7 +753,8 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
                 codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], classifier,
                                     np.arange(first, k), still)
                 activity[k - 1] = codes[-1]
-                factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config, steps=steps[k - 1]))
+                if steps[k - 1] <= fa.MAX_KOOPMAN_STEPS:
+                    factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config, steps=steps[k - 1]))
                 factors += fa.trunk_factors(k - 1, inputs.t_s[k] - inputs.t_s[k - 1], activity[k - 1], config)
                 timings["classify"] += time.perf_counter() - t
             stamps = {key: float(k) for key in fa.keyframe_keys(k)}

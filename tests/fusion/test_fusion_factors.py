@@ -233,6 +233,25 @@ def test_koopman_factor_over_dropped_frames(walk, jac, steps):
     jac.assert_match(fa.koopman_factor(0, prior, 0, CONFIG, steps=steps), _pair(truth, 0, 2, 1.2), atol=1e-6)
 
 
+def test_koopman_rows_across_a_gap_are_zero(walk):
+    """A pair more than MAX_KOOPMAN_STEPS periods apart has zero rows (it gets no factor; the batch's
+    error sum must not count it); the other pairs are as they are alone."""
+    _, truth = walk
+    rng = np.random.default_rng(12)
+    prior = CentredLinearPrior(A=(np.eye(21) + 0.05 * rng.normal(size=(21, 21)))[None], b=np.zeros((1, 21)))
+    x = truth.joints_m
+    Jx = rng.normal(size=(3, 21, 27))
+    steps = np.array([2, fa.MAX_KOOPMAN_STEPS + 1])
+    r, J0, J1, _ = fa.koopman_residuals(prior, np.zeros(2, int), 50.0, 1.345, x[:2], x[1:], Jx[:2], Jx[1:],
+                                        steps=steps)
+    assert np.all(r[1] == 0) and np.all(J0[1] == 0) and np.all(J1[1] == 0)
+    alone = fa.koopman_residuals(prior, np.zeros(1, int), 50.0, 1.345, x[:1], x[1:2], Jx[:1], Jx[1:2],
+                                 steps=steps[:1])
+    np.testing.assert_allclose(r[0], alone[0][0], rtol=1e-12)
+    np.testing.assert_allclose(J0[0], alone[1][0], rtol=1e-12)
+    assert np.any(r[0] != 0)
+
+
 def test_koopman_factor_constant_position(walk, jac):
     _, truth = walk
     values = truth_values(truth, ks=(0,))

@@ -13,7 +13,7 @@ from fusion import graph as gr
 from fusion.ekf import run_ekf
 from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
 from pipeline.config import EkfConfig, GraphConfig
-from pipeline.records import IMU_SENSORS
+from pipeline.records import IMU_SENSORS, frame_steps
 from pipeline.skeleton import LEG_PAIRS
 
 CONFIG = GraphConfig()
@@ -212,6 +212,20 @@ def test_the_graph_drops_a_sit_down_too_short_to_be_one(walk):
     kept = gr.solve_batch(inputs, ekf, replace(config, min_transition_s=0.0), prior=prior, classifier=_Blip())
     dropped = gr.solve_batch(inputs, ekf, config, prior=prior, classifier=_Blip())
     assert np.sum(kept.activity == gr.TRANSITIONS[1]) == 6 and np.all(dropped.activity == gr.WALKING)
+
+
+def test_no_koopman_factor_across_a_gap_in_the_recording(walk):
+    """Keyframes 0.5 s or more apart (more than MAX_KOOPMAN_STEPS frame periods) get no Koopman factor;
+    an interval with dropped frames within that keeps its factor."""
+    inputs, _, ekf, prior = walk
+    t_s = np.array(inputs.t_s)
+    t_s[10:] += 2 / 30  # two frames dropped before keyframe 10
+    t_s[20:] += 1.0  # a second lost before keyframe 20
+    gapped = replace(inputs, t_s=t_s)
+    np.testing.assert_array_equal(frame_steps(t_s)[[8, 9, 18, 19]], [1, 3, 1, 31])
+    problem = gr._Problem(gapped, (ekf.root_m, ekf.R_world_link, ekf.lengths_m), CONFIG, prior)
+    problem.set_activities(np.zeros(inputs.n_keyframes, int))
+    assert problem.koopman_graph.size() == inputs.n_keyframes - 2
 
 
 def test_fixed_lag_matches_the_batch(walk):
