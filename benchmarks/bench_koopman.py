@@ -9,10 +9,10 @@ shipped artifact in learning/models/, then evaluates on the config's held-out pa
 - Koopman one-step and iterated 5- and 15-step mean joint error per activity (cm), next to the
   constant-position and constant-velocity predictors, on the clean ground truth and with Gaussian
   noise of --noise-cm per coordinate added to the inputs (scored against the clean truth);
-- the in-sample bound of the issue's model form: matrices of the same basis and normalisation fitted
-  by plain least squares (ridge BOUND_RIDGE, no rotation copies) on the held-out pairs themselves and
-  scored on them, one step. The first 7 rows of K are each a least-squares fit of one output, so no
-  training set gives a matrix of this form that predicts these pairs better (in squared error);
+- the in-sample bound of the issue's model form on the held-out participants (learning.koopman.
+  in_sample_bound: the same basis and normalisation fitted by plain least squares on the held-out pairs
+  themselves and scored on them, one step; no training set gives a matrix of this form that predicts
+  these pairs better in squared error);
 - contact accuracy (IMU rate, keyframes, walking keyframes) and heel-strike / toe-off timing.
 Targets (issue 4): one-step <= 1.5 cm and below constant velocity for every activity; contact
 accuracy >= 95 %; median event timing error <= 1 frame at 30 Hz.
@@ -21,7 +21,6 @@ accuracy >= 95 %; median event timing error <= 1 frame at 30 Hz.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import platform
 import tempfile
@@ -32,14 +31,12 @@ import numpy as np
 
 from learning.contact import ContactModel, evaluate_contact
 from learning.datasets import KeyframeSequence, koopman_pairs
-from learning.koopman import KoopmanPrior, evaluate_koopman, fit_koopman
+from learning.koopman import KoopmanEvaluation, KoopmanPrior, evaluate_koopman, fit_koopman, in_sample_bound
 from learning.train import CONTACT_MODEL, KOOPMAN_MODEL, koopman_config_hash, one_blas_thread
 from pipeline.config import load_config
 from pipeline.training_data import contact_cases, sessions, simulated_keyframes, train_model
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "train" / "default.yaml"
-BOUND_RIDGE = 1e-12
-"""Ridge of the in-sample bound (1e-10 and 1e-14 give the same to 0.01 cm)."""
 
 
 def _noisy(sequences, sigma_m: float, seed: int) -> list[KeyframeSequence]:
@@ -48,8 +45,8 @@ def _noisy(sequences, sigma_m: float, seed: int) -> list[KeyframeSequence]:
                              s.participant, s.source) for s in sequences]
 
 
-def _rows(evaluation) -> list[dict]:
-    return [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in vars(r).items()} for r in evaluation.rows]
+def _rows(rows) -> list[dict]:
+    return [{k: (round(v, 3) if isinstance(v, float) else v) for k, v in vars(r).items()} for r in rows]
 
 
 def main() -> None:
@@ -84,8 +81,7 @@ def main() -> None:
     held = tuple(simulated_keyframes(config, held_out=True))
     clean = evaluate_koopman(prior, held, (1, 5, 15))
     noisy = evaluate_koopman(prior, _noisy(held, args.noise_cm / 100.0, seed=1), (1, 5, 15), targets=held)
-    bound_config = dataclasses.replace(config.learning.koopman, rotations=1, ridge=BOUND_RIDGE)
-    bound = evaluate_koopman(fit_koopman(koopman_pairs(held), bound_config, "in-sample bound"), held, (1,))
+    bound = in_sample_bound(held, config.learning.koopman)
     start = time.perf_counter()
     contact_eval = evaluate_contact(contact, list(contact_cases(sessions(config, held_out=True), config.simulator.imu)))
     contact_eval_s = time.perf_counter() - start
@@ -103,8 +99,8 @@ def main() -> None:
         "koopman_fit_cpu_s": [round(t, 2) for t in fit_cpu_s],
         "contact_training_s": round(contact_run.seconds, 2),
         "shipped_artifacts_reproduced": reproduced,
-        "koopman_clean": _rows(clean),
-        f"koopman_input_noise_{args.noise_cm:g}cm": _rows(noisy),
+        "koopman_clean": _rows(clean.rows),
+        f"koopman_input_noise_{args.noise_cm:g}cm": _rows(noisy.rows),
         "koopman_in_sample_bound": _rows(bound),
         "targets": {
             "one_step_le_1_5_cm": bool(all(r.koopman_cm <= 1.5 for r in one_step)),
@@ -117,7 +113,7 @@ def main() -> None:
     }
     print("clean ground truth:\n" + clean.table())
     print(f"\ninputs with {args.noise_cm:g} cm noise per coordinate, scored against the clean truth:\n" + noisy.table())
-    print("\nin-sample bound (fitted on the held-out pairs themselves):\n" + bound.table())
+    print("\n" + KoopmanEvaluation((), bound=bound).table())
     print(json.dumps({k: v for k, v in result.items() if not k.startswith(("koopman_clean", "koopman_input",
                                                                            "koopman_in_sample"))}, indent=2))
     if args.json:

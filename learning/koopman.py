@@ -27,7 +27,7 @@ Its .npz holds `K` (5, 135, 135), `fitted` (5,), `c_min`, `c_max`, `frequencies`
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol, Sequence
 
@@ -385,6 +385,8 @@ class KoopmanEvaluation:
 
     rows: tuple[ErrorRow, ...]
     classifier: ClassifierReport | None = None
+    bound: tuple[ErrorRow, ...] = ()
+    """One-step rows of the in-sample bound (in_sample_bound), where computed."""
 
     def table(self) -> str:
         """A plain-text table for the command line."""
@@ -392,6 +394,11 @@ class KoopmanEvaluation:
                f"{'const.vel':>9}  (mean joint error, cm)"
         lines = [head] + [f"{r.activity:<13} {r.model:<13} {r.horizon:>5} {r.windows:>7} {r.koopman_cm:>8.2f} "
                           f"{r.constant_position_cm:>9.2f} {r.constant_velocity_cm:>9.2f}" for r in self.rows]
+        if self.bound:
+            lines.append("in-sample bound: the same model form fitted on these very pairs, one step (no "
+                         "training set predicts them better in squared error)")
+            lines += [f"{r.activity:<13} {r.model:<13} {r.horizon:>5} {r.windows:>7} {r.koopman_cm:>8.2f} "
+                      f"{r.constant_position_cm:>9.2f} {r.constant_velocity_cm:>9.2f}" for r in self.bound]
         if self.classifier is not None:
             lines.append(f"activity classifier: {100 * self.classifier.accuracy:.2f}% of "
                          f"{self.classifier.frames} labelled frames")
@@ -399,6 +406,8 @@ class KoopmanEvaluation:
 
     def to_dict(self) -> dict:
         out = {"rows": [vars(r) for r in self.rows]}
+        if self.bound:
+            out["in_sample_bound"] = [vars(r) for r in self.bound]
         if self.classifier is not None:
             out["classifier"] = {"accuracy": self.classifier.accuracy, "frames": self.classifier.frames,
                                  "activities": list(ACTIVITIES), "confusion": self.classifier.confusion.tolist()}
@@ -477,6 +486,30 @@ def evaluate_koopman(prior: KoopmanPrior, sequences: Sequence["KeyframeSequence"
     if classifier is not None and confusion.sum() > 0:
         report = ClassifierReport(float(np.trace(confusion) / confusion.sum()), confusion, int(confusion.sum()))
     return KoopmanEvaluation(rows, report)
+
+
+IN_SAMPLE_RIDGE = 1e-12
+"""Ridge of in_sample_bound (1e-10 and 1e-14 give the same to 0.01 cm on the held-out participants)."""
+
+
+def in_sample_bound(sequences: Sequence["KeyframeSequence"], config: "KoopmanTrainingConfig"
+                    ) -> tuple[ErrorRow, ...]:
+    """One-step rows of the best matrices of this model form for labelled `sequences` themselves.
+
+    The same basis, decoupling and normalisation, fitted by plain least squares (IN_SAMPLE_RIDGE, no
+    rotation copies, config.min_pairs per activity) on the sequences' own pairs and scored on them. Each
+    of the first 7 rows of K (the prediction) is then the least-squares fit of one output on these very
+    pairs, so no training set gives a matrix of this form that predicts them better in squared error:
+    what a prior's error above this owes to its training data, and what is left, to the model's form.
+    Empty where no activity has config.min_pairs labelled pairs.
+    """
+    from learning.datasets import koopman_pairs
+
+    pairs = koopman_pairs(tuple(sequences))
+    if not any(len(pairs.of(code)) >= config.min_pairs for code in range(len(ACTIVITIES))):
+        return ()
+    plain = replace(config, rotations=1, ridge=IN_SAMPLE_RIDGE)
+    return evaluate_koopman(fit_koopman(pairs, plain, "in-sample bound"), sequences, (1,)).rows
 
 
 def _sum_error_m(predicted: np.ndarray, truth: np.ndarray) -> float:

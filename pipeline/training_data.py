@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 import numpy as np
 
 from learning.datasets import KEYFRAME_RATE_HZ
-from pipeline.config import Config, GaitConfig, ImuConfig
+from pipeline.config import Config, GaitConfig, ImuConfig, KoopmanTrainingConfig
 from pipeline.errors import ConfigError, InputError
 
 if TYPE_CHECKING:
@@ -212,9 +212,11 @@ def evaluate_motion_csv(path: str | Path, koopman: str | Path | None = None, hor
     learning.train.STGCN_MODEL) is scored against the labels: per-frame accuracy and confusion, every
     keyframe from its own window. Without one, every window is evaluated with each of the five matrices
     (one row per model), so the user sees which model fits their data; the classifier is not used.
+    With labels it also gives the in-sample bound (learning.koopman.in_sample_bound, the training config's
+    min_pairs per activity): how far below the prior's error any matrix of this form could go on this data.
     Returns a learning.koopman.KoopmanEvaluation (`.table()` for the terminal, `.to_dict()` for JSON).
     """
-    from learning.koopman import KoopmanPrior, evaluate_koopman
+    from learning.koopman import KoopmanPrior, evaluate_koopman, in_sample_bound
     from learning.train import KOOPMAN_MODEL, evaluate_stgcn
 
     path = Path(path)
@@ -224,6 +226,9 @@ def evaluate_motion_csv(path: str | Path, koopman: str | Path | None = None, hor
                                "to evaluate")
     prior = KoopmanPrior.load(KOOPMAN_MODEL if koopman is None else koopman)
     evaluation = evaluate_koopman(prior, [sequence], horizons)
-    if classifier is None or not np.any(sequence.activity >= 0):
+    if not np.any(sequence.activity >= 0):
+        return evaluation
+    evaluation = dataclasses.replace(evaluation, bound=in_sample_bound([sequence], KoopmanTrainingConfig()))
+    if classifier is None:
         return evaluation
     return dataclasses.replace(evaluation, classifier=evaluate_stgcn(classifier, [sequence]))

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from learning.artifacts import ArtifactError
-from learning.datasets import KeyframeSequence, rotate_about_vertical
-from learning.koopman import KoopmanPrior, Normalisation, evaluate_koopman, fit_koopman
+from learning.datasets import KeyframeSequence, koopman_pairs, rotate_about_vertical
+from learning.koopman import KoopmanPrior, Normalisation, evaluate_koopman, fit_koopman, in_sample_bound
 from pipeline.records import ACTIVITIES
 
 
@@ -134,3 +134,22 @@ def test_save_load_round_trip(prior, tmp_path, held_out_sequences):
         assert float(data["c_max"]) == prior.c_max
     with pytest.raises(ArtifactError, match="no such|not found"):
         KoopmanPrior.load(tmp_path / "none.npz")
+
+
+def test_the_in_sample_bound_is_below_any_prior_of_the_form(prior, held_out_sequences, small_koopman_config):
+    """Fitted on the held-out sequences themselves, the bound predicts them better than the prior trained
+    on other people, for every activity; and no less well than a second fit of its own form with a
+    ridge a million times larger. Without labelled pairs there is none."""
+    bound = {r.activity: r for r in in_sample_bound(held_out_sequences, small_koopman_config)}
+    trained = {r.activity: r for r in evaluate_koopman(prior, held_out_sequences, (1,)).rows}
+    assert set(bound) == set(ACTIVITIES) == set(trained)
+    for activity, row in bound.items():
+        assert row.horizon == 1 and row.windows == trained[activity].windows
+        assert row.koopman_cm < trained[activity].koopman_cm
+        assert row.constant_velocity_cm == trained[activity].constant_velocity_cm
+    ridged = replace(small_koopman_config, rotations=1, ridge=1e-6)
+    other = evaluate_koopman(fit_koopman(koopman_pairs(held_out_sequences), ridged, "t"), held_out_sequences, (1,))
+    for row in other.rows:
+        assert bound[row.activity].koopman_cm <= row.koopman_cm + 1e-3
+    unlabelled = [replace(s, activity=np.full(len(s), -1, np.int8)) for s in held_out_sequences]
+    assert in_sample_bound(unlabelled, small_koopman_config) == ()

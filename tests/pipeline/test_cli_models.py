@@ -75,6 +75,10 @@ def test_evaluate_with_activity_column_reports_the_classifier(models, tmp_path):
     assert 0 < one_step["koopman_cm"] < one_step["constant_position_cm"]
     assert {r["horizon"] for r in result["rows"]} == {1, 5, 15}
     assert all(r["activity"] == r["model"] for r in result["rows"])  # the labels pick the matrices
+    bound = {r["activity"]: r for r in result["in_sample_bound"]}
+    assert "in-sample bound" in done.stdout and bound["walking"]["horizon"] == 1
+    assert bound["walking"]["windows"] == one_step["windows"]
+    assert bound["walking"]["koopman_cm"] < one_step["koopman_cm"]
     classifier = result["classifier"]
     confusion = np.array(classifier["confusion"])
     assert classifier["activities"] == list(ACTIVITIES) and confusion.shape == (5, 5)
@@ -101,6 +105,7 @@ def test_evaluate_without_activity_column_scores_every_model(tmp_path):
     assert "activity classifier" not in done.stdout
     result = json.loads((tmp_path / "eval.json").read_text())
     assert "classifier" not in result and {r["activity"] for r in result["rows"]} == {"unlabelled"}
+    assert "in_sample_bound" not in result and "in-sample bound" not in done.stdout  # it needs the labels
 
 
 def test_bad_model_artifacts_give_one_line(models, tmp_path):
