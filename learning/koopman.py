@@ -390,15 +390,17 @@ class KoopmanEvaluation:
 
     def table(self) -> str:
         """A plain-text table for the command line."""
+        def line(r: ErrorRow) -> str:
+            return (f"{r.activity:<13} {r.model:<13} {r.horizon:>5} {r.windows:>7} {r.koopman_cm:>8.2f} "
+                    f"{r.constant_position_cm:>9.2f} {r.constant_velocity_cm:>9.2f}")
+
         head = f"{'activity':<13} {'model':<13} {'steps':>5} {'windows':>7} {'koopman':>8} {'const.pos':>9} " \
                f"{'const.vel':>9}  (mean joint error, cm)"
-        lines = [head] + [f"{r.activity:<13} {r.model:<13} {r.horizon:>5} {r.windows:>7} {r.koopman_cm:>8.2f} "
-                          f"{r.constant_position_cm:>9.2f} {r.constant_velocity_cm:>9.2f}" for r in self.rows]
+        lines = [head] + [line(r) for r in self.rows]
         if self.bound:
             lines.append("in-sample bound: the same model form fitted on these very pairs, one step (no "
                          "training set predicts them better in squared error)")
-            lines += [f"{r.activity:<13} {r.model:<13} {r.horizon:>5} {r.windows:>7} {r.koopman_cm:>8.2f} "
-                      f"{r.constant_position_cm:>9.2f} {r.constant_velocity_cm:>9.2f}" for r in self.bound]
+            lines += [line(r) for r in self.bound]
         if self.classifier is not None:
             lines.append(f"activity classifier: {100 * self.classifier.accuracy:.2f}% of "
                          f"{self.classifier.frames} labelled frames")
