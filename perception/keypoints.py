@@ -283,26 +283,22 @@ def local_quadratic(y: np.ndarray, weight: np.ndarray, half_width: int, leave_ou
     (records.frame_steps; default 1: every frame is there). Returns the prediction (F, P, C), NaN where
     there is too little data, and its variance in units of 1 / weight (F, P), inf there.
     """
-    offsets = np.arange(-half_width, half_width + 1)  # the window in frames; >= half_width periods
+    width = 2 * half_width + 1  # the window in frames: at least +-half_width periods
     pad = ((half_width, half_width),) + ((0, 0),) * (y.ndim - 1)
-    if steps is None or np.all(steps == 1):
-        periods = offsets[None].astype(float)  # (1, W): the same for every frame
-    else:  # dropped frames: each window's frames at their own distance in periods; none past either end
-        position = np.pad(np.concatenate([[0.0], np.cumsum(steps)]), half_width, constant_values=np.inf)
-        periods = sliding_window_view(position, len(offsets)) - position[half_width:-half_width, None]  # (F, W)
-        periods = np.where(np.isfinite(periods), periods, 2.0 * half_width)
+    steps = np.ones(len(y) - 1) if steps is None else steps
+    position = np.pad(np.concatenate([[0.0], np.cumsum(steps)]), half_width, constant_values=np.inf)
+    periods = sliding_window_view(position, width) - position[half_width:-half_width, None]  # (F, W)
+    periods = np.where(np.isfinite(periods), periods, 2.0 * half_width)  # past either end: out of the window
     kernel = np.where(np.abs(periods) <= half_width, (1.0 - (np.abs(periods) / (half_width + 1.0)) ** 3) ** 3, 0.0)
     kernel[np.abs(periods) <= leave_out] = 0.0
-    y_windows = sliding_window_view(np.pad(np.nan_to_num(y), pad), len(offsets), axis=0)  # (F, P, C, W)
-    w_windows = sliding_window_view(np.pad(weight, pad[:2]), len(offsets), axis=0) * kernel[:, None]  # (F, P, W)
-    basis = np.stack([np.ones_like(periods), periods, periods**2], axis=-1)  # (1 or F, W, 3)
-    normal = np.einsum("fpw,fwi,fwj->fpij", w_windows, basis, basis) if len(basis) > 1 else \
-        np.einsum("fpw,wi,wj->fpij", w_windows, basis[0], basis[0])
+    y_windows = sliding_window_view(np.pad(np.nan_to_num(y), pad), width, axis=0)  # (F, P, C, W)
+    w_windows = sliding_window_view(np.pad(weight, pad[:2]), width, axis=0) * kernel[:, None]  # (F, P, W)
+    basis = np.stack([np.ones_like(periods), periods, periods**2], axis=-1)  # (F, W, 3)
+    normal = np.einsum("fpw,fwi,fwj->fpij", w_windows, basis, basis)
     solvable = np.linalg.cond(normal) < 1e8
     normal = np.where(solvable[..., None, None], normal, np.eye(3))
     inverse = np.linalg.inv(normal)
-    moments = np.einsum("fpw,fwj,fpcw->fpcj", w_windows, basis, y_windows) if len(basis) > 1 else \
-        np.einsum("fpw,wj,fpcw->fpcj", w_windows, basis[0], y_windows)
+    moments = np.einsum("fpw,fwj,fpcw->fpcj", w_windows, basis, y_windows)
     coef = np.einsum("fpij,fpcj->fpci", inverse, moments)
     prediction = np.where(solvable[..., None], coef[..., 0], np.nan)
     return prediction, np.where(solvable, inverse[..., 0, 0], np.inf)

@@ -358,7 +358,7 @@ def _priors_job(job: _Job) -> dict:
     for name, _, participant in job.suite.recordings():
         truth = open_recording(job.out / "recordings" / name).truth.joints
         sequences.append(keyframes_from_track(truth, participant=f"P{participant:03d}", source=name))
-        t_s, joints = method_estimates(job.out / "runs" / name)[ESTIMATES_SCORED]
+        t_s, joints = method_estimates(job.out / "runs" / name, [ESTIMATES_SCORED])[ESTIMATES_SCORED]
         truth_there.append(track_at(truth, t_s, 2.0 / KEYFRAME_RATE_HZ, f"P{participant:03d}", name))
         estimates.append(KeyframeSequence(t_s, joints, truth_there[-1].activity, f"P{participant:03d}", name))
     prior = KoopmanPrior.load(KOOPMAN_MODEL)

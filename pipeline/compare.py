@@ -22,6 +22,7 @@ import io
 import json
 import logging
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -109,12 +110,13 @@ def _link(source: Path, target: Path) -> None:
     os.replace(partial, target)
 
 
-def method_estimates(out_dir: str | Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """(t_s (K,), joints_m (K, 7, 3)) of every method from OUT/<method>/stages/graph.npz."""
+def method_estimates(out_dir: str | Path, methods: Sequence[str] = METHODS
+                     ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """(t_s (K,), joints_m (K, 7, 3)) of each of `methods` (default all) from OUT/<method>/stages/graph.npz."""
     from pipeline.stages import load_stage
 
     estimates = {}
-    for method in METHODS:
+    for method in methods:
         graph = load_stage(Path(out_dir) / method, "graph")
         estimates[method] = (np.asarray(graph.arrays["t_s"], float), np.asarray(graph.arrays["joints_m"], float))
     return estimates
