@@ -24,8 +24,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	touch $@
 
 demo: setup
-	rm -rf $(OUT)
-	$(BIN)/koopgait simulate --test 10mwt --participant 1 --seed 0 --out $(OUT)/recording
+	$(BIN)/koopgait simulate --test 10mwt --participant 1 --seed 0 --out $(OUT)/recording --overwrite
 	$(BIN)/koopgait inspect $(OUT)/recording --figure $(OUT)/overview.png
 	$(BIN)/koopgait run $(OUT)/recording --out $(OUT)/run
 	$(BIN)/koopgait evaluate $(OUT)/run --truth $(OUT)/recording --json $(OUT)/run/evaluation.json

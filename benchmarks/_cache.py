@@ -65,7 +65,8 @@ def fuse(clean: Path, perception: Path, out: Path, overrides: Sequence[str]) -> 
     (out / "stages").mkdir(parents=True, exist_ok=True)
     shutil.copy(perception / PERCEPTION, out / PERCEPTION)
     start = time.perf_counter()
-    process_recording(clean, out, load_config(None, overrides), from_stage="init", to_stage="graph")
+    process_recording(clean, out, load_config(None, overrides), from_stage="init", to_stage="graph",
+                      overwrite=True)  # the copied artifact is not in OUT's manifest
     return load_stage(out, "graph"), time.perf_counter() - start
 
 

@@ -64,7 +64,8 @@ def _run_method(rec_dir: Path, base_out: Path, method: str, config_overrides: li
         (out / "stages").mkdir(parents=True)
         for stage in ("perception", "init"):
             shutil.copy(base_out / "stages" / f"{stage}.npz", out / "stages" / f"{stage}.npz")
-        process_recording(rec_dir, out, config, from_stage="graph", to_stage="graph")
+        process_recording(rec_dir, out, config, from_stage="graph", to_stage="graph",
+                          overwrite=True)  # the copied artifacts are not in OUT's manifest
     write_outputs(open_recording(rec_dir), out, config)
     return json.loads((out / "outcomes.json").read_text()), time.perf_counter() - start
 

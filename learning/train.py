@@ -112,7 +112,7 @@ def _write_report(result: TrainingResult, kind: str, config: Config) -> None:
     report_path(result.path).write_text(json.dumps(report, indent=2) + "\n")
 
 
-def train_koopman(config: Config, sequences: Iterable["KeyframeSequence"], out_path: str | Path = KOOPMAN_MODEL,
+def train_koopman(config: Config, sequences: Iterable["KeyframeSequence"], out_path: str | Path,
                   progress: bool = False, motion: Sequence[str | Path] = ()) -> TrainingResult:
     """Fit the five Koopman matrices on labelled keyframe sequences and save them.
 
@@ -137,7 +137,7 @@ def train_koopman(config: Config, sequences: Iterable["KeyframeSequence"], out_p
     return result
 
 
-def train_contact(config: Config, cases: Iterable["ContactCase"], out_path: str | Path = CONTACT_MODEL
+def train_contact(config: Config, cases: Iterable["ContactCase"], out_path: str | Path
                   ) -> TrainingResult:
     """Fit the contact classifier on contact cases (IMUs with true contacts; consumed one at a time) and save it."""
     from learning.contact import contact_labels, fit_contact, foot_features
@@ -183,7 +183,7 @@ def stgcn_imu_config_hash(config: Config) -> str:
                   "inputs": "imu_rates"})
 
 
-def train_stgcn(config: Config, sequences: Iterable["KeyframeSequence"], out_path: str | Path = STGCN_MODEL,
+def train_stgcn(config: Config, sequences: Iterable["KeyframeSequence"], out_path: str | Path,
                 progress: bool = False) -> TrainingResult:
     """Train the skeleton ST-GCN on labelled keyframe sequences and save it (.npz + .pt).
 
@@ -209,7 +209,7 @@ def train_stgcn(config: Config, sequences: Iterable["KeyframeSequence"], out_pat
     return result
 
 
-def train_imu_baseline(config: Config, cases: Iterable["ImuCase"], out_path: str | Path = STGCN_IMU_MODEL,
+def train_imu_baseline(config: Config, cases: Iterable["ImuCase"], out_path: str | Path,
                        progress: bool = False) -> TrainingResult:
     """Train the IMU-only ST-GCN baseline (paper, section V-B) on the IMUs of labelled sessions and save it."""
     from learning.stgcn import fit_imu_classifier, imu_window_set

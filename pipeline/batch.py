@@ -21,8 +21,9 @@ whole resolved config except `batch`), the same recording.yaml and every request
 Done recordings are skipped (`reused`). One whose marker shows the same config and recording finished only
 the first of the stages asked for (a batch `--to init`, then one `--to graph`) continues after them, keeping
 their artifacts. A recording without such a marker (half finished when a batch was killed, failed, or asked
-with a changed config) is redone from scratch:
-its folder is cleared first when the batch starts at perception. Its stage artifacts are not reused because
+with a changed config) is redone from scratch, replacing koopgait's own files in its folder when the new
+run succeeds (pipeline.outdir: OUT and each OUT/<name>/ keep a manifest of what koopgait wrote, and a
+folder holding anything else is refused unless --overwrite). Its stage artifacts are not reused because
 their headers hash only part of the config they depend on (init records fusion.ekf but also reads the
 perception result), so reuse could mix two configs; the loss is at most the stages of the recordings that
 were in flight. With `from_stage` after perception the folder's earlier artifacts are kept, as
@@ -53,7 +54,6 @@ import json
 import logging
 import math
 import os
-import shutil
 import time
 import traceback
 import uuid
@@ -65,7 +65,8 @@ from typing import Callable, Iterable, Iterator, Sequence
 
 from pipeline import __version__
 from pipeline.config import Config, config_to_dict, load_config
-from pipeline.errors import ConfigError, InputError, KoopgaitError, atomic_file, load_yaml
+from pipeline.errors import ConfigError, InputError, KoopgaitError, OutputError, load_yaml
+from pipeline.outdir import OutputFolder, check_not_input, output_file
 from pipeline.processes import cpu_count, worker_pool
 
 log = logging.getLogger(__name__)
@@ -79,8 +80,6 @@ REPORT_FILE = "batch.md"
 LOCKS_DIR = ".locks"
 SUMMARY_COLUMNS = ("name", "status", "error", "seconds", "reused")
 """The fixed columns of summary.csv; the flattened outcomes follow."""
-_OUR_FILES = (MARKER, ERROR_FILE, TRACEBACK_FILE, "config.yaml", "run.log", "stages")
-"""A folder holding any of these was written by koopgait and may be cleared for a redo."""
 _RESERVED_NAMES = (SUMMARY_FILE, REPORT_FILE, LOCKS_DIR)
 _PACKAGES = ("pipeline", "perception", "fusion", "learning")
 _SESSION_KEYS = ("recordings", "config", "overrides", "exclude")
@@ -362,6 +361,8 @@ class _Job:
     to_stage: str
     key: dict
     """What the completion marker must match: config_hash, recording_hash, stages (those asked for)."""
+    overwrite: bool = False
+    """The batch's --overwrite: its recording folder may hold files koopgait did not write."""
     record_stages: tuple[str, ...] = ()
     """The stages its marker will list (empty: those asked for; more when it continues an earlier run)."""
 
@@ -377,7 +378,8 @@ class _Outcome:
 
 def run_batch(input_path: str | Path, out_dir: str | Path, config_path: str | Path | None = None,
               overrides: Sequence[str] = (), workers: int | None = None, scheduler: str | None = None,
-              progress: bool = False, from_stage: str = "perception", to_stage: str | None = None) -> BatchResult:
+              progress: bool = False, from_stage: str = "perception", to_stage: str | None = None,
+              overwrite: bool = False) -> BatchResult:
     """Process every recording of INPUT (a folder searched recursively, or a session YAML) into OUT/<name>/.
 
     `config_path`, `overrides`: the base config and `key.sub=value` overrides (the command line's, applied
@@ -395,7 +397,14 @@ def run_batch(input_path: str | Path, out_dir: str | Path, config_path: str | Pa
     out = Path(out_dir).resolve()
     items, excluded, batch_config = _plan(Path(input_path), out, config_path, tuple(overrides))
     scheduler = batch_config.scheduler if scheduler is None else scheduler
-    jobs = [_job(name, recording, out, config, stages) for name, recording, config in items]
+    jobs = [_job(name, recording, out, config, stages, overwrite) for name, recording, config in items]
+    recordings = [job.recording for job in jobs]
+    folder = OutputFolder(out, "batch", inputs=recordings, overwrite=overwrite, staged=False)
+    for job in jobs:
+        check_not_input(job.out_dir, recordings)
+    if not scheduler:
+        n = _worker_count(batch_config.workers if workers is None else workers, len(jobs))
+        threads = batch_config.threads_per_worker or max(1, cpu_count() // n)
     with contextlib.ExitStack() as stack:
         if scheduler:
             existing = next(p for p in (out, *out.parents) if p.exists())
@@ -403,23 +412,27 @@ def run_batch(input_path: str | Path, out_dir: str | Path, config_path: str | Pa
             executor = f"dask scheduler {scheduler}"
             run = functools.partial(_run_dask, client)
         else:
-            n = _worker_count(batch_config.workers if workers is None else workers, len(jobs))
-            threads = batch_config.threads_per_worker or max(1, cpu_count() // n)
             executor = f"{n} local worker process{'es' if n != 1 else ''}"
             run = functools.partial(_run_local, workers=n, threads=threads)
+        stack.enter_context(folder)
+        folder.children(job.name for job in jobs)
+        for job in jobs:  # the workers' locks: koopgait's files
+            job.lock_path.parent.mkdir(parents=True, exist_ok=True)
+            job.lock_path.touch()
+        folder.record(*(str(job.lock_path.relative_to(out)) for job in jobs))
         log.info("batch of %d recordings (%d excluded) on %s; stages %s", len(jobs), len(excluded), executor,
                  ", ".join(stages))
-        statuses = _run_jobs(jobs, out, run, progress)
-    result = BatchResult(out, statuses, tuple(excluded), stages, time.perf_counter() - start, executor,
-                         out / SUMMARY_FILE, out / REPORT_FILE)
-    _write_report(result, Path(input_path), started)
+        statuses = _run_jobs(jobs, folder, run, progress)
+        result = BatchResult(out, statuses, tuple(excluded), stages, time.perf_counter() - start, executor,
+                             out / SUMMARY_FILE, out / REPORT_FILE)
+        _write_report(folder, result, Path(input_path), started)
     log.info("%s", result.describe())
     return result
 
 
-def _run_jobs(jobs: Sequence[_Job], out: Path, run: Callable, progress: bool) -> tuple[RecordingStatus, ...]:
+def _run_jobs(jobs: Sequence[_Job], out: OutputFolder, run: Callable, progress: bool
+              ) -> tuple[RecordingStatus, ...]:
     """Skip the jobs done earlier, `run(todo, finished=...)` the others, and keep OUT/summary.csv current."""
-    out.mkdir(parents=True, exist_ok=True)
     state = {job.name: RecordingStatus(job.name, "pending") for job in jobs}
     todo = []
     for job in jobs:
@@ -516,11 +529,11 @@ def _plan_session(session: Session, config_path, overrides: tuple[str, ...]):
     return items, excluded, session_config.batch
 
 
-def _job(name: str, recording: Path, out: Path, config: Config, stages: tuple[str, ...]) -> _Job:
+def _job(name: str, recording: Path, out: Path, config: Config, stages: tuple[str, ...], overwrite: bool) -> _Job:
     key = {"config_hash": batch_config_hash(config), "recording_hash": _file_hash(recording / RECORDING_FILE),
            "stages": list(stages)}
     lock = out / LOCKS_DIR / (hashlib.sha256(name.encode()).hexdigest()[:16] + ".lock")
-    return _Job(name, recording.resolve(), out / name, lock, config, stages[0], stages[-1], key)
+    return _Job(name, recording.resolve(), out / name, lock, config, stages[0], stages[-1], key, overwrite)
 
 
 def batch_config_hash(config: Config) -> str:
@@ -629,8 +642,18 @@ def _run_local(jobs: Sequence[_Job], workers: int, threads: int, finished: Calla
                     log.warning("a worker process died; retrying %d recording(s) one at a time", len(suspects))
         except BaseException:  # interrupted: queued work is dropped; workers interrupted with us stop, orphans exit
             pool.shutdown(wait=False, cancel_futures=True)
+            _finished_in_shutdown(in_flight, finished)
             raise
         pool.shutdown(wait=True)
+
+
+def _finished_in_shutdown(in_flight: dict, finished: Callable[[_Outcome], None], wait_s: float = 10.0) -> None:
+    """Count the recordings whose work finished while the batch was being stopped (those interrupted with
+    it fail in their worker and are left out: they are redone next time)."""
+    done, _ = concurrent.futures.wait(in_flight, timeout=wait_s)
+    for future in done:
+        if not future.cancelled() and future.exception() is None:
+            finished(future.result())
 
 
 def _connect(scheduler: str, folders: Sequence[Path]):
@@ -702,51 +725,32 @@ def _process_job(job: _Job) -> _Outcome:
         if _matches(job, marker):  # finished meanwhile, by a worker of an earlier batch
             return _Outcome(job.name, True, seconds=float(marker.get("seconds", 0.0)), reused=True)
         try:
-            _prepare_folder(job)
-        except InputError as exc:  # not our folder: leave it as it is, error.txt included
-            return _Outcome(job.name, False, _one_line(exc))
-        except OSError as exc:
-            return _record_failure(job, f"cannot clear {job.out_dir} for a fresh run ({exc})")
-        try:
-            result = process_recording(job.recording, job.out_dir, job.config, job.from_stage, job.to_stage)
+            result = process_recording(job.recording, job.out_dir, job.config, job.from_stage, job.to_stage,
+                                       overwrite=job.overwrite)
             seconds = time.perf_counter() - start
             marker = dict(job.key, stages=list(job.record_stages or job.key["stages"]), name=job.name,
                           seconds=round(seconds, 3),
                           timings_s={k: round(v, 3) for k, v in result.timings_s.items()},
                           koopgait_version=__version__, finished_utc=datetime.now(timezone.utc).isoformat())
-            with atomic_file(job.out_dir / MARKER) as f:
+            with output_file(job.out_dir / MARKER, "batch") as f:
                 json.dump(marker, f, indent=2)
+        except OutputError as exc:  # not our folder, or it cannot be written: leave it as it is
+            return _Outcome(job.name, False, _one_line(exc), time.perf_counter() - start)
         except KoopgaitError as exc:
             return _record_failure(job, _one_line(exc), time.perf_counter() - start)
-        except Exception as exc:  # a bug or a full disk must not stop the batch: keep the traceback for a look
-            with contextlib.suppress(OSError), atomic_file(job.out_dir / TRACEBACK_FILE) as f:
+        except Exception as exc:  # a bug must not stop the batch: keep the traceback for a look
+            with contextlib.suppress(KoopgaitError), output_file(job.out_dir / TRACEBACK_FILE, "batch") as f:
                 f.write(traceback.format_exc())
             return _record_failure(job, f"{type(exc).__name__}: {_one_line(exc)}", time.perf_counter() - start)
         return _Outcome(job.name, True, seconds=seconds)
 
 
-def _prepare_folder(job: _Job) -> None:
-    """Starting at perception: clear the recording's output folder (only if koopgait wrote it). Otherwise
-    drop the old marker and error, keeping the stage artifacts the first stage reads."""
-    folder = job.out_dir
-    if job.from_stage == "perception" and folder.exists():
-        if not folder.is_dir():
-            raise InputError(folder, "exists and is not a folder; move it away")
-        names = [p.name for p in folder.iterdir()]
-        ours = [n for n in names if n in _OUR_FILES or (n.startswith(".") and n.endswith(".partial"))]
-        if len(ours) < len(names) and not set(ours) & set(_OUR_FILES):
-            raise InputError(folder, "exists and holds files koopgait did not write; move them away")
-        shutil.rmtree(folder)
-    for name in (MARKER, ERROR_FILE, TRACEBACK_FILE):
-        (folder / name).unlink(missing_ok=True)
-
-
 def _record_failure(job: _Job, error: str, seconds: float = 0.0) -> _Outcome:
     """Write the recording's error.txt (one line) and return its failed outcome."""
     try:
-        with atomic_file(job.out_dir / ERROR_FILE) as f:
+        with output_file(job.out_dir / ERROR_FILE, "batch") as f:
             f.write(error + "\n")
-    except OSError as exc:
+    except KoopgaitError as exc:
         log.warning("%s: cannot write %s (%s)", job.name, ERROR_FILE, exc)
     return _Outcome(job.name, False, error, seconds)
 
@@ -820,7 +824,7 @@ def _flatten(data: dict, prefix: str = "") -> Iterable[tuple[str, object]]:
             yield name, value
 
 
-def _write_summary(out: Path, state: dict[str, RecordingStatus]) -> None:
+def _write_summary(out: OutputFolder, state: dict[str, RecordingStatus]) -> None:
     """OUT/summary.csv, atomically, rows in batch order: the fixed columns, then every outcome key in order
     of appearance."""
     rows = list(state.values())
@@ -828,7 +832,7 @@ def _write_summary(out: Path, state: dict[str, RecordingStatus]) -> None:
     for row in rows:
         for key in row.outcomes:
             outcome_columns.setdefault(key, f"outcomes.{key}" if key in SUMMARY_COLUMNS else key)
-    with atomic_file(out / SUMMARY_FILE) as f:
+    with out.open(SUMMARY_FILE) as f:
         writer = csv.writer(f, lineterminator="\n")
         writer.writerow(list(SUMMARY_COLUMNS) + list(outcome_columns.values()))
         for row in rows:
@@ -837,7 +841,7 @@ def _write_summary(out: Path, state: dict[str, RecordingStatus]) -> None:
             writer.writerow(values)
 
 
-def _write_report(result: BatchResult, input_path: Path, started: datetime) -> None:
+def _write_report(out: OutputFolder, result: BatchResult, input_path: Path, started: datetime) -> None:
     """OUT/batch.md: what ran, the counts, the failures and every recording's time."""
     failed = result.failed
     lines = [
@@ -857,7 +861,7 @@ def _write_report(result: BatchResult, input_path: Path, started: datetime) -> N
     lines += ["## Recordings", "", "| recording | status | seconds | reused |", "|---|---|---:|---|"]
     lines += [f"| {r.name} | {r.status} | {r.seconds:.1f} | {'yes' if r.reused else 'no'} |"
               for r in result.recordings]
-    with atomic_file(result.report_path) as f:
+    with out.open(REPORT_FILE) as f:
         f.write("\n".join(lines) + "\n")
 
 

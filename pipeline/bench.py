@@ -48,6 +48,7 @@ from typing import Callable, Sequence
 
 from pipeline.processes import cpu_count, worker_pool
 from pipeline.errors import InputError, KoopgaitError, atomic_file
+from pipeline.outdir import OutputFolder
 
 log = logging.getLogger(__name__)
 
@@ -172,26 +173,33 @@ def run_bench(suite: Suite, out_dir: str | Path, config_path: str | Path | None 
         raise InputError(None, f"--workers must be at least 1, found {workers}")
     cores = cpu_count()
     workers = min(workers or cores, len(suite.recordings()) + 1)
-    with atomic_file(out / "config.yaml") as f:  # the workers read it (a config of their own code version)
-        f.write(config_yaml(config))
-    wall = _Job("wall", "wall", 0, suite, out)
-    jobs = [_Job(name, test, p, suite, out) for name, test, p in suite.recordings()]
-    with _pool(workers, max(1, cores // workers)) as pool:
-        first = _run_all(pool, [(_wall_job, wall)] + [(_simulate_job, job) for job in jobs], progress, "simulate")
-        second = _run_all(pool, [(_compare_job, job) for job in jobs], progress, "compare")
-        second |= _run_all(pool, [(_priors_job, replace(wall, name="priors"))], progress, "score the priors")
-    pooled = {method: [second[job.name]["samples"][method] for job in jobs] for method in METHODS}
-    summary = _summarise(suite, jobs, first, second, pooled)
-    summary |= {"command": command, "machine": machine(), "workers": workers,
-                "threads_per_worker": max(1, cores // workers), "started_utc": started.isoformat(timespec="seconds"),
-                "wall_s": time.perf_counter() - start}
-    _write_figures(jobs, pooled, out, config.outputs.report_dpi)
-    from pipeline.outputs import _jsonable
+    results = ["bench.json", "bench.md", *FIGURES]
+    with OutputFolder(out, "bench", staged=False) as folder:
+        folder.invalidate(results)  # a bench that fails leaves no summary of an earlier one
+        wall = _Job("wall", "wall", 0, suite, out)
+        jobs = [_Job(name, test, p, suite, out) for name, test, p in suite.recordings()]
+        folder.children([f"recordings/{job.name}" for job in [wall, *jobs]] + [f"runs/{job.name}" for job in jobs])
+        with folder.open("config.yaml") as f:  # the workers read it (a config of their own code version)
+            f.write(config_yaml(config))
+        with _pool(workers, max(1, cores // workers)) as pool:
+            first = _run_all(pool, [(_wall_job, wall)] + [(_simulate_job, job) for job in jobs], progress,
+                             "simulate")
+            second = _run_all(pool, [(_compare_job, job) for job in jobs], progress, "compare")
+            second |= _run_all(pool, [(_priors_job, replace(wall, name="priors"))], progress, "score the priors")
+        folder.record(NOISE_MODEL, *(f"recordings/{job.name}.json" for job in [wall, *jobs]))
+        pooled = {method: [second[job.name]["samples"][method] for job in jobs] for method in METHODS}
+        summary = _summarise(suite, jobs, first, second, pooled)
+        summary |= {"command": command, "machine": machine(), "workers": workers,
+                    "threads_per_worker": max(1, cores // workers),
+                    "started_utc": started.isoformat(timespec="seconds"), "wall_s": time.perf_counter() - start}
+        _write_figures(jobs, pooled, out, config.outputs.report_dpi)
+        from pipeline.outputs import _jsonable
 
-    with atomic_file(out / "bench.json") as f:
-        f.write(json.dumps(_jsonable(summary), indent=2, allow_nan=False) + "\n")
-    with atomic_file(out / "bench.md") as f:
-        f.write(markdown(summary, out, out))
+        with folder.open("bench.json") as f:
+            f.write(json.dumps(_jsonable(summary), indent=2, allow_nan=False) + "\n")
+        with folder.open("bench.md") as f:
+            f.write(markdown(summary, out, out))
+        folder.record(*(name for name in FIGURES if (out / name).exists()))
     if update is not None:  # the figures go beside the file, under benchmarks/figures/, to be kept with it
         figures = Path(update).parent / FIGURES_DIR
         for name in FIGURES:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from pipeline import __version__
 from pipeline.errors import InputError, quote, run_cli
+from pipeline.outdir import check_output_file, record_output_file
 
 STAGE_NAMES = ("perception", "init", "graph", "outputs")
 TRAINABLE = ("koopman", "contact", "stgcn", "stgcn-imu")
@@ -68,6 +69,7 @@ def _parser() -> argparse.ArgumentParser:
                           "interactive 3-D viewing; needs the extra koopgait[viz]")
     _processes_arg(run)
     _config_args(run)
+    _overwrite_arg(run)
     run.set_defaults(func=cmd_run)
 
     batch = sub.add_parser("batch", help="process every recording under a folder (or in a session YAML)")
@@ -78,12 +80,14 @@ def _parser() -> argparse.ArgumentParser:
     batch.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES)
     batch.add_argument("--to", dest="to_stage", choices=STAGE_NAMES, help="last stage (default: outputs)")
     _config_args(batch)
+    _overwrite_arg(batch)
     batch.set_defaults(func=cmd_batch)
 
     ev = sub.add_parser("evaluate", help="score a run's skeleton against ground truth (the paper's protocol)")
     ev.add_argument("out", type=Path, help="a koopgait run output folder")
     ev.add_argument("--truth", type=Path, required=True, help="the recording folder with truth/joints.csv")
     ev.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    _overwrite_arg(ev)
     ev.set_defaults(func=cmd_evaluate)
 
     cmp_ = sub.add_parser("compare", help="run all four methods (vision, ekf, baseline, koopman) on one recording "
@@ -94,6 +98,7 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--imus", help="comma-separated IMUs the graph uses, or 'none' (sets fusion.imus)")
     _processes_arg(cmp_)
     _config_args(cmp_)
+    _overwrite_arg(cmp_)
     cmp_.set_defaults(func=cmd_compare)
 
     bench = sub.add_parser("bench", help="the seeded benchmark suite of the paper's study (simulated): every "
@@ -114,10 +119,12 @@ def _parser() -> argparse.ArgumentParser:
     train.add_argument("model", choices=TRAINABLE + ("all",),
                        help="koopman (EDMD matrices), contact (foot-contact classifier), stgcn (activity classifier), "
                             "stgcn-imu (the paper's IMU-only baseline), all")
-    train.add_argument("--out", type=Path, help="folder for the artifacts (default: the shipped learning/models/)")
+    train.add_argument("--out", type=Path, required=True,
+                       help="folder for the artifacts (required; never the shipped learning/models/)")
     train.add_argument("--motion", type=Path, nargs="+", metavar="FILE.csv",
                        help="koopman: train on these motion CSVs (with an activity column) instead of simulation")
     _config_args(train)
+    _overwrite_arg(train)
     train.set_defaults(func=cmd_train)
 
     models = sub.add_parser("models", help="check the learned priors on your own motion data")
@@ -129,6 +136,7 @@ def _parser() -> argparse.ArgumentParser:
     evaluate.add_argument("--stgcn", type=Path, help="ST-GCN activity classifier scored where the CSV has an activity "
                                                      "column (default: the shipped one)")
     evaluate.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    _overwrite_arg(evaluate)
     evaluate.set_defaults(func=cmd_models_evaluate)
 
     cfg = sub.add_parser("config", help="print the resolved configuration (YAML), every key with its value")
@@ -140,6 +148,7 @@ def _parser() -> argparse.ArgumentParser:
     ins = sub.add_parser("inspect", help="validate a recording and summarise it")
     ins.add_argument("recording", type=Path)
     ins.add_argument("--figure", type=Path, help="also write an overview PNG (depth frame, keypoints, truth)")
+    _overwrite_arg(ins)
     ins.set_defaults(func=cmd_inspect)
 
     cal = sub.add_parser("calibrate-depth", help="fit the depth noise model sigma(z) = a + b z + c z^2 to "
@@ -149,6 +158,7 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("--out", type=Path, required=True, help="noise model YAML to write")
     cal.add_argument("--plot", type=Path, metavar="PNG", help="also plot the binned sigmas and the fit")
     _config_args(cal)
+    _overwrite_arg(cal)
     cal.set_defaults(func=cmd_calibrate_depth)
     return parser
 
@@ -167,6 +177,12 @@ def _processes(args: argparse.Namespace) -> int:
     if args.processes < 1:
         raise InputError("--processes", f"must be at least 1, found {args.processes}")
     return args.processes
+
+
+def _overwrite_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into an --out that holds files koopgait did not write, replacing those named like "
+                        "its outputs (other files, and any input, are never touched)")
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
@@ -206,9 +222,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         from pipeline.rrd import check_rrd
 
         check_rrd(args.rrd)
+        check_output_file(args.rrd, [args.recording, args.out], args.overwrite)
     processes = _processes(args)
     result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage or "outputs",
-                               progress=sys.stderr.isatty(), processes=processes)
+                               progress=sys.stderr.isatty(), processes=processes, overwrite=args.overwrite)
     for stage, seconds in result.timings_s.items():
         print(f"{stage:<12} {seconds:7.2f} s")
     if args.rrd:
@@ -216,24 +233,32 @@ def cmd_run(args: argparse.Namespace) -> int:
         from pipeline.sources import open_recording
 
         print(f"rerun recording: {write_rrd(open_recording(args.recording), args.out, args.rrd, config)}")
+        record_output_file(args.rrd, "run")
     print(f"output: {result.out_dir}")
     return 0
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    from learning.train import ARTIFACTS, MODELS_DIR
     from pipeline.config import load_config
-
-    from learning.train import ARTIFACTS
+    from pipeline.outdir import OutputFolder
     from pipeline.training_data import train_model
 
     config = load_config(args.config, args.set)
     names = TRAINABLE if args.model == "all" else (args.model,)
     if args.motion and names != ("koopman",):
         raise InputError(None, "--motion trains the Koopman matrices only: use 'koopgait train koopman --motion ...'")
-    for name in names:
-        out = None if args.out is None else args.out / ARTIFACTS[name].name
-        result = train_model(name, config, out, progress=sys.stderr.isatty(), motion=args.motion or ())
-        print(f"{name}: {result.path} ({result.seconds:.1f} s; report {result.report_path})")
+    if args.out.resolve() == MODELS_DIR.resolve():
+        raise InputError(args.out, "is the shipped models folder, which koopgait never writes; choose another --out")
+    with OutputFolder(args.out, "train", inputs=[*(args.motion or ()), MODELS_DIR], overwrite=args.overwrite,
+                      staged=False) as folder:
+        for name in names:
+            stem = ARTIFACTS[name].stem
+            result = train_model(name, config, args.out / ARTIFACTS[name].name, progress=sys.stderr.isatty(),
+                                 motion=args.motion or ())
+            for path in sorted(args.out.glob(f"{stem}.*")):
+                folder.record(path.name)
+            print(f"{name}: {result.path} ({result.seconds:.1f} s; report {result.report_path})")
     return 0
 
 
@@ -242,15 +267,18 @@ def cmd_models_evaluate(args: argparse.Namespace) -> int:
 
     from learning.stgcn import format_confusion
     from learning.train import STGCN_MODEL
-    from pipeline.errors import atomic_file
+    from pipeline.outdir import output_file
     from pipeline.training_data import evaluate_motion_csv
 
+    inputs = [p for p in (args.motion, args.koopman, args.stgcn) if p is not None]
+    if args.json is not None:
+        check_output_file(args.json, inputs, args.overwrite)
     evaluation = evaluate_motion_csv(args.motion, args.koopman, classifier=args.stgcn or STGCN_MODEL)
     print(evaluation.table())
     if evaluation.classifier is not None:
         print(format_confusion(evaluation.classifier.confusion))
     if args.json is not None:
-        with atomic_file(args.json) as f:
+        with output_file(args.json, "models evaluate", inputs, args.overwrite) as f:
             json.dump(evaluation.to_dict(), f, indent=2)
         print(f"json: {args.json}")
     return 0
@@ -261,7 +289,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
 
     result = run_batch(args.input, args.out, args.config, args.set, workers=args.workers,
                        scheduler=args.scheduler, progress=sys.stderr.isatty(), from_stage=args.from_stage,
-                       to_stage=args.to_stage)
+                       to_stage=args.to_stage, overwrite=args.overwrite)
     print(result.describe())
     return 1 if result.failed else 0
 
@@ -269,11 +297,14 @@ def cmd_batch(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import json
 
-    from pipeline.errors import RecordingError, atomic_file
+    from pipeline.errors import RecordingError
     from pipeline.evaluate import evaluate_estimate
+    from pipeline.outdir import output_file
     from pipeline.sources import open_recording
     from pipeline.stages import load_stage
 
+    if args.json is not None:
+        check_output_file(args.json, [args.truth], args.overwrite)
     recording = open_recording(args.truth)
     if recording.truth is None:
         raise RecordingError(args.truth, "has no truth/joints.csv to evaluate against")
@@ -293,7 +324,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
         jitter = "-" if b["jitter_p95_m"] is None else f"{100 * b['jitter_p95_m']:.1f} cm"
         print(f"{name:<10} {b['keyframes']:>9} {rmse:>11} {jitter:>11}")
     if args.json is not None:
-        with atomic_file(args.json) as f:
+        with output_file(args.json, "evaluate", [args.truth], args.overwrite) as f:
             json.dump(scores, f, indent=2)
     return 0
 
@@ -328,7 +359,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
 
     config = load_config(args.config, _fusion_overrides(args))
     result = compare_recording(args.recording, args.out, config, progress=sys.stderr.isatty(),
-                               processes=_processes(args))
+                               processes=_processes(args), overwrite=args.overwrite)
     truth = result.summary["truth"]
     print(f"{'method':<9} {'form error median/p95/max (cm)' if truth else '':<31} {'jumps':>5}")
     for method, entry in result.summary["methods"].items():
@@ -368,10 +399,13 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     from pipeline.sources import open_recording
     from pipeline.summary import describe, overview_figure
 
+    if args.figure is not None:
+        check_output_file(args.figure, [args.recording], args.overwrite)
     recording = open_recording(args.recording)
     print(describe(recording))
     if args.figure is not None:
         overview_figure(recording, args.figure)
+        record_output_file(args.figure, "inspect")
         print(f"figure: {args.figure}")
     return 0
 
@@ -383,10 +417,15 @@ def cmd_calibrate_depth(args: argparse.Namespace) -> int:
     from pipeline.sources import open_recording
 
     config = load_config(args.config, args.set).perception.depth
+    for path in (args.out, args.plot):
+        if path is not None:
+            check_output_file(path, [args.frames], args.overwrite)
     calibration = calibrate_depth_noise(open_recording(args.frames), config, progress=sys.stderr.isatty())
     save_noise_model(calibration.model, args.out)
+    record_output_file(args.out, "calibrate-depth")
     if args.plot is not None:
         plot_calibration(calibration, args.plot)
+        record_output_file(args.plot, "calibrate-depth")
     m = calibration.model
     print(f"wrote {args.out}: sigma(z) = {m.a_m * 1000:.3f} mm + {m.b * 1000:.3f} mm/m z + "
           f"{m.c_per_m * 1000:.4f} mm/m^2 z^2 over {m.range_m[0]:.2f}-{m.range_m[1]:.2f} m")

@@ -21,7 +21,6 @@ import html
 import io
 import json
 import logging
-import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -29,7 +28,6 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import Config
-from pipeline.errors import atomic_file
 
 log = logging.getLogger(__name__)
 
@@ -54,60 +52,41 @@ class CompareResult:
 
 
 def compare_recording(recording_path: str | Path, out_dir: str | Path, config: Config, figures: bool = True,
-                      progress: bool = False, processes: int = 1) -> CompareResult:
+                      progress: bool = False, processes: int = 1, overwrite: bool = False) -> CompareResult:
     """Perception (its depth frames on `processes` processes) and init once into out_dir, then every method
-    of METHODS from them; tables and figures."""
-    from pipeline.run import process_recording
+    of METHODS from them; tables and figures. Assembled in a staging folder and moved into place when all
+    is done (pipeline.outdir.OutputFolder), so a failure leaves the previous comparison as it was."""
+    from pipeline.outdir import OutputFolder, link_file
+    from pipeline.run import RUN_LOG, run_stages
     from pipeline.sources import open_recording
     from pipeline.stages import stage_path
 
     recording = open_recording(recording_path)  # a bad recording is refused before OUT is made
     out = Path(out_dir)
-    shared = process_recording(recording_path, out, config, to_stage=SHARED_STAGES[-1], progress=progress,
-                                processes=processes)
-    timings = {"shared": shared.timings_s}
-    for method in METHODS:
-        target = out / method
-        for stage in SHARED_STAGES:
-            _link(stage_path(out, stage), stage_path(target, stage))
-        method_config = dataclasses.replace(config, fusion=dataclasses.replace(config.fusion, method=method))
-        run = process_recording(recording_path, target, method_config, from_stage="graph", progress=progress)
-        timings[method] = run.timings_s
-        log.info("compare: %s done (%s)", method, ", ".join(f"{k} {v:.1f} s" for k, v in run.timings_s.items()))
-    estimates = method_estimates(out)
-    sampled = method_samples(recording, estimates)
-    summary = summarise(recording, estimates, {m: json.loads((out / m / "outcomes.json").read_text())
-                                               for m in METHODS}, timings, config, sampled)
-    files = {"compare.json": (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode(),
-             "compare.csv": compare_csv(summary).encode()}
-    pngs = comparison_figures(recording, estimates, config.outputs.report_dpi) if figures else {}
-    for key, png in pngs.items():
-        files[FIGURE_FILES[key]] = png
-    if figures:
-        files["compare.html"] = compare_html(summary, pngs).encode()
-    paths = []
-    for name, data in files.items():
-        with atomic_file(out / name, "wb") as f:
-            f.write(data)
-        paths.append(out / name)
-    for name in (*FIGURE_FILES.values(), "compare.html"):  # an earlier run's, no longer matching
-        if name not in files:
-            (out / name).unlink(missing_ok=True)
-    return CompareResult(out, summary, tuple(paths), sampled)
-
-
-def _link(source: Path, target: Path) -> None:
-    """target becomes the same file as source (a hard link, else a copy), replacing it atomically."""
-    import shutil
-
-    target.parent.mkdir(parents=True, exist_ok=True)
-    partial = target.with_name(f".{target.name}.link")
-    partial.unlink(missing_ok=True)
-    try:
-        os.link(source, partial)
-    except OSError:
-        shutil.copyfile(source, partial)
-    os.replace(partial, target)
+    with OutputFolder(out, "compare", inputs=[recording_path], overwrite=overwrite, log_name=RUN_LOG) as folder:
+        work = folder.staging
+        timings = {"shared": run_stages(recording, work, config, SHARED_STAGES, progress, processes)}
+        for method in METHODS:
+            for stage in SHARED_STAGES:
+                link_file(stage_path(work, stage), stage_path(work / method, stage))
+            method_config = dataclasses.replace(config, fusion=dataclasses.replace(config.fusion, method=method))
+            timings[method] = run_stages(recording, work / method, method_config, ("graph", "outputs"), progress)
+            log.info("compare: %s done (%s)", method,
+                     ", ".join(f"{k} {v:.1f} s" for k, v in timings[method].items()))
+        estimates = method_estimates(work)
+        sampled = method_samples(recording, estimates)
+        summary = summarise(recording, estimates, {m: json.loads((work / m / "outcomes.json").read_text())
+                                                   for m in METHODS}, timings, config, sampled)
+        files = {"compare.json": (json.dumps(summary, indent=2, allow_nan=False) + "\n").encode(),
+                 "compare.csv": compare_csv(summary).encode()}
+        pngs = comparison_figures(recording, estimates, config.outputs.report_dpi) if figures else {}
+        for key, png in pngs.items():
+            files[FIGURE_FILES[key]] = png
+        if figures:
+            files["compare.html"] = compare_html(summary, pngs).encode()
+        for name, data in files.items():
+            (work / name).write_bytes(data)
+    return CompareResult(out, summary, tuple(out / name for name in files), sampled)
 
 
 def method_estimates(out_dir: str | Path, methods: Sequence[str] = METHODS

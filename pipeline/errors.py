@@ -1,6 +1,6 @@
 """Errors and data safety: one exception hierarchy, the one handler that turns it into a single line for the
-user, the atomic file write every output goes through (a crash leaves the old file or none) and its folder
-counterpart (replace_folder), and the small checks every reader validates with (a bounded quote of a bad
+user, the atomic file write every output goes through (a crash leaves the old file or none), and the small
+checks every reader validates with (a bounded quote of a bad
 value, finite numbers, small YAML files)."""
 
 from __future__ import annotations
@@ -10,10 +10,8 @@ import logging
 import math
 import os
 import reprlib
-import shutil
 import sys
 import tempfile
-import uuid
 from pathlib import Path
 from typing import IO, Callable, Iterator
 
@@ -38,6 +36,11 @@ class InputError(KoopgaitError):
 
     def __reduce__(self):  # pickled as its two arguments: it crosses from helper processes
         return type(self), (self.path, self.problem)
+
+
+class OutputError(InputError):
+    """An output path koopgait refuses or fails to write: an input, a folder holding files koopgait did not
+    write, one in use by another koopgait command, or one that cannot be written."""
 
 
 class ConfigError(InputError):
@@ -97,41 +100,6 @@ def atomic_file(path: str | Path, mode: str = "w") -> Iterator[IO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
-
-
-def check_output_folder(path: Path, overwrite: bool) -> None:
-    """Refuse `path` as a folder to write (to be replaced whole): a file is never replaced, a non-empty
-    folder only with `overwrite`."""
-    if path.exists() and not path.is_dir():
-        raise InputError(path, "exists and is not a folder; refusing to replace it")
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
-        raise InputError(path, "exists and is not empty; choose a new folder or allow overwrite")
-
-
-def temporary_sibling(path: Path, tag: str) -> Path:
-    """A hidden, unique sibling of `path` to assemble (tag "partial") or set aside ("old") a folder in."""
-    return path.parent / f".{path.name}.{tag}-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-
-
-def replace_folder(tmp: Path, path: Path, overwrite: bool) -> None:
-    """Rename the finished folder `tmp` to `path` (checked again by check_output_folder). An old `path` is
-    moved aside first and removed only after the rename, so a failure leaves the old folder in place."""
-    check_output_folder(path, overwrite)
-    old = None
-    if path.is_dir():
-        if any(path.iterdir()):
-            old = temporary_sibling(path, "old")
-            path.rename(old)
-        else:
-            path.rmdir()
-    try:
-        tmp.rename(path)
-    except BaseException:
-        if old is not None:
-            old.rename(path)
-        raise
-    if old is not None:
-        shutil.rmtree(old)
 
 
 # --------------------------------------------------------------------------------------------------

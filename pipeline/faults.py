@@ -37,7 +37,8 @@ from typing import Callable
 import numpy as np
 import yaml
 
-from pipeline.errors import InputError, RecordingError, check_output_folder, replace_folder, temporary_sibling
+from pipeline.errors import InputError, RecordingError
+from pipeline.outdir import check_output_folder, replace_folder, temporary_sibling
 from pipeline.records import ImuStream, Keypoints2D, Recording
 
 log = logging.getLogger(__name__)
@@ -120,7 +121,7 @@ def inject_fault(recording_dir: str | Path, out_dir: str | Path, fault: str, see
         reloaded = open_recording(tmp)  # the faulty copy is still a valid recording
         if reloaded.camera is not None:
             reloaded.camera.close()
-        replace_folder(tmp, out, overwrite)
+        replace_folder(tmp, out, overwrite, "faults")
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -33,8 +33,8 @@ import numpy as np
 import yaml
 from isal import isal_zlib
 
-from pipeline.errors import (MAX_QUOTE, RecordingError, check_output_folder, finite_number, load_yaml, quote,
-                             replace_folder, temporary_sibling)
+from pipeline.errors import MAX_QUOTE, RecordingError, finite_number, load_yaml, quote
+from pipeline.outdir import check_output_folder, replace_folder, temporary_sibling
 from pipeline.records import (
     ACTIVITIES,
     FEET,
@@ -1192,7 +1192,7 @@ class RecordingWriter:
         try:
             write_frames_csv(self._path(FRAMES_FILE), np.asarray(self._index), np.asarray(self._t_s))
             self._validate()
-            replace_folder(self._tmp, self.out_dir, self.overwrite)
+            replace_folder(self._tmp, self.out_dir, self.overwrite, "simulate")
         except BaseException:
             self.abort()
             raise

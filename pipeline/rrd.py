@@ -24,7 +24,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.config import Config
-from pipeline.errors import InputError, MissingExtraError, temporary_sibling
+from pipeline.errors import InputError, MissingExtraError
+from pipeline.outdir import temporary_sibling
 from pipeline.records import Recording
 from pipeline.skeleton import JOINTS, LINKS
 

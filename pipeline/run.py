@@ -2,8 +2,8 @@
 
 Each stage reads the previous stage's artifact from `OUT/stages/` and writes its own, so a run can start
 or stop at any stage; every stage is timed, the resolved config is saved as `OUT/config.yaml` and the
-log as `OUT/run.log`. Nothing is written before the inputs are checked and the first stage has its
-result: a run refused for a bad recording or artifact leaves OUT as it was, or absent.
+log as `OUT/run.log`. A run refused for a bad recording, artifact or --out leaves OUT as it was, or
+absent; a run that fails later leaves the previous run's files as they were (pipeline.outdir).
 """
 
 from __future__ import annotations
@@ -14,11 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from pipeline.config import Config, config_hash, config_yaml
-from pipeline.errors import InputError, atomic_file
-from pipeline.stages import STAGES, load_stage, save_stage
+from pipeline.errors import InputError, KoopgaitError, atomic_file
+from pipeline.outdir import OutputFolder, link_file, note_failure
+from pipeline.stages import STAGES, load_stage, save_stage, stage_path
 
 log = logging.getLogger(__name__)
 
+RUN_LOG = "run.log"
 
 
 @dataclass(frozen=True)
@@ -41,29 +43,69 @@ def stage_span(from_stage: str, to_stage: str) -> tuple[str, ...]:
 
 def process_recording(recording_path: str | Path, out_dir: str | Path, config: Config,
                       from_stage: str = "perception", to_stage: str = "outputs",
-                      progress: bool = False, processes: int = 1) -> RunResult:
+                      progress: bool = False, processes: int = 1, overwrite: bool = False) -> RunResult:
     """Run the stages from `from_stage` to `to_stage` on one recording, writing into `out_dir`; the depth
     stage on `processes` processes (this one and helpers; the same result, sooner on idle cores).
 
-    The recording, and for a later `from_stage` the artifact it reads, are checked before anything is
-    written; `out_dir`, its config.yaml and run.log appear with the first stage's result."""
+    The recording, and for a later `from_stage` the artifact it reads, are checked, and `out_dir` is
+    checked and locked (pipeline.outdir.OutputFolder: never an input, never a folder holding files koopgait
+    did not write unless `overwrite`), before any stage runs. The run is assembled in a staging folder and
+    replaces the previous run's files only when every stage has succeeded; a failed run leaves them as they
+    were and appends its log and error to OUT/run.log."""
     from pipeline.sources import open_recording
 
     span = stage_span(from_stage, to_stage)
-    output = _Output(Path(out_dir), config)
-    root = logging.getLogger()
-    root.addHandler(output.log)
-    renderer = helpers = None
+    out = Path(out_dir)
+    helpers = None
+    held = _Held()  # what is logged while the inputs are checked reaches run.log too
+    logging.getLogger().addHandler(held)
     try:
-        timings: dict[str, float] = {}
-        start = time.perf_counter()
         if span[0] == "perception" and processes > 1 and Path(recording_path).exists():
             from perception.depth import start_helpers
 
             helpers = start_helpers(processes)  # before the recording loads: their start-up overlaps it
-        recording = open_recording(recording_path)
-        if span[0] != STAGES[0]:  # the artifact the first stage reads: present, readable, of this recording
-            _check_same_recording(output.path, STAGES[STAGES.index(span[0]) - 1], recording)
+        kept = [stage_path(out, s) for s in STAGES[:STAGES.index(span[0])] if s != "outputs"]
+        try:
+            recording = open_recording(recording_path)
+            if kept:  # the artifact the first stage reads: present, readable, of this recording
+                _check_same_recording(out, STAGES[STAGES.index(span[0]) - 1], recording)
+        except KoopgaitError as exc:
+            note_failure(out, "run", RUN_LOG, exc)
+            raise
+        with OutputFolder(out, "run", inputs=[recording_path], overwrite=overwrite, log_name=RUN_LOG) as folder:
+            for path in kept:
+                if path.exists():
+                    link_file(path, folder.staging / path.relative_to(out))
+            logging.getLogger().removeHandler(held)
+            timings = run_stages(recording, folder.staging, config, span, progress, processes, helpers,
+                                 held.records)
+            helpers = None
+        return RunResult(out, span, timings)
+    finally:
+        logging.getLogger().removeHandler(held)
+        if helpers is not None:  # the run failed: wait, or a helper still starting outlives this process
+            helpers.shutdown()
+
+
+def run_stages(recording, work_dir: Path, config: Config, span: tuple[str, ...], progress: bool = False,
+               processes: int = 1, helpers=None, held: list[logging.LogRecord] = ()) -> dict[str, float]:
+    """The stages of `span` in `work_dir` (a staging folder holding the artifacts the first one reads):
+    config.yaml, run.log (starting with the `held` records), stages/ and the outputs; the wall time of each
+    stage. `helpers` (the depth stage's processes) are shut down here."""
+    work_dir.mkdir(parents=True, exist_ok=True)
+    with atomic_file(work_dir / "config.yaml") as f:
+        f.write(config_yaml(config))
+    handler = logging.FileHandler(work_dir / RUN_LOG)
+    handler.setLevel(logging.INFO)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    for record in held:
+        handler.emit(record)
+    root = logging.getLogger()
+    root.addHandler(handler)
+    renderer = None
+    try:
+        timings: dict[str, float] = {}
+        start = time.perf_counter()
         for stage in span:
             if stage != "perception" and renderer is None and processes > 1 and span[-1] == "outputs" \
                     and config.outputs.report:
@@ -71,114 +113,72 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
 
                 renderer = start_renderer()  # stages ahead of the report: its imports on a spare core
             if stage == "perception":
-                _run_perception(recording, output, config, progress, processes, helpers)
+                _run_perception(recording, work_dir, config, progress, processes, helpers)
                 if helpers is not None:
                     helpers.shutdown(wait=False)  # their exit (~0.2 s) off this process's path
                     helpers = None
             elif stage == "outputs":
-                _run_outputs(recording, output, config, progress, renderer)
+                _run_outputs(recording, work_dir, config, progress, renderer)
             else:
-                {"init": _run_init, "graph": _run_graph}[stage](recording, output, config, progress)
+                {"init": _run_init, "graph": _run_graph}[stage](recording, work_dir, config, progress)
             timings[stage] = time.perf_counter() - start
             log.info("stage %s: %.2f s", stage, timings[stage])
             start = time.perf_counter()
-        return RunResult(output.path, span, timings)
+        return timings
     finally:
-        if helpers is not None:  # the run failed: wait, or a helper still starting outlives this process
+        if helpers is not None:
             helpers.shutdown()
         if renderer is not None:
             renderer.shutdown(wait=False, cancel_futures=True)
-        root.removeHandler(output.log)
-        output.log.close()
+        root.removeHandler(handler)
+        handler.close()
 
 
-class _RunLog(logging.Handler):
-    """The run's log records (INFO and up): held in memory until OUT/run.log is opened, then written there."""
+class _Held(logging.Handler):
+    """The INFO and later records logged before the run's log file is open."""
 
     def __init__(self):
         super().__init__(logging.INFO)
-        self.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
-        self._held: list[logging.LogRecord] = []
-        self._file: logging.FileHandler | None = None
+        self.records: list[logging.LogRecord] = []
 
     def emit(self, record: logging.LogRecord) -> None:
-        if self._file is None:
-            self._held.append(record)
-        else:
-            self._file.emit(record)
-
-    def open(self, path: Path) -> None:
-        with self.lock:
-            self._file = logging.FileHandler(path)
-            self._file.setFormatter(self.formatter)
-            for record in self._held:
-                self._file.emit(record)
-            self._held.clear()
-
-    def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-        super().close()
+        self.records.append(record)
 
 
-class _Output:
-    """The output folder, made on first use: `open()` creates OUT and writes config.yaml and run.log when a
-    stage has a result to save. `path` may not exist before."""
-
-    def __init__(self, path: Path, config: Config):
-        if path.exists() and not path.is_dir():
-            raise InputError(path, "exists and is not a folder; choose another --out")
-        self.path, self.log = path, _RunLog()
-        self._config = config
-        self._open = False
-
-    def open(self) -> Path:
-        if not self._open:
-            try:
-                self.path.mkdir(parents=True, exist_ok=True)
-            except OSError as exc:
-                raise InputError(self.path, f"cannot create the output folder ({exc.strerror or exc})") from None
-            with atomic_file(self.path / "config.yaml") as f:
-                f.write(config_yaml(self._config))
-            self.log.open(self.path / "run.log")
-            self._open = True
-        return self.path
-
-
-def _run_perception(recording, output: _Output, config: Config, progress: bool, processes: int = 1,
+def _run_perception(recording, out: Path, config: Config, progress: bool, processes: int = 1,
                     helpers=None) -> None:
     from perception.stage import perceive, perception_arrays
 
     result = perceive(recording, config.perception, progress=progress, processes=processes, helpers=helpers)
     arrays, header = perception_arrays(result)
-    save_stage(output.open(), "perception", arrays, config_hash(config.perception), recording.meta.id, header)
+    save_stage(out, "perception", arrays, config_hash(config.perception), recording.meta.id, header)
 
 
-def _run_init(recording, output: _Output, config: Config, progress: bool) -> None:
+def _run_init(recording, out: Path, config: Config, progress: bool) -> None:
     """The EKF initial guess (also the `ekf` method's estimate)."""
     from fusion.ekf import run_ekf
     from pipeline.estimate import contact_probability, fusion_inputs
 
-    perception = load_perception(output.path)
+    perception = load_perception(out)
     ekf = run_ekf(fusion_inputs(recording, perception, config), config.fusion.ekf)
     arrays = {"t_s": ekf.t_s, "joints_m": ekf.joints_m, "joint_sigma_m": ekf.joint_sigma_m, "root_m": ekf.root_m,
               "R_world_link": ekf.R_world_link, "lengths_m": ekf.lengths_m}
     contacts = contact_probability(perception, ekf.t_s)
     if contacts is not None:
         arrays["contact_probability"] = contacts
-    save_stage(output.open(), "init", arrays, config_hash(config.fusion.ekf), recording.meta.id,
+    save_stage(out, "init", arrays, config_hash(config.fusion.ekf), recording.meta.id,
                {"n_rejected": ekf.n_rejected, "wall_s": ekf.wall_s})
 
 
-def _run_graph(recording, output: _Output, config: Config, progress: bool) -> None:
+def _run_graph(recording, out: Path, config: Config, progress: bool) -> None:
     """The estimate of config.fusion.method; vision and ekf skip the graph but are stored the same way."""
     import numpy as np
 
     from pipeline.estimate import fusion_inputs, run_graph
 
     method = config.fusion.method
-    perception = load_perception(output.path)
-    init = load_stage(output.path, "init")
+    perception = load_perception(out)
+    init = load_stage(out, "init")
     unknown = np.full(len(init.arrays["t_s"]), -1, np.int8)
     header: dict = {"method": method}
     if method == "vision":
@@ -195,15 +195,15 @@ def _run_graph(recording, output: _Output, config: Config, progress: bool) -> No
         header |= {"iterations": result.iterations, "final_error": result.final_error,
                    "converged": result.converged, "timings_s": result.timings_s,
                    "progression_scale": result.progression_scale}
-    save_stage(output.open(), "graph", arrays, config_hash(config.fusion), recording.meta.id, header)
+    save_stage(out, "graph", arrays, config_hash(config.fusion), recording.meta.id, header)
 
 
-def _run_outputs(recording, output: _Output, config: Config, progress: bool, renderer=None) -> None:
+def _run_outputs(recording, out: Path, config: Config, progress: bool, renderer=None) -> None:
     """joints.csv, angles.csv, events.csv, outcomes.json, joints.trc/.c3d and report.html (rendered by
     `renderer`, a report.start_renderer process, if given)."""
     from pipeline.outputs import write_outputs
 
-    write_outputs(recording, output.open(), config, renderer)
+    write_outputs(recording, out, config, renderer)
 
 
 @dataclass(frozen=True)

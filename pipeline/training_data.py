@@ -176,18 +176,20 @@ def motion_sequence(path: str | Path, rate_hz: float = KEYFRAME_RATE_HZ, labelle
 # `koopgait train` and `koopgait models evaluate`
 
 
-def train_model(name: str, config: Config, out_path: str | Path | None = None, progress: bool = False,
+def train_model(name: str, config: Config, out_path: str | Path, progress: bool = False,
                 motion: Sequence[str | Path] = ()) -> "TrainingResult":
     """Train learned prior `name` (learning.train.ARTIFACTS: koopman, contact, stgcn, stgcn-imu) on the
-    simulated training participants of `config` and save it to `out_path` (default: the shipped
-    artifact). `motion`: the Koopman matrices from these labelled motion CSVs instead of simulation."""
+    simulated training participants of `config` and save it to `out_path` (never a shipped artifact).
+    `motion`: the Koopman matrices from these labelled motion CSVs instead of simulation."""
     from learning import train
 
     if name not in train.ARTIFACTS:
         raise ConfigError(None, f"unknown model {name!r}; valid: {', '.join(train.ARTIFACTS)}")
     if motion and name != "koopman":
         raise InputError(None, "motion CSVs train the Koopman matrices only: use 'koopgait train koopman --motion ...'")
-    out = train.ARTIFACTS[name] if out_path is None else Path(out_path)
+    out = Path(out_path)
+    if out.resolve().parent == train.MODELS_DIR.resolve():
+        raise InputError(out, "lies in the shipped models folder, which koopgait never writes; choose another path")
     # the data are generators, made as the trainer consumes them: its timing covers the simulation
     if name == "koopman":
         rate = config.learning.data.keyframe_rate_hz

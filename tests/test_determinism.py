@@ -93,7 +93,7 @@ def runs(simulated, tmp_path_factory) -> dict[str, Path]:
         (outs[name] / "stages").mkdir(parents=True)
         shutil.copy(outs["first"] / "stages" / "perception.npz", outs[name] / "stages" / "perception.npz")
         _cli("run", str(simulated[0]), "--out", str(outs[name]), "--from", "init", "--to", "graph",
-             "--set", noise_set, env=env)
+             "--set", noise_set, "--overwrite", env=env)  # the copied artifact is not koopgait's there
     return outs
 
 

@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-from pipeline.batch import (MARKER, _Job, _prepare_folder, _run_local, batch_config_hash, find_recordings,
+from pipeline.batch import (MARKER, _Job, _run_local, batch_config_hash, find_recordings,
                             load_session, longest_first, run_batch)
 from pipeline.config import load_config
 from pipeline.errors import ConfigError, InputError
@@ -104,9 +104,13 @@ def test_rerun_skips_done_recordings_and_keeps_one_row_each(first_batch, recordi
     # the summary flattens whatever outcomes.json holds: nested mappings, lists, a key that clashes
     outcomes = {"test": "gait4m", "gait_speed_m_s": 1.12, "name": "clash",
                 "cadence": {"value": 104.5, "unit": "steps/min", "frames": [3, 410]}}
+    original = (out / GOOD[0] / "outcomes.json").read_bytes()
     (out / GOOD[0] / "outcomes.json").write_text(json.dumps(outcomes))
     graph = (out / GOOD[0] / "stages" / "graph.npz").stat().st_mtime_ns
-    result = run_batch(recordings, out, overrides=overrides, workers=2)
+    try:
+        result = run_batch(recordings, out, overrides=overrides, workers=2)
+    finally:  # koopgait's own file again, as the later tests expect (an edited one is the user's)
+        (out / GOOD[0] / "outcomes.json").write_bytes(original)
     assert result.reused == GOOD and list(result.failed) == [BAD]  # a failed recording is tried again
     assert {name: (out / name / MARKER).stat().st_mtime_ns for name in GOOD} == mtimes
     assert (out / GOOD[0] / "stages" / "graph.npz").stat().st_mtime_ns == graph
@@ -240,25 +244,6 @@ def test_the_longest_recordings_are_handed_out_first(tmp_path):
     jobs = [_Job(n, tmp_path / n, tmp_path / "out" / n, tmp_path / "lock", load_config(), "perception", "graph", {})
             for n in names]
     assert [job.name for job in longest_first(jobs)] == ["b", "e.db3", "d", "a", "c", "missing"]
-
-
-def test_only_koopgait_output_folders_are_cleared_for_a_redo(tmp_path):
-    def job(name):
-        return _Job(name, tmp_path, tmp_path / "out" / name, tmp_path / "lock", load_config(), "perception",
-                    "graph", {})
-
-    foreign, leftover, ours = (tmp_path / "out" / name for name in ("foreign", "leftover", "ours"))
-    for folder, files in ((foreign, ["notes.txt"]), (leftover, [".config.yaml.abc.partial"]),
-                          (ours, ["run.log", "notes.txt"])):
-        folder.mkdir(parents=True)
-        for name in files:
-            (folder / name).write_text("x")
-    with pytest.raises(InputError, match="holds files koopgait did not write"):
-        _prepare_folder(job("foreign"))
-    assert (foreign / "notes.txt").exists()
-    _prepare_folder(job("leftover"))  # a write interrupted by a kill
-    _prepare_folder(job("ours"))
-    assert not leftover.exists() and not ours.exists()
 
 
 @pytest.mark.slow

@@ -79,7 +79,8 @@ def test_every_method_runs_from_the_saved_perception(perceived, recording, tmp_p
     (tmp_path / "stages").mkdir()
     (tmp_path / "stages" / "perception.npz").write_bytes((out / "stages" / "perception.npz").read_bytes())
     config = load_config(out / "config.yaml", [f"fusion.method={method}"])
-    result = process_recording(recording, tmp_path, config, from_stage="init", to_stage="graph")
+    result = process_recording(recording, tmp_path, config, from_stage="init", to_stage="graph",
+                               overwrite=True)  # the copied artifact is not koopgait's in this folder
     assert result.stages == ("init", "graph")
     graph = load_stage(tmp_path, "graph")
     assert graph.header["method"] == method
@@ -101,7 +102,7 @@ def test_stages_of_another_recording_are_refused(perceived, tmp_path):
     other = tmp_path / "other"
     simulate_recording(other, "5xsts", 1, 0, load_config(None, SMALL).simulator)
     with pytest.raises(InputError, match="comes from recording"):
-        process_recording(other, tmp_path, load_config(), from_stage="init", to_stage="init")
+        process_recording(other, tmp_path, load_config(), from_stage="init", to_stage="init", overwrite=True)
 
 
 def test_a_refused_run_writes_nothing(recording, tmp_path):
@@ -130,7 +131,7 @@ def test_run_log_keeps_the_records_from_before_out_existed(perceived, recording,
     out = tmp_path / "again"
     (out / "stages").mkdir(parents=True)
     shutil.copy(perceived[0] / "stages" / "perception.npz", out / "stages" / "perception.npz")
-    process_recording(recording, out, load_config(), from_stage="init", to_stage="init")
+    process_recording(recording, out, load_config(), from_stage="init", to_stage="init", overwrite=True)
     lines = (out / "run.log").read_text().splitlines()
     loaded = next(i for i, line in enumerate(lines) if f"INFO pipeline.recording: loaded {recording}" in line)
     assert loaded < next(i for i, line in enumerate(lines) if "INFO pipeline.run: stage init:" in line)
