@@ -1,7 +1,8 @@
 """The typed, strict config tree: frozen dataclasses, one docstring per field, loaded from YAML.
 
 `load_config(path, overrides)` reads `configs/default.yaml` (or a user file), applies `key.sub=value`
-overrides, and refuses unknown keys (listing the valid ones) and values of the wrong type.
+overrides, and refuses unknown keys (listing the valid ones), values of the wrong type and numbers out of
+their field's range (every numeric field is annotated with a `Range`).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import yaml
 
@@ -23,37 +25,75 @@ DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.y
 
 
 @dataclass(frozen=True)
+class Range:
+    """The valid values of a numeric field, `Annotated[float, Range(0, 1)]`: lo <= value <= hi (None: no
+    bound; lo_open / hi_open: strict). Checked when a config is loaded or overridden."""
+
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def contains(self, value: float) -> bool:
+        return ((self.lo is None or (value > self.lo if self.lo_open else value >= self.lo))
+                and (self.hi is None or (value < self.hi if self.hi_open else value <= self.hi)))
+
+    def describe(self, integer: bool) -> str:
+        """'must be > 0', 'must be an integer >= 1', 'must be in [0, 1]'."""
+        kind = "an integer " if integer else ""
+        lo, hi = (f"{b:g}" if isinstance(b, float) else f"{b}" for b in (self.lo, self.hi))
+        if self.lo is not None and self.hi is not None:
+            return (f"must be {kind}in {'(' if self.lo_open else '['}{lo}, {hi}"
+                    f"{')' if self.hi_open else ']'}")
+        if self.lo is not None:
+            return f"must be {kind}{'>' if self.lo_open else '>='} {lo}"
+        return f"must be {kind}{'<' if self.hi_open else '<='} {hi}"
+
+
+Positive = Annotated[float, Range(0, lo_open=True)]
+NonNegative = Annotated[float, Range(0)]
+"""0 often switches the feature off (see the field's docstring)."""
+Fraction = Annotated[float, Range(0, 1)]
+"""A probability, a fraction or a |cos|."""
+OpenFraction = Annotated[float, Range(0, 1, lo_open=True, hi_open=True)]
+PositiveInt = Annotated[int, Range(1)]
+NonNegativeInt = Annotated[int, Range(0)]
+Seed = Annotated[int, Range(0, 2**31 - 1)]
+"""Seeds reach numpy, torch and Open3D (a C int)."""
+
+
+@dataclass(frozen=True)
 class DepthCameraConfig:
     """The simulated Intel RealSense D435 depth stream (DESIGN.md "Sensor numbers")."""
 
-    width_px: int = 848
-    height_px: int = 480
-    fx_px: float = 424.0
-    fy_px: float = 424.0
-    rate_hz: float = 30.0
-    baseline_m: float = 0.05
+    width_px: Annotated[int, Range(1, 8192)] = 848
+    height_px: Annotated[int, Range(1, 8192)] = 480
+    fx_px: Positive = 424.0
+    fy_px: Positive = 424.0
+    rate_hz: Positive = 30.0
+    baseline_m: Positive = 0.05
     """Stereo baseline; the right imager sits this far along the optical x axis."""
-    subpixel_px: float = 0.08
+    subpixel_px: NonNegative = 0.08
     """RMS disparity error: sigma_z = z^2 subpixel / (fx baseline)."""
-    disparity_step_px: float = 0.03125
+    disparity_step_px: Positive = 0.03125
     """Disparity quantisation (1/32 px)."""
-    noise_correlation_px: float = 1.5
+    noise_correlation_px: NonNegative = 1.5
     """Spatial correlation (Gaussian sigma, pixels) of the disparity noise."""
-    range_max_m: float = 12.0
+    range_max_m: Positive = 12.0
     """No valid depth beyond this distance."""
-    fill_falloff_start_m: float = 10.0
+    fill_falloff_start_m: Positive = 10.0
     """Valid-pixel probability falls linearly from 1 here to 0 at range_max_m."""
-    hole_probability: float = 0.01
+    hole_probability: Fraction = 0.01
     """Chance that a pixel is a random hole."""
-    grazing_hole_cos: float = 0.15
+    grazing_hole_cos: Fraction = 0.15
     """Pixels whose surface normal is this close to perpendicular to the ray (|cos|) are holes."""
-    flying_pixel_probability: float = 0.3
+    flying_pixel_probability: Fraction = 0.3
     """Chance that a pixel at a depth edge takes a depth between foreground and background."""
-    edge_jump_m: float = 0.3
+    edge_jump_m: Positive = 0.3
     """Depth difference between neighbours that counts as an edge."""
-    height_m: float = 1.0
+    height_m: Positive = 1.0
     """Camera height above the floor."""
-    pitch_deg: float = 5.0
+    pitch_deg: Annotated[float, Range(-90, 90)] = 5.0
     """Downward tilt of the optical axis."""
 
 
@@ -61,21 +101,21 @@ class DepthCameraConfig:
 class ImuConfig:
     """Simulated IMUs (DESIGN.md "Sensor numbers")."""
 
-    rate_hz: float = 120.0
-    gyro_noise_density_deg_s_rt_hz: float = 0.01
-    soft_tissue_factor: float = 5.0
+    rate_hz: Positive = 120.0
+    gyro_noise_density_deg_s_rt_hz: NonNegative = 0.01
+    soft_tissue_factor: NonNegative = 5.0
     """Inflation of the gyro and accelerometer noise for skin-mounted sensors."""
-    gyro_bias_deg_h: float = 10.0
+    gyro_bias_deg_h: NonNegative = 10.0
     """RMS turn-on gyro bias per axis."""
-    gyro_bias_walk_deg_s_rt_s: float = 0.0005
+    gyro_bias_walk_deg_s_rt_s: NonNegative = 0.0005
     """Gyro bias random walk."""
-    acc_noise_density_ug_rt_hz: float = 200.0
-    acc_bias_m_s2: float = 0.02
-    misalignment_max_deg: float = 15.0
+    acc_noise_density_ug_rt_hz: NonNegative = 200.0
+    acc_bias_m_s2: NonNegative = 0.02
+    misalignment_max_deg: Annotated[float, Range(0, 180)] = 15.0
     """Mounting misalignment: uniform angle up to this, about a random axis."""
-    clock_offset_max_s: float = 0.05
+    clock_offset_max_s: NonNegative = 0.05
     """The IMU clock is offset from the camera's by up to this (uniform, either sign)."""
-    surface_offset_m: float = 0.05
+    surface_offset_m: NonNegative = 0.05
     """The sensor sits this far from the link axis (on the lateral side)."""
 
 
@@ -83,18 +123,18 @@ class ImuConfig:
 class KeypointConfig:
     """Simulated 2-D detector output (OpenPose BODY_25), in the depth image's pixels."""
 
-    pixel_noise_near_px: float = 2.0
+    pixel_noise_near_px: NonNegative = 2.0
     """Pixel noise sigma for a person near the camera (the floor of the noise)."""
-    pixel_noise_far_px: float = 5.0
+    pixel_noise_far_px: NonNegative = 5.0
     """Pixel noise sigma when the person is at far_distance_m or beyond."""
-    far_distance_m: float = 12.0
-    joint_offset_m: float = 0.02
+    far_distance_m: Positive = 12.0
+    joint_offset_m: NonNegative = 0.02
     """Systematic markerless bias of hip and knee centres (RMS per participant, fixed in the body)."""
-    miss_probability: float = 0.02
+    miss_probability: Fraction = 0.02
     """Chance per joint and frame that the detector misses it."""
-    swap_probability: float = 0.005
+    swap_probability: Fraction = 0.005
     """Chance per frame that a left/right leg swap episode starts."""
-    swap_frames_max: int = 4
+    swap_frames_max: PositiveInt = 4
     """A swap episode lasts 1..swap_frames_max frames."""
 
 
@@ -102,16 +142,16 @@ class KeypointConfig:
 class GaitConfig:
     """Participant and gait parameter ranges the simulator draws from (seeded per participant)."""
 
-    stature_m: tuple[float, float] = (1.50, 1.90)
-    speed_m_s: tuple[float, float] = (0.5, 1.5)
-    cadence_steps_min: tuple[float, float] = (80.0, 120.0)
-    step_width_m: tuple[float, float] = (0.08, 0.12)
-    asymmetry: tuple[float, float] = (0.0, 0.1)
+    stature_m: tuple[Positive, Positive] = (1.50, 1.90)
+    speed_m_s: tuple[Positive, Positive] = (0.5, 1.5)
+    cadence_steps_min: tuple[Positive, Positive] = (80.0, 120.0)
+    step_width_m: tuple[NonNegative, NonNegative] = (0.08, 0.12)
+    asymmetry: tuple[Fraction, Fraction] = (0.0, 0.1)
     """Relative difference between right and left step length."""
-    stance_fraction: float = 0.6
-    truth_rate_hz: float = 200.0
-    seat_height_m: float = 0.45
-    transition_s: tuple[float, float] = (1.5, 3.0)
+    stance_fraction: OpenFraction = 0.6
+    truth_rate_hz: Positive = 200.0
+    seat_height_m: Positive = 0.45
+    transition_s: tuple[Positive, Positive] = (1.5, 3.0)
     """Duration of a sit-to-stand or stand-to-sit transition."""
 
 
@@ -127,128 +167,126 @@ class SimulatorConfig:
 class DepthStageConfig:
     """Perception: the Open3D depth stages and joint depth sampling (perception/depth.py)."""
 
-    NON_NEGATIVE: typing.ClassVar[tuple[str, ...]] = ("mixed_pair_overlap",)
-
     @dataclass(frozen=True)
     class Calibration:
         """`koopgait calibrate-depth`: the noise model from frames of a flat wall (perception/calibrate.py)."""
 
-        stride: int = 2
+        stride: PositiveInt = 2
         """Back-project every stride-th pixel along rows and columns (1 = every pixel)."""
-        ransac_threshold_min_m: float = 0.01
+        ransac_threshold_min_m: Positive = 0.01
         """RANSAC inlier distance at near range ..."""
-        ransac_threshold_per_m: float = 0.01
+        ransac_threshold_per_m: NonNegative = 0.01
         """... growing as this times z^2 (m^-1) at the frame's median depth z, as stereo noise does."""
-        ransac_iterations: int = 200
+        ransac_iterations: PositiveInt = 200
         """RANSAC iterations per plane."""
-        max_planes: int = 3
+        max_planes: PositiveInt = 3
         """Planes extracted per frame (a wall frame also sees the floor)."""
-        min_plane_fraction: float = 0.02
+        min_plane_fraction: Fraction = 0.02
         """A plane holds at least this fraction of a frame's points (RANSAC inliers)."""
-        min_facing_cos: float = 0.5
+        min_facing_cos: Fraction = 0.5
         """The calibration plane faces the camera: median |cos| of the angle between ray and normal."""
-        refit_sigmas: float = 5.0
+        refit_sigmas: Positive = 5.0
         """The plane is refitted to points within this many robust sigmas of it."""
-        bin_width_m: float = 0.25
+        bin_width_m: Positive = 0.25
         """Residuals are binned by the plane's depth in bins this wide."""
-        min_bin_samples: int = 500
+        min_bin_samples: PositiveInt = 500
         """Bins with fewer residuals are left out of the fit."""
-        min_span_m: float = 2.0
+        min_span_m: NonNegative = 2.0
         """Refuse frames whose plane depths span less than this."""
-        seed: int = 0
+        seed: Seed = 0
         """Seed of Open3D's RANSAC."""
 
     noise_model: str = ""
     """Depth noise model YAML (perception/noise.py); empty: configs/depth_noise.yaml (D435, 848x480)."""
     roi: bool = True
     """Process only the keypoints' padded bounding box; false: the whole frame (slow; for checks)."""
-    roi_pad_px: int = 12
+    roi_pad_px: NonNegativeInt = 12
     """Padding of the keypoints' bounding box (pixels) ..."""
-    roi_pad_fraction: float = 0.1
+    roi_pad_fraction: NonNegative = 0.1
     """... plus this fraction of the box's larger side."""
-    max_points: int = 2500
+    max_points: NonNegativeInt = 2500
     """Back-project every k-th pixel so that at most about this many points enter the filters (0: all)."""
-    floor_frames: int = 10
+    floor_frames: PositiveInt = 10
     """The floor plane is fitted once, over this many frames from the start of the recording."""
-    floor_rows_fraction: float = 0.5
+    floor_rows_fraction: Annotated[float, Range(0, 1, lo_open=True)] = 0.5
     """... using the lowest fraction of the image rows, outside the person's box."""
-    floor_stride: int = 4
+    floor_stride: PositiveInt = 4
     """... every floor_stride-th pixel along rows and columns ..."""
-    floor_ransac_threshold_m: float = 0.03
+    floor_ransac_threshold_m: Positive = 0.03
     """... RANSAC inlier distance ..."""
-    floor_ransac_iterations: int = 500
+    floor_ransac_iterations: PositiveInt = 500
     """... and iterations."""
-    floor_max_tilt_deg: float = 30.0
+    floor_max_tilt_deg: Annotated[float, Range(0, 90)] = 30.0
     """The floor's normal lies within this of the camera pose's up direction."""
-    floor_clearance_m: float = 0.02
+    floor_clearance_m: NonNegative = 0.02
     """Points less than this plus floor_clearance_sigmas times their depth noise across the floor above
     the floor plane are removed ..."""
-    floor_clearance_sigmas: float = 1.0
+    floor_clearance_sigmas: NonNegative = 1.0
     """... (sigma(z) |n . p| / z: far away the rays graze the floor, and its points scatter little off it)."""
-    sor_neighbors: int = 20
+    sor_neighbors: PositiveInt = 20
     """Statistical outlier removal: neighbours per point ..."""
-    sor_std_ratio: float = 2.0
+    sor_std_ratio: Positive = 2.0
     """... and the mean-distance threshold in standard deviations."""
-    voxel_size_m: float = 0.01
+    voxel_size_m: NonNegative = 0.01
     """Voxel downsampling (0: none)."""
-    sample_radius_m: float = 0.04
+    sample_radius_m: Positive = 0.04
     """The points projecting within fx r / z pixels of a keypoint sample its depth (z: the person's depth) ..."""
-    sample_radius_min_px: float = 8.0
+    sample_radius_min_px: NonNegative = 8.0
     """... but never within fewer pixels than this (far away, the keypoints' own noise is 5 px) ..."""
-    sample_radius_max_px: float = 12.0
+    sample_radius_max_px: Positive = 12.0
     """... nor more (near)."""
-    cluster_band_m: float = 0.1
+    cluster_band_m: NonNegative = 0.1
     """A depth cluster holds the depths within max(this, cluster_band_sigmas sigma(z)) of its median ..."""
-    cluster_band_sigmas: float = 3.0
+    cluster_band_sigmas: NonNegative = 3.0
     """... (sigma: the noise model's) ..."""
-    cluster_min_fraction: float = 0.25
+    cluster_min_fraction: Fraction = 0.25
     """... and a joint's depth is that of the nearest cluster holding this fraction of its window's weight
     (points weigh less the farther they project from the keypoint)."""
-    min_points: int = 3
+    min_points: PositiveInt = 3
     """A joint's depth is valid with at least this many points in its cluster ..."""
-    min_cluster_px: float = 20.0
+    min_cluster_px: NonNegative = 20.0
     """... covering at least this many pixels (points times the pixel stride squared): far away the body's
     own points are too noisy to survive the outlier filter, and a few floor points left over in front of a
     foot form the nearest cluster, a metre or more too near (10MWT past 12 m)."""
-    surface_offset_m: tuple[float, float, float, float, float, float, float] = (
+    surface_offset_m: tuple[NonNegative, NonNegative, NonNegative, NonNegative, NonNegative, NonNegative, NonNegative] = (
         0.14, 0.11, 0.075, 0.04, 0.11, 0.075, 0.04)
     """Depth of each joint centre behind the body surface the camera sees (sternum, r hip, knee, foot, l hip,
     knee, foot): trunk, hip (seen through the buttocks or belly), thigh-at-knee and ankle radii of a 1.7 m
     adult, as the simulator's body has them."""
-    offset_sigma_m: float = 0.015
+    offset_sigma_m: NonNegative = 0.015
     """Uncertainty of those offsets, added to every joint's depth sigma."""
-    mixed_pair_overlap: float = 1.0
+    mixed_pair_overlap: NonNegative = 1.0
     """A left/right pair of hips, knees or ankles whose keypoints lie less than this times the sum of their
     windows' radii apart (the windows overlap: far away, both take in both legs) is marked mixed: its two
     depths are then one measurement of the pair's mean depth, and the graph uses that mean alone (its
     depths alone see the stride 10-25% of its size past 8 m). 0: no pair is mixed."""
-    leg_overlap_m: float = 0.1
+    leg_overlap_m: NonNegative = 0.1
     """One leg hides the other at a left/right pair of hips, knees or ankles whose keypoints lie less than
     this apart across the ray (metres at their depth, about a limb's diameter) and whose windows find the
     same surface (within leg_order_sigmas of their sigmas): that surface is the nearer leg's."""
-    leg_separation_m: float = 0.17
+    leg_separation_m: Positive = 0.17
     """The hidden joint lies sqrt(s^2 - d^2) behind the nearer one (d: their distance across the ray), s
     this: the hip-joint separation of a 1.7 m adult (0.1 of the stature, pipeline.skeleton), the legs
     taken as parallel ..."""
-    leg_separation_sigma_m: float = 0.04
+    leg_separation_sigma_m: NonNegative = 0.04
     """... with this uncertainty added to its sigma."""
-    leg_order_sigmas: float = 2.0
+    leg_order_sigmas: Positive = 2.0
     """Which leg is nearer comes from the pairs seen apart (across the ray) whose depths differ by more
     than this many sigmas; pairs whose sigma is above leg_separation_m / this are left as measured (the
     depth cannot tell the legs apart there) ..."""
-    leg_order_window_s: float = 1.5
+    leg_order_window_s: Positive = 1.5
     """... within this many seconds either side: the sum of their signs, when it is at least ..."""
-    leg_order_agreement: float = 0.5
+    leg_order_agreement: Fraction = 0.5
     """... this fraction of their number (else the legs take turns being nearer, as walking towards the
     camera, and the pair is left as measured); with none there, both joints of a hidden pair are invalid."""
-    noise_correlation_px: float = 1.5
+    noise_correlation_px: Positive = 1.5
     """Spatial correlation (Gaussian sigma, pixels) of the depth noise: a window holds area / (4 pi s^2)
     independent samples."""
-    min_keypoint_confidence: float = 0.0
+    min_keypoint_confidence: Fraction = 0.0
     """Keypoints at or below this confidence are missing."""
-    plausible_depth_m: tuple[float, float] = (0.1, 20.0)
+    plausible_depth_m: tuple[Positive, Positive] = (0.1, 20.0)
     """The median valid depth of a recording must lie here, or its depth units are wrong."""
-    seed: int = 0
+    seed: Seed = 0
     """Seed of Open3D's RANSAC (floor plane)."""
     calibration: Calibration = field(default_factory=Calibration)
 
@@ -257,51 +295,51 @@ class DepthStageConfig:
 class KeypointStageConfig:
     """Perception: keypoint ingest, person tracking and left/right swap repair (perception/keypoints.py)."""
 
-    min_confidence: float = 0.05
+    min_confidence: Fraction = 0.05
     """Keypoints less confident than this count as missed (NaN pixels, confidence 0)."""
-    sigma_min_px: float = 3.0
+    sigma_min_px: Positive = 3.0
     """Pixel sigma of a keypoint with confidence 1; sigma_px = sigma_min_px / confidence, clipped."""
-    sigma_max_px: float = 30.0
+    sigma_max_px: Positive = 30.0
     """Upper clip of the pixel sigma (the least confident keypoints)."""
-    gate_fraction: float = 0.5
+    gate_fraction: Positive = 0.5
     """A detection continues the track when its median joint distance to the track's last pose is
     below this fraction of the person's pixel size (plus gate_drift_fraction per frame unseen)."""
-    gate_drift_fraction: float = 0.1
+    gate_drift_fraction: NonNegative = 0.1
     """Growth of the gate per frame since the tracked person was last seen (fraction of its size)."""
-    min_person_px: float = 20.0
+    min_person_px: Positive = 20.0
     """Floor of the person's pixel size used by the gate and the swap repair."""
-    max_lost_frames: int = 15
+    max_lost_frames: NonNegativeInt = 15
     """After this many frames without a match the track restarts on the most confident person."""
-    swap_switch_cost: float = 2.0
+    swap_switch_cost: NonNegative = 2.0
     """Cost of each change between as-reported and mirrored legs (a swap episode has two), against
     the evidence (negative log-likelihood ratios) of the legs' smoothness; higher repairs fewer,
     surer swaps."""
-    swap_flip_cost: float = 1.0
+    swap_flip_cost: NonNegative = 1.0
     """Extra cost per mirrored frame, so that long mirrored stretches need strong evidence; times the
     track's noise inflation there (see swap_noise_median), so that noisy stretches far away are
     mirrored no more readily than before the inflation scaled their evidence down."""
-    swap_context_frames: int = 20
+    swap_context_frames: PositiveInt = 20
     """Half-width of the window whose frames predict a frame's right-minus-left leg vectors."""
-    swap_leave_out_frames: int = 3
+    swap_leave_out_frames: NonNegativeInt = 3
     """Frames within this distance are left out of that prediction, so that a swap episode (up to
     4 frames) cannot predict itself."""
-    swap_iterations: int = 4
+    swap_iterations: PositiveInt = 4
     """Rounds of long-context evidence, each from the labels' posterior after the one before."""
-    swap_accel_fraction: float = 0.04
+    swap_accel_fraction: Positive = 0.04
     """Allowance for genuine leg acceleration: RMS second difference per frame, as a fraction of the
     leg's pixel length (hip-knee-foot)."""
-    swap_residual_cap: float = 25.0
+    swap_residual_cap: Positive = 25.0
     """Cap of one joint's normalised squared second difference, and of one joint pair's long-context
     evidence, so one wild keypoint cannot force a repair."""
-    swap_noise_median: float = 0.9
+    swap_noise_median: Positive = 0.9
     """Median of a leg joint's normalised squared second difference (2 degrees of freedom) above
     which the track counts as noisier than its sigma says: the smoothness costs around it are
     scaled down by the ratio, the flip cost up (tuned on simulated participants 1-8: the second
     differences are heavier-tailed than Gaussian noise, whose chi-square would have median 1.39)."""
-    swap_visibility_cost: float = 3.0
+    swap_visibility_cost: NonNegative = 3.0
     """Cost of a leg joint seen in one frame and missed in the next (or the other way round): a swap
     where only one leg is in view makes it vanish and the other appear."""
-    min_gap_s: float = 0.5
+    min_gap_s: Positive = 0.5
     """Stretches this long or longer without the tracked person are reported as gaps."""
 
 
@@ -309,39 +347,39 @@ class KeypointStageConfig:
 class ImuStageConfig:
     """Perception: IMU cleaning, resampling, gyro bias and camera-IMU clock offset (perception/imu.py)."""
 
-    rate_hz: float = 120.0
+    rate_hz: Positive = 120.0
     """Rate of the uniform clock every sensor is resampled onto."""
-    max_gap_s: float = 0.05
+    max_gap_s: Positive = 0.05
     """Samples further apart than this (after dropping NaN samples) leave a gap, not an interpolation."""
-    still_window_s: float = 0.5
+    still_window_s: Positive = 0.5
     """Length of the sliding window that tests for stillness."""
-    still_gyro_std_rad_s: float = 0.05
+    still_gyro_std_rad_s: Positive = 0.05
     """A window is still when the RMS deviation of the gyro (all axes) stays below this..."""
-    still_gyro_max_rad_s: float = 0.1
+    still_gyro_max_rad_s: Positive = 0.1
     """...its mean gyro magnitude below this (far above any plausible bias; a slow steady turn has a
     low variance too)..."""
-    still_acc_tol_m_s2: float = 0.3
+    still_acc_tol_m_s2: Positive = 0.3
     """...the mean accelerometer magnitude lies this close to gravity (9.81)..."""
-    still_acc_std_m_s2: float = 0.3
+    still_acc_std_m_s2: Positive = 0.3
     """...and the RMS deviation of the accelerometer (all axes) is below this (the sensor does not tilt)."""
-    still_min_run_s: float = 1.0
+    still_min_run_s: NonNegative = 1.0
     """Still stretches shorter than this are not used (mostly motion dying away slowly)."""
-    min_still_s: float = 1.0
+    min_still_s: NonNegative = 1.0
     """Still time a sensor needs for a gyro bias estimate; with less the bias is unknown (zero)."""
-    max_lag_s: float = 0.2
+    max_lag_s: NonNegative = 0.2
     """The camera-IMU clock offset is searched over +- this."""
-    smoothing_s: float = 0.08
+    smoothing_s: Positive = 0.08
     """Gaussian sigma of the low-pass applied to both the gyro and the vision link directions before
     they are compared (zero phase, so it shifts neither)."""
-    min_signal_rad_s: float = 0.1
+    min_signal_rad_s: NonNegative = 0.1
     """A sensor takes part in the offset estimate only if its smoothed angular speed varies by at
     least this (standard deviation): standing still carries no timing information."""
-    min_quality: float = 0.6
+    min_quality: Fraction = 0.6
     """Peak normalised cross-correlation needed to trust an estimated clock offset."""
-    min_overlap_s: float = 3.0
+    min_overlap_s: Positive = 3.0
     """Vision and IMU must overlap for this long (valid samples; where vision's joint sigmas are known,
     the effective length of the weighted overlap) to estimate the clock offset."""
-    model_sigma_rad_s: float = 0.1
+    model_sigma_rad_s: Positive = 0.1
     """Disagreement of vision's and the gyro's angular speeds that vision's noise does not explain (the
     gyro sees the twist about the link, keypoints carry a bias): with that noise it sets each frame's
     weight in the clock offset estimate."""
@@ -360,15 +398,15 @@ class TrainingDataConfig:
 
     tests: tuple[str, ...] = ("10mwt", "tug", "5xsts", "gait4m", "free")
     """Simulated tests every participant performs."""
-    train_participants: tuple[int, int] = (1, 16)
+    train_participants: tuple[NonNegativeInt, NonNegativeInt] = (1, 16)
     """Participant numbers first..last (inclusive) that the models are trained on."""
-    held_out_participants: tuple[int, int] = (1001, 1008)
+    held_out_participants: tuple[NonNegativeInt, NonNegativeInt] = (1001, 1008)
     """Participant numbers first..last (inclusive) held out for evaluation; never trained on."""
-    repeats: int = 1
+    repeats: PositiveInt = 1
     """Sessions of every test per participant (the free test's layout and the sway differ)."""
-    seed: int = 0
+    seed: Seed = 0
     """Seed of the simulated sessions (each session has its own stream from seed, participant, test, repeat)."""
-    keyframe_rate_hz: float = 30.0
+    keyframe_rate_hz: Positive = 30.0
     """Keyframe clock the sequences are resampled to (the camera rate)."""
 
 
@@ -376,13 +414,13 @@ class TrainingDataConfig:
 class KoopmanTrainingConfig:
     """Koopman EDMD, one matrix per activity (learning/koopman.py; paper section III)."""
 
-    rotations: int = 24
+    rotations: PositiveInt = 24
     """Copies of every training pair rotated about the vertical (the paper: 24)."""
-    rotation_step_deg: float = 15.0
+    rotation_step_deg: Annotated[float, Range(0, 360)] = 15.0
     """Angle between consecutive copies (the paper: 15 deg)."""
-    ridge: float = 1e-6
+    ridge: NonNegative = 1e-6
     """Tikhonov weight per training row: K = H^T (G + ridge n I)^-1; keeps iterated predictions stable."""
-    min_pairs: int = 50
+    min_pairs: PositiveInt = 50
     """An activity with fewer training pairs gets no matrix."""
 
 
@@ -390,19 +428,19 @@ class KoopmanTrainingConfig:
 class ContactTrainingConfig:
     """Foot-contact classifier: L2 logistic regression on leg IMU features (learning/contact.py)."""
 
-    windows_s: tuple[float, ...] = (0.05, 0.15)
+    windows_s: tuple[Positive, ...] = (0.05, 0.15)
     """Centred windows of the moving mean and standard deviation features."""
-    lags_s: tuple[float, ...] = (-0.1, -0.05, 0.05, 0.1)
+    lags_s: tuple[Annotated[float, Range(-5.0, 5.0)], ...] = (-0.1, -0.05, 0.05, 0.1)
     """Time shifts of the sagittal gyro and acceleration features (offline: past and future)."""
-    l2: float = 1e-3
+    l2: Positive = 1e-3
     """L2 weight on the (standardised) feature weights."""
-    max_samples: int = 200000
+    max_samples: PositiveInt = 200000
     """Training rows drawn (seeded, without replacement) when there are more."""
-    threshold: float = 0.5
+    threshold: Fraction = 0.5
     """P(contact) above which a foot is on the floor."""
-    min_phase_s: float = 0.1
+    min_phase_s: NonNegative = 0.1
     """Contact or swing phases shorter than this are merged into their neighbours before events are read."""
-    seed: int = 0
+    seed: Seed = 0
     """Seed of the training-row draw."""
 
 
@@ -410,40 +448,40 @@ class ContactTrainingConfig:
 class StgcnTrainingConfig:
     """ST-GCN activity classifier and its IMU-only baseline (learning/stgcn.py; paper sections II, III, V)."""
 
-    window: int = 13
+    window: PositiveInt = 13
     """Keyframes per input window (the paper: T = 13)."""
-    lookahead: int = 0
+    lookahead: NonNegativeInt = 0
     """Keyframes the window runs past the keyframe it labels: 0 labels online, from the keyframes up to it.
     The graph is a smoother and may look ahead, which labels a start of motion from the motion it starts
     (held out, on session 4's labels: 0 97.0%, 3 98.0%, 4 97.9%, 6 97.7%), but the shipped model stays
     online: with 3 the graph let one 10MWT's far end drift 1 m in depth (BENCHMARKS.md, Learned priors).
     The last keyframes of a sequence see the last one repeated."""
-    temporal_kernel: int = 7
+    temporal_kernel: PositiveInt = 7
     """Temporal kernel size Gamma of every layer (the paper: 7); unpadded, so 13 -> 7 -> 1 keyframes."""
-    channels: tuple[int, ...] = (128, 256)
+    channels: tuple[PositiveInt, ...] = (128, 256)
     """Output channels of the spatio-temporal layers (the paper: 128 and 256)."""
-    alpha: float = 1e-3
+    alpha: Positive = 1e-3
     """alpha of the partition normalisation Lambda^ii = sum_m A^im + alpha (avoids singular rows)."""
-    rotations: int = 8
+    rotations: PositiveInt = 8
     """Copies of every training window rotated about the vertical (the paper: 8)."""
-    rotation_step_deg: float = 45.0
+    rotation_step_deg: Annotated[float, Range(0, 360)] = 45.0
     """Angle between consecutive copies (the paper: 45 deg)."""
-    epochs: int = 8
+    epochs: PositiveInt = 8
     """Passes of `samples_per_epoch` drawn samples (the shipped model: 16, configs/train/default.yaml)."""
-    samples_per_epoch: int = 16384
+    samples_per_epoch: PositiveInt = 16384
     """(window, rotation) samples drawn per epoch, seeded, without replacement, from the augmented set."""
-    transition_frames: int = 15
+    transition_frames: NonNegativeInt = 15
     """Windows ending this many keyframes or fewer from an activity change count as near a transition."""
-    transition_weight: float = 5.0
+    transition_weight: Positive = 5.0
     """Relative draw probability of the windows near a transition (1: every window alike)."""
-    batch_size: int = 128
-    lr: float = 3e-3
+    batch_size: PositiveInt = 128
+    lr: Positive = 3e-3
     """Peak AdamW learning rate, cosine-annealed to zero over the run."""
-    weight_decay: float = 1e-4
+    weight_decay: NonNegative = 1e-4
     """AdamW decoupled weight decay."""
-    seed: int = 0
+    seed: Seed = 0
     """Seed of the weight initialisation (torch) and of the sample draws (numpy)."""
-    threads: int = 2
+    threads: PositiveInt = 2
     """torch intra-op threads while training; results are reproducible for the same thread count."""
 
 
@@ -461,21 +499,21 @@ class LearningConfig:
 class EkfConfig:
     """Fusion: the per-joint constant-velocity EKF that gives the initial guess (fusion/ekf.py)."""
 
-    accel_psd_m2_s3: float = 20.0
+    accel_psd_m2_s3: Positive = 20.0
     """White-noise acceleration spectral density q per axis: Q = q [[dt^3/3, dt^2/2], [dt^2/2, dt]]."""
-    initial_velocity_sigma_m_s: float = 1.0
+    initial_velocity_sigma_m_s: Positive = 1.0
     """Velocity sigma of a joint's filter when it starts (at rest, unknown speed)."""
-    borrowed_depth_sigma_m: float = 1.0
+    borrowed_depth_sigma_m: Positive = 1.0
     """Depth sigma of a joint started without its own depth (from the other joints' median depth)."""
-    min_depth_m: float = 0.1
+    min_depth_m: NonNegative = 0.1
     """Depth samples nearer than this count as missing."""
-    scale_depth_sigma_fraction: float = 0.15
+    scale_depth_sigma_fraction: NonNegative = 0.15
     """A keypoint without depth gets the person's depth from its apparent size (fx sum(l) / sum(pixel
     lengths)) as a pseudo-measurement with this relative sigma; 0 turns it off (depth then drifts)."""
-    gate_probability: float = 0.999
+    gate_probability: OpenFraction = 0.999
     """Chi-square gate: a (u, v, depth) measurement beyond this quantile (3 dof) is retried as (u, v)
     (2 dof), and skipped when that fails too."""
-    reinit_after_rejects: int = 10
+    reinit_after_rejects: PositiveInt = 10
     """After this many consecutive rejected depths a joint's filter restarts at the measurement."""
     smooth: bool = True
     """Run the backward Rauch-Tung-Striebel pass (offline); false keeps the causal forward filter."""
@@ -487,13 +525,6 @@ class EkfConfig:
 class GraphConfig:
     """Fusion: the factor graph and its solvers (fusion/factors.py, fusion/graph.py)."""
 
-    POSITIVE: typing.ClassVar[tuple[str, ...]] = (
-        "contact_sigma_m", "contact_roll_sigma_m", "koopman_sigma_m", "length_prior_sigma_m",
-        "first_root_sigma_m", "first_rotation_sigma_rad")
-    """Sigmas the factors divide by: a config file must give them > 0."""
-    NON_NEGATIVE: typing.ClassVar[tuple[str, ...]] = ("koopman_progression_sigma", "min_transition_s")
-    """0 switches these off; a config file must not give them < 0."""
-
     mode: typing.Literal["batch", "fixed_lag"] = "batch"
     """Batch over the whole recording (offline), or a fixed-lag window (online)."""
     use_image: bool = True
@@ -501,18 +532,18 @@ class GraphConfig:
     use_imu: bool = True
     use_contact: bool = True
     use_koopman: bool = True
-    image_weight: float = 1.0
+    image_weight: NonNegative = 1.0
     """Information weight of the image factors (whitened residuals scale by its square root)."""
-    depth_weight: float = 1.0
-    imu_weight: float = 1.0
-    contact_weight: float = 1.0
-    koopman_weight: float = 1.0
+    depth_weight: NonNegative = 1.0
+    imu_weight: NonNegative = 1.0
+    contact_weight: NonNegative = 1.0
+    koopman_weight: NonNegative = 1.0
     robust_loss: typing.Literal["huber", "none"] = "huber"
     """Robust loss of the image, depth, IMU, contact and Koopman residuals."""
-    huber_k: float = 1.345
+    huber_k: Positive = 1.345
     """Huber threshold in whitened units (sigmas) of a scalar residual; blocks (pixel pairs, 3-D joint and
     rotation residuals) use the threshold of their norm with the same chi-square tail probability."""
-    min_depth_m: float = 0.1
+    min_depth_m: NonNegative = 0.1
     """Joints nearer the camera plane than this (or behind it) contribute no image or depth rows."""
     mixed_pairs: typing.Literal["hips_mean", "mean", "keep"] = "hips_mean"
     """The depths of a left/right pair whose windows took in both legs (perception.depth.mixed_pair_overlap):
@@ -520,100 +551,100 @@ class GraphConfig:
     lies at one depth), a knee or foot pair none (its windows blend two limbs swinging in opposite
     directions with the thighs' and calves' bulk: past 8 m their mean is 3-8 cm too near); mean: every
     mixed pair one row on its mean; keep: every depth its own row, as measured."""
-    depth_gate_sigma: float = 4.0
+    depth_gate_sigma: NonNegative = 4.0
     """Batch: after solving, depth samples further than this many of their sigmas from the solution's joint
     depth are dropped and the graph solved again (at most twice; a dropped sample comes back if it fits
     again). Gross outliers (another surface seen at the joint's pixel) would otherwise pull a far person,
     whom little else places in depth, towards them: the Huber loss bounds their pull but does not end it.
     0 turns it off."""
-    gyro_noise_density_rad_s_rt_hz: float = 1.0e-3
+    gyro_noise_density_rad_s_rt_hz: NonNegative = 1.0e-3
     """Gyro white noise (soft tissue included); a keyframe interval dt gets density sqrt(dt) of rotation."""
-    imu_sigma_rad: float = 0.001
+    imu_sigma_rad: Positive = 0.001
     """Floor of the between-rotation sigma per keyframe interval (soft tissue, bias left over). Far from the
     camera only the gyro chain carries the legs' tilt towards it: a loose chain lets the far skeleton lean."""
-    imu_rotation_sigma_fraction: float = 0.05
+    imu_rotation_sigma_fraction: NonNegative = 0.05
     """Between-rotation sigma growing with the interval's rotation angle (this fraction of it): an error of the
     calibrated mounting tilts the rotation axis, which errs in proportion to how far the segment turns."""
-    contact_sigma_m: float = 0.02
+    contact_sigma_m: Positive = 0.02
     """How far a foot in contact may move between keyframes (one sigma, per axis)."""
-    contact_min_probability: float = 0.5
+    contact_min_probability: Fraction = 0.5
     """Contact factors only where P(contact) exceeds this; their information is scaled by P."""
-    contact_roll_s: float = 0.2
+    contact_roll_s: NonNegative = 0.2
     """Batch: in the last this many seconds of each contact the heel rolls off before toe-off, and the
     ankle, the skeleton's foot joint, moves forward and up with the toes still down (terminal stance
     and pre-swing, ~0.2 s at a normal pace): there its contact factors have contact_roll_sigma_m ...
     (0: contact_sigma_m throughout; the fixed-lag smoother, which has not seen the contact end, too)."""
-    contact_roll_sigma_m: float = 0.05
+    contact_roll_sigma_m: Positive = 0.05
     """... about twice the ankle's largest step between keyframes while it rolls (~2.4 cm at 30 Hz)."""
-    koopman_sigma_m: float = 0.03
+    koopman_sigma_m: Positive = 0.03
     """Sigma of the Koopman prediction residual, per joint coordinate."""
-    min_transition_s: float = 0.4
+    min_transition_s: NonNegative = 0.4
     """A stand-up or sit-down the classifier labels for less than this takes the label after it: no one
     stands up or sits down that fast, but the ST-GCN on a poor far skeleton calls a walk's stride one
     for a few keyframes (suite 10MWT 1006 at 8-11 m: 0.2 s each, once a stride), and that activity's
     Koopman matrix then bends the legs (form error 19 cm). 0 keeps every label."""
-    koopman_progression_sigma: float = 0.3
+    koopman_progression_sigma: NonNegative = 0.3
     """Prior sigma of the progression scale s (fusion.factors.progression_steps), around 1: the Koopman
     factors' predicted horizontal step is scaled by s, estimated with the skeleton; 0: no scale (s = 1,
     the paper's factor)."""
-    trunk_tilt_rate_rad_s: float = 0.3
+    trunk_tilt_rate_rad_s: NonNegative = 0.3
     """With the Koopman factor, whose activities it uses: while walking or standing the trunk links
     (sternum to hips) tilt by about this angular speed (one sigma of their rotation between keyframes,
     times the interval); 0 turns the trunk factors off. No IMU is on the trunk and, far from the camera,
     no depth: without them the far trunk leant towards or away from the camera unseen."""
-    trunk_twist_rate_rad_s: float = 1.5
+    trunk_twist_rate_rad_s: NonNegative = 1.5
     """The same about each trunk link's own axis (near vertical: the body turning as it walks)."""
-    standing_max_thigh_tilt_deg: float = 30.0
+    standing_max_thigh_tilt_deg: Annotated[float, Range(0, 90)] = 30.0
     """A keyframe where every IMU is quiet (calibration_quiet_*) and both thighs lie within this angle
     of vertical, by their accelerometers and calibrated mountings, is standing, whatever the classifier
     says of the skeleton (walking or sitting): it cannot walk with its legs still, nor sit with its
     thighs upright. Far away the classifier called the standing end of a 10MWT walking, and the walking
     Koopman matrix then leant the still body. 0 turns it off; needs both thigh IMUs."""
-    standing_quiet_acc_m_s2: float = 0.5
+    standing_quiet_acc_m_s2: NonNegative = 0.5
     """Quiet, for the standing test above: every accelerometer's mean within this of g over the keyframe
     (and its gyro below calibration_quiet_gyro_rad_s)."""
-    length_prior_sigma_m: float = 0.05
+    length_prior_sigma_m: Positive = 0.05
     """Weak prior of the link lengths on the initial guess."""
-    first_root_sigma_m: float = 0.5
+    first_root_sigma_m: Positive = 0.5
     """Weak prior of the first keyframe's root on the initial guess."""
-    first_rotation_sigma_rad: float = 0.5
+    first_rotation_sigma_rad: Positive = 0.5
     """Weak prior of the first keyframe's link rotations on the initial guess."""
-    rotation_anchor_sigma_rad: float = 1.0
+    rotation_anchor_sigma_rad: NonNegative = 1.0
     """Very weak prior of every link rotation on its initial guess; it fixes the twists about the link
     axes that no factor sees (pelvis links always, legs without an IMU). 0 turns it off."""
-    rotation_anchor_tilt_sigma_rad: float = 10.0
+    rotation_anchor_tilt_sigma_rad: Positive = 10.0
     """The same anchor's sigma for the tilt of each link's direction, which the camera sees: the EKF's tilts
     are poor where depth is missing (tens of degrees past 12 m), and a tighter anchor holds the far skeleton
     to them. Batch only: the fixed-lag smoother (no damping) anchors the tilts with rotation_anchor_sigma_rad."""
-    max_iterations: int = 20
+    max_iterations: PositiveInt = 20
     """Levenberg-Marquardt outer iterations (batch), or iSAM2 updates per new keyframe (fixed lag)."""
-    relative_tolerance: float = 1.0e-3
+    relative_tolerance: NonNegative = 1.0e-3
     """Stop when an accepted step lowers the error by less than this fraction (on simulated walks the
     joints stop changing after ~10 iterations, while the error creeps on along weak far-range directions)."""
-    lambda_initial: float = 1.0e-3
+    lambda_initial: Positive = 1.0e-3
     """Initial Levenberg-Marquardt damping (whitened units)."""
-    lambda_factor: float = 10.0
+    lambda_factor: Annotated[float, Range(1, lo_open=True)] = 10.0
     """Damping multiplier after a rejected step (divisor after an accepted one)."""
-    lambda_max: float = 1.0e8
+    lambda_max: Positive = 1.0e8
     """Give up on a step when the damping exceeds this."""
-    fixed_lag_keyframes: int = 20
+    fixed_lag_keyframes: Annotated[int, Range(2)] = 20
     """Window length K of the fixed-lag smoother."""
-    relinearize_threshold: float = 0.01
+    relinearize_threshold: NonNegative = 0.01
     """iSAM2 relinearisation threshold of the fixed-lag smoother (tangent units)."""
-    calibration_pair_step: int = 3
+    calibration_pair_step: PositiveInt = 3
     """Sensor-to-segment calibration compares rotations over pairs of keyframes this far apart."""
-    calibration_min_angle_rad: float = 0.05
+    calibration_min_angle_rad: NonNegative = 0.05
     """Pairs that rotate less than this carry no mounting information and are skipped."""
-    calibration_quiet_acc_m_s2: float = 0.3
+    calibration_quiet_acc_m_s2: NonNegative = 0.3
     """Keyframes whose mean specific force lies this close to g (and rate below the next field) give
     the mounting calibration a gravity direction."""
-    calibration_quiet_gyro_rad_s: float = 0.3
-    calibration_refinements: int = 0
+    calibration_quiet_gyro_rad_s: NonNegative = 0.3
+    calibration_refinements: NonNegativeInt = 0
     """Batch: after solving, re-calibrate the IMU mountings on the graph's rotations and solve again
     this many times (the EKF's rotations are noisy, above all far away)."""
-    bias_still_window_s: float = 0.5
+    bias_still_window_s: Positive = 0.5
     """Gyro bias (when not given): mean over windows this long whose rates stay still..."""
-    bias_still_gyro_std_rad_s: float = 0.02
+    bias_still_gyro_std_rad_s: NonNegative = 0.02
     """...with an RMS deviation of the gyro (all axes) below this and below 1.5 x the quietest window's."""
 
 
@@ -635,9 +666,9 @@ class BatchConfig:
     """`run_batch`: how a folder or session of recordings is processed (pipeline/batch.py). These apply to the
     whole batch, never to one recording, and do not enter a recording's config hash (changing them redoes nothing)."""
 
-    workers: int = 0
+    workers: NonNegativeInt = 0
     """Local worker processes; 0: min(CPU count, 4). Not used with a dask scheduler."""
-    threads_per_worker: int = 0
+    threads_per_worker: NonNegativeInt = 0
     """BLAS/OpenMP threads of each local worker process; 0: CPU count / workers (at least 1)."""
     scheduler: str = ""
     """Address of a dask.distributed scheduler (e.g. tcp://10.0.0.5:8786) to process the recordings on a
@@ -648,40 +679,40 @@ class BatchConfig:
 class OutputsConfig:
     """Outputs stage: joint angles, gait events, clinical outcomes, exports, report (pipeline/outputs.py)."""
 
-    angle_lowpass_hz: float = 6.0
+    angle_lowpass_hz: NonNegative = 6.0
     """Zero-phase 2nd-order Butterworth low-pass of the joint angles (Hz); 0 turns it off."""
-    contact_threshold: float = 0.5
+    contact_threshold: Fraction = 0.5
     """A foot is on the floor where its contact probability reaches this."""
-    min_phase_s: float = 0.1
+    min_phase_s: NonNegative = 0.1
     """Contact and swing phases shorter than this are merged into their neighbours."""
-    smoothing_s: float = 0.25
+    smoothing_s: NonNegative = 0.25
     """Moving-average window of the pelvis path, trunk lean and heading the outcomes read."""
-    walk_speed_min_m_s: float = 0.15
+    walk_speed_min_m_s: Positive = 0.15
     """The (smoothed) pelvis moves faster than this while walking."""
-    event_prominence_m: float = 0.1
+    event_prominence_m: Positive = 0.1
     """Kinematic gait events (no contacts): least prominence of the foot's fore-aft excursion about the
     pelvis (Zeni et al. 2008: heel strike at its forward peak, toe-off at its rear peak)."""
-    crossing_window_s: float = 1.0
+    crossing_window_s: NonNegative = 1.0
     """Moving-average window of the progress along the course before the timed lines are crossed."""
     sit_stand_source: typing.Literal["kinematics", "activity"] = "kinematics"
     """Sit-to-stand timing from trunk lean and pelvis height (the same definition on estimate and truth),
     or from the changes of the activity labels."""
-    transition_threshold: float = 0.05
+    transition_threshold: OpenFraction = 0.05
     """A sit-to-stand starts (ends) where trunk lean and pelvis height leave (reach) their level by this
     fraction of the transition's excursion (the lean's level: the one it holds just before the start,
     just after the end). Larger values start the transitions later and end them earlier than the
     simulator's motion labels (0.1: 0.35 s over a 5xSTS)."""
-    min_sit_stand_m: float = 0.15
+    min_sit_stand_m: Positive = 0.15
     """The pelvis must rise at least this much from seated to standing for a sit-to-stand to count."""
-    max_transition_s: float = 4.0
+    max_transition_s: Positive = 4.0
     """Longest sit-to-stand or stand-to-sit searched for around a pelvis-height crossing."""
-    turn_rate_deg_s: float = 45.0
+    turn_rate_deg_s: Positive = 45.0
     """The body turns (TUG phases) where its smoothed direction of travel changes faster than this."""
-    max_step_time_s: float = 2.0
+    max_step_time_s: Positive = 2.0
     """Consecutive heel strikes further apart than this do not form a step."""
-    max_turn_deg: float = 20.0
+    max_turn_deg: Annotated[float, Range(0, 180)] = 20.0
     """Steps whose stride turns more than this from the previous stride are not steady gait."""
-    bout_trim_steps: int = 2
+    bout_trim_steps: NonNegativeInt = 2
     """Heel strikes dropped at each end of a walking bout (acceleration, deceleration) outside a timed zone."""
     export_units: typing.Literal["mm", "m"] = "mm"
     """Units of joints.trc and joints.c3d."""
@@ -689,7 +720,7 @@ class OutputsConfig:
     """joints.trc axes: opensim (X forward = world x, Y up = world z, Z = -world y) or world (z up)."""
     report: bool = True
     """Write report.html."""
-    report_dpi: int = 80
+    report_dpi: Annotated[int, Range(1, 1200)] = 80
     """Resolution of the report's figures."""
 
 
@@ -716,6 +747,13 @@ _EXPONENT_NUMBER = re.compile(r"[-+]?(\d+(\.\d*)?|\.\d+)[eE][-+]?\d+")
 def _coerce(value, tp, where: str, source: str):
     """Check `value` against type `tp` (a dataclass, tuple, Union, scalar) and build the typed value."""
     origin = typing.get_origin(tp)
+    if origin is Annotated:
+        base, *extras = typing.get_args(tp)
+        number = _coerce(value, base, where, source)
+        for valid in extras:
+            if isinstance(valid, Range) and not valid.contains(number):
+                raise ConfigError(source, f"{where} = {quote(value)}: {valid.describe(base is int)}")
+        return number
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
             raise ConfigError(source, f"{where}: expected a mapping, found {type(value).__name__}")
@@ -767,7 +805,7 @@ def _coerce(value, tp, where: str, source: str):
 
 
 def _build(cls, data: dict, where: str, source: str):
-    hints = typing.get_type_hints(cls)
+    hints = typing.get_type_hints(cls, include_extras=True)
     names = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(data) - set(names))
     if unknown:
@@ -776,10 +814,6 @@ def _build(cls, data: dict, where: str, source: str):
     kwargs = {}
     for name, value in data.items():
         kwargs[name] = _coerce(value, hints[name], f"{where}.{name}" if where else name, source)
-        if name in getattr(cls, "POSITIVE", ()) and not kwargs[name] > 0:
-            raise ConfigError(source, f"{where}.{name}: must be greater than 0, found {quote(value)}")
-        if name in getattr(cls, "NON_NEGATIVE", ()) and not kwargs[name] >= 0:
-            raise ConfigError(source, f"{where}.{name}: must be 0 or more, found {quote(value)}")
     return cls(**kwargs)
 
 

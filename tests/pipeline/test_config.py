@@ -1,7 +1,11 @@
+import dataclasses
+import typing
+from pathlib import Path
+
 import pytest
 import yaml
 
-from pipeline.config import DEFAULT_CONFIG, Config, config_hash, config_to_dict, config_yaml, load_config, save_config
+from pipeline.config import DEFAULT_CONFIG, Config, Range, config_hash, config_to_dict, config_yaml, load_config, save_config
 from pipeline.errors import ConfigError
 
 
@@ -48,12 +52,18 @@ def test_exponent_without_a_dot_is_a_number(tmp_path):
     ("simulator: [1, 2]\n", "simulator: expected a mapping"),
     ("- a\n- b\n", "the top level must be a mapping"),
     ("simulator: {camera: [}\n", "not valid YAML"),
-    ("fusion:\n  graph:\n    contact_sigma_m: 0\n", "fusion.graph.contact_sigma_m: must be greater than 0, found 0"),
-    ("fusion:\n  graph:\n    koopman_sigma_m: -0.03\n", "fusion.graph.koopman_sigma_m: must be greater than 0"),
+    ("fusion:\n  graph:\n    contact_sigma_m: 0\n", "fusion.graph.contact_sigma_m = 0: must be > 0"),
+    ("fusion:\n  graph:\n    koopman_sigma_m: -0.03\n", "fusion.graph.koopman_sigma_m = -0.03: must be > 0"),
     ("fusion:\n  graph:\n    koopman_progression_sigma: -0.3\n",
-     "fusion.graph.koopman_progression_sigma: must be 0 or more, found -0.3"),
-    ("perception:\n  depth:\n    mixed_pair_overlap: -1\n",
-     "perception.depth.mixed_pair_overlap: must be 0 or more, found -1"),
+     "fusion.graph.koopman_progression_sigma = -0.3: must be >= 0"),
+    ("perception:\n  depth:\n    mixed_pair_overlap: -1\n", "perception.depth.mixed_pair_overlap = -1: must be >= 0"),
+    ("perception:\n  depth:\n    sor_neighbors: -5\n", "perception.depth.sor_neighbors = -5: must be an integer >= 1"),
+    ("perception:\n  depth:\n    max_points: -1\n", "perception.depth.max_points = -1: must be an integer >= 0"),
+    ("simulator:\n  keypoints:\n    miss_probability: 1.5\n",
+     "simulator.keypoints.miss_probability = 1.5: must be in [0, 1]"),
+    ("simulator:\n  gait:\n    stature_m: [1.5, -1]\n", "simulator.gait.stature_m[1] = -1: must be > 0"),
+    ("learning:\n  stgcn:\n    channels: [128, 0]\n", "learning.stgcn.channels[1] = 0: must be an integer >= 1"),
+    ("perception:\n  depth:\n    seed: -1\n", "perception.depth.seed = -1: must be an integer in [0, 2147483647]"),
     ("fusion:\n  graph:\n    mixed_pairs: drop\n", "fusion.graph.mixed_pairs"),
 ])
 def test_bad_config_files_name_file_and_problem(tmp_path, text, message):
@@ -107,3 +117,49 @@ def test_unreadable_config_files_give_one_config_error(tmp_path, content, messag
 def test_config_dict_is_plain_yaml():
     text = yaml.safe_dump(config_to_dict(Config()))
     assert "!!python" not in text
+
+
+def _leaves(cls, prefix=""):
+    """(key, annotation, default) of every leaf field of the config tree."""
+    hints = typing.get_type_hints(cls, include_extras=True)
+    for f in dataclasses.fields(cls):
+        key, tp = f"{prefix}{f.name}", hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            yield from _leaves(tp, key + ".")
+        else:
+            yield key, tp, getattr(cls(), f.name)
+
+
+def _numbers(tp):
+    """The scalar annotations inside `tp` (itself, or a tuple's elements) that are int or float."""
+    if typing.get_origin(tp) is tuple:
+        return [a for arg in typing.get_args(tp) if arg is not Ellipsis for a in _numbers(arg)]
+    base = typing.get_args(tp)[0] if typing.get_origin(tp) is typing.Annotated else tp
+    return [tp] if base in (int, float) else []
+
+
+def test_every_numeric_field_has_a_range_holding_its_default():
+    """A new numeric field without a Range fails here; so does a default outside its own range."""
+    checked = 0
+    for key, tp, default in _leaves(Config):
+        for k, scalar in enumerate(_numbers(tp)):
+            assert typing.get_origin(scalar) is typing.Annotated, f"{key}: {scalar} has no Range"
+            ranges = [r for r in typing.get_args(scalar)[1:] if isinstance(r, Range)]
+            assert len(ranges) == 1, f"{key}: {scalar}"
+            values = default if isinstance(default, tuple) else (default,)
+            assert all(ranges[0].contains(v) for v in values), (key, default, ranges[0])
+            checked += 1
+    assert checked >= 200
+
+
+@pytest.mark.parametrize("path", [None, *sorted((Path(__file__).parents[2] / "configs" / "train").glob("*.yaml"))])
+def test_shipped_configs_are_in_range(path):
+    load_config(path)
+
+
+def test_an_override_out_of_range_is_blamed_on_set():
+    with pytest.raises(ConfigError, match=r"^--set: perception.imu.rate_hz = 0: must be > 0$"):
+        load_config(None, ["perception.imu.rate_hz=0"])
+    with pytest.raises(ConfigError, match=r"^--set: fusion.graph.fixed_lag_keyframes = 1: must be an integer >= 2$"):
+        load_config(None, ["fusion.graph.fixed_lag_keyframes=1"])
+    assert load_config(None, ["perception.depth.voxel_size_m=0"]).perception.depth.voxel_size_m == 0  # 0: none
