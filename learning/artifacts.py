@@ -13,7 +13,7 @@ with torch.save and read back with `torch.load(..., weights_only=True)`.
 
 Writing is deterministic (fixed zip timestamps, sorted members) and atomic (a temporary file renamed
 into place), so the same training config gives byte-identical files and a crash leaves no half file.
-Loading checks kind, version and skeleton and fails with one InputError naming the file.
+Loading checks kind, version, skeleton and that every float array is finite, and fails with one InputError naming the file.
 """
 
 from __future__ import annotations
@@ -125,9 +125,19 @@ def load_artifact(path: str | Path, kind: str, version: int) -> Artifact:
     if header.get("skeleton_hash") != skeleton_hash():
         raise ArtifactError(path, f"{kind} model trained for skeleton {header.get('skeleton_hash')!r}; this "
                                   f"koopgait's skeleton is {skeleton_hash()!r}: retrain it (koopgait train)")
+    _check_finite(path, "array", {name: a for name, a in arrays.items() if np.issubdtype(a.dtype, np.inexact)},
+                  lambda a: bool(np.isfinite(a).all()))
     artifact = Artifact(path, header, arrays)
     artifact.field("config_hash", str)
     return artifact
+
+
+def _check_finite(path: Path, what: str, values: Mapping, finite) -> None:
+    """Refuse a model whose `values` (name -> array or tensor) hold NaN or Inf: it would poison every estimate."""
+    bad = next((name for name, value in values.items() if not finite(value)), None)
+    if bad is not None:
+        raise ArtifactError(path, f"{what} {bad!r} holds NaN or Inf; a model needs finite numbers: retrain it "
+                                  "(koopgait train)")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -165,4 +175,7 @@ def load_torch_artifact(path: str | Path, kind: str, version: int) -> tuple[Arti
         raise ArtifactError(weights, f"not a torch state_dict that loads with weights_only=True ({exc})") from None
     if not isinstance(state, dict):
         raise ArtifactError(weights, f"holds a {type(state).__name__}; expected a state_dict")
+    _check_finite(weights, "tensor", {name: t for name, t in state.items()
+                                      if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex())},
+                  lambda t: bool(torch.isfinite(t).all()))
     return artifact, state

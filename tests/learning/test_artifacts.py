@@ -115,3 +115,42 @@ def test_header_fields_are_checked(tmp_path):
     with pytest.raises(ArtifactError, match="windows_s"):
         ContactModel.load(_write_raw(tmp_path / "b.npz", contact, weights=np.zeros(10), bias=np.float64(0),
                                      feature_mean=np.zeros(10), feature_scale=np.ones(10)))
+
+
+def _stored_header(path):
+    with np.load(path, allow_pickle=False) as data:
+        return json.loads(str(data["header"]))
+
+
+def test_a_shipped_model_with_a_nan_is_refused(tmp_path):
+    """A copy of the shipped Koopman artifact with one NaN weight: refused at load, naming file and array."""
+    from learning.artifacts import MODELS_DIR
+
+    with np.load(MODELS_DIR / "koopman.npz", allow_pickle=False) as data:
+        arrays = {name: data[name] for name in data.files}
+    name = next(n for n, a in sorted(arrays.items()) if n != "header" and a.dtype.kind == "f" and a.size)
+    arrays[name] = arrays[name].copy()
+    arrays[name].flat[arrays[name].size // 2] = np.nan
+    path = tmp_path / "koopman.npz"
+    np.savez(path, **arrays)
+    version = _stored_header(MODELS_DIR / "koopman.npz")["version"]
+    load_artifact(MODELS_DIR / "koopman.npz", "koopman", version)  # the original loads
+    with pytest.raises(ArtifactError, match=f"^{path}: array '{name}' holds NaN or Inf"):
+        load_artifact(path, "koopman", version)
+
+
+def test_a_state_dict_with_an_inf_is_refused(tmp_path):
+    import shutil
+
+    import torch
+
+    from learning.artifacts import MODELS_DIR
+
+    shutil.copy(MODELS_DIR / "stgcn.npz", tmp_path / "stgcn.npz")
+    state = torch.load(MODELS_DIR / "stgcn.pt", map_location="cpu", weights_only=True)
+    name = next(n for n, t in state.items() if t.is_floating_point() and t.numel())
+    state[name].view(-1)[0] = float("inf")
+    torch.save(state, tmp_path / "stgcn.pt")
+    version = _stored_header(MODELS_DIR / "stgcn.npz")["version"]
+    with pytest.raises(ArtifactError, match=f"^{tmp_path / 'stgcn.pt'}: tensor '{name}' holds NaN or Inf"):
+        load_torch_artifact(tmp_path / "stgcn.npz", "stgcn", version)
