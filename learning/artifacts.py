@@ -27,7 +27,7 @@ from typing import Mapping
 
 import numpy as np
 
-from pipeline.errors import InputError, atomic_file
+from pipeline.errors import InputError, atomic_file, regular_file
 from pipeline.skeleton import skeleton_hash
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -102,8 +102,7 @@ def save_artifact(path: str | Path, kind: str, version: int, config_hash: str, a
 def load_artifact(path: str | Path, kind: str, version: int) -> Artifact:
     """Read an artifact of `kind` written in format `version` for this skeleton; ArtifactError otherwise."""
     path = Path(path)
-    if not path.is_file():
-        raise ArtifactError(path, f"{kind} model not found")
+    regular_file(path, ArtifactError, f"{kind} model not found")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
@@ -167,8 +166,7 @@ def load_torch_artifact(path: str | Path, kind: str, version: int) -> tuple[Arti
 
     artifact = load_artifact(path, kind, version)
     weights = state_dict_path(artifact.path)
-    if not weights.is_file():
-        raise ArtifactError(weights, f"{kind} weights not found (they belong to {artifact.path.name})")
+    regular_file(weights, ArtifactError, f"{kind} weights not found (they belong to {artifact.path.name})")
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:

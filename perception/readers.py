@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import ConfigError, InputError, RecordingError
+from pipeline.errors import ConfigError, InputError, RecordingError, regular_file
 from pipeline.records import (
     IMU_SENSORS,
     CameraIntrinsics,
@@ -244,9 +244,7 @@ def _one_line(exc: BaseException) -> str:
 def _check_camera_file(path: Path, suffixes: Sequence[str], expected: str) -> None:
     if path.suffix.lower() not in suffixes:
         raise InputError(path, f"expected {expected} ({' or '.join(suffixes)})")
-    if not path.is_file():
-        raise RecordingError(path, f"missing; expected {expected}")
-    if path.stat().st_size == 0:
+    if regular_file(path, RecordingError, f"missing; expected {expected}") == 0:
         raise RecordingError(path, f"empty file; expected {expected}")
 
 

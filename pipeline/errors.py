@@ -1,7 +1,7 @@
 """Errors and data safety: one exception hierarchy, the one handler that turns it into a single line for the
 user, the atomic file write every output goes through (a crash leaves the old file or none) and its folder
 counterpart (replace_folder), and the small checks every reader validates with (a bounded quote of a bad
-value, finite numbers, small YAML files)."""
+value, finite numbers, small YAML files, regular files)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import math
 import os
 import reprlib
 import shutil
+import stat
 import sys
 import tempfile
 import uuid
@@ -187,12 +188,16 @@ def load_yaml(path: str | Path, error: type[InputError] = InputError, missing: s
     import yaml
 
     path = Path(path)
+    size = regular_file(path, error, missing)
     try:
-        size = path.stat().st_size
         if size > MAX_YAML_BYTES:
             raise error(path, f"{size / 1e6:.1f} MB; expected a small YAML file (at most {MAX_YAML_BYTES / 1e6:g} "
                               "MB)")
-        text = path.read_bytes().decode("utf-8")
+        with path.open("rb") as f:  # at most MAX_YAML_BYTES + 1 bytes, should the file grow after the check
+            data = f.read(MAX_YAML_BYTES + 1)
+        if len(data) > MAX_YAML_BYTES:
+            raise error(path, f"more than {MAX_YAML_BYTES / 1e6:g} MB; expected a small YAML file")
+        text = data.decode("utf-8")
     except FileNotFoundError:
         raise error(path, missing) from None
     except UnicodeDecodeError as exc:
@@ -209,3 +214,28 @@ def load_yaml(path: str | Path, error: type[InputError] = InputError, missing: s
         raise error(path, f"not valid YAML (a value that cannot be read: {str(exc)[:MAX_QUOTE]})") from None
     except RecursionError:
         raise error(path, "not valid YAML (nested too deeply)") from None
+
+
+def _file_kind(mode: int) -> str:
+    for test, kind in ((stat.S_ISDIR, "a folder"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a device"),
+                       (stat.S_ISBLK, "a device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a plain file"
+
+
+def regular_file(path: str | Path, error: type[InputError] = InputError, missing: str = "not found") -> int:
+    """The size of the input file `path` (its st_size), or one `error` naming it: missing (the problem
+    `missing`), or a folder, FIFO, device or socket. Checked with os.stat before any open: a FIFO with no
+    writer blocks open() forever, and /dev/zero reports size 0 and never ends, so a size check alone
+    trusts them (a symlink counts as what it points to)."""
+    path = Path(path)
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        raise error(path, missing) from None
+    except OSError as exc:
+        raise error(path, f"unreadable ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise error(path, f"is {_file_kind(info.st_mode)}, not a regular file")
+    return info.st_size

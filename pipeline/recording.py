@@ -34,6 +34,7 @@ import yaml
 from isal import isal_zlib
 
 from pipeline.errors import (MAX_QUOTE, RecordingError, check_output_folder, finite_number, load_yaml, quote,
+                             regular_file,
                              replace_folder, temporary_sibling)
 from pipeline.records import (
     ACTIVITIES,
@@ -457,8 +458,7 @@ def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None,
 
     path = Path(path)
     expected = "a single-channel 16-bit depth PNG (uint16 counts, 0 = invalid)"
-    if not path.is_file():
-        raise RecordingError(path, f"missing; expected {expected}")
+    regular_file(path, RecordingError, f"missing; expected {expected}")
     data = path.read_bytes()
     if not data:
         raise RecordingError(path, f"empty file; expected {expected}")
@@ -531,6 +531,7 @@ def _person_keypoints(path: Path, i: int, person) -> np.ndarray:
 def read_openpose_json(path: str | Path) -> np.ndarray:
     """Read one frame of OpenPose output -> (P, K, 3) [x_px, y_px, confidence]; P may be 0 (then K is 0)."""
     path = Path(path)
+    regular_file(path, RecordingError, "missing; expected OpenPose output")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -689,8 +690,7 @@ def _read_table(path: Path, required: Sequence[str], optional: Sequence[str] = (
     file streams in; its cells are checked CHUNK_ROWS rows at a time, so the first bad row (the one
     reported) ends the read."""
     expected = ",".join((*required, *optional))
-    if not path.is_file():
-        raise RecordingError(path, f"missing; expected a CSV with columns {expected}")
+    regular_file(path, RecordingError, f"missing; expected a CSV with columns {expected}")
     reader = None
     try:
         with path.open(encoding="utf-8-sig", newline="") as f:
@@ -961,7 +961,7 @@ def read_events_csv(path: str | Path) -> GaitEvents:
 
 def _load_depth(root: Path, meta: RecordingMeta) -> tuple[np.ndarray, np.ndarray, tuple[Path, ...]]:
     frames_path = root / FRAMES_FILE
-    if not frames_path.is_file():
+    if not frames_path.exists():
         camera = next((root / name for name in CAMERA_FILES if (root / name).is_file()), None)
         if camera is not None:
             raise RecordingError(camera, "the camera frames are in this file: open the folder with "
@@ -970,7 +970,7 @@ def _load_depth(root: Path, meta: RecordingMeta) -> tuple[np.ndarray, np.ndarray
                                           f"or a {' or '.join(CAMERA_FILES)}")
     index, t_s = read_frames_csv(frames_path)
     files = tuple(frames_path.parent / depth_png_name(i) for i in index)
-    absent = next((f for f in files if not f.is_file()), None)
+    absent = next((f for f in files if not f.exists()), None)
     if absent is not None:
         raise RecordingError(frames_path, f"{len(files)} frames listed but depth/{absent.name} is missing")
     read_depth_png(files[0], meta.depth_intrinsics)  # units and size; the rest are read on demand
@@ -981,9 +981,9 @@ def _load_keypoints(root: Path, index: np.ndarray, t_s: np.ndarray, frames_name:
                     ) -> tuple[Keypoints2D | None, tuple[np.ndarray, ...] | None]:
     """The keypoints (most confident person per frame) and every frame's raw people, if OpenPose JSON."""
     folder, table = root / KEYPOINTS_DIR, root / KEYPOINTS_CSV
-    if folder.is_dir() and table.is_file():
+    if folder.is_dir() and table.exists():
         raise RecordingError(root, f"both {KEYPOINTS_DIR}/ and {KEYPOINTS_CSV} are present; keep one")
-    if table.is_file():
+    if table.exists():
         return _keypoints_from_csv(table, index, t_s, frames_name), None
     if not folder.is_dir():
         return None, None
@@ -991,7 +991,7 @@ def _load_keypoints(root: Path, index: np.ndarray, t_s: np.ndarray, frames_name:
     people = []
     for k, i in enumerate(index):
         path = folder / keypoints_json_name(int(i))
-        if not path.is_file():
+        if not path.exists():
             raise RecordingError(folder, f"{frames_name} lists {len(index)} frames but "
                                          f"{KEYPOINTS_DIR}/{path.name} is missing")
         people.append(read_openpose_json(path))
@@ -1021,10 +1021,10 @@ def _load_imu(root: Path, meta: RecordingMeta, from_camera: tuple[ImuStream, ...
     path = root / IMU_FILE
     listed = [p.sensor for p in meta.imus]
     if from_camera is not None:
-        if path.is_file():
+        if path.exists():
             raise RecordingError(root, f"both {IMU_FILE} and IMU topics in {camera_name}; keep one")
         source, streams = root / camera_name, from_camera
-    elif not path.is_file():
+    elif not path.exists():
         if listed:
             raise RecordingError(path, f"recording.yaml lists IMUs {','.join(listed)} but imu.csv is missing")
         return ()
@@ -1043,15 +1043,15 @@ def _load_imu(root: Path, meta: RecordingMeta, from_camera: tuple[ImuStream, ...
 
 def _load_truth(root: Path) -> Truth | None:
     joints, contacts, events = (root / JOINTS_FILE, root / CONTACTS_FILE, root / EVENTS_FILE)
-    if not joints.is_file():
-        other = next((p for p in (contacts, events) if p.is_file()), None)
+    if not joints.exists():
+        other = next((p for p in (contacts, events) if p.exists()), None)
         if other is not None:
             raise RecordingError(joints, f"missing, but {other.relative_to(root)} is present; ground truth "
                                          f"needs {JOINTS_FILE}")
         return None
     return Truth(joints=read_motion_csv(joints),
-                 contacts=read_contacts_csv(contacts) if contacts.is_file() else None,
-                 events=read_events_csv(events) if events.is_file() else None)
+                 contacts=read_contacts_csv(contacts) if contacts.exists() else None,
+                 events=read_events_csv(events) if events.exists() else None)
 
 
 def load_recording(path: str | Path, camera: DepthSource | None = None,

@@ -31,8 +31,8 @@ def open_recording(path: str | Path, realsense=None, ros=None, cache_dir: str | 
     if root.is_file() and root.suffix.lower() in CAMERA_SUFFIXES:
         raise RecordingError(root, f"is a camera file, not a recording folder; put it in a folder as camera"
                                    f"{root.suffix.lower()} next to a recording.yaml")
-    cameras = [root / name for name in CAMERA_FILES if (root / name).is_file()]
-    if not root.is_dir() or (root / FRAMES_FILE).is_file() or not cameras:
+    cameras = [root / name for name in CAMERA_FILES if (root / name).exists()]
+    if not root.is_dir() or (root / FRAMES_FILE).exists() or not cameras:
         if cameras:
             log.warning("%s: reading depth/ and ignoring %s", root, ", ".join(c.name for c in cameras))
         return load_recording(root)

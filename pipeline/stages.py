@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import __version__
-from pipeline.errors import InputError, atomic_file
+from pipeline.errors import InputError, atomic_file, regular_file
 
 STAGES = ("perception", "init", "graph", "outputs")
 FORMAT_VERSION = 1
@@ -50,8 +50,7 @@ def save_stage(out_dir: str | Path, stage: str, arrays: dict[str, np.ndarray], c
 def load_stage(out_dir: str | Path, stage: str) -> StageArtifact:
     """Read one stage's artifact, refusing a missing, corrupt, foreign or wrong-version file."""
     path = stage_path(out_dir, stage)
-    if not path.exists():
-        raise InputError(path, f"no {stage} artifact here; run that stage first (koopgait run ... --to {stage})")
+    regular_file(path, InputError, f"no {stage} artifact here; run that stage first (koopgait run ... --to {stage})")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
