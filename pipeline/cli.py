@@ -140,6 +140,8 @@ def _parser() -> argparse.ArgumentParser:
     ins = sub.add_parser("inspect", help="validate a recording and summarise it")
     ins.add_argument("recording", type=Path)
     ins.add_argument("--figure", type=Path, help="also write an overview PNG (depth frame, keypoints, truth)")
+    ins.add_argument("--deep", action="store_true", help="decode every depth frame (default: check each one's "
+                                                         "PNG header, size and end)")
     ins.set_defaults(func=cmd_inspect)
 
     cal = sub.add_parser("calibrate-depth", help="fit the depth noise model sigma(z) = a + b z + c z^2 to "
@@ -365,11 +367,13 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
+    from pipeline.recording import check_depth_files
     from pipeline.sources import open_recording
     from pipeline.summary import describe, overview_figure
 
     recording = open_recording(args.recording)
-    print(describe(recording))
+    check_depth_files(recording.depth_files, recording.meta.depth_intrinsics, deep=args.deep)
+    print(describe(recording, decoded=args.deep))
     if args.figure is not None:
         overview_figure(recording, args.figure)
         print(f"figure: {args.figure}")

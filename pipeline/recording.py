@@ -450,6 +450,59 @@ class _QuietOpenCV:
 _QUIET_OPENCV = _QuietOpenCV()
 
 
+DEPTH_PNG = "a single-channel 16-bit depth PNG (uint16 counts, 0 = invalid)"
+PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+"""The last 12 bytes of every complete PNG."""
+PNG_CHANNELS = {0: 1, 2: 3, 3: 1, 4: 2, 6: 4}
+"""IHDR colour type -> channels (3: a palette, decoded to 3)."""
+
+
+def _wrong_size(path: Path, width: int, height: int, intrinsics: CameraIntrinsics) -> RecordingError:
+    return RecordingError(path, f"image is {width}x{height} px but recording.yaml depth_intrinsics say "
+                                f"{intrinsics.width_px}x{intrinsics.height_px}")
+
+
+def check_depth_png_header(path: str | Path, intrinsics: CameraIntrinsics) -> None:
+    """The quick check `koopgait inspect` makes of every depth frame, without decoding it: a regular file
+    with the PNG signature, an intact IHDR saying 16-bit greyscale of the intrinsics' size, and IEND as
+    its last chunk (a truncated file lacks it)."""
+    path = Path(path)
+    size = regular_file(path, RecordingError, f"missing; expected {DEPTH_PNG}")
+    with path.open("rb") as f:
+        head = f.read(33)  # signature, then IHDR: length, "IHDR", 13 bytes, CRC
+        f.seek(max(size - len(PNG_IEND), 0))
+        tail = f.read(len(PNG_IEND))
+    if not head:
+        raise RecordingError(path, f"empty file; expected {DEPTH_PNG}")
+    if head[:8] != PNG_SIGNATURE:
+        raise RecordingError(path, f"unreadable or corrupt image (no PNG signature); expected {DEPTH_PNG}")
+    if (len(head) < 33 or head[8:16] != b"\x00\x00\x00\x0dIHDR"
+            or isal_zlib.crc32(head[12:29]) != int.from_bytes(head[29:33], "big")):
+        raise RecordingError(path, f"unreadable or corrupt image (damaged IHDR chunk); expected {DEPTH_PNG}")
+    width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    bits, colour = head[24], head[25]
+    if bits <= 8:
+        raise RecordingError(path, f"{bits}-bit image: wrong units (an 8-bit PNG is a visualisation, not depth "
+                                   f"counts); expected {DEPTH_PNG}")
+    if PNG_CHANNELS.get(colour, 0) != 1 or colour == 3:
+        raise RecordingError(path, f"{PNG_CHANNELS.get(colour, 'unknown')} channels (PNG colour type {colour}); "
+                                   f"expected {DEPTH_PNG}")
+    if (height, width) != (intrinsics.height_px, intrinsics.width_px):
+        raise _wrong_size(path, width, height, intrinsics)
+    if tail != PNG_IEND:
+        raise RecordingError(path, f"unreadable or corrupt image (truncated: it does not end in an IEND chunk); "
+                                   f"expected {DEPTH_PNG}")
+
+
+def check_depth_files(files: Sequence[Path], intrinsics: CameraIntrinsics, deep: bool = False) -> None:
+    """Every depth PNG `run` would read: its header (check_depth_png_header), or with `deep` all of it."""
+    for path in files:
+        if deep:
+            read_depth_png(path, intrinsics)
+        else:
+            check_depth_png_header(path, intrinsics)
+
+
 def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None,
                    rows: tuple[int, int] | None = None) -> np.ndarray:
     """Read a 16-bit depth PNG -> (H, W) uint16 counts; checks the size against `intrinsics` if given.
@@ -457,7 +510,7 @@ def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None,
     import cv2
 
     path = Path(path)
-    expected = "a single-channel 16-bit depth PNG (uint16 counts, 0 = invalid)"
+    expected = DEPTH_PNG
     regular_file(path, RecordingError, f"missing; expected {expected}")
     data = path.read_bytes()
     if not data:
@@ -479,8 +532,7 @@ def read_depth_png(path: str | Path, intrinsics: CameraIntrinsics | None = None,
     if counts.dtype != np.uint16:
         raise RecordingError(path, f"{counts.dtype} pixels; expected {expected}")
     if intrinsics is not None and counts.shape != (intrinsics.height_px, intrinsics.width_px):
-        raise RecordingError(path, f"image is {counts.shape[1]}x{counts.shape[0]} px but recording.yaml "
-                                   f"depth_intrinsics say {intrinsics.width_px}x{intrinsics.height_px}")
+        raise _wrong_size(path, counts.shape[1], counts.shape[0], intrinsics)
     return counts
 
 

@@ -10,8 +10,9 @@ from pipeline.records import ACTIVITIES, Recording
 from pipeline.skeleton import JOINTS, LINKS
 
 
-def describe(rec: Recording) -> str:
-    """A few lines a user reads to check a recording before processing it."""
+def describe(rec: Recording, decoded: bool = False) -> str:
+    """A few lines a user reads to check a recording before processing it (`decoded`: every depth frame was
+    decoded, not only its header checked)."""
     m = rec.meta
     lines = [f"recording {m.id}: test {m.test}, participant {m.participant}"]
     if rec.n_frames:
@@ -19,7 +20,8 @@ def describe(rec: Recording) -> str:
         rate = (len(t) - 1) / (t[-1] - t[0]) if len(t) > 1 else float("nan")
         i = m.depth_intrinsics
         lines.append(f"  depth: {rec.n_frames} frames, {t[-1] - t[0]:.2f} s at {rate:.1f} Hz, "
-                     f"{i.width_px}x{i.height_px}, fx {i.fx_px:.1f} px")
+                     f"{i.width_px}x{i.height_px}, fx {i.fx_px:.1f} px"
+                     + (f"; every frame {'decoded' if decoded else 'header checked'}" if rec.depth_files else ""))
     if rec.keypoints is not None:
         seen = np.mean(rec.keypoints.confidence > 0, axis=0)
         lines.append("  keypoints: detected " + ", ".join(f"{j} {100 * s:.0f}%" for j, s in zip(JOINTS, seen)))
