@@ -37,6 +37,12 @@ MIN_PLANE_POINTS = 100
 MIN_OCCLUDER_ANGLE_DEG = 30.0
 """Another plane counts as an occluder of the calibration plane when at least this far from parallel."""
 REWEIGHT_ITERATIONS = 3
+CHECK_FRAMES = 5
+"""The first frames must show the wall: at least one of them ..."""
+MIN_WALL_FRACTION = 0.5
+"""... holds a plane facing the camera that covers this fraction of its valid depth pixels (a simulated wall
+at 10 m covers 60%, the floor most of the rest; a walking recording's largest surface about 35%). Without
+it the recording is refused after those frames, not after fitting planes to all of them."""
 
 
 @dataclass(frozen=True)
@@ -96,8 +102,9 @@ def plane_residuals(depth_m: np.ndarray, intrinsics: CameraIntrinsics, config: D
 
 
 def calibrate_depth_noise(recording: Recording, config: DepthStageConfig, progress: bool = False) -> NoiseCalibration:
-    """Fit the noise model to a recording of flat-wall frames; refuses frames with no plane, a plane
-    depth span under calibration.min_span_m, or fewer than three populated bins."""
+    """Fit the noise model to a recording of flat-wall frames; refuses a recording whose first CHECK_FRAMES
+    frames show no wall, frames with no plane, a plane depth span under calibration.min_span_m, or fewer
+    than three populated bins."""
     from scipy.optimize import lsq_linear
     from tqdm import tqdm
 
@@ -106,8 +113,18 @@ def calibrate_depth_noise(recording: Recording, config: DepthStageConfig, progre
     K = recording.meta.depth_intrinsics
     z_parts, residual_parts = [], []
     plane_depth = np.full(recording.n_frames, np.nan)
+    best = 0.0
     for i in tqdm(range(recording.n_frames), desc="wall frames", unit="frame", disable=not progress):
-        found = plane_residuals(recording.depth_m(i), K, cal, cal.seed + i)
+        depth = recording.depth_m(i)
+        found = plane_residuals(depth, K, cal, cal.seed + i)
+        if i < CHECK_FRAMES:
+            strided = depth[::cal.stride, ::cal.stride]
+            valid = np.count_nonzero(np.isfinite(strided) & (strided > 0))
+            best = max(best, len(found[0]) / valid if found is not None and valid else 0.0)
+            if i == min(CHECK_FRAMES, recording.n_frames) - 1 and best < MIN_WALL_FRACTION:
+                raise InputError(recording.path, f"frames 0-{i} hold no flat surface facing the camera that covers "
+                                                 f"{MIN_WALL_FRACTION:.0%} of their valid depth (the largest: "
+                                                 f"{best:.0%}); record frames of a flat wall")
         if found is None:
             log.warning("%s: frame %d holds no plane facing the camera; skipped", recording.path, i)
             continue

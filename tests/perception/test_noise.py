@@ -154,7 +154,8 @@ def test_calibration_refuses_frames_without_a_plane(tmp_path):
         writer.write_meta(meta)
         for i in range(3):
             writer.add_frame(i, i / 30.0, rng.integers(500, 9000, (K.height_px, K.width_px)).astype(np.uint16))
-    with pytest.raises(InputError, match="no plane facing the camera in any of its 3 frames"):
+    with pytest.raises(InputError, match=r"frames 0-2 hold no flat surface facing the camera that covers 50% of "
+                                         r"their valid depth \(the largest: 0%\)"):
         calibrate_depth_noise(load_recording(tmp_path / "clutter"), DEPTH)
 
 
