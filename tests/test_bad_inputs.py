@@ -429,6 +429,64 @@ def _case_not_a_folder(s: Setup):
     return s.run(s.inputs.base / rio.IMU_FILE), s.inputs.base / rio.IMU_FILE
 
 
+def _fifo(path: Path) -> None:
+    """A FIFO with no writer in place of `path`: open() on it would block forever."""
+    path.unlink()
+    os.mkfifo(path)
+
+
+def _dev_zero(path: Path) -> None:
+    """A symlink to /dev/zero in place of `path`: its st_size is 0 and reading it never ends."""
+    path.unlink()
+    path.symlink_to("/dev/zero")
+
+
+def _case_config_out_of_range(s: Setup):
+    path = _config_file(s, "perception:\n  depth:\n    sor_neighbors: -5\n")
+    return s.run(s.inputs.base, "--config", str(path)), path
+
+
+def _case_config_fifo(s: Setup):
+    path = s.folder / "config.yaml"
+    os.mkfifo(path)
+    return s.run(s.inputs.base, "--config", str(path)), path
+
+
+def _inspect_case(relpath: str, edit: Callable[[Path], object], *extra: str
+                  ) -> Callable[[Setup], tuple[list[str], Path]]:
+    """`koopgait inspect` on a copy of the recording whose `relpath` `edit` changed."""
+    def build(s: Setup):
+        rec = s.copy()
+        edit(rec / relpath)
+        return ["inspect", str(rec), *extra], rec / relpath
+    return build
+
+
+def _flip_middle_byte(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def _case_model_nan(s: Setup):
+    """A copy of the shipped Koopman artifact with a NaN in its first float array."""
+    from learning.train import KOOPMAN_MODEL
+
+    with np.load(KOOPMAN_MODEL, allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    name = next(k for k in sorted(arrays) if arrays[k].dtype.kind == "f" and arrays[k].size)
+    arrays[name] = arrays[name].copy()
+    arrays[name].flat[0] = np.nan
+    path = s.folder / "koopman.npz"
+    np.savez(path, **arrays)
+    return ["models", "evaluate", str(s.inputs.base / rio.JOINTS_FILE), "--koopman", str(path), "--json",
+            str(s.out)], path
+
+
+def _case_calibrate_walking(s: Setup):
+    return ["calibrate-depth", str(s.inputs.base), "--out", str(s.out)], s.inputs.base
+
+
 CASES = [
     # recording.yaml
     Case("empty_folder", _case_empty_folder, "missing; every recording folder needs a recording.yaml"),
@@ -539,6 +597,51 @@ CASES = [
     Case("simulate_rig_not_utf8", _case_simulate_rig_not_utf8, "not UTF-8 text (byte 0xb0 at offset 41)"),
     Case("simulate_into_existing_folder", _case_simulate_into_existing, "exists and is not empty"),
     Case("calibrate_empty_folder", _case_calibrate_empty, "missing; every recording folder needs a recording.yaml"),
+    Case("calibrate_walking_recording", _case_calibrate_walking, "frames 0-4 hold no flat surface facing the camera "
+                                                                 "that covers 50% of their valid depth", limit_s=15),
+    # FIFOs and devices: refused from os.stat, before any open (a FIFO with no writer blocks open forever)
+    _recording_case("yaml_fifo", _fifo, rio.META_FILE, "is a FIFO, not a regular file", limit_s=10),
+    _recording_case("yaml_dev_zero", _dev_zero, rio.META_FILE, "is a device, not a regular file", limit_s=10),
+    _recording_case("imu_fifo", _fifo, rio.IMU_FILE, "is a FIFO, not a regular file", limit_s=10),
+    _recording_case("imu_dev_zero", _dev_zero, rio.IMU_FILE, "is a device, not a regular file", limit_s=10),
+    _recording_case("depth_png_fifo", _fifo, f"depth/{rio.depth_png_name(0)}", "is a FIFO, not a regular file",
+                    limit_s=10),
+    _recording_case("depth_png_dev_zero", _dev_zero, f"depth/{rio.depth_png_name(0)}",
+                    "is a device, not a regular file", limit_s=10),
+    _recording_case("frames_csv_fifo", _fifo, rio.FRAMES_FILE, "is a FIFO, not a regular file", limit_s=10),
+    _recording_case("keypoints_json_fifo", _fifo, f"{rio.KEYPOINTS_DIR}/{rio.keypoints_json_name(2)}",
+                    "is a FIFO, not a regular file", limit_s=10),
+    Case("config_fifo", _case_config_fifo, "is a FIFO, not a regular file", limit_s=10),
+    # config ranges
+    Case("config_set_rate_zero", _options_case("--set", "perception.imu.rate_hz=0"),
+         "--set: perception.imu.rate_hz = 0: must be > 0"),
+    Case("config_set_sor_negative", _options_case("--set", "perception.depth.sor_neighbors=-5"),
+         "--set: perception.depth.sor_neighbors = -5: must be an integer >= 1"),
+    Case("config_set_max_points_negative", _options_case("--set", "perception.depth.max_points=-1"),
+         "perception.depth.max_points = -1: must be an integer >= 0"),
+    Case("config_set_probability", _options_case("--set", "fusion.graph.contact_min_probability=1.5"),
+         "fusion.graph.contact_min_probability = 1.5: must be in [0, 1]"),
+    Case("config_file_out_of_range", _case_config_out_of_range,
+         "perception.depth.sor_neighbors = -5: must be an integer >= 1"),
+    Case("model_nan", _case_model_nan, "holds NaN or Inf"),
+    # inspect checks every depth frame run would read (the first is checked by every command)
+    Case("inspect_depth_png_text", _inspect_case("depth/000100.png", lambda p: p.write_text("not a png\n")),
+         "unreadable or corrupt image (no PNG signature)", limit_s=15),
+    Case("inspect_depth_png_dev_zero", _inspect_case("depth/000100.png", _dev_zero), "is a device, not a regular file",
+         limit_s=15),
+    Case("inspect_depth_png_fifo", _inspect_case("depth/000100.png", _fifo), "is a FIFO, not a regular file",
+         limit_s=15),
+    Case("inspect_depth_png_truncated", _inspect_case("depth/000100.png", _truncate),
+         "truncated: it does not end in an IEND chunk", limit_s=15),
+    Case("inspect_depth_png_8_bit", _inspect_case("depth/000100.png", _eight_bit), "8-bit image: wrong units",
+         limit_s=15),
+    Case("inspect_depth_png_wrong_size", _inspect_case("depth/000100.png", lambda p: rio.write_depth_png(
+        p, np.full((50, 100), 1000, np.uint16))), "image is 100x50 px but recording.yaml depth_intrinsics say 212x120",
+         limit_s=15),
+    Case("inspect_deep_depth_png_damaged", _inspect_case("depth/000100.png", _flip_middle_byte, "--deep"),
+         "CRC error in chunk 'IDAT'", limit_s=15),
+    Case("inspect_keypoints_json_truncated", _inspect_case("keypoints/000120_keypoints.json", _truncate),
+         "not valid JSON", limit_s=15),
 ]
 
 
