@@ -13,7 +13,7 @@ with torch.save and read back with `torch.load(..., weights_only=True)`.
 
 Writing is deterministic (fixed zip timestamps, sorted members) and atomic (a temporary file renamed
 into place), so the same training config gives byte-identical files and a crash leaves no half file.
-Loading checks kind, version and skeleton and fails with one InputError naming the file.
+Loading checks kind, version, skeleton and that every float array is finite, and fails with one InputError naming the file.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from typing import Mapping
 
 import numpy as np
 
-from pipeline.errors import InputError, atomic_file
+from pipeline.errors import InputError, atomic_file, regular_file
 from pipeline.skeleton import skeleton_hash
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
@@ -102,8 +102,7 @@ def save_artifact(path: str | Path, kind: str, version: int, config_hash: str, a
 def load_artifact(path: str | Path, kind: str, version: int) -> Artifact:
     """Read an artifact of `kind` written in format `version` for this skeleton; ArtifactError otherwise."""
     path = Path(path)
-    if not path.is_file():
-        raise ArtifactError(path, f"{kind} model not found")
+    regular_file(path, ArtifactError, f"{kind} model not found")
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
@@ -125,9 +124,19 @@ def load_artifact(path: str | Path, kind: str, version: int) -> Artifact:
     if header.get("skeleton_hash") != skeleton_hash():
         raise ArtifactError(path, f"{kind} model trained for skeleton {header.get('skeleton_hash')!r}; this "
                                   f"koopgait's skeleton is {skeleton_hash()!r}: retrain it (koopgait train)")
+    _check_finite(path, "array", {name: a for name, a in arrays.items() if np.issubdtype(a.dtype, np.inexact)},
+                  lambda a: bool(np.isfinite(a).all()))
     artifact = Artifact(path, header, arrays)
     artifact.field("config_hash", str)
     return artifact
+
+
+def _check_finite(path: Path, what: str, values: Mapping, finite) -> None:
+    """Refuse a model whose `values` (name -> array or tensor) hold NaN or Inf: it would poison every estimate."""
+    bad = next((name for name, value in values.items() if not finite(value)), None)
+    if bad is not None:
+        raise ArtifactError(path, f"{what} {bad!r} holds NaN or Inf; a model needs finite numbers: retrain it "
+                                  "(koopgait train)")
 
 
 # --------------------------------------------------------------------------------------------------
@@ -157,12 +166,14 @@ def load_torch_artifact(path: str | Path, kind: str, version: int) -> tuple[Arti
 
     artifact = load_artifact(path, kind, version)
     weights = state_dict_path(artifact.path)
-    if not weights.is_file():
-        raise ArtifactError(weights, f"{kind} weights not found (they belong to {artifact.path.name})")
+    regular_file(weights, ArtifactError, f"{kind} weights not found (they belong to {artifact.path.name})")
     try:
         state = torch.load(weights, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError) as exc:
         raise ArtifactError(weights, f"not a torch state_dict that loads with weights_only=True ({exc})") from None
     if not isinstance(state, dict):
         raise ArtifactError(weights, f"holds a {type(state).__name__}; expected a state_dict")
+    _check_finite(weights, "tensor", {name: t for name, t in state.items()
+                                      if isinstance(t, torch.Tensor) and (t.is_floating_point() or t.is_complex())},
+                  lambda t: bool(torch.isfinite(t).all()))
     return artifact, state
