@@ -106,6 +106,7 @@ perception:
     plausible_depth_m:
     - 0.1
     - 20.0
+    depth_scale_refuse: true
     seed: 0
     calibration:
       stride: 2

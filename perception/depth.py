@@ -34,7 +34,8 @@ import numpy as np
 from pipeline.config import DepthStageConfig
 from pipeline.errors import HelperProcessError, InputError, RecordingError
 from pipeline.records import CameraIntrinsics, Keypoints2D, Recording, _Frozen
-from pipeline.skeleton import LEG_PAIRS, N_JOINTS
+from pipeline.recording import META_FILE
+from pipeline.skeleton import LEG_PAIRS, LINKS, N_JOINTS, ROOT, link_lengths_from_stature
 from perception.noise import DepthNoiseModel, load_noise_model
 
 log = logging.getLogger(__name__)
@@ -53,6 +54,16 @@ FLOOR_MIN_POINTS = 100
 REFINE_ITERATIONS = 100
 REFINE_TOLERANCE = 1e-12
 """Reweighted least-squares refits of a RANSAC plane: at most this many, until it moves less than this."""
+SCALE_FACTORS = (2.0, 0.5, 4.0, 0.25, 10.0, 0.1, 100.0, 0.01, 1000.0, 0.001)
+"""Factors by which a wrong depth_scale_m multiplies every depth (a doubled unit, mm read as cm, ...)."""
+SCALE_FACTOR_TOLERANCE = 0.15
+"""A floor distance within this relative distance of a factor times the camera height points to that factor."""
+CAMERA_HEIGHT_TOLERANCE_M = 0.1
+"""A floor farther than this from camera_to_world's camera height is worth a warning."""
+ADULT_STATURE_M = (1.4, 2.1)
+"""Statures the legs' lengths may imply (DESIGN.md: thigh ~0.245, shank ~0.246 of stature)."""
+MIN_LEG_FRAMES = 10
+"""Frames a thigh or shank is seen in for its length to count towards the stature."""
 MAD_TO_SIGMA = 1.4826
 MEDIAN_VARIANCE_FACTOR = math.pi / 2
 """Variance of a sample median over that of the mean, for Gaussian samples."""
@@ -288,6 +299,73 @@ def check_depth_units(recording: Recording, config: DepthStageConfig) -> None:
         raise RecordingError(recording.path / "depth", f"median valid depth is {median:.4g} m (counts x "
                              f"depth_scale_m {scale:g} m), outside the plausible {lo:g}-{hi:g} m: the depth PNGs "
                              f"are probably not in units of depth_scale_m (recording.yaml)")
+
+
+def stature_from_joints(joints_m: np.ndarray) -> float:
+    """The stature (m) that the thighs and shanks of joints (F, 7, 3) imply: the mean over those links seen
+    in at least MIN_LEG_FRAMES frames of median length / its ratio to stature (link_lengths_from_stature);
+    NaN where none is."""
+    ratio = link_lengths_from_stature(1.0)
+    statures = []
+    for link, (parent, child) in enumerate(LINKS):
+        if parent != ROOT:  # thighs and shanks: the sternum-hip links vary with the trunk's build
+            length = np.linalg.norm(joints_m[:, child] - joints_m[:, parent], axis=-1)
+            if np.isfinite(length).sum() >= MIN_LEG_FRAMES:
+                statures.append(np.nanmedian(length) / ratio[link])
+    return float(np.mean(statures)) if statures else float("nan")
+
+
+def _scale_factor(ratio: float) -> float | None:
+    """The SCALE_FACTORS entry within SCALE_FACTOR_TOLERANCE of ratio, or None."""
+    for factor in SCALE_FACTORS:
+        if abs(ratio / factor - 1.0) <= SCALE_FACTOR_TOLERANCE:
+            return factor
+    return None
+
+
+def check_depth_scale(recording: Recording, floor_plane: np.ndarray, joints_m: np.ndarray, refuse: bool = True
+                      ) -> tuple[str, ...]:
+    """Notes (each logged as a warning) where the floor's distance from the camera (floor_plane (4,), NaN
+    without a floor) disagrees with camera_to_world's camera height, or the legs of the back-projected
+    joints (F, 7, 3) imply a stature outside ADULT_STATURE_M. A floor off by a wrong depth unit's factor
+    (SCALE_FACTORS) with legs that the same factor makes adult is a wrong depth_scale_m: a RecordingError
+    naming the likely value when `refuse`, else a note."""
+    scale = recording.meta.depth_scale_m
+    height = float(recording.meta.camera_pose.t_world_camera_m[2])
+    floor = float(floor_plane[3])
+    stature = stature_from_joints(joints_m)
+    lo, hi = ADULT_STATURE_M
+
+    def adult(h: float) -> bool:
+        return bool(lo <= h <= hi)
+
+    factor = _scale_factor(floor / height) if height > 0 and np.isfinite(floor) else None
+    notes = []
+    if factor is not None:
+        floor_text = (f"the floor is {floor:.3f} m from the camera, {floor / height:.2f} times the camera height "
+                      f"in camera_to_world ({height:.3f} m)")
+        if np.isfinite(stature) and not adult(stature) and adult(stature / factor):
+            text = (f"depth_scale_m {scale:g} is probably wrong, likely {scale / factor:g}: {floor_text}, and the "
+                    f"legs imply a stature of {stature:.2f} m ({stature / factor:.2f} m at {scale / factor:g})")
+            if refuse:
+                raise RecordingError(recording.path / META_FILE, f"{text}; correct depth_scale_m, or set "
+                                     "perception.depth.depth_scale_refuse=false to go on with it")
+            notes.append(text)
+        else:
+            legs = "" if not np.isfinite(stature) else f"; the legs imply a stature of {stature:.2f} m"
+            notes.append(f"{floor_text}{legs}: camera_to_world's height or depth_scale_m {scale:g} (then likely "
+                         f"{scale / factor:g}) is wrong")
+    elif np.isfinite(floor) and abs(floor - height) > CAMERA_HEIGHT_TOLERANCE_M:
+        notes.append(f"the floor is {floor:.3f} m from the camera but camera_to_world puts the camera "
+                     f"{height:.3f} m above it: check camera_to_world")
+    if np.isfinite(stature) and not adult(stature) and factor is None:
+        likely = [scale / f for f in SCALE_FACTORS if adult(stature / f)]
+        hint = f"depth_scale_m {scale:g} (likely {likely[0]:g}?)" if likely else f"depth_scale_m {scale:g}"
+        notes.append(f"the legs imply a stature of {stature:.2f} m, outside the adult {lo:g}-{hi:g} m: check "
+                     f"{hint} and the keypoints")
+    for note in notes:
+        log.warning("%s: %s", recording.path / META_FILE, note)
+    return tuple(notes)
 
 
 def usable_keypoints(uv_px: np.ndarray, confidence: np.ndarray, intrinsics: CameraIntrinsics,

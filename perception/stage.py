@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from perception.depth import DepthHelpers, JointDepth, estimate_joint_depth
+from perception.depth import DepthHelpers, JointDepth, check_depth_scale, estimate_joint_depth
 from perception.imu import ImuClean, ImuGap, clean_imu
 from perception.keypoints import KeypointTrack, track_keypoints, track_single
 from perception.noise import DepthNoiseModel, load_noise_model
@@ -29,6 +29,8 @@ class Perception:
     """None for a recording without IMUs."""
     vision_world_m: np.ndarray
     """(F, 7, 3) keypoints back-projected with their joint depth, world frame; NaN where either is missing."""
+    notes: tuple[str, ...] = ()
+    """Warnings about the recording itself (perception.depth.check_depth_scale), for outcomes.json."""
 
 
 def back_project(recording: Recording, uv_px: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
@@ -61,6 +63,7 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
     depth = estimate_joint_depth(recording, config.depth, track.to_keypoints2d(), noise, progress, processes,
                                  helpers)
     vision = back_project(recording, track.uv_px, np.where(depth.valid, depth.depth_m, np.nan))
+    notes = check_depth_scale(recording, depth.floor_plane, vision, config.depth.depth_scale_refuse)
     imu = None
     if recording.imu:
         vision_track = JointTrack(recording.depth_t_s, vision, np.full(len(vision), -1, np.int8))
@@ -69,7 +72,7 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
                         vision_sigma_m(track, depth, recording.meta.depth_intrinsics.fx_px))
         log.info("camera-IMU clock offset %.1f ms (%s, quality %.2f)", 1e3 * imu.clock_offset_s,
                  "estimated" if imu.offset_estimated else "prior kept", imu.offset_quality)
-    return Perception(track, depth, imu, vision)
+    return Perception(track, depth, imu, vision, notes)
 
 
 def perception_arrays(p: Perception) -> tuple[dict[str, np.ndarray], dict]:
@@ -84,7 +87,8 @@ def perception_arrays(p: Perception) -> tuple[dict[str, np.ndarray], dict]:
         "vision_world_m": p.vision_world_m,
     }
     header = {"noise_model": {"a_m": d.noise.a_m, "b": d.noise.b, "c_per_m": d.noise.c_per_m,
-                              "range_m": d.noise.range_m, "source": d.noise.source}}
+                              "range_m": d.noise.range_m, "source": d.noise.source},
+              "notes": list(p.notes)}
     if p.imu is not None:
         i = p.imu
         arrays.update({
@@ -115,4 +119,4 @@ def perception_from_arrays(arrays: dict[str, np.ndarray], header: dict) -> Perce
         imu = ImuClean(tuple(h["sensors"]), a["imu_t_s"], a["imu_gyro_rad_s"], a["imu_acc_m_s2"],
                        a["imu_gyro_bias_rad_s"], a["imu_bias_from_still"], float(h["clock_offset_s"]),
                        float(h["offset_quality"]), bool(h["offset_estimated"]), gaps)
-    return Perception(track, depth, imu, a["vision_world_m"])
+    return Perception(track, depth, imu, a["vision_world_m"], tuple(header.get("notes", ())))

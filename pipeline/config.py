@@ -248,6 +248,10 @@ class DepthStageConfig:
     """Keypoints at or below this confidence are missing."""
     plausible_depth_m: tuple[float, float] = (0.1, 20.0)
     """The median valid depth of a recording must lie here, or its depth units are wrong."""
+    depth_scale_refuse: bool = True
+    """Refuse a recording whose floor lies a wrong depth unit's factor (2, 10, 1000, ...) off camera_to_world's
+    camera height while its legs are adult-sized only at that factor (a wrong depth_scale_m; the error names
+    the likely value); false: a warning and a note in outcomes.json (perception.depth.check_depth_scale)."""
     seed: int = 0
     """Seed of Open3D's RANSAC (floor plane)."""
     calibration: Calibration = field(default_factory=Calibration)

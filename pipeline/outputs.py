@@ -10,7 +10,8 @@ files of an earlier run that this run does not write (the report switched off, n
                          vision method); outcomes.json says which
     OUT/angles.csv       t_s, hip and knee flexion per side in degrees (pipeline.outcomes)
     OUT/events.csv       t_s, foot, event (heel strikes and toe-offs)
-    OUT/outcomes.json    clinical outcomes with units and the times/keyframes they came from
+    OUT/outcomes.json    clinical outcomes with units and the times/keyframes they came from; "notes": the
+                         warnings about the recording (perception stage) and about outcomes left out
     OUT/joints.trc       OpenSim TRC
     OUT/joints.c3d       C3D (ezc3d), with the gait events
     OUT/report.html      one self-contained page (config outputs.report)
@@ -74,6 +75,8 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
         raise InputError(stage_path(out, "graph"), f"comes from recording {graph.header.get('recording_id')!r}, "
                                                    f"not {recording.meta.id!r}; re-run from that stage")
     init = load_stage(out, "init") if stage_path(out, "init").exists() else None
+    perception_notes = (load_stage(out, "perception").header.get("notes", [])
+                        if stage_path(out, "perception").exists() else [])
     t_s = np.asarray(graph.arrays["t_s"], dtype=float)
     joints = np.asarray(graph.arrays["joints_m"], dtype=float)
     activity = np.asarray(graph.arrays.get("activity", np.full(len(t_s), -1)), dtype=np.int8)
@@ -93,6 +96,7 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
         renderer, _outcome_products, t_s, joints, activity, contact, meta.test, meta.course, truth, cfg)()
     outcomes = {"recording_id": meta.id, "participant": meta.participant, "method": method,
                 "koopgait_version": __version__, "config_hash": config_hash(cfg), **outcomes}
+    outcomes["notes"] = [*perception_notes, *outcomes.get("notes", [])]  # the recording's, then the outcomes'
     if sigma is not None:
         outcomes["joint_sigma"] = sigma_source
     report = _report(recording, t_s, joints, activity, angles, events, outcomes, true_outcomes, method, config,

@@ -4,6 +4,7 @@ depth-unit checks, and the numpy window baseline."""
 from __future__ import annotations
 
 import dataclasses
+import logging
 import multiprocessing
 import shutil
 
@@ -455,3 +456,104 @@ def test_open3d_keeps_to_a_worker_processs_share_of_the_cores(monkeypatch):
     monkeypatch.delenv(WORKER_THREADS)
     perception.depth._open3d()
     assert o3d.utility.get_max_threads() == before
+
+
+# --- a wrong depth_scale_m -------------------------------------------------------------------------------------
+
+
+def _standing_joints(stature_m: float, frames: int = 20) -> np.ndarray:
+    """(frames, 7, 3) a person of this stature standing straight, the legs plumb."""
+    from pipeline.skeleton import link_lengths_from_stature
+
+    _, thigh, shank, *_ = link_lengths_from_stature(stature_m)
+    hip_z, half = 0.53 * stature_m, 0.05 * stature_m
+    one = np.array([[0.0, 0.0, hip_z + 0.288 * stature_m],
+                    [0.0, -half, hip_z], [0.0, -half, hip_z - thigh], [0.0, -half, hip_z - thigh - shank],
+                    [0.0, half, hip_z], [0.0, half, hip_z - thigh], [0.0, half, hip_z - thigh - shank]])
+    return np.repeat(one[None], frames, axis=0)
+
+
+def _floor_at(recording, factor: float) -> np.ndarray:
+    return np.array([0.0, -1.0, 0.0, factor * recording.meta.camera_pose.t_world_camera_m[2]])
+
+
+def test_the_stature_of_the_legs():
+    from perception.depth import stature_from_joints
+
+    joints = _standing_joints(1.7)
+    assert stature_from_joints(joints) == pytest.approx(1.7)
+    joints[:, [3, 6]] = np.nan  # the feet out of the image near the camera: the thighs alone
+    assert stature_from_joints(joints) == pytest.approx(1.7)
+    joints[5:] = np.nan
+    assert np.isnan(stature_from_joints(joints))
+
+
+def test_a_floor_and_legs_twice_too_far_are_a_wrong_depth_scale(recording, caplog):
+    from perception.depth import check_depth_scale
+
+    twice = 2.0 * _standing_joints(1.7)
+    with pytest.raises(RecordingError, match=r"depth_scale_m 0\.001 is probably wrong, likely 0\.0005") as info:
+        check_depth_scale(recording, _floor_at(recording, 2.0), twice)
+    message = str(info.value)
+    assert "recording.yaml" in message and "2.00 times the camera height" in message and "3.40 m" in message
+    assert "depth_scale_refuse=false" in message and "\n" not in message
+    with caplog.at_level(logging.WARNING, logger="perception.depth"):
+        notes = check_depth_scale(recording, _floor_at(recording, 2.0), twice, refuse=False)
+    assert len(notes) == 1 and "likely 0.0005" in notes[0] and notes[0] in caplog.text
+    # millimetres read as centimetres: ten times
+    with pytest.raises(RecordingError, match=r"likely 0\.0001\b"):
+        check_depth_scale(recording, _floor_at(recording, 10.0), 10.0 * _standing_joints(1.7))
+
+
+def test_one_piece_of_evidence_alone_is_a_warning_not_a_refusal(recording):
+    from perception.depth import check_depth_scale
+
+    adult = _standing_joints(1.7)
+    # the floor twice as far as the camera height, the legs adult: the height is more likely wrong
+    (note,) = check_depth_scale(recording, _floor_at(recording, 2.0), adult)
+    assert "camera_to_world's height or depth_scale_m 0.001 (then likely 0.0005)" in note and "1.70 m" in note
+    # legs twice too long, the floor where camera_to_world says (the pose measured on the same depth)
+    (note,) = check_depth_scale(recording, _floor_at(recording, 1.0), 2.0 * adult)
+    assert "stature of 3.40 m" in note and "likely 0.0005" in note
+    # no floor found: the legs alone
+    (note,) = check_depth_scale(recording, np.full(4, np.nan), 2.0 * adult)
+    assert "stature of 3.40 m" in note
+    # a camera 30 cm higher than camera_to_world says, no scale's factor
+    (note,) = check_depth_scale(recording, _floor_at(recording, 1.3), adult)
+    assert "check camera_to_world" in note and "depth_scale_m" not in note
+    # a few centimetres off, or no floor, with adult legs: nothing to say
+    assert check_depth_scale(recording, _floor_at(recording, 1.04), adult) == ()
+    assert check_depth_scale(recording, _floor_at(recording, 0.97), adult) == ()
+    assert check_depth_scale(recording, np.full(4, np.nan), adult) == ()
+
+
+def _first_frames(recording, n: int):
+    """The first n frames of a recording, without its IMUs."""
+    return dataclasses.replace(recording, depth_t_s=recording.depth_t_s[:n], depth_files=recording.depth_files[:n],
+                               keypoints=Keypoints2D(recording.depth_t_s[:n], recording.keypoints.uv_px[:n],
+                                                     recording.keypoints.confidence[:n]), imu=(), truth=None,
+                               keypoint_people=None)
+
+
+@pytest.mark.parametrize("changes, refused", [({"depth_scale_m": 0.002}, True), ({}, False),
+                                              ({"camera_to_world.t_world_camera_m": [0.0, 0.0, 1.04]}, False)])
+def test_the_perception_stage_refuses_a_doubled_depth_scale(recording, tmp_path, changes, refused):
+    """The simulated 1.5-1.9 m adult, depths doubled: refused; as simulated, or the camera height 4 cm off:
+    no note. (The first 60 frames: the walk's start, within 5 m of the camera.)"""
+    from perception.stage import perceive
+
+    pose = changes.pop("camera_to_world.t_world_camera_m", None)
+    meta = yaml.safe_load((recording.path / "recording.yaml").read_text())
+    if pose is not None:
+        changes["camera_to_world"] = {**meta["camera_to_world"], "t_world_camera_m": pose}
+    rec = _first_frames(_copy_with_meta(recording, tmp_path, **changes), 60)
+    config = dataclasses.replace(load_config(None).perception, depth=dataclasses.replace(CONFIG, seed=0))
+    if refused:
+        with pytest.raises(RecordingError, match=r"recording\.yaml: depth_scale_m 0\.002 is probably wrong, "
+                                                 r"likely 0\.001: the floor is (1\.9\d|2\.0\d)\d m"):
+            perceive(rec, config, NOISE)
+        relaxed = dataclasses.replace(config, depth=dataclasses.replace(CONFIG, depth_scale_refuse=False))
+        (note,) = perceive(rec, relaxed, NOISE).notes
+        assert "likely 0.001" in note
+    else:
+        assert perceive(rec, config, NOISE).notes == ()
