@@ -41,13 +41,24 @@ LEG_SENSORS = {"r": ("r_thigh", "r_shank"), "l": ("l_thigh", "l_shank")}
 """The sensors whose features classify each foot (FEET order)."""
 
 
+MIN_WINDOW_VALID = 0.5
+"""A windowed feature needs this share of its window's samples (NaN in an IMU gap elsewhere)."""
+
+
 def _moving(values: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Centred moving mean and standard deviation over `width` samples along axis 0 (edges: nearest)."""
+    """Centred moving mean and standard deviation over `width` samples along axis 0 (edges: nearest), of
+    the valid (finite) samples: NaN where fewer than MIN_WINDOW_VALID of the window's are, so a gap stays
+    local (a running sum would carry its NaN to every later sample). Without NaN, the plain moving ones."""
     from scipy.ndimage import uniform_filter1d
 
-    mean = uniform_filter1d(values, width, axis=0, mode="nearest")
-    square = uniform_filter1d(values**2, width, axis=0, mode="nearest")
-    return mean, np.sqrt(np.maximum(square - mean**2, 0.0))
+    valid = np.isfinite(values)
+    filled = np.where(valid, values, 0.0)
+    share = uniform_filter1d(valid.astype(float), width, axis=0, mode="nearest")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = uniform_filter1d(filled, width, axis=0, mode="nearest") / share
+        square = uniform_filter1d(filled**2, width, axis=0, mode="nearest") / share
+        enough = share >= MIN_WINDOW_VALID
+        return np.where(enough, mean, np.nan), np.where(enough, np.sqrt(np.maximum(square - mean**2, 0.0)), np.nan)
 
 
 def _shifted(values: np.ndarray, lag: int) -> np.ndarray:
@@ -158,12 +169,15 @@ class ContactModel:
         return Contacts(np.asarray(t_s, dtype=float), flags)
 
     def events(self, t_s: np.ndarray, probability: np.ndarray) -> GaitEvents:
-        """Heel strikes and toe-offs, timed at the threshold crossing of the probability."""
+        """Heel strikes and toe-offs, timed at the threshold crossing of the probability; none next to a
+        NaN probability (an IMU gap: the edge's time is unknown)."""
         t_s, probability = np.asarray(t_s, dtype=float), np.asarray(probability, dtype=float)
         flags = self.contacts(t_s, probability).contact
+        known = np.isfinite(probability)
         times, feet, kinds = [], [], []
         for f, foot in enumerate(FEET):
             edges = np.flatnonzero(np.diff(flags[:, f].astype(np.int8)))  # change between i and i + 1
+            edges = edges[known[edges, f] & known[edges + 1, f]]
             p0, p1 = probability[edges, f], probability[edges + 1, f]
             w = np.clip((self.threshold - p0) / np.where(p1 != p0, p1 - p0, 1.0), 0.0, 1.0)
             times.append(t_s[edges] + w * (t_s[edges + 1] - t_s[edges]))

@@ -205,31 +205,51 @@ def _event_record(times: list[np.ndarray], feet: list[np.ndarray], kinds: list[n
     return GaitEvents(t[order], foot[order].astype("<U1"), kind[order].astype("<U11"))
 
 
+SAME_EVENT_S = 0.3
+"""Events of one foot and kind closer than this are one event (kinematics' peaks lie at least this apart)."""
+
+
+def _contact_edges(t_s: np.ndarray, p: np.ndarray, threshold: float, min_phase_s: float
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Times (E,) and heel-strike flags (E,) of the threshold crossings of one foot's P(contact) (K,), finite."""
+    # a phase lasts from the crossing before its first sample to the crossing before the next phase's
+    on = merge_short_runs(p >= threshold, lambda a, b: t_s[b - 1] - t_s[a - 1], min_phase_s)
+    k = np.flatnonzero(on[1:] != on[:-1])
+    p0, p1 = p[k], p[k + 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = np.where(np.abs(p1 - p0) > 1e-12, (threshold - p0) / (p1 - p0), 0.5)
+    w = np.where((w >= 0) & (w <= 1), w, 0.5)
+    if np.all((p == 0) | (p == 1)):
+        w = np.full(len(k), 0.5)
+    return t_s[k] + w * (t_s[k + 1] - t_s[k]), on[k + 1]
+
+
 def events_from_contacts(t_s: np.ndarray, contact: np.ndarray, threshold: float = 0.5,
                          min_phase_s: float = 0.1) -> GaitEvents:
     """Heel strikes (contact starts) and toe-offs (contact ends) from contact flags or probabilities.
 
-    contact: (K, 2) right, left, bool or P(contact) at t_s (K,). Each edge is placed where the
-    probability crosses `threshold`, linearly interpolated between the two samples (the midpoint for
-    flags); phases shorter than `min_phase_s` are merged into their neighbours first.
+    contact: (K, 2) right, left, bool or P(contact) at t_s (K,), NaN where unknown (an IMU gap). Each
+    edge is placed where the probability crosses `threshold`, linearly interpolated between the two
+    samples (the midpoint for flags); phases shorter than `min_phase_s` are merged into their neighbours
+    first. Each stretch of known values is read alone: none is found across or inside an unknown one.
     """
     t_s = np.asarray(t_s, dtype=float)
-    p = fill_nan(np.asarray(contact, dtype=float))
+    p = np.asarray(contact, dtype=float)
     times, feet, kinds = [], [], []
     for f, foot in enumerate(FEET):
-        # a phase lasts from the crossing before its first sample to the crossing before the next phase's
-        on = merge_short_runs(p[:, f] >= threshold, lambda a, b: t_s[b - 1] - t_s[a - 1], min_phase_s)
-        k = np.flatnonzero(on[1:] != on[:-1])
-        p0, p1 = p[k, f], p[k + 1, f]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            w = np.where(np.abs(p1 - p0) > 1e-12, (threshold - p0) / (p1 - p0), 0.5)
-        w = np.where((w >= 0) & (w <= 1), w, 0.5)
-        if np.all((p[:, f] == 0) | (p[:, f] == 1)):
-            w = np.full(len(k), 0.5)
-        times.append(t_s[k] + w * (t_s[k + 1] - t_s[k]))
-        feet.append(np.full(len(k), foot))
-        kinds.append(np.where(on[k + 1], "heel_strike", "toe_off"))
+        for a, b in true_runs(np.isfinite(p[:, f])):
+            t, strike = _contact_edges(t_s[a:b], p[a:b, f], threshold, min_phase_s)
+            times.append(t)
+            feet.append(np.full(len(t), foot))
+            kinds.append(np.where(strike, "heel_strike", "toe_off"))
     return _event_record(times, feet, kinds)
+
+
+def contact_gaps(t_s: np.ndarray, contact: np.ndarray) -> list[tuple[str, float, float]]:
+    """(foot, t_first_s, t_last_s) of every stretch of keyframes t_s (K,) whose contact (K, 2) is unknown (NaN)."""
+    contact = np.asarray(contact, dtype=float)
+    return [(foot, float(t_s[a]), float(t_s[b - 1])) for f, foot in enumerate(FEET)
+            for a, b in true_runs(~np.isfinite(contact[:, f]))]
 
 
 def _walking_mask(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -244,7 +264,7 @@ def events_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: Output
     """Heel strikes and toe-offs from foot kinematics alone (Zeni et al. 2008), while walking.
 
     Heel strike at a forward peak, toe-off at a rear peak of the ankle's position relative to the pelvis
-    along the direction of travel (peaks of prominence >= event_prominence_m, >= 0.3 s apart).
+    along the direction of travel (peaks of prominence >= event_prominence_m, >= SAME_EVENT_S apart).
     """
     from scipy.signal import find_peaks
 
@@ -255,7 +275,7 @@ def events_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: Output
     with np.errstate(invalid="ignore", divide="ignore"):
         direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
     pelvis = pelvis_m(joints_m)[:, :2]
-    distance = _samples(t_s, 0.3)
+    distance = _samples(t_s, SAME_EVENT_S)
     times, feet, kinds = [], [], []
     for foot, (_, _, ankle) in zip(FEET, (SIDES["r"], SIDES["l"])):
         rel = np.sum((joints_m[:, ankle, :2] - pelvis) * direction, -1)
@@ -284,11 +304,30 @@ def contacts_at(t_s: np.ndarray, contact: np.ndarray | Contacts) -> np.ndarray:
 
 def gait_events(t_s: np.ndarray, joints_m: np.ndarray, contact: np.ndarray | Contacts | None = None,
                 config: OutputsConfig = OutputsConfig()) -> tuple[GaitEvents, str]:
-    """Gait events from contacts when given, else from kinematics; returns them and their source."""
-    if contact is not None:
-        return events_from_contacts(t_s, contacts_at(t_s, contact), config.contact_threshold,
-                                    config.min_phase_s), "contacts"
-    return events_from_kinematics(t_s, joints_m, config), "kinematics"
+    """Gait events from contacts when given, else from kinematics; returns them and their source. Where a
+    foot's contact is unknown (contact_gaps: an IMU gap), that foot's events come from kinematics, from
+    the last keyframe with a contact before to the first after, unless a contact event of the same kind
+    lies within SAME_EVENT_S."""
+    if contact is None:
+        return events_from_kinematics(t_s, joints_m, config), "kinematics"
+    t_s = np.asarray(t_s, dtype=float)
+    contact = contacts_at(t_s, contact)
+    events = events_from_contacts(t_s, contact, config.contact_threshold, config.min_phase_s)
+    gaps = contact_gaps(t_s, contact)
+    if not gaps:
+        return events, "contacts"
+    kinematic = events_from_kinematics(t_s, joints_m, config)
+    keep = np.zeros(len(kinematic.t_s), bool)
+    for foot, t0, t1 in gaps:
+        k0, k1 = np.searchsorted(t_s, t0), np.searchsorted(t_s, t1)
+        lo, hi = t_s[max(k0 - 1, 0)], t_s[min(k1 + 1, len(t_s) - 1)]
+        keep |= (kinematic.foot == foot) & (kinematic.t_s > lo) & (kinematic.t_s < hi)
+    for i in np.flatnonzero(keep):
+        same = (events.foot == kinematic.foot[i]) & (events.kind == kinematic.kind[i])
+        keep[i] = not np.any(np.abs(events.t_s[same] - kinematic.t_s[i]) < SAME_EVENT_S)
+    merged = _event_record([events.t_s, kinematic.t_s[keep]], [events.foot, kinematic.foot[keep]],
+                           [events.kind, kinematic.kind[keep]])
+    return merged, "contacts, kinematics in IMU gaps"
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -738,6 +777,10 @@ def clinical_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarra
             notes.append(f"{'tug_time' if test == 'tug' else 'five_times_sit_to_stand_time'}: {exc}")
     if test in GAIT_TESTS:
         events, source = gait_events(t_s, joints_m, contact, config)
+        if contact is not None:
+            notes += [f"gait events: no IMU contact probability for the {'right' if foot == 'r' else 'left'} foot "
+                      f"over {t0:.2f}-{t1:.2f} s (an IMU gap); its events there come from foot kinematics"
+                      for foot, t0, t1 in contact_gaps(t_s, contacts_at(t_s, contact))]
         steps = steps_from_events(t_s, joints_m, events, config.max_step_time_s)
         walk = out.get("tug_time", {}).get("walk")
         walk_s = None if walk is None else (walk["t_start_s"], walk["t_end_s"])

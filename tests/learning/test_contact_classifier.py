@@ -77,3 +77,31 @@ def test_save_load_round_trip(model, tmp_path):
     case = _cases([4])[0]
     np.testing.assert_array_equal(loaded.probability(case.streams)[1], model.probability(case.streams)[1])
     assert loaded.windows_s == model.windows_s and loaded.config_hash == "test"
+
+
+def test_an_imu_gap_stays_local_in_the_features_and_the_events(model):
+    """NaN samples (a gap in the perception stage's uniform clock) make the features NaN only within the
+    windows' and lags' reach of the gap (a running sum once carried them to the end), and no event is
+    timed next to them."""
+    from pipeline.records import ImuStream
+
+    case = _cases([3])[0]
+    gap_s = (8.0, 9.0)
+    gapped = []
+    for s in case.streams:
+        out = ((s.t_s > gap_s[0]) & (s.t_s < gap_s[1]))[:, None]
+        gapped.append(ImuStream(s.sensor, s.t_s, np.where(out, np.nan, s.gyro_rad_s), np.where(out, np.nan, s.acc_m_s2)))
+    t, full = foot_features(case.streams, CONFIG.windows_s, CONFIG.lags_s)
+    _, features = foot_features(gapped, CONFIG.windows_s, CONFIG.lags_s)
+    reach = max(CONFIG.windows_s) / 2 + max(abs(lag) for lag in CONFIG.lags_s) + 0.05
+    far = (t < gap_s[0] - reach) | (t > gap_s[1] + reach)
+    np.testing.assert_allclose(features[far], full[far], rtol=0, atol=1e-9)  # running sums: rounding
+    assert np.isnan(features[(t > gap_s[0]) & (t < gap_s[1])]).all(axis=-1).any()
+    p_full, p = model.probability_of(full), model.probability_of(features)
+    assert np.isfinite(p[far]).all() and np.isnan(p[(t > gap_s[0]) & (t < gap_s[1])]).all()
+    events, events_full = model.events(t, p), model.events(t, p_full)
+    assert not np.any((events.t_s > gap_s[0] - 0.05) & (events.t_s < gap_s[1] + 0.05))
+    away = (events_full.t_s < gap_s[0] - reach) | (events_full.t_s > gap_s[1] + reach)
+    kept = (events.t_s < gap_s[0] - reach) | (events.t_s > gap_s[1] + reach)
+    np.testing.assert_allclose(events.t_s[kept], events_full.t_s[away], rtol=0, atol=1e-6)
+    assert np.sum(events_full.t_s > gap_s[1] + reach) >= 10

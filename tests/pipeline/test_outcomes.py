@@ -1,6 +1,7 @@
 """Clinical outcomes on simulated ground truth reproduce the simulator's own parameters and labels."""
 
 import dataclasses
+import functools
 import json
 
 import numpy as np
@@ -299,3 +300,84 @@ def test_outcomes_config_is_part_of_the_config_tree():
     config = load_config(None, ["outputs.transition_threshold=0.1", "outputs.sit_stand_source=activity"])
     assert config.outputs == dataclasses.replace(OutputsConfig(), transition_threshold=0.1,
                                                  sit_stand_source="activity")
+
+
+# --- an IMU gap ----------------------------------------------------------------------------------------------
+
+
+def test_no_contact_event_is_found_inside_or_across_an_unknown_stretch():
+    t = np.arange(300) / 30.0
+    p = (np.sin(2 * np.pi * t / 1.2) > 0).astype(float)  # a stride of 1.2 s
+    p[120:140] = np.nan  # 4.0-4.63 s unknown, in contact before and not after: an edge in there somewhere
+    events = events_from_contacts(t, np.stack([p, p], -1))
+    assert not np.any((events.t_s > t[119]) & (events.t_s < t[140]))
+    known = events_from_contacts(t, np.stack([np.nan_to_num(p, nan=1.0)] * 2, -1))
+    outside = (known.t_s < t[119]) | (known.t_s > t[140])
+    np.testing.assert_allclose(events.t_s, known.t_s[outside])
+    assert len(events.t_s) == np.sum(outside) >= 28
+
+
+@functools.cache
+def _walk():
+    """A simulated 10MWT session and its IMUs (learning.contact.ContactCase)."""
+    from pipeline.config import GaitConfig, ImuConfig
+    from pipeline.training_data import contact_cases, simulated_sessions
+
+    session = next(simulated_sessions([1], ["10mwt"], 1, 0, GaitConfig()))
+    return session, next(contact_cases(iter([session]), ImuConfig()))
+
+
+def _gap_walk(gap_s: tuple[float, float] | None, sensors=("r_thigh", "r_shank", "l_thigh", "l_shank")):
+    """A simulated 10MWT's keyframes (30 Hz), truth joints there, true events, and the shipped classifier's
+    P(contact) from its IMUs cleaned by the perception stage's resampling, without samples in gap_s."""
+    from learning.contact import ContactModel
+    from learning.train import CONTACT_MODEL
+    from perception.imu import resample
+    from pipeline.records import ImuStream
+
+    session, case = _walk()
+    streams = case.streams
+    if gap_s is not None:
+        lo, hi = gap_s[0] - case.clock_offset_s, gap_s[1] - case.clock_offset_s
+        streams = [s if s.sensor not in sensors else
+                   ImuStream(s.sensor, s.t_s[keep], s.gyro_rad_s[keep], s.acc_m_s2[keep])
+                   for s in streams for keep in [(s.t_s < lo) | (s.t_s >= hi)]]
+    uniform = resample(streams, load_config().perception.imu)
+    cleaned = [ImuStream(s, uniform.t_s, uniform.gyro_rad_s[k], uniform.acc_m_s2[k])
+               for k, s in enumerate(uniform.sensors)]
+    body = session.motion.body
+    t_s = np.arange(body.t_s[0], body.t_s[-1], 1 / 30.0)
+    joints = np.stack([[np.interp(t_s, body.t_s, body.joints_world_m[:, j, a]) for a in range(3)]
+                       for j in range(7)]).transpose(2, 0, 1)
+    p = ContactModel.load(CONTACT_MODEL).probability_at(cleaned, t_s, case.clock_offset_s)
+    return t_s, joints, p, case.events
+
+
+@pytest.mark.parametrize("sensors", [("r_thigh", "r_shank", "l_thigh", "l_shank"), ("l_shank",)])
+def test_gait_events_go_on_after_a_one_second_imu_gap(sensors):
+    """1 s without IMU samples mid-walk: heel strikes after it are found as without the gap, and those
+    inside it come from foot kinematics at true heel strikes, with a note saying so."""
+    from pipeline.outcomes import gait_events
+
+    gap = (10.0, 11.0)
+    t_s, joints, p_full, truth = _gap_walk(None)
+    _, _, p_gap, _ = _gap_walk(gap, sensors)
+    assert np.isnan(p_gap).any() and np.isfinite(p_gap[t_s > gap[1] + 1.0]).all()
+    full, source_full = gait_events(t_s, joints, p_full)
+    events, source = gait_events(t_s, joints, p_gap)
+    assert source_full == "contacts" and source == "contacts, kinematics in IMU gaps"
+    strikes = events.t_s[events.kind == "heel_strike"]
+    full_strikes = full.t_s[full.kind == "heel_strike"]
+    after = full_strikes[full_strikes > gap[1] + 0.5]
+    assert len(after) >= 10
+    assert np.sum(strikes > gap[1] + 0.5) >= 0.9 * len(after)
+    assert len(strikes) >= 0.9 * len(full_strikes)
+    # every heel strike found lies near a true one, those inside the gap included: none invented
+    true = truth.t_s[truth.kind == "heel_strike"]
+    nearest = np.min(np.abs(strikes[:, None] - true[None, :]), axis=1)
+    assert np.all(nearest < 0.15)
+    inside = strikes[(strikes > gap[0]) & (strikes < gap[1])]
+    assert len(inside) >= 1 and len(np.unique(np.round(inside, 1))) == len(inside)
+    out = clinical_outcomes(t_s, joints, None, "10mwt", {}, p_gap)
+    assert any("no IMU contact probability" in note and "foot kinematics" in note for note in out["notes"])
+    assert out["events"]["heel_strikes"] == len(strikes)
