@@ -321,6 +321,97 @@ def interrupted_batch_counts_what_finished(inputs: Inputs, tmp: Path) -> Result:
     return result
 
 
+def wrong_depth_scale(inputs: Inputs, tmp: Path) -> Result:
+    rec = inputs.copy_recording(tmp / "rec")
+    meta = rec / "recording.yaml"
+    meta.write_text(meta.read_text().replace("depth_scale_m: 0.001", "depth_scale_m: 0.002"))
+    return refused(cli("run", str(rec), "--out", str(tmp / "out"), *inputs.overrides()),
+                   "depth_scale_m 0.002 is probably wrong, likely 0.001")
+
+
+def imu_gap(inputs: Inputs, tmp: Path) -> Result:
+    """1 s without IMU samples mid-walk: the gait events go on after it."""
+    rec = inputs.copy_recording(tmp / "rec")
+    lines = (rec / "imu.csv").read_text().splitlines(keepends=True)
+    t0 = float(lines[1].split(",")[0])
+    gap = (t0 + 2.0, t0 + 3.0)
+    (rec / "imu.csv").write_text("".join([lines[0]] + [line for line in lines[1:]
+                                                       if not gap[0] <= float(line.split(",")[0]) < gap[1]]))
+    done = cli("run", str(rec), "--out", str(tmp / "out"), *inputs.overrides())
+
+    def strikes(out: Path) -> list[float]:
+        rows = csv.DictReader(open(out / "events.csv", newline=""))
+        return [float(r["t_s"]) for r in rows if r["event"] == "heel_strike"]
+
+    if done.code != 0:
+        return Result(f"exit {done.code}: {done.stderr.strip().splitlines()[-1:]}", ["the run failed"])
+    after, clean = [t for t in strikes(tmp / "out") if t >= gap[1]], [t for t in strikes(inputs.run) if t >= gap[1]]
+    result = Result(f"exit 0; heel strikes after the gap: {len(after)} (without the gap: {len(clean)})")
+    if len(after) < 0.9 * len(clean):
+        result.problems.append("the events did not resume after the gap")
+    return result
+
+
+def config_out_of_range(inputs: Inputs, tmp: Path) -> Result:
+    results = [refused(cli("run", str(inputs.recording), "--out", str(tmp / "out"), "--set", item), key, words)
+               for item, key, words in (("perception.imu.rate_hz=0", "perception.imu.rate_hz", "must be > 0"),
+                                        ("perception.depth.sor_neighbors=-5", "perception.depth.sor_neighbors",
+                                         "must be an integer >= 1"))]
+    result = Result(" / ".join(r.observed for r in results), [p for r in results for p in r.problems])
+    if (tmp / "out").exists():
+        result.problems.append("OUT was made")
+    return result
+
+
+def model_with_nan(inputs: Inputs, tmp: Path) -> Result:
+    import numpy as np
+
+    with np.load(ROOT / "learning" / "models" / "koopman.npz", allow_pickle=False) as data:
+        arrays = {k: data[k] for k in data.files}
+    name = next(k for k, v in arrays.items() if v.dtype.kind == "f" and v.size)
+    arrays[name] = arrays[name].copy()
+    arrays[name].flat[0] = np.nan
+    np.savez(tmp / "koopman.npz", **arrays)
+    return refused(cli("models", "evaluate", str(inputs.recording / "truth" / "joints.csv"), "--koopman",
+                       str(tmp / "koopman.npz")), "holds NaN or Inf")
+
+
+def imu_csv_is_a_fifo(inputs: Inputs, tmp: Path) -> Result:
+    rec = inputs.copy_recording(tmp / "rec")
+    (rec / "imu.csv").unlink()
+    os.mkfifo(rec / "imu.csv")
+    done = cli("inspect", str(rec), timeout_s=60)
+    result = refused(done, "imu.csv", "is a FIFO")
+    result.observed += f" ({done.seconds:.1f} s)"
+    return result
+
+
+def imu_csv_is_dev_zero(inputs: Inputs, tmp: Path) -> Result:
+    rec = inputs.copy_recording(tmp / "rec")
+    (rec / "imu.csv").unlink()
+    (rec / "imu.csv").symlink_to("/dev/zero")
+    done = cli("inspect", str(rec), timeout_s=60)
+    result = refused(done, "imu.csv", "is a device")
+    result.observed += f" ({done.seconds:.1f} s)"
+    return result
+
+
+def depth_png_is_text(inputs: Inputs, tmp: Path) -> Result:
+    rec = inputs.copy_recording(tmp / "rec")
+    frame = sorted((rec / "depth").glob("*.png"))[40]
+    frame.write_text("not an image\n")
+    return refused(cli("inspect", str(rec)), frame.name, "no PNG signature")
+
+
+def calibrate_on_a_walk(inputs: Inputs, tmp: Path) -> Result:
+    done = cli("calibrate-depth", str(inputs.recording), "--out", str(tmp / "noise.yaml"))
+    result = refused(done, "record frames of a flat wall")
+    if done.seconds > 30:
+        result.problems.append(f"refused only after {done.seconds:.0f} s")
+    result.observed += f" ({done.seconds:.1f} s)"
+    return result
+
+
 CASES = [
     Case("batch --out INPUT", "refused; every recording file kept", batch_out_is_its_input),
     Case("run --out REC", "refused; the recording kept", run_out_is_the_recording),
@@ -339,6 +430,14 @@ CASES = [
     Case("full disk", "one line; nothing partial", full_disk, needs_root=True),
     Case("Ctrl-C during a batch", "summary.csv counts the recordings that finished",
          interrupted_batch_counts_what_finished),
+    Case("depth_scale_m 0.002 instead of 0.001", "refused, naming the likely value", wrong_depth_scale),
+    Case("1 s IMU gap mid-walk", "gait events resume after the gap", imu_gap),
+    Case("config values out of range", "one line naming the key and its range", config_out_of_range),
+    Case("a Koopman model holding NaN", "refused at load", model_with_nan),
+    Case("imu.csv is a FIFO", "one line, no hang", imu_csv_is_a_fifo),
+    Case("imu.csv is /dev/zero", "one line, no hang", imu_csv_is_dev_zero),
+    Case("a depth PNG that is text (inspect)", "one line naming the frame", depth_png_is_text),
+    Case("calibrate-depth on a walking recording", "refused within seconds", calibrate_on_a_walk),
 ]
 
 

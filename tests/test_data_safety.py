@@ -7,6 +7,7 @@ deleted, overwritten or modified.
 
 import importlib.util
 import os
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 _spec = importlib.util.spec_from_file_location("bench_data_safety", ROOT / "benchmarks" / "bench_data_safety.py")
 safety = importlib.util.module_from_spec(_spec)
+sys.modules[_spec.name] = safety  # its dataclasses look their module up
 _spec.loader.exec_module(safety)
 
 
