@@ -154,6 +154,9 @@ perception:
     min_quality: 0.6
     min_overlap_s: 3.0
     model_sigma_rad_s: 0.1
+    mapping: []
+    fix_mapping: false
+    mapping_margin: 0.2
 learning:
   data:
     tests:

@@ -23,7 +23,14 @@ camera-IMU clock offset from vision.
    where vision is precise, not drowned by the noise far away. An offset is trusted only with moving sensors,
    enough overlap, a peak inside the search range and a peak correlation of at least min_quality;
    otherwise the prior offset is kept and the result flagged (standing still has no timing in it).
-5. `clean_imu`: all of it, the clock shifted to camera time.
+5. Plausible mistakes (DESIGN.md "Errors and data safety"). Sample times in ms, us or ns (the median
+   interval against 1 / rate_hz) are converted to seconds. An IMU on another clock (Unix epoch time,
+   another device's) is aligned on the motion first: `coarse_clock_offset` correlates as step 4 at
+   every lag one camera frame apart, then step 4 refines around it; it is refused where the motion
+   does not align. `check_mapping` scores the labels against swapped left/right shanks, thighs or
+   legs and thigh/shank swaps on one side (the same correlations, each sensor against the link a
+   labelling puts it on) and warns where a swap fits clearly better (config.fix_mapping applies it).
+6. `clean_imu`: all of it, the clock shifted to camera time.
 """
 
 from __future__ import annotations
@@ -160,6 +167,11 @@ class ImuClean(_Frozen):
     """The offset was estimated and trusted (False: the prior was kept)."""
     gaps: tuple[ImuGap, ...]
     """Gaps in camera time."""
+    mapping: tuple[tuple[str, str], ...] = ()
+    """The relabelling applied (label in the recording, the sensor it really is): config.mapping, then
+    what the mapping check found where config.fix_mapping; () for none."""
+    time_factor: float = 1.0
+    """The recording's sample times were divided by this to get seconds (1e3: they were in ms)."""
 
     @property
     def valid(self) -> np.ndarray:
@@ -240,9 +252,7 @@ def resample(streams: Sequence[ImuStream], config: ImuStageConfig) -> UniformImu
         if abs(np.median(np.diff(ts)) * config.rate_hz - 1.0) > 0.1:
             log.info("IMU %s: median rate %.1f Hz resampled to %.1f Hz", s.sensor, 1.0 / np.median(np.diff(ts)),
                      config.rate_hz)
-    for gap in gaps:
-        log.warning("IMU %s: no samples for %.3f s (t_imu %.3f-%.3f s), kept as a gap", gap.sensor,
-                    gap.duration_s, gap.t_start_s, gap.t_stop_s)
+    _log_gaps(gaps)
     return UniformImu(sensors=tuple(s.sensor for s in streams), t_s=t, gyro_rad_s=gyro, acc_m_s2=acc,
                       gaps=tuple(gaps))
 
@@ -439,11 +449,83 @@ def _lagged_gyro_speed(imu: UniformImu, k: int, bias_rad_s: np.ndarray, t_camera
     return np.interp(at, t_rate[known], speed[known]), inside, float(np.std(speed[known]))
 
 
+def _vision_arrays(vision: JointTrack, vision_sigma_m: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Camera times (F,) and joints (F, 7, 3) of a vision estimate, checked (and its sigmas' shape)."""
+    t_camera = np.asarray(vision.t_s, dtype=float)
+    joints = np.asarray(vision.joints_world_m, dtype=float)
+    if joints.shape != (len(t_camera), 7, 3) or len(t_camera) < 3 or np.any(np.diff(t_camera) <= 0):
+        raise InputError(None, f"vision joints {joints.shape} at {len(t_camera)} times; expected (F, 7, 3), "
+                               "F >= 3, at strictly increasing times")
+    if vision_sigma_m is not None and np.shape(vision_sigma_m) != (len(t_camera), 7):
+        raise InputError(None, f"vision joint sigmas {np.shape(vision_sigma_m)}; expected ({len(t_camera)}, 7)")
+    return t_camera, joints
+
+
+def _link_curves(imu: UniformImu, bias: GyroBias, vision: JointTrack, vision_sigma_m: np.ndarray | None,
+                 pairs: Sequence[tuple[int, int]], lags_s: np.ndarray, config: ImuStageConfig,
+                 check_gain: bool = False, partial_overlap: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Normalised cross-correlation (P, L) over lags_s of sensor k's angular speed with link j's seen by
+    vision, for every (k, j) in `pairs`, their effective overlaps in frames (P,) (0: left out) and why
+    pairs were left out. A pair needs min_overlap_s at every lag, or with `partial_overlap` at some
+    (the others are NaN). `check_gain` refuses a gyro in deg/s (_check_gyro_gain)."""
+    t_camera, joints = _vision_arrays(vision, vision_sigma_m)
+    camera_dt = float(np.median(np.diff(t_camera)))
+    curves, overlap, reasons = np.full((len(pairs), len(lags_s)), np.nan), np.zeros(len(pairs)), []
+    gyro: dict[int, tuple] = {}
+    seen: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for p, (k, link) in enumerate(pairs):
+        sensor = imu.sensors[k]
+        if k not in gyro:
+            gyro[k] = _lagged_gyro_speed(imu, k, bias.bias_rad_s[k], t_camera, lags_s, config.smoothing_s)
+            if gyro[k][2] < config.min_signal_rad_s:
+                reasons.append(f"{sensor} barely moves (angular speed std {gyro[k][2]:.3f} rad/s)")
+        speed_imu, known, spread = gyro[k]
+        if spread < config.min_signal_rad_s:
+            continue
+        if link not in seen:
+            weight = np.ones(len(t_camera))
+            if vision_sigma_m is not None:
+                noise = link_speed_noise(t_camera, joints, np.asarray(vision_sigma_m, float), link, config.smoothing_s)
+                weight = 1.0 / (noise**2 + config.model_sigma_rad_s**2)
+            seen[link] = (link_angular_speed(t_camera, joints, link, config.smoothing_s), weight)
+        speed_vision, weight = seen[link]
+        mask = known & np.isfinite(speed_vision)[None, :] & (weight > 0)[None, :]
+        curve, count = _normalised_xcorr(speed_imu, np.nan_to_num(speed_vision), mask, weight)
+        enough = count * camera_dt >= config.min_overlap_s
+        if partial_overlap:
+            curve = np.where(enough, curve, np.nan)
+        if not (enough.any() if partial_overlap else enough.all()) or not np.any(np.isfinite(curve)):
+            reasons.append(f"{sensor} overlaps vision for {count.max() if partial_overlap else count.min():.0f} "
+                           f"frames only ({config.min_overlap_s:g} s needed)")
+            continue
+        curves[p], overlap[p] = curve, (np.median(count[enough]) if partial_overlap else count.min())
+        if check_gain:
+            _check_gyro_gain(sensor, speed_imu, speed_vision, mask, curve)
+    return curves, overlap, reasons
+
+
+def _combine(curves: np.ndarray, overlap: np.ndarray) -> np.ndarray:
+    """The sensors' curves (S, L) averaged by their overlaps (S,), NaN lags left out; NaN where no
+    sensor has a value."""
+    w = np.where(np.isfinite(curves), overlap[:, None], 0.0)
+    total = w.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(total > 0, np.sum(w * np.nan_to_num(curves), axis=0) / total, np.nan)
+
+
+def fine_lags(rate_hz: float, max_lag_s: float, centre_s: float = 0.0) -> np.ndarray:
+    """Lags (L,) in steps of one IMU sample within centre_s +- max_lag_s."""
+    steps = int(np.floor(max_lag_s * rate_hz + 1e-9))
+    return centre_s + np.arange(-steps, steps + 1) / rate_hz
+
+
 def estimate_clock_offset(imu: UniformImu, bias: GyroBias, vision: JointTrack, links: Sequence[int],
                           config: ImuStageConfig, prior_offset_s: float = 0.0,
-                          vision_sigma_m: np.ndarray | None = None) -> ClockOffset:
+                          vision_sigma_m: np.ndarray | None = None, centre_s: float = 0.0) -> ClockOffset:
     """Camera-IMU clock offset from vision joints (F, 7, 3) over camera time and each sensor's link
-    (skeleton.LINKS index, one per sensor); falls back to prior_offset_s, flagged, where untrustworthy.
+    (skeleton.LINKS index, one per sensor), searched within centre_s +- max_lag_s; falls back to
+    prior_offset_s, flagged, where untrustworthy.
 
     With `vision_sigma_m` (F, 7), each joint's position sigma per axis, every frame weighs
     1 / (noise^2 + model_sigma_rad_s^2), noise the sigma of vision's angular speed there
@@ -452,51 +534,21 @@ def estimate_clock_offset(imu: UniformImu, bias: GyroBias, vision: JointTrack, l
 
     Raises InputError where a sensor's gyro moves ~57 times faster than its link (deg/s, not rad/s).
     """
-    t_camera = np.asarray(vision.t_s, dtype=float)
-    joints = np.asarray(vision.joints_world_m, dtype=float)
-    if joints.shape != (len(t_camera), 7, 3) or len(t_camera) < 3 or np.any(np.diff(t_camera) <= 0):
-        raise InputError(None, f"vision joints {joints.shape} at {len(t_camera)} times; expected (F, 7, 3), "
-                               "F >= 3, at strictly increasing times")
-    if vision_sigma_m is not None and np.shape(vision_sigma_m) != (len(t_camera), 7):
-        raise InputError(None, f"vision joint sigmas {np.shape(vision_sigma_m)}; expected ({len(t_camera)}, 7)")
-    max_steps = int(np.floor(config.max_lag_s * imu.rate_hz + 1e-9))
-    lags = np.arange(-max_steps, max_steps + 1) / imu.rate_hz
-    camera_dt = float(np.median(np.diff(t_camera)))
-    n_sensors = len(imu.sensors)
-    curves = np.full((n_sensors, len(lags)), np.nan)
-    pairs = np.zeros(n_sensors)
-    sensor_offset, sensor_quality = np.full(n_sensors, np.nan), np.full(n_sensors, np.nan)
-    reasons = []
-    for k, sensor in enumerate(imu.sensors):
-        speed_imu, known, spread = _lagged_gyro_speed(imu, k, bias.bias_rad_s[k], t_camera, lags,
-                                                      config.smoothing_s)
-        if spread < config.min_signal_rad_s:
-            reasons.append(f"{sensor} barely moves (angular speed std {spread:.3f} rad/s)")
-            continue
-        speed_vision = link_angular_speed(t_camera, joints, links[k], config.smoothing_s)
-        weight = np.ones(len(t_camera))
-        if vision_sigma_m is not None:
-            noise = link_speed_noise(t_camera, joints, np.asarray(vision_sigma_m, float), links[k],
-                                     config.smoothing_s)
-            weight = 1.0 / (noise**2 + config.model_sigma_rad_s**2)
-        mask = known & np.isfinite(speed_vision)[None, :] & (weight > 0)[None, :]
-        curve, count = _normalised_xcorr(speed_imu, np.nan_to_num(speed_vision), mask, weight)
-        if count.min() * camera_dt < config.min_overlap_s or not np.any(np.isfinite(curve)):
-            reasons.append(f"{sensor} overlaps vision for {count.min() * camera_dt:.1f} s only")
-            continue
-        curves[k], pairs[k] = curve, count.min()
-        sensor_offset[k], sensor_quality[k], _ = _parabolic_peak(curve, lags)
-        _check_gyro_gain(sensor, speed_imu, speed_vision, mask, curve)
+    lags = fine_lags(imu.rate_hz, config.max_lag_s, centre_s)
+    curves, pairs, reasons = _link_curves(imu, bias, vision, vision_sigma_m, list(enumerate(links)), lags, config,
+                                          check_gain=True)
+    sensor_offset, sensor_quality = np.full(len(imu.sensors), np.nan), np.full(len(imu.sensors), np.nan)
+    for k in np.flatnonzero(pairs > 0):
+        sensor_offset[k], sensor_quality[k], _ = _parabolic_peak(curves[k], lags)
     if reasons:
         log.info("clock offset: %s", "; ".join(reasons))
     used = pairs > 0
     offset, quality, reason = prior_offset_s, 0.0, "; ".join(reasons)
     if used.any():
-        combined = np.sum(np.nan_to_num(curves[used]) * pairs[used, None], axis=0) / pairs[used].sum()
-        peak, quality, inside = _parabolic_peak(combined, lags)
+        peak, quality, inside = _parabolic_peak(_combine(curves[used], pairs[used]), lags)
         quality = max(quality, 0.0)
         if not inside:
-            reason = f"correlation peaks at the edge of the +-{config.max_lag_s:g} s search range"
+            reason = f"correlation peaks at the edge of the {centre_s:+g} +- {config.max_lag_s:g} s search range"
         elif quality < config.min_quality:
             reason = f"peak correlation {quality:.2f} below min_quality {config.min_quality:g}"
         else:
@@ -524,33 +576,289 @@ def _check_gyro_gain(sensor: str, speed_imu: np.ndarray, speed_vision: np.ndarra
 
 
 # --------------------------------------------------------------------------------------------------
+# another clock: time units and a coarse offset
+
+
+TIME_UNITS = ((1.0, "seconds"), (1e3, "milliseconds"), (1e6, "microseconds"), (1e9, "nanoseconds"))
+"""Units of IMU sample times: the factor to seconds and the name."""
+EPOCH_S = 1e8
+"""IMU and camera clocks this far apart (over 3 years): one of them counts from the Unix epoch."""
+
+
+def time_unit(streams: Sequence[ImuStream], rate_hz: float) -> tuple[float, str]:
+    """The unit of the streams' sample times, from their median sample interval: seconds unless it is
+    about 1e3, 1e6 or 1e9 times 1 / rate_hz (within a factor of 5)."""
+    interval = float(np.median([np.median(np.diff(s.t_s)) for s in streams if len(s.t_s) > 1]))
+    ratio = interval * rate_hz
+    factor, name = min(TIME_UNITS, key=lambda u: abs(np.log10(ratio / u[0])))
+    return (factor, name) if abs(np.log10(ratio / factor)) < np.log10(5.0) else (1.0, "seconds")
+
+
+def to_seconds(streams: Sequence[ImuStream], rate_hz: float) -> tuple[tuple[ImuStream, ...], float]:
+    """Streams whose sample times are in ms, us or ns (`time_unit`) converted to seconds, with one
+    warning; and the factor applied (1: already seconds)."""
+    factor, name = time_unit(streams, rate_hz)
+    if factor == 1.0:
+        return tuple(streams), factor
+    interval = float(np.median([np.median(np.diff(s.t_s)) for s in streams if len(s.t_s) > 1]))
+    log.warning("IMU sample times look like %s (median sample interval %.4g, expected %.4g s at %g Hz); "
+                "divided by %g", name, interval, 1.0 / rate_hz, rate_hz, factor)
+    return tuple(ImuStream(s.sensor, np.asarray(s.t_s, float) / factor, s.gyro_rad_s, s.acc_m_s2)
+                 for s in streams), factor
+
+
+COARSE_CELLS = 4_000_000
+"""Lags x frames evaluated at once by the coarse offset search (bounds its memory)."""
+
+
+def clocks_disagree(imu_t_s: np.ndarray, camera_t_s: np.ndarray, offset_s: float) -> bool:
+    """True where the IMU's span, shifted by offset_s, overlaps the camera's for less than half the
+    shorter of the two: the IMU is on another clock."""
+    first, last = imu_t_s[0] + offset_s, imu_t_s[-1] + offset_s
+    overlap = min(last, camera_t_s[-1]) - max(first, camera_t_s[0])
+    return overlap < 0.5 * min(last - first, camera_t_s[-1] - camera_t_s[0])
+
+
+def coarse_clock_offset(imu: UniformImu, bias: GyroBias, vision: JointTrack, links: Sequence[int],
+                        config: ImuStageConfig, vision_sigma_m: np.ndarray | None = None) -> ClockOffset:
+    """The camera-IMU clock offset of an IMU on another clock, from the motion alone: the sensors'
+    angular speeds against their links' (as `estimate_clock_offset`) at every lag, one camera frame
+    apart, that leaves min_overlap_s of overlap. Not refined by a parabola: `estimate_clock_offset`
+    around it does that. Flagged (estimated False) where no lag reaches min_quality."""
+    t_camera, _ = _vision_arrays(vision, vision_sigma_m)
+    step = float(np.median(np.diff(t_camera)))
+    first = t_camera[0] - imu.t_s[-1] + config.min_overlap_s
+    last = t_camera[-1] - imu.t_s[0] - config.min_overlap_s
+    if last < first:
+        return ClockOffset.prior(0.0, f"the IMU's {imu.t_s[-1] - imu.t_s[0]:.1f} s and the camera's "
+                                      f"{t_camera[-1] - t_camera[0]:.1f} s cannot overlap for "
+                                      f"{config.min_overlap_s:g} s")
+    lags = first + np.arange(int(np.floor((last - first) / step)) + 1) * step
+    per_chunk = max(COARSE_CELLS // len(t_camera), 1)
+    curves, overlap = np.full((len(links), len(lags)), np.nan), np.zeros((len(links), len(lags)))
+    for start in range(0, len(lags), per_chunk):
+        chunk = slice(start, start + per_chunk)
+        c, o, _ = _link_curves(imu, bias, vision, vision_sigma_m, list(enumerate(links)), lags[chunk], config,
+                               partial_overlap=True)
+        curves[:, chunk], overlap[:, chunk] = c, o[:, None]
+    w = np.where(np.isfinite(curves), overlap, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        combined = np.where(w.sum(axis=0) > 0, np.sum(w * np.nan_to_num(curves), axis=0) / w.sum(axis=0), np.nan)
+    if not np.any(np.isfinite(combined)):
+        return ClockOffset.prior(0.0, "no sensor moves while vision sees its link")
+    best = int(np.nanargmax(combined))
+    quality = float(combined[best])
+    reason = "" if quality >= config.min_quality else (
+        f"best correlation {quality:.2f} (at offset {lags[best]:.3f} s) below min_quality {config.min_quality:g}")
+    return ClockOffset(offset_s=float(lags[best]), quality=quality, estimated=not reason, reason=reason,
+                       sensor_offset_s=np.full(len(links), np.nan), sensor_quality=np.full(len(links), np.nan),
+                       lags_s=lags, ncc=curves)
+
+
+def _describe_clock_gap(imu_t_s: np.ndarray, camera_t_s: np.ndarray, prior_offset_s: float) -> str:
+    """'IMU sample times a-b s, camera frames c-d s (... apart: ...)' for the messages about another clock."""
+    apart = float(np.median(camera_t_s) - np.median(imu_t_s + prior_offset_s))
+    kind = "one clock counts from the Unix epoch" if abs(apart) > EPOCH_S else "another clock"
+    return (f"IMU sample times {imu_t_s[0] + prior_offset_s:.3f}-{imu_t_s[-1] + prior_offset_s:.3f} s and camera "
+            f"frames {camera_t_s[0]:.3f}-{camera_t_s[-1]:.3f} s barely overlap ({apart:.4g} s apart: {kind})")
+
+
+# --------------------------------------------------------------------------------------------------
+# sensor labels
+
+
+Mapping = tuple[tuple[str, str], ...]
+"""A relabelling of the IMU streams: pairs (label in the recording, the sensor it really is)."""
+
+MAPPING_CANDIDATES: tuple[tuple[str, Mapping], ...] = (
+    ("r_shank and l_shank look swapped", (("r_shank", "l_shank"), ("l_shank", "r_shank"))),
+    ("r_thigh and l_thigh look swapped", (("r_thigh", "l_thigh"), ("l_thigh", "r_thigh"))),
+    ("the left and right legs look swapped (r_thigh and l_thigh, r_shank and l_shank)",
+     (("r_thigh", "l_thigh"), ("l_thigh", "r_thigh"), ("r_shank", "l_shank"), ("l_shank", "r_shank"))),
+    ("r_thigh and r_shank look swapped", (("r_thigh", "r_shank"), ("r_shank", "r_thigh"))),
+    ("l_thigh and l_shank look swapped", (("l_thigh", "l_shank"), ("l_shank", "l_thigh"))),
+)
+"""The plausible labelling mistakes the mapping check scores against the labels as given."""
+
+
+@dataclass(frozen=True)
+class MappingCheck:
+    """The IMU labels against vision: the labels' correlation and the best plausible alternative's."""
+
+    labelled_quality: float
+    """Peak correlation of the sensors' angular speeds with their labelled links' (0 where not computed)."""
+    mapping: Mapping
+    """The best alternative ((): none computed)."""
+    description: str
+    """What the alternative says, e.g. 'r_shank and l_shank look swapped'."""
+    quality: float
+    """Its peak correlation."""
+    moved_labelled: float
+    """Correlation, at each labelling's own peak lag, of the sensors the alternative relabels: as labelled..."""
+    moved_alternative: float
+    """...and relabelled."""
+    suggested: bool
+    """The alternative beats the labels by mapping_margin and reaches min_quality."""
+
+
+def mapping_text(mapping: Mapping) -> str:
+    """'[[r_shank, l_shank], [l_shank, r_shank]]': the YAML of perception.imu.mapping."""
+    return "[" + ", ".join(f"[{a}, {b}]" for a, b in mapping) + "]"
+
+
+def relabel(streams: Sequence[ImuStream], mapping: Mapping) -> tuple[ImuStream, ...]:
+    """Streams with each label that `mapping` names replaced by the sensor it really is, in the order
+    of the labels (a permutation of them: pipeline.config checks it). InputError where a mapping names
+    a sensor the recording lacks."""
+    rename = dict(mapping)
+    names = [s.sensor for s in streams]
+    missing = sorted(set(rename) - set(names))
+    if missing:
+        raise InputError(None, f"perception.imu.mapping relabels {', '.join(missing)}, which the recording "
+                               f"does not have (sensors: {', '.join(names)})")
+    renamed = {rename.get(s.sensor, s.sensor): s for s in streams}
+    return tuple(ImuStream(name, renamed[name].t_s, renamed[name].gyro_rad_s, renamed[name].acc_m_s2)
+                 for name in names)
+
+
+def compose(first: Mapping, then: Mapping) -> Mapping:
+    """The relabelling `first` followed by `then`, as one (labels that end where they began left out)."""
+    a, b = dict(first), dict(then)
+    labels = list(dict.fromkeys([*a, *b]))
+    return tuple((label, b.get(a.get(label, label), a.get(label, label))) for label in labels
+                 if b.get(a.get(label, label), a.get(label, label)) != label)
+
+
+def _relabel_uniform(imu: UniformImu, bias: GyroBias, mapping: Mapping) -> tuple[UniformImu, GyroBias]:
+    """`relabel` for resampled streams and their biases: the sensors keep their order, each now holding
+    the data of the label `mapping` turns into it."""
+    rename = dict(mapping)
+    order = [{rename.get(s, s): k for k, s in enumerate(imu.sensors)}[s] for s in imu.sensors]
+    gaps = sorted((ImuGap(rename.get(g.sensor, g.sensor), g.t_start_s, g.t_stop_s) for g in imu.gaps),
+                  key=lambda g: (imu.sensors.index(g.sensor), g.t_start_s))
+    return (UniformImu(imu.sensors, imu.t_s, imu.gyro_rad_s[order], imu.acc_m_s2[order], tuple(gaps)),
+            GyroBias(bias.bias_rad_s[order], bias.from_still[order], bias.still_s[order]))
+
+
+def check_mapping(imu: UniformImu, bias: GyroBias, vision: JointTrack, link_of: dict[str, int],
+                  config: ImuStageConfig, vision_sigma_m: np.ndarray | None = None, centre_s: float = 0.0
+                  ) -> MappingCheck:
+    """Score the IMU labels against the plausible mistakes (MAPPING_CANDIDATES among the sensors
+    present): for each labelling, the combined peak correlation (as `estimate_clock_offset`, within
+    centre_s +- max_lag_s) of every sensor's angular speed with the vision angular speed of the link
+    its labelling puts it on (`link_of`: sensor -> skeleton.LINKS index)."""
+    names = imu.sensors
+    candidates = [(text, m) for text, m in MAPPING_CANDIDATES if all(a in names for a, _ in m)]
+    none = MappingCheck(0.0, (), "", 0.0, float("nan"), float("nan"), False)
+    if not candidates:
+        return none
+    lags = fine_lags(imu.rate_hz, config.max_lag_s, centre_s)
+    pairs = sorted({(k, link_of[dict(m).get(s, s)]) for _, m in [("", ())] + candidates for k, s in enumerate(names)})
+    curves, overlap, _ = _link_curves(imu, bias, vision, vision_sigma_m, pairs, lags, config)
+    index = {pair: p for p, pair in enumerate(pairs)}
+
+    def score(mapping: Mapping) -> tuple[float, np.ndarray]:
+        rows = [index[(k, link_of[dict(mapping).get(s, s)])] for k, s in enumerate(names)]
+        rows = [p for p in rows if overlap[p] > 0]
+        if not rows:
+            return 0.0, np.full(len(names), np.nan)
+        combined = _combine(curves[rows], overlap[rows])
+        if not np.any(np.isfinite(combined)):
+            return 0.0, np.full(len(names), np.nan)
+        best = int(np.nanargmax(combined))
+        at_peak = np.array([curves[index[(k, link_of[dict(mapping).get(s, s)])], best] for k, s in enumerate(names)])
+        return float(combined[best]), at_peak
+
+    labelled, labelled_at_peak = score(())
+    scored = [(score(m), text, m) for text, m in candidates]
+    (quality, at_peak), text, mapping = max(scored, key=lambda item: item[0][0])
+    moved = [names.index(a) for a, _ in mapping]
+
+    def mean(values: np.ndarray) -> float:
+        return float(np.mean(values[np.isfinite(values)])) if np.any(np.isfinite(values)) else float("nan")
+
+    suggested = quality >= config.min_quality and quality - labelled >= config.mapping_margin
+    return MappingCheck(labelled, mapping, text, quality, mean(labelled_at_peak[moved]), mean(at_peak[moved]),
+                        bool(suggested))
+
+
+# --------------------------------------------------------------------------------------------------
 # the whole stage
+
+
+def _log_gaps(gaps: Sequence[ImuGap]) -> None:
+    """One warning per sensor with gaps (a count, the total and the longest where there are several)."""
+    for sensor in dict.fromkeys(g.sensor for g in gaps):
+        mine = [g for g in gaps if g.sensor == sensor]
+        longest = max(mine, key=lambda g: g.duration_s)
+        if len(mine) == 1:
+            log.warning("IMU %s: no samples for %.3f s (t_imu %.3f-%.3f s), kept as a gap", sensor,
+                        longest.duration_s, longest.t_start_s, longest.t_stop_s)
+        else:
+            log.warning("IMU %s: %d gaps without samples, %.3f s in all, the longest %.3f s (t_imu %.3f-%.3f s), "
+                        "kept as gaps", sensor, len(mine), sum(g.duration_s for g in mine), longest.duration_s,
+                        longest.t_start_s, longest.t_stop_s)
 
 
 def clean_imu(streams: Sequence[ImuStream], config: ImuStageConfig, vision: JointTrack | None = None,
               placements: Sequence[ImuPlacement] = (), prior_offset_s: float = 0.0,
               vision_sigma_m: np.ndarray | None = None) -> ImuClean:
-    """Check, resample, estimate the gyro bias and (with a vision estimate of the joints, and optionally
-    their position sigmas (F, 7)) the clock offset; the result is on camera time. Sensors go on the
-    links of `placements` where given, else on their usual ones (records.SENSOR_LINK). Without vision,
-    or where the estimate is not trusted, `prior_offset_s` (e.g. RecordingMeta.imu_clock_offset_s) is
-    applied and the result flagged."""
+    """Check, relabel (config.mapping), put the sample times in seconds, resample, estimate the gyro
+    bias and (with a vision estimate of the joints, and optionally their position sigmas (F, 7)) the
+    clock offset and check the labels; the result is on camera time. Sensors go on the links of
+    `placements` where given, else on their usual ones (records.SENSOR_LINK). Without vision, or
+    where the estimate is not trusted, `prior_offset_s` (e.g. RecordingMeta.imu_clock_offset_s) is
+    applied and the result flagged.
+
+    An IMU on another clock (its span, with the prior, overlaps the camera's for less than half) is
+    aligned on the motion first (`coarse_clock_offset`), or refused (InputError) where that fails.
+    Labels that fit vision clearly worse than a plausible mistake's (`check_mapping`) are warned
+    about, or relabelled with config.fix_mapping.
+    """
     check_imu_units(streams)
     placed = {p.sensor: p.link for p in placements}
     unknown = [s.sensor for s in streams if s.sensor not in placed and s.sensor not in SENSOR_LINK]
     if unknown:
         raise InputError(None, f"IMU {unknown[0]}: no placement and not one of {', '.join(SENSOR_LINK)}")
+    mapping = tuple(config.mapping)
+    if mapping:
+        streams = relabel(streams, mapping)
+        log.warning("IMU labels relabelled by perception.imu.mapping %s", mapping_text(mapping))
+    streams, time_factor = to_seconds(streams, config.rate_hz)
     imu = resample(streams, config)
     bias = estimate_gyro_bias(imu, config)
+    link_of = {s: placed.get(s, SENSOR_LINK.get(s)) for s in imu.sensors}
+    centre = 0.0
     if vision is None:
         log.warning("no vision estimate of the joints: camera-IMU clock offset kept at %.4f s", prior_offset_s)
         offset = ClockOffset.prior(prior_offset_s, "no vision estimate of the joints")
     else:
-        links = [placed.get(s, SENSOR_LINK.get(s)) for s in imu.sensors]
-        offset = estimate_clock_offset(imu, bias, vision, links, config, prior_offset_s, vision_sigma_m)
+        t_camera = np.asarray(vision.t_s, dtype=float)
+        if len(t_camera) > 2 and clocks_disagree(imu.t_s, t_camera, prior_offset_s):
+            gap = _describe_clock_gap(imu.t_s, t_camera, prior_offset_s)
+            coarse = coarse_clock_offset(imu, bias, vision, [link_of[s] for s in imu.sensors], config, vision_sigma_m)
+            if not coarse.estimated:
+                raise InputError(None, f"{gap}, and the motion does not align them ({coarse.reason}); set "
+                                       "imu_clock_offset_s in recording.yaml (t_camera = t_imu + offset)")
+            log.warning("%s; aligned on the motion at offset %.3f s (correlation %.2f), refined below", gap,
+                        coarse.offset_s, coarse.quality)
+            centre = prior_offset_s = coarse.offset_s
+        check = check_mapping(imu, bias, vision, link_of, config, vision_sigma_m, centre)
+        if check.suggested:
+            advice = ("relabelled (perception.imu.fix_mapping)" if config.fix_mapping else
+                      "re-run with --fix-imu-mapping to relabel them, or set perception.imu.mapping to "
+                      f"{mapping_text(check.mapping)}")
+            log.warning("IMU labels: %s (correlation with vision's link rates %.2f as labelled, %.2f relabelled; "
+                        "all sensors %.2f against %.2f); %s", check.description, check.moved_labelled,
+                        check.moved_alternative, check.labelled_quality, check.quality, advice)
+            if config.fix_mapping:
+                imu, bias = _relabel_uniform(imu, bias, check.mapping)
+                mapping = compose(mapping, check.mapping)
+        offset = estimate_clock_offset(imu, bias, vision, [link_of[s] for s in imu.sensors], config, prior_offset_s,
+                                       vision_sigma_m, centre)
     return ImuClean(
         sensors=imu.sensors, t_s=imu.t_s + offset.offset_s, gyro_rad_s=imu.gyro_rad_s, acc_m_s2=imu.acc_m_s2,
         gyro_bias_rad_s=bias.bias_rad_s, bias_from_still=bias.from_still, clock_offset_s=offset.offset_s,
         offset_quality=offset.quality, offset_estimated=offset.estimated,
-        gaps=tuple(g.shifted(offset.offset_s) for g in imu.gaps),
+        gaps=tuple(g.shifted(offset.offset_s) for g in imu.gaps), mapping=mapping, time_factor=time_factor,
     )

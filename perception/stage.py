@@ -14,6 +14,7 @@ from perception.imu import ImuClean, ImuGap, clean_imu
 from perception.keypoints import KeypointTrack, track_keypoints, track_single
 from perception.noise import DepthNoiseModel, load_noise_model
 from pipeline.config import PerceptionConfig
+from pipeline.errors import InputError
 from pipeline.records import JointTrack, Recording
 
 log = logging.getLogger(__name__)
@@ -64,9 +65,14 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
     imu = None
     if recording.imu:
         vision_track = JointTrack(recording.depth_t_s, vision, np.full(len(vision), -1, np.int8))
-        imu = clean_imu(recording.imu, config.imu, vision_track, recording.meta.imus,
-                        recording.meta.imu_clock_offset_s,
-                        vision_sigma_m(track, depth, recording.meta.depth_intrinsics.fx_px))
+        try:
+            imu = clean_imu(recording.imu, config.imu, vision_track, recording.meta.imus,
+                            recording.meta.imu_clock_offset_s,
+                            vision_sigma_m(track, depth, recording.meta.depth_intrinsics.fx_px))
+        except InputError as exc:
+            if exc.path is not None:
+                raise
+            raise type(exc)(recording.path, exc.problem) from None
         log.info("camera-IMU clock offset %.1f ms (%s, quality %.2f)", 1e3 * imu.clock_offset_s,
                  "estimated" if imu.offset_estimated else "prior kept", imu.offset_quality)
     return Perception(track, depth, imu, vision)
@@ -94,7 +100,8 @@ def perception_arrays(p: Perception) -> tuple[dict[str, np.ndarray], dict]:
             "imu_gap_s": np.array([[g.t_start_s, g.t_stop_s] for g in i.gaps]).reshape(-1, 2),
         })
         header["imu"] = {"sensors": list(i.sensors), "clock_offset_s": i.clock_offset_s,
-                         "offset_quality": i.offset_quality, "offset_estimated": i.offset_estimated}
+                         "offset_quality": i.offset_quality, "offset_estimated": i.offset_estimated,
+                         "mapping": [list(p) for p in i.mapping], "time_factor": i.time_factor}
     return arrays, header
 
 
@@ -114,5 +121,6 @@ def perception_from_arrays(arrays: dict[str, np.ndarray], header: dict) -> Perce
         gaps = tuple(ImuGap(str(s), float(t0), float(t1)) for s, (t0, t1) in zip(a["imu_gap_sensor"], a["imu_gap_s"]))
         imu = ImuClean(tuple(h["sensors"]), a["imu_t_s"], a["imu_gyro_rad_s"], a["imu_acc_m_s2"],
                        a["imu_gyro_bias_rad_s"], a["imu_bias_from_still"], float(h["clock_offset_s"]),
-                       float(h["offset_quality"]), bool(h["offset_estimated"]), gaps)
+                       float(h["offset_quality"]), bool(h["offset_estimated"]), gaps,
+                       tuple(tuple(p) for p in h.get("mapping", ())), float(h.get("time_factor", 1.0)))
     return Perception(track, depth, imu, a["vision_world_m"])

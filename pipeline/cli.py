@@ -66,6 +66,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--rrd", type=Path, metavar="FILE.rrd",
                      help="also write a rerun recording (point clouds, keypoints, skeleton over time) for "
                           "interactive 3-D viewing; needs the extra koopgait[viz]")
+    _fix_mapping_arg(run)
     _processes_arg(run)
     _config_args(run)
     run.set_defaults(func=cmd_run)
@@ -77,6 +78,7 @@ def _parser() -> argparse.ArgumentParser:
     batch.add_argument("--scheduler", help="address of a Dask distributed scheduler, e.g. tcp://10.0.0.5:8786")
     batch.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES)
     batch.add_argument("--to", dest="to_stage", choices=STAGE_NAMES, help="last stage (default: outputs)")
+    _fix_mapping_arg(batch)
     _config_args(batch)
     batch.set_defaults(func=cmd_batch)
 
@@ -92,6 +94,7 @@ def _parser() -> argparse.ArgumentParser:
     cmp_.add_argument("--out", type=Path, required=True,
                       help="output folder: OUT/<method>/, OUT/compare.csv|json|html, OUT/fig*.png")
     cmp_.add_argument("--imus", help="comma-separated IMUs the graph uses, or 'none' (sets fusion.imus)")
+    _fix_mapping_arg(cmp_)
     _processes_arg(cmp_)
     _config_args(cmp_)
     cmp_.set_defaults(func=cmd_compare)
@@ -151,6 +154,16 @@ def _parser() -> argparse.ArgumentParser:
     _config_args(cal)
     cal.set_defaults(func=cmd_calibrate_depth)
     return parser
+
+
+def _fix_mapping_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fix-imu-mapping", action="store_true",
+                   help="relabel IMUs whose labels look swapped (left/right, thigh/shank) against vision, as the "
+                        "warning names (sets perception.imu.fix_mapping)")
+
+
+def _mapping_override(args: argparse.Namespace) -> list[str]:
+    return ["perception.imu.fix_mapping=true"] if args.fix_imu_mapping else []
 
 
 def _processes_arg(p: argparse.ArgumentParser) -> None:
@@ -259,7 +272,7 @@ def cmd_models_evaluate(args: argparse.Namespace) -> int:
 def cmd_batch(args: argparse.Namespace) -> int:
     from pipeline.batch import run_batch
 
-    result = run_batch(args.input, args.out, args.config, args.set, workers=args.workers,
+    result = run_batch(args.input, args.out, args.config, args.set + _mapping_override(args), workers=args.workers,
                        scheduler=args.scheduler, progress=sys.stderr.isatty(), from_stage=args.from_stage,
                        to_stage=args.to_stage)
     print(result.describe())
@@ -299,11 +312,11 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 
 
 def _fusion_overrides(args: argparse.Namespace) -> list[str]:
-    """--set, then --method and --imus as fusion overrides (they win). Their values are checked here, so a bad
-    one is reported as that option's, not as a --set error."""
+    """--set, then --method, --imus and --fix-imu-mapping as overrides (they win). Their values are checked here,
+    so a bad one is reported as that option's, not as a --set error."""
     from pipeline.records import IMU_SENSORS
 
-    overrides = list(args.set)
+    overrides = list(args.set) + _mapping_override(args)
     method = getattr(args, "method", None)  # argparse checks it against its choices
     if method is not None:
         overrides.append(f"fusion.method={method}")

@@ -305,6 +305,10 @@ class KeypointStageConfig:
     """Stretches this long or longer without the tracked person are reported as gaps."""
 
 
+ImuSensor = typing.Literal["r_thigh", "r_shank", "l_thigh", "l_shank"]
+"""An IMU's name (pipeline.records.IMU_SENSORS)."""
+
+
 @dataclass(frozen=True)
 class ImuStageConfig:
     """Perception: IMU cleaning, resampling, gyro bias and camera-IMU clock offset (perception/imu.py)."""
@@ -345,6 +349,24 @@ class ImuStageConfig:
     """Disagreement of vision's and the gyro's angular speeds that vision's noise does not explain (the
     gyro sees the twist about the link, keypoints carry a bias): with that noise it sets each frame's
     weight in the clock offset estimate."""
+    mapping: tuple[tuple[ImuSensor, ImuSensor], ...] = ()
+    """Relabelling of the IMU streams, applied before anything else: pairs [label in the recording, the
+    sensor it really is], a permutation of the labels it names; e.g. [[r_shank, l_shank], [l_shank,
+    r_shank]] where the shank labels are swapped."""
+    fix_mapping: bool = False
+    """Apply the relabelling the mapping check finds (after `mapping`) instead of only warning about it
+    (`koopgait run --fix-imu-mapping`)."""
+    mapping_margin: float = 0.2
+    """The mapping check reports a plausible mislabelling (left/right or thigh/shank swapped) when its
+    correlation with vision beats the labels' by this much and reaches min_quality."""
+
+    def problem(self) -> str | None:
+        """Why the fields do not fit together, starting with the field's name (None: they do)."""
+        labels, sensors = [a for a, _ in self.mapping], [b for _, b in self.mapping]
+        if len(set(labels)) != len(labels) or sorted(labels) != sorted(sensors):
+            return (f"mapping {[list(p) for p in self.mapping]} is not a relabelling: every label once, and "
+                    "the sensors the same names in another order")
+        return None
 
 
 @dataclass(frozen=True)
@@ -780,7 +802,11 @@ def _build(cls, data: dict, where: str, source: str):
             raise ConfigError(source, f"{where}.{name}: must be greater than 0, found {quote(value)}")
         if name in getattr(cls, "NON_NEGATIVE", ()) and not kwargs[name] >= 0:
             raise ConfigError(source, f"{where}.{name}: must be 0 or more, found {quote(value)}")
-    return cls(**kwargs)
+    built = cls(**kwargs)
+    problem = built.problem() if hasattr(built, "problem") else None
+    if problem is not None:
+        raise ConfigError(source, f"{where}.{problem}" if where else problem)
+    return built
 
 
 def _parse_override(text: str, source: str) -> tuple[list[str], object]:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 from functools import cache
 
 import numpy as np
@@ -11,15 +12,18 @@ from scipy.spatial.transform import Rotation
 
 from perception.imu import (
     check_imu_units,
+    check_mapping,
     clean_imu,
+    compose,
     estimate_gyro_bias,
     link_angular_speed,
     link_speed_noise,
+    mapping_text,
     resample,
 )
 from pipeline.config import ImuStageConfig, SimulatorConfig
 from pipeline.errors import InputError
-from pipeline.records import ImuStream, JointTrack
+from pipeline.records import SENSOR_LINK, ImuStream, JointTrack
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator import motion as mo
 from pipeline.simulator.body import BodyMotion
@@ -307,3 +311,132 @@ def test_missing_vision_joints_are_tolerated():
     assert clean.offset_estimated
     assert clean.clock_offset_s == pytest.approx(-0.02, abs=0.005)
 
+
+
+# --------------------------------------------------------------------------------------------------
+# plausible mistakes: swapped labels, another clock, other time units
+
+
+def relabelled(streams, mapping):
+    """The streams with their labels swapped as `mapping` (label -> the name it is given) says."""
+    rename = dict(mapping)
+    return tuple(ImuStream(rename.get(s.sensor, s.sensor), s.t_s, s.gyro_rad_s, s.acc_m_s2) for s in streams)
+
+
+SWAPS = {
+    "shanks": (("r_shank", "l_shank"), ("l_shank", "r_shank")),
+    "thighs": (("r_thigh", "l_thigh"), ("l_thigh", "r_thigh")),
+    "legs": (("r_thigh", "l_thigh"), ("l_thigh", "r_thigh"), ("r_shank", "l_shank"), ("l_shank", "r_shank")),
+    "right thigh and shank": (("r_thigh", "r_shank"), ("r_shank", "r_thigh")),
+}
+
+
+@pytest.mark.parametrize("swap", SWAPS)
+def test_swapped_labels_are_named_and_fixed(swap, caplog):
+    body = clinical("10mwt", 2)
+    streams, _ = imus(body, -0.03)
+    swapped = relabelled(streams, SWAPS[swap])
+    track = vision(body, 0.02)
+    caplog.set_level(logging.WARNING, logger="perception.imu")
+    warned = clean_imu(swapped, STAGE, track)
+    lines = [r.getMessage() for r in caplog.records if "look swapped" in r.getMessage()]
+    assert len(lines) == 1 and mapping_text(SWAPS[swap]) in lines[0] and "--fix-imu-mapping" in lines[0]
+    assert warned.mapping == ()
+    np.testing.assert_allclose(warned.stream(swapped[1].sensor).gyro_rad_s, swapped[1].gyro_rad_s, atol=1e-9)
+    fixed = clean_imu(swapped, dataclasses.replace(STAGE, fix_mapping=True), track)
+    assert fixed.mapping == SWAPS[swap]
+    right = clean_imu(streams, STAGE, track)
+    for sensor in ("r_thigh", "r_shank", "l_thigh", "l_shank"):
+        np.testing.assert_array_equal(fixed.stream(sensor).gyro_rad_s, right.stream(sensor).gyro_rad_s)
+        np.testing.assert_array_equal(fixed.gyro_bias_rad_s[fixed.sensors.index(sensor)],
+                                      right.gyro_bias_rad_s[right.sensors.index(sensor)])
+    assert fixed.offset_estimated and fixed.clock_offset_s == pytest.approx(right.clock_offset_s, abs=1e-12)
+    assert fixed.clock_offset_s == pytest.approx(-0.03, abs=0.005)
+
+
+@pytest.mark.parametrize("test, participant", [("10mwt", 1), ("tug", 2), ("5xsts", 1), ("free", 3)])
+def test_correct_labels_are_not_flagged(test, participant, caplog):
+    body = clinical(test, participant)
+    streams, _ = imus(body, 0.02)
+    caplog.set_level(logging.WARNING, logger="perception.imu")
+    clean = clean_imu(streams, dataclasses.replace(STAGE, fix_mapping=True), vision(body, 0.02))
+    assert not any("look swapped" in r.getMessage() for r in caplog.records)
+    assert clean.mapping == ()
+
+
+def test_standing_still_is_not_flagged():
+    body = standing_still(15.0)
+    streams, _ = imus(body)
+    imu = resample(relabelled(streams, SWAPS["shanks"]), STAGE)
+    check = check_mapping(imu, estimate_gyro_bias(imu, STAGE), vision(body, 0.02), SENSOR_LINK, STAGE)
+    assert not check.suggested
+
+
+def test_a_configured_mapping_relabels_before_everything(caplog):
+    body = clinical("tug", 1)
+    streams, _ = imus(body, 0.01)
+    caplog.set_level(logging.WARNING, logger="perception.imu")
+    clean = clean_imu(relabelled(streams, SWAPS["legs"]), dataclasses.replace(STAGE, mapping=SWAPS["legs"]),
+                      vision(body, 0.02))
+    assert clean.mapping == SWAPS["legs"] and clean.offset_estimated
+    assert not any("look swapped" in r.getMessage() for r in caplog.records)
+    right = clean_imu(streams, STAGE, vision(body, 0.02))
+    for sensor in ("r_thigh", "r_shank", "l_thigh", "l_shank"):
+        np.testing.assert_array_equal(clean.stream(sensor).acc_m_s2, right.stream(sensor).acc_m_s2)
+    with pytest.raises(InputError, match="relabels l_shank, which the recording does not have"):
+        clean_imu(streams[:2], dataclasses.replace(STAGE, mapping=SWAPS["shanks"]), vision(body))
+
+
+def test_compose_mappings():
+    assert compose(SWAPS["shanks"], SWAPS["shanks"]) == ()
+    assert compose(SWAPS["shanks"], SWAPS["thighs"]) == SWAPS["shanks"] + SWAPS["thighs"]
+    assert dict(compose(SWAPS["right thigh and shank"], SWAPS["shanks"])) == {
+        "r_thigh": "l_shank", "r_shank": "r_thigh", "l_shank": "r_shank"}
+
+
+@pytest.mark.parametrize("factor, unit", [(1e3, "milliseconds"), (1e6, "microseconds"), (1e9, "nanoseconds")])
+def test_sample_times_in_other_units_are_converted_with_one_warning(factor, unit, caplog):
+    body = clinical("10mwt", 2)
+    streams, _ = imus(body, 0.02)
+    scaled = tuple(ImuStream(s.sensor, s.t_s * factor, s.gyro_rad_s, s.acc_m_s2) for s in streams)
+    caplog.set_level(logging.WARNING)
+    clean = clean_imu(scaled, STAGE, vision(body, 0.02))
+    assert clean.time_factor == factor and clean.offset_estimated
+    assert clean.clock_offset_s == pytest.approx(0.02, abs=0.005)
+    assert len(caplog.records) == 1 and unit in caplog.records[0].getMessage()
+
+
+@pytest.mark.parametrize("clock_s", [100.0, 1.7e9, -35.0])
+def test_an_imu_on_another_clock_is_aligned_on_the_motion(clock_s, caplog):
+    body = clinical("10mwt", 1)
+    streams, _ = imus(body, 0.02)
+    other = tuple(ImuStream(s.sensor, s.t_s + clock_s, s.gyro_rad_s, s.acc_m_s2) for s in streams)
+    caplog.set_level(logging.WARNING)
+    clean = clean_imu(other, STAGE, vision(body, 0.02))
+    assert clean.offset_estimated
+    assert clean.clock_offset_s == pytest.approx(0.02 - clock_s, abs=1.0 / 30)  # within a camera frame
+    assert clean.clock_offset_s == pytest.approx(0.02 - clock_s, abs=0.005)
+    assert len(caplog.records) == 1 and "aligned on the motion" in caplog.records[0].getMessage()
+    assert ("Unix epoch" in caplog.records[0].getMessage()) == (clock_s > 1e8)
+
+
+def test_an_imu_on_another_clock_that_the_motion_cannot_align_is_refused():
+    body = standing_still(15.0)
+    streams, _ = imus(body)
+    other = tuple(ImuStream(s.sensor, s.t_s + 1.7e9, s.gyro_rad_s, s.acc_m_s2) for s in streams)
+    with pytest.raises(InputError, match=r"Unix epoch\), and the motion does not align them .*imu_clock_offset_s"):
+        clean_imu(other, STAGE, vision(body, 0.02))
+
+
+def test_many_gaps_give_one_warning_per_sensor(caplog):
+    streams, _ = imus(clinical("5xsts", 1))
+    s = streams[0]
+    keep = np.ones(len(s.t_s), bool)
+    keep[100:-100:20] = False  # a dropped sample every 20
+    keep[500:560] = False
+    holed = (ImuStream(s.sensor, s.t_s[keep], s.gyro_rad_s[keep], s.acc_m_s2[keep]), *streams[1:])
+    caplog.set_level(logging.WARNING)
+    uniform = resample(holed, dataclasses.replace(STAGE, max_gap_s=0.01))
+    assert len(uniform.gaps) > 50
+    assert len(caplog.records) == 1
+    assert f"{len(uniform.gaps)} gaps" in caplog.records[0].getMessage() and "the longest 0.5" in caplog.records[0].getMessage()
