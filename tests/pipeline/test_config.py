@@ -55,6 +55,10 @@ def test_exponent_without_a_dot_is_a_number(tmp_path):
     ("perception:\n  depth:\n    mixed_pair_overlap: -1\n",
      "perception.depth.mixed_pair_overlap: must be 0 or more, found -1"),
     ("fusion:\n  graph:\n    mixed_pairs: drop\n", "fusion.graph.mixed_pairs"),
+    ("perception:\n  imu:\n    mapping: [[r_shank, l_shank]]\n", "perception.imu.mapping [['r_shank', 'l_shank']] "
+     "is not a relabelling"),
+    ("perception:\n  imu:\n    mapping: [[r_shank, l_shank], [r_shank, r_shank]]\n", "is not a relabelling"),
+    ("perception:\n  imu:\n    mapping: [[r_shank, r_foot]]\n", "perception.imu.mapping[0][1]: 'r_foot' is not one of"),
 ])
 def test_bad_config_files_name_file_and_problem(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
@@ -63,6 +67,15 @@ def test_bad_config_files_name_file_and_problem(tmp_path, text, message):
         load_config(path)
     assert message in str(info.value)
     assert str(path) in str(info.value)
+
+
+def test_imu_mapping_pairs():
+    swap = "perception.imu.mapping=[[r_shank, l_shank], [l_shank, r_shank]]"
+    cfg = load_config(None, [swap, "perception.imu.fix_mapping=true"])
+    assert cfg.perception.imu.mapping == (("r_shank", "l_shank"), ("l_shank", "r_shank"))
+    assert cfg.perception.imu.fix_mapping and Config().perception.imu.mapping == ()
+    with pytest.raises(ConfigError, match="--set: perception.imu.mapping .* is not a relabelling"):
+        load_config(None, ["perception.imu.mapping=[[r_shank, l_shank], [l_thigh, r_shank]]"])
 
 
 def test_missing_file_and_bad_override(tmp_path):

@@ -203,3 +203,75 @@ def test_a_run_on_two_processes_writes_the_same_files(recording, tmp_path):
     a, b = load_stage(one, "perception"), load_stage(two, "perception")
     assert a.arrays.keys() == b.arrays.keys()
     assert all(np.array_equal(a.arrays[k], b.arrays[k], equal_nan=a.arrays[k].dtype.kind == "f") for k in a.arrays)
+
+
+def _copy_with_imu(recording, folder, edit):
+    """A copy of the recording whose imu.csv rows (t_s, sensor) are replaced by edit(t_s, sensor)."""
+    shutil.copytree(recording, folder)
+    header, *rows = (folder / "imu.csv").read_text().splitlines()
+    out = [header]
+    for row in rows:
+        t_s, sensor, rest = row.split(",", 2)
+        t_s, sensor = edit(float(t_s), sensor)
+        out.append(f"{t_s:.6f},{sensor},{rest}")
+    (folder / "imu.csv").write_text("\n".join(out) + "\n")
+    return folder
+
+
+SHANKS_SWAPPED = {"r_shank": "l_shank", "l_shank": "r_shank"}
+
+
+def test_swapped_shank_labels_are_named_and_fixed(perceived, recording, tmp_path):
+    """--fix-imu-mapping relabels: perception's output is the unswapped recording's, array for array, so every
+    later stage (and the skeleton error) is too; the mapping is recorded. Without it, one warning names the
+    swap (test_swapped_labels_warn_without_the_flag)."""
+    swapped = _copy_with_imu(recording, tmp_path / "swapped", lambda t, s: (t, SHANKS_SWAPPED.get(s, s)))
+    noise = _half_resolution_noise_file(tmp_path)
+    run = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(swapped), "--out", str(tmp_path / "fixed"),
+                          "--to", "perception", "--fix-imu-mapping", "--set", f"perception.depth.noise_model={noise}"],
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "r_shank and l_shank look swapped" in lines[0] and "relabelled" in lines[0]
+    assert load_config(tmp_path / "fixed" / "config.yaml").perception.imu.fix_mapping
+    fixed, right = load_stage(tmp_path / "fixed", "perception"), load_stage(perceived[0], "perception")
+    assert fixed.header["imu"]["mapping"] == [["r_shank", "l_shank"], ["l_shank", "r_shank"]]
+    assert fixed.arrays.keys() == right.arrays.keys()
+    for key, value in fixed.arrays.items():
+        np.testing.assert_array_equal(value, right.arrays[key], err_msg=key)
+    assert fixed.header["imu"]["clock_offset_s"] == pytest.approx(right.header["imu"]["clock_offset_s"], abs=1e-12)
+
+
+def _clean_against(perceived, recording, config):
+    """The recording's IMUs cleaned against the perceived vision joints (perception's IMU step alone)."""
+    from perception.imu import clean_imu
+    from perception.stage import vision_sigma_m
+    from pipeline.records import JointTrack
+
+    p, rec = load_perception(perceived[0]), load_recording(recording)
+    track = JointTrack(rec.depth_t_s, p.vision_world_m, np.full(len(rec.depth_t_s), -1, np.int8))
+    return clean_imu(rec.imu, config, track, rec.meta.imus, rec.meta.imu_clock_offset_s,
+                     vision_sigma_m(p.keypoints, p.depth, rec.meta.depth_intrinsics.fx_px))
+
+
+def test_swapped_labels_warn_without_the_flag(perceived, recording, tmp_path, caplog):
+    swapped = _copy_with_imu(recording, tmp_path / "swapped", lambda t, s: (t, SHANKS_SWAPPED.get(s, s)))
+    caplog.set_level(logging.WARNING)
+    clean = _clean_against(perceived, swapped, load_config().perception.imu)
+    warned = [r.getMessage() for r in caplog.records if "look swapped" in r.getMessage()]
+    assert len(warned) == 1 and "r_shank and l_shank" in warned[0] and "--fix-imu-mapping" in warned[0]
+    assert clean.mapping == ()
+
+
+@pytest.mark.parametrize("name, edit, clock_s", [
+    ("epoch", lambda t, s: (t + 1.7e9, s), -1.7e9), ("plus100", lambda t, s: (t + 100.0, s), -100.0),
+    ("ms", lambda t, s: (t * 1000.0, s), 0.0)])
+def test_imu_clocks_are_aligned_within_a_frame(perceived, recording, tmp_path, caplog, name, edit, clock_s):
+    import yaml
+
+    true = yaml.safe_load((recording / "truth" / "imu.yaml").read_text())["clock_offset_s"]
+    copy = _copy_with_imu(recording, tmp_path / name, edit)
+    caplog.set_level(logging.WARNING)
+    clean = _clean_against(perceived, copy, load_config().perception.imu)
+    assert clean.offset_estimated and clean.clock_offset_s == pytest.approx(true + clock_s, abs=1.0 / 30)
+    assert len(caplog.records) == 1, [r.getMessage() for r in caplog.records]
