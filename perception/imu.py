@@ -660,7 +660,7 @@ def _describe_clock_gap(imu_t_s: np.ndarray, camera_t_s: np.ndarray, prior_offse
     apart = float(np.median(camera_t_s) - np.median(imu_t_s + prior_offset_s))
     kind = "one clock counts from the Unix epoch" if abs(apart) > EPOCH_S else "another clock"
     return (f"IMU sample times {imu_t_s[0] + prior_offset_s:.3f}-{imu_t_s[-1] + prior_offset_s:.3f} s and camera "
-            f"frames {camera_t_s[0]:.3f}-{camera_t_s[-1]:.3f} s barely overlap ({apart:.4g} s apart: {kind})")
+            f"frames {camera_t_s[0]:.3f}-{camera_t_s[-1]:.3f} s barely overlap ({abs(apart):.4g} s apart: {kind})")
 
 
 # --------------------------------------------------------------------------------------------------

@@ -72,7 +72,10 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
         except InputError as exc:
             if exc.path is not None:
                 raise
-            raise type(exc)(recording.path, exc.problem) from None
+            from pipeline.recording import IMU_FILE
+
+            source = recording.path / IMU_FILE  # or the camera file's IMU topics
+            raise type(exc)(source if source.is_file() else recording.path, exc.problem) from None
         log.info("camera-IMU clock offset %.1f ms (%s, quality %.2f)", 1e3 * imu.clock_offset_s,
                  "estimated" if imu.offset_estimated else "prior kept", imu.offset_quality)
     return Perception(track, depth, imu, vision)

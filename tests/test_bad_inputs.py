@@ -232,6 +232,12 @@ def _huge_imu(path: Path) -> None:
     _write_lines(path, lines[:2] + ["0.000000,r_shank,nan,0,0,0,0,9.81"] + lines[1:] * (500_000 // len(lines)))
 
 
+def _epoch_clock_without_motion(path: Path) -> None:
+    """Sample times in Unix epoch seconds and a gyro reading zero: nothing aligns the IMU with the camera."""
+    streams = [ImuStream(s.sensor, s.t_s + 1.7e9, 0.0 * s.gyro_rad_s, s.acc_m_s2) for s in rio.read_imu_csv(path)]
+    rio.write_imu_csv(path, streams)
+
+
 def _eight_bit(path: Path) -> None:
     counts = rio.read_depth_png(path)
     cv2.imwrite(str(path), (counts // 40).clip(0, 255).astype(np.uint8))
@@ -466,6 +472,8 @@ CASES = [
     Case("imu_wrong_columns", _imu_case(lambda p: _replace(p, "gyro_x", "gx")), "missing columns gyro_x"),
     Case("imu_500k_rows", _imu_case(_huge_imu), "row 3: NaN in gyro_x", quick_as="imu_nan",
          max_rss_mb=250),
+    Case("imu_epoch_clock_no_motion", _imu_case(_epoch_clock_without_motion),
+         "(1.7e+09 s apart: one clock counts from the Unix epoch), and the motion does not align them"),
     # truth/joints.csv
     _recording_case("truth_partial_nan", lambda p: _set_cell(p, 5, "sternum_x", ""), rio.JOINTS_FILE,
                     "row 5: sternum has some but not all of sternum_x"),
