@@ -506,9 +506,9 @@ def _link_curves(imu: UniformImu, bias: GyroBias, vision: JointTrack, vision_sig
 
 
 def _combine(curves: np.ndarray, overlap: np.ndarray) -> np.ndarray:
-    """The sensors' curves (S, L) averaged by their overlaps (S,), NaN lags left out; NaN where no
-    sensor has a value."""
-    w = np.where(np.isfinite(curves), overlap[:, None], 0.0)
+    """The sensors' curves (S, L) averaged by their overlaps (S,) or (S, L), NaN lags left out; NaN where
+    no sensor has a value."""
+    w = np.where(np.isfinite(curves), overlap[:, None] if overlap.ndim == 1 else overlap, 0.0)
     total = w.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(total > 0, np.sum(w * np.nan_to_num(curves), axis=0) / total, np.nan)
@@ -607,6 +607,10 @@ def to_seconds(streams: Sequence[ImuStream], rate_hz: float) -> tuple[tuple[ImuS
                  for s in streams), factor
 
 
+COARSE_APART_S = 0.5
+COARSE_MARGIN = 0.1
+"""The coarse offset is ambiguous where a lag more than COARSE_APART_S from the best correlates within
+COARSE_MARGIN as well (walking repeats every stride)."""
 COARSE_CELLS = 4_000_000
 """Lags x frames evaluated at once by the coarse offset search (bounds its memory)."""
 
@@ -641,15 +645,19 @@ def coarse_clock_offset(imu: UniformImu, bias: GyroBias, vision: JointTrack, lin
         c, o, _ = _link_curves(imu, bias, vision, vision_sigma_m, list(enumerate(links)), lags[chunk], config,
                                partial_overlap=True)
         curves[:, chunk], overlap[:, chunk] = c, o[:, None]
-    w = np.where(np.isfinite(curves), overlap, 0.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        combined = np.where(w.sum(axis=0) > 0, np.sum(w * np.nan_to_num(curves), axis=0) / w.sum(axis=0), np.nan)
+    combined = _combine(curves, overlap)
     if not np.any(np.isfinite(combined)):
         return ClockOffset.prior(0.0, "no sensor moves while vision sees its link")
     best = int(np.nanargmax(combined))
     quality = float(combined[best])
-    reason = "" if quality >= config.min_quality else (
-        f"best correlation {quality:.2f} (at offset {lags[best]:.3f} s) below min_quality {config.min_quality:g}")
+    far = np.where(np.abs(lags - lags[best]) > COARSE_APART_S, combined, np.nan)
+    second = int(np.nanargmax(far)) if np.any(np.isfinite(far)) else best
+    reason = ""
+    if quality < config.min_quality:
+        reason = f"best correlation {quality:.2f} (at offset {lags[best]:.3f} s) below min_quality {config.min_quality:g}"
+    elif second != best and combined[second] > quality - COARSE_MARGIN:
+        reason = (f"ambiguous: correlation {quality:.2f} at offset {lags[best]:.3f} s and {combined[second]:.2f} at "
+                  f"{lags[second]:.3f} s (a repetitive motion)")
     return ClockOffset(offset_s=float(lags[best]), quality=quality, estimated=not reason, reason=reason,
                        sensor_offset_s=np.full(len(links), np.nan), sensor_quality=np.full(len(links), np.nan),
                        lags_s=lags, ncc=curves)

@@ -440,3 +440,11 @@ def test_many_gaps_give_one_warning_per_sensor(caplog):
     assert len(uniform.gaps) > 50
     assert len(caplog.records) == 1
     assert f"{len(uniform.gaps)} gaps" in caplog.records[0].getMessage() and "the longest 0.5" in caplog.records[0].getMessage()
+
+
+def test_a_repetitive_motion_on_another_clock_is_refused_not_aligned_a_period_off():
+    body = swinging(20.0, 0.4)  # the legs swing at 0.5 Hz all along: every 2 s looks the same
+    streams, _ = imus(body, 0.02)
+    other = tuple(ImuStream(s.sensor, s.t_s + 100.0, s.gyro_rad_s, s.acc_m_s2) for s in streams)
+    with pytest.raises(InputError, match=r"another clock\), and the motion does not align them \(ambiguous"):
+        clean_imu(other, STAGE, vision(body, 0.01))
