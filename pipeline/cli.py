@@ -163,7 +163,7 @@ def _fix_mapping_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _mapping_override(args: argparse.Namespace) -> list[str]:
-    return ["perception.imu.fix_mapping=true"] if args.fix_imu_mapping else []
+    return ["perception.imu.fix_mapping=true"] if getattr(args, "fix_imu_mapping", False) else []
 
 
 def _processes_arg(p: argparse.ArgumentParser) -> None:
