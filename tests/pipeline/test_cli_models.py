@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.outdir import read_manifest
+
 from pipeline.recording import write_motion_csv
 from pipeline.records import ACTIVITIES, JointTrack
 
@@ -59,7 +61,9 @@ def test_train_all_writes_every_artifact_and_its_report(models):
 def test_train_one_model_is_reproducible(models, tmp_path):
     done = _cli("train", "stgcn-imu", "--config", "configs/train/tiny.yaml", "--out", str(tmp_path))
     assert done.returncode == 0, done.stderr
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["stgcn_imu.npz", "stgcn_imu.pt", "stgcn_imu.train.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".koopgait.lock", "koopgait.json", "stgcn_imu.npz",
+                                                          "stgcn_imu.pt", "stgcn_imu.train.json"]
+    assert sorted(read_manifest(tmp_path)["files"]) == ["stgcn_imu.npz", "stgcn_imu.pt", "stgcn_imu.train.json"]
     for name in ("stgcn_imu.npz", "stgcn_imu.pt"):
         assert (tmp_path / name).read_bytes() == (models / name).read_bytes()
 

@@ -65,6 +65,10 @@ def test_exponent_without_a_dot_is_a_number(tmp_path):
     ("learning:\n  stgcn:\n    channels: [128, 0]\n", "learning.stgcn.channels[1] = 0: must be an integer >= 1"),
     ("perception:\n  depth:\n    seed: -1\n", "perception.depth.seed = -1: must be an integer in [0, 2147483647]"),
     ("fusion:\n  graph:\n    mixed_pairs: drop\n", "fusion.graph.mixed_pairs"),
+    ("perception:\n  imu:\n    mapping: [[r_shank, l_shank]]\n", "perception.imu.mapping [['r_shank', 'l_shank']] "
+     "is not a relabelling"),
+    ("perception:\n  imu:\n    mapping: [[r_shank, l_shank], [r_shank, r_shank]]\n", "is not a relabelling"),
+    ("perception:\n  imu:\n    mapping: [[r_shank, r_foot]]\n", "perception.imu.mapping[0][1]: 'r_foot' is not one of"),
 ])
 def test_bad_config_files_name_file_and_problem(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
@@ -73,6 +77,15 @@ def test_bad_config_files_name_file_and_problem(tmp_path, text, message):
         load_config(path)
     assert message in str(info.value)
     assert str(path) in str(info.value)
+
+
+def test_imu_mapping_pairs():
+    swap = "perception.imu.mapping=[[r_shank, l_shank], [l_shank, r_shank]]"
+    cfg = load_config(None, [swap, "perception.imu.fix_mapping=true"])
+    assert cfg.perception.imu.mapping == (("r_shank", "l_shank"), ("l_shank", "r_shank"))
+    assert cfg.perception.imu.fix_mapping and Config().perception.imu.mapping == ()
+    with pytest.raises(ConfigError, match="--set: perception.imu.mapping .* is not a relabelling"):
+        load_config(None, ["perception.imu.mapping=[[r_shank, l_shank], [l_thigh, r_shank]]"])
 
 
 def test_missing_file_and_bad_override(tmp_path):
