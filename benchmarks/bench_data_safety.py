@@ -30,6 +30,8 @@ from typing import Callable
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["simulator.camera.width_px=212", "simulator.camera.height_px=120",
         "simulator.camera.fx_px=106", "simulator.camera.fy_px=106"]
+HALF = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
+        "simulator.camera.fx_px=212", "simulator.camera.fy_px=212"]
 QUICK = ["fusion.method=ekf", "outputs.report=false"]
 """A run that stops at the EKF and writes no report: the safety of the folder is what these cases check."""
 
@@ -42,9 +44,13 @@ class Inputs:
     run: Path
     """A finished `koopgait run` of it."""
     noise: Path
+    half: Path
+    """A simulated TUG at half resolution: vision fine enough to check the IMUs against (the 4 m walk at a
+    quarter of the resolution is not)."""
+    half_noise: Path
 
-    def overrides(self, *extra: str) -> list[str]:
-        return [w for item in (f"perception.depth.noise_model={self.noise}", *QUICK, *extra)
+    def overrides(self, *extra: str, noise: Path | None = None) -> list[str]:
+        return [w for item in (f"perception.depth.noise_model={noise or self.noise}", *QUICK, *extra)
                 for w in ("--set", item)]
 
     def copy_recording(self, where: Path) -> Path:
@@ -352,6 +358,67 @@ def imu_gap(inputs: Inputs, tmp: Path) -> Result:
     return result
 
 
+def _edit_imu(rec: Path, edit: Callable[[list[str]], list[str]]) -> None:
+    """Rewrite imu.csv's rows (t_s, sensor, ...) with `edit`."""
+    lines = (rec / "imu.csv").read_text().splitlines()
+    (rec / "imu.csv").write_text("\n".join([lines[0], *edit([line.split(",") for line in lines[1:]])]) + "\n")
+
+
+def imu_labels_swapped(inputs: Inputs, tmp: Path) -> Result:
+    rec = tmp / "rec"
+    shutil.copytree(inputs.half, rec)
+    swap = {"r_shank": "l_shank", "l_shank": "r_shank"}
+    _edit_imu(rec, lambda rows: [",".join([r[0], swap.get(r[1], r[1]), *r[2:]]) for r in rows])
+    options = ("--to", "perception", *inputs.overrides(noise=inputs.half_noise))
+    clean = cli("run", str(inputs.half), "--out", str(tmp / "clean"), *options)
+    warned = cli("run", str(rec), "--out", str(tmp / "out"), *options)
+    line = next((x for x in warned.stderr.splitlines() if "look swapped" in x), None)
+    result = Result(f"exit {warned.code}; {line[:150] if line else 'no warning'}")
+    if warned.code != 0 or line is None or "r_shank and l_shank" not in line:
+        result.problems.append("the swap was not named")
+    fixed = cli("run", str(rec), "--out", str(tmp / "fixed"), "--fix-imu-mapping", *options)
+    if clean.code != 0 or fixed.code != 0 or not _same_arrays(tmp / "fixed", tmp / "clean", "perception"):
+        result.problems.append("--fix-imu-mapping did not give the unswapped run's perception")
+    else:
+        result.observed += "; with --fix-imu-mapping the unswapped run's perception, array for array"
+    return result
+
+
+def _same_arrays(a: Path, b: Path, stage: str) -> bool:
+    """The two runs' artifacts of `stage` hold the same arrays (their headers may differ)."""
+    import numpy as np
+
+    from pipeline.stages import load_stage
+
+    x, y = load_stage(a, stage).arrays, load_stage(b, stage).arrays
+    return x.keys() == y.keys() and all(np.array_equal(x[k], y[k], equal_nan=x[k].dtype.kind in "fc") for k in x)
+
+
+def imu_clock_in_milliseconds(inputs: Inputs, tmp: Path) -> Result:
+    rec = inputs.copy_recording(tmp / "rec")
+    _edit_imu(rec, lambda rows: [",".join([repr(float(r[0]) * 1000), *r[1:]]) for r in rows])
+    done = cli("run", str(rec), "--out", str(tmp / "out"), *inputs.overrides())
+    warnings = [x for x in done.stderr.splitlines() if x.startswith("WARNING")]
+    result = Result(f"exit {done.code}; {len(warnings)} warning line(s): {warnings[0][:110] if warnings else ''}")
+    if done.code != 0 or not any("milliseconds" in w for w in warnings) or len(warnings) > 3:
+        result.problems.append("not converted with one warning")
+    return result
+
+
+def imu_clock_from_the_epoch(inputs: Inputs, tmp: Path) -> Result:
+    rec = inputs.copy_recording(tmp / "rec")
+    _edit_imu(rec, lambda rows: [",".join([f"{float(r[0]) + 1.7e9:.6f}", *r[1:]]) for r in rows])
+    done = cli("run", str(rec), "--out", str(tmp / "out"), *inputs.overrides())
+    line = next((x for x in done.stderr.splitlines() if "Unix epoch" in x), "")
+    result = Result(f"exit {done.code}; {line[:150] or done.stderr.strip().splitlines()[-1:]}")
+    if done.code == 0 and line:
+        return result
+    if done.code == 2 and done.error_line is not None:  # a refusal in one line is an answer too
+        return result
+    result.problems.append("neither aligned with a warning nor refused in one line")
+    return result
+
+
 def config_out_of_range(inputs: Inputs, tmp: Path) -> Result:
     results = [refused(cli("run", str(inputs.recording), "--out", str(tmp / "out"), "--set", item), key, words)
                for item, key, words in (("perception.imu.rate_hz=0", "perception.imu.rate_hz", "must be > 0"),
@@ -432,6 +499,11 @@ CASES = [
          interrupted_batch_counts_what_finished),
     Case("depth_scale_m 0.002 instead of 0.001", "refused, naming the likely value", wrong_depth_scale),
     Case("1 s IMU gap mid-walk", "gait events resume after the gap", imu_gap),
+    Case("IMU labels r_shank and l_shank swapped", "a warning naming the swap; --fix-imu-mapping fixes it",
+         imu_labels_swapped),
+    Case("IMU times in milliseconds", "converted, one warning", imu_clock_in_milliseconds),
+    Case("IMU times on the Unix epoch", "aligned from the motion with one warning, or one line",
+         imu_clock_from_the_epoch),
     Case("config values out of range", "one line naming the key and its range", config_out_of_range),
     Case("a Koopman model holding NaN", "refused at load", model_with_nan),
     Case("imu.csv is a FIFO", "one line, no hang", imu_csv_is_a_fifo),
@@ -442,16 +514,21 @@ CASES = [
 
 
 def prepare(root: Path) -> Inputs:
-    """The shared inputs: a simulated 4 m walk (quarter resolution), its noise model, and one finished run."""
+    """The shared inputs: a simulated 4 m walk (quarter resolution), its noise model and one finished run of
+    it; a simulated TUG at half resolution and its noise model."""
     from perception.noise import load_noise_model, save_noise_model
     from pipeline.config import load_config
     from pipeline.simulator.recorder import simulate_recording
 
     recording, run, noise = root / "recording", root / "run", root / "noise.yaml"
+    half, half_noise = root / "half", root / "half_noise.yaml"
     if not (recording / "recording.yaml").exists():
         simulate_recording(recording, "gait4m", 1, 0, load_config(None, TINY).simulator)
         save_noise_model(load_noise_model().for_focal_length(106), noise)
-    inputs = Inputs(root, recording, run, noise)
+    if not (half / "recording.yaml").exists():
+        simulate_recording(half, "tug", 2, 0, load_config(None, HALF).simulator)
+        save_noise_model(load_noise_model().for_focal_length(212), half_noise)
+    inputs = Inputs(root, recording, run, noise, half, half_noise)
     if not (run / "outcomes.json").exists():
         done = cli("run", str(recording), "--out", str(run), *inputs.overrides())
         if done.code != 0:
