@@ -462,7 +462,15 @@ def _run_jobs(jobs: Sequence[_Job], out: OutputFolder, run: Callable, progress: 
             bar.set_postfix(failed=sum(s.status == "failed" for s in state.values()), refresh=False)
 
         if todo:
-            run(longest_first(todo), finished=finished)
+            try:
+                run(longest_first(todo), finished=finished)
+            except KeyboardInterrupt:  # count what finished while the batch was being stopped, from its markers
+                for job in todo:
+                    marker = _read_marker(job.out_dir)
+                    if state[job.name].status == "pending" and _matches(job, marker):
+                        state[job.name] = _done_status(job, float(marker.get("seconds", 0.0)), reused=False)
+                _write_summary(out, state)
+                raise
     return tuple(state[job.name] for job in jobs)
 
 
@@ -642,18 +650,8 @@ def _run_local(jobs: Sequence[_Job], workers: int, threads: int, finished: Calla
                     log.warning("a worker process died; retrying %d recording(s) one at a time", len(suspects))
         except BaseException:  # interrupted: queued work is dropped; workers interrupted with us stop, orphans exit
             pool.shutdown(wait=False, cancel_futures=True)
-            _finished_in_shutdown(in_flight, finished)
             raise
         pool.shutdown(wait=True)
-
-
-def _finished_in_shutdown(in_flight: dict, finished: Callable[[_Outcome], None], wait_s: float = 10.0) -> None:
-    """Count the recordings whose work finished while the batch was being stopped (those interrupted with
-    it fail in their worker and are left out: they are redone next time)."""
-    done, _ = concurrent.futures.wait(in_flight, timeout=wait_s)
-    for future in done:
-        if not future.cancelled() and future.exception() is None:
-            finished(future.result())
 
 
 def _connect(scheduler: str, folders: Sequence[Path]):

@@ -277,8 +277,8 @@ def _lock(folder: Path, shown: Path) -> IO:
 
 def _save_manifest(folder: Path, command: str, state: str, files: dict, folders: Iterable[str] = (),
                    error: str | None = None) -> dict:
-    manifest = {"koopgait_version": __version__, "command": command, "state": state, "updated_utc": _now(),
-                "folders": sorted(folders), "files": dict(sorted(files.items()))}
+    manifest = {"koopgait_version": __version__, "command": command, "state": state,
+                "folders": sorted(folders), "files": dict(sorted(files.items()))}  # no clock: the same run, the same bytes
     if error is not None:
         manifest["last_error"] = error
     with atomic_file(folder / MANIFEST) as f:

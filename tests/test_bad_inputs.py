@@ -671,15 +671,30 @@ class Outcome:
     after: dict[str, str] | None
     leftovers: list[str]
     """Entries beside the output path that were not there before."""
+    log_before: str | None = None
+    log_after: str | None = None
+    """The last line of OUT/run.log before and after the run."""
+
+
+FAILURE_RECORD = ("run.log", "koopgait.json", ".koopgait.lock")
+"""What a failed command may write into its output folder: its log, ending with the error, the folder's
+manifest and its lock (pipeline.core.outdir). A folder holding nothing else counts as absent."""
 
 
 def _digest(path: Path) -> dict[str, str] | None:
+    """Every file under the output path with its hash, the failure record left out (None: nothing there)."""
     if not path.exists():
         return None
     if path.is_file():
         return {".": hashlib.sha256(path.read_bytes()).hexdigest()}
-    return {p.relative_to(path).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
-            for p in sorted(path.rglob("*"))}
+    files = {p.relative_to(path).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else "dir"
+             for p in sorted(path.rglob("*")) if p.relative_to(path).as_posix() not in FAILURE_RECORD}
+    return files or None
+
+
+def _log_tail(path: Path) -> str | None:
+    log = path / "run.log"
+    return log.read_text().strip().splitlines()[-1] if log.is_file() and log.read_text().strip() else None
 
 
 def _peak_rss_mb(pid: int) -> float | None:
@@ -737,11 +752,11 @@ def outcomes(inputs, tmp_path_factory):
                 out = Path(argv[argv.index("--json") + 1])
             out.parent.mkdir(parents=True, exist_ok=True)
             siblings = set(os.listdir(out.parent))
-            before = _digest(out)
+            before, log_before = _digest(out), _log_tail(out)
             rc, stdout, stderr, seconds, rss, killed = run_cli(argv, case.limit_s + 3.0)
             leftovers = sorted(set(os.listdir(out.parent)) - siblings - {out.name})
             cache[case.name] = Outcome(rc, stdout, stderr, seconds, rss, killed, message_path, before,
-                                       _digest(out), leftovers)
+                                       _digest(out), leftovers, log_before, _log_tail(out))
         return cache[case.name]
     return get
 
@@ -783,6 +798,8 @@ def test_nothing_half_written(case, outcomes):
     assert o.after == o.before, (f"output changed: before {o.before and sorted(o.before)}, "
                                  f"after {o.after and sorted(o.after)}")
     assert not o.leftovers, o.leftovers
+    if o.log_after != o.log_before:  # a run that got as far as its output folder: its log ends with the error
+        assert "ERROR" in o.log_after and "failed" in o.log_after, o.log_after
 
 
 def test_a_bad_method_names_the_option(inputs, tmp_path):

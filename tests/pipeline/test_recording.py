@@ -304,18 +304,25 @@ def test_empty_existing_folder_is_used(tmp_path, sample):
 
 
 def test_overwrite_replaces_only_at_the_end(tmp_path, sample):
-    old = tmp_path / "rec"
-    old.mkdir()
-    (old / "notes.txt").write_text("old")
+    old = write_sample(tmp_path / "rec", sample)  # a recording koopgait wrote
+    before = {p: p.read_bytes() for p in old.rglob("*") if p.is_file()}
     with pytest.raises(RuntimeError):
         with rio.RecordingWriter(old, overwrite=True) as writer:
             writer.write_meta(sample.meta)
             raise RuntimeError
-    assert (old / "notes.txt").read_text() == "old"
+    assert {p: p.read_bytes() for p in old.rglob("*") if p.is_file()} == before
     write_sample(old, sample, overwrite=True)
-    assert not (old / "notes.txt").exists()
     assert [p.name for p in tmp_path.iterdir()] == ["rec"]
     rio.load_recording(old)
+
+
+def test_overwrite_never_replaces_a_folder_koopgait_did_not_write(tmp_path, sample):
+    old = tmp_path / "rec"
+    old.mkdir()
+    (old / "notes.txt").write_text("a clinician's notes")
+    with pytest.raises(InputError, match="holds files koopgait did not write"):
+        write_sample(old, sample, overwrite=True)
+    assert [p.name for p in old.iterdir()] == ["notes.txt"] and [p.name for p in tmp_path.iterdir()] == ["rec"]
 
 
 @pytest.mark.parametrize("index, t_s", [(1, 0.5), (0, 0.4), (2, 0.2)])
