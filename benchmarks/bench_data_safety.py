@@ -16,6 +16,7 @@ import argparse
 import csv
 import hashlib
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -256,7 +257,8 @@ def failed_rerun_keeps_the_previous_run(inputs: Inputs, tmp: Path) -> Result:
         path.write_text('{"version": 1.3, "people": []}')  # the keypoints emptied since
     done = cli("run", str(rec), "--out", str(out), *inputs.overrides())
     log_tail = (out / "run.log").read_text().strip().splitlines()[-2:]
-    result = Result(f"exit {done.code}; outputs unchanged; run.log ends: {log_tail[0][24:120]}")
+    result = Result(f"exit {done.code}; the previous outputs unchanged; run.log ends: "
+                    f"{log_tail[-1].split(' ', 2)[-1][:110]}")
     if done.code == 0:
         result.problems.append("the re-run succeeded on empty keypoints")
     if done.error_line is None:
@@ -560,7 +562,7 @@ def main() -> None:
                 continue
             result = run_case(case, inputs)
             failed += not result.ok
-            observed = result.observed.replace("|", "\\|").replace(str(root), "...")
+            observed = re.sub(r"/tmp\w+/", "/", result.observed.replace(str(root), "...")).replace("|", "\\|")
             verdict = "yes" if result.ok else "**no**: " + "; ".join(result.problems)
             print(f"| {case.name} | {case.expected} | {observed} | {verdict} |", flush=True)
     print(f"\n{len(cases) - failed} of {len(cases)} cases ok")
