@@ -315,7 +315,7 @@ class Recording(_Frozen):
         rows are needed: the others may read as 0 (a depth PNG is then decoded up to row v1 only)."""
         if self.camera is not None:
             return self.camera.depth_m(index)
-        from pipeline.recording import read_depth_png
+        from pipeline.depth_png import read_depth_png
 
         counts = read_depth_png(self.depth_files[index], self.meta.depth_intrinsics, rows)
         if rows is None:

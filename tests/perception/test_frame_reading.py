@@ -14,6 +14,7 @@ import pytest
 from scipy.special import logsumexp
 
 from perception.keypoints import _soft_min
+from pipeline import depth_png
 from pipeline import recording as rio
 from pipeline.errors import RecordingError
 from pipeline.records import CameraIntrinsics, CameraPose, Recording, RecordingMeta
@@ -100,7 +101,7 @@ def _png(rows: np.ndarray, filters: np.ndarray) -> bytes:
         return struct.pack(">I", len(payload)) + kind + payload + struct.pack(">I", zlib.crc32(kind + payload))
 
     ihdr = struct.pack(">IIBBBBB", rows.shape[1], rows.shape[0], 16, 0, 0, 0, 0)
-    return (rio.PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(data)) + chunk(b"IEND", b""))
+    return (depth_png.PNG_SIGNATURE + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(data)) + chunk(b"IEND", b""))
 
 
 @pytest.mark.parametrize("png_filter, fast", [
@@ -119,9 +120,9 @@ def test_the_png_decoder_is_opencvs_bit_for_bit(tmp_path, png_filter, fast):
     params = [] if png_filter is None else [cv2.IMWRITE_PNG_FILTER, png_filter]
     assert cv2.imwrite(str(path), counts, params)
     data = path.read_bytes()
-    chunks, problem = rio._png_chunks(memoryview(data))
+    chunks, problem = depth_png._png_chunks(memoryview(data))
     assert problem is None
-    assert (rio._decode_grey16(chunks) is not None) == fast
+    assert (depth_png._decode_grey16(chunks) is not None) == fast
     np.testing.assert_array_equal(rio.read_depth_png(path), counts)
     np.testing.assert_array_equal(rio.read_depth_png(path), cv2.imdecode(np.frombuffer(data, np.uint8),
                                                                           cv2.IMREAD_UNCHANGED))
@@ -132,7 +133,7 @@ def test_rows_unfiltered_and_sub_filtered_mixed_decode_right(tmp_path):
     counts = rng.integers(0, 65536, (HEIGHT, WIDTH)).astype(np.uint16)
     path = tmp_path / "mixed.png"
     path.write_bytes(_png(counts, rng.integers(0, 2, HEIGHT)))
-    assert rio._decode_grey16(rio._png_chunks(memoryview(path.read_bytes()))[0]) is not None
+    assert depth_png._decode_grey16(depth_png._png_chunks(memoryview(path.read_bytes()))[0]) is not None
     np.testing.assert_array_equal(rio.read_depth_png(path), counts)
     np.testing.assert_array_equal(cv2.imread(str(path), cv2.IMREAD_UNCHANGED), counts)
 
@@ -162,9 +163,9 @@ def test_a_png_whose_stream_does_not_fit_its_header_goes_to_opencv(tmp_path):
     data = _png(counts, np.ones(HEIGHT, int))
     short = _png(counts[:-1], np.ones(HEIGHT - 1, int))  # one row less of image data than IHDR says
     ihdr_end = 8 + 8 + 13 + 4
-    chunks, problem = rio._png_chunks(memoryview(data[:ihdr_end] + short[ihdr_end:]))
+    chunks, problem = depth_png._png_chunks(memoryview(data[:ihdr_end] + short[ihdr_end:]))
     assert problem is None
-    assert rio._decode_grey16(chunks) is None
+    assert depth_png._decode_grey16(chunks) is None
 
 
 def test_the_soft_minimum_is_scipys_logsumexp_bit_for_bit():
