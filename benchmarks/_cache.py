@@ -18,11 +18,11 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from pipeline.config import SimulatorConfig, config_hash, load_config
-from pipeline.evaluate import Samples, samples
-from pipeline.records import Recording
+from pipeline.core.config import SimulatorConfig, config_hash, load_config
+from pipeline.outputs.evaluate import Samples, samples
+from pipeline.core.records import Recording
 from pipeline.run import process_recording
-from pipeline.stages import StageArtifact, load_stage
+from pipeline.core.stages import StageArtifact, load_stage
 
 PERCEPTION = "stages/perception.npz"
 
@@ -71,5 +71,5 @@ def fuse(clean: Path, perception: Path, out: Path, overrides: Sequence[str]) -> 
 
 
 def graph_samples(graph: StageArtifact, recording: Recording) -> Samples:
-    """pipeline.evaluate samples of a graph artifact's skeleton against the recording's truth."""
+    """pipeline.outputs.evaluate samples of a graph artifact's skeleton against the recording's truth."""
     return samples(graph.arrays["t_s"], graph.arrays["joints_m"], recording.truth.joints, recording.meta.camera_pose)

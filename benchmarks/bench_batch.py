@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from pipeline.batch import run_batch
-from pipeline.config import load_config
+from pipeline.core.config import load_config
 from pipeline.simulator.recorder import simulate_recording
 
 TINY = ["simulator.camera.width_px=212", "simulator.camera.height_px=120",

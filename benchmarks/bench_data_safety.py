@@ -388,7 +388,7 @@ def _same_arrays(a: Path, b: Path, stage: str) -> bool:
     """The two runs' artifacts of `stage` hold the same arrays (their headers may differ)."""
     import numpy as np
 
-    from pipeline.stages import load_stage
+    from pipeline.core.stages import load_stage
 
     x, y = load_stage(a, stage).arrays, load_stage(b, stage).arrays
     return x.keys() == y.keys() and all(np.array_equal(x[k], y[k], equal_nan=x[k].dtype.kind in "fc") for k in x)
@@ -517,7 +517,7 @@ def prepare(root: Path) -> Inputs:
     """The shared inputs: a simulated 4 m walk (quarter resolution), its noise model and one finished run of
     it; a simulated TUG at half resolution and its noise model."""
     from perception.noise import load_noise_model, save_noise_model
-    from pipeline.config import load_config
+    from pipeline.core.config import load_config
     from pipeline.simulator.recorder import simulate_recording
 
     recording, run, noise = root / "recording", root / "run", root / "noise.yaml"

@@ -19,8 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from pipeline.config import load_config
-from pipeline.recording import load_recording
+from pipeline.core.config import load_config
+from pipeline.core.recording import load_recording
 from pipeline.simulator.recorder import simulate_recording
 
 

@@ -3,7 +3,7 @@
 For every simulated recording (tests x participants) the pipeline runs once on the clean recording and
 once per fault of pipeline.faults (dropped frames, IMU dropout, occlusion, keypoint swaps, flying
 pixels, clock offset, misaligned IMU), each through the real command line (`python -m pipeline.cli run`).
-The score is the skeleton form error median (pipeline.evaluate) against the recording's truth; the table
+The score is the skeleton form error median (pipeline.outputs.evaluate) against the recording's truth; the table
 gives it per run and the ratio faulty / clean. For the faults over a stretch of time (IMU dropout,
 occlusion) it also gives the form error median over the keyframes within AROUND_S of the stretch, in the
 faulty run and in the clean one (issue 5: 1 s of full occlusion keeps it under 5 cm).
@@ -31,11 +31,11 @@ import numpy as np
 import yaml
 from _cache import graph_samples, simulated
 
-from pipeline.config import load_config
-from pipeline.evaluate import scores
+from pipeline.core.config import load_config
+from pipeline.outputs.evaluate import scores
 from pipeline.faults import FAULT_FILE, FAULTS, inject_fault
-from pipeline.recording import load_recording
-from pipeline.stages import load_stage
+from pipeline.core.recording import load_recording
+from pipeline.core.stages import load_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 

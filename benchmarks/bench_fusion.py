@@ -30,14 +30,14 @@ from fusion.ekf import run_ekf
 from fusion.graph import solve_batch, solve_fixed_lag
 from fusion.inputs import FusionInputs, ImuInput
 from fusion.prior import fit_centred_linear_prior
-from pipeline.config import EkfConfig, GraphConfig, SimulatorConfig
-from pipeline.records import ImuStream
+from pipeline.core.config import EkfConfig, GraphConfig, SimulatorConfig
+from pipeline.core.records import ImuStream
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.depth_camera import depth_intrinsics, noise_sigma_m
 from pipeline.simulator.imu import simulate_imus
 from pipeline.simulator.keypoints import simulate_keypoints
 from pipeline.simulator.motion import draw_participant
-from pipeline.skeleton import BODY25
+from pipeline.core.skeleton import BODY25
 
 
 def simulated_inputs(participant: int, seed: int = 0):

@@ -33,7 +33,7 @@ from learning.contact import ContactModel, evaluate_contact
 from learning.datasets import KeyframeSequence, koopman_pairs
 from learning.koopman import KoopmanEvaluation, KoopmanPrior, evaluate_koopman, fit_koopman, in_sample_bound
 from learning.train import CONTACT_MODEL, KOOPMAN_MODEL, koopman_config_hash, one_blas_thread
-from pipeline.config import load_config
+from pipeline.core.config import load_config
 from pipeline.training_data import contact_cases, sessions, simulated_keyframes, train_model
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "train" / "default.yaml"

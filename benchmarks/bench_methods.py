@@ -2,7 +2,7 @@
 
 Usage: .venv/bin/python benchmarks/bench_methods.py [--tests 10mwt] [--participants 1] [--seed 0] [--imus ...]
        [--keep DIR] [--json FILE]
-Prints per recording and method, then per test and method pooled over the participants (pipeline.evaluate,
+Prints per recording and method, then per test and method pooled over the participants (pipeline.outputs.evaluate,
 as `koopgait evaluate` scores; vision is scored on the keyframes where it has all 7 joints): form error
 (median/p95/max), sudden jumps, and per distance bin the centroid depth RMSE and jitter. With --keep the
 recordings go to DIR/{test}-p{participant}/clean (benchmarks/_cache.py, the layout of bench_sensors.py).
@@ -17,7 +17,7 @@ from pathlib import Path
 
 from _cache import cached_perception, fuse, graph_samples
 
-from pipeline.evaluate import scores
+from pipeline.outputs.evaluate import scores
 from pipeline.sources import open_recording
 
 METHODS = ("vision", "ekf", "baseline", "koopman")

@@ -28,9 +28,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.outcomes import truth_outcomes
-from pipeline.config import load_config
-from pipeline.outputs import write_outputs
+from pipeline.outputs.outcomes import truth_outcomes
+from pipeline.core.config import load_config
+from pipeline.outputs.stage import write_outputs
 from pipeline.run import process_recording
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.sources import open_recording

@@ -30,11 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import load_config
-from pipeline.recording import load_recording
+from pipeline.core.config import load_config
+from pipeline.core.recording import load_recording
 from pipeline.simulator.depth_camera import noise_sigma_m
 from pipeline.simulator.recorder import simulate_recording, simulate_wall
-from pipeline.skeleton import N_JOINTS
+from pipeline.core.skeleton import N_JOINTS
 from perception.calibrate import calibrate_depth_noise, plot_calibration
 from perception.depth import (estimate_joint_depth, fit_floor, frame_joint_depth, usable_keypoints,
                               window_median_depth)

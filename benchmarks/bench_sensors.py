@@ -3,7 +3,7 @@
 
 Usage: .venv/bin/python benchmarks/bench_sensors.py [--tests 10mwt tug] [--participants 1 2 3] [--seed 0]
        [--method koopman] [--keep DIR] [--json FILE]
-Prints, per test and IMU set, pooled over the participants (pipeline.evaluate.scores, as `koopgait
+Prints, per test and IMU set, pooled over the participants (pipeline.outputs.evaluate.scores, as `koopgait
 evaluate` scores): the skeleton form error median / p95 / max and the centroid depth RMSE per distance bin,
 and the init + graph wall time. The IMUs are chosen with `fusion.imus` (`koopgait run --imus`); with fewer
 than four the graph also has no contact factors, because the contact classifier reads all four.
@@ -21,8 +21,8 @@ from pathlib import Path
 
 from _cache import cached_perception, fuse, graph_samples
 
-from pipeline.evaluate import scores
-from pipeline.records import IMU_SENSORS
+from pipeline.outputs.evaluate import scores
+from pipeline.core.records import IMU_SENSORS
 from pipeline.sources import open_recording
 
 IMU_SETS = {"4": IMU_SENSORS, "2 (shanks)": ("r_shank", "l_shank"), "0": ()}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import load_config
+from pipeline.core.config import load_config
 from pipeline.simulator.recorder import simulate_recording
 
 

@@ -38,8 +38,8 @@ from learning.datasets import KeyframeSequence, rotate_about_vertical, rotation_
 from learning.stgcn import (ActivityClassifierModel, classifier_report, fit_activity_classifier, format_confusion,
                             joint_window_set)
 from learning.train import STGCN_MODEL, evaluate_imu_baseline, one_blas_thread, stgcn_config_hash
-from pipeline.config import load_config
-from pipeline.records import ACTIVITIES
+from pipeline.core.config import load_config
+from pipeline.core.records import ACTIVITIES
 from pipeline.training_data import imu_cases, simulated_keyframes, train_model
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "train" / "default.yaml"

@@ -32,15 +32,15 @@ from pathlib import Path
 import numpy as np
 
 from perception.keypoints import LEGS, track_keypoints
-from pipeline.config import load_config
+from pipeline.core.config import load_config
 from pipeline.simulator import DENSE_RATE_HZ
-from pipeline.records import Recording, RecordingMeta
+from pipeline.core.records import Recording, RecordingMeta
 from pipeline.simulator.body import look_at_pose
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.depth_camera import DepthRenderer, body_mesh, depth_intrinsics
 from pipeline.simulator.keypoints import simulate_keypoints
 from pipeline.simulator.motion import draw_participant
-from pipeline.skeleton import BODY25, SIDES
+from pipeline.core.skeleton import BODY25, SIDES
 
 TESTS = ("10mwt", "tug", "5xsts", "free", "10mwt-side")
 SIDE_CAMERA = look_at_pose(np.array([7.5, -4.5, 1.0]), yaw_rad=np.pi / 2, pitch_deg=0.0)
@@ -178,7 +178,7 @@ def simulated(participants, swap_probability: float, stage, sim_config) -> tuple
 
 
 def recordings(paths, stage) -> tuple[list, dict, float, int]:
-    from pipeline.recording import (
+    from pipeline.core.recording import (
         FRAMES_FILE,
         KEYPOINTS_DIR,
         keypoints_json_name,

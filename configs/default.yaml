@@ -1,4 +1,4 @@
-# koopgait configuration. Every key is documented in pipeline/config.py; unknown keys are errors.
+# koopgait configuration. Every key is documented in pipeline/core/config.py; unknown keys are errors.
 simulator:
   camera:
     width_px: 848

@@ -32,10 +32,10 @@ from typing import Callable
 import numpy as np
 from fusion.inputs import FusionInputs
 from fusion.kinematics import camera_measurement, chi2_ppf
-from pipeline.config import EkfConfig
-from pipeline.errors import InputError
-from pipeline.records import CameraIntrinsics, CameraPose, _Frozen
-from pipeline.skeleton import JOINTS, LINKS, N_JOINTS, inverse_kinematics
+from pipeline.core.config import EkfConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import CameraIntrinsics, CameraPose, _Frozen
+from pipeline.core.skeleton import JOINTS, LINKS, N_JOINTS, inverse_kinematics
 
 log = logging.getLogger(__name__)
 

@@ -33,9 +33,9 @@ from fusion.kinematics import (
     state_jacobian,
 )
 from fusion.prior import MotionPrior, checked_predictions
-from pipeline.config import GraphConfig
-from pipeline.records import ACTIVITIES, CameraIntrinsics, CameraPose, ImuStream, _Frozen
-from pipeline.skeleton import CHAIN_MASK, CHAINS, LEG_PAIRS, LINK_NAMES, N_JOINTS, N_LINKS
+from pipeline.core.config import GraphConfig
+from pipeline.core.records import ACTIVITIES, CameraIntrinsics, CameraPose, ImuStream, _Frozen
+from pipeline.core.skeleton import CHAIN_MASK, CHAINS, LEG_PAIRS, LINK_NAMES, N_JOINTS, N_LINKS
 
 log = logging.getLogger(__name__)
 

@@ -43,9 +43,9 @@ from fusion import factors as fa
 from fusion.inputs import FusionInputs
 from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities
-from pipeline.config import GraphConfig
-from pipeline.records import ACTIVITIES, _Frozen, frame_steps, runs
-from pipeline.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
+from pipeline.core.config import GraphConfig
+from pipeline.core.records import ACTIVITIES, _Frozen, frame_steps, runs
+from pipeline.core.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
 

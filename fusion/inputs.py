@@ -10,9 +10,9 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
-from pipeline.errors import InputError
-from pipeline.records import SENSOR_LINK, CameraIntrinsics, CameraPose, ImuStream, _Frozen
-from pipeline.skeleton import N_JOINTS, N_LINKS
+from pipeline.core.errors import InputError
+from pipeline.core.records import SENSOR_LINK, CameraIntrinsics, CameraPose, ImuStream, _Frozen
+from pipeline.core.skeleton import N_JOINTS, N_LINKS
 
 
 def _problem(text: str) -> InputError:
@@ -26,7 +26,7 @@ class ImuInput(_Frozen):
     stream: ImuStream
     """Gyro (N, 3) rad/s in the sensor frame; t_s (N,) already on camera time."""
     link: int
-    """Link index (pipeline.skeleton.LINKS) the sensor is strapped to."""
+    """Link index (pipeline.core.skeleton.LINKS) the sensor is strapped to."""
     R_link_sensor: np.ndarray | None = None
     """(3, 3) sensor-to-link rotation; None: calibrated from the recording (factors.calibrate_imus)."""
     gyro_bias_rad_s: np.ndarray | None = None

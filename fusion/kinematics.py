@@ -14,8 +14,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 from scipy.special import gammainc, gammaincinv
 
-from pipeline.records import CameraIntrinsics, CameraPose
-from pipeline.skeleton import CHAIN_MASK, N_JOINTS, N_LINKS
+from pipeline.core.records import CameraIntrinsics, CameraPose
+from pipeline.core.skeleton import CHAIN_MASK, N_JOINTS, N_LINKS
 
 TANGENT_DIM = 3 + 3 * N_LINKS + N_LINKS
 """27: root, six rotations, six lengths."""

@@ -17,8 +17,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from pipeline.records import _Frozen
-from pipeline.skeleton import CENTRE_JOINT, N_JOINTS
+from pipeline.core.records import _Frozen
+from pipeline.core.skeleton import CENTRE_JOINT, N_JOINTS
 
 log = logging.getLogger(__name__)
 

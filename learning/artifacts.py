@@ -3,7 +3,7 @@
 Layout of an artifact `NAME.npz`:
 
 - `header`: a 0-d unicode array holding JSON: kind (koopman | contact | stgcn), version (the artifact
-  format of that kind), skeleton_hash (pipeline.skeleton.skeleton_hash() at training time),
+  format of that kind), skeleton_hash (pipeline.core.skeleton.skeleton_hash() at training time),
   config_hash (of the training config), plus kind-specific fields;
 - the model's arrays, plain float/int arrays only.
 
@@ -27,8 +27,8 @@ from typing import Mapping
 
 import numpy as np
 
-from pipeline.errors import InputError, atomic_file, regular_file
-from pipeline.skeleton import skeleton_hash
+from pipeline.core.errors import InputError, atomic_file, regular_file
+from pipeline.core.skeleton import skeleton_hash
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 """Where the shipped artifacts live (package data)."""

@@ -24,11 +24,11 @@ from typing import TYPE_CHECKING, Sequence
 import numpy as np
 
 from learning.artifacts import load_artifact, save_artifact
-from pipeline.errors import InputError
-from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents, ImuStream, merge_short_runs
+from pipeline.core.errors import InputError
+from pipeline.core.records import ACTIVITIES, FEET, Contacts, GaitEvents, ImuStream, merge_short_runs
 
 if TYPE_CHECKING:
-    from pipeline.config import ContactTrainingConfig
+    from pipeline.core.config import ContactTrainingConfig
 
 log = logging.getLogger(__name__)
 

@@ -18,8 +18,8 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.records import ACTIVITIES, JointTrack, _Frozen
-from pipeline.skeleton import CENTRE_JOINT, N_JOINTS
+from pipeline.core.records import ACTIVITIES, JointTrack, _Frozen
+from pipeline.core.skeleton import CENTRE_JOINT, N_JOINTS
 
 log = logging.getLogger(__name__)
 

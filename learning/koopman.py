@@ -34,12 +34,12 @@ from typing import TYPE_CHECKING, Protocol, Sequence
 import numpy as np
 
 from learning.artifacts import load_artifact, save_artifact
-from pipeline.records import ACTIVITIES
-from pipeline.skeleton import CENTRE_JOINT, N_JOINTS, skeleton_hash
+from pipeline.core.records import ACTIVITIES
+from pipeline.core.skeleton import CENTRE_JOINT, N_JOINTS, skeleton_hash
 
 if TYPE_CHECKING:
     from learning.datasets import KeyframeSequence, KoopmanPairs
-    from pipeline.config import KoopmanTrainingConfig
+    from pipeline.core.config import KoopmanTrainingConfig
 
 log = logging.getLogger(__name__)
 

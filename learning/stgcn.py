@@ -8,7 +8,7 @@ t_k + (lookahead - i) / rate_hz for i = 12..0, linearly interpolated between the
 time (for a recording at 30 Hz, these are the keyframes k+lookahead-12..k+lookahead themselves). The
 look ahead is what an activity change needs: its first keyframes (a start from rest) look like the
 activity before until the body has moved, and the graph is a smoother that has the keyframes after each
-one anyway (pipeline.config.StgcnTrainingConfig.lookahead: why the shipped model does not). Every
+one anyway (pipeline.core.config.StgcnTrainingConfig.lookahead: why the shipped model does not). Every
 frame is centred on its own right foot and scaled with the training set's scalars c_min, c_max (paper
 eq. n-map, the map N of learning.koopman.Normalisation), so the network sees
 [B, 3, 7, 13]: coordinates x, y, z; 7 joints; 13 keyframes. A missing joint (NaN) holds its last value
@@ -73,14 +73,14 @@ from learning.artifacts import (ArtifactError, load_artifact, load_torch_artifac
                                 state_dict_path)
 from learning.datasets import rotation_angles
 from learning.koopman import ClassifierReport, Normalisation
-from pipeline.records import ACTIVITIES, IMU_SENSORS, ImuStream
-from pipeline.skeleton import CENTRE_JOINT, LINKS, N_JOINTS, ROOT
+from pipeline.core.records import ACTIVITIES, IMU_SENSORS, ImuStream
+from pipeline.core.skeleton import CENTRE_JOINT, LINKS, N_JOINTS, ROOT
 
 if TYPE_CHECKING:
     import torch
 
     from learning.datasets import KeyframeSequence
-    from pipeline.config import StgcnTrainingConfig
+    from pipeline.core.config import StgcnTrainingConfig
 
 log = logging.getLogger(__name__)
 
@@ -153,7 +153,7 @@ def normalised_partitions(A: np.ndarray, alpha: float) -> np.ndarray:
 
 
 def skeleton_partitions() -> np.ndarray:
-    """A_j (3, 7, 7) of the skeleton (pipeline.skeleton.LINKS), centred on the sternum."""
+    """A_j (3, 7, 7) of the skeleton (pipeline.core.skeleton.LINKS), centred on the sternum."""
     return spatial_partitions(N_JOINTS, LINKS, hop_distances(N_JOINTS, LINKS, ROOT))
 
 
@@ -581,7 +581,7 @@ def fit_network(data: WindowSet, spec: NetworkSpec, normalisation: Normalisation
     import torch
     from tqdm import tqdm
 
-    from pipeline.errors import ConfigError
+    from pipeline.core.errors import ConfigError
 
     for name in ("epochs", "samples_per_epoch", "batch_size", "transition_weight", "lr"):
         if not getattr(config, name) > 0:

@@ -21,14 +21,14 @@ from typing import TYPE_CHECKING, Iterable, Sequence
 import numpy as np
 
 from learning.artifacts import MODELS_DIR
-from pipeline.config import Config, config_to_dict
-from pipeline.errors import InputError
+from pipeline.core.config import Config, config_to_dict
+from pipeline.core.errors import InputError
 
 if TYPE_CHECKING:
     from learning.contact import ContactCase
     from learning.datasets import KeyframeSequence
     from learning.koopman import ActivityClassifier, ClassifierReport
-    from pipeline.records import ImuStream
+    from pipeline.core.records import ImuStream
 
     ImuCase = tuple[KeyframeSequence, Sequence[ImuStream], float]
     """(keyframes, IMU streams, camera-IMU clock offset in s) of one session."""

@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import DepthStageConfig
-from pipeline.errors import InputError
-from pipeline.records import CameraIntrinsics, Recording, _Frozen
+from pipeline.core.config import DepthStageConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import CameraIntrinsics, Recording, _Frozen
 from perception.depth import (MAD_TO_SIGMA, check_depth_units, fit_plane, point_cloud, positions,
                               ray_depth_on_plane, segment_planes)
 from perception.noise import DepthNoiseModel

@@ -31,11 +31,11 @@ from typing import Iterator, NamedTuple
 
 import numpy as np
 
-from pipeline.config import DepthStageConfig
-from pipeline.errors import HelperProcessError, InputError, RecordingError
-from pipeline.records import CameraIntrinsics, Keypoints2D, Recording, _Frozen
-from pipeline.recording import META_FILE
-from pipeline.skeleton import LEG_PAIRS, LINKS, N_JOINTS, ROOT, link_lengths_from_stature
+from pipeline.core.config import DepthStageConfig
+from pipeline.core.errors import HelperProcessError, InputError, RecordingError
+from pipeline.core.records import CameraIntrinsics, Keypoints2D, Recording, _Frozen
+from pipeline.core.recording import META_FILE
+from pipeline.core.skeleton import LEG_PAIRS, LINKS, N_JOINTS, ROOT, link_lengths_from_stature
 from perception.noise import DepthNoiseModel, load_noise_model
 
 log = logging.getLogger(__name__)
@@ -120,11 +120,11 @@ class Plane(NamedTuple):
 
 @functools.lru_cache(maxsize=None)
 def _open3d():
-    """The open3d module, imported on first use; in a worker process (pipeline.processes) its thread pool
+    """The open3d module, imported on first use; in a worker process (pipeline.core.processes) its thread pool
     (TBB, which takes every core by default) capped to the worker's share of the cores."""
     import open3d as o3d
 
-    from pipeline.processes import worker_threads
+    from pipeline.core.processes import worker_threads
 
     threads = worker_threads()
     if threads is not None:
@@ -697,7 +697,7 @@ def start_helpers(processes: int) -> DepthHelpers | None:
     process's. The caller shuts them down."""
     if processes <= 1:
         return None
-    from pipeline.processes import cpu_count, worker_pool
+    from pipeline.core.processes import cpu_count, worker_pool
 
     pool = worker_pool(processes - 1, max(1, cpu_count() // processes))
     for _ in range(processes - 1):
@@ -712,7 +712,7 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
     recording's own), floor plane fitted once, sigmas from `noise` (default: config.noise_model).
 
     With processes > 1 (depth frames in PNG files, at least MIN_FRAMES_PER_PROCESS for each) this process
-    shares the frames with helper processes (pipeline.processes.worker_pool) in pieces (_shared_frames):
+    shares the frames with helper processes (pipeline.core.processes.worker_pool) in pieces (_shared_frames):
     every frame's depth depends on that frame alone, so the result is the same in every bit, and so is
     the error of a bad frame (the first one's). A helper that dies (killed, out of memory) is a
     HelperProcessError naming its frames. `helpers` (start_helpers): helpers started earlier, used

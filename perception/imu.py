@@ -42,9 +42,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import correlate1d
 
-from pipeline.config import ImuStageConfig
-from pipeline.errors import InputError
-from pipeline.records import (
+from pipeline.core.config import ImuStageConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import (
     GRAVITY_M_S2,
     SENSOR_LINK,
     ImuPlacement,
@@ -53,7 +53,7 @@ from pipeline.records import (
     _Frozen,
     imu_units_problem,
 )
-from pipeline.skeleton import LINKS
+from pipeline.core.skeleton import LINKS
 
 log = logging.getLogger(__name__)
 
@@ -716,7 +716,7 @@ def mapping_text(mapping: Mapping) -> str:
 
 def relabel(streams: Sequence[ImuStream], mapping: Mapping) -> tuple[ImuStream, ...]:
     """Streams with each label that `mapping` names replaced by the sensor it really is, in the order
-    of the labels (a permutation of them: pipeline.config checks it). InputError where a mapping names
+    of the labels (a permutation of them: pipeline.core.config checks it). InputError where a mapping names
     a sensor the recording lacks."""
     rename = dict(mapping)
     names = [s.sensor for s in streams]

@@ -46,10 +46,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
-from pipeline.config import KeypointStageConfig
-from pipeline.errors import InputError
-from pipeline.records import Keypoints2D, _Frozen, frame_steps
-from pipeline.skeleton import BODY25, COCO18, MIRROR, N_JOINTS, SIDES
+from pipeline.core.config import KeypointStageConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import Keypoints2D, _Frozen, frame_steps
+from pipeline.core.skeleton import BODY25, COCO18, MIRROR, N_JOINTS, SIDES
 
 log = logging.getLogger(__name__)
 

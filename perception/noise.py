@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pipeline.errors import ConfigError, atomic_file, finite_number, load_yaml, quote
+from pipeline.core.errors import ConfigError, atomic_file, finite_number, load_yaml, quote
 
 DEFAULT_NOISE_MODEL = Path(__file__).resolve().parent.parent / "configs" / "depth_noise.yaml"
 """The packaged D435 (848x480) model."""

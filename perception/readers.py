@@ -29,8 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.errors import ConfigError, InputError, RecordingError, regular_file
-from pipeline.records import (
+from pipeline.core.errors import ConfigError, InputError, RecordingError, regular_file
+from pipeline.core.records import (
     IMU_SENSORS,
     CameraIntrinsics,
     ImuStream,

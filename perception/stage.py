@@ -13,9 +13,9 @@ from perception.depth import DepthHelpers, JointDepth, check_depth_scale, estima
 from perception.imu import ImuClean, ImuGap, clean_imu
 from perception.keypoints import KeypointTrack, track_keypoints, track_single
 from perception.noise import DepthNoiseModel, load_noise_model
-from pipeline.config import PerceptionConfig
-from pipeline.errors import InputError
-from pipeline.records import JointTrack, Recording
+from pipeline.core.config import PerceptionConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import JointTrack, Recording
 
 log = logging.getLogger(__name__)
 
@@ -52,7 +52,7 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
     """Run the perception stage on a loaded recording (its depth frames on `processes` processes, or
     on this one and `helpers`, started earlier: perception.depth.start_helpers)."""
     if recording.keypoints is None:
-        from pipeline.errors import RecordingError
+        from pipeline.core.errors import RecordingError
 
         raise RecordingError(recording.path, "no keypoints (keypoints/ or keypoints.csv); run a 2-D detector "
                                              "such as OpenPose on the recording first")
@@ -75,7 +75,7 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
         except InputError as exc:
             if exc.path is not None:
                 raise
-            from pipeline.recording import IMU_FILE
+            from pipeline.core.recording import IMU_FILE
 
             source = recording.path / IMU_FILE  # or the camera file's IMU topics
             raise type(exc)(source if source.is_file() else recording.path, exc.problem) from None
@@ -85,7 +85,7 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
 
 
 def perception_arrays(p: Perception) -> tuple[dict[str, np.ndarray], dict]:
-    """The artifact arrays and header fields of a perception result (see pipeline.stages)."""
+    """The artifact arrays and header fields of a perception result (see pipeline.core.stages)."""
     k, d = p.keypoints, p.depth
     arrays = {
         "t_s": k.t_s, "uv_px": k.uv_px, "confidence": k.confidence, "sigma_px": k.sigma_px,

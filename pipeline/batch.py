@@ -22,7 +22,7 @@ Done recordings are skipped (`reused`). One whose marker shows the same config a
 the first of the stages asked for (a batch `--to init`, then one `--to graph`) continues after them, keeping
 their artifacts. A recording without such a marker (half finished when a batch was killed, failed, or asked
 with a changed config) is redone from scratch, replacing koopgait's own files in its folder when the new
-run succeeds (pipeline.outdir: OUT and each OUT/<name>/ keep a manifest of what koopgait wrote, and a
+run succeeds (pipeline.core.outdir: OUT and each OUT/<name>/ keep a manifest of what koopgait wrote, and a
 folder holding anything else is refused unless --overwrite). Its stage artifacts are not reused because
 their headers hash only part of the config they depend on (init records fusion.ekf but also reads the
 perception result), so reuse could mix two configs; the loss is at most the stages of the recordings that
@@ -64,10 +64,10 @@ from pathlib import Path
 from typing import Callable, Iterable, Iterator, Sequence
 
 from pipeline import __version__
-from pipeline.config import Config, config_to_dict, load_config
-from pipeline.errors import ConfigError, InputError, KoopgaitError, OutputError, load_yaml
-from pipeline.outdir import OutputFolder, check_not_input, output_file
-from pipeline.processes import cpu_count, worker_pool
+from pipeline.core.config import Config, config_to_dict, load_config
+from pipeline.core.errors import ConfigError, InputError, KoopgaitError, OutputError, load_yaml
+from pipeline.core.outdir import OutputFolder, check_not_input, output_file
+from pipeline.core.processes import cpu_count, worker_pool
 
 log = logging.getLogger(__name__)
 
@@ -390,7 +390,7 @@ def run_batch(input_path: str | Path, out_dir: str | Path, config_path: str | Pa
     bad INPUT, session, config or scheduler raises before anything is processed.
     """
     from pipeline.run import stage_span
-    from pipeline.stages import STAGES
+    from pipeline.core.stages import STAGES
 
     start, started = time.perf_counter(), datetime.now(timezone.utc)
     stages = stage_span(from_stage, to_stage or STAGES[-1])
@@ -575,7 +575,7 @@ def _matches(job: _Job, marker: dict | None) -> bool:
 def _continuation(job: _Job, marker: dict | None) -> _Job | None:
     """The job for the stages still missing, when a finished run of the same config did the first of those
     asked for (e.g. a batch --to init, then one --to graph): its artifacts are kept. None otherwise."""
-    from pipeline.stages import STAGES
+    from pipeline.core.stages import STAGES
 
     done = marker.get("stages") if _same_run(job, marker) else None
     if not done or not set(done) <= set(STAGES):

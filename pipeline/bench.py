@@ -21,7 +21,7 @@ Written into DIR (default out/bench):
     DIR/fig6_side_views.png       consecutive keyframes per method, the first 10MWT (paper Fig. 6)
 
 Numbers: form error median/p95/max per method over every joint of every keyframe of the suite; per
-distance bin the centroid-depth RMSE and jitter p95 (pooled over the suite, pipeline.evaluate.scores);
+distance bin the centroid-depth RMSE and jitter p95 (pooled over the suite, pipeline.outputs.evaluate.scores);
 Koopman one-step error (next to constant position and velocity) on the suite's truth and from the
 baseline's estimates, and ST-GCN per-frame accuracy on the suite's truth; the wall calibration against the simulator's noise; clinical outcome errors against the
 outcomes of truth; the time of every stage and its ratio to the recording's duration.
@@ -46,9 +46,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable, Sequence
 
-from pipeline.processes import cpu_count, worker_pool
-from pipeline.errors import InputError, KoopgaitError, atomic_file
-from pipeline.outdir import OutputFolder
+from pipeline.core.processes import cpu_count, worker_pool
+from pipeline.core.errors import InputError, KoopgaitError, atomic_file
+from pipeline.core.outdir import OutputFolder
 
 log = logging.getLogger(__name__)
 
@@ -159,7 +159,7 @@ def run_bench(suite: Suite, out_dir: str | Path, config_path: str | Path | None 
     """Run `suite` into out_dir (see the module docstring); with `update`, rewrite that markdown file's
     generated section."""
     from pipeline.compare import METHODS
-    from pipeline.config import config_yaml, load_config
+    from pipeline.core.config import config_yaml, load_config
 
     if update is not None:
         _check_markers(Path(update), Path(update).read_text() if Path(update).exists() else "")
@@ -193,7 +193,7 @@ def run_bench(suite: Suite, out_dir: str | Path, config_path: str | Path | None 
                     "threads_per_worker": max(1, cores // workers),
                     "started_utc": started.isoformat(timespec="seconds"), "wall_s": time.perf_counter() - start}
         _write_figures(jobs, pooled, out, config.outputs.report_dpi)
-        from pipeline.outputs import _jsonable
+        from pipeline.outputs.stage import _jsonable
 
         with folder.open("bench.json") as f:
             f.write(json.dumps(_jsonable(summary), indent=2, allow_nan=False) + "\n")
@@ -220,7 +220,7 @@ class _Job:
     @functools.cached_property
     def config(self):
         """The bench's resolved config, DIR/config.yaml."""
-        from pipeline.config import load_config
+        from pipeline.core.config import load_config
 
         return load_config(self.out / "config.yaml")
 
@@ -285,7 +285,7 @@ def _checked(job: _Job, call: Callable):
 
 def _sim_key(job: _Job) -> dict:
     from pipeline import __version__
-    from pipeline.config import config_hash
+    from pipeline.core.config import config_hash
 
     return {"test": job.test, "participant": job.participant, "seed": job.suite.seed,
             "simulator_config": config_hash(job.config.simulator), "koopgait_version": __version__,
@@ -447,7 +447,7 @@ def _speed(comparisons: dict[str, dict], simulate: dict[str, dict]) -> dict:
 
 
 def _summarise(suite: Suite, jobs: Sequence[_Job], first: dict, second: dict, pooled: dict) -> dict:
-    from pipeline.evaluate import scores
+    from pipeline.outputs.evaluate import scores
 
     comparisons = {job.name: second[job.name]["summary"] for job in jobs}
     return {
@@ -474,7 +474,7 @@ def _write_figures(jobs: Sequence[_Job], pooled: dict, out: Path, dpi: int) -> N
     import numpy as np
 
     from pipeline.compare import centroid_depth, depth_figure, form_error_figure, method_estimates, side_view_rows
-    from pipeline.report import png_bytes, side_view_figure
+    from pipeline.outputs.report import png_bytes, side_view_figure
     from pipeline.sources import open_recording
 
     errors = {}

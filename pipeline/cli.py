@@ -11,8 +11,8 @@ import sys
 from pathlib import Path
 
 from pipeline import __version__
-from pipeline.errors import InputError, quote, run_cli
-from pipeline.outdir import check_output_file, record_output_file
+from pipeline.core.errors import InputError, quote, run_cli
+from pipeline.core.outdir import check_output_file, record_output_file
 
 STAGE_NAMES = ("perception", "init", "graph", "outputs")
 TRAINABLE = ("koopman", "contact", "stgcn", "stgcn-imu")
@@ -185,7 +185,7 @@ def _processes_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _processes(args: argparse.Namespace) -> int:
-    from pipeline.processes import cpu_count
+    from pipeline.core.processes import cpu_count
 
     if args.processes is None:
         return min(4, cpu_count())
@@ -207,7 +207,7 @@ def _config_args(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from pipeline.config import load_config
+    from pipeline.core.config import load_config
     from pipeline.simulator.recorder import simulate_recording, simulate_wall
 
     config = load_config(args.config, args.set).simulator
@@ -229,7 +229,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from pipeline.config import load_config
+    from pipeline.core.config import load_config
     from pipeline.run import process_recording
 
     config = load_config(args.config, _fusion_overrides(args))
@@ -255,8 +255,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from learning.train import ARTIFACTS, MODELS_DIR
-    from pipeline.config import load_config
-    from pipeline.outdir import OutputFolder
+    from pipeline.core.config import load_config
+    from pipeline.core.outdir import OutputFolder
     from pipeline.training_data import train_model
 
     config = load_config(args.config, args.set)
@@ -282,7 +282,7 @@ def cmd_models_evaluate(args: argparse.Namespace) -> int:
 
     from learning.stgcn import format_confusion
     from learning.train import STGCN_MODEL
-    from pipeline.outdir import output_file
+    from pipeline.core.outdir import output_file
     from pipeline.training_data import evaluate_motion_csv
 
     inputs = [p for p in (args.motion, args.koopman, args.stgcn) if p is not None]
@@ -312,11 +312,11 @@ def cmd_batch(args: argparse.Namespace) -> int:
 def cmd_evaluate(args: argparse.Namespace) -> int:
     import json
 
-    from pipeline.errors import RecordingError
-    from pipeline.evaluate import evaluate_estimate
-    from pipeline.outdir import output_file
+    from pipeline.core.errors import RecordingError
+    from pipeline.outputs.evaluate import evaluate_estimate
+    from pipeline.core.outdir import output_file
     from pipeline.sources import open_recording
-    from pipeline.stages import load_stage
+    from pipeline.core.stages import load_stage
 
     if args.json is not None:
         check_output_file(args.json, [args.truth], args.overwrite)
@@ -347,7 +347,7 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
 def _fusion_overrides(args: argparse.Namespace) -> list[str]:
     """--set, then --method, --imus and --fix-imu-mapping as overrides (they win). Their values are checked here,
     so a bad one is reported as that option's, not as a --set error."""
-    from pipeline.records import IMU_SENSORS
+    from pipeline.core.records import IMU_SENSORS
 
     overrides = list(args.set) + _mapping_override(args)
     method = getattr(args, "method", None)  # argparse checks it against its choices
@@ -370,7 +370,7 @@ def _fusion_overrides(args: argparse.Namespace) -> list[str]:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     from pipeline.compare import compare_recording
-    from pipeline.config import load_config
+    from pipeline.core.config import load_config
 
     config = load_config(args.config, _fusion_overrides(args))
     result = compare_recording(args.recording, args.out, config, progress=sys.stderr.isatty(),
@@ -404,16 +404,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_config(args: argparse.Namespace) -> int:
-    from pipeline.config import Config, config_yaml, load_config
+    from pipeline.core.config import Config, config_yaml, load_config
 
     print(config_yaml(Config() if args.builtin else load_config(args.config, args.set)), end="")
     return 0
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from pipeline.recording import check_depth_files
+    from pipeline.core.recording import check_depth_files
     from pipeline.sources import open_recording
-    from pipeline.summary import describe, overview_figure
+    from pipeline.outputs.summary import describe, overview_figure
 
     if args.figure is not None:
         check_output_file(args.figure, [args.recording], args.overwrite)
@@ -430,7 +430,7 @@ def cmd_inspect(args: argparse.Namespace) -> int:
 def cmd_calibrate_depth(args: argparse.Namespace) -> int:
     from perception.calibrate import calibrate_depth_noise, plot_calibration
     from perception.noise import save_noise_model
-    from pipeline.config import load_config
+    from pipeline.core.config import load_config
     from pipeline.sources import open_recording
 
     config = load_config(args.config, args.set).perception.depth

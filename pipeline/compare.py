@@ -4,7 +4,7 @@ Perception and the EKF initial guess run once (OUT/stages/, OUT/config.yaml, OUT
 then runs the graph and outputs stages from those artifacts in its own folder (OUT/<method>/, the stage
 artifacts hard-linked, or copied where the filesystem has no links). Written next to them:
 
-    OUT/compare.json   per method: the paper's scores (pipeline.evaluate; without truth the ones that need
+    OUT/compare.json   per method: the paper's scores (pipeline.outputs.evaluate; without truth the ones that need
                        none), clinical outcomes (with truth: the truth's value and the error), stage times
     OUT/compare.csv    one row per method, the same numbers flat (metres, seconds; units in the names)
     OUT/fig4_form_error.png, fig5_centroid_depth.png, fig6_side_views.png   the paper's Figs. 4-6
@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import Config
+from pipeline.core.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -47,7 +47,7 @@ class CompareResult:
     """What compare.json holds."""
     files: tuple[Path, ...]
     samples: dict | None = None
-    """Per method the pipeline.evaluate.Samples its scores pool (None without truth): `koopgait bench`
+    """Per method the pipeline.outputs.evaluate.Samples its scores pool (None without truth): `koopgait bench`
     pools them over recordings."""
 
 
@@ -55,11 +55,11 @@ def compare_recording(recording_path: str | Path, out_dir: str | Path, config: C
                       progress: bool = False, processes: int = 1, overwrite: bool = False) -> CompareResult:
     """Perception (its depth frames on `processes` processes) and init once into out_dir, then every method
     of METHODS from them; tables and figures. Assembled in a staging folder and moved into place when all
-    is done (pipeline.outdir.OutputFolder), so a failure leaves the previous comparison as it was."""
-    from pipeline.outdir import OutputFolder, link_file
+    is done (pipeline.core.outdir.OutputFolder), so a failure leaves the previous comparison as it was."""
+    from pipeline.core.outdir import OutputFolder, link_file
     from pipeline.run import RUN_LOG, run_stages
     from pipeline.sources import open_recording
-    from pipeline.stages import stage_path
+    from pipeline.core.stages import stage_path
 
     recording = open_recording(recording_path)  # a bad recording is refused before OUT is made
     out = Path(out_dir)
@@ -92,7 +92,7 @@ def compare_recording(recording_path: str | Path, out_dir: str | Path, config: C
 def method_estimates(out_dir: str | Path, methods: Sequence[str] = METHODS
                      ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """(t_s (K,), joints_m (K, 7, 3)) of each of `methods` (default all) from OUT/<method>/stages/graph.npz."""
-    from pipeline.stages import load_stage
+    from pipeline.core.stages import load_stage
 
     estimates = {}
     for method in methods:
@@ -104,7 +104,7 @@ def method_estimates(out_dir: str | Path, methods: Sequence[str] = METHODS
 def outcome_rows(estimate: dict, truth: dict | None) -> dict:
     """Per top-level outcome (report.OUTCOME_ORDER) in the estimate or the truth: value, unit, and with
     truth the truth's value and the error (estimate - truth; None where the estimate has no value)."""
-    from pipeline.report import OUTCOME_ORDER
+    from pipeline.outputs.report import OUTCOME_ORDER
 
     rows = {}
     for key in OUTCOME_ORDER:
@@ -120,8 +120,8 @@ def outcome_rows(estimate: dict, truth: dict | None) -> dict:
 
 
 def method_samples(recording, estimates: dict) -> dict | None:
-    """Per method the pipeline.evaluate.Samples of its estimate against the recording's truth; None without."""
-    from pipeline.evaluate import samples
+    """Per method the pipeline.outputs.evaluate.Samples of its estimate against the recording's truth; None without."""
+    from pipeline.outputs.evaluate import samples
 
     if recording.truth is None:
         return None
@@ -133,9 +133,9 @@ def summarise(recording, estimates: dict, outcomes: dict, timings: dict, config:
               sampled: dict | None) -> dict:
     """compare.json: the recording, and per method its scores (from `sampled`, the method_samples),
     outcomes and stage times."""
-    from pipeline.evaluate import evaluate_motion, scores
-    from pipeline.outcomes import truth_outcomes
-    from pipeline.outputs import _jsonable
+    from pipeline.outputs.evaluate import evaluate_motion, scores
+    from pipeline.outputs.outcomes import truth_outcomes
+    from pipeline.outputs.stage import _jsonable
 
     meta, truth = recording.meta, recording.truth
     true_outcomes = truth_outcomes(recording, config.outputs)
@@ -228,8 +228,8 @@ def side_view_rows(estimates: dict, pose, truth=None):
     """Fig. 6's keyframes (walking: at about SIDE_VIEW_DEPTH_M), chosen on the truth (else on the koopman
     estimate) at the koopman keyframes, and a row per method (and truth) of the skeletons nearest those
     times: the arguments of report.side_view_figure but plt."""
-    from pipeline.evaluate import truth_at
-    from pipeline.report import side_view_keyframes, walking_direction
+    from pipeline.outputs.evaluate import truth_at
+    from pipeline.outputs.report import side_view_keyframes, walking_direction
 
     t_ref, joints_ref = estimates[METHODS[-1]]
     if truth is not None:
@@ -249,8 +249,8 @@ def comparison_figures(recording, estimates: dict, dpi: int) -> dict[str, bytes]
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipeline.evaluate import form_errors
-    from pipeline.report import png_bytes, side_view_figure
+    from pipeline.outputs.evaluate import form_errors
+    from pipeline.outputs.report import png_bytes, side_view_figure
 
     pose, truth = recording.meta.camera_pose, recording.truth
     truth = None if truth is None else truth.joints
@@ -331,7 +331,7 @@ def outcomes_table(methods: dict) -> str:
 
 def compare_html(summary: dict, pngs: dict[str, bytes]) -> str:
     """compare.html: the recording, the score and outcome tables and the figures, all in one file."""
-    from pipeline.report import data_uri, html_page
+    from pipeline.outputs.report import data_uri, html_page
 
     methods = summary["methods"]
     shared = summary["timings_s"]

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import Config
-from pipeline.errors import InputError
-from pipeline.records import Recording
+from pipeline.core.config import Config
+from pipeline.core.errors import InputError
+from pipeline.core.records import Recording
 
 log = logging.getLogger(__name__)
 

@@ -37,9 +37,9 @@ from typing import Callable
 import numpy as np
 import yaml
 
-from pipeline.errors import InputError, RecordingError
-from pipeline.outdir import check_output_folder, replace_folder, temporary_sibling
-from pipeline.records import ImuStream, Keypoints2D, Recording
+from pipeline.core.errors import InputError, RecordingError
+from pipeline.core.outdir import check_output_folder, replace_folder, temporary_sibling
+from pipeline.core.records import ImuStream, Keypoints2D, Recording
 
 log = logging.getLogger(__name__)
 
@@ -137,7 +137,7 @@ def _rename_recording(root: Path, recording: Recording, fault: str, seed: int) -
     """Give the copy its own id in recording.yaml (rewritten from its validated content)."""
     import dataclasses
 
-    from pipeline.recording import META_FILE, write_meta
+    from pipeline.core.recording import META_FILE, write_meta
 
     write_meta(root / META_FILE, dataclasses.replace(recording.meta, id=f"{recording.meta.id}+{fault}-s{seed}"))
 
@@ -157,7 +157,7 @@ def _stretch(t_s: np.ndarray, duration_s: float, rng: np.random.Generator) -> tu
 
 
 def _frames_index(root: Path) -> tuple[np.ndarray, np.ndarray]:
-    from pipeline.recording import FRAMES_FILE, read_frames_csv
+    from pipeline.core.recording import FRAMES_FILE, read_frames_csv
 
     return read_frames_csv(root / FRAMES_FILE)
 
@@ -171,7 +171,7 @@ def _edit_keypoints(root: Path, index: np.ndarray, rows: np.ndarray,
                     edit_table: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]) -> None:
     """Apply `edit_people` ((P, K, 3) -> (P, K, 3)) to the JSON of frames `index[rows]`, or `edit_table`
     ((n, 7, 2) uv, (n, 7) confidence -> edited) to those rows of keypoints.csv."""
-    from pipeline.recording import (
+    from pipeline.core.recording import (
         KEYPOINTS_CSV,
         KEYPOINTS_DIR,
         keypoints_json_name,
@@ -199,7 +199,7 @@ def _edit_keypoints(root: Path, index: np.ndarray, rows: np.ndarray,
 
 
 def _dropped_frames(recording: Recording, root: Path, fraction: float, rng: np.random.Generator) -> dict:
-    from pipeline.recording import (
+    from pipeline.core.recording import (
         FRAMES_FILE,
         KEYPOINTS_CSV,
         KEYPOINTS_DIR,
@@ -243,7 +243,7 @@ def _imu_dropout(recording: Recording, root: Path, duration_s: float, rng: np.ra
 
 
 def _occlusion(recording: Recording, root: Path, duration_s: float, rng: np.random.Generator) -> dict:
-    from pipeline.recording import depth_png_name, read_depth_png, write_depth_png
+    from pipeline.core.recording import depth_png_name, read_depth_png, write_depth_png
 
     _need_frames(recording, "occlusion")
     index, t_s = _frames_index(root)
@@ -264,7 +264,7 @@ def _occlusion(recording: Recording, root: Path, duration_s: float, rng: np.rand
 
 
 def _keypoint_swaps(recording: Recording, root: Path, fraction: float, rng: np.random.Generator) -> dict:
-    from pipeline.skeleton import MIRROR
+    from pipeline.core.skeleton import MIRROR
 
     _need_frames(recording, "keypoint_swaps")
     index, _ = _frames_index(root)
@@ -323,7 +323,7 @@ def person_pixels(depth_m: np.ndarray, uv_px: np.ndarray, confidence: np.ndarray
 
 
 def _flying_pixels(recording: Recording, root: Path, fraction: float, rng: np.random.Generator) -> dict:
-    from pipeline.recording import depth_png_name, read_depth_png, write_depth_png
+    from pipeline.core.recording import depth_png_name, read_depth_png, write_depth_png
 
     _need_frames(recording, "flying_pixels")
     if recording.keypoints is None:
@@ -391,7 +391,7 @@ def _imu(recording: Recording) -> tuple[ImuStream, ...]:
 
 
 def _write_imu(root: Path, streams: list[ImuStream]) -> None:
-    from pipeline.recording import IMU_FILE, write_imu_csv
+    from pipeline.core.recording import IMU_FILE, write_imu_csv
 
     if not (root / IMU_FILE).is_file():
         raise RecordingError(root, "the IMU streams are in the camera file; IMU faults damage imu.csv")

@@ -23,11 +23,11 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import Config
-from pipeline.errors import InputError, MissingExtraError
-from pipeline.outdir import temporary_sibling
-from pipeline.records import Recording
-from pipeline.skeleton import JOINTS, LINKS
+from pipeline.core.config import Config
+from pipeline.core.errors import InputError, MissingExtraError
+from pipeline.core.outdir import temporary_sibling
+from pipeline.core.records import Recording
+from pipeline.core.skeleton import JOINTS, LINKS
 
 VIZ_EXTRA = "pip install 'koopgait[viz]'"
 MAX_POINTS_PER_FRAME = 5000
@@ -53,9 +53,9 @@ def write_rrd(recording: Recording, out_dir: str | Path, path: str | Path, confi
     import rerun as rr
 
     from perception.depth import person_points, usable_keypoints
-    from pipeline.evaluate import truth_at
+    from pipeline.outputs.evaluate import truth_at
     from pipeline.run import load_perception
-    from pipeline.stages import load_stage
+    from pipeline.core.stages import load_stage
 
     path = Path(path)
     perception = load_perception(out_dir)

@@ -3,7 +3,7 @@
 Each stage reads the previous stage's artifact from `OUT/stages/` and writes its own, so a run can start
 or stop at any stage; every stage is timed, the resolved config is saved as `OUT/config.yaml` and the
 log as `OUT/run.log`. A run refused for a bad recording, artifact or --out leaves OUT as it was, or
-absent; a run that fails later leaves the previous run's files as they were (pipeline.outdir).
+absent; a run that fails later leaves the previous run's files as they were (pipeline.core.outdir).
 """
 
 from __future__ import annotations
@@ -13,10 +13,10 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from pipeline.config import Config, config_hash, config_yaml
-from pipeline.errors import InputError, KoopgaitError, atomic_file
-from pipeline.outdir import OutputFolder, link_file, note_failure
-from pipeline.stages import STAGES, load_stage, save_stage, stage_path
+from pipeline.core.config import Config, config_hash, config_yaml
+from pipeline.core.errors import InputError, KoopgaitError, atomic_file
+from pipeline.core.outdir import OutputFolder, link_file, note_failure
+from pipeline.core.stages import STAGES, load_stage, save_stage, stage_path
 
 log = logging.getLogger(__name__)
 
@@ -48,7 +48,7 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
     stage on `processes` processes (this one and helpers; the same result, sooner on idle cores).
 
     The recording, and for a later `from_stage` the artifact it reads, are checked, and `out_dir` is
-    checked and locked (pipeline.outdir.OutputFolder: never an input, never a folder holding files koopgait
+    checked and locked (pipeline.core.outdir.OutputFolder: never an input, never a folder holding files koopgait
     did not write unless `overwrite`), before any stage runs. The run is assembled in a staging folder and
     replaces the previous run's files only when every stage has succeeded; a failed run leaves them as they
     were and appends its log and error to OUT/run.log."""
@@ -109,7 +109,7 @@ def run_stages(recording, work_dir: Path, config: Config, span: tuple[str, ...],
         for stage in span:
             if stage != "perception" and renderer is None and processes > 1 and span[-1] == "outputs" \
                     and config.outputs.report:
-                from pipeline.report import start_renderer
+                from pipeline.outputs.report import start_renderer
 
                 renderer = start_renderer()  # stages ahead of the report: its imports on a spare core
             if stage == "perception":
@@ -201,7 +201,7 @@ def _run_graph(recording, out: Path, config: Config, progress: bool) -> None:
 def _run_outputs(recording, out: Path, config: Config, progress: bool, renderer=None) -> None:
     """joints.csv, angles.csv, events.csv, outcomes.json, joints.trc/.c3d and report.html (rendered by
     `renderer`, a report.start_renderer process, if given)."""
-    from pipeline.outputs import write_outputs
+    from pipeline.outputs.stage import write_outputs
 
     write_outputs(recording, out, config, renderer)
 

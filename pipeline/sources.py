@@ -1,6 +1,6 @@
 """Open a recording folder, whatever holds its camera frames (DESIGN.md "The recording").
 
-depth/frames.csv present: the canonical folder (pipeline.recording.load_recording). Otherwise camera.db3
+depth/frames.csv present: the canonical folder (pipeline.core.recording.load_recording). Otherwise camera.db3
 or camera.bag: a RealSense recording, or, with ROS topics from the rig, a ROS1 bag whose IMU topics (if
 any) replace imu.csv; the camera file is decoded by perception.readers, and recording.yaml, keypoints,
 imu.csv and truth/ are read from the folder as usual, with frame i the camera file's i-th depth frame.
@@ -11,9 +11,9 @@ from __future__ import annotations
 import logging
 from pathlib import Path
 
-from pipeline.errors import ConfigError, RecordingError
-from pipeline.recording import CAMERA_FILES, FRAMES_FILE, load_recording
-from pipeline.records import Recording
+from pipeline.core.errors import ConfigError, RecordingError
+from pipeline.core.recording import CAMERA_FILES, FRAMES_FILE, load_recording
+from pipeline.core.records import Recording
 
 log = logging.getLogger(__name__)
 

@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING, Iterator, Sequence
 import numpy as np
 
 from learning.datasets import KEYFRAME_RATE_HZ
-from pipeline.config import Config, GaitConfig, ImuConfig, KoopmanTrainingConfig
-from pipeline.errors import ConfigError, InputError
+from pipeline.core.config import Config, GaitConfig, ImuConfig, KoopmanTrainingConfig
+from pipeline.core.errors import ConfigError, InputError
 
 if TYPE_CHECKING:
     from learning.datasets import KeyframeSequence
@@ -51,7 +51,7 @@ class SimulatedSession:
 
     def keyframes(self, rate_hz: float = KEYFRAME_RATE_HZ) -> "KeyframeSequence":
         from learning.datasets import keyframes_from_track
-        from pipeline.records import JointTrack
+        from pipeline.core.records import JointTrack
 
         body = self.motion.body
         track = JointTrack(body.t_s, body.joints_world_m, body.activity)
@@ -65,7 +65,7 @@ def simulated_sessions(participants: Sequence[int], tests: Sequence[str], repeat
     The stream of a session depends only on (seed, participant, test, repeat), so adding participants
     or tests leaves the others unchanged.
     """
-    from pipeline.config import DepthCameraConfig
+    from pipeline.core.config import DepthCameraConfig
     from pipeline.simulator.clinical import SIMULATED_TESTS, simulate_motion
     from pipeline.simulator.motion import draw_participant
 
@@ -136,7 +136,7 @@ def simulated_keyframes(config: Config, held_out: bool = False, progress: bool =
 def contact_cases(items: Iterator[SimulatedSession], imu_config: ImuConfig) -> Iterator:
     """learning.contact.ContactCases of simulated sessions: IMUs simulated from each session's own seed."""
     from learning.contact import ContactCase
-    from pipeline.records import Contacts
+    from pipeline.core.records import Contacts
 
     for session in items:
         body = session.motion.body
@@ -162,7 +162,7 @@ def motion_sequence(path: str | Path, rate_hz: float = KEYFRAME_RATE_HZ, labelle
     """A motion CSV resampled to the keyframe clock. The participant is the file stem up to '__'
     ('P07__walk1.csv' is participant P07). `labelled`: the activity column is required."""
     from learning.datasets import keyframes_from_track
-    from pipeline.recording import read_motion_csv
+    from pipeline.core.recording import read_motion_csv
 
     path = Path(path)
     track = read_motion_csv(path)

@@ -35,9 +35,9 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline import recording as rio
-from pipeline.config import load_config
-from pipeline.records import IMU_SENSORS, Contacts, GaitEvents, ImuStream, JointTrack
+from pipeline.core import recording as rio
+from pipeline.core.config import load_config
+from pipeline.core.records import IMU_SENSORS, Contacts, GaitEvents, ImuStream, JointTrack
 from pipeline.simulator.recorder import simulate_recording
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -394,7 +394,7 @@ def _case_evaluate_other_truth(s: Setup):
 
 
 def _case_evaluate_other_recording(s: Setup):
-    from pipeline.stages import save_stage
+    from pipeline.core.stages import save_stage
 
     run_out = s.folder / "run"
     truth = rio.read_motion_csv(s.inputs.base / rio.JOINTS_FILE)
@@ -825,7 +825,7 @@ def faulty(inputs, tmp_path_factory):
 
 
 def _legs_swapped(clean, faulty_keypoints, k: int) -> bool:
-    from pipeline.skeleton import MIRROR
+    from pipeline.core.skeleton import MIRROR
 
     a, b = clean.keypoints, faulty_keypoints
     return (np.array_equal(a.confidence[k, list(MIRROR)], b.confidence[k])
@@ -898,7 +898,7 @@ def test_each_fault_does_what_it_says(inputs, faulty):
 
 
 def test_fault_refusals_leave_nothing(inputs, tmp_path):
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
     from pipeline.faults import inject_fault
 
     with pytest.raises(InputError, match="unknown fault 'rain'; faults: dropped_frames"):
@@ -917,7 +917,7 @@ def test_fault_refusals_leave_nothing(inputs, tmp_path):
 def test_pipeline_completes_on_a_faulty_recording(inputs, faulty, tmp_path, fault):
     """The graph runs to the end on the faulty copy (the others, and the scores: benchmarks/bench_faults.py)."""
     from pipeline.run import process_recording
-    from pipeline.stages import load_stage
+    from pipeline.core.stages import load_stage
 
     config = load_config(None, [f"perception.depth.noise_model={inputs.noise}"])
     process_recording(faulty[fault][0], tmp_path, config, to_stage="graph")

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.config import load_config
+from pipeline.core.config import load_config
 from pipeline.faults import FAULTS, inject_fault
-from pipeline.recording import load_recording
-from pipeline.stages import load_stage
+from pipeline.core.recording import load_recording
+from pipeline.core.stages import load_stage
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["simulator.camera.width_px=212", "simulator.camera.height_px=120",

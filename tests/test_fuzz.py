@@ -1,5 +1,5 @@
 """Fuzz the input parsers (issue 7): on random bytes and on mutated valid files, every parser either
-returns a valid record or raises a koopgait error (pipeline.errors.KoopgaitError) whose one line names
+returns a valid record or raises a koopgait error (pipeline.core.errors.KoopgaitError) whose one line names
 the file, never another exception, and never hangs (each call gets TIME_LIMIT_S).
 
 Hypothesis runs derandomized (a fixed sequence of examples, no example database), so the suite is
@@ -27,10 +27,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from perception.noise import DepthNoiseModel, load_noise_model
-from pipeline import recording as rio
-from pipeline.config import Config, load_config
-from pipeline.errors import KoopgaitError
-from pipeline.records import (
+from pipeline.core import recording as rio
+from pipeline.core.config import Config, load_config
+from pipeline.core.errors import KoopgaitError
+from pipeline.core.records import (
     ACTIVITIES,
     FEET,
     GAIT_EVENT_KINDS,

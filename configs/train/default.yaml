@@ -1,6 +1,6 @@
 # Training config of the shipped learned priors (learning/models/koopman.npz, contact.npz, stgcn.npz).
 # Same file -> byte-identical artifacts. Sections not given here take the dataclass defaults
-# (pipeline/config.py); the simulator's gait and IMU sections shape the simulated training data.
+# (pipeline/core/config.py); the simulator's gait and IMU sections shape the simulated training data.
 learning:
   data:
     tests: [10mwt, tug, 5xsts, gait4m, free]

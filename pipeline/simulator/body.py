@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.records import CameraPose, _Frozen
+from pipeline.core.records import CameraPose, _Frozen
 
 
 @dataclass(frozen=True)

@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from pipeline.config import DepthCameraConfig
-from pipeline.records import CameraPose, GaitEvents
+from pipeline.core.config import DepthCameraConfig
+from pipeline.core.records import CameraPose, GaitEvents
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator import motion as mo
 from pipeline.simulator.body import BodyMotion, Box, Scene, look_at_pose

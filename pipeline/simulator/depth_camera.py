@@ -22,9 +22,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from pipeline.config import DepthCameraConfig
-from pipeline.records import CameraIntrinsics, CameraPose
-from pipeline.skeleton import LINKS, frames_from_axes
+from pipeline.core.config import DepthCameraConfig
+from pipeline.core.records import CameraIntrinsics, CameraPose
+from pipeline.core.skeleton import LINKS, frames_from_axes
 from pipeline.simulator.body import BodyShape, Box, Scene, look_at_pose
 
 log = logging.getLogger(__name__)

@@ -30,12 +30,12 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from pipeline import records
-from pipeline.config import ImuConfig
-from pipeline.errors import ConfigError
-from pipeline.records import GRAVITY_M_S2, ImuPlacement, ImuStream, _Frozen
+from pipeline.core import records
+from pipeline.core.config import ImuConfig
+from pipeline.core.errors import ConfigError
+from pipeline.core.records import GRAVITY_M_S2, ImuPlacement, ImuStream, _Frozen
 from pipeline.simulator.body import BodyMotion
-from pipeline.skeleton import LINK_NAMES, LINKS
+from pipeline.core.skeleton import LINK_NAMES, LINKS
 
 log = logging.getLogger(__name__)
 

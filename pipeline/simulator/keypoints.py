@@ -28,10 +28,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import KeypointConfig
-from pipeline.errors import ConfigError
-from pipeline.records import CameraIntrinsics, CameraPose, _Frozen
-from pipeline.skeleton import BODY25, BODY25_MIDHIP, MIRROR, N_JOINTS, frames_from_axes
+from pipeline.core.config import KeypointConfig
+from pipeline.core.errors import ConfigError
+from pipeline.core.records import CameraIntrinsics, CameraPose, _Frozen
+from pipeline.core.skeleton import BODY25, BODY25_MIDHIP, MIRROR, N_JOINTS, frames_from_axes
 
 log = logging.getLogger(__name__)
 

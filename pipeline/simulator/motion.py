@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import PchipInterpolator
 
-from pipeline import skeleton
-from pipeline.config import GaitConfig
-from pipeline.records import ACTIVITIES, GaitEvents, runs
+from pipeline.core import skeleton
+from pipeline.core.config import GaitConfig
+from pipeline.core.records import ACTIVITIES, GaitEvents, runs
 from pipeline.simulator.body import BodyMotion, BodyShape
 
 ACT = {name: code for code, name in enumerate(ACTIVITIES)}

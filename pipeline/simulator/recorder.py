@@ -13,9 +13,9 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.config import SimulatorConfig
-from pipeline.errors import InputError, finite_number, load_yaml, quote
-from pipeline.records import CameraPose, Contacts, JointTrack, RecordingMeta, Truth
+from pipeline.core.config import SimulatorConfig
+from pipeline.core.errors import InputError, finite_number, load_yaml, quote
+from pipeline.core.records import CameraPose, Contacts, JointTrack, RecordingMeta, Truth
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator.body import BodyShape, look_at_pose
 from pipeline.simulator.clinical import ClinicalMotion, simulate_motion
@@ -67,7 +67,7 @@ def simulate_recording(out_dir: str | Path, test: str, participant: int, seed: i
                        motion_csv: str | Path | None = None, rig: str | Path | None = None,
                        overwrite: bool = False, progress: bool = False) -> SimulationSummary:
     """Simulate one clinical test (or replay a motion CSV through the sensors) into `out_dir`."""
-    from pipeline.recording import read_motion_csv
+    from pipeline.core.recording import read_motion_csv
     from pipeline.simulator.motion import draw_participant
 
     streams = _streams(seed, participant)
@@ -90,7 +90,7 @@ def _write(out_dir: Path, sim: ClinicalMotion, shape: BodyShape, test: str, part
            config: SimulatorConfig, streams: dict, overwrite: bool, progress: bool) -> SimulationSummary:
     from tqdm import tqdm
 
-    from pipeline.recording import RecordingWriter
+    from pipeline.core.recording import RecordingWriter
     from pipeline.simulator.depth_camera import DepthRenderer, body_mesh
     from pipeline.simulator.imu import simulate_imus
     from pipeline.simulator.keypoints import simulate_keypoints
@@ -129,7 +129,7 @@ def _write(out_dir: Path, sim: ClinicalMotion, shape: BodyShape, test: str, part
 
 def _keypoint_errors_csv(t_s: np.ndarray, keypoints) -> str:
     """Per frame: whether the legs were swapped and which joints were missed (for perception tests)."""
-    from pipeline.skeleton import JOINTS
+    from pipeline.core.skeleton import JOINTS
 
     header = "index,t_s,swapped," + ",".join(f"{j}_missed" for j in JOINTS)
     rows = [f"{i},{t:.6f},{int(keypoints.swapped[i])}," + ",".join(str(int(m)) for m in keypoints.missed[i])
@@ -152,7 +152,7 @@ def simulate_wall(out_dir: str | Path, distances_m: Sequence[float], frames_per_
     """
     from tqdm import tqdm
 
-    from pipeline.recording import RecordingWriter
+    from pipeline.core.recording import RecordingWriter
     from pipeline.simulator.depth_camera import depth_intrinsics, wall_frames, wall_scene
 
     distances = [float(d) for d in distances_m]

@@ -11,10 +11,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from pipeline import skeleton
-from pipeline.config import DepthCameraConfig
-from pipeline.errors import InputError
-from pipeline.records import CameraPose, GaitEvents, JointTrack
+from pipeline.core import skeleton
+from pipeline.core.config import DepthCameraConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import CameraPose, GaitEvents, JointTrack
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator.body import BodyMotion, BodyShape, Scene, look_at_pose
 from pipeline.simulator.motion import body_shape_for

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 
 from fusion.inputs import FusionInputs, ImuInput
-from pipeline.config import SimulatorConfig
-from pipeline.records import IMU_SENSORS, ImuStream
+from pipeline.core.config import SimulatorConfig
+from pipeline.core.records import IMU_SENSORS, ImuStream
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.depth_camera import depth_intrinsics, noise_sigma_m
 from pipeline.simulator.imu import ImuTruth, simulate_imus
 from pipeline.simulator.keypoints import simulate_keypoints
 from pipeline.simulator.motion import draw_participant
-from pipeline.skeleton import BODY25
+from pipeline.core.skeleton import BODY25
 
 CAMERA_STEP = 20
 """600 Hz dense clock / 30 Hz camera."""

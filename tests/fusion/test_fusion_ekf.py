@@ -9,8 +9,8 @@ import pytest
 
 from fusion.ekf import FULL, NONE, PIXELS, build_filter, constant_velocity, measurement_model, run_ekf, scale_depth
 from fusion.inputs import FusionInputs
-from pipeline.config import EkfConfig
-from pipeline.errors import InputError
+from pipeline.core.config import EkfConfig
+from pipeline.core.errors import InputError
 
 CONFIG = EkfConfig()
 

@@ -12,9 +12,9 @@ from scipy.spatial.transform import Rotation
 from fusion import factors as fa
 from fusion.kinematics import block_threshold
 from fusion.prior import CentredLinearPrior, ConstantPositionPrior
-from pipeline.config import GraphConfig
-from pipeline.records import frame_steps
-from pipeline.skeleton import CENTRE_JOINT, forward_kinematics
+from pipeline.core.config import GraphConfig
+from pipeline.core.records import frame_steps
+from pipeline.core.skeleton import CENTRE_JOINT, forward_kinematics
 
 CONFIG = GraphConfig()
 
@@ -310,8 +310,8 @@ def test_rotation_anchor_weighs_twist_and_tilt_apart(walk):
 
 def quiet_imus():
     """Noise- and bias-free simulated IMUs (with misalignment and clock offset) on the camera clock."""
-    from pipeline.config import ImuConfig, SimulatorConfig
-    from pipeline.records import ImuStream
+    from pipeline.core.config import ImuConfig, SimulatorConfig
+    from pipeline.core.records import ImuStream
     from pipeline.simulator.clinical import simulate_motion
     from pipeline.simulator.imu import simulate_imus
     from pipeline.simulator.motion import draw_participant
@@ -355,7 +355,7 @@ def test_mounting_calibration_needs_rotation():
 
 
 def test_gyro_bias_from_still_periods():
-    from pipeline.records import ImuStream
+    from pipeline.core.records import ImuStream
 
     rng = np.random.default_rng(7)
     t = np.arange(0, 6.0, 1 / 120)
@@ -384,7 +384,7 @@ def test_mounting_calibration_needs_gravity_for_planar_motion():
 
 
 def test_keyframe_gravity_reads_the_accelerometer_at_rest():
-    from pipeline.records import ImuStream
+    from pipeline.core.records import ImuStream
 
     t = np.arange(0, 2.0, 1 / 120)
     acc = np.tile([0.0, 9.81, 0.0], (len(t), 1))
@@ -493,7 +493,7 @@ def test_calibrate_imu_on_the_recording(sim):
 
 
 def test_trunk_factors_hold_the_trunk_while_walking_or_standing_only():
-    from pipeline.records import ACTIVITIES
+    from pipeline.core.records import ACTIVITIES
 
     walking, standing, sitting, up, down = range(len(ACTIVITIES))
     assert ACTIVITIES[walking] == "walking" and ACTIVITIES[standing] == "standing"

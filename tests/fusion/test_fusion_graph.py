@@ -12,9 +12,9 @@ from fusion import factors as fa
 from fusion import graph as gr
 from fusion.ekf import run_ekf
 from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
-from pipeline.config import EkfConfig, GraphConfig
-from pipeline.records import IMU_SENSORS, frame_steps
-from pipeline.skeleton import LEG_PAIRS
+from pipeline.core.config import EkfConfig, GraphConfig
+from pipeline.core.records import IMU_SENSORS, frame_steps
+from pipeline.core.skeleton import LEG_PAIRS
 
 CONFIG = GraphConfig()
 

@@ -12,8 +12,8 @@ from fusion.kinematics import (
     LENGTH_COLS, ROOT_COLS, TANGENT_DIM, block_threshold, camera_measurement, chi2_cdf, chi2_ppf, huber_residual,
     keyframe_joints, rotation_cols, so3_exp, so3_log, state_jacobian,
 )
-from pipeline.records import CameraIntrinsics, CameraPose
-from pipeline.skeleton import fk_jacobians, forward_kinematics
+from pipeline.core.records import CameraIntrinsics, CameraPose
+from pipeline.core.skeleton import fk_jacobians, forward_kinematics
 
 
 def random_state(rng, T=4):

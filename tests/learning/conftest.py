@@ -6,7 +6,7 @@ import pytest
 
 from learning.datasets import koopman_pairs
 from learning.koopman import fit_koopman
-from pipeline.config import GaitConfig, KoopmanTrainingConfig, load_config
+from pipeline.core.config import GaitConfig, KoopmanTrainingConfig, load_config
 from pipeline.training_data import simulated_sequences
 
 TINY_CONFIG = "configs/train/tiny.yaml"

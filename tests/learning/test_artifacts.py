@@ -9,8 +9,8 @@ from learning.artifacts import (ArtifactError, load_artifact, load_torch_artifac
                                 save_torch_artifact, state_dict_path)
 from learning.contact import ContactModel
 from learning.koopman import KoopmanPrior
-from pipeline.errors import InputError
-from pipeline.skeleton import skeleton_hash
+from pipeline.core.errors import InputError
+from pipeline.core.skeleton import skeleton_hash
 
 
 def _write_raw(path, header, **arrays):

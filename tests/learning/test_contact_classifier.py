@@ -7,9 +7,9 @@ import pytest
 
 from learning.contact import (ContactModel, contact_labels, evaluate_contact, fit_contact,
                               foot_features, match_events, n_features)
-from pipeline.config import ContactTrainingConfig, GaitConfig, ImuConfig
-from pipeline.errors import InputError
-from pipeline.records import GaitEvents
+from pipeline.core.config import ContactTrainingConfig, GaitConfig, ImuConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import GaitEvents
 from pipeline.training_data import contact_cases, simulated_sessions
 
 CONFIG = replace(ContactTrainingConfig(), max_samples=30000)
@@ -83,7 +83,7 @@ def test_an_imu_gap_stays_local_in_the_features_and_the_events(model):
     """NaN samples (a gap in the perception stage's uniform clock) make the features NaN only within the
     windows' and lags' reach of the gap (a running sum once carried them to the end), and no event is
     timed next to them."""
-    from pipeline.records import ImuStream
+    from pipeline.core.records import ImuStream
 
     case = _cases([3])[0]
     gap_s = (8.0, 9.0)

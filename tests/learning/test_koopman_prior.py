@@ -8,7 +8,7 @@ import pytest
 from learning.artifacts import ArtifactError
 from learning.datasets import KeyframeSequence, koopman_pairs, rotate_about_vertical
 from learning.koopman import KoopmanPrior, Normalisation, evaluate_koopman, fit_koopman, in_sample_bound
-from pipeline.records import ACTIVITIES
+from pipeline.core.records import ACTIVITIES
 
 
 def _skeletons(sequences, n=6, seed=0):

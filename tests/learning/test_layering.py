@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 LEARNING = Path(__file__).resolve().parents[2] / "learning"
-BASE = {"pipeline.records", "pipeline.skeleton", "pipeline.config", "pipeline.errors"}
+BASE = {"pipeline.core.records", "pipeline.core.skeleton", "pipeline.core.config", "pipeline.core.errors"}
 OURS = ("pipeline", "perception", "fusion", "learning")
 HEAVY = ("torch", "open3d", "gtsam", "pyrealsense2", "dask")
 
@@ -56,7 +56,7 @@ def test_learning_imports_only_base_modules_of_pipeline():
     "import pipeline.simulator\n",
     "from pipeline.simulator.imu import simulate_imus\n",
     "from pipeline import simulator\n",
-    "def f():\n    from pipeline.recording import read_motion_csv\n",
+    "def f():\n    from pipeline.core.recording import read_motion_csv\n",
     "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from pipeline.simulator.clinical import ClinicalMotion\n",
     "from perception.depth import x\n",
     "import fusion\n",
@@ -67,9 +67,9 @@ def test_the_check_catches_a_forbidden_import(source):
 
 
 @pytest.mark.parametrize("source", [
-    "from pipeline.records import ACTIVITIES\n",
-    "from pipeline import errors\n",
-    "import pipeline.config\n",
+    "from pipeline.core.records import ACTIVITIES\n",
+    "from pipeline.core import errors\n",
+    "import pipeline.core.config\n",
     "def f():\n    import torch\n",
     "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    import torch\n",
     "from learning.koopman import KoopmanPrior\nfrom . import artifacts\n",

@@ -18,8 +18,8 @@ from learning.stgcn import (IMU_KIND, KIND, VERSION, ActivityClassifierModel, Im
                             keyframe_windows, normalised_partitions, predict_logits, skeleton_partitions,
                             sliding_logits, state_arrays, to_network_input, torch_network, weight_shapes)
 from learning.koopman import Normalisation  # noqa: E402
-from pipeline.records import ACTIVITIES, ImuStream, JointTrack  # noqa: E402
-from pipeline.skeleton import LINKS, N_JOINTS  # noqa: E402
+from pipeline.core.records import ACTIVITIES, ImuStream, JointTrack  # noqa: E402
+from pipeline.core.skeleton import LINKS, N_JOINTS  # noqa: E402
 
 RATE = 30.0
 
@@ -376,8 +376,8 @@ def test_held_out_evaluation_of_both_models(trained, tiny_config):
 
 
 def test_models_evaluate_reports_the_classifier(trained, tiny_config, tmp_path):
-    from pipeline.config import GaitConfig
-    from pipeline.recording import write_motion_csv
+    from pipeline.core.config import GaitConfig
+    from pipeline.core.recording import write_motion_csv
     from pipeline.training_data import evaluate_motion_csv, simulated_sessions, train_model
 
     session = next(simulated_sessions([1002], ["5xsts"], 1, 0, GaitConfig()))

@@ -9,10 +9,10 @@ import pytest
 from learning.contact import ContactModel
 from learning.koopman import KoopmanPrior
 from learning.train import koopman_config_hash, report_path
-from pipeline.config import GaitConfig
-from pipeline.errors import InputError, RecordingError
-from pipeline.records import ACTIVITIES, JointTrack
-from pipeline.recording import write_motion_csv
+from pipeline.core.config import GaitConfig
+from pipeline.core.errors import InputError, RecordingError
+from pipeline.core.records import ACTIVITIES, JointTrack
+from pipeline.core.recording import write_motion_csv
 from pipeline.training_data import evaluate_motion_csv, motion_sequence, simulated_sessions, train_model
 
 
@@ -145,7 +145,7 @@ def test_shipped_models_load_and_match_the_training_config():
     from pathlib import Path
 
     from learning.train import CONTACT_MODEL, KOOPMAN_MODEL, contact_config_hash
-    from pipeline.config import load_config
+    from pipeline.core.config import load_config
 
     config = load_config(Path(__file__).resolve().parents[2] / "configs" / "train" / "default.yaml")
     prior = KoopmanPrior.load(KOOPMAN_MODEL)
@@ -162,7 +162,7 @@ def test_shipped_models_load_and_match_the_training_config():
 def test_bad_training_data_config(tiny_config, tmp_path, data, message):
     from dataclasses import replace
 
-    from pipeline.errors import ConfigError
+    from pipeline.core.errors import ConfigError
 
     config = replace(tiny_config, learning=replace(tiny_config.learning,
                                                    data=replace(tiny_config.learning.data, **data)))
@@ -174,8 +174,8 @@ def test_bad_training_data_config(tiny_config, tmp_path, data, message):
 def test_training_configs_load_strictly(tmp_path):
     from pathlib import Path
 
-    from pipeline.config import load_config
-    from pipeline.errors import ConfigError
+    from pipeline.core.config import load_config
+    from pipeline.core.errors import ConfigError
 
     for path in (Path(__file__).resolve().parents[2] / "configs" / "train").glob("*.yaml"):
         load_config(path)

@@ -5,8 +5,8 @@ import pytest
 
 from learning.datasets import (KeyframeSequence, keyframes_from_track, koopman_pairs, rotate_about_vertical,
                                rotation_angles, split_by_participant, track_at)
-from pipeline.config import GaitConfig
-from pipeline.records import ACTIVITIES, JointTrack
+from pipeline.core.config import GaitConfig
+from pipeline.core.records import ACTIVITIES, JointTrack
 from pipeline.training_data import simulated_sequences
 
 WALK, STAND = ACTIVITIES.index("walking"), ACTIVITIES.index("standing")

@@ -12,12 +12,12 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.config import load_config
-from pipeline.errors import InputError, RecordingError
-from pipeline.records import CameraIntrinsics, Keypoints2D
-from pipeline.recording import load_recording
+from pipeline.core.config import load_config
+from pipeline.core.errors import InputError, RecordingError
+from pipeline.core.records import CameraIntrinsics, Keypoints2D
+from pipeline.core.recording import load_recording
 from pipeline.simulator.recorder import simulate_recording
-from pipeline.skeleton import MIRROR, N_JOINTS
+from pipeline.core.skeleton import MIRROR, N_JOINTS
 from perception.depth import (FrameJointDepth, JointDepth, estimate_joint_depth, filtered_points, fit_floor,
                               frame_joint_depth, hidden_leg_joints, point_cloud, positions, ray_depth_on_plane,
                               sample_joint_depth, usable_keypoints, window_median_depth)
@@ -313,8 +313,8 @@ def test_a_helper_process_that_dies_is_one_error_naming_its_frames(recording, mo
     from concurrent.futures import ProcessPoolExecutor
 
     import perception.depth
-    import pipeline.processes
-    from pipeline.errors import HelperProcessError, run_cli
+    import pipeline.core.processes
+    from pipeline.core.errors import HelperProcessError, run_cli
 
     class DyingPool(ProcessPoolExecutor):
         def submit(self, fn, *args, **kwargs):
@@ -326,7 +326,7 @@ def test_a_helper_process_that_dies_is_one_error_naming_its_frames(recording, mo
         return DyingPool(workers, mp_context=multiprocessing.get_context("spawn"))
 
     monkeypatch.setattr(perception.depth, "MIN_FRAMES_PER_PROCESS", 10)
-    monkeypatch.setattr(pipeline.processes, "worker_pool", dying_pool)
+    monkeypatch.setattr(pipeline.core.processes, "worker_pool", dying_pool)
     F = recording.n_frames
     with pytest.raises(HelperProcessError, match=rf"frames \d+-{F - 1} died"):  # the helper's pieces: the last
         estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=2)
@@ -439,11 +439,11 @@ def test_a_cluster_of_a_few_pixels_gives_no_depth_but_a_few_points_at_a_stride_d
 
 def test_open3d_keeps_to_a_worker_processs_share_of_the_cores(monkeypatch):
     """Open3D's thread pool takes every core by default: in a worker (batch, depth helper) it takes the
-    worker's share, which pipeline.processes sets."""
+    worker's share, which pipeline.core.processes sets."""
     import open3d as o3d
 
     import perception.depth
-    from pipeline.processes import WORKER_THREADS
+    from pipeline.core.processes import WORKER_THREADS
 
     before = o3d.utility.get_max_threads()
     monkeypatch.setenv(WORKER_THREADS, "1")
@@ -463,7 +463,7 @@ def test_open3d_keeps_to_a_worker_processs_share_of_the_cores(monkeypatch):
 
 def _standing_joints(stature_m: float, frames: int = 20) -> np.ndarray:
     """(frames, 7, 3) a person of this stature standing straight, the legs plumb."""
-    from pipeline.skeleton import link_lengths_from_stature
+    from pipeline.core.skeleton import link_lengths_from_stature
 
     _, thigh, shank, *_ = link_lengths_from_stature(stature_m)
     hip_z, half = 0.53 * stature_m, 0.05 * stature_m

@@ -14,10 +14,10 @@ import pytest
 from scipy.special import logsumexp
 
 from perception.keypoints import _soft_min
-from pipeline import depth_png
-from pipeline import recording as rio
-from pipeline.errors import RecordingError
-from pipeline.records import CameraIntrinsics, CameraPose, Recording, RecordingMeta
+from pipeline.core import depth_png
+from pipeline.core import recording as rio
+from pipeline.core.errors import RecordingError
+from pipeline.core.records import CameraIntrinsics, CameraPose, Recording, RecordingMeta
 
 WIDTH, HEIGHT, N_FRAMES = 64, 40, 12
 

@@ -21,16 +21,16 @@ from perception.imu import (
     mapping_text,
     resample,
 )
-from pipeline.config import ImuStageConfig, SimulatorConfig
-from pipeline.errors import InputError
-from pipeline.records import SENSOR_LINK, ImuStream, JointTrack
+from pipeline.core.config import ImuStageConfig, SimulatorConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import SENSOR_LINK, ImuStream, JointTrack
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator import motion as mo
 from pipeline.simulator.body import BodyMotion
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.imu import simulate_imus
 from pipeline.simulator.motion import draw_participant
-from pipeline.skeleton import forward_kinematics
+from pipeline.core.skeleton import forward_kinematics
 
 SIM = SimulatorConfig()
 STAGE = ImuStageConfig()

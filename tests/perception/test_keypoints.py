@@ -11,16 +11,16 @@ import pytest
 
 from perception.keypoints import (LEGS, _viterbi, local_quadratic, pixel_sigma, second_difference_weights,
                                   swap_posterior, track_keypoints, track_single)
-from pipeline.config import KeypointStageConfig, SimulatorConfig
-from pipeline.errors import InputError
-from pipeline.records import Keypoints2D
+from pipeline.core.config import KeypointStageConfig, SimulatorConfig
+from pipeline.core.errors import InputError
+from pipeline.core.records import Keypoints2D
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator.body import look_at_pose
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.depth_camera import depth_intrinsics
 from pipeline.simulator.keypoints import simulate_keypoints
 from pipeline.simulator.motion import draw_participant
-from pipeline.skeleton import BODY25, COCO18, MIRROR
+from pipeline.core.skeleton import BODY25, COCO18, MIRROR
 
 SIM = SimulatorConfig()
 STAGE = KeypointStageConfig()

@@ -9,10 +9,10 @@ import pytest
 import yaml
 
 from pipeline.cli import main
-from pipeline.config import DepthCameraConfig, load_config
-from pipeline.errors import ConfigError, InputError
-from pipeline.records import CameraIntrinsics, RecordingMeta
-from pipeline.recording import RecordingWriter, load_recording
+from pipeline.core.config import DepthCameraConfig, load_config
+from pipeline.core.errors import ConfigError, InputError
+from pipeline.core.records import CameraIntrinsics, RecordingMeta
+from pipeline.core.recording import RecordingWriter, load_recording
 from pipeline.simulator.body import look_at_pose
 from pipeline.simulator.depth_camera import noise_sigma_m
 from pipeline.simulator.recorder import simulate_wall

@@ -27,10 +27,10 @@ from perception.readers import (
     read_realsense,
     read_ros_bag,
 )
-from pipeline import recording as rio
+from pipeline.core import recording as rio
 from pipeline.sources import open_recording
-from pipeline.errors import ConfigError, InputError, RecordingError
-from pipeline.records import IMU_SENSORS, CameraIntrinsics, CameraPose, ImuPlacement, ImuStream, RecordingMeta
+from pipeline.core.errors import ConfigError, InputError, RecordingError
+from pipeline.core.records import IMU_SENSORS, CameraIntrinsics, CameraPose, ImuPlacement, ImuStream, RecordingMeta
 
 ROOT = Path(__file__).resolve().parents[2]
 HEIGHT, WIDTH = 12, 16
@@ -247,7 +247,7 @@ def flip_bytes(data: bytes, start: int, n: int = 50, seed: int = 0) -> bytes:
 _READ_ALL = """
 import json, sys
 from perception.readers import read_realsense
-from pipeline.errors import RecordingError
+from pipeline.core.errors import RecordingError
 out = {}
 for path in sys.argv[1:]:
     try:

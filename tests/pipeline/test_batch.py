@@ -14,10 +14,10 @@ import pytest
 
 from pipeline.batch import (MARKER, _Job, _run_local, batch_config_hash, find_recordings,
                             load_session, longest_first, run_batch)
-from pipeline.config import load_config
-from pipeline.errors import ConfigError, InputError
+from pipeline.core.config import load_config
+from pipeline.core.errors import ConfigError, InputError
 from pipeline.simulator.recorder import simulate_recording
-from pipeline.stages import STAGES
+from pipeline.core.stages import STAGES
 
 TINY = ["simulator.camera.width_px=212", "simulator.camera.height_px=120",
         "simulator.camera.fx_px=106", "simulator.camera.fy_px=106"]

@@ -11,8 +11,8 @@ import pytest
 from pipeline.bench import (BENCH_END, BENCH_START, SMALL_CAMERA, SUITES, parse_numbers, suite_named,
                             update_markdown)
 from pipeline.compare import METHODS, method_estimates
-from pipeline.config import load_config
-from pipeline.errors import InputError
+from pipeline.core.config import load_config
+from pipeline.core.errors import InputError
 from pipeline.simulator.depth_camera import noise_sigma_m
 
 
@@ -73,8 +73,8 @@ def test_pooled_numbers_agree_with_the_recordings_compare(bench):
 def test_priors_from_estimates_score_the_baseline_against_the_truth(bench):
     """Constant position from the baseline's estimates, recomputed here: mean |x^_k - x_{k+1}| over the windows
     k-1 .. k+1 of one true activity."""
-    from pipeline.evaluate import truth_at
-    from pipeline.records import ACTIVITIES
+    from pipeline.outputs.evaluate import truth_at
+    from pipeline.core.records import ACTIVITIES
     from pipeline.sources import open_recording
 
     out, _, _ = bench

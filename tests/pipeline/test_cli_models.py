@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.outdir import read_manifest
+from pipeline.core.outdir import read_manifest
 
-from pipeline.recording import write_motion_csv
-from pipeline.records import ACTIVITIES, JointTrack
+from pipeline.core.recording import write_motion_csv
+from pipeline.core.records import ACTIVITIES, JointTrack
 
 ROOT = Path(__file__).resolve().parents[2]
 ARTIFACTS = {"koopman": "koopman.npz", "contact": "contact.npz", "stgcn": "stgcn.npz", "stgcn-imu": "stgcn_imu.npz"}
@@ -28,7 +28,7 @@ def _one_line_error(done) -> str:
 
 
 def _walk_csv(path: Path, labelled: bool, test: str = "gait4m") -> Path:
-    from pipeline.config import DepthCameraConfig, GaitConfig
+    from pipeline.core.config import DepthCameraConfig, GaitConfig
     from pipeline.simulator.clinical import simulate_motion
     from pipeline.simulator.motion import draw_participant
 

@@ -15,9 +15,9 @@ import pytest
 
 from pipeline.compare import (FIGURE_FILES, METHODS, compare_csv, compare_html, comparison_figures,
                               method_estimates, method_samples, summarise)
-from pipeline.config import load_config
-from pipeline.evaluate import evaluate_estimate
-from pipeline.recording import load_recording
+from pipeline.core.config import load_config
+from pipeline.outputs.evaluate import evaluate_estimate
+from pipeline.core.recording import load_recording
 from pipeline.simulator.recorder import simulate_recording
 
 SMALL = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",

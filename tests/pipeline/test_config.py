@@ -5,8 +5,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.config import DEFAULT_CONFIG, Config, Range, config_hash, config_to_dict, config_yaml, load_config, save_config
-from pipeline.errors import ConfigError
+from pipeline.core.config import DEFAULT_CONFIG, Config, Range, config_hash, config_to_dict, config_yaml, load_config, save_config
+from pipeline.core.errors import ConfigError
 
 
 def test_default_yaml_is_the_builtin_defaults_written_out():

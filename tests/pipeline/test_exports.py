@@ -7,12 +7,12 @@ import re
 import numpy as np
 import pytest
 
-from pipeline import exports
-from pipeline.errors import RecordingError
-from pipeline.outcomes import ANGLE_NAMES
-from pipeline.recording import JOINT_COLUMNS, read_events_csv, read_joint_sigma, read_motion_csv
-from pipeline.records import ACTIVITIES, GaitEvents
-from pipeline.skeleton import JOINTS
+from pipeline.outputs import exports
+from pipeline.core.errors import RecordingError
+from pipeline.outputs.outcomes import ANGLE_NAMES
+from pipeline.core.recording import JOINT_COLUMNS, read_events_csv, read_joint_sigma, read_motion_csv
+from pipeline.core.records import ACTIVITIES, GaitEvents
+from pipeline.core.skeleton import JOINTS
 
 
 @pytest.fixture

@@ -7,8 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from pipeline.config import OutputsConfig, load_config
-from pipeline.outcomes import (
+from pipeline.core.config import OutputsConfig, load_config
+from pipeline.outputs.outcomes import (
     ANGLE_NAMES,
     clinical_outcomes,
     events_from_contacts,
@@ -16,7 +16,7 @@ from pipeline.outcomes import (
     joint_angles,
     sit_stand_transitions,
 )
-from pipeline.records import ACTIVITIES, Contacts, true_runs
+from pipeline.core.records import ACTIVITIES, Contacts, true_runs
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.motion import draw_participant
 
@@ -320,7 +320,7 @@ def test_no_contact_event_is_found_inside_or_across_an_unknown_stretch():
 @functools.cache
 def _walk():
     """A simulated 10MWT session and its IMUs (learning.contact.ContactCase)."""
-    from pipeline.config import GaitConfig, ImuConfig
+    from pipeline.core.config import GaitConfig, ImuConfig
     from pipeline.training_data import contact_cases, simulated_sessions
 
     session = next(simulated_sessions([1], ["10mwt"], 1, 0, GaitConfig()))
@@ -333,7 +333,7 @@ def _gap_walk(gap_s: tuple[float, float] | None, sensors=("r_thigh", "r_shank", 
     from learning.contact import ContactModel
     from learning.train import CONTACT_MODEL
     from perception.imu import resample
-    from pipeline.records import ImuStream
+    from pipeline.core.records import ImuStream
 
     session, case = _walk()
     streams = case.streams
@@ -357,7 +357,7 @@ def _gap_walk(gap_s: tuple[float, float] | None, sensors=("r_thigh", "r_shank", 
 def test_gait_events_go_on_after_a_one_second_imu_gap(sensors):
     """1 s without IMU samples mid-walk: heel strikes after it are found as without the gap, and those
     inside it come from foot kinematics at true heel strikes, with a note saying so."""
-    from pipeline.outcomes import gait_events
+    from pipeline.outputs.outcomes import gait_events
 
     gap = (10.0, 11.0)
     t_s, joints, p_full, truth = _gap_walk(None)

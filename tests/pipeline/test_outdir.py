@@ -1,4 +1,4 @@
-"""pipeline.outdir: koopgait replaces only what it wrote, a result lands whole or not at all, one command per folder."""
+"""pipeline.core.outdir: koopgait replaces only what it wrote, a result lands whole or not at all, one command per folder."""
 
 import json
 import os
@@ -6,8 +6,8 @@ import subprocess
 
 import pytest
 
-from pipeline.errors import InputError, OutputError
-from pipeline.outdir import (LOCK, MANIFEST, OutputFolder, check_output_file, check_output_folder, foreign_files,
+from pipeline.core.errors import InputError, OutputError
+from pipeline.core.outdir import (LOCK, MANIFEST, OutputFolder, check_output_file, check_output_folder, foreign_files,
                              is_complete, output_file, read_manifest, replace_folder, temporary_sibling)
 
 

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import recording as rio
-from pipeline.errors import InputError, RecordingError
-from pipeline.records import (
+from pipeline.core import recording as rio
+from pipeline.core.errors import InputError, RecordingError
+from pipeline.core.records import (
     IMU_SENSORS,
     CameraIntrinsics,
     CameraPose,
@@ -28,7 +28,7 @@ from pipeline.records import (
     RecordingMeta,
     Truth,
 )
-from pipeline.skeleton import BODY25, COCO18, N_JOINTS
+from pipeline.core.skeleton import BODY25, COCO18, N_JOINTS
 
 HEIGHT, WIDTH = 12, 16
 FRAME_T_S = 0.1 + np.arange(4) / 30.0

@@ -10,13 +10,13 @@ import subprocess
 import numpy as np
 import pytest
 
-from pipeline.config import config_hash, load_config
-from pipeline.errors import InputError
-from pipeline.evaluate import truth_at
-from pipeline.outputs import OUTPUT_FILES, write_outputs
-from pipeline.recording import load_recording, read_events_csv, read_joint_sigma, read_motion_csv
+from pipeline.core.config import config_hash, load_config
+from pipeline.core.errors import InputError
+from pipeline.outputs.evaluate import truth_at
+from pipeline.outputs.stage import OUTPUT_FILES, write_outputs
+from pipeline.core.recording import load_recording, read_events_csv, read_joint_sigma, read_motion_csv
 from pipeline.simulator.recorder import simulate_recording
-from pipeline.stages import save_stage
+from pipeline.core.stages import save_stage
 
 SMALL = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
          "simulator.camera.fx_px=212", "simulator.camera.fy_px=212"]
@@ -132,32 +132,32 @@ def test_report_renders_in_headless_chromium(outputs, tmp_path):
 
 
 def test_a_failure_before_writing_leaves_the_folder_as_it_was(recording, tmp_path, monkeypatch):
-    import pipeline.report
+    import pipeline.outputs.report
 
     _stages(recording, tmp_path)
 
     def broken(*args, **kwargs):
         raise RuntimeError("figure failed")
 
-    monkeypatch.setattr(pipeline.report, "render_report", broken)
+    monkeypatch.setattr(pipeline.outputs.report, "render_report", broken)
     with pytest.raises(RuntimeError, match="figure failed"):
         write_outputs(recording, tmp_path, load_config())
     assert _outputs_in(tmp_path) == []
     monkeypatch.undo()
     write_outputs(recording, tmp_path, load_config())
     before = {name: (tmp_path / name).read_bytes() for name in OUTPUT_FILES}
-    monkeypatch.setattr(pipeline.report, "render_report", broken)
+    monkeypatch.setattr(pipeline.outputs.report, "render_report", broken)
     with pytest.raises(RuntimeError):
         write_outputs(recording, tmp_path, load_config())
     assert {name: (tmp_path / name).read_bytes() for name in OUTPUT_FILES} == before
 
 
 def test_a_crash_while_writing_leaves_no_half_file(recording, tmp_path, monkeypatch):
-    import pipeline.errors
-    import pipeline.outputs
+    import pipeline.core.errors
+    import pipeline.outputs.stage
 
     _stages(recording, tmp_path)
-    real = pipeline.errors.atomic_file
+    real = pipeline.core.errors.atomic_file
 
     @contextlib.contextmanager
     def crashing(path, mode="w"):
@@ -167,7 +167,7 @@ def test_a_crash_while_writing_leaves_no_half_file(recording, tmp_path, monkeypa
                 raise OSError("disk full")
             yield f
 
-    monkeypatch.setattr(pipeline.outputs, "atomic_file", crashing)
+    monkeypatch.setattr(pipeline.outputs.stage, "atomic_file", crashing)
     with pytest.raises(OSError, match="disk full"):
         write_outputs(recording, tmp_path, load_config())
     written = _outputs_in(tmp_path)
@@ -210,7 +210,7 @@ def test_a_renderer_process_writes_the_same_report(outputs, recording, tmp_path,
     has died, they are computed and rendered here."""
     import os
 
-    from pipeline.report import start_renderer
+    from pipeline.outputs.report import start_renderer
 
     out, _ = outputs
     _stages(recording, tmp_path)

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 
 from perception.noise import load_noise_model, save_noise_model
-from pipeline.config import load_config
-from pipeline.errors import InputError, MissingExtraError
-from pipeline.evaluate import truth_at
-from pipeline.recording import load_recording
+from pipeline.core.config import load_config
+from pipeline.core.errors import InputError, MissingExtraError
+from pipeline.outputs.evaluate import truth_at
+from pipeline.core.recording import load_recording
 from pipeline.rrd import check_rrd
 from pipeline.simulator.recorder import simulate_recording
-from pipeline.stages import load_stage
+from pipeline.core.stages import load_stage
 
 QUARTER = ["simulator.camera.width_px=212", "simulator.camera.height_px=120",
            "simulator.camera.fx_px=106", "simulator.camera.fy_px=106"]

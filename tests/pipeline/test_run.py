@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from perception.stage import perception_from_arrays
-from pipeline.config import load_config
-from pipeline.evaluate import evaluate_estimate
-from pipeline.errors import InputError
-from pipeline.recording import load_recording
+from pipeline.core.config import load_config
+from pipeline.outputs.evaluate import evaluate_estimate
+from pipeline.core.errors import InputError
+from pipeline.core.recording import load_recording
 from pipeline.run import load_perception, process_recording
 from pipeline.simulator.recorder import simulate_recording
-from pipeline.stages import load_stage
+from pipeline.core.stages import load_stage
 
 SMALL = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
          "simulator.camera.fx_px=212", "simulator.camera.fy_px=212"]
@@ -133,7 +133,7 @@ def test_run_log_keeps_the_records_from_before_out_existed(perceived, recording,
     shutil.copy(perceived[0] / "stages" / "perception.npz", out / "stages" / "perception.npz")
     process_recording(recording, out, load_config(), from_stage="init", to_stage="init", overwrite=True)
     lines = (out / "run.log").read_text().splitlines()
-    loaded = next(i for i, line in enumerate(lines) if f"INFO pipeline.recording: loaded {recording}" in line)
+    loaded = next(i for i, line in enumerate(lines) if f"INFO pipeline.core.recording: loaded {recording}" in line)
     assert loaded < next(i for i, line in enumerate(lines) if "INFO pipeline.run: stage init:" in line)
     assert (out / "config.yaml").is_file()
 
@@ -247,7 +247,7 @@ def _clean_against(perceived, recording, config):
     """The recording's IMUs cleaned against the perceived vision joints (perception's IMU step alone)."""
     from perception.imu import clean_imu
     from perception.stage import vision_sigma_m
-    from pipeline.records import JointTrack
+    from pipeline.core.records import JointTrack
 
     p, rec = load_perception(perceived[0]), load_recording(recording)
     track = JointTrack(rec.depth_t_s, p.vision_world_m, np.full(len(rec.depth_t_s), -1, np.int8))

@@ -1,9 +1,9 @@
-"""Runs of equal values (pipeline.records): activity codes, contact flags."""
+"""Runs of equal values (pipeline.core.records): activity codes, contact flags."""
 
 import numpy as np
 import pytest
 
-from pipeline.records import merge_short_runs, runs, true_runs
+from pipeline.core.records import merge_short_runs, runs, true_runs
 
 
 def test_runs_of_codes():

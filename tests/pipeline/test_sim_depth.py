@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.config import DepthCameraConfig
+from pipeline.core.config import DepthCameraConfig
 from pipeline.simulator.body import BodyShape, Box, Scene, look_at_pose
 from pipeline.simulator.depth_camera import (
     SHADOW_MARGIN_M,

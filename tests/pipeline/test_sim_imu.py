@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import records
-from pipeline.config import ImuConfig
-from pipeline.errors import ConfigError
+from pipeline.core import records
+from pipeline.core.config import ImuConfig
+from pipeline.core.errors import ConfigError
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator.body import BodyMotion
 from pipeline.simulator.imu import GRAVITY_M_S2, ImuTruth, simulate_imus
-from pipeline.skeleton import LINKS, forward_kinematics, frames_from_axes, link_lengths_from_stature
+from pipeline.core.skeleton import LINKS, forward_kinematics, frames_from_axes, link_lengths_from_stature
 
 LENGTHS = link_lengths_from_stature(1.75)
 QUIET = ImuConfig(

@@ -8,13 +8,13 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.config import KeypointConfig
-from pipeline.errors import ConfigError
-from pipeline.records import CameraIntrinsics
+from pipeline.core.config import KeypointConfig
+from pipeline.core.errors import ConfigError
+from pipeline.core.records import CameraIntrinsics
 from pipeline.simulator.body import look_at_pose
 from pipeline.simulator.keypoints import body_frames, simulate_keypoints
-from pipeline.skeleton import BODY25, BODY25_MIDHIP, MIRROR, forward_kinematics, frames_from_axes
-from pipeline.skeleton import link_lengths_from_stature
+from pipeline.core.skeleton import BODY25, BODY25_MIDHIP, MIRROR, forward_kinematics, frames_from_axes
+from pipeline.core.skeleton import link_lengths_from_stature
 
 INTRINSICS = CameraIntrinsics(848, 480, 424.0, 424.0, 424.0, 240.0)
 POSE = look_at_pose(np.array([0.0, 0.0, 1.0]), yaw_rad=0.0, pitch_deg=5.0)  # looks along world +x

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from pipeline.config import DepthCameraConfig, GaitConfig
-from pipeline.records import ACTIVITIES
+from pipeline.core.config import DepthCameraConfig, GaitConfig
+from pipeline.core.records import ACTIVITIES
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator import motion as mo
 from pipeline.simulator.clinical import SIMULATED_TESTS, simulate_motion

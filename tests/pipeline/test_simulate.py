@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main
-from pipeline.config import load_config
-from pipeline.errors import InputError
-from pipeline.recording import load_recording, write_motion_csv
-from pipeline.records import ACTIVITIES, JointTrack
+from pipeline.core.config import load_config
+from pipeline.core.errors import InputError
+from pipeline.core.recording import load_recording, write_motion_csv
+from pipeline.core.records import ACTIVITIES, JointTrack
 from pipeline.simulator.recorder import read_rig, simulate_recording, simulate_wall
 
 SMALL = ["simulator.camera.width_px=212", "simulator.camera.height_px=120",

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline import skeleton as sk
+from pipeline.core import skeleton as sk
 
 
 def random_state(rng, T=5):

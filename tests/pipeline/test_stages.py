@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from pipeline.errors import InputError
-from pipeline.stages import load_stage, save_stage, stage_path
+from pipeline.core.errors import InputError
+from pipeline.core.stages import load_stage, save_stage, stage_path
 
 
 def test_round_trip_keeps_arrays_and_header(tmp_path):

@@ -1,14 +1,14 @@
 """Exports of a skeleton trajectory: motion CSV, joint sigma and angle CSVs, gait events, OpenSim TRC, C3D.
 
 Each `*_bytes` function renders one file in memory, so the outputs stage can build every file before it
-writes any, and then write each through `pipeline.errors.atomic_file`.
+writes any, and then write each through `pipeline.core.errors.atomic_file`.
 
-- joints.csv: the motion CSV (pipeline.recording.write_motion_csv): t_s, {joint}_{x,y,z} in metres, world
+- joints.csv: the motion CSV (pipeline.core.recording.write_motion_csv): t_s, {joint}_{x,y,z} in metres, world
   frame z up, {joint}_sigma_m (the 3-D position sigma sqrt(sx^2 + sy^2 + sz^2) per joint, where the
   estimate has one) and the activity per keyframe where known. It reads back with `read_motion_csv` (and
   the sigmas with `read_joint_sigma`), so it is input to the simulator (--motion) and to model evaluation
   like any motion CSV.
-- angles.csv: t_s, {name}_deg for pipeline.outcomes.ANGLE_NAMES (degrees; definitions there).
+- angles.csv: t_s, {name}_deg for pipeline.outputs.outcomes.ANGLE_NAMES (degrees; definitions there).
 - events.csv: truth/events.csv's format, t_s, foot (r|l), event (heel_strike|toe_off).
 - joints.trc: OpenSim / Motion Analysis TRC, tab-separated: PathFileType line, the header names and values
   (DataRate, CameraRate, NumFrames, NumMarkers, Units, OrigDataRate, OrigDataStartFrame, OrigNumFrames),
@@ -33,8 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.records import GaitEvents, JointTrack
-from pipeline.skeleton import JOINTS, N_JOINTS
+from pipeline.core.records import GaitEvents, JointTrack
+from pipeline.core.skeleton import JOINTS, N_JOINTS
 
 log = logging.getLogger(__name__)
 
@@ -73,7 +73,7 @@ def motion_csv_bytes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray
                      joint_sigma_m: np.ndarray | None = None) -> bytes:
     """joints.csv: the motion CSV of t_s (K,), joints_m (K, 7, 3), activity codes (K,) (-1 unknown) and, when
     given, per-axis sigmas (K, 7, 3) written as one 3-D sigma per joint."""
-    from pipeline.recording import write_motion_csv
+    from pipeline.core.recording import write_motion_csv
 
     activity = np.full(len(t_s), -1, np.int8) if activity is None else np.asarray(activity, dtype=np.int8)
     track = JointTrack(np.asarray(t_s, dtype=float), np.asarray(joints_m, dtype=float), activity)
@@ -85,7 +85,7 @@ def motion_csv_bytes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray
 
 def angles_csv_bytes(t_s: np.ndarray, angles_rad: np.ndarray, names: tuple[str, ...]) -> bytes:
     """angles.csv: t_s and one column per angle, `{name}_deg` (angles given in radians (K, A))."""
-    from pipeline.recording import TIME_FORMAT
+    from pipeline.core.recording import TIME_FORMAT
 
     degrees = np.rad2deg(np.asarray(angles_rad, dtype=float))
     return _table_bytes(["t_s", *(f"{n}_deg" for n in names)],
@@ -94,7 +94,7 @@ def angles_csv_bytes(t_s: np.ndarray, angles_rad: np.ndarray, names: tuple[str, 
 
 def events_csv_bytes(events: GaitEvents) -> bytes:
     """events.csv in truth/events.csv's format."""
-    from pipeline.recording import write_events_csv
+    from pipeline.core.recording import write_events_csv
 
     return _via_file(lambda path: write_events_csv(path, events), "events.csv")
 
@@ -141,7 +141,7 @@ def trc_bytes(t_s: np.ndarray, joints_m: np.ndarray, units: str = "mm", axes: st
 def read_trc(path: str | Path, axes: str = "opensim") -> tuple[np.ndarray, np.ndarray, dict]:
     """Read a TRC this module wrote with `axes` -> t_s (F,), joints (F, 7, 3) in metres in the world
     frame, and the header (DataRate, Units, ... as text, plus 'markers')."""
-    from pipeline.errors import InputError
+    from pipeline.core.errors import InputError
 
     path = Path(path)
     lines = path.read_text(encoding="utf-8").splitlines()

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.records import ACTIVITIES, Recording
-from pipeline.skeleton import JOINTS, LINKS
+from pipeline.core.records import ACTIVITIES, Recording
+from pipeline.core.skeleton import JOINTS, LINKS
 
 
 def describe(rec: Recording, decoded: bool = False) -> str:

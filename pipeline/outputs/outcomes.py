@@ -62,9 +62,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import OutputsConfig
-from pipeline.records import ACTIVITIES, FEET, Contacts, GaitEvents, merge_short_runs, true_runs
-from pipeline.skeleton import SIDES
+from pipeline.core.config import OutputsConfig
+from pipeline.core.records import ACTIVITIES, FEET, Contacts, GaitEvents, merge_short_runs, true_runs
+from pipeline.core.skeleton import SIDES
 
 log = logging.getLogger(__name__)
 

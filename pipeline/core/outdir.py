@@ -31,7 +31,7 @@ from pathlib import Path
 from typing import IO, Iterable, Iterator
 
 from pipeline import __version__
-from pipeline.errors import KoopgaitError, OutputError, atomic_file
+from pipeline.core.errors import KoopgaitError, OutputError, atomic_file
 
 log = logging.getLogger(__name__)
 

@@ -31,10 +31,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from pipeline.depth_png import check_depth_files, read_depth_png, write_depth_png  # noqa: F401 (recording io)
-from pipeline.errors import MAX_QUOTE, RecordingError, finite_number, load_yaml, quote, regular_file
-from pipeline.outdir import check_output_folder, replace_folder, temporary_sibling
-from pipeline.records import (
+from pipeline.core.depth_png import check_depth_files, read_depth_png, write_depth_png  # noqa: F401 (recording io)
+from pipeline.core.errors import MAX_QUOTE, RecordingError, finite_number, load_yaml, quote, regular_file
+from pipeline.core.outdir import check_output_folder, replace_folder, temporary_sibling
+from pipeline.core.records import (
     ACTIVITIES,
     FEET,
     GAIT_EVENT_KINDS,
@@ -54,7 +54,7 @@ from pipeline.records import (
     Truth,
     imu_units_problem,
 )
-from pipeline.skeleton import BODY25, COCO18, JOINTS, LINK_NAMES, N_JOINTS
+from pipeline.core.skeleton import BODY25, COCO18, JOINTS, LINK_NAMES, N_JOINTS
 
 log = logging.getLogger(__name__)
 

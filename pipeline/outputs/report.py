@@ -3,7 +3,7 @@
 Sections: the outcomes table (estimate, and truth where the recording has it), the centroid's depth from
 the camera over time, side views of consecutive keyframes (the paper's Fig. 6), the activity timeline,
 hip and knee flexion with the gait events, and with truth the form error (centroid-centred, as in
-pipeline.evaluate) as a boxplot per joint. The page holds no script and loads nothing from outside.
+pipeline.outputs.evaluate) as a boxplot per joint. The page holds no script and loads nothing from outside.
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.records import ACTIVITIES, CameraPose, GaitEvents, JointTrack, runs
-from pipeline.skeleton import JOINTS, LINKS
+from pipeline.core.records import ACTIVITIES, CameraPose, GaitEvents, JointTrack, runs
+from pipeline.core.skeleton import JOINTS, LINKS
 
 log = logging.getLogger(__name__)
 
@@ -54,7 +54,7 @@ class ReportData:
     activity: np.ndarray
     """(K,) codes into ACTIVITIES, -1 unknown."""
     angles_rad: np.ndarray
-    """(K, 4) in pipeline.outcomes.ANGLE_NAMES order."""
+    """(K, 4) in pipeline.outputs.outcomes.ANGLE_NAMES order."""
     angle_names: tuple[str, ...]
     events: GaitEvents
     outcomes: dict
@@ -62,7 +62,7 @@ class ReportData:
     truth: JointTrack | None = None
     truth_outcomes: dict | None = None
     scores: dict | None = None
-    """pipeline.evaluate.evaluate_estimate of the estimate against truth."""
+    """pipeline.outputs.evaluate.evaluate_estimate of the estimate against truth."""
 
 
 def png_bytes(fig, dpi: int) -> bytes:
@@ -101,7 +101,7 @@ def side_view_keyframes(t_s: np.ndarray, joints_m: np.ndarray, pose: CameraPose,
     Walking: consecutive keyframes (as the paper's Fig. 6) where the pelvis, walking straight, is farthest
     from the camera (or nearest `depth_m` from it); otherwise (sit-to-stand) keyframes spread over the
     SIDE_VIEW_SPAN_S of the pelvis' largest rise or fall."""
-    from pipeline.outcomes import fill_nan
+    from pipeline.outputs.outcomes import fill_nan
 
     pelvis = fill_nan(0.5 * (joints_m[:, 1] + joints_m[:, 4]))
     dt = float(np.median(np.diff(t_s)))
@@ -149,13 +149,13 @@ def side_view_figure(rows, t_keys: np.ndarray, travels: bool, forward_xy: np.nda
 
 def walking_direction(t_s: np.ndarray, joints_m: np.ndarray, keys: np.ndarray) -> np.ndarray:
     """The body's mean forward direction (2,) in the world's xy plane over the keyframes `keys`."""
-    from pipeline.outcomes import body_forward_xy
+    from pipeline.outputs.outcomes import body_forward_xy
 
     return np.nanmean(body_forward_xy(t_s, joints_m)[keys], axis=0)
 
 
 def _skeleton_figure(data: ReportData, plt):
-    from pipeline.evaluate import truth_at
+    from pipeline.outputs.evaluate import truth_at
 
     keys, travels = side_view_keyframes(data.t_s, data.joints_m, data.camera_pose)
     rows = [(data.method, data.joints_m[keys])]
@@ -206,7 +206,7 @@ def _angles_figure(data: ReportData, plt):
 
 
 def _form_error_figure(data: ReportData, plt):
-    from pipeline.evaluate import form_errors
+    from pipeline.outputs.evaluate import form_errors
 
     error_cm = 100 * form_errors(data.t_s, data.joints_m, data.truth)
     seen = np.all(np.isfinite(error_cm), axis=1)
@@ -299,8 +299,8 @@ def _warm_up() -> None:
     import scipy.ndimage  # noqa: F401  (outcomes.body_forward_xy)
     import scipy.signal  # noqa: F401  (outcomes: the angles' low-pass, the gait events' peaks)
 
-    import pipeline.evaluate  # noqa: F401
-    import pipeline.outcomes  # noqa: F401
+    import pipeline.outputs.evaluate  # noqa: F401
+    import pipeline.outputs.outcomes  # noqa: F401
 
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(2, 1))
@@ -320,7 +320,7 @@ def start_renderer():
     outcomes (in_renderer), their matplotlib and scipy.signal imported at once: started stages ahead,
     they take the imports and the figures off this process's path (on spare cores). The caller shuts
     them down."""
-    from pipeline.processes import worker_pool
+    from pipeline.core.processes import worker_pool
 
     renderer = worker_pool(RENDERERS, 1)
     for _ in range(RENDERERS):

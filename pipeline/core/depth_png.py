@@ -11,10 +11,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from isal import isal_zlib
 
-from pipeline.errors import RecordingError, regular_file
+from pipeline.core.errors import RecordingError, regular_file
 
 if TYPE_CHECKING:
-    from pipeline.records import CameraIntrinsics
+    from pipeline.core.records import CameraIntrinsics
 
 def write_depth_png(path: str | Path, counts: np.ndarray) -> None:
     """Write a (H, W) uint16 depth image (counts of depth_scale_m, 0 = invalid) as a 16-bit PNG."""

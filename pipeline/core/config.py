@@ -19,9 +19,9 @@ from typing import Annotated
 
 import yaml
 
-from pipeline.errors import MAX_QUOTE, ConfigError, finite_number, load_yaml, quote
+from pipeline.core.errors import MAX_QUOTE, ConfigError, finite_number, load_yaml, quote
 
-DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.yaml"
+DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "default.yaml"
 
 
 @dataclass(frozen=True)
@@ -266,7 +266,7 @@ class DepthStageConfig:
     same surface (within leg_order_sigmas of their sigmas): that surface is the nearer leg's."""
     leg_separation_m: Positive = 0.17
     """The hidden joint lies sqrt(s^2 - d^2) behind the nearer one (d: their distance across the ray), s
-    this: the hip-joint separation of a 1.7 m adult (0.1 of the stature, pipeline.skeleton), the legs
+    this: the hip-joint separation of a 1.7 m adult (0.1 of the stature, pipeline.core.skeleton), the legs
     taken as parallel ..."""
     leg_separation_sigma_m: NonNegative = 0.04
     """... with this uncertainty added to its sigma."""
@@ -348,7 +348,7 @@ class KeypointStageConfig:
 
 
 ImuSensor = typing.Literal["r_thigh", "r_shank", "l_thigh", "l_shank"]
-"""An IMU's name (pipeline.records.IMU_SENSORS)."""
+"""An IMU's name (pipeline.core.records.IMU_SENSORS)."""
 
 
 @dataclass(frozen=True)
@@ -703,7 +703,7 @@ class BatchConfig:
 
 @dataclass(frozen=True)
 class OutputsConfig:
-    """Outputs stage: joint angles, gait events, clinical outcomes, exports, report (pipeline/outputs.py)."""
+    """Outputs stage: joint angles, gait events, clinical outcomes, exports, report (pipeline/outputs/stage.py)."""
 
     angle_lowpass_hz: NonNegative = 6.0
     """Zero-phase 2nd-order Butterworth low-pass of the joint angles (Hz); 0 turns it off."""
@@ -901,7 +901,7 @@ def config_hash(config) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-CONFIG_HEADER = "# koopgait configuration. Every key is documented in pipeline/config.py; unknown keys are errors.\n"
+CONFIG_HEADER = "# koopgait configuration. Every key is documented in pipeline/core/config.py; unknown keys are errors.\n"
 
 
 def config_yaml(config) -> str:

@@ -16,7 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
-from pipeline.records import CameraPose, JointTrack
+from pipeline.core.records import CameraPose, JointTrack
 
 DISTANCE_BINS_M = ((0.0, 3.0), (3.0, 7.0), (7.0, 10.0), (10.0, np.inf))
 JUMP_SPEED_M_S = 3.0

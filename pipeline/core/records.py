@@ -17,7 +17,7 @@ ACTIVITIES = ("walking", "standing", "sitting", "standing_up", "sitting_down")
 TESTS = ("10mwt", "tug", "5xsts", "gait4m", "fga", "free")
 IMU_SENSORS = ("r_thigh", "r_shank", "l_thigh", "l_shank")
 SENSOR_LINK = {"r_thigh": 1, "r_shank": 2, "l_thigh": 4, "l_shank": 5}
-"""Link index (pipeline.skeleton.LINKS) each IMU is strapped to."""
+"""Link index (pipeline.core.skeleton.LINKS) each IMU is strapped to."""
 FEET = ("r", "l")
 GRAVITY_M_S2 = 9.81
 ACC_G_UNITS_RANGE = (0.5, 2.0)
@@ -315,7 +315,7 @@ class Recording(_Frozen):
         rows are needed: the others may read as 0 (a depth PNG is then decoded up to row v1 only)."""
         if self.camera is not None:
             return self.camera.depth_m(index)
-        from pipeline.depth_png import read_depth_png
+        from pipeline.core.depth_png import read_depth_png
 
         counts = read_depth_png(self.depth_files[index], self.meta.depth_intrinsics, rows)
         if rows is None:

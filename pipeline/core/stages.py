@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import __version__
-from pipeline.errors import InputError, atomic_file, regular_file
+from pipeline.core.errors import InputError, atomic_file, regular_file
 
 STAGES = ("perception", "init", "graph", "outputs")
 FORMAT_VERSION = 1

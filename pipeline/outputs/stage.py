@@ -8,7 +8,7 @@ files of an earlier run that this run does not write (the report switched off, n
     OUT/joints.csv       motion CSV (t_s, {joint}_{x,y,z}, {joint}_sigma_m, activity), world frame, metres;
                          the 3-D sigma per joint is the graph artifact's or else the EKF's (none for the
                          vision method); outcomes.json says which
-    OUT/angles.csv       t_s, hip and knee flexion per side in degrees (pipeline.outcomes)
+    OUT/angles.csv       t_s, hip and knee flexion per side in degrees (pipeline.outputs.outcomes)
     OUT/events.csv       t_s, foot, event (heel strikes and toe-offs)
     OUT/outcomes.json    clinical outcomes with units and the times/keyframes they came from; "notes": the
                          warnings about the recording (perception stage) and about outcomes left out
@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from pipeline import __version__
-from pipeline.config import Config, config_hash
-from pipeline.errors import InputError, atomic_file
-from pipeline.records import Recording
-from pipeline.stages import load_stage, stage_path
+from pipeline.core.config import Config, config_hash
+from pipeline.core.errors import InputError, atomic_file
+from pipeline.core.records import Recording
+from pipeline.core.stages import load_stage, stage_path
 
 log = logging.getLogger(__name__)
 
@@ -64,9 +64,9 @@ def _on_keyframes(t_s: np.ndarray, source_t_s: np.ndarray, values: np.ndarray) -
 def write_outputs(recording: Recording, out_dir: str | Path, config: Config, renderer=None) -> tuple[Path, ...]:
     """Compute every output of one processed recording and write them into out_dir; returns their paths.
     The report is rendered by `renderer` (report.start_renderer) while the rest is computed, if given."""
-    from pipeline import exports
-    from pipeline.outcomes import ANGLE_NAMES
-    from pipeline.report import in_renderer
+    from pipeline.outputs import exports
+    from pipeline.outputs.outcomes import ANGLE_NAMES
+    from pipeline.outputs.report import in_renderer
 
     out = Path(out_dir)
     cfg = config.outputs
@@ -130,7 +130,7 @@ def _outcome_products(t_s, joints, activity, contact, test: str, course, truth, 
     """Joint angles, (gait events, their source), clinical outcomes of the estimate, and those of `truth`
     (a recording's truth, or None): what the outputs compute from the skeleton (scipy.signal's filters and
     peaks)."""
-    from pipeline.outcomes import clinical_outcomes, gait_events, joint_angles, outcomes_of_truth
+    from pipeline.outputs.outcomes import clinical_outcomes, gait_events, joint_angles, outcomes_of_truth
 
     return (joint_angles(t_s, joints, cfg.angle_lowpass_hz, cfg), gait_events(t_s, joints, contact, cfg),
             clinical_outcomes(t_s, joints, activity, test, course, contact, cfg),
@@ -140,9 +140,9 @@ def _outcome_products(t_s, joints, activity, contact, test: str, course, truth, 
 def _report(recording: Recording, t_s, joints, activity, angles, events, outcomes, true_outcomes,
             method: str, config: Config, renderer=None):
     """A function that returns the report's HTML (report.render_report: drawn by `renderer` if given)."""
-    from pipeline.evaluate import evaluate_estimate
-    from pipeline.outcomes import ANGLE_NAMES
-    from pipeline.report import ReportData, render_report
+    from pipeline.outputs.evaluate import evaluate_estimate
+    from pipeline.outputs.outcomes import ANGLE_NAMES
+    from pipeline.outputs.report import ReportData, render_report
 
     truth = recording.truth
     scores = None if truth is None else evaluate_estimate(t_s, joints, truth.joints, recording.meta.camera_pose)
