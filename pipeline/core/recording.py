@@ -244,6 +244,38 @@ class _YamlChecker:
             raise self.error(where, f"last row of the 4x4 matrix is {T[3].tolist()}; expected [0, 0, 0, 1]")
         return CameraPose(self.rotation(T[:3, :3], f"{where} rotation block"), T[:3, 3].copy())
 
+    def course(self, value, where: str) -> dict:
+        """The course mapping (COURSE_KEYS), its values typed; the timed line's four keys all or none."""
+        data = self.mapping(value, where, (), tuple(COURSE_KEYS))
+        course = {}
+        for key, kind in COURSE_KEYS.items():
+            if key not in data:
+                continue
+            item, v = f"{where}.{key}", data[key]
+            if kind == "xy":
+                course[key] = self.array(v, item, (2,)).tolist()
+            elif kind == "distances":
+                if not isinstance(v, list) or not v:
+                    raise self.error(item, f"expected a list of positive distances in metres, found {quote(v)}")
+                course[key] = [self.positive(d, f"{item}[{i}]") for i, d in enumerate(v)]
+            elif kind == "count":
+                course[key] = self.integer(v, item, minimum=1)
+            elif kind == "positive":
+                course[key] = self.positive(v, item)
+            elif kind == "number":
+                course[key] = self.number(v, item)
+            else:
+                course[key] = self.choice(v, item, kind)
+        given = [k for k in COURSE_TIMED_LINE if k in course]
+        if given and len(given) < len(COURSE_TIMED_LINE):
+            absent = [k for k in COURSE_TIMED_LINE if k not in course]
+            raise self.error(where, f"has {', '.join(given)} but not {', '.join(absent)}; the timed walk's line "
+                                    f"needs all of {', '.join(COURSE_TIMED_LINE)} (or none: the walk is detected)")
+        if given and not course["timed_from_m"] < course["timed_to_m"]:
+            raise self.error(f"{where}.timed_from_m", f"{course['timed_from_m']:g} is not before timed_to_m "
+                                                      f"{course['timed_to_m']:g}")
+        return course
+
     def placement(self, sensor: str, value, where: str) -> ImuPlacement:
         self.choice(sensor, where, IMU_SENSORS)
         if isinstance(value, str):
@@ -255,6 +287,16 @@ class _YamlChecker:
         return ImuPlacement(sensor, LINK_NAMES.index(link), R)
 
 
+COURSE_KEYS = {
+    "start_xy_m": "xy", "direction_deg": "number", "walk_length_m": "positive", "timed_from_m": "number",
+    "timed_to_m": "number", "chair_xy_m": "xy", "walk_out_m": "positive", "stands": "count",
+    "scene": ("wall",), "distances_m": "distances",
+}
+"""recording.yaml course keys and their kind: the walk's start line (world x, y), direction and length, the
+timed zone along it; the chair of a TUG or 5xSTS, the TUG's walk out and the stands of a 5xSTS; a
+calibration scene's wall distances."""
+COURSE_TIMED_LINE = ("start_xy_m", "direction_deg", "timed_from_m", "timed_to_m")
+"""The course keys the timed walk uses (pipeline.outputs.outcomes), all or none."""
 _META_REQUIRED = ("version", "id", "test", "participant", "depth_intrinsics", "camera_to_world")
 _META_OPTIONAL = ("color_intrinsics", "imus", "imu_clock_offset_s", "depth_scale_m", "keypoints_in", "course")
 KEYPOINT_IMAGES = ("depth", "color")
@@ -275,9 +317,6 @@ def _meta_from_dict(path: Path, data) -> RecordingMeta:
     keypoints_in = check.choice(data.get("keypoints_in", "depth"), "keypoints_in", KEYPOINT_IMAGES)
     if keypoints_in == "color" and color is None:
         raise check.error("keypoints_in", "is color but recording.yaml has no color_intrinsics")
-    course = data.get("course") or {}
-    if not isinstance(course, dict):
-        raise check.error("course", f"expected a mapping, found {quote(course)}")
     return RecordingMeta(
         id=check.text(data["id"], "id"),
         test=check.choice(data["test"], "test", TESTS),
@@ -289,7 +328,7 @@ def _meta_from_dict(path: Path, data) -> RecordingMeta:
         imu_clock_offset_s=check.number(data.get("imu_clock_offset_s", 0.0), "imu_clock_offset_s"),
         depth_scale_m=check.positive(data.get("depth_scale_m", 0.001), "depth_scale_m"),
         keypoints_in=keypoints_in,
-        course=course,
+        course={} if data.get("course") is None else check.course(data["course"], "course"),
         version=version,
     )
 

@@ -51,7 +51,8 @@ def make_meta(**changes) -> RecordingMeta:
         imus=tuple(ImuPlacement(s, link, rotation([0.1 * k, 0.0, 0.2]) if k % 2 else None)
                    for k, (s, link) in enumerate(zip(IMU_SENSORS, (1, 2, 4, 5)))),
         imu_clock_offset_s=0.012,
-        course={"timed_zone_m": [2.0, 8.0], "walkway": {"length_m": 10.0}},
+        course={"start_xy_m": [1.2, 0.0], "direction_deg": 0.0, "walk_length_m": 12.5, "timed_from_m": 2.0,
+                "timed_to_m": 8.0},
     )
     return dataclasses.replace(meta, **changes)
 
@@ -462,6 +463,21 @@ CASES = [
      "imus.r_shank.R_link_sensor: not a proper rotation"),
     (lambda r: edit_yaml(r, set_key("keypoints_in", "color")), Y,
      "keypoints_in: is color but recording.yaml has no"),
+    # every mapping is strict: course (read by the outcomes) too
+    (lambda r: edit_yaml(r, set_key("course.timed_form_m", 2.0)), Y,
+     "unknown key course.timed_form_m; valid keys here: start_xy_m, direction_deg, walk_length_m, timed_from_m, "
+     "timed_to_m, chair_xy_m, walk_out_m, stands, scene, distances_m"),
+    (lambda r: edit_yaml(r, lambda data: data["course"].pop("timed_to_m")), Y,
+     "course: has start_xy_m, direction_deg, timed_from_m but not timed_to_m; the timed walk's line needs all"),
+    (lambda r: edit_yaml(r, set_key("course.timed_from_m", 9.0)), Y, "course.timed_from_m: 9 is not before "
+                                                                      "timed_to_m 8"),
+    (lambda r: edit_yaml(r, set_key("course.start_xy_m", [1.0])), Y, "course.start_xy_m: expected 2 finite numbers"),
+    (lambda r: edit_yaml(r, set_key("course.stands", 0)), Y, "course.stands: expected an integer >= 1, found 0"),
+    (lambda r: edit_yaml(r, set_key("course", [2.0, 8.0])), Y, "course: expected a mapping, found [2.0, 8.0]"),
+    (lambda r: edit_yaml(r, set_key("imus.r_thigh.R_link", np.eye(3).tolist())), Y,
+     "unknown key imus.r_thigh.R_link; valid keys here: link, R_link_sensor"),
+    (lambda r: edit_yaml(r, set_key("camera_to_world.t_world_camera", [0.0, 0.0, 1.0])), Y,
+     "unknown key camera_to_world.t_world_camera; valid keys here: R_world_camera, t_world_camera_m"),
     # depth/frames.csv and depth PNGs
     (lambda r: (r / "depth/000002.png").unlink(), F, "4 frames listed but depth/000002.png is missing"),
     (lambda r: (r / F).write_text(""), F, "empty file; expected a header row index,t_s"),
