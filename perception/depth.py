@@ -60,6 +60,9 @@ SCALE_FACTOR_TOLERANCE = 0.15
 """A floor distance within this relative distance of a factor times the camera height points to that factor."""
 CAMERA_HEIGHT_TOLERANCE_M = 0.1
 """A floor farther than this from camera_to_world's camera height is worth a warning."""
+FLOOR_POSE_TILT_DEG = 2.0
+FLOOR_POSE_HEIGHT_M = 0.03
+"""A floor tilted more than this from camera_to_world's up, or this far from its camera height, is a warning."""
 ADULT_STATURE_M = (1.4, 2.1)
 """Statures the legs' lengths may imply (DESIGN.md: thigh ~0.245, shank ~0.246 of stature)."""
 MIN_LEG_FRAMES = 10
@@ -410,8 +413,14 @@ def fit_floor(recording: Recording, keypoints: Keypoints2D, config: DepthStageCo
     cos_tilt = np.cos(np.deg2rad(config.floor_max_tilt_deg))
     for plane, inliers in planes:
         if plane[:3] @ up >= cos_tilt:
-            log.info("floor: %d points, camera %.3f m above it, tilt %.1f deg from the pose's up", len(inliers),
-                     plane[3], np.rad2deg(np.arccos(min(plane[:3] @ up, 1.0))))
+            tilt_deg = float(np.rad2deg(np.arccos(min(plane[:3] @ up, 1.0))))
+            height_m = float(recording.meta.camera_pose.t_world_camera_m[2])
+            off = tilt_deg > FLOOR_POSE_TILT_DEG or abs(plane[3] - height_m) > FLOOR_POSE_HEIGHT_M
+            log.log(logging.WARNING if off else logging.INFO,
+                    "%s: floor: %d points, camera %.3f m above it (camera_to_world: %.3f m), tilt %.1f deg from "
+                    "the pose's up%s", recording.path, len(inliers), plane[3], height_m, tilt_deg,
+                    f"; the floor disagrees with camera_to_world by more than {FLOOR_POSE_TILT_DEG:g} deg or "
+                    f"{100 * FLOOR_POSE_HEIGHT_M:g} cm: check it" if off else "")
             return plane
     log.warning("%s: no floor plane within %g deg of the camera pose's up in the first %d frames; points "
                 "near the floor are kept", recording.path, config.floor_max_tilt_deg, config.floor_frames)
