@@ -7,7 +7,10 @@ their field's range (every numeric field is annotated with a `Range`).
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import difflib
+import functools
 import hashlib
 import json
 import re
@@ -911,3 +914,137 @@ def config_yaml(config) -> str:
 
 def save_config(config, path: str | Path) -> None:
     Path(path).write_text(config_yaml(config))
+
+
+# --------------------------------------------------------------------------------------------------
+# `koopgait config --explain KEY`: the docstrings after the fields
+
+
+@functools.cache
+def field_docs() -> dict[str, dict[str, str]]:
+    """Class name -> field name -> the docstring written after that field in this module (read once)."""
+    docs: dict[str, dict[str, str]] = {}
+    for node in ast.parse(Path(__file__).read_text(encoding="utf-8")).body:
+        if isinstance(node, ast.ClassDef):
+            fields_ = docs[node.name] = {}
+            for item, after in zip(node.body, node.body[1:]):
+                if (isinstance(item, ast.AnnAssign) and isinstance(item.target, ast.Name)
+                        and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                        and isinstance(after.value.value, str)):
+                    fields_[item.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
+def _type_text(tp) -> str:
+    """'a number, must be >= 0', 'one of mm, m', 'a list of 2 values (each a number, must be > 0)'."""
+    origin = typing.get_origin(tp)
+    if origin is Annotated:
+        base, *extras = typing.get_args(tp)
+        ranges = [e.describe(False) for e in extras if isinstance(e, Range)]
+        text = _type_text(base)
+        return f"{text}, {ranges[0]}" if ranges else text
+    if dataclasses.is_dataclass(tp):
+        return "a section"
+    if origin in (typing.Union, types.UnionType):
+        options = [o for o in typing.get_args(tp) if o is not type(None)]
+        none = " or null" if len(options) < len(typing.get_args(tp)) else ""
+        return " or ".join(_type_text(o) for o in options) + none
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list (each {_type_text(args[0])})"
+        each = {_type_text(a) for a in args}
+        return (f"a list of {len(args)} values (each {each.pop()})" if len(each) == 1
+                else f"a list of {len(args)} values ({'; '.join(_type_text(a) for a in args)})")
+    if origin is typing.Literal:
+        return "one of " + ", ".join(str(v) for v in typing.get_args(tp))
+    return {float: "a number", int: "an integer", bool: "true or false", str: "text"}.get(tp, _type_name(tp))
+
+
+def _node(key: str):
+    """(class holding the key or None at the top, field name or None, type) of a dotted key; KeyError if none."""
+    cls, name, tp = None, None, Config
+    for part in key.split(".") if key else ():
+        if not dataclasses.is_dataclass(tp) or part not in {f.name for f in dataclasses.fields(tp)}:
+            raise KeyError(key)
+        cls, name, tp = tp, part, typing.get_type_hints(tp, include_extras=True)[part]
+    return cls, name, tp
+
+
+def _all_keys(tp=Config, prefix: str = "") -> list[str]:
+    keys = []
+    for f in dataclasses.fields(tp):
+        key = f"{prefix}{f.name}"
+        keys.append(key)
+        sub = typing.get_type_hints(tp, include_extras=True)[f.name]
+        if dataclasses.is_dataclass(sub):
+            keys += _all_keys(sub, f"{key}.")
+    return keys
+
+
+def _value(config, key: str):
+    for part in key.split(".") if key else ():
+        config = getattr(config, part)
+    return config
+
+
+def _yaml_value(value) -> str:
+    return yaml.safe_dump(config_to_dict(value) if dataclasses.is_dataclass(value) else
+                          [list(v) if isinstance(v, tuple) else v for v in value] if isinstance(value, tuple)
+                          else value, default_flow_style=True).strip().removesuffix("...").strip()
+
+
+def explain(key: str, config: Config | None = None) -> str:
+    """What config key `key` means, from its field's docstring: its type and range and its default (and its
+    value in `config` where that differs). A section lists its keys with one-line meanings. An unknown key
+    is a ConfigError naming the close matches."""
+    key = key.strip().strip(".")
+    try:
+        cls, name, tp = _node(key)
+    except KeyError:
+        close = difflib.get_close_matches(key, _all_keys(), n=3, cutoff=0.8)
+        if not close:  # a misspelt last part: match it alone
+            last = key.rsplit(".", 1)[-1]
+            close = [k for k in _all_keys() if k.rsplit(".", 1)[-1] in
+                     difflib.get_close_matches(last, [k.rsplit(".", 1)[-1] for k in _all_keys()], n=3)][:3]
+        hint = (f"close matches: {', '.join(close)}" if close else
+                f"sections: {', '.join(f.name for f in dataclasses.fields(Config))}")
+        raise ConfigError("--explain", f"unknown config key {quote(key)}; {hint}") from None
+    default = _value(Config(), key)
+    if dataclasses.is_dataclass(tp):
+        docs = field_docs().get(tp.__name__, {})
+        title = (field_docs().get(cls.__name__, {}).get(name) if cls is not None else None) or (
+            tp.__doc__ if tp.__doc__ and not tp.__doc__.startswith(f"{tp.__name__}(") else "")
+        lines = [f"{key or 'the configuration'}: {' '.join(title.split())}".rstrip(": ")]
+        fields_ = dataclasses.fields(tp)
+        width = max(len(f.name) for f in fields_)
+        hints = typing.get_type_hints(tp, include_extras=True)
+        for f in fields_:
+            if dataclasses.is_dataclass(hints[f.name]):
+                meaning = f"(section) {_first_sentence(hints[f.name].__doc__ or '')}"
+            else:
+                meaning = f"{_first_sentence(docs.get(f.name, ''))} (default {_yaml_value(getattr(default, f.name))})"
+            lines.append(f"  {f.name:<{width}}  {meaning.strip()}")
+        return "\n".join(lines) + "\n"
+    docs = field_docs().get(cls.__name__, {})
+    names = [f.name for f in dataclasses.fields(cls)]
+    chain = [name]  # a docstring starting with "..." continues the previous field's
+    while docs.get(chain[0], "").startswith("...") and names.index(chain[0]) > 0:
+        chain.insert(0, names[names.index(chain[0]) - 1])
+    doc = " ".join(f"[{n}] {docs.get(n, '')}" if len(chain) > 1 else docs.get(n, "") for n in chain)
+    doc = doc or "(no description written)"
+    lines = [f"{key}: {doc}", f"  type: {_type_text(tp)}", f"  default: {_yaml_value(default)}"]
+    if config is not None and _value(config, key) != default:
+        lines.append(f"  value here: {_yaml_value(_value(config, key))}")
+    return "\n".join(lines) + "\n"
+
+
+def _first_sentence(doc: str, limit: int = 100) -> str:
+    """The docstring's first sentence, at most about `limit` characters (a generated dataclass signature is
+    no meaning)."""
+    text = " ".join(doc.split())
+    if re.match(r"^\w+\(", text):
+        return ""
+    end = re.search(r"(?<!\.)\.(?=\s+[A-Z(`])", text)
+    text = text[:end.start() + 1] if end else text
+    return text if len(text) <= limit else text[:limit - 4].rsplit(" ", 1)[0] + " ..."
