@@ -8,16 +8,22 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+import textwrap
 from pathlib import Path
 
 from pipeline import __version__
-from pipeline.core.errors import InputError, quote, run_cli
+from pipeline.core.errors import InputError, exit_codes_text, quote, run_cli
 from pipeline.core.outdir import check_output_file, record_output_file
 
 STAGE_NAMES = ("perception", "init", "graph", "outputs")
 TRAINABLE = ("koopman", "contact", "stgcn", "stgcn-imu")
 """`koopgait train` models (learning.train.ARTIFACTS), in the order `all` trains them."""
 TESTS_HELP = "10mwt (10 m walk), tug (Timed Up and Go), 5xsts (five-times sit-to-stand), gait4m, free"
+DESCRIPTION = ("Lower-body tracking and clinical gait outcomes (10 m walk, Timed Up and Go, five-times "
+               "sit-to-stand, cadence, step length) from four IMUs and a RealSense D435 depth camera. "
+               "'koopgait COMMAND --help' describes each command; the options -v, -q, --log-level and --debug "
+               "go before or after the command.")
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
 
 
 def _distances(text: str) -> list[float]:
@@ -30,11 +36,45 @@ def _distances(text: str) -> list[float]:
     return values
 
 
+def _logging_options(top: bool) -> argparse.ArgumentParser:
+    """-v, -q, --log-level, --debug: on the top parser with their defaults, on every subcommand with none
+    (argparse.SUPPRESS), so `koopgait --debug run ...` and `koopgait run ... --debug` both work and neither
+    place clobbers the other. -v after the command counts apart (verbose_after) and adds up in main."""
+    parent = argparse.ArgumentParser(add_help=False)
+    group = parent.add_argument_group("console output (before or after the command)")
+    unset = {} if top else {"default": argparse.SUPPRESS}
+    group.add_argument("-v", "--verbose", action="count", dest="verbose" if top else "verbose_after",
+                       **({"default": 0} if top else unset),
+                       help="more on the console: -v progress notes (INFO), -vv everything (DEBUG); the default "
+                            "shows warnings and errors")
+    group.add_argument("-q", "--quiet", action="store_true", **({"default": False} if top else unset),
+                       help="errors only on the console (no warnings, no progress bars)")
+    group.add_argument("--log-level", type=str.upper, choices=LOG_LEVELS, metavar="LEVEL",
+                       **({"default": None} if top else unset),
+                       help=f"console log level, one of {', '.join(LOG_LEVELS)} (overrides -v and -q)")
+    group.add_argument("--debug", action="store_true", **({"default": False} if top else unset),
+                       help="DEBUG logging on the console, and a traceback instead of the one-line error")
+    return parent
+
+
+class _SubParsers(argparse._SubParsersAction):
+    """Subcommands that take the logging options too."""
+
+    def add_parser(self, name, **kwargs):
+        parser = super().add_parser(name, parents=[_logging_options(top=False)], **kwargs)
+        parser.register("action", "parsers", _SubParsers)  # and their own subcommands (models evaluate)
+        return parser
+
+
 def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="koopgait", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"koopgait {__version__}")
-    parser.add_argument("--debug", action="store_true", help="show tracebacks and debug logging")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    parser = argparse.ArgumentParser(prog="koopgait", description=textwrap.fill(DESCRIPTION, 79),
+                                     parents=[_logging_options(top=True)],
+                                     epilog=f"exit codes:\n{exit_codes_text()}",
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.register("action", "parsers", _SubParsers)
+    parser.add_argument("--version", action="version", version=f"koopgait {__version__}",
+                        help="print koopgait's version and exit")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", help="one of:")
 
     sim = sub.add_parser("simulate", help="simulate a clinical recording (IMUs, D435 depth, keypoints, truth)")
     source = sim.add_mutually_exclusive_group(required=True)
@@ -54,7 +94,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.set_defaults(func=cmd_simulate)
 
     run = sub.add_parser("run", help="process a recording: perception -> init -> graph -> outputs")
-    run.add_argument("recording", type=Path)
+    run.add_argument("recording", type=Path, help="the recording folder (recording.yaml, depth/, imu.csv, ...)")
     run.add_argument("--out", type=Path, required=True, help="output folder (stage artifacts in OUT/stages/)")
     run.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES,
                      help="first stage to run (reads the previous stage's artifact)")
@@ -68,7 +108,7 @@ def _parser() -> argparse.ArgumentParser:
                      help="also write a rerun recording (point clouds, keypoints, skeleton over time) for "
                           "interactive 3-D viewing; needs the extra koopgait[viz]")
     _fix_mapping_arg(run)
-    _processes_arg(run)
+    _workers_arg(run)
     _config_args(run)
     _overwrite_arg(run)
     run.set_defaults(func=cmd_run)
@@ -78,7 +118,9 @@ def _parser() -> argparse.ArgumentParser:
     batch.add_argument("--out", type=Path, required=True, help="output folder: OUT/<recording>/, summary.csv")
     batch.add_argument("--workers", type=int, help="local worker processes (default: min(cores, 4))")
     batch.add_argument("--scheduler", help="address of a Dask distributed scheduler, e.g. tcp://10.0.0.5:8786")
-    batch.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES)
+    batch.add_argument("--from", dest="from_stage", default="perception", choices=STAGE_NAMES,
+                       help="first stage to run in each recording's OUT/<recording>/ (reads the previous stage's "
+                            "artifact there)")
     batch.add_argument("--to", dest="to_stage", choices=STAGE_NAMES, help="last stage (default: outputs)")
     _fix_mapping_arg(batch)
     _config_args(batch)
@@ -86,20 +128,21 @@ def _parser() -> argparse.ArgumentParser:
     batch.set_defaults(func=cmd_batch)
 
     ev = sub.add_parser("evaluate", help="score a run's skeleton against ground truth (the paper's protocol)")
-    ev.add_argument("out", type=Path, help="a koopgait run output folder")
+    ev.add_argument("run_out", type=Path, metavar="RUN_OUT",
+                    help="the output folder of a 'koopgait run' (its skeleton, OUT/stages/graph, is scored)")
     ev.add_argument("--truth", type=Path, required=True, help="the recording folder with truth/joints.csv")
-    ev.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    ev.add_argument("--json", type=Path, metavar="FILE.json", help="also write the numbers as JSON")
     _overwrite_arg(ev)
     ev.set_defaults(func=cmd_evaluate)
 
     cmp_ = sub.add_parser("compare", help="run all four methods (vision, ekf, baseline, koopman) on one recording "
                                           "from one perception; side-by-side table and the paper's Figs. 4-6")
-    cmp_.add_argument("recording", type=Path)
+    cmp_.add_argument("recording", type=Path, help="the recording folder")
     cmp_.add_argument("--out", type=Path, required=True,
                       help="output folder: OUT/<method>/, OUT/compare.csv|json|html, OUT/fig*.png")
     cmp_.add_argument("--imus", help="comma-separated IMUs the graph uses, or 'none' (sets fusion.imus)")
     _fix_mapping_arg(cmp_)
-    _processes_arg(cmp_)
+    _workers_arg(cmp_)
     _config_args(cmp_)
     _overwrite_arg(cmp_)
     cmp_.set_defaults(func=cmd_compare)
@@ -131,26 +174,32 @@ def _parser() -> argparse.ArgumentParser:
     train.set_defaults(func=cmd_train)
 
     models = sub.add_parser("models", help="check the learned priors on your own motion data")
-    models_sub = models.add_subparsers(dest="models_command", required=True, metavar="ACTION")
+    models_sub = models.add_subparsers(dest="models_command", required=True, metavar="ACTION", help="one of:")
     evaluate = models_sub.add_parser("evaluate", help="Koopman 1/5/15-step errors (and activity accuracy) "
                                                       "on a motion CSV, next to constant-position/velocity")
-    evaluate.add_argument("motion", type=Path, metavar="MOTION.csv")
+    evaluate.add_argument("motion", type=Path, metavar="MOTION.csv",
+                          help="motion CSV (t_s, {joint}_x/y/z in metres, optional activity column)")
     evaluate.add_argument("--koopman", type=Path, help="Koopman artifact (default: the shipped one)")
     evaluate.add_argument("--stgcn", type=Path, help="ST-GCN activity classifier scored where the CSV has an activity "
                                                      "column (default: the shipped one)")
-    evaluate.add_argument("--json", type=Path, help="also write the numbers as JSON")
+    evaluate.add_argument("--json", type=Path, metavar="FILE.json", help="also write the numbers as JSON")
     _overwrite_arg(evaluate)
     evaluate.set_defaults(func=cmd_models_evaluate)
 
-    cfg = sub.add_parser("config", help="print the resolved configuration (YAML), every key with its value")
+    cfg = sub.add_parser("config", help="print the resolved configuration (YAML), every key with its value, or "
+                                        "explain a key")
     cfg.add_argument("--builtin", action="store_true",
                      help="the built-in defaults, ignoring configs/default.yaml (regenerates that file)")
+    cfg.add_argument("--explain", metavar="KEY",
+                     help="what a key means (e.g. perception.depth.voxel_size_m): its type, range and default; a "
+                          "section (e.g. perception.depth) lists its keys")
     _config_args(cfg)
     cfg.set_defaults(func=cmd_config)
 
     ins = sub.add_parser("inspect", help="validate a recording and summarise it")
-    ins.add_argument("recording", type=Path)
-    ins.add_argument("--figure", type=Path, help="also write an overview PNG (depth frame, keypoints, truth)")
+    ins.add_argument("recording", type=Path, help="the recording folder")
+    ins.add_argument("--figure", type=Path, metavar="PNG",
+                     help="also write an overview PNG (depth frame, keypoints, truth)")
     ins.add_argument("--deep", action="store_true", help="decode every depth frame (default: check each one's "
                                                          "PNG header, size and end)")
     _overwrite_arg(ins)
@@ -161,7 +210,7 @@ def _parser() -> argparse.ArgumentParser:
     cal.add_argument("frames", type=Path, metavar="FRAMES",
                      help="recording folder of wall depth frames (depth/ PNGs, or camera.bag / camera.db3)")
     cal.add_argument("--out", type=Path, required=True, help="noise model YAML to write")
-    cal.add_argument("--plot", type=Path, metavar="PNG", help="also plot the binned sigmas and the fit")
+    cal.add_argument("--figure", type=Path, metavar="PNG", help="also write a PNG of the binned sigmas and the fit")
     _config_args(cal)
     _overwrite_arg(cal)
     cal.set_defaults(func=cmd_calibrate_depth)
@@ -178,20 +227,20 @@ def _mapping_override(args: argparse.Namespace) -> list[str]:
     return ["perception.imu.fix_mapping=true"] if getattr(args, "fix_imu_mapping", False) else []
 
 
-def _processes_arg(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--processes", type=int, metavar="N",
-                   help="processes for the depth stage's frames (default: the cores, at most 4; the result is "
-                        "the same)")
+def _workers_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="worker processes for the depth stage's frames (default: the cores, at most 4; the result "
+                        "is the same for any number)")
 
 
-def _processes(args: argparse.Namespace) -> int:
+def _workers(args: argparse.Namespace) -> int:
     from pipeline.core.processes import cpu_count
 
-    if args.processes is None:
+    if args.workers is None:
         return min(4, cpu_count())
-    if args.processes < 1:
-        raise InputError("--processes", f"must be at least 1, found {args.processes}")
-    return args.processes
+    if args.workers < 1:
+        raise InputError("--workers", f"must be at least 1, found {args.workers}")
+    return args.workers
 
 
 def _overwrite_arg(p: argparse.ArgumentParser) -> None:
@@ -201,7 +250,7 @@ def _overwrite_arg(p: argparse.ArgumentParser) -> None:
 
 
 def _config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", type=Path, help="config YAML (default: configs/default.yaml)")
+    p.add_argument("--config", type=Path, metavar="FILE.yaml", help="config YAML (default: configs/default.yaml)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override one config value, e.g. simulator.camera.subpixel_px=0.1 (repeatable)")
 
@@ -211,7 +260,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from pipeline.simulator.recorder import simulate_recording, simulate_wall
 
     config = load_config(args.config, args.set).simulator
-    progress = sys.stderr.isatty()
+    progress = _progress(args)
     if args.scene == "wall":
         if args.frames_per_distance < 1:
             raise InputError(None, "--frames-per-distance must be at least 1")
@@ -238,9 +287,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         check_rrd(args.rrd)
         check_output_file(args.rrd, [args.recording, args.out], args.overwrite)
-    processes = _processes(args)
+    processes = _workers(args)
     result = process_recording(args.recording, args.out, config, args.from_stage, args.to_stage or "outputs",
-                               progress=sys.stderr.isatty(), processes=processes, overwrite=args.overwrite)
+                               progress=_progress(args), processes=processes, overwrite=args.overwrite)
     for stage, seconds in result.timings_s.items():
         print(f"{stage:<12} {seconds:7.2f} s")
     if args.rrd:
@@ -269,7 +318,7 @@ def cmd_train(args: argparse.Namespace) -> int:
                       staged=False) as folder:
         for name in names:
             stem = ARTIFACTS[name].stem
-            result = train_model(name, config, args.out / ARTIFACTS[name].name, progress=sys.stderr.isatty(),
+            result = train_model(name, config, args.out / ARTIFACTS[name].name, progress=_progress(args),
                                  motion=args.motion or ())
             for path in sorted(args.out.glob(f"{stem}.*")):
                 folder.record(path.name)
@@ -303,7 +352,7 @@ def cmd_batch(args: argparse.Namespace) -> int:
     from pipeline.batch import run_batch
 
     result = run_batch(args.input, args.out, args.config, args.set + _mapping_override(args), workers=args.workers,
-                       scheduler=args.scheduler, progress=sys.stderr.isatty(), from_stage=args.from_stage,
+                       scheduler=args.scheduler, progress=_progress(args), from_stage=args.from_stage,
                        to_stage=args.to_stage, overwrite=args.overwrite)
     print(result.describe())
     return 1 if result.failed else 0
@@ -323,9 +372,9 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     recording = open_recording(args.truth)
     if recording.truth is None:
         raise RecordingError(args.truth, "has no truth/joints.csv to evaluate against")
-    graph = load_stage(args.out, "graph")
+    graph = load_stage(args.run_out, "graph")
     if graph.header.get("recording_id") != recording.meta.id:
-        raise InputError(args.out, f"was made from recording {graph.header.get('recording_id')!r}, "
+        raise InputError(args.run_out, f"was made from recording {graph.header.get('recording_id')!r}, "
                                    f"not {recording.meta.id!r}")
     scores = evaluate_estimate(graph.arrays["t_s"], graph.arrays["joints_m"], recording.truth.joints,
                                recording.meta.camera_pose)
@@ -373,8 +422,8 @@ def cmd_compare(args: argparse.Namespace) -> int:
     from pipeline.core.config import load_config
 
     config = load_config(args.config, _fusion_overrides(args))
-    result = compare_recording(args.recording, args.out, config, progress=sys.stderr.isatty(),
-                               processes=_processes(args), overwrite=args.overwrite)
+    result = compare_recording(args.recording, args.out, config, progress=_progress(args),
+                               processes=_workers(args), overwrite=args.overwrite)
     truth = result.summary["truth"]
     print(f"{'method':<9} {'form error median/p95/max (cm)' if truth else '':<31} {'jumps':>5}")
     for method, entry in result.summary["methods"].items():
@@ -398,15 +447,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
         words += [] if value is None else [flag, str(value)]
     command = shlex.join(words + [w for item in args.set for w in ("--set", item)])
     result = run_bench(suite, args.out, args.config, args.set, workers=args.workers, command=command,
-                       update=args.update_benchmarks, progress=sys.stderr.isatty())
+                       update=args.update_benchmarks, progress=_progress(args))
     print(result.describe())
     return 0
 
 
 def cmd_config(args: argparse.Namespace) -> int:
-    from pipeline.core.config import Config, config_yaml, load_config
+    from pipeline.core.config import Config, config_yaml, explain, load_config
 
-    print(config_yaml(Config() if args.builtin else load_config(args.config, args.set)), end="")
+    config = Config() if args.builtin else load_config(args.config, args.set)
+    print(config_yaml(config) if args.explain is None else explain(args.explain, config), end="")
     return 0
 
 
@@ -434,30 +484,57 @@ def cmd_calibrate_depth(args: argparse.Namespace) -> int:
     from pipeline.sources import open_recording
 
     config = load_config(args.config, args.set).perception.depth
-    for path in (args.out, args.plot):
+    for path in (args.out, args.figure):
         if path is not None:
             check_output_file(path, [args.frames], args.overwrite)
-    calibration = calibrate_depth_noise(open_recording(args.frames), config, progress=sys.stderr.isatty())
+    calibration = calibrate_depth_noise(open_recording(args.frames), config, progress=_progress(args))
     save_noise_model(calibration.model, args.out)
     record_output_file(args.out, "calibrate-depth")
-    if args.plot is not None:
-        plot_calibration(calibration, args.plot)
-        record_output_file(args.plot, "calibrate-depth")
+    if args.figure is not None:
+        plot_calibration(calibration, args.figure)
+        record_output_file(args.figure, "calibrate-depth")
     m = calibration.model
     print(f"wrote {args.out}: sigma(z) = {m.a_m * 1000:.3f} mm + {m.b * 1000:.3f} mm/m z + "
           f"{m.c_per_m * 1000:.4f} mm/m^2 z^2 over {m.range_m[0]:.2f}-{m.range_m[1]:.2f} m")
     return 0
 
 
+def _console_level(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
+    """WARNING; -v INFO, -vv DEBUG; -q ERROR; --log-level as given; --debug DEBUG (-v and -q may come before
+    and after the command)."""
+    verbose = args.verbose + getattr(args, "verbose_after", 0)
+    if args.quiet and verbose:
+        parser.error("-q/--quiet and -v/--verbose contradict each other; give one")
+    if args.debug:
+        return logging.DEBUG
+    if args.log_level is not None:
+        return getattr(logging, args.log_level)
+    if args.quiet:
+        return logging.ERROR
+    return (logging.WARNING, logging.INFO)[verbose] if verbose < 2 else logging.DEBUG
+
+
+def _progress(args: argparse.Namespace) -> bool:
+    """Progress bars on a terminal, unless the console shows errors only."""
+    return sys.stderr.isatty() and getattr(args, "console_level", logging.WARNING) <= logging.WARNING
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args = parser.parse_args(argv)
+    args.console_level = _console_level(parser, args)
     console = logging.StreamHandler()
-    console.setLevel(logging.DEBUG if args.debug else logging.WARNING)
+    console.setLevel(args.console_level)
     console.setFormatter(logging.Formatter("%(levelname)s %(name)s: %(message)s"))
     root = logging.getLogger()
+    level = root.level
     root.addHandler(console)
-    root.setLevel(logging.DEBUG if args.debug else logging.INFO)  # run.log records INFO (pipeline.run)
-    return run_cli(lambda: args.func(args), args.debug)
+    root.setLevel(min(args.console_level, logging.INFO))  # run.log records INFO (pipeline.run)
+    try:
+        return run_cli(lambda: args.func(args), args.debug)
+    finally:
+        root.removeHandler(console)
+        root.setLevel(level)
 
 
 if __name__ == "__main__":

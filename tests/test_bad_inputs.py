@@ -580,7 +580,7 @@ CASES = [
     Case("cli_imus_empty_name", _options_case("--imus", "r_shank,,l_shank"), "--imus: 'r_shank,,l_shank' has an "
                                                                                "empty name"),
     Case("cli_imus_repeated", _options_case("--imus", "r_shank,r_shank"), "--imus: repeated IMU 'r_shank'"),
-    Case("cli_processes_zero", _options_case("--processes", "0"), "--processes: must be at least 1, found 0"),
+    Case("cli_workers_zero", _options_case("--workers", "0"), "--workers: must be at least 1, found 0"),
     Case("config_not_utf8", _case_config_not_utf8, "not UTF-8 text (byte 0xff at offset 18)"),
     Case("config_huge_int", _case_config_huge_int, "voxel_size_m: expected a finite number"),
     Case("noise_model_missing", _case_noise_model_missing, "depth noise model not found"),

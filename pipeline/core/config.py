@@ -1002,11 +1002,11 @@ def explain(key: str, config: Config | None = None) -> str:
     try:
         cls, name, tp = _node(key)
     except KeyError:
-        close = difflib.get_close_matches(key, _all_keys(), n=3, cutoff=0.8)
-        if not close:  # a misspelt last part: match it alone
-            last = key.rsplit(".", 1)[-1]
-            close = [k for k in _all_keys() if k.rsplit(".", 1)[-1] in
-                     difflib.get_close_matches(last, [k.rsplit(".", 1)[-1] for k in _all_keys()], n=3)][:3]
+        keys = _all_keys()
+        close = difflib.get_close_matches(key, keys, n=3, cutoff=0.8)
+        if not close:  # a key without its section, or a misspelt last part: match the last parts alone
+            lasts = difflib.get_close_matches(key.rsplit(".", 1)[-1], {k.rsplit(".", 1)[-1] for k in keys}, n=3)
+            close = [k for k in keys if k.rsplit(".", 1)[-1] in lasts][:3]
         hint = (f"close matches: {', '.join(close)}" if close else
                 f"sections: {', '.join(f.name for f in dataclasses.fields(Config))}")
         raise ConfigError("--explain", f"unknown config key {quote(key)}; {hint}") from None

@@ -68,6 +68,28 @@ class NotImplementedStageError(KoopgaitError):
     exit_code = 3
 
 
+EXIT_CODES = (
+    (0, "success"),
+    (1, "a batch finished with failed recordings (see its summary.csv), a helper process died, or an internal "
+        "error (a bug: --debug shows its traceback)"),
+    (2, "bad input: a missing or malformed recording, file, config key or option (a usage error too), or an "
+        "output koopgait refuses to write (an input, or a folder holding files it did not write, without "
+        "--overwrite)"),
+    (3, "an optional extra is not installed (the line names the pip install), or the option is not built yet"),
+    (130, "interrupted (Ctrl-C): a run leaves its previous output as it was; a batch keeps the recordings that "
+          "finished"),
+)
+"""The exit codes of `koopgait` (KoopgaitError.exit_code and its subclasses', run_cli, a batch's failures)."""
+
+
+def exit_codes_text(width: int = 79) -> str:
+    """EXIT_CODES as an aligned table wrapped to `width` columns, for `koopgait --help` and README."""
+    import textwrap
+
+    return "\n".join(textwrap.fill(meaning, width, initial_indent=f"  {code:>3}  ", subsequent_indent=" " * 7)
+                     for code, meaning in EXIT_CODES)
+
+
 def run_cli(main: Callable[[], int | None], debug: bool) -> int:
     """Run `main`; a KoopgaitError becomes one line on stderr and its exit code (traceback with debug)."""
     try:

@@ -162,7 +162,7 @@ def test_calibration_refuses_frames_without_a_plane(tmp_path):
 def test_cli_calibrate_depth_end_to_end(tmp_path, capsys):
     write_synthetic_walls(tmp_path / "walls", [1, 3, 5, 7], DepthNoiseModel(0.0, 0.0, 0.004).sigma_m, seed=2)
     out, plot = tmp_path / "noise.yaml", tmp_path / "noise.png"
-    assert main(["calibrate-depth", str(tmp_path / "walls"), "--out", str(out), "--plot", str(plot)]) == 0
+    assert main(["calibrate-depth", str(tmp_path / "walls"), "--out", str(out), "--figure", str(plot)]) == 0
     assert "wrote" in capsys.readouterr().out
     model = load_noise_model(out)
     assert model.sigma_m(5.0) == pytest.approx(0.1, rel=0.05)

@@ -134,8 +134,8 @@ def test_bad_inputs_give_one_line(tmp_path):
     bad.write_text("t_s,sternum_x\n0,1\n")
     for args in (["models", "evaluate", str(bad)],
                  ["train", "koopman", "--motion", str(bad), "--out", str(tmp_path / "m")],
-                 ["train", "contact", "--motion", str(bad)],
-                 ["train", "stgcn", "--motion", str(bad)],
+                 ["train", "contact", "--motion", str(bad), "--out", str(tmp_path / "m")],
+                 ["train", "stgcn", "--motion", str(bad), "--out", str(tmp_path / "m")],
                  ["models", "evaluate", str(_walk_csv(tmp_path / "w.csv", True)), "--koopman", str(bad)]):
         _one_line_error(_cli(*args))
     unlabelled = _walk_csv(tmp_path / "u.csv", labelled=False)

@@ -151,7 +151,7 @@ def test_cli_run_reports_bad_input_in_one_line(tmp_path):
     (tmp_path / "empty").mkdir()
     for name, message in (("none", "not a folder"), ("empty", "recording.yaml")):
         done = subprocess.run([sys.executable, "-m", "pipeline.cli", "run", str(tmp_path / name), "--out",
-                               str(tmp_path / "o"), "--processes", "2"], capture_output=True, text=True)
+                               str(tmp_path / "o"), "--workers", "2"], capture_output=True, text=True)
         assert done.returncode == 2
         lines = done.stderr.strip().splitlines()
         assert len(lines) == 1 and message in lines[0], done.stderr
@@ -191,7 +191,7 @@ def _half_resolution_noise_file(folder):
 
 
 def test_a_run_on_two_processes_writes_the_same_files(recording, tmp_path):
-    """--processes 2: depth helpers started before the recording loads, the report rendered in a process
+    """--workers 2: depth helpers started before the recording loads, the report rendered in a process
     started two stages ahead; every file as on one process."""
     noise = _half_resolution_noise_file(tmp_path)
     config = load_config(None, ["perception.depth.noise_model=" + str(noise), "fusion.method=ekf"])
