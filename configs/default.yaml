@@ -1,4 +1,5 @@
-# koopgait configuration. Every key is documented in pipeline/core/config.py; unknown keys are errors.
+# koopgait configuration. `koopgait config --explain KEY` says what a key means (or a section's
+# keys); unknown keys are errors.
 simulator:
   camera:
     width_px: 848

@@ -904,7 +904,8 @@ def config_hash(config) -> str:
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 
-CONFIG_HEADER = "# koopgait configuration. Every key is documented in pipeline/core/config.py; unknown keys are errors.\n"
+CONFIG_HEADER = ("# koopgait configuration. `koopgait config --explain KEY` says what a key means (or a section's\n"
+                 "# keys); unknown keys are errors.\n")
 
 
 def config_yaml(config) -> str:
