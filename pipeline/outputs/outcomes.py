@@ -51,12 +51,15 @@ Definitions (the pelvis is the midpoint of the two hip joints):
 - 5xSTS: from the start of the first stand-up to the end of the fifth stand-up (standing fully for the
   fifth time); the clinical stopwatch convention that stops on standing after the fifth rise.
 
+OUTCOME_DEFINITIONS says the same per outcome, for the user: outcomes.json and report.html carry it.
+
 `clinical_outcomes` returns a JSON-ready dict; an outcome that does not apply to the test is absent, one
 that applies but cannot be measured is absent and explained under "notes".
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 
@@ -730,6 +733,141 @@ def timed_up_and_go(t_s: np.ndarray, joints_m: np.ndarray, transitions: list[Tra
                    "definition": "walk out, turn and walk back: from the end of standing up to the start of the "
                                  "turn-and-sit (of sitting down without a turn)"}
     return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# Definitions (written beside the values in outcomes.json and report.html)
+
+_STEADY = ("over the steady steps: those that start and end inside the gait speed's timed zone (10MWT, 4MGS), "
+           "else every walking bout (a run of steps) without its first and last {bout_trim_steps} heel "
+           "strikes and without steps whose stride turns more than {max_turn_deg:g} deg from the previous "
+           "stride. A step runs from a heel strike to the next one, of the other foot, at most "
+           "{max_step_time_s:g} s later. sd and n beside the mean; right and left: the steps ending on that foot")
+_STEP_SOURCE = ("heel strikes and toe-offs (events.csv) and the ankles (joints.csv); t_start_s-t_end_s: the "
+                "first step's start to the last heel strike used, frames: their keyframes")
+_TRANSITIONS = {
+    "kinematics": ("Stand-ups and sit-downs from kinematics: each rise (fall) of the pelvis height (midpoint of "
+                   "the hips, moving-averaged over {smoothing_s:g} s) through the middle of its 5th-95th "
+                   "percentile range, with a band of 10% of that range, is one stand-up (sit-down), if the "
+                   "range is at least {min_sit_stand_m:g} m; it starts where the first of trunk lean (pelvis "
+                   "-> sternum from the vertical) and pelvis height leaves its level before by "
+                   "{transition_threshold:g} of its excursion, and ends where the last reaches its level after "
+                   "likewise."),
+    "activity": ("Stand-ups and sit-downs: the runs of the activity labels standing_up and sitting_down (from "
+                 "kinematics where there are none)."),
+}
+_TRANSITION_SOURCE = "; source: kinematics or activity labels"
+_TURN = ("A turn: while walking, the direction of travel of the pelvis (smoothed) changes faster than "
+         "{turn_rate_deg_s:g} deg/s (gaps under 0.5 s closed, turns under 0.2 s dropped).")
+_PHASE_SOURCE = "t_start_s-t_end_s of the phase, frames: their keyframes"
+
+OUTCOME_DEFINITIONS: dict[str, dict[str, str]] = {
+    "gait_speed": {
+        "unit": "m/s",
+        "definition": "Length of the timed zone / the time between the pelvis' first crossings of its two "
+                      "lines. The pelvis (midpoint of the hips) is followed along the course, its progress "
+                      "moving-averaged over {crossing_window_s:g} s; each crossing is interpolated between "
+                      "keyframes. Timed zone: recording.yaml's course (timed_from_m-timed_to_m from start_xy_m "
+                      "along direction_deg), else {zone_from_m:g}-{zone_to_m:g} m from the start of the longest "
+                      "walking bout (the smoothed pelvis faster than {walk_speed_min_m_s:g} m/s), towards its end.",
+        "source": "the pelvis (joints.csv); t_start_s-t_end_s: the two crossings, frames: their keyframes, "
+                  "time_s: the time, zone_m: the zone, course: where the zone came from"},
+    "tug_time": {
+        "unit": "s",
+        "definition": "From the start of the first stand-up to the end of the last sit-down (seated again). "
+                      "{transitions}",
+        "source": "t_start_s-t_end_s: the first stand-up's start and the last sit-down's end, frames: their "
+                  "keyframes; walk: the steps of the cadence" + _TRANSITION_SOURCE},
+    "tug_time.phases.sit_to_stand": {
+        "unit": "s", "definition": "The first stand-up, from its start to its end.", "source": _PHASE_SOURCE},
+    "tug_time.phases.walk_out": {
+        "unit": "s",
+        "definition": "From the end of standing up to the start of the turn farthest from the chair (the "
+                      "pelvis where standing up starts). " + _TURN,
+        "source": _PHASE_SOURCE},
+    "tug_time.phases.turn": {
+        "unit": "s", "definition": "That turn, from its start to its end.", "source": _PHASE_SOURCE},
+    "tug_time.phases.walk_back": {
+        "unit": "s",
+        "definition": "From the end of that turn to the start of the next turn, else to the start of the last "
+                      "sit-down.",
+        "source": _PHASE_SOURCE},
+    "tug_time.phases.turn_and_sit": {
+        "unit": "s", "definition": "From the end of the walk back to the end of the last sit-down (seated).",
+        "source": _PHASE_SOURCE},
+    "five_times_sit_to_stand_time": {
+        "unit": "s",
+        "definition": "From the start of the first stand-up to the end of the fifth (standing fully for the "
+                      "fifth time). {transitions}",
+        "source": "t_start_s-t_end_s: the first stand-up's start and the fifth's end, frames: their keyframes; "
+                  "stands: the five stand-ups" + _TRANSITION_SOURCE},
+    "cadence": {
+        "unit": "steps/min",
+        "definition": "60 / the mean step time of the steps counted, turns included: the steps that start and "
+                      "end inside the gait speed's timed zone (10MWT, 4MGS); in a TUG the steps of its walk "
+                      "(from the end of standing up to the start of the turn-and-sit, or of sitting down "
+                      "without a turn); else every walking bout without its first and last {bout_trim_steps} "
+                      "heel strikes. A step runs from a heel strike to the next one, of the other foot, at "
+                      "most {max_step_time_s:g} s later. n: the steps counted.",
+        "source": _STEP_SOURCE},
+    "step_time": {
+        "unit": "s",
+        "definition": "Mean time from the other foot's previous heel strike to a heel strike, " + _STEADY + ".",
+        "source": _STEP_SOURCE},
+    "step_length": {
+        "unit": "m",
+        "definition": "Mean distance from the other foot's previous footprint to this foot's footprint, along "
+                      "this foot's stride (its previous footprint to this one), " + _STEADY + ". A footprint "
+                      "is the ankle's median horizontal position over the first half of its stance (heel "
+                      "strike to toe-off).",
+        "source": _STEP_SOURCE},
+    "stride_time": {
+        "unit": "s",
+        "definition": "Mean time between two heel strikes of the same foot (two consecutive steps), "
+                      + _STEADY + ".",
+        "source": _STEP_SOURCE},
+    "stride_length": {
+        "unit": "m",
+        "definition": "Mean horizontal distance between two consecutive footprints of the same foot (the "
+                      "ankle's median position over the first half of each stance), " + _STEADY + ".",
+        "source": _STEP_SOURCE},
+    "step_width": {
+        "unit": "m",
+        "definition": "Mean distance of the other foot's previous footprint from the line of this foot's "
+                      "stride, " + _STEADY + ".",
+        "source": _STEP_SOURCE},
+    "events": {
+        "unit": "count",
+        "definition": "Heel strikes and toe-offs in events.csv. With contacts (the IMU contact classifier): a "
+                      "heel strike where a foot's contact probability rises through {contact_threshold:g}, a "
+                      "toe-off where it falls through it, interpolated between keyframes, phases under "
+                      "{min_phase_s:g} s merged. Without, and for a foot in an IMU gap, from foot kinematics "
+                      "(Zeni et al. 2008): heel strike at the ankle's forward-most, toe-off at its rear-most "
+                      "excursion about the pelvis along the direction of travel, while walking (peaks of at "
+                      "least {event_prominence_m:g} m).",
+        "source": "source: contacts, kinematics, or contacts with kinematics in IMU gaps"},
+}
+"""Every outcome outcomes.json can hold (dotted: nested inside another) -> its unit, what the code computes
+(a template of OutputsConfig's fields) and where its times and frames come from: outcome_definitions."""
+
+
+def outcome_names(test: str) -> tuple[str, ...]:
+    """The outcomes (OUTCOME_DEFINITIONS keys) that clinical_outcomes computes for `test`, where measurable."""
+    names = ("gait_speed",) if test in TIMED_ZONES_M else ()
+    names += {"tug": ("tug_time", *(k for k in OUTCOME_DEFINITIONS if k.startswith("tug_time.phases."))),
+              "5xsts": ("five_times_sit_to_stand_time",)}.get(test, ())
+    if test in GAIT_TESTS:
+        names += ("cadence", "step_time", "step_length", "stride_time", "stride_length", "step_width", "events")
+    return names
+
+
+def outcome_definitions(test: str, config: OutputsConfig = OutputsConfig()) -> dict[str, dict[str, str]]:
+    """OUTCOME_DEFINITIONS of the outcomes of `test`, their texts filled in with `config`'s values."""
+    zone = TIMED_ZONES_M.get(test, (float("nan"), float("nan")))
+    values = {**dataclasses.asdict(config), "zone_from_m": zone[0], "zone_to_m": zone[1]}
+    values["transitions"] = _TRANSITIONS[config.sit_stand_source].format(**values)
+    return {name: {key: text.format(**values) for key, text in OUTCOME_DEFINITIONS[name].items()}
+            for name in outcome_names(test)}
 
 
 # ----------------------------------------------------------------------------------------------------

@@ -1,9 +1,10 @@
 """report.html: one self-contained page per recording, every figure embedded as a base64 PNG.
 
-Sections: the outcomes table (estimate, and truth where the recording has it), the centroid's depth from
-the camera over time, side views of consecutive keyframes (the paper's Fig. 6), the activity timeline,
-hip and knee flexion with the gait events, and with truth the form error (centroid-centred, as in
-pipeline.outputs.evaluate) as a boxplot per joint. The page holds no script and loads nothing from outside.
+Sections: the outcomes table (estimate, and truth where the recording has it) and each outcome's
+definition (outcomes.json's "definitions"), the centroid's depth from the camera over time, side views of
+consecutive keyframes (the paper's Fig. 6), the activity timeline, hip and knee flexion with the gait
+events, and with truth the form error (centroid-centred, as in pipeline.outputs.evaluate) as a boxplot
+per joint. The page holds no script and loads nothing from outside.
 """
 
 from __future__ import annotations
@@ -265,6 +266,26 @@ def _outcomes_table(data: ReportData) -> str:
     return f"<table>{head}{''.join(rows)}</table>{extra}" + (f"<ul class='notes'>{notes}</ul>" if notes else "")
 
 
+def _entry(outcomes: dict | None, name: str):
+    """The entry of a dotted outcome name ('tug_time.phases.turn') in outcomes, None where absent."""
+    entry = outcomes
+    for part in name.split("."):
+        entry = entry.get(part) if isinstance(entry, dict) else None
+    return entry
+
+
+def _definitions_table(data: ReportData) -> str:
+    """What each outcome shown (in the estimate or the truth) is: outcomes.json's "definitions"."""
+    rows = [f"<tr><td>{html.escape(name.split('.')[-1].replace('_', ' '))}</td><td>{html.escape(d['unit'])}</td>"
+            f"<td>{html.escape(d['definition'])}<br><small>{html.escape(d['source'])}</small></td></tr>"
+            for name, d in data.outcomes.get("definitions", {}).items()
+            if _entry(data.outcomes, name) is not None or _entry(data.truth_outcomes, name) is not None]
+    if not rows:
+        return ""
+    return ("<h3>Definitions</h3><table class='definitions'><tr><th>outcome</th><th>unit</th><th>definition "
+            "<small>(and where its times and keyframes come from)</small></th></tr>" + "".join(rows) + "</table>")
+
+
 def _scores_table(scores: dict) -> str:
     form = scores["form_error_m"]
     lines = [f"<p>Form error (centroid-centred): median {100 * form['median']:.1f} cm, p95 "
@@ -280,7 +301,7 @@ def _scores_table(scores: dict) -> str:
 
 STYLE = """body{font-family:sans-serif;max-width:1000px;margin:1em auto;color:#222}
 table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}
-tr.phase td{color:#555}img{max-width:100%;display:block;margin:0.5em 0}.notes{color:#a33}"""
+tr.phase td{color:#555}table.definitions td{font-size:0.9em}img{max-width:100%;display:block;margin:0.5em 0}.notes{color:#a33}"""
 
 
 def _pyplot():
@@ -380,7 +401,7 @@ def render_report(data: ReportData, dpi: int = 80, renderer=None):
         sections = [f"<h1>koopgait report: {html.escape(data.recording_id)}</h1>",
                     f"<p>Test {html.escape(data.test)}, method {html.escape(data.method)}, "
                     f"{len(data.t_s)} keyframes over {data.t_s[-1] - data.t_s[0]:.1f} s.</p>",
-                    "<h2>Outcomes</h2>", _outcomes_table(data)]
+                    "<h2>Outcomes</h2>", _outcomes_table(data), _definitions_table(data)]
         if data.scores is not None:
             sections += ["<h2>Against truth</h2>", _scores_table(data.scores)]
         for title, png in zip(titles, pngs):

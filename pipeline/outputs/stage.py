@@ -11,7 +11,8 @@ files of an earlier run that this run does not write (the report switched off, n
     OUT/angles.csv       t_s, hip and knee flexion per side in degrees (pipeline.outputs.outcomes)
     OUT/events.csv       t_s, foot, event (heel strikes and toe-offs)
     OUT/outcomes.json    clinical outcomes with units and the times/keyframes they came from; "notes": the
-                         warnings about the recording (perception stage) and about outcomes left out
+                         warnings about the recording (perception stage) and about outcomes left out;
+                         "definitions": what each of the test's outcomes is (outcomes.outcome_definitions)
     OUT/joints.trc       OpenSim TRC
     OUT/joints.c3d       C3D (ezc3d), with the gait events
     OUT/report.html      one self-contained page (config outputs.report)
@@ -65,7 +66,7 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     """Compute every output of one processed recording and write them into out_dir; returns their paths.
     The report is rendered by `renderer` (report.start_renderer) while the rest is computed, if given."""
     from pipeline.outputs import exports
-    from pipeline.outputs.outcomes import ANGLE_NAMES
+    from pipeline.outputs.outcomes import ANGLE_NAMES, outcome_definitions
     from pipeline.outputs.report import in_renderer
 
     out = Path(out_dir)
@@ -99,6 +100,7 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     outcomes["notes"] = [*perception_notes, *outcomes.get("notes", [])]  # the recording's, then the outcomes'
     if sigma is not None:
         outcomes["joint_sigma"] = sigma_source
+    outcomes["definitions"] = outcome_definitions(meta.test, cfg)
     report = _report(recording, t_s, joints, activity, angles, events, outcomes, true_outcomes, method, config,
                      renderer) if cfg.report else None
     files: dict[str, bytes] = {

@@ -10,12 +10,15 @@ import pytest
 from pipeline.core.config import OutputsConfig, load_config
 from pipeline.outputs.outcomes import (
     ANGLE_NAMES,
+    OUTCOME_DEFINITIONS,
     clinical_outcomes,
     events_from_contacts,
     events_from_kinematics,
     joint_angles,
+    outcome_definitions,
     sit_stand_transitions,
 )
+from pipeline.outputs.report import OUTCOME_ORDER
 from pipeline.core.records import ACTIVITIES, Contacts, true_runs
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.motion import draw_participant
@@ -294,6 +297,44 @@ def test_joint_angle_definitions(yaw):
     for i, (hip, knee, _) in enumerate(cases):
         k = 20 * i + 10
         assert angles[k] == pytest.approx([hip, knee, hip, knee], abs=1e-6), (hip, knee)
+
+
+def _written(outcomes: dict) -> dict:
+    """Every outcome in a clinical_outcomes dict by dotted name ('tug_time.phases.turn') -> its entry."""
+    found = {}
+    for key, entry in outcomes.items():
+        if isinstance(entry, dict) and ("value" in entry or key == "events"):
+            found[key] = entry
+            found.update({f"{key}.phases.{p}": e for p, e in entry.get("phases", {}).items()})
+    return found
+
+
+@pytest.mark.parametrize("test", ["10mwt", "gait4m", "tug", "5xsts"])
+def test_every_outcome_written_has_its_definition_and_unit(test):
+    _, sim, body = _simulate(test, 1)
+    written = _written(_outcomes(sim, body, test=test))
+    definitions = outcome_definitions(test)
+    assert written and set(written) <= set(definitions) <= set(OUTCOME_DEFINITIONS)
+    for name, entry in written.items():
+        assert entry.get("unit", "count") == definitions[name]["unit"], name
+    for d in definitions.values():
+        assert set(d) == {"unit", "definition", "source"} and all(d.values())
+        assert "{" not in d["definition"] + d["source"]  # every template field filled in
+    assert set(OUTCOME_ORDER) <= set(OUTCOME_DEFINITIONS)  # every outcome the report and compare show
+
+
+def test_definitions_state_the_configured_numbers():
+    default, changed = outcome_definitions("tug"), outcome_definitions(
+        "tug", OutputsConfig(bout_trim_steps=3, turn_rate_deg_s=30.0, sit_stand_source="activity"))
+    assert "first and last 2 heel strikes" in default["step_length"]["definition"]
+    assert "first and last 3 heel strikes" in changed["step_length"]["definition"]
+    assert "faster than 45 deg/s" in default["tug_time.phases.walk_out"]["definition"]
+    assert "faster than 30 deg/s" in changed["tug_time.phases.walk_out"]["definition"]
+    assert "from kinematics: each rise" in default["tug_time"]["definition"]
+    assert "activity labels standing_up" in changed["tug_time"]["definition"]
+    assert "2-8 m from the start" in outcome_definitions("10mwt")["gait_speed"]["definition"]
+    assert "1-5 m from the start" in outcome_definitions("gait4m")["gait_speed"]["definition"]
+    assert "gait_speed" not in default and list(outcome_definitions("5xsts")) == ["five_times_sit_to_stand_time"]
 
 
 def test_outcomes_config_is_part_of_the_config_tree():

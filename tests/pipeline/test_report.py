@@ -3,6 +3,7 @@ atomic writes (a failure leaves no half-written or partial output)."""
 
 import contextlib
 import json
+from html import escape
 import re
 import shutil
 import subprocess
@@ -13,6 +14,7 @@ import pytest
 from pipeline.core.config import config_hash, load_config
 from pipeline.core.errors import InputError
 from pipeline.outputs.evaluate import truth_at
+from pipeline.outputs.outcomes import outcome_definitions
 from pipeline.outputs.stage import OUTPUT_FILES, write_outputs
 from pipeline.core.recording import load_recording, read_events_csv, read_joint_sigma, read_motion_csv
 from pipeline.simulator.recorder import simulate_recording
@@ -72,6 +74,8 @@ def test_every_output_is_written(outputs, recording):
     assert outcomes["config_hash"] == config_hash(load_config().outputs)
     assert outcomes["gait_speed"]["unit"] == "m/s" and outcomes["events"]["source"] == "contacts"
     assert {"cadence", "step_length", "step_width"} <= set(outcomes) and "tug_time" not in outcomes
+    assert outcomes["definitions"] == outcome_definitions("gait4m", load_config().outputs)
+    assert {k for k, v in outcomes.items() if isinstance(v, dict) and "value" in v} <= set(outcomes["definitions"])
     assert (out / "joints.trc").read_text().startswith("PathFileType\t4\t(X/Y/Z)")
     assert (out / "joints.c3d").stat().st_size > 1000
     assert not list(out.glob(".*partial"))
@@ -85,6 +89,10 @@ def test_report_is_one_self_contained_file(outputs):
     assert all(s.startswith("data:image/png;base64,") for s in sources)
     assert "<script" not in html and "http://" not in html and "https://" not in html
     assert "gait speed" in html and "truth" in html
+    definitions = json.loads((out / "outcomes.json").read_text())["definitions"]
+    table = html[html.index("<h3>Definitions</h3>"):html.index("<h2>", html.index("<h3>Definitions</h3>"))]
+    for name in ("gait_speed", "cadence", "step_length", "step_width", "events"):
+        assert escape(definitions[name]["definition"]) in table and escape(definitions[name]["source"]) in table
 
 
 def _chromium() -> str:
