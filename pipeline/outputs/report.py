@@ -276,10 +276,13 @@ def _entry(outcomes: dict | None, name: str):
 
 def _definitions_table(data: ReportData) -> str:
     """What each outcome shown (in the estimate or the truth) is: outcomes.json's "definitions"."""
+    order = {key: i for i, key in enumerate(OUTCOME_ORDER)}  # the outcomes table's; phases after their outcome
+    shown = sorted(((name, d) for name, d in data.outcomes.get("definitions", {}).items()
+                    if _entry(data.outcomes, name) is not None or _entry(data.truth_outcomes, name) is not None),
+                   key=lambda item: order.get(item[0].split(".")[0], len(order)))
     rows = [f"<tr><td>{html.escape(name.split('.')[-1].replace('_', ' '))}</td><td>{html.escape(d['unit'])}</td>"
             f"<td>{html.escape(d['definition'])}<br><small>{html.escape(d['source'])}</small></td></tr>"
-            for name, d in data.outcomes.get("definitions", {}).items()
-            if _entry(data.outcomes, name) is not None or _entry(data.truth_outcomes, name) is not None]
+            for name, d in shown]
     if not rows:
         return ""
     return ("<h3>Definitions</h3><table class='definitions'><tr><th>outcome</th><th>unit</th><th>definition "
@@ -301,7 +304,8 @@ def _scores_table(scores: dict) -> str:
 
 STYLE = """body{font-family:sans-serif;max-width:1000px;margin:1em auto;color:#222}
 table{border-collapse:collapse;margin:0.5em 0}td,th{border:1px solid #ccc;padding:3px 8px;text-align:left}
-tr.phase td{color:#555}table.definitions td{font-size:0.9em}img{max-width:100%;display:block;margin:0.5em 0}.notes{color:#a33}"""
+tr.phase td{color:#555}table.definitions td{font-size:0.9em}
+img{max-width:100%;display:block;margin:0.5em 0}.notes{color:#a33}"""
 
 
 def _pyplot():

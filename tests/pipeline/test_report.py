@@ -2,6 +2,7 @@
 atomic writes (a failure leaves no half-written or partial output)."""
 
 import contextlib
+import dataclasses
 import json
 from html import escape
 import re
@@ -238,3 +239,24 @@ def test_a_renderer_process_writes_the_same_report(outputs, recording, tmp_path,
         renderer.shutdown()
     assert same_files()
     assert "renderer process died (killed or out of memory?); computing here" in caplog.text
+
+
+def test_definitions_table_follows_the_outcomes_shown():
+    """A TUG: its time and phases from the estimate, cadence from the truth only; step length in neither."""
+    from pipeline.core.records import CameraPose, GaitEvents
+    from pipeline.outputs.report import ReportData, _definitions_table
+
+    definitions = outcome_definitions("tug")
+    phase = {"value": 1.0, "unit": "s", "t_start_s": 0.0, "t_end_s": 1.0}
+    outcomes = {"tug_time": {**phase, "phases": {"walk_out": phase, "turn": phase}}, "definitions": definitions}
+    t = np.arange(3) / 30.0
+    data = ReportData("r", "tug", "koopman", t, np.zeros((3, 7, 3)), np.full(3, -1), np.zeros((3, 4)), (),
+                      GaitEvents(np.zeros(0), np.zeros(0, "<U1"), np.zeros(0, "<U11")), outcomes,
+                      CameraPose(np.eye(3), np.zeros(3)),
+                      truth_outcomes={"cadence": {"value": 90.0, "unit": "steps/min"}})
+    table = _definitions_table(data)
+    names = re.findall(r"<tr><td>([^<]+)</td>", table)
+    assert names == ["tug time", "walk out", "turn", "cadence"]
+    assert escape(definitions["tug_time.phases.walk_out"]["definition"]) in table
+    assert escape(definitions["step_length"]["definition"]) not in table
+    assert _definitions_table(dataclasses.replace(data, outcomes={}, truth_outcomes=None)) == ""
