@@ -2,7 +2,9 @@
 atomic writes (a failure leaves no half-written or partial output)."""
 
 import contextlib
+import dataclasses
 import json
+from html import escape
 import re
 import shutil
 import subprocess
@@ -13,6 +15,7 @@ import pytest
 from pipeline.core.config import config_hash, load_config
 from pipeline.core.errors import InputError
 from pipeline.outputs.evaluate import truth_at
+from pipeline.outputs.outcomes import outcome_definitions
 from pipeline.outputs.stage import OUTPUT_FILES, write_outputs
 from pipeline.core.recording import load_recording, read_events_csv, read_joint_sigma, read_motion_csv
 from pipeline.simulator.recorder import simulate_recording
@@ -72,6 +75,8 @@ def test_every_output_is_written(outputs, recording):
     assert outcomes["config_hash"] == config_hash(load_config().outputs)
     assert outcomes["gait_speed"]["unit"] == "m/s" and outcomes["events"]["source"] == "contacts"
     assert {"cadence", "step_length", "step_width"} <= set(outcomes) and "tug_time" not in outcomes
+    assert outcomes["definitions"] == outcome_definitions("gait4m", load_config().outputs)
+    assert {k for k, v in outcomes.items() if isinstance(v, dict) and "value" in v} <= set(outcomes["definitions"])
     assert (out / "joints.trc").read_text().startswith("PathFileType\t4\t(X/Y/Z)")
     assert (out / "joints.c3d").stat().st_size > 1000
     assert not list(out.glob(".*partial"))
@@ -85,6 +90,10 @@ def test_report_is_one_self_contained_file(outputs):
     assert all(s.startswith("data:image/png;base64,") for s in sources)
     assert "<script" not in html and "http://" not in html and "https://" not in html
     assert "gait speed" in html and "truth" in html
+    definitions = json.loads((out / "outcomes.json").read_text())["definitions"]
+    table = html[html.index("<h3>Definitions</h3>"):html.index("<h2>", html.index("<h3>Definitions</h3>"))]
+    for name in ("gait_speed", "cadence", "step_length", "step_width", "events"):
+        assert escape(definitions[name]["definition"]) in table and escape(definitions[name]["source"]) in table
 
 
 def _chromium() -> str:
@@ -230,3 +239,24 @@ def test_a_renderer_process_writes_the_same_report(outputs, recording, tmp_path,
         renderer.shutdown()
     assert same_files()
     assert "renderer process died (killed or out of memory?); computing here" in caplog.text
+
+
+def test_definitions_table_follows_the_outcomes_shown():
+    """A TUG: its time and phases from the estimate, cadence from the truth only; step length in neither."""
+    from pipeline.core.records import CameraPose, GaitEvents
+    from pipeline.outputs.report import ReportData, _definitions_table
+
+    definitions = outcome_definitions("tug")
+    phase = {"value": 1.0, "unit": "s", "t_start_s": 0.0, "t_end_s": 1.0}
+    outcomes = {"tug_time": {**phase, "phases": {"walk_out": phase, "turn": phase}}, "definitions": definitions}
+    t = np.arange(3) / 30.0
+    data = ReportData("r", "tug", "koopman", t, np.zeros((3, 7, 3)), np.full(3, -1), np.zeros((3, 4)), (),
+                      GaitEvents(np.zeros(0), np.zeros(0, "<U1"), np.zeros(0, "<U11")), outcomes,
+                      CameraPose(np.eye(3), np.zeros(3)),
+                      truth_outcomes={"cadence": {"value": 90.0, "unit": "steps/min"}})
+    table = _definitions_table(data)
+    names = re.findall(r"<tr><td>([^<]+)</td>", table)
+    assert names == ["tug time", "walk out", "turn", "cadence"]
+    assert escape(definitions["tug_time.phases.walk_out"]["definition"]) in table
+    assert escape(definitions["step_length"]["definition"]) not in table
+    assert _definitions_table(dataclasses.replace(data, outcomes={}, truth_outcomes=None)) == ""
