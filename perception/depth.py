@@ -817,7 +817,7 @@ def _shared_frames(recording: Recording, keypoints: Keypoints2D, floor: np.ndarr
 
 def _helper_died(recording: Recording, first: int, end: int) -> HelperProcessError:
     return HelperProcessError(f"{recording.path}: the depth stage's helper process for frames {first}-{end - 1} "
-                              "died (killed or out of memory?); run again, or with --processes 1")
+                              "died (killed or out of memory?); run again, or with --workers 1")
 
 
 # --- baseline ------------------------------------------------------------------------------------------------

@@ -807,6 +807,8 @@ def _read_outcomes(folder: Path) -> dict:
     except (OSError, ValueError) as exc:
         log.warning("%s: not readable JSON (%s); left out of the summary", path, exc)
         return {}
+    if isinstance(data, dict):  # the outcomes' definitions are the same text in every row: not columns
+        data = {k: v for k, v in data.items() if k != "definitions"}
     return dict(_flatten(data if isinstance(data, dict) else {"outcomes": data}))
 
 

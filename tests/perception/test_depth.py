@@ -332,7 +332,7 @@ def test_a_helper_process_that_dies_is_one_error_naming_its_frames(recording, mo
         estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=2)
     assert run_cli(lambda: estimate_joint_depth(recording, CONFIG, noise=NOISE, processes=2), debug=False) == 1
     error = capsys.readouterr().err
-    assert error.count("\n") == 1 and str(recording.path) in error and "--processes 1" in error
+    assert error.count("\n") == 1 and str(recording.path) in error and "--workers 1" in error
 
 
 def test_the_point_cloud_keeps_every_valid_pixel_at_any_depth():
