@@ -1,18 +1,22 @@
 # The two commands of the README: `make demo` (simulate a 10 m walk test and process it) and `make test`
 # (the test suite, then the quick benchmark suite into out/bench-quick).
 # Both do all set-up on a fresh machine: the system library libusb-1.0-0 (needed by open3d), a virtual
-# environment in .venv and the pinned Python dependencies.
+# environment in .venv and the Python dependencies at the tested versions (configs/constraints.txt; setup.cfg
+# holds the ranges koopgait accepts). `make demo` installs the package alone, `make test` adds the train
+# extra (torch) and the test extra.
 
 PYTHON ?= python3
 VENV ?= .venv
 OUT ?= out/demo
 BIN := $(VENV)/bin
+CONSTRAINTS := configs/constraints.txt
+PIP := $(BIN)/pip install -q -c $(CONSTRAINTS)
 
 .PHONY: setup demo test clean
 
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: setup.cfg pyproject.toml
+$(VENV)/.created:
 	@if ! /sbin/ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then \
 	  echo "installing the system library libusb-1.0-0"; \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; elif command -v sudo >/dev/null; then SUDO=sudo; else \
@@ -20,7 +24,14 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq libusb-1.0-0 >/dev/null; fi
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[test]'
+	touch $@
+
+$(VENV)/.installed: $(VENV)/.created setup.cfg pyproject.toml $(CONSTRAINTS)
+	$(PIP) -e .
+	touch $@
+
+$(VENV)/.test-installed: $(VENV)/.installed
+	$(PIP) -e '.[train,test]'
 	touch $@
 
 demo: setup
@@ -35,12 +46,12 @@ demo: setup
 # these beside the current ones (pip reports the pins as conflicts; the cross-check passes with these).
 CROSSCHECK := scikit-learn==1.9.1 pydmd==2025.8.1 derivative==0.6.3 optht==0.2.0 prettytable==3.19.0 lightning==2.6.6
 
-$(VENV)/.crosscheck: $(VENV)/.installed
+$(VENV)/.crosscheck: $(VENV)/.test-installed
 	$(BIN)/pip install -q --no-deps pykoopman==1.2.1
-	$(BIN)/pip install -q $(CROSSCHECK)
+	$(PIP) $(CROSSCHECK)
 	touch $@
 
-test: setup $(VENV)/.crosscheck
+test: $(VENV)/.test-installed $(VENV)/.crosscheck
 	@command -v chromium >/dev/null || { echo "installing chromium (the report test renders report.html)"; \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq chromium >/dev/null; }

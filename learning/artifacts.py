@@ -9,7 +9,8 @@ Layout of an artifact `NAME.npz`:
 
 Torch models (the ST-GCN) keep their state_dict twice: as arrays in the .npz, which is what inference
 reads (numpy, without importing torch), and next to it in `NAME.pt` (`state_dict_path`) for torch, saved
-with torch.save and read back with `torch.load(..., weights_only=True)`.
+with torch.save and read back with `torch.load(..., weights_only=True)`. torch is the `train` extra
+(TRAIN_EXTRA): only training and the .pt need it (`import_torch`).
 
 Writing is deterministic (fixed zip timestamps, sorted members) and atomic (a temporary file renamed
 into place), so the same training config gives byte-identical files and a crash leaves no half file.
@@ -27,12 +28,14 @@ from typing import Mapping
 
 import numpy as np
 
-from pipeline.core.errors import InputError, atomic_file, regular_file
+from pipeline.core.errors import InputError, MissingExtraError, atomic_file, regular_file
 from pipeline.core.skeleton import skeleton_hash
 
 MODELS_DIR = Path(__file__).resolve().parent / "models"
 """Where the shipped artifacts live (package data)."""
 HEADER_KEY = "header"
+TRAIN_EXTRA = "pip install 'koopgait[train]'"
+"""How to install torch, which only training needs."""
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
 
@@ -143,6 +146,16 @@ def _check_finite(path: Path, what: str, values: Mapping, finite) -> None:
 # torch models (ST-GCN): header .npz + state_dict .pt
 
 
+def import_torch(what: str):
+    """The torch module; MissingExtraError saying how to install it when it does not import (`what` needs it)."""
+    try:
+        import torch
+    except ImportError as exc:
+        reason = "is not installed" if exc.name == "torch" else f"does not import ({exc})"
+        raise MissingExtraError(f"{what} needs torch, which {reason}: {TRAIN_EXTRA}") from None
+    return torch
+
+
 def state_dict_path(path: str | Path) -> Path:
     """The torch weights file that belongs to the artifact header `path` (NAME.npz -> NAME.pt)."""
     return Path(path).with_suffix(".pt")
@@ -151,8 +164,7 @@ def state_dict_path(path: str | Path) -> Path:
 def save_torch_artifact(path: str | Path, kind: str, version: int, config_hash: str, state_dict: Mapping,
                         arrays: Mapping[str, np.ndarray] | None = None, **fields) -> Path:
     """Write the header artifact `path` (.npz, with `arrays`) and the state_dict beside it (.pt)."""
-    import torch
-
+    torch = import_torch(f"writing {state_dict_path(path).name}")
     path = Path(path)
     _atomic_write(state_dict_path(path), lambda f: torch.save(dict(state_dict), f))
     return save_artifact(path, kind, version, config_hash, arrays or {}, weights=state_dict_path(path).name, **fields)
@@ -162,8 +174,7 @@ def load_torch_artifact(path: str | Path, kind: str, version: int) -> tuple[Arti
     """The header artifact and its state_dict (tensors on the CPU), loaded with weights_only=True."""
     import pickle
 
-    import torch
-
+    torch = import_torch(f"reading {state_dict_path(path).name}")
     artifact = load_artifact(path, kind, version)
     weights = state_dict_path(artifact.path)
     regular_file(weights, ArtifactError, f"{kind} weights not found (they belong to {artifact.path.name})")

@@ -51,7 +51,8 @@ with the heading, so the baseline is trained without the rotation copies.
 
 Inference (`predict_logits`, `sliding_logits`) is the torch module's eval-mode forward pass written in
 numpy (tested equal): importing torch takes ~1.5 s, a sixth of a 10MWT's whole run, while the
-inference takes ~0.2 s. torch is imported only to train, and inside the functions that need it.
+inference takes ~0.2 s. torch is imported only to train, and inside the functions that need it; it is the
+`train` extra (`pip install 'koopgait[train]'`), and `koopgait run` works without it.
 
 Artifacts: NAME.npz (header: kind, version, skeleton hash, training-config hash, the network's shape;
 arrays: the unnormalised partitions A, c_min, c_max and the state_dict's arrays) plus the same state_dict
@@ -69,8 +70,8 @@ from typing import TYPE_CHECKING, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from learning.artifacts import (ArtifactError, load_artifact, load_torch_artifact, save_torch_artifact,
-                                state_dict_path)
+from learning.artifacts import (ArtifactError, import_torch, load_artifact, load_torch_artifact,
+                                save_torch_artifact, state_dict_path)
 from learning.datasets import rotation_angles
 from learning.koopman import ClassifierReport, Normalisation
 from pipeline.core.records import ACTIVITIES, IMU_SENSORS, ImuStream
@@ -578,8 +579,9 @@ def fit_network(data: WindowSet, spec: NetworkSpec, normalisation: Normalisation
     config.batch_size, the learning rate cosine-annealed from config.lr to zero. torch is seeded with
     config.seed, in deterministic mode and on config.threads threads.
     """
-    import torch
     from tqdm import tqdm
+
+    torch = import_torch("training the ST-GCN")
 
     from pipeline.core.errors import ConfigError
 
@@ -676,7 +678,7 @@ class _StgcnModel:
     def save(self, path: str | Path) -> Path:
         """Write NAME.npz (header, partitions, c_min, c_max, the weights) and NAME.pt (the same state_dict
         for torch, load_torch_network)."""
-        import torch
+        torch = import_torch(f"writing {state_dict_path(path).name}")
 
         arrays = {"partitions": self.spec.partitions, "c_min": np.float64(self.normalisation.c_min),
                   "c_max": np.float64(self.normalisation.c_max),

@@ -16,9 +16,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from pipeline.core.config import CONFIGS_DIR
 from pipeline.core.errors import ConfigError, atomic_file, finite_number, load_yaml, quote
 
-DEFAULT_NOISE_MODEL = Path(__file__).resolve().parent.parent / "configs" / "depth_noise.yaml"
+DEFAULT_NOISE_MODEL = CONFIGS_DIR / "depth_noise.yaml"
 """The packaged D435 (848x480) model."""
 PACKAGED_FX_PX = 424.0
 """Focal length (px) of the camera the packaged model was calibrated for (the simulator's D435 at 848x480)."""

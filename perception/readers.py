@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.errors import ConfigError, InputError, RecordingError, regular_file
+from pipeline.core.errors import ConfigError, InputError, MissingExtraError, RecordingError, regular_file
 from pipeline.core.records import (
     IMU_SENSORS,
     CameraIntrinsics,
@@ -40,6 +40,9 @@ from pipeline.core.records import (
 log = logging.getLogger(__name__)
 
 REALSENSE_SUFFIXES = (".bag", ".db3")
+REALSENSE_INSTALL = ("pip install pyrealsense2 (its wheels are for x86-64 Linux and Windows; elsewhere build "
+                     "librealsense with its Python bindings)")
+"""How to get pyrealsense2, which koopgait installs only where its wheels exist (setup.cfg)."""
 ROS_DEPTH_ENCODINGS = {"16UC1": ("u2", 0.001), "32FC1": ("f4", 1.0)}
 """sensor_msgs/Image depth encoding -> (numpy kind, metres per value); REP 118: 16UC1 in mm, 32FC1 in m."""
 REALSENSE_DEPTH_TOPIC = re.compile(r"^/device_\d+/sensor_\d+/Depth_\d+/image/data(/\w+)?$")
@@ -517,9 +520,13 @@ def read_realsense(path: str | Path, options: RealSenseOptions = RealSenseOption
     stream, a depth format other than z16, no depth units, fewer frames played than stored, a playback that
     stalls, time that goes back.
     """
-    import pyrealsense2 as rs
-
     path = Path(path)
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        reason = "is not installed" if exc.name == "pyrealsense2" else f"does not import ({exc})"
+        raise MissingExtraError(f"{path}: a RealSense recording is read through pyrealsense2, which {reason}: "
+                                f"{REALSENSE_INSTALL}") from None
     if not options.frame_timeout_s > 0:
         raise ConfigError(None, f"realsense frame_timeout_s is {options.frame_timeout_s!r}; expected a positive "
                                 f"number of seconds")

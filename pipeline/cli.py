@@ -265,6 +265,10 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise InputError(None, "--motion trains the Koopman matrices only: use 'koopgait train koopman --motion ...'")
     if args.out.resolve() == MODELS_DIR.resolve():
         raise InputError(args.out, "is the shipped models folder, which koopgait never writes; choose another --out")
+    if any(name.startswith("stgcn") for name in names):  # refused before any data is made or written
+        from learning.artifacts import import_torch
+
+        import_torch(f"koopgait train {args.model}")
     with OutputFolder(args.out, "train", inputs=[*(args.motion or ()), MODELS_DIR], overwrite=args.overwrite,
                       staged=False) as folder:
         for name in names:

@@ -21,7 +21,12 @@ import yaml
 
 from pipeline.core.errors import MAX_QUOTE, ConfigError, finite_number, load_yaml, quote
 
-DEFAULT_CONFIG = Path(__file__).resolve().parents[2] / "configs" / "default.yaml"
+_PACKAGE = Path(__file__).resolve().parents[1]
+CONFIGS_DIR = next((d for d in (_PACKAGE / "configs", _PACKAGE.parent / "configs") if (d / "default.yaml").is_file()),
+                   _PACKAGE.parent / "configs")
+"""The shipped configs: pipeline/configs/ of an installed wheel (setup.cfg maps the checkout's top-level
+configs/ there), else configs/ beside pipeline/ in a source checkout or editable install."""
+DEFAULT_CONFIG = CONFIGS_DIR / "default.yaml"
 
 
 @dataclass(frozen=True)
