@@ -1,4 +1,4 @@
-"""Fault injection: write a damaged copy of a recording folder (issue 7, robustness of the pipeline).
+"""Fault injection: write a damaged copy of a recording folder (the robustness of the pipeline).
 
 `inject_fault(recording_dir, out_dir, fault, seed)` copies a canonical recording folder (DESIGN.md "The
 recording") and damages the copy in one of the ways real sessions go wrong:
