@@ -445,24 +445,22 @@ def model_with_nan(inputs: Inputs, tmp: Path) -> Result:
                        str(tmp / "koopman.npz")), "holds NaN or Inf")
 
 
-def imu_csv_is_a_fifo(inputs: Inputs, tmp: Path) -> Result:
-    rec = inputs.copy_recording(tmp / "rec")
-    (rec / "imu.csv").unlink()
-    os.mkfifo(rec / "imu.csv")
-    done = cli("inspect", str(rec), timeout_s=60)
-    result = refused(done, "imu.csv", "is a FIFO")
-    result.observed += f" ({done.seconds:.1f} s)"
-    return result
+def _imu_csv_replaced(name: str, make: Callable[[Path], None], words: str) -> Callable[[Inputs, Path], Result]:
+    """A case: imu.csv replaced by what `make` puts at its path (a FIFO, a link to a device)."""
+    def check(inputs: Inputs, tmp: Path) -> Result:
+        rec = inputs.copy_recording(tmp / "rec")
+        (rec / "imu.csv").unlink()
+        make(rec / "imu.csv")
+        done = cli("inspect", str(rec), timeout_s=60)
+        result = refused(done, "imu.csv", words)
+        result.observed += f" ({done.seconds:.1f} s)"
+        return result
+    check.__name__ = name
+    return check
 
 
-def imu_csv_is_dev_zero(inputs: Inputs, tmp: Path) -> Result:
-    rec = inputs.copy_recording(tmp / "rec")
-    (rec / "imu.csv").unlink()
-    (rec / "imu.csv").symlink_to("/dev/zero")
-    done = cli("inspect", str(rec), timeout_s=60)
-    result = refused(done, "imu.csv", "is a device")
-    result.observed += f" ({done.seconds:.1f} s)"
-    return result
+imu_csv_is_a_fifo = _imu_csv_replaced("imu_csv_is_a_fifo", os.mkfifo, "is a FIFO")
+imu_csv_is_dev_zero = _imu_csv_replaced("imu_csv_is_dev_zero", lambda path: path.symlink_to("/dev/zero"), "is a device")
 
 
 def depth_png_is_text(inputs: Inputs, tmp: Path) -> Result:
