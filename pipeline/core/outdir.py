@@ -7,8 +7,8 @@ Every folder koopgait writes into holds a manifest of what koopgait wrote there:
 
 koopgait replaces or removes a file only where that manifest lists it with the same size and hash: any other
 file is the user's. An OUT holding files koopgait did not write is refused, unless `overwrite`, which lets
-koopgait replace the files whose names it writes and leaves every other file alone. An OUT equal to or
-inside an input recording is refused always. `folders` lists sub-folders that are output folders of their
+koopgait replace the files whose names it writes and leaves every other file alone. An OUT equal to,
+inside or holding an input recording is refused always. `folders` lists sub-folders that are output folders of their
 own (a batch's OUT/<recording>/), each with its own manifest.
 
 A command's new files are written into a hidden staging folder inside OUT (`OutputFolder.staged`) and
@@ -118,7 +118,7 @@ class OutputFolder:
     # ------------------------------------------------------------------ entering: check, lock, read
     def __enter__(self) -> OutputFolder:
         self._created = not self.path.exists()
-        self._lock = _lock(self.path, self.path)
+        self._lock = _take_lock(self.path, self.path)
         try:
             self._old = read_manifest(self.path)
             self._clear_leftovers()
@@ -254,7 +254,7 @@ class OutputFolder:
 _UNWRITABLE = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM)
 
 
-def _lock(folder: Path, shown: Path) -> IO:
+def _take_lock(folder: Path, shown: Path) -> IO:
     """Create `folder` if need be and take its lock, or one InputError naming `shown`: it cannot be written,
     or another koopgait command holds it."""
     try:
@@ -327,7 +327,7 @@ def note_failure(path: str | Path, command: str, log_name: str, exc: BaseExcepti
     if not read_manifest(path):
         return
     try:
-        handle = _lock(path, path)
+        handle = _take_lock(path, path)
     except OutputError:
         return
     try:
@@ -486,7 +486,7 @@ def _read_only_fs(path: Path) -> bool:
 def record_output_file(path: str | Path, command: str) -> None:
     """List an output file koopgait has just written in its folder's manifest."""
     path = Path(path)
-    handle = _lock(path.parent, path)
+    handle = _take_lock(path.parent, path)
     try:
         manifest = read_manifest(path.parent)
         files = dict(manifest.get("files", {}), **{path.name: _entry(path)})
