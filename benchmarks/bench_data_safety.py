@@ -130,6 +130,14 @@ def refused(done: Done, *words: str, code: int = 2) -> Result:
     return result
 
 
+def refused_keeping(path: Path, what: str, args: tuple[str, ...], *words: str) -> Result:
+    """`koopgait ARGS` refused (see `refused`), with every file under `path` as it was before."""
+    before = tree(path)
+    result = refused(cli(*args), *words)
+    result.problems += unchanged(before, path, what)
+    return result
+
+
 # ---------------------------------------------------------------------------------------------------
 # the cases
 
@@ -138,39 +146,29 @@ def batch_out_is_its_input(inputs: Inputs, tmp: Path) -> Result:
     folder = tmp / "in"
     good = inputs.copy_recording(folder / "good")
     (good / "config.yaml").write_text("# the user's own notes on this recording\n")
-    before = tree(folder)
-    result = refused(cli("batch", str(folder), "--out", str(folder), *inputs.overrides()), "holds the input")
-    result.problems += unchanged(before, folder, "the recordings")
-    return result
+    return refused_keeping(folder, "the recordings", ("batch", str(folder), "--out", str(folder),
+                                                      *inputs.overrides()), "holds the input")
 
 
 def run_out_is_the_recording(inputs: Inputs, tmp: Path) -> Result:
     rec = inputs.copy_recording(tmp / "rec")
     (rec / "config.yaml").write_text("# a file named like an output\n")
-    before = tree(rec)
-    result = refused(cli("run", str(rec), "--out", str(rec), *inputs.overrides()), "is the input")
-    result.problems += unchanged(before, rec, "the recording")
-    return result
+    return refused_keeping(rec, "the recording", ("run", str(rec), "--out", str(rec), *inputs.overrides()),
+                           "is the input")
 
 
 def run_out_in_the_truth(inputs: Inputs, tmp: Path) -> Result:
     rec = inputs.copy_recording(tmp / "rec")
-    before = tree(rec)
-    result = refused(cli("run", str(rec), "--out", str(rec / "truth"), "--overwrite", *inputs.overrides()),
-                     "inside the input")
-    result.problems += unchanged(before, rec, "the recording")
-    return result
+    return refused_keeping(rec, "the recording", ("run", str(rec), "--out", str(rec / "truth"), "--overwrite",
+                                                  *inputs.overrides()), "inside the input")
 
 
 def out_holds_the_users_files(inputs: Inputs, tmp: Path) -> Result:
     out = tmp / "out"
     out.mkdir()
     (out / "joints.csv").write_text("t_s,the user's own\n")
-    before = tree(out)
-    result = refused(cli("run", str(inputs.recording), "--out", str(out), *inputs.overrides()),
-                     "holds files koopgait did not write", "joints.csv")
-    result.problems += unchanged(before, out, "OUT")
-    return result
+    return refused_keeping(out, "OUT", ("run", str(inputs.recording), "--out", str(out), *inputs.overrides()),
+                           "holds files koopgait did not write", "joints.csv")
 
 
 def overwrite_replaces_only_koopgaits_names(inputs: Inputs, tmp: Path) -> Result:
@@ -239,11 +237,8 @@ def train_needs_an_out(inputs: Inputs, tmp: Path) -> Result:
 
 def train_into_the_shipped_models(inputs: Inputs, tmp: Path) -> Result:
     models = ROOT / "learning" / "models"
-    before = tree(models)
-    result = refused(cli("train", "koopman", "--config", "configs/train/tiny.yaml", "--out", str(models)),
-                     "shipped models")
-    result.problems += unchanged(before, models, "learning/models")
-    return result
+    return refused_keeping(models, "learning/models", ("train", "koopman", "--config", "configs/train/tiny.yaml",
+                                                       "--out", str(models)), "shipped models")
 
 
 def failed_rerun_keeps_the_previous_run(inputs: Inputs, tmp: Path) -> Result:
