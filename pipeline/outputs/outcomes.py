@@ -67,6 +67,7 @@ import numpy as np
 
 from pipeline.core.config import OutputsConfig
 from pipeline.core.records import ACTIVITIES, FEET, Contacts, GaitEvents, merge_short_runs, true_runs
+from pipeline.core.signal import fill_nan, lowpass
 from pipeline.core.skeleton import SIDES
 
 log = logging.getLogger(__name__)
@@ -90,18 +91,6 @@ def _samples(t_s: np.ndarray, seconds: float) -> int:
     """Number of samples spanning `seconds` at the median sample interval (at least 1)."""
     dt = float(np.median(np.diff(t_s))) if len(t_s) > 1 else 1.0
     return max(int(round(seconds / dt)), 1)
-
-
-def fill_nan(x: np.ndarray) -> np.ndarray:
-    """Columns of x (K, ...) with NaN gaps linearly interpolated over the sample index (ends held)."""
-    x = np.array(x, dtype=float)
-    flat = x.reshape(len(x), -1)
-    k = np.arange(len(x))
-    for c in range(flat.shape[1]):
-        ok = np.isfinite(flat[:, c])
-        if ok.any() and not ok.all():
-            flat[:, c] = np.interp(k, k[ok], flat[ok, c])
-    return flat.reshape(x.shape)
 
 
 def _smooth(x: np.ndarray, size: int) -> np.ndarray:
@@ -177,9 +166,8 @@ def joint_angles(t_s: np.ndarray, joints_m: np.ndarray, lowpass_hz: float = 0.0,
 
 
 def _lowpass(t_s: np.ndarray, x: np.ndarray, cutoff_hz: float) -> np.ndarray:
-    """Zero-phase Butterworth (order 2) along axis 0; NaN samples stay NaN; off when cutoff_hz <= 0."""
-    from scipy.signal import butter, filtfilt
-
+    """pipeline.core.signal.lowpass at the samples' median rate; NaN samples stay NaN (gaps filled for the
+    filter); off when cutoff_hz <= 0 or fewer than 16 samples."""
     if cutoff_hz <= 0 or len(t_s) < 16:
         return x
     rate_hz = 1.0 / float(np.median(np.diff(t_s)))
@@ -187,11 +175,10 @@ def _lowpass(t_s: np.ndarray, x: np.ndarray, cutoff_hz: float) -> np.ndarray:
         log.warning("angle low-pass %.1f Hz is not below the Nyquist rate of %.1f Hz samples; not filtered",
                     cutoff_hz, rate_hz)
         return x
-    b, a = butter(2, cutoff_hz / (0.5 * rate_hz))
     missing = ~np.isfinite(x)
     if missing.all():
         return x
-    filtered = filtfilt(b, a, fill_nan(x), axis=0)
+    filtered = lowpass(fill_nan(x), rate_hz, cutoff_hz)
     filtered[missing] = np.nan
     return filtered
 

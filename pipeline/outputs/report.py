@@ -102,7 +102,7 @@ def side_view_keyframes(t_s: np.ndarray, joints_m: np.ndarray, pose: CameraPose,
     Walking: consecutive keyframes (as the paper's Fig. 6) where the pelvis, walking straight, is farthest
     from the camera (or nearest `depth_m` from it); otherwise (sit-to-stand) keyframes spread over the
     SIDE_VIEW_SPAN_S of the pelvis' largest rise or fall."""
-    from pipeline.outputs.outcomes import fill_nan
+    from pipeline.core.signal import fill_nan
 
     pelvis = fill_nan(0.5 * (joints_m[:, 1] + joints_m[:, 4]))
     dt = float(np.median(np.diff(t_s)))

@@ -18,6 +18,7 @@ from pipeline.core import skeleton
 from pipeline.core.config import DepthCameraConfig, ReplayConfig
 from pipeline.core.errors import InputError
 from pipeline.core.records import CameraPose, GaitEvents, JointTrack
+from pipeline.core.signal import lowpass
 from pipeline.simulator import DENSE_RATE_HZ
 from pipeline.simulator.body import BodyMotion, BodyShape, Scene, look_at_pose
 from pipeline.simulator.motion import body_shape_for
@@ -51,30 +52,6 @@ def _fill_gaps(source, t: np.ndarray, joints: np.ndarray) -> np.ndarray:
         for k in range(3):
             out[~ok, j, k] = np.interp(t[~ok], t[ok], joints[ok, j, k])
     return out
-
-
-def lowpass(x: np.ndarray, rate_hz: float, cutoff_hz: float) -> np.ndarray:
-    """Zero-phase Butterworth low-pass (order 2, forwards and backwards) of uniform samples along axis 0.
-
-    Each end is padded by its point reflection about a straight line fitted over half a cut-off period,
-    so the filtered ends keep the motion's velocity and are not pinned to one noisy end sample.
-    """
-    from scipy.signal import butter, sosfiltfilt
-
-    if cutoff_hz <= 0:
-        return x
-    n_pad = min(len(x) - 1, int(np.ceil(3.0 * rate_hz / cutoff_hz)))
-    n_fit = max(2, min(len(x), int(np.ceil(0.5 * rate_hz / cutoff_hz))))
-
-    def reflection(side: np.ndarray) -> np.ndarray:  # side[0] is the end sample, side[1:] inwards
-        k = np.arange(n_fit, dtype=float)
-        flat = side[:n_fit].reshape(n_fit, -1)
-        _, anchor = np.polyfit(k, flat, 1)
-        return (2.0 * anchor - side[n_pad:0:-1].reshape(n_pad, -1)).reshape(n_pad, *x.shape[1:])
-
-    padded = np.concatenate([reflection(x), x, reflection(x[::-1])[::-1]])
-    sos = butter(2, cutoff_hz / (0.5 * rate_hz), output="sos")
-    return sosfiltfilt(sos, padded, axis=0, padlen=0)[n_pad:n_pad + len(x)]
 
 
 def replay_motion(track: JointTrack, camera: DepthCameraConfig, source="motion CSV",

@@ -14,7 +14,8 @@ from pipeline.simulator.depth_camera import depth_intrinsics
 from pipeline.simulator.imu import simulate_imus
 from pipeline.simulator.motion import draw_participant
 from pipeline.simulator.recorder import simulate_recording
-from pipeline.simulator.replay import WALKWAY_CLEARANCE_M, _in_view, lowpass, replay_motion
+from pipeline.core.signal import lowpass
+from pipeline.simulator.replay import WALKWAY_CLEARANCE_M, _in_view, replay_motion
 
 TINY = ["simulator.camera.width_px=106", "simulator.camera.height_px=60",
         "simulator.camera.fx_px=53", "simulator.camera.fy_px=53"]
