@@ -14,11 +14,15 @@ in a direction that depends on the detector and its training labels. Without vid
 mocap the offset cannot be measured here, so the hips are left as detected by default;
 `hip_shift_thigh_fraction` moves them along the thigh for a detector whose offset has been measured.
 
-Colour to depth: a recording's keypoints are wanted in depth-image pixels. recording.yaml holds both
-cameras' intrinsics but no colour-to-depth extrinsics, so the two cameras are taken as sharing their
-optical centre and axes, without lens distortion: a colour pixel maps to the depth pixel of the same ray.
-On a D435 the colour camera sits about 15 mm beside the depth origin, a parallax of fx * 0.015 / z, about
-2 px at 3 m for the 848x480 depth stream, within the keypoints' own sigma (sigma_min_px 3 px).
+Colour to depth: a recording's keypoints are wanted in depth-image pixels (`register_to_depth`). Each colour
+pixel is undistorted with the colour stream's own lens model to its ray. With the file's colour-to-depth
+extrinsics (recording.yaml `color_to_depth`, read from the RealSense file), the ray is rotated into the depth
+frame and its point found where the depth image says the person is: the depth pixel of the ray at infinity
+first, then the point of the ray at the depth measured there, re-projected, three times (the D435 colour
+camera sits about 15 mm beside the depth origin: a parallax of fx * 0.015 / z, 4 px at 1.5 m for the 848x480
+depth stream). Where no depth is measured near the pixel the ray at infinity is kept. Without extrinsics
+the two cameras are taken as sharing their optical centre and axes. The left infrared stream is the depth
+image's own viewpoint (identity extrinsics, same intrinsics): its keypoints need no registration.
 """
 
 from __future__ import annotations
@@ -26,7 +30,7 @@ from __future__ import annotations
 import json
 import logging
 import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -34,7 +38,7 @@ import numpy as np
 
 from pipeline.core.config import DetectorConfig
 from pipeline.core.errors import ConfigError, InputError, MissingExtraError, RecordingError
-from pipeline.core.records import CameraIntrinsics
+from pipeline.core.records import CameraIntrinsics, Extrinsics
 from pipeline.core.skeleton import BODY25, N_JOINTS, SIDES, layout_joints
 
 log = logging.getLogger(__name__)
@@ -200,13 +204,43 @@ def to_body25(joints: np.ndarray) -> np.ndarray:
     return people
 
 
-def color_to_depth(joints: np.ndarray, color: CameraIntrinsics, depth: CameraIntrinsics) -> np.ndarray:
-    """Joints (..., 3) [u, v, confidence] in colour pixels -> depth pixels of the same ray (the cameras taken
-    as sharing their optical centre and axes; no distortion: see the module docstring)."""
+def _depth_near(depth_m: np.ndarray, uv_px: np.ndarray, radius_px: int) -> np.ndarray:
+    """(...,) median of the valid (> 0) depths within radius_px of each pixel (..., 2); NaN where none."""
+    height, width = depth_m.shape
+    out = np.full(uv_px.shape[:-1], np.nan)
+    for index in np.ndindex(out.shape):
+        u, v = uv_px[index]
+        if not (np.isfinite(u) and np.isfinite(v)):
+            continue
+        c, r = int(round(u)), int(round(v))
+        patch = depth_m[max(r - radius_px, 0):min(r + radius_px + 1, height),
+                        max(c - radius_px, 0):min(c + radius_px + 1, width)]
+        valid = patch[patch > 0]
+        if valid.size:
+            out[index] = float(np.median(valid))
+    return out
+
+
+def register_to_depth(joints: np.ndarray, color: CameraIntrinsics, depth: CameraIntrinsics,
+                      color_to_depth: Extrinsics | None = None, depth_m: np.ndarray | None = None,
+                      radius_px: int = 2, iterations: int = 3) -> np.ndarray:
+    """Joints (..., 3) [u, v, confidence] in colour pixels -> depth-image pixels (see the module docstring):
+    through the colour lens model and, where given, the extrinsics and the depth frame (H, W) in metres."""
     out = np.array(joints, dtype=float)
-    x = (out[..., 0] - color.cx_px) / color.fx_px
-    y = (out[..., 1] - color.cy_px) / color.fy_px
-    out[..., 0], out[..., 1] = depth.cx_px + depth.fx_px * x, depth.cy_px + depth.fy_px * y
+    ray = color.back_project(out[..., :2], np.ones(out.shape[:-1]))
+    if color_to_depth is None:
+        out[..., :2] = depth.project(ray)
+        return out
+    direction = ray @ color_to_depth.R.T
+    uv = depth.project(direction)
+    if depth_m is not None:
+        t = color_to_depth.t_m
+        for _ in range(iterations):
+            z = _depth_near(depth_m, uv, radius_px)
+            scale = (z - t[2]) / direction[..., 2]
+            point = scale[..., None] * direction + t
+            uv = np.where((np.isfinite(z) & (point[..., 2] > 0))[..., None], depth.project(point), uv)
+    out[..., :2] = uv
     return out
 
 
@@ -265,15 +299,20 @@ def detect_frames(frames: Iterable[np.ndarray], config: DetectorConfig, n_frames
 
 
 def detect_in_depth_pixels(images: Iterable[np.ndarray | None], indices: np.ndarray, color: CameraIntrinsics,
-                           depth: CameraIntrinsics, config: DetectorConfig, source: Path,
-                           progress: bool = False) -> list[np.ndarray]:
-    """Per colour frame (RGB uint8; None where a frame has no colour image) the participant's joints
-    (P, 7, 3), P 0 or 1, registered to the depth image (`color_to_depth`); `indices` (F,) are the frame
-    numbers. InputError naming `source` where no frame holds a person, a warning naming frames without one."""
+                           depth: CameraIntrinsics, config: DetectorConfig, source: Path, progress: bool = False,
+                           color_to_depth: Extrinsics | None = None,
+                           depth_m: Callable[[int], np.ndarray] | None = None) -> list[np.ndarray]:
+    """Per image (RGB uint8; None where a frame has none) the participant's joints (P, 7, 3), P 0 or 1,
+    registered to the depth image (`register_to_depth`, with depth frame `depth_m(index)` where the
+    extrinsics are known); `indices` (F,) are the frame numbers. InputError naming `source` where no frame
+    holds a person, a warning naming frames without one."""
     blank = np.zeros((color.height_px, color.width_px, 3), np.uint8)
     detections = detect_frames((blank if im is None else im for im in images), config, len(indices), progress)
     check_detections(source, detections, indices)
-    return [color_to_depth(d, color, depth) for d in detections]
+    return [register_to_depth(d, color, depth, color_to_depth,
+                              depth_m(int(i)) if color_to_depth is not None and depth_m is not None and len(d)
+                              else None)
+            for i, d in zip(indices, detections)]
 
 
 def _ranges(frames: np.ndarray) -> str:
@@ -319,32 +358,63 @@ class KeypointsResult:
     """True where the keypoints were registered to the depth image (a recording)."""
 
 
+def detect_on_camera_file(frames, config: DetectorConfig, progress: bool = False) -> list[np.ndarray]:
+    """Per depth frame of a decoded RealSense file (perception.readers.DepthFrames, read with an image
+    stream) the participant's joints in depth pixels, registered with the file's own lens models and
+    extrinsics."""
+    if not frames.has_color:
+        raise InputError(frames.source, "has neither a colour nor a left infrared stream: record colour or "
+                                        "infrared, or supply keypoints")
+    indices = np.arange(frames.n_frames)
+    return detect_in_depth_pixels((frames.color_rgb(i) for i in indices), indices, frames.color_intrinsics,
+                                  frames.intrinsics, config, frames.source, progress, frames.color_to_depth,
+                                  frames.depth_m)
+
+
+def _read_camera_file(path: Path):
+    from perception.readers import RealSenseOptions, read_realsense
+
+    return read_realsense(path, RealSenseOptions(image="auto"))
+
+
 def detect_input(source: Path, config: DetectorConfig, progress: bool = False
                  ) -> tuple[np.ndarray, list[np.ndarray], bool]:
     """Frame indices (F,), per frame the joints (P, 7, 3) and whether they are in depth pixels, for a
-    recording folder (color/NNNNNN.png, registered to the depth image) or a video file (image pixels)."""
+    recording folder (color/NNNNNN.png, or its camera file's colour or left infrared stream: registered to
+    the depth image), a RealSense .bag/.db3 (the same) or a video file (image pixels)."""
+    from perception.readers import REALSENSE_SUFFIXES
+
     source = Path(source)
+    if source.is_file() and source.suffix.lower() in REALSENSE_SUFFIXES:
+        with _read_camera_file(source) as frames:
+            return np.arange(frames.n_frames), detect_on_camera_file(frames, config, progress), True
     if source.is_dir():
+        from pipeline.core.recording import CAMERA_FILES, META_FILE, load_recording, read_meta
+
         indices, files = color_frames(source)
+        cameras = [source / name for name in CAMERA_FILES if (source / name).is_file()]
+        if not files and len(cameras) == 1:
+            with _read_camera_file(cameras[0]) as frames:
+                return np.arange(frames.n_frames), detect_on_camera_file(frames, config, progress), True
         if not files:
             from pipeline.core.recording import KEYPOINTS_CSV, KEYPOINTS_DIR
 
             has = [n for n in (KEYPOINTS_DIR, KEYPOINTS_CSV) if (source / n).exists()]
             problem = (f"has keypoints ({has[0]}) but no {COLOR_DIR}/NNNNNN.png images to detect on" if has
-                       else f"has neither {COLOR_DIR}/NNNNNN.png images nor keypoints ({KEYPOINTS_DIR}/ or "
-                            f"{KEYPOINTS_CSV})")
+                       else f"has neither {COLOR_DIR}/NNNNNN.png images, a camera file with colour or infrared, "
+                            f"nor keypoints ({KEYPOINTS_DIR}/ or {KEYPOINTS_CSV})")
             raise RecordingError(source, problem)
-        from pipeline.core.recording import META_FILE, read_meta
-
         meta = read_meta(source / META_FILE)
         if meta.color_intrinsics is None:
             raise RecordingError(source / META_FILE, "has no color_intrinsics; they are needed to register "
                                                      "the keypoints to the depth image")
+        depth_m = load_recording(source).depth_m if meta.color_to_depth is not None else None
         detections = detect_in_depth_pixels(read_images(files), indices, meta.color_intrinsics,
-                                            meta.depth_intrinsics, config, source / COLOR_DIR, progress)
+                                            meta.depth_intrinsics, config, source / COLOR_DIR, progress,
+                                            meta.color_to_depth, depth_m)
         return indices, detections, True
     if not source.is_file():
-        raise InputError(source, "not found; expected a recording folder or a video file")
+        raise InputError(source, "not found; expected a recording folder, a RealSense .bag/.db3 or a video file")
     frames, _ = read_video(source)
     detections = detect_frames(frames, config, len(frames), progress)
     indices = np.arange(len(frames))

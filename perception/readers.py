@@ -31,8 +31,10 @@ import numpy as np
 
 from pipeline.core.errors import ConfigError, InputError, MissingExtraError, RecordingError, regular_file
 from pipeline.core.records import (
+    DISTORTION_MODELS,
     IMU_SENSORS,
     CameraIntrinsics,
+    Extrinsics,
     ImuStream,
     imu_units_problem,
 )
@@ -47,9 +49,14 @@ ROS_DEPTH_ENCODINGS = {"16UC1": ("u2", 0.001), "32FC1": ("f4", 1.0)}
 """sensor_msgs/Image depth encoding -> (numpy kind, metres per value); REP 118: 16UC1 in mm, 32FC1 in m."""
 REALSENSE_DEPTH_TOPIC = re.compile(r"^/device_\d+/sensor_\d+/Depth_\d+/image/data(/\w+)?$")
 REALSENSE_COLOR_TOPIC = re.compile(r"^/device_\d+/sensor_\d+/Color_\d+/image/data(/\w+)?$")
-"""Topics librealsense writes the depth and color frames of a recording to (.bag and .db3)."""
-COLOR_CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True)}
-"""librealsense color format -> (channels, stored as BGR)."""
+REALSENSE_INFRARED_TOPIC = re.compile(r"^/device_\d+/sensor_\d+/Infrared_1/image/data(/\w+)?$")
+"""Topics librealsense writes the depth, color and left infrared frames of a recording to (.bag and .db3)."""
+IMAGE_STREAMS = ("none", "color", "infrared", "auto")
+"""Which image stream a RealSense recording is read with (RealSenseOptions.image)."""
+INFRARED_INDEX = 1
+"""The left infrared imager of a D400: the depth image's own viewpoint (registered to depth by design)."""
+IMAGE_CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True), "y8": (1, False)}
+"""librealsense image format -> (channels, stored as BGR)."""
 STALL_LIMIT = 3
 """A playback that has not stopped but gives no frame for STALL_LIMIT x frame_timeout_s has stalled."""
 
@@ -83,8 +90,9 @@ class RealSenseOptions:
 
     filters: tuple[DepthFilter, ...] = ()
     """Post-processing chain, applied in order; empty = the depth exactly as recorded."""
-    color: bool = False
-    """Also decode the color stream (paired with each depth frame by timestamp)."""
+    image: str = "none"
+    """Also decode an image stream, paired with each depth frame by timestamp: "color", "infrared" (the left
+    imager, y8, shown as grey RGB), "auto" (color where the file has it, else the left infrared), "none"."""
     frame_timeout_s: float = 2.0
     """Time without a frame after which a playback that has not stopped counts one timeout (of STALL_LIMIT)."""
 
@@ -158,7 +166,8 @@ class DepthFrames:
     def __init__(self, source: Path, cache_dir: Path, t_s: np.ndarray, frame_number: np.ndarray,
                  values: np.ndarray, depth_scale_m: float, intrinsics: CameraIntrinsics | None,
                  color: np.ndarray | None = None, color_index: np.ndarray | None = None,
-                 color_intrinsics: CameraIntrinsics | None = None):
+                 color_intrinsics: CameraIntrinsics | None = None, color_to_depth: Extrinsics | None = None,
+                 image_stream: str | None = None):
         self.source = source
         self.depth_t_s = np.asarray(t_s, dtype=float)
         """(F,) frame times in seconds, on the camera's clock, strictly increasing."""
@@ -169,6 +178,11 @@ class DepthFrames:
         self.intrinsics = intrinsics
         """Of the depth image as delivered (after filters); None where the file holds none."""
         self.color_intrinsics = color_intrinsics
+        """Of the image stream (color, or the left infrared), with its lens model; None without one."""
+        self.color_to_depth = color_to_depth
+        """The image stream's optical frame to the depth one, from the file; None where it holds none."""
+        self.image_stream = image_stream
+        """"color" or "infrared": which stream `color_rgb` gives; None without one."""
         for array in (self.depth_t_s, self.frame_number):
             array.flags.writeable = False
         self._values = values
@@ -214,11 +228,13 @@ class DepthFrames:
         return values.astype(np.float32) * np.float32(self.depth_scale_m)
 
     def color_rgb(self, index: int) -> np.ndarray | None:
-        """Color image paired with depth frame `index` (Hc, Wc, 3) uint8 RGB; None where none was close."""
+        """Image paired with depth frame `index` (Hc, Wc, 3) uint8 RGB (an infrared frame as grey RGB); None
+        where none was close."""
         index = self._check_index(index)
         if self._color is None or self._color_index[index] < 0:
             return None
-        return np.array(self._color[self._color_index[index]])
+        image = np.array(self._color[self._color_index[index]])
+        return np.repeat(image[..., None], 3, axis=-1) if image.ndim == 2 else image
 
     def __iter__(self) -> Iterator[np.ndarray]:
         for i in range(self.n_frames):
@@ -261,12 +277,14 @@ class _StoredFrames:
 
     depth: int | None
     color: int | None
+    infrared: int | None
 
 
 def _count_topics(path: Path, counts: dict[str, int]) -> _StoredFrames:
     """Frame counts from topic -> message count, or an error where the file has no depth topic."""
     depth = {t: n for t, n in counts.items() if REALSENSE_DEPTH_TOPIC.match(t)}
     color = {t: n for t, n in counts.items() if REALSENSE_COLOR_TOPIC.match(t)}
+    infrared = {t: n for t, n in counts.items() if REALSENSE_INFRARED_TOPIC.match(t)}
     if not depth:
         names = (re.match(r"^/device_\d+/sensor_\d+/(\w+?)_\d+/", t) for t in counts)
         streams = sorted({m.group(1) for m in names if m})
@@ -275,7 +293,8 @@ def _count_topics(path: Path, counts: dict[str, int]) -> _StoredFrames:
     if sum(depth.values()) == 0:
         raise RecordingError(path, "the depth stream holds no frames")
     return _StoredFrames(depth=next(iter(depth.values())) if len(depth) == 1 else None,
-                         color=next(iter(color.values())) if len(color) == 1 else None)
+                         color=next(iter(color.values())) if len(color) == 1 else None,
+                         infrared=next(iter(infrared.values())) if len(infrared) == 1 else None)
 
 
 def _inspect_db3(path: Path) -> _StoredFrames:
@@ -365,10 +384,34 @@ def _build_filters(rs, filters: Sequence[DepthFilter]) -> list:
     return chain
 
 
-def _intrinsics(rs_intrinsics) -> CameraIntrinsics:
+def _intrinsics(path: Path, stream: str, rs_intrinsics) -> CameraIntrinsics:
+    """CameraIntrinsics of a librealsense stream, its lens model included ("none" where every coefficient is
+    0); RecordingError for a model koopgait does not handle (the fisheye models of tracking cameras) and for
+    a depth stream with distortion."""
+    model = str(rs_intrinsics.model).split(".")[-1]
+    coeffs = tuple(float(c) for c in rs_intrinsics.coeffs)
+    if not any(coeffs):
+        model = "none"
+    if model not in DISTORTION_MODELS:
+        raise RecordingError(path, f"the {stream} stream's lens model is {model}; koopgait reads "
+                                   f"{', '.join(DISTORTION_MODELS)}")
+    if stream == "depth" and model != "none":
+        raise RecordingError(path, f"the depth stream has lens distortion ({model} {list(coeffs)}); koopgait "
+                                   f"reads rectified depth, as the D400 cameras record it")
     return CameraIntrinsics(width_px=int(rs_intrinsics.width), height_px=int(rs_intrinsics.height),
                             fx_px=float(rs_intrinsics.fx), fy_px=float(rs_intrinsics.fy),
-                            cx_px=float(rs_intrinsics.ppx), cy_px=float(rs_intrinsics.ppy))
+                            cx_px=float(rs_intrinsics.ppx), cy_px=float(rs_intrinsics.ppy),
+                            distortion=model, coeffs=coeffs)
+
+
+def _extrinsics(from_profile, to_profile) -> Extrinsics | None:
+    """The file's extrinsics between two streams (librealsense stores R column-major); None where the file
+    holds none."""
+    try:
+        e = from_profile.get_extrinsics_to(to_profile)
+    except RuntimeError:
+        return None
+    return Extrinsics(np.asarray(e.rotation, dtype=float).reshape(3, 3).T, np.asarray(e.translation, dtype=float))
 
 
 def _rs_reason(exc: BaseException) -> str:
@@ -377,16 +420,20 @@ def _rs_reason(exc: BaseException) -> str:
     return text.split("Reason: ", 1)[1] if "Reason: " in text else text
 
 
-def _select_streams(rs, path: Path, device, want_color: bool):
-    """(depth sensor, depth profile, depth scale, color sensor or None, color profile or None); errors for
-    a file without z16 depth or depth units, or with a color format this reader does not convert."""
-    depth, color = None, None
+def _select_streams(rs, path: Path, device, image: str):
+    """(depth sensor, depth profile, depth scale, image sensor or None, image profile or None, image kind);
+    errors for a file without z16 depth or depth units, or with an image format this reader does not
+    convert. `image` is one of IMAGE_STREAMS."""
+    depth, found = None, {}
     for sensor in device.query_sensors():
         for profile in sensor.get_stream_profiles():
-            if profile.stream_type() == rs.stream.depth and depth is None:
+            kind = profile.stream_type()
+            if kind == rs.stream.depth and depth is None:
                 depth = (sensor, profile)
-            elif profile.stream_type() == rs.stream.color and color is None:
-                color = (sensor, profile)
+            elif kind == rs.stream.color:
+                found.setdefault("color", (sensor, profile))
+            elif kind == rs.stream.infrared and profile.stream_index() == INFRARED_INDEX:
+                found.setdefault("infrared", (sensor, profile))
     if depth is None:
         raise RecordingError(path, "no depth stream in the recording")
     depth_format = _format_name(depth[1])
@@ -395,23 +442,29 @@ def _select_streams(rs, path: Path, device, want_color: bool):
     scale = float(depth[0].as_depth_sensor().get_depth_scale()) if depth[0].is_depth_sensor() else 0.0
     if not (math.isfinite(scale) and scale > 0):
         raise RecordingError(path, "the depth sensor records no depth units (metres per count)")
-    if not want_color or color is None:
-        if want_color:
-            log.warning("%s: no color stream; reading depth only", path)
-        return depth[0], depth[1], scale, None, None
-    if _format_name(color[1]) not in COLOR_CHANNELS:
-        raise RecordingError(path, f"color stream is {_format_name(color[1])}; expected one of "
-                                   f"{', '.join(COLOR_CHANNELS)}")
-    return depth[0], depth[1], scale, color[0], color[1]
+    kind = next((k for k in ("color", "infrared") if k in found), None) if image == "auto" else image
+    if kind == "none" or kind not in found:
+        if kind not in (None, "none"):
+            log.warning("%s: no %s stream; reading depth only", path, kind)
+        return depth[0], depth[1], scale, None, None, None
+    sensor, profile = found[kind]
+    fmt = _format_name(profile)
+    if fmt not in IMAGE_CHANNELS:
+        valid = [f for f in IMAGE_CHANNELS if (f == "y8") == (kind == "infrared")]
+        raise RecordingError(path, f"{kind} stream is {fmt}; expected one of {', '.join(valid)}")
+    return depth[0], depth[1], scale, sensor, profile, kind
 
 
 def _format_name(profile) -> str:
     return str(profile.format()).split(".")[-1]
 
 
-def _color_array(frame, fmt: str) -> np.ndarray:
-    channels, bgr = COLOR_CHANNELS[fmt]
+def _image_array(frame, fmt: str) -> np.ndarray:
+    """(H, W, 3) RGB of a color frame, (H, W) grey of a y8 infrared frame."""
+    channels, bgr = IMAGE_CHANNELS[fmt]
     image = np.asanyarray(frame.get_data())
+    if channels == 1:
+        return np.ascontiguousarray(image.reshape(image.shape[0], image.shape[1]))
     image = image.reshape(image.shape[0], image.shape[1], channels)[..., :3]
     return np.ascontiguousarray(image[..., ::-1] if bgr else image)
 
@@ -427,7 +480,8 @@ def _pair_color(depth_t_s: np.ndarray, color_t_s: np.ndarray, tolerance_s: float
 
 
 class _Collector:
-    """The sensors' frame callback: filters each new depth frame and appends it (and color) to the caches.
+    """The sensors' frame callback: filters each new depth frame and appends it (and the image stream's
+    frames, "color" here whether colour or infrared) to the caches.
 
     In non-real-time playback librealsense waits for this callback before it reads on, so every frame of
     the file passes here exactly once, in file order; frames the playback repeats are dropped by frame
@@ -487,7 +541,7 @@ class _Collector:
             raise ConfigError(None, f"realsense filters end in {_format_name(video)} frames; end the chain "
                                     f"with disparity_to_depth after depth_to_disparity")
         if self.intrinsics is None:
-            self.intrinsics = _intrinsics(video.get_intrinsics())
+            self.intrinsics = _intrinsics(self.path, "depth", video.get_intrinsics())
             self.domain = str(frame.get_frame_timestamp_domain()).split(".")[-1]
         try:
             self.depth_cache.append(np.asanyarray(out.get_data()))
@@ -501,11 +555,11 @@ class _Collector:
         self._check_time("color", self.color_t_s, t_s)
         video = frame.get_profile().as_video_stream_profile()
         if self.color_intrinsics is None:
-            self.color_intrinsics = _intrinsics(video.get_intrinsics())
+            self.color_intrinsics = _intrinsics(self.path, "image", video.get_intrinsics())
         try:
-            self.color_cache.append(_color_array(frame, _format_name(video)))
+            self.color_cache.append(_image_array(frame, _format_name(video)))
         except ValueError as exc:
-            raise RecordingError(self.path, f"color {exc}") from None
+            raise RecordingError(self.path, f"image {exc}") from None
         self.color_t_s.append(t_s)
 
 
@@ -515,8 +569,9 @@ def read_realsense(path: str | Path, options: RealSenseOptions = RealSenseOption
 
     Depth is z16 counts of the sensor's depth units; intrinsics come from the stream profile (after the
     filters, which may change the image size); times are the frames' timestamps in seconds, on the clock
-    the camera recorded. With `options.color`, each depth frame is paired with the color frame nearest in
-    time (within half a depth frame period). Errors: missing, empty, truncated or damaged files, no depth
+    the camera recorded. With `options.image`, each depth frame is paired with the image (color or left
+    infrared) frame nearest in time (within half a depth frame period), and the file's image-to-depth
+    extrinsics are kept (`DepthFrames.color_to_depth`). Errors: missing, empty, truncated or damaged files, no depth
     stream, a depth format other than z16, no depth units, fewer frames played than stored, a playback that
     stalls, time that goes back.
     """
@@ -527,6 +582,8 @@ def read_realsense(path: str | Path, options: RealSenseOptions = RealSenseOption
         reason = "is not installed" if exc.name == "pyrealsense2" else f"does not import ({exc})"
         raise MissingExtraError(f"{path}: a RealSense recording is read through pyrealsense2, which {reason}: "
                                 f"{REALSENSE_INSTALL}") from None
+    if options.image not in IMAGE_STREAMS:
+        raise ConfigError(None, f"realsense image is {options.image!r}; expected one of {', '.join(IMAGE_STREAMS)}")
     if not options.frame_timeout_s > 0:
         raise ConfigError(None, f"realsense frame_timeout_s is {options.frame_timeout_s!r}; expected a positive "
                                 f"number of seconds")
@@ -546,13 +603,19 @@ def read_realsense(path: str | Path, options: RealSenseOptions = RealSenseOption
             # The sensor API, not rs.pipeline: the pipeline's queues drop frames even in non-real-time
             # playback, while a sensor callback sees every frame (librealsense waits for it).
             playback.set_real_time(False)
-            depth_sensor, depth_profile, scale, color_sensor, color_profile = _select_streams(rs, path, device,
-                                                                                            options.color)
-            collector = _Collector(rs, path, chain, depth_cache, color_cache if color_sensor else None)
-            streams = [(depth_sensor, depth_profile)]
-            if color_sensor is not None:
-                streams.append((color_sensor, color_profile))
-            _play(rs, path, playback, streams, collector, stored, options.frame_timeout_s)
+            depth_sensor, depth_profile, scale, image_sensor, image_profile, image_kind = _select_streams(
+                rs, path, device, options.image)
+            collector = _Collector(rs, path, chain, depth_cache, color_cache if image_sensor else None)
+            streams = [(depth_sensor, [depth_profile])]
+            color_to_depth = None
+            if image_sensor is not None:
+                color_to_depth = _extrinsics(image_profile, depth_profile)
+                if image_sensor == depth_sensor:  # the left infrared: the depth sensor's own second stream
+                    streams[0][1].append(image_profile)
+                else:
+                    streams.append((image_sensor, [image_profile]))
+            image_stored = getattr(stored, image_kind) if image_kind else 0
+            _play(rs, path, playback, streams, collector, (stored.depth, image_stored), options.frame_timeout_s)
         finally:
             context.unload_device(str(path))
         values, color = depth_cache.finish(), color_cache.finish()
@@ -575,32 +638,33 @@ def read_realsense(path: str | Path, options: RealSenseOptions = RealSenseOption
         raise
     frames = DepthFrames(path, folder, depth_t_s, np.asarray(collector.depth_number), values, scale,
                          collector.intrinsics, color=color, color_index=color_index,
-                         color_intrinsics=collector.color_intrinsics)
+                         color_intrinsics=collector.color_intrinsics, color_to_depth=color_to_depth,
+                         image_stream=image_kind if color is not None else None)
     log.info("%s: %d depth frames %dx%d over %.2f s (%s clock), depth units %g m%s%s", path, frames.n_frames,
              frames.shape[1], frames.shape[0], depth_t_s[-1] - depth_t_s[0], collector.domain, scale,
-             f", {len(collector.color_t_s)} color frames" if color is not None else "",
+             f", {len(collector.color_t_s)} {image_kind} frames" if color is not None else "",
              f", filters {', '.join(f.name for f in options.filters)}" if options.filters else "")
     return frames
 
 
-def _play(rs, path: Path, playback, streams: list, collector: _Collector, stored: _StoredFrames,
+def _play(rs, path: Path, playback, streams: list, collector: _Collector, wanted: tuple[int | None, int | None],
           frame_timeout_s: float) -> None:
-    """Run the playback to its end. Ends when every stored frame has arrived, or when the playback says
-    it has stopped and no frame follows; an error if no frame arrives for STALL_LIMIT timeouts."""
+    """Run the playback of `streams` ((sensor, [profiles]) pairs) to its end. Ends when the `wanted` (depth,
+    image) frame counts have arrived (None: not known), or when the playback says it has stopped and no
+    frame follows; an error if no frame arrives for STALL_LIMIT timeouts."""
     import threading
     import time
 
     stopped = threading.Event()
     playback.set_status_changed_callback(lambda status: stopped.set() if status == rs.playback_status.stopped
                                          else None)
-    wanted = (stored.depth, stored.color if len(streams) > 1 else 0)
     known = None not in wanted
     opened, started = [], []
     try:
         playback.pause()  # so that no stream starts before the others: frames of a stream not started are lost
         try:
-            for sensor, profile in streams:
-                sensor.open(profile)
+            for sensor, profiles in streams:
+                sensor.open(profiles if len(profiles) > 1 else profiles[0])
                 opened.append(sensor)
             for sensor, _ in streams:
                 sensor.start(collector)

@@ -101,8 +101,8 @@ def vision_sigma_m(track: KeypointTrack, depth: JointDepth, fx_px: float) -> np.
     return np.where(depth.valid, np.sqrt((2.0 * sideways**2 + depth.sigma_m**2) / 3.0), np.nan)
 
 
-NO_KEYPOINTS = ("no keypoints (keypoints/ or keypoints.csv) and no colour images to detect them on (color/NNNNNN.png "
-                "or a colour stream in the camera file): record colour or IR, or supply keypoints")
+NO_KEYPOINTS = ("no keypoints (keypoints/ or keypoints.csv) and no images to detect them on (color/NNNNNN.png, or a "
+                "colour or left infrared stream in the camera file): record colour or IR, or supply keypoints")
 
 
 def colour_frames(recording: Recording) -> tuple[object, np.ndarray, tuple] | None:
@@ -155,7 +155,7 @@ def detect_keypoints(recording: Recording, config: DetectorConfig, progress: boo
     meta = recording.meta
     images = read_images(files) if files else (recording.camera.color_rgb(i) for i in indices)
     return detect_in_depth_pixels(images, indices, meta.color_intrinsics, meta.depth_intrinsics, config, source,
-                                  progress)
+                                  progress, meta.color_to_depth, recording.depth_m)
 
 
 def keypoint_arrays(detections: list[np.ndarray]) -> dict[str, np.ndarray]:

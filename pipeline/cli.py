@@ -224,11 +224,12 @@ def _parser() -> argparse.ArgumentParser:
     _overwrite_arg(ins)
     ins.set_defaults(func=cmd_inspect)
 
-    kp = sub.add_parser("keypoints", help="detect the 2-D keypoints of a recording's colour images or of a "
-                                          "video (MediaPipe Pose by default) as OpenPose BODY_25 JSON")
+    kp = sub.add_parser("keypoints", help="detect the 2-D keypoints of a recording's colour or infrared images "
+                                          "or of a video (MediaPipe Pose by default) as OpenPose BODY_25 JSON")
     kp.add_argument("input", type=Path, metavar="INPUT",
-                    help="a recording folder with color/NNNNNN.png (keypoints in depth-image pixels) or a video "
-                         "file (image pixels)")
+                    help="a recording folder (color/NNNNNN.png, or its camera file's colour or left infrared "
+                         "stream), a RealSense .bag/.db3 (keypoints in depth-image pixels), or a video file "
+                         "(image pixels)")
     kp.add_argument("--out", type=Path, required=True, help="folder to write keypoints/NNNNNN_keypoints.json into")
     _config_args(kp)
     _overwrite_arg(kp)

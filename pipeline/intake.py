@@ -84,14 +84,10 @@ def _keypoint_files(path: Path) -> list[tuple[Path, str]]:
 
 
 def _detect(frames, detector_config, progress: bool, staging: Path) -> None:
-    """Keypoints of the camera file's colour frames, in depth pixels, into staging/keypoints/."""
-    from perception.detector import detect_in_depth_pixels, write_keypoints
+    """Keypoints of the camera file's colour (or left infrared) frames, in depth pixels, into staging/keypoints/."""
+    from perception.detector import detect_on_camera_file, write_keypoints
 
-    indices = np.arange(frames.n_frames)
-    detections = detect_in_depth_pixels((frames.color_rgb(i) for i in indices), indices,
-                                        frames.color_intrinsics or frames.intrinsics, frames.intrinsics,
-                                        detector_config, frames.source, progress)
-    write_keypoints(staging, indices, detections)
+    write_keypoints(staging, np.arange(frames.n_frames), detect_on_camera_file(frames, detector_config, progress))
 
 
 def _check_clock(camera: Path, streams, camera_t_s: np.ndarray, offset_s: float) -> None:
@@ -133,11 +129,11 @@ def import_recording(camera: str | Path, imu_files, out: str | Path, test: str, 
         from pipeline.simulator.recorder import read_rig
 
         pose = read_rig(rig)
-    frames = read_realsense(camera, RealSenseOptions(color=True))
+    frames = read_realsense(camera, RealSenseOptions(image="auto"))
     try:
         if supplied is None and not frames.has_color:
-            raise InputError(camera, "has no colour stream and no keypoints were supplied: record colour, or "
-                                     "supply keypoints with --keypoints (infrared images are not read)")
+            raise InputError(camera, "has neither a colour nor a left infrared stream, and no keypoints were "
+                                     "supplied: record colour or infrared, or supply keypoints with --keypoints")
         if frames.intrinsics is None:
             raise InputError(camera, "holds no depth intrinsics")
         if offset is not None:
@@ -147,7 +143,8 @@ def import_recording(camera: str | Path, imu_files, out: str | Path, test: str, 
         meta = RecordingMeta(id=out.name, test=test, participant=participant, depth_intrinsics=frames.intrinsics,
                              camera_pose=pose, imus=tuple(ImuPlacement(s.sensor, SENSOR_LINK[s.sensor])
                                                           for s in streams),
-                             color_intrinsics=frames.color_intrinsics, imu_clock_offset_s=float(offset or 0.0),
+                             color_intrinsics=frames.color_intrinsics, color_to_depth=frames.color_to_depth,
+                             imu_clock_offset_s=float(offset or 0.0),
                              depth_scale_m=frames.depth_scale_m)
         target = next(n for n in CAMERA_FILES if n.endswith(camera.suffix.lower()))
         with OutputFolder(out, "import", inputs=inputs, overwrite=overwrite) as folder:

@@ -94,7 +94,8 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
 
 
 def _colour_options(recording_path, span: tuple[str, ...]):
-    """RealSense options decoding the camera file's colour stream where the keypoints stage may need it."""
+    """RealSense options decoding the camera file's colour stream (else its left infrared) where the keypoints
+    stage may need it."""
     from pipeline.core.recording import KEYPOINTS_CSV, KEYPOINTS_DIR
 
     root = Path(recording_path)
@@ -102,7 +103,7 @@ def _colour_options(recording_path, span: tuple[str, ...]):
         return None
     from perception.readers import RealSenseOptions
 
-    return RealSenseOptions(color=True)
+    return RealSenseOptions(image="auto")
 
 
 def _keypoint_span(recording, out: Path, span: tuple[str, ...]) -> tuple[str, ...]:

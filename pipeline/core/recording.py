@@ -36,6 +36,7 @@ from pipeline.core.errors import MAX_QUOTE, RecordingError, finite_number, load_
 from pipeline.core.outdir import check_output_folder, replace_folder, temporary_sibling
 from pipeline.core.records import (
     ACTIVITIES,
+    DISTORTION_MODELS,
     FEET,
     GAIT_EVENT_KINDS,
     IMU_SENSORS,
@@ -43,6 +44,7 @@ from pipeline.core.records import (
     CameraIntrinsics,
     CameraPose,
     Contacts,
+    Extrinsics,
     GaitEvents,
     ImuPlacement,
     ImuStream,
@@ -121,7 +123,8 @@ def _plain(value):
 
 def _meta_to_dict(meta: RecordingMeta) -> dict:
     def intrinsics(c: CameraIntrinsics) -> dict:
-        return {f.name: getattr(c, f.name) for f in fields(c)}
+        lens = ("distortion", "coeffs")
+        return {f.name: getattr(c, f.name) for f in fields(c) if f.name not in lens or c.distorted}
 
     def placement(p: ImuPlacement) -> dict:
         entry = {"link": LINK_NAMES[p.link]}
@@ -133,6 +136,8 @@ def _meta_to_dict(meta: RecordingMeta) -> dict:
             "depth_intrinsics": intrinsics(meta.depth_intrinsics)}
     if meta.color_intrinsics is not None:
         data["color_intrinsics"] = intrinsics(meta.color_intrinsics)
+    if meta.color_to_depth is not None:
+        data["color_to_depth"] = {"R": meta.color_to_depth.R, "t_m": meta.color_to_depth.t_m}
     if meta.camera_pose is not None:
         data["camera_to_world"] = {"R_world_camera": meta.camera_pose.R_world_camera,
                                    "t_world_camera_m": meta.camera_pose.t_world_camera_m}
@@ -218,9 +223,10 @@ class _YamlChecker:
                                     f"(tolerance {ROTATION_TOLERANCE:g})")
         return R
 
-    def intrinsics(self, value, where: str) -> CameraIntrinsics:
+    def intrinsics(self, value, where: str, rectified: bool = False) -> CameraIntrinsics:
+        """`rectified`: no lens model allowed (a depth image)."""
         names = [f.name for f in fields(CameraIntrinsics)]
-        data = self.mapping(value, where, names)
+        data = self.mapping(value, where, names[:6], () if rectified else names[6:])
         width = self.integer(data["width_px"], f"{where}.width_px", minimum=1)
         height = self.integer(data["height_px"], f"{where}.height_px", minimum=1)
         fx = self.positive(data["fx_px"], f"{where}.fx_px")
@@ -230,7 +236,13 @@ class _YamlChecker:
             if not 0.0 <= centre <= size:
                 raise self.error(f"{where}.{name}", f"principal point {centre:g} lies outside the image "
                                                     f"(expected 0..{size})")
-        return CameraIntrinsics(width, height, fx, fy, cx, cy)
+        model = self.choice(data.get("distortion", "none"), f"{where}.distortion", DISTORTION_MODELS)
+        coeffs = self.array(data.get("coeffs", [0.0] * 5), f"{where}.coeffs (k1, k2, p1, p2, k3)", (5,))
+        return CameraIntrinsics(width, height, fx, fy, cx, cy, model, tuple(float(c) for c in coeffs))
+
+    def extrinsics(self, value, where: str) -> Extrinsics:
+        data = self.mapping(value, where, ("R", "t_m"))
+        return Extrinsics(self.rotation(data["R"], f"{where}.R"), self.array(data["t_m"], f"{where}.t_m", (3,)))
 
     def camera_pose(self, value, where: str) -> CameraPose:
         if isinstance(value, dict):
@@ -297,7 +309,8 @@ calibration scene's wall distances."""
 COURSE_TIMED_LINE = ("start_xy_m", "direction_deg", "timed_from_m", "timed_to_m")
 """The course keys the timed walk uses (pipeline.outputs.outcomes), all or none."""
 _META_REQUIRED = ("version", "id", "test", "participant", "depth_intrinsics")
-_META_OPTIONAL = ("camera_to_world", "color_intrinsics", "imus", "imu_clock_offset_s", "depth_scale_m", "keypoints_in", "course")
+_META_OPTIONAL = ("camera_to_world", "color_intrinsics", "color_to_depth", "imus", "imu_clock_offset_s",
+                  "depth_scale_m", "keypoints_in", "course")
 KEYPOINT_IMAGES = ("depth", "color")
 
 
@@ -320,11 +333,13 @@ def _meta_from_dict(path: Path, data) -> RecordingMeta:
         id=check.text(data["id"], "id"),
         test=check.choice(data["test"], "test", TESTS),
         participant=check.text(data["participant"], "participant"),
-        depth_intrinsics=check.intrinsics(data["depth_intrinsics"], "depth_intrinsics"),
+        depth_intrinsics=check.intrinsics(data["depth_intrinsics"], "depth_intrinsics", rectified=True),
         camera_pose=(None if data.get("camera_to_world") is None
                      else check.camera_pose(data["camera_to_world"], "camera_to_world")),
         imus=tuple(placements[s] for s in IMU_SENSORS if s in placements),
         color_intrinsics=color,
+        color_to_depth=(None if data.get("color_to_depth") is None
+                        else check.extrinsics(data["color_to_depth"], "color_to_depth")),
         imu_clock_offset_s=check.number(data.get("imu_clock_offset_s", 0.0), "imu_clock_offset_s"),
         depth_scale_m=check.positive(data.get("depth_scale_m", 0.001), "depth_scale_m"),
         keypoints_in=keypoints_in,
@@ -956,7 +971,8 @@ def load_recording(path: str | Path, camera: DepthSource | None = None,
 
 
 def _with_camera_intrinsics(meta_path: Path, meta: RecordingMeta, camera: DepthSource) -> RecordingMeta:
-    """recording.yaml's meta with the camera file's intrinsics (and depth units), which must agree."""
+    """recording.yaml's meta with the camera file's intrinsics, colour-to-depth extrinsics and depth units
+    (recording.yaml's intrinsics, where given, must agree)."""
     height, width = camera.depth_m(0).shape if camera.n_frames else (0, 0)
     actual = camera.intrinsics or dataclasses.replace(meta.depth_intrinsics, width_px=width, height_px=height)
     _check_intrinsics(meta_path, "depth_intrinsics", meta.depth_intrinsics, camera.source, actual)
@@ -964,6 +980,10 @@ def _with_camera_intrinsics(meta_path: Path, meta: RecordingMeta, camera: DepthS
         _check_intrinsics(meta_path, "color_intrinsics", meta.color_intrinsics, camera.source,
                           camera.color_intrinsics)
     updates = {"depth_intrinsics": actual}
+    if camera.color_intrinsics is not None:
+        updates["color_intrinsics"] = camera.color_intrinsics
+    if camera.color_to_depth is not None:
+        updates["color_to_depth"] = camera.color_to_depth
     if camera.stores_counts:  # the camera's depth units replace recording.yaml's PNG scale
         updates["depth_scale_m"] = camera.depth_scale_m
     return dataclasses.replace(meta, **updates)

@@ -45,9 +45,19 @@ class _Frozen:
         _freeze(self)
 
 
+DISTORTION_MODELS = ("none", "brown_conrady", "modified_brown_conrady", "inverse_brown_conrady")
+"""Lens models librealsense reports for D400 streams (rs2_distortion), coefficients [k1, k2, p1, p2, k3]."""
+
+
 @dataclass(frozen=True)
 class CameraIntrinsics(_Frozen):
-    """Pinhole intrinsics of one image stream (pixels)."""
+    """Intrinsics of one image stream (pixels), with librealsense's lens distortion models.
+
+    brown_conrady maps an undistorted normalised point (x, y) to its image point with radial (k1, k2, k3)
+    and tangential (p1, p2) terms; modified_ and inverse_brown_conrady (what D400 colour streams report)
+    apply the tangential terms to the radially distorted point, as librealsense projects them. Pixels back
+    to rays invert that mapping numerically.
+    """
 
     width_px: int
     height_px: int
@@ -55,25 +65,72 @@ class CameraIntrinsics(_Frozen):
     fy_px: float
     cx_px: float
     cy_px: float
+    distortion: str = "none"
+    coeffs: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    """[k1, k2, p1, p2, k3] of `distortion` (ignored for "none")."""
+
+    @property
+    def distorted(self) -> bool:
+        return self.distortion != "none" and any(c != 0.0 for c in self.coeffs)
 
     @property
     def matrix(self) -> np.ndarray:
         """The 3x3 camera matrix K."""
         return np.array([[self.fx_px, 0.0, self.cx_px], [0.0, self.fy_px, self.cy_px], [0.0, 0.0, 1.0]])
 
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        """Normalised image points (..., 2) of undistorted normalised points (..., 2)."""
+        xy = np.asarray(xy, dtype=float)
+        if not self.distorted:
+            return xy
+        k1, k2, p1, p2, k3 = self.coeffs
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        f = 1.0 + k1 * r2 + k2 * r2 ** 2 + k3 * r2 ** 3
+        if self.distortion != "brown_conrady":
+            x, y = x * f, y * f
+            f = 1.0
+        return np.stack([x * f + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
+                         y * f + 2.0 * p2 * x * y + p1 * (r2 + 2.0 * y * y)], -1)
+
+    def undistort(self, xy_distorted: np.ndarray, iterations: int = 20) -> np.ndarray:
+        """Undistorted normalised points (..., 2) of normalised image points (..., 2) (fixed-point inverse of
+        `distort`, to well below 1e-6 for the coefficients of real lenses)."""
+        target = np.asarray(xy_distorted, dtype=float)
+        if not self.distorted:
+            return target
+        xy = target.copy()
+        for _ in range(iterations):
+            xy = xy + (target - self.distort(xy))
+        return xy
+
     def project(self, p_camera_m: np.ndarray) -> np.ndarray:
         """Pixel coordinates (..., 2) of points in the optical frame (..., 3) (x right, y down, z forward)."""
         p = np.asarray(p_camera_m, dtype=float)
-        z = p[..., 2]
-        return np.stack([self.fx_px * p[..., 0] / z + self.cx_px, self.fy_px * p[..., 1] / z + self.cy_px], -1)
+        xy = self.distort(p[..., :2] / p[..., 2:3])
+        return np.stack([self.fx_px * xy[..., 0] + self.cx_px, self.fy_px * xy[..., 1] + self.cy_px], -1)
 
     def back_project(self, uv_px: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
         """Points in the optical frame (..., 3) from pixels (..., 2) and depth along the optical axis (...)."""
         uv = np.asarray(uv_px, dtype=float)
         z = np.asarray(depth_m, dtype=float)
-        x = (uv[..., 0] - self.cx_px) / self.fx_px * z
-        y = (uv[..., 1] - self.cy_px) / self.fy_px * z
-        return np.stack([x, y, z], -1)
+        xy = self.undistort(np.stack([(uv[..., 0] - self.cx_px) / self.fx_px,
+                                      (uv[..., 1] - self.cy_px) / self.fy_px], -1))
+        return np.stack([xy[..., 0] * z, xy[..., 1] * z, z], -1)
+
+
+@dataclass(frozen=True)
+class Extrinsics(_Frozen):
+    """Rigid transform between two cameras' optical frames: p_to = R p_from + t_m."""
+
+    R: np.ndarray
+    """(3, 3) rotation."""
+    t_m: np.ndarray
+    """(3,) translation in metres."""
+
+    def apply(self, p_m: np.ndarray) -> np.ndarray:
+        """Points (..., 3) of the `from` frame in the `to` frame."""
+        return np.asarray(p_m, dtype=float) @ self.R.T + self.t_m
 
 
 @dataclass(frozen=True)
@@ -261,6 +318,9 @@ class RecordingMeta(_Frozen):
     """camera_to_world; None where recording.yaml has none (the perception stage measures it)."""
     imus: tuple[ImuPlacement, ...]
     color_intrinsics: CameraIntrinsics | None = None
+    color_to_depth: Extrinsics | None = None
+    """Colour optical frame to depth optical frame (a RealSense file's own extrinsics); None = unknown, the
+    two taken as sharing their centre and axes."""
     imu_clock_offset_s: float = 0.0
     """t_camera = t_imu + offset, where known (0 when unknown: perception estimates it)."""
     depth_scale_m: float = 0.001
@@ -279,6 +339,7 @@ class DepthSource(Protocol):
     depth_t_s: np.ndarray
     intrinsics: CameraIntrinsics | None
     color_intrinsics: CameraIntrinsics | None
+    color_to_depth: Extrinsics | None
     depth_scale_m: float
     stores_counts: bool
     n_frames: int

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 
-from perception.detector import color_to_depth, detect_frames, keypoints_command, read_video, to_body25
+from perception.detector import detect_frames, register_to_depth, keypoints_command, read_video, to_body25
 from pipeline.core.config import DetectorConfig
 from pipeline.core.errors import ConfigError, InputError, RecordingError
-from pipeline.core.records import CameraIntrinsics
+from pipeline.core.records import CameraIntrinsics, Extrinsics
 from pipeline.core.skeleton import BODY25, SIDES
 
 MEDIA = Path(__file__).resolve().parents[2] / "data" / "media"
@@ -68,14 +68,119 @@ def test_the_command_writes_body25_json_per_frame(tmp_path):
     assert np.all(np.delete(body25, list(BODY25), axis=0) == 0)
 
 
-def test_color_to_depth_maps_the_same_ray():
+def test_without_extrinsics_a_colour_pixel_maps_to_the_depth_pixel_of_the_same_ray():
     color = CameraIntrinsics(1280, 720, 910.0, 910.0, 640.0, 360.0)
     depth = CameraIntrinsics(848, 480, 420.0, 420.0, 424.0, 240.0)
     joints = np.array([[[640.0, 360.0, 0.9], [1190.0, 60.0, 0.5]]])
-    out = color_to_depth(joints, color, depth)
+    out = register_to_depth(joints, color, depth)
     np.testing.assert_allclose(out[0, 0], [424.0, 240.0, 0.9])
     np.testing.assert_allclose((out[0, 1, :2] - [424.0, 240.0]) / 420.0, (joints[0, 1, :2] - [640.0, 360.0]) / 910.0)
     assert to_body25(out[:, :1].repeat(7, axis=1)).shape == (1, 25, 3)
+
+
+D435_COLOR = CameraIntrinsics(1280, 720, 912.0, 911.0, 651.0, 362.0, "inverse_brown_conrady",
+                              (0.11, -0.21, 0.002, -0.001, 0.09))
+D435_DEPTH = CameraIntrinsics(848, 480, 421.0, 421.0, 425.0, 239.0)
+COLOR_TO_DEPTH = Extrinsics(np.array([[0.9999, -0.0100, 0.0050], [0.0100, 0.9999, 0.0020],
+                                      [-0.0050, -0.0020, 1.0]]), np.array([-0.0148, -0.0002, -0.0003]))
+
+
+def _orthonormal(R: np.ndarray) -> np.ndarray:
+    u, _, vt = np.linalg.svd(R)
+    return u @ vt
+
+
+def test_registration_undoes_the_lens_and_the_parallax_with_the_depth_image():
+    """Points on a person-sized plane 1.5 m away, seen by a distorted colour camera 15 mm beside the depth
+    camera: registered with the extrinsics and the depth image they land on their depth pixels (< 0.05 px);
+    taken as one shared centre they are off by the parallax (4 px at 1.5 m) and the rotation, and without the lens model by
+    more."""
+    extrinsics = Extrinsics(_orthonormal(COLOR_TO_DEPTH.R), COLOR_TO_DEPTH.t_m)
+    z_m = 1.5
+    depth_image = np.full((480, 848), z_m, np.float32)  # a wall at 1.5 m: every depth pixel sees it
+    uv_depth = np.array([[300.0, 100.0], [425.0, 239.0], [600.0, 420.0], [120.0, 400.0]])
+    p_depth = D435_DEPTH.back_project(uv_depth, np.full(4, z_m))
+    p_color = (p_depth - extrinsics.t_m) @ extrinsics.R  # R^T (p - t)
+    joints = np.concatenate([D435_COLOR.project(p_color), np.full((4, 1), 0.8)], axis=1)
+    registered = register_to_depth(joints, D435_COLOR, D435_DEPTH, extrinsics, depth_image)
+    np.testing.assert_allclose(registered[:, :2], uv_depth, atol=0.05)
+    np.testing.assert_array_equal(registered[:, 2], 0.8)
+    shared = register_to_depth(joints, D435_COLOR, D435_DEPTH)
+    parallax_px = np.linalg.norm(shared[:, :2] - uv_depth, axis=1)
+    assert np.max(parallax_px) > 3.0, parallax_px
+    no_lens = register_to_depth(joints, CameraIntrinsics(1280, 720, 912.0, 911.0, 651.0, 362.0), D435_DEPTH,
+                                extrinsics, depth_image)
+    assert np.max(np.linalg.norm(no_lens[:, :2] - uv_depth, axis=1)) > 2.0
+    # no depth near a pixel: the ray at infinity (the parallax left in, the lens and rotation undone)
+    holes = register_to_depth(joints, D435_COLOR, D435_DEPTH, extrinsics, np.zeros((480, 848), np.float32))
+    at_infinity = D435_DEPTH.project(D435_COLOR.back_project(joints[:, :2], np.ones(4)) @ extrinsics.R.T)
+    np.testing.assert_allclose(holes[:, :2], at_infinity)
+
+
+@pytest.mark.parametrize("model", ["brown_conrady", "modified_brown_conrady", "inverse_brown_conrady"])
+def test_lens_models_project_as_librealsense_does_and_invert(model):
+    rs = pytest.importorskip("pyrealsense2")
+    coeffs = (0.11, -0.21, 0.002, -0.001, 0.09)
+    ours = CameraIntrinsics(1280, 720, 912.0, 911.0, 651.0, 362.0, model, coeffs)
+    theirs = rs.intrinsics()
+    theirs.width, theirs.height, theirs.fx, theirs.fy, theirs.ppx, theirs.ppy = 1280, 720, 912.0, 911.0, 651.0, 362.0
+    theirs.model, theirs.coeffs = getattr(rs.distortion, model), list(coeffs)
+    points = np.array([[0.3, -0.2, 1.5], [-0.9, 0.5, 2.0], [0.01, 0.02, 4.0], [1.1, 0.6, 2.5]])
+    uv = ours.project(points)
+    expected = np.array([rs.rs2_project_point_to_pixel(theirs, p.tolist()) for p in points])
+    np.testing.assert_allclose(uv, expected, atol=2e-3)  # librealsense computes in float32
+    np.testing.assert_allclose(ours.back_project(uv, points[:, 2]), points, atol=1e-6)
+    if model != "modified_brown_conrady":  # librealsense deprojects modified Brown-Conrady without the lens
+        back = np.array([rs.rs2_deproject_pixel_to_point(theirs, u.tolist(), float(z)) for u, z in
+                         zip(uv, points[:, 2])])
+        np.testing.assert_allclose(back, points, atol=2e-4)
+
+
+def test_a_realsense_file_with_only_its_left_infrared_gives_keypoints_in_depth_pixels(tmp_path):
+    """A .db3 written by librealsense whose only image stream is the left infrared (the real clip in grey, as
+    a D435 in a dark room gives it): a person in every frame, the keypoints those of the grey frames, since
+    the left infrared is the depth image's own viewpoint."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_readers import write_db3
+
+    frames, _ = read_video(WALKING)
+    grey = np.array([f.mean(axis=-1).round().astype(np.uint8) for f in frames[8:23]])
+    n, height, width = grey.shape
+    intrinsics = CameraIntrinsics(width, height, 380.0, 380.0, width / 2, height / 2)
+    depth = np.full((n, height, width), 3000, np.uint16)  # 3 m everywhere, in millimetre counts
+    t_ms = 1000.0 + np.arange(n) * 100.0
+    db3 = write_db3(tmp_path / "ir.db3", depth, t_ms, infrared=grey, intrinsics=intrinsics)
+    result = keypoints_command(db3, tmp_path / "out", DetectorConfig())
+    assert result.registered and result.n_frames == n and result.n_with_person >= 0.95 * n
+    expected = detect_frames([np.repeat(g[..., None], 3, axis=-1) for g in grey], DetectorConfig())
+    files = sorted((tmp_path / "out" / "keypoints").glob("*_keypoints.json"))
+    assert len(files) == n
+    for path, joints in zip(files, expected):
+        people = json.loads(path.read_text())["people"]
+        assert len(people) == len(joints)
+        if len(joints):
+            body25 = np.array(people[0]["pose_keypoints_2d"]).reshape(25, 3)
+            np.testing.assert_allclose(body25[list(BODY25)], joints[0], atol=1e-6)
+    for frame in (10, 20):  # the hand-annotated frames: legs not swapped, joints on the body
+        joints = expected[frame - 8][0]
+        (u0, u1, v0, v1) = BEHIND[frame]
+        assert np.all((joints[:, 0] > u0) & (joints[:, 0] < u1) & (joints[:, 1] > v0) & (joints[:, 1] < v1))
+        for right, left in zip(SIDES["r"], SIDES["l"]):
+            assert joints[right, 0] > joints[left, 0], (frame, right, joints)
+
+
+def test_a_realsense_file_without_colour_or_infrared_is_one_line(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_readers import depth_counts, write_db3
+
+    db3 = write_db3(tmp_path / "depth.db3", depth_counts())
+    with pytest.raises(InputError, match=r"depth.db3: has neither a colour nor a left infrared stream"):
+        keypoints_command(db3, tmp_path / "out", DetectorConfig())
+    assert not (tmp_path / "out").exists()
 
 
 # ------------------------------------------------------------------------------------------ bad input
@@ -97,7 +202,8 @@ def test_a_video_that_cannot_be_decoded(tmp_path):
 
 def test_a_folder_with_neither_colour_images_nor_keypoints(tmp_path):
     (tmp_path / "rec").mkdir()
-    with pytest.raises(RecordingError, match="has neither color/NNNNNN.png images nor keypoints"):
+    with pytest.raises(RecordingError, match="has neither color/NNNNNN.png images, a camera file with colour or "
+                                             "infrared, nor keypoints"):
         keypoints_command(tmp_path / "rec", tmp_path / "out", DetectorConfig())
     assert not (tmp_path / "out").exists()
 

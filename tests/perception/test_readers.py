@@ -54,54 +54,83 @@ def color_images(n: int = N_FRAMES) -> np.ndarray:
                            (n, HEIGHT, WIDTH, 3)).copy()
 
 
+COLOR_LENS = ("inverse_brown_conrady", (0.11, -0.21, 0.002, -0.001, 0.09))
+COLOR_TO_DEPTH_R = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+"""A rotation that a column-major / row-major mix-up would transpose."""
+COLOR_TO_DEPTH_T_M = np.array([-0.0148, -0.0002, 0.0003])
+
+
 def write_db3(path: Path, counts: np.ndarray | None, t_ms: np.ndarray = FRAME_T_MS,
               depth_units: float | None = 0.001, depth_format: str = "z16", color: np.ndarray | None = None,
-              baseline_mm: float | None = None) -> Path:
+              baseline_mm: float | None = None, infrared: np.ndarray | None = None,
+              color_lens: tuple[str, tuple] | None = None, color_to_depth: bool = False,
+              intrinsics: CameraIntrinsics = INTRINSICS) -> Path:
     """A RealSense .db3 written by librealsense itself: software device (z16 depth sensor with these
     intrinsics, optional rgb8 color sensor) recorded by rs.recorder while the frames are injected.
-    `baseline_mm` records a stereo baseline, without which librealsense cannot compute disparity."""
+    `baseline_mm` records a stereo baseline, without which librealsense cannot compute disparity;
+    `infrared` (n, H, W) uint8 adds the left infrared stream (y8, index 1) to the depth sensor, with identity
+    extrinsics to depth, as a D400 has it; `color_lens` (model, coeffs) gives the colour stream a lens
+    model, `color_to_depth` the extrinsics COLOR_TO_DEPTH_R, _T_M; every stream has `intrinsics`."""
     import pyrealsense2 as rs
 
-    def stream_profile(sensor, kind, fmt, bpp, uid):
+    def stream_profile(sensor, kind, fmt, bpp, uid, index=0, lens=("brown_conrady", (0.0,) * 5)):
         intr = rs.intrinsics()
-        intr.width, intr.height = WIDTH, HEIGHT
-        intr.fx, intr.fy, intr.ppx, intr.ppy = (INTRINSICS.fx_px, INTRINSICS.fy_px, INTRINSICS.cx_px,
-                                                INTRINSICS.cy_px)
-        intr.model, intr.coeffs = rs.distortion.brown_conrady, [0.0] * 5
+        intr.width, intr.height = intrinsics.width_px, intrinsics.height_px
+        intr.fx, intr.fy, intr.ppx, intr.ppy = (intrinsics.fx_px, intrinsics.fy_px, intrinsics.cx_px,
+                                                intrinsics.cy_px)
+        intr.model, intr.coeffs = getattr(rs.distortion, lens[0]), list(lens[1])
         stream = rs.video_stream()
-        stream.type, stream.index, stream.uid, stream.width, stream.height = kind, 0, uid, WIDTH, HEIGHT
+        stream.type, stream.index, stream.uid = kind, index, uid
+        stream.width, stream.height = intrinsics.width_px, intrinsics.height_px
         stream.fps, stream.bpp, stream.fmt, stream.intrinsics = 30, bpp, fmt, intr
         return sensor.add_video_stream(stream).as_video_stream_profile()
 
+    def extrinsics(R, t):
+        e = rs.extrinsics()
+        e.rotation, e.translation = np.asarray(R).T.ravel().tolist(), list(t)  # column-major
+        return e
+
     device = rs.software_device()
-    sensors = []
+    sensors = []  # (sensor, [(profile, images, bpp, delay_ms)])
+    depth_profile = None
     if counts is not None:
         depth = device.add_sensor("Depth")
-        profile = stream_profile(depth, rs.stream.depth, getattr(rs.format, depth_format), 2, 0)
+        depth_profile = stream_profile(depth, rs.stream.depth, getattr(rs.format, depth_format), 2, 0)
         if depth_units is not None:
             depth.add_read_only_option(rs.option.depth_units, depth_units)
         if baseline_mm is not None:
             depth.add_read_only_option(rs.option.stereo_baseline, baseline_mm)
-        sensors.append((depth, profile, counts, 2, 0.0))
+        streams = [(depth_profile, counts, 2, 0.0)]
+        if infrared is not None:
+            ir = stream_profile(depth, rs.stream.infrared, rs.format.y8, 1, 2, index=1)
+            ir.register_extrinsics_to(depth_profile, extrinsics(np.eye(3), [0.0, 0.0, 0.0]))
+            streams.append((ir, infrared, 1, 0.0))
+        sensors.append((depth, streams))
     if color is not None:
         rgb = device.add_sensor("Color")
-        profile = stream_profile(rgb, rs.stream.color, rs.format.rgb8, 3, 1)
-        sensors.append((rgb, profile, color, 3, COLOR_DELAY_MS))
+        profile = stream_profile(rgb, rs.stream.color, rs.format.rgb8, 3, 1,
+                                 lens=color_lens or ("brown_conrady", (0.0,) * 5))
+        if color_to_depth:
+            profile.register_extrinsics_to(depth_profile, extrinsics(COLOR_TO_DEPTH_R, COLOR_TO_DEPTH_T_M))
+        sensors.append((rgb, [(profile, color, 3, COLOR_DELAY_MS)]))
     recorder = rs.recorder(str(path), device)
     queues = []
-    for sensor, profile, _, _, _ in sensors:
-        sensor.open(profile)
-        queues.append(rs.frame_queue(4))
+    for sensor, streams in sensors:
+        profiles = [s[0] for s in streams]
+        sensor.open(profiles if len(profiles) > 1 else profiles[0])
+        queues.append(rs.frame_queue(8))
         sensor.start(queues[-1])
     for i in range(len(t_ms)):
-        for (sensor, profile, images, bpp, delay_ms), queue in zip(sensors, queues):
-            frame = rs.software_video_frame()
-            frame.pixels, frame.bpp, frame.stride = np.ascontiguousarray(images[i]), bpp, bpp * WIDTH
-            frame.timestamp, frame.frame_number = float(t_ms[i] + delay_ms), 100 + i
-            frame.domain, frame.profile = rs.timestamp_domain.hardware_clock, profile
-            sensor.on_video_frame(frame)
-            queue.wait_for_frame(2000)
-    for sensor, _, _, _, _ in sensors:
+        for (sensor, streams), queue in zip(sensors, queues):
+            for profile, images, bpp, delay_ms in streams:
+                frame = rs.software_video_frame()
+                frame.pixels, frame.bpp = np.ascontiguousarray(images[i]), bpp
+                frame.stride = bpp * intrinsics.width_px
+                frame.timestamp, frame.frame_number = float(t_ms[i] + delay_ms), 100 + i
+                frame.domain, frame.profile = rs.timestamp_domain.hardware_clock, profile
+                sensor.on_video_frame(frame)
+                queue.wait_for_frame(2000)
+    for sensor, _ in sensors:
         sensor.stop()
         sensor.close()
     del recorder  # the recorder writes and closes the file when it is destroyed
@@ -151,14 +180,52 @@ def test_frames_cache_is_removed_on_close(db3):
 
 def test_db3_color_is_paired_by_time(tmp_path):
     path = write_db3(tmp_path / "rgbd.db3", depth_counts(1), color=color_images())
-    with read_realsense(path, RealSenseOptions(color=True)) as frames:
-        assert frames.n_frames == N_FRAMES and frames.has_color
+    with read_realsense(path, RealSenseOptions(image="color")) as frames:
+        assert frames.n_frames == N_FRAMES and frames.has_color and frames.image_stream == "color"
         assert frames.color_intrinsics == INTRINSICS
+        assert frames.color_to_depth is None  # this file records no extrinsics
         for i in range(N_FRAMES):
             np.testing.assert_array_equal(frames.color_rgb(i), color_images()[i])
             np.testing.assert_array_equal(frames.depth_m(i) == 0, depth_counts(1)[i] == 0)
     with read_realsense(path) as depth_only:
         assert not depth_only.has_color and depth_only.n_frames == N_FRAMES
+
+
+def infrared_images(n: int = N_FRAMES) -> np.ndarray:
+    """(n, H, W) uint8, frame i a gradient plus 7 i."""
+    return (np.arange(HEIGHT * WIDTH).reshape(HEIGHT, WIDTH)[None] % 200 + 7 * np.arange(n)[:, None, None]
+            ).astype(np.uint8)
+
+
+def test_db3_left_infrared_is_read_as_grey_with_identity_extrinsics(tmp_path):
+    path = write_db3(tmp_path / "ir.db3", depth_counts(2), infrared=infrared_images())
+    with read_realsense(path, RealSenseOptions(image="auto")) as frames:  # no colour: the left infrared
+        assert frames.image_stream == "infrared" and frames.n_frames == N_FRAMES
+        assert frames.color_intrinsics == frames.intrinsics == INTRINSICS
+        np.testing.assert_allclose(frames.color_to_depth.R, np.eye(3))
+        np.testing.assert_allclose(frames.color_to_depth.t_m, 0.0)
+        for i in range(N_FRAMES):
+            rgb = frames.color_rgb(i)
+            assert rgb.shape == (HEIGHT, WIDTH, 3)
+            np.testing.assert_array_equal(rgb, np.repeat(infrared_images()[i][..., None], 3, axis=-1))
+            np.testing.assert_array_equal(frames.depth_m(i) == 0, depth_counts(2)[i] == 0)
+    with read_realsense(path, RealSenseOptions(image="color")) as asked_colour:  # warned, depth only
+        assert not asked_colour.has_color and asked_colour.n_frames == N_FRAMES
+
+
+def test_db3_colour_lens_and_extrinsics_come_from_the_file(tmp_path):
+    path = write_db3(tmp_path / "lens.db3", depth_counts(3), color=color_images(), infrared=infrared_images(),
+                     color_lens=COLOR_LENS, color_to_depth=True)
+    with read_realsense(path, RealSenseOptions(image="auto")) as frames:  # colour wins over infrared
+        assert frames.image_stream == "color"
+        lens = frames.color_intrinsics
+        assert lens.distortion == COLOR_LENS[0]
+        np.testing.assert_allclose(lens.coeffs, COLOR_LENS[1], rtol=1e-6)
+        np.testing.assert_allclose(frames.color_to_depth.R, COLOR_TO_DEPTH_R, atol=1e-7)
+        np.testing.assert_allclose(frames.color_to_depth.t_m, COLOR_TO_DEPTH_T_M, atol=1e-7)
+    with read_realsense(path, RealSenseOptions(image="infrared")) as ir:
+        assert ir.image_stream == "infrared"
+        np.testing.assert_array_equal(ir.color_rgb(1)[..., 0], infrared_images()[1])
 
 
 def test_post_processing_filters_apply_in_playback(db3):

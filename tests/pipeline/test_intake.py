@@ -111,8 +111,8 @@ def test_import_bad_inputs(tmp_path, inputs, capsys):
     code, line, _ = bad(tmp_path, inputs, capsys, **{"--imu-clock-offset": "100"})
     assert code == 2 and "walk.db3: the IMU clocks cannot be aligned to the camera with the given offset 100 s" in line
     code, line, _ = bad(tmp_path, inputs, capsys, **{"--keypoints": None})
-    assert code == 2 and ("walk.db3: has no colour stream and no keypoints were supplied: record colour, or "
-                          "supply keypoints with --keypoints") in line
+    assert code == 2 and ("walk.db3: has neither a colour nor a left infrared stream, and no keypoints were "
+                          "supplied: record colour or infrared, or supply keypoints with --keypoints") in line
     code, line, _ = bad(tmp_path, inputs, capsys, **{"--participant": "Alice"})
     assert code == 2 and "--participant: 'Alice' could be a name" in line
     code, line, _ = bad(tmp_path, inputs, capsys, camera=inputs["map"])

@@ -20,6 +20,7 @@ from pipeline.core.records import (
     CameraIntrinsics,
     CameraPose,
     Contacts,
+    Extrinsics,
     GaitEvents,
     ImuPlacement,
     ImuStream,
@@ -155,7 +156,11 @@ def expected_keypoints(people_per_frame: list[list[np.ndarray]]) -> Keypoints2D:
     make_meta(),
     make_meta(imus=(), course={}, color_intrinsics=CameraIntrinsics(32, 24, 30.0, 30.0, 16.0, 12.0),
               keypoints_in="color", test="tug", depth_scale_m=0.00025),
-], ids=["depth-only", "with-color"])
+    make_meta(color_intrinsics=CameraIntrinsics(32, 24, 30.0, 30.0, 16.0, 12.0, "inverse_brown_conrady",
+                                                (0.11, -0.21, 0.002, -0.001, 0.09)),
+              color_to_depth=Extrinsics(np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+                                        np.array([-0.015, 0.0, 0.0003]))),
+], ids=["depth-only", "with-color", "with-lens-and-extrinsics"])
 def test_meta_round_trip(tmp_path, meta):
     rio.write_meta(tmp_path / "recording.yaml", meta)
     assert_same(rio.read_meta(tmp_path / "recording.yaml"), meta, atol=0)
@@ -466,6 +471,14 @@ CASES = [
     (lambda r: edit_yaml(r, set_key("depth_intrinsics.width_px", "wide")), Y,
      "depth_intrinsics.width_px: expected an integer, found 'wide'"),
     (lambda r: edit_yaml(r, set_key("depth_intrinsics.cx_px", 99.0)), Y, "principal point 99 lies outside"),
+    (lambda r: edit_yaml(r, set_key("depth_intrinsics.distortion", "brown_conrady")), Y,
+     "unknown key depth_intrinsics.distortion; valid keys here: width_px"),
+    (lambda r: edit_yaml(r, set_key("color_intrinsics", {"width_px": 32, "height_px": 24, "fx_px": 30.0,
+                                                         "fy_px": 30.0, "cx_px": 16.0, "cy_px": 12.0,
+                                                         "distortion": "ftheta"})), Y,
+     "color_intrinsics.distortion: 'ftheta' is not one of none, brown_conrady"),
+    (lambda r: edit_yaml(r, set_key("color_to_depth", {"R": (1.01 * np.eye(3)).tolist(), "t_m": [0, 0, 0]})), Y,
+     "color_to_depth.R: not a proper rotation"),
     (lambda r: edit_yaml(r, set_key("camera_to_world.R_world_camera", (1.01 * R_CAMERA).tolist())), Y,
      "camera_to_world.R_world_camera: not a proper rotation"),
     (lambda r: edit_yaml(r, set_key("camera_to_world.R_world_camera", (-R_CAMERA).tolist())), Y,
