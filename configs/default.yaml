@@ -171,6 +171,14 @@ perception:
     mapping: []
     fix_mapping: false
     mapping_margin: 0.2
+  ros:
+    depth: ''
+    camera_info: ''
+    imu:
+      r_thigh: ''
+      r_shank: ''
+      l_thigh: ''
+      l_shank: ''
 learning:
   data:
     tests:

@@ -309,9 +309,8 @@ def detect_in_depth_pixels(images: Iterable[np.ndarray | None], indices: np.ndar
     blank = np.zeros((color.height_px, color.width_px, 3), np.uint8)
     detections = detect_frames((blank if im is None else im for im in images), config, len(indices), progress)
     check_detections(source, detections, indices)
-    return [register_to_depth(d, color, depth, color_to_depth,
-                              depth_m(int(i)) if color_to_depth is not None and depth_m is not None and len(d)
-                              else None)
+    parallax = color_to_depth is not None and depth_m is not None and bool(np.any(color_to_depth.t_m))
+    return [register_to_depth(d, color, depth, color_to_depth, depth_m(int(i)) if parallax and len(d) else None)
             for i, d in zip(indices, detections)]
 
 

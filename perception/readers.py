@@ -3,7 +3,8 @@
     read_realsense(path)        RealSense recording: .bag (as older librealsense writes, e.g. 2.55) or .db3
                                 (as 2.59 writes), through pyrealsense2 playback and, optionally, its
                                 post-processing filters
-    read_ros_bag(path, topics)  ROS1 bag with sensor_msgs/Image depth (16UC1 mm or 32FC1 m), optional
+    read_ros_bag(path, topics)  ROS1 bag (.bag) or ROS2 bag file (.db3, sqlite3 storage) with
+                                sensor_msgs/Image depth (16UC1 mm or 32FC1 m), optional
                                 sensor_msgs/CameraInfo and one sensor_msgs/Imu topic per leg IMU, via rosbags
 
 Every reader validates at the boundary and fails with one `RecordingError` naming the file and the problem.
@@ -113,7 +114,7 @@ class ImuTopics:
 
 @dataclass(frozen=True)
 class RosTopics:
-    """Topic names of a rig that records to a ROS1 bag."""
+    """Topic names of a rig that records to a ROS1 or ROS2 bag."""
 
     depth: str
     """sensor_msgs/Image, encoding 16UC1 (millimetres) or 32FC1 (metres); 0 or NaN = invalid."""
@@ -699,7 +700,7 @@ def _play(rs, path: Path, playback, streams: list, collector: _Collector, wanted
 
 
 # --------------------------------------------------------------------------------------------------
-# ROS1 bags (rosbags)
+# ROS1 and ROS2 bags (rosbags)
 
 
 @dataclass(frozen=True)
@@ -764,7 +765,8 @@ def _imu_stream(path: Path, topic: str, sensor: str, t_s: np.ndarray, gyro: np.n
 
 
 def read_ros_bag(path: str | Path, topics: RosTopics, cache_dir: str | Path | None = None) -> RosBagContents:
-    """Read depth frames and leg IMUs from a ROS1 bag with the rig's topic names.
+    """Read depth frames and leg IMUs from a ROS1 bag (.bag) or the .db3 file of a ROS2 bag (sqlite3
+    storage, read without its metadata.yaml) with the rig's topic names.
 
     Depth: sensor_msgs/Image in 16UC1 (mm, stored as counts with 0.001 m each) or 32FC1 (m; NaN, inf and
     values <= 0 become 0 = invalid); one encoding and one size throughout. Intrinsics from the first
@@ -773,17 +775,22 @@ def read_ros_bag(path: str | Path, topics: RosTopics, cache_dir: str | Path | No
     header stamps in seconds, strictly increasing. Errors: a topic that is missing, carries another type or
     holds no messages; wrong encodings; a truncated or damaged bag.
     """
-    from rosbags.rosbag1 import Reader
     from rosbags.typesys import Stores, get_typestore
 
     path = Path(path)
-    _check_camera_file(path, (".bag",), "a ROS1 bag")
+    _check_camera_file(path, (".bag", ".db3"), "a ROS1 bag (.bag) or a ROS2 bag file (.db3)")
+    ros2 = path.suffix.lower() == ".db3"
+    if ros2:
+        from rosbags.rosbag2 import Reader
+    else:
+        from rosbags.rosbag1 import Reader
     folder = _cache_folder(cache_dir)
     cache = _CacheWriter(folder / "depth.raw")
     try:
         try:
             with Reader(path) as reader:
-                bag = _RosBag(path, reader, get_typestore(Stores.ROS1_NOETIC))
+                store = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
+                bag = _RosBag(path, reader, store, ros2)
                 depth = bag.connections(topics.depth, "sensor_msgs/msg/Image", "depth")
                 info = (None if topics.camera_info is None else
                         bag.connections(topics.camera_info, "sensor_msgs/msg/CameraInfo", "camera_info"))
@@ -817,6 +824,8 @@ class _RosBag:
     path: Path
     reader: object
     typestore: object
+    ros2: bool = False
+    """CDR-serialised ROS2 messages (else ROS1)."""
 
     def connections(self, topic: str, msgtype: str, role: str) -> list:
         """The connections of `topic`, checked to exist, carry `msgtype` and hold messages."""
@@ -839,7 +848,8 @@ class _RosBag:
         """(bag time in ns, decoded message) in bag order."""
         for k, (_, bag_ns, raw) in enumerate(self.reader.messages(connections=connections)):
             try:
-                message = self.typestore.deserialize_ros1(raw, msgtype)
+                message = (self.typestore.deserialize_cdr(raw, msgtype) if self.ros2 else
+                           self.typestore.deserialize_ros1(raw, msgtype))
             except Exception as exc:  # rosbags raises several types for bytes that do not parse
                 raise RecordingError(self.path, f"{topic}: message {k} does not decode as "
                                                 f"{msgtype.replace('/msg/', '/')} ({_one_line(exc)})") from None
@@ -848,7 +858,8 @@ class _RosBag:
 
 def _read_ros_depth(bag: _RosBag, topic: str, connections: list,
                     cache: _CacheWriter) -> tuple[np.ndarray, np.ndarray, float]:
-    """Decode every depth image into `cache`; (F,) times in s, (F,) header.seq, metres per value."""
+    """Decode every depth image into `cache`; (F,) times in s, (F,) header.seq (ROS2 headers have none: the
+    message's index), metres per value."""
     stamps, bag_times, seq, scale = [], [], [], None
     for k, (bag_ns, message) in enumerate(bag.messages(topic, connections, "sensor_msgs/msg/Image")):
         image, this_scale = _decode_image(bag.path, topic, k, message)
@@ -862,7 +873,7 @@ def _read_ros_depth(bag: _RosBag, topic: str, connections: list,
             raise RecordingError(bag.path, f"{topic}: {exc}") from None
         stamps.append(_stamp_s(message))
         bag_times.append(bag_ns)
-        seq.append(int(message.header.seq))
+        seq.append(int(getattr(message.header, "seq", k)))
     return _message_times(bag.path, topic, stamps, bag_times), np.asarray(seq), scale
 
 
@@ -879,7 +890,7 @@ def _read_ros_imu(bag: _RosBag, sensor: str, topic: str, connections: list) -> I
 
 
 def _camera_info_intrinsics(path: Path, topic: str, info, shape: tuple[int, int]) -> CameraIntrinsics:
-    K = np.asarray(info.K, dtype=float)
+    K = np.asarray(info.K if hasattr(info, "K") else info.k, dtype=float)  # ROS2 names it k
     fx, cx, fy, cy = K[0], K[2], K[4], K[5]
     if not (np.isfinite(K).all() and fx > 0 and fy > 0):
         raise RecordingError(path, f"{topic}: K = {K.tolist()} has no positive focal lengths")

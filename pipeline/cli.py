@@ -221,6 +221,7 @@ def _parser() -> argparse.ArgumentParser:
                      help="also write an overview PNG (depth frame, keypoints, truth)")
     ins.add_argument("--deep", action="store_true", help="decode every depth frame (default: check each one's "
                                                          "PNG header, size and end)")
+    _config_args(ins)
     _overwrite_arg(ins)
     ins.set_defaults(func=cmd_inspect)
 
@@ -379,11 +380,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"{stage:<12} {seconds:7.2f} s")
     if args.rrd:
         from pipeline.rrd import write_rrd
-        from pipeline.sources import open_recording
-
         from pipeline.run import posed_recording
+        from pipeline.sources import open_recording, ros_topics
 
-        recording = posed_recording(open_recording(args.recording), args.out)
+        recording = posed_recording(open_recording(args.recording, ros=ros_topics(config.perception.ros)),
+                                    args.out)
         print(f"rerun recording: {write_rrd(recording, args.out, args.rrd, config)}")
         record_output_file(args.rrd, "run")
     print(f"output: {result.out_dir}")
@@ -555,13 +556,15 @@ def cmd_config(args: argparse.Namespace) -> int:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
+    from pipeline.core.config import load_config
     from pipeline.core.recording import check_depth_files
-    from pipeline.sources import open_recording
+    from pipeline.sources import open_recording, ros_topics
     from pipeline.outputs.summary import describe, overview_figure
 
     if args.figure is not None:
         check_output_file(args.figure, [args.recording], args.overwrite)
-    recording = open_recording(args.recording)
+    config = load_config(args.config, args.set)
+    recording = open_recording(args.recording, ros=ros_topics(config.perception.ros))
     check_depth_files(recording.depth_files, recording.meta.depth_intrinsics, deep=args.deep)
     print(describe(recording, decoded=args.deep))
     if args.figure is not None:

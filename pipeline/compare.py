@@ -58,11 +58,13 @@ def compare_recording(recording_path: str | Path, out_dir: str | Path, config: C
     of METHODS from them; tables and figures. Assembled in a staging folder and moved into place when all
     is done (pipeline.core.outdir.OutputFolder), so a failure leaves the previous comparison as it was."""
     from pipeline.core.outdir import OutputFolder, link_file
-    from pipeline.run import RUN_LOG, posed_recording, run_stages
-    from pipeline.sources import open_recording
+    from pipeline.run import RUN_LOG, colour_options, posed_recording, run_stages
+    from pipeline.sources import open_recording, ros_topics
     from pipeline.core.stages import stage_path
 
-    recording = open_recording(recording_path)  # a bad recording is refused before OUT is made
+    # a bad recording is refused before OUT is made
+    recording = open_recording(recording_path, realsense=colour_options(recording_path, SHARED_STAGES),
+                               ros=ros_topics(config.perception.ros))
     out = Path(out_dir)
     with OutputFolder(out, "compare", inputs=[recording_path], overwrite=overwrite, log_name=RUN_LOG) as folder:
         work = folder.staging

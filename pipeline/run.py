@@ -57,7 +57,7 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
     replaces the previous run's files only when every stage has succeeded; a failed run leaves them as they
     were and appends its log and error to OUT/run.log. The keypoints stage is left out for a recording with
     keypoints of its own; a later stage of a recording without reads them from OUT/stages/keypoints.npz."""
-    from pipeline.sources import open_recording
+    from pipeline.sources import open_recording, ros_topics
 
     span = stage_span(from_stage, to_stage)
     out = Path(out_dir)
@@ -71,7 +71,8 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
             helpers = start_helpers(processes)  # before the recording loads: their start-up overlaps it
         kept = [stage_path(out, s) for s in STAGES[:STAGES.index(span[0])] if s != "outputs"]
         try:
-            recording = open_recording(recording_path, realsense=_colour_options(recording_path, span))
+            recording = open_recording(recording_path, realsense=colour_options(recording_path, span),
+                                       ros=ros_topics(config.perception.ros))
             span = _keypoint_span(recording, out, span)
             if kept and span[0] != "perception":  # the artifact it reads: present, readable, of this recording
                 _check_same_recording(out, STAGES[STAGES.index(span[0]) - 1], recording)
@@ -93,7 +94,7 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
             helpers.shutdown()
 
 
-def _colour_options(recording_path, span: tuple[str, ...]):
+def colour_options(recording_path, span: tuple[str, ...]):
     """RealSense options decoding the camera file's colour stream (else its left infrared) where the keypoints
     stage may need it."""
     from pipeline.core.recording import KEYPOINTS_CSV, KEYPOINTS_DIR

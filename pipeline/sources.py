@@ -1,13 +1,15 @@
 """Open a recording folder, whatever holds its camera frames (DESIGN.md "The recording").
 
 depth/frames.csv present: the canonical folder (pipeline.core.recording.load_recording). Otherwise camera.db3
-or camera.bag: a RealSense recording, or, with ROS topics from the rig, a ROS1 bag whose IMU topics (if
-any) replace imu.csv; the camera file is decoded by perception.readers, and recording.yaml, keypoints,
-imu.csv and truth/ are read from the folder as usual, with frame i the camera file's i-th depth frame.
+or camera.bag: a RealSense recording, or, with ROS topics from the rig (config perception.ros), a ROS1 bag
+(camera.bag) or ROS2 bag file (camera.db3) whose IMU topics (if any) replace imu.csv; the camera file is
+decoded by perception.readers, and recording.yaml, keypoints, imu.csv and truth/ are read from the folder as
+usual, with frame i the camera file's i-th depth frame.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 
@@ -20,11 +22,22 @@ log = logging.getLogger(__name__)
 CAMERA_SUFFIXES = tuple(Path(name).suffix for name in CAMERA_FILES)
 
 
+def ros_topics(config) -> "RosTopics | None":
+    """perception.readers.RosTopics of config.perception.ros (a RosConfig); None where no depth topic is set
+    (the camera file is then a RealSense recording)."""
+    if not config.depth:
+        return None
+    from perception.readers import ImuTopics, RosTopics
+
+    imu = {sensor: topic or None for sensor, topic in dataclasses.asdict(config.imu).items()}
+    return RosTopics(depth=config.depth, camera_info=config.camera_info or None, imu=ImuTopics(**imu))
+
+
 def open_recording(path: str | Path, realsense=None, ros=None, cache_dir: str | Path | None = None) -> Recording:
     """Validate and open a recording folder.
 
     `realsense`: perception.readers.RealSenseOptions (post-processing filters, color); `ros`:
-    perception.readers.RosTopics to read camera.bag as a ROS1 bag; `cache_dir`: where decoded camera
+    perception.readers.RosTopics (`ros_topics`) to read camera.bag / camera.db3 as a ROS1 / ROS2 bag; `cache_dir`: where decoded camera
     frames are cached (default: the system's temporary folder).
     """
     root = Path(path)

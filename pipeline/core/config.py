@@ -458,6 +458,30 @@ class DetectorConfig:
 
 
 @dataclass(frozen=True)
+class RosImuTopicsConfig:
+    """sensor_msgs/Imu topic of each leg IMU in the bag ("" = not in the bag; imu.csv then holds it)."""
+
+    r_thigh: str = ""
+    r_shank: str = ""
+    l_thigh: str = ""
+    l_shank: str = ""
+
+
+@dataclass(frozen=True)
+class RosConfig:
+    """Topics of a rig that records to a ROS1 bag (camera.bag) or a ROS2 bag file (camera.db3, sqlite3
+    storage): with `depth` set, a recording's camera file is read as such a bag, not as a RealSense
+    recording (perception/readers.py read_ros_bag)."""
+
+    depth: str = ""
+    """sensor_msgs/Image depth topic, 16UC1 (millimetres) or 32FC1 (metres); "" = the camera file is a
+    RealSense recording."""
+    camera_info: str = ""
+    """sensor_msgs/CameraInfo of the depth image ("" = the intrinsics of recording.yaml)."""
+    imu: RosImuTopicsConfig = field(default_factory=RosImuTopicsConfig)
+
+
+@dataclass(frozen=True)
 class PerceptionConfig:
     camera_pose: typing.Literal["given", "measured"] = "given"
     """camera_to_world: 'given' takes recording.yaml's where there is one (and notes a floor that disagrees);
@@ -467,6 +491,7 @@ class PerceptionConfig:
     depth: DepthStageConfig = field(default_factory=DepthStageConfig)
     keypoints: KeypointStageConfig = field(default_factory=KeypointStageConfig)
     imu: ImuStageConfig = field(default_factory=ImuStageConfig)
+    ros: RosConfig = field(default_factory=RosConfig)
 
 
 @dataclass(frozen=True)

@@ -390,17 +390,28 @@ def imu_samples(k: int) -> tuple[np.ndarray, np.ndarray]:
 
 def write_ros_bag(path: Path, depth: list[np.ndarray], encoding: str = "16UC1", camera_info: bool = True,
                   imu_sensors=IMU_SENSORS, empty_topics=(), big_endian: bool = False, pad_bytes: int = 0,
-                  acc_scale: float = 1.0, depth_order=None) -> Path:
+                  acc_scale: float = 1.0, depth_order=None, ros2: bool = False) -> Path:
     """A ROS1 bag with sensor_msgs/Image depth at 10 Hz from t = 100 s (stamped in `depth_order`, default
-    in order), CameraInfo, and Imu per sensor; each image row padded with `pad_bytes`."""
-    from rosbags.rosbag1 import Writer
+    in order), CameraInfo, and Imu per sensor; each image row padded with `pad_bytes`. `ros2`: a ROS2 bag
+    (sqlite3 storage) written into the folder `path`, whose .db3 file is returned."""
     from rosbags.typesys import Stores, get_typestore
 
-    store = get_typestore(Stores.ROS1_NOETIC)
+    if ros2:
+        from rosbags.rosbag2 import Writer as Ros2Writer
+
+        def Writer(where):
+            return Ros2Writer(where, version=8)
+    else:
+        from rosbags.rosbag1 import Writer
+
+    store = get_typestore(Stores.ROS2_HUMBLE if ros2 else Stores.ROS1_NOETIC)
     T = store.types
+    serialize = store.serialize_cdr if ros2 else store.serialize_ros1
 
     def header(seq: int, t: float):
         stamp = T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round((t - int(t)) * 1e9)))
+        if ros2:
+            return T["std_msgs/msg/Header"](stamp=stamp, frame_id="camera")
         return T["std_msgs/msg/Header"](seq=seq, stamp=stamp, frame_id="camera")
     with Writer(path) as writer:
         conn = writer.add_connection(TOPICS.depth, "sensor_msgs/msg/Image", typestore=store)
@@ -414,18 +425,20 @@ def write_ros_bag(path: Path, depth: list[np.ndarray], encoding: str = "16UC1", 
                                                  width=image.shape[1], encoding=encoding,
                                                  is_bigendian=int(big_endian), step=rows.shape[1],
                                                  data=rows.ravel())
-            writer.write(conn, int(t * 1e9), store.serialize_ros1(message, "sensor_msgs/msg/Image"))
+            writer.write(conn, int(t * 1e9), serialize(message, "sensor_msgs/msg/Image"))
         if camera_info:
             conn = writer.add_connection(TOPICS.camera_info, "sensor_msgs/msg/CameraInfo", typestore=store)
             fx, fy, cx, cy = INTRINSICS.fx_px, INTRINSICS.fy_px, INTRINSICS.cx_px, INTRINSICS.cy_px
             K = np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1])
             roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
                                                         do_rectify=False)
+            matrices = dict(D=np.zeros(5), K=K.astype(float), R=np.eye(3).ravel(), P=np.zeros(12))
+            if ros2:  # ROS2 names them in lower case
+                matrices = {name.lower(): value for name, value in matrices.items()}
             info = T["sensor_msgs/msg/CameraInfo"](
                 header=header(0, 100.0), height=HEIGHT, width=WIDTH, distortion_model="plumb_bob",
-                D=np.zeros(5), K=K.astype(float), R=np.eye(3).ravel(), P=np.zeros(12), binning_x=0, binning_y=0,
-                roi=roi)
-            writer.write(conn, int(100e9), store.serialize_ros1(info, "sensor_msgs/msg/CameraInfo"))
+                binning_x=0, binning_y=0, roi=roi, **matrices)
+            writer.write(conn, int(100e9), serialize(info, "sensor_msgs/msg/CameraInfo"))
         vector = T["geometry_msgs/msg/Vector3"]
         for k, sensor in enumerate(IMU_SENSORS):
             if sensor not in imu_sensors:
@@ -439,15 +452,17 @@ def write_ros_bag(path: Path, depth: list[np.ndarray], encoding: str = "16UC1", 
                     orientation_covariance=np.full(9, -1.0), angular_velocity=vector(*gyro[n]),
                     angular_velocity_covariance=np.zeros(9), linear_acceleration=vector(*(acc[n] * acc_scale)),
                     linear_acceleration_covariance=np.zeros(9))
-                writer.write(conn, int(t * 1e9), store.serialize_ros1(message, "sensor_msgs/msg/Imu"))
+                writer.write(conn, int(t * 1e9), serialize(message, "sensor_msgs/msg/Imu"))
         for topic in empty_topics:
             writer.add_connection(topic, "sensor_msgs/msg/Imu", typestore=store)
-    return path
+    return next(path.glob("*.db3")) if ros2 else path
 
 
-def test_ros_bag_16uc1_round_trip_with_imus(tmp_path):
+@pytest.mark.parametrize("ros2", [False, True], ids=["ros1", "ros2"])
+def test_ros_bag_16uc1_round_trip_with_imus(tmp_path, ros2):
     counts = depth_counts(3)
-    contents = read_ros_bag(write_ros_bag(tmp_path / "rig.bag", list(counts), pad_bytes=4), TOPICS)
+    path = write_ros_bag(tmp_path / ("rig2" if ros2 else "rig.bag"), list(counts), pad_bytes=4, ros2=ros2)
+    contents = read_ros_bag(path, TOPICS)
     with contents.depth as frames:
         assert frames.n_frames == N_FRAMES and frames.intrinsics == INTRINSICS
         assert frames.depth_scale_m == 0.001
@@ -562,6 +577,22 @@ def test_folder_with_ros_bag_takes_its_imus(tmp_path):
     both = make_folder(tmp_path / "both", bag, imu_csv=True)
     with pytest.raises(RecordingError, match="both imu.csv and IMU topics in camera.bag"):
         open_recording(both, ros=TOPICS)
+
+
+def test_ros_topics_from_the_config_read_a_ros2_recording_from_the_command_line(tmp_path, capsys):
+    from pipeline.cli import main
+
+    counts = depth_counts(6)
+    bag = write_ros_bag(tmp_path / "rig2", list(counts), ros2=True)
+    rec = make_folder(tmp_path / "rec", bag, imu_csv=False)
+    sets = [f"perception.ros.depth={TOPICS.depth}", f"perception.ros.camera_info={TOPICS.camera_info}"]
+    sets += [f"perception.ros.imu.{s}=/imu/{s}" for s in IMU_SENSORS]
+    assert main(["inspect", str(rec), *[a for kv in sets for a in ("--set", kv)]]) == 0
+    printed = capsys.readouterr().out
+    assert f"{N_FRAMES} frames" in printed and "r_thigh" in printed, printed
+    # without the topics the .db3 is taken for a RealSense recording: one line naming it and what it holds
+    assert main(["inspect", str(rec)]) == 2
+    assert "camera.db3: no depth stream" in capsys.readouterr().err
 
 
 def test_folder_format_is_still_read_by_load_recording(tmp_path):
