@@ -20,6 +20,7 @@ standing), and weak priors (`length_prior`, `keyframe_prior`, `rotation_anchor`)
 from __future__ import annotations
 
 import logging
+from contextlib import contextmanager
 from dataclasses import dataclass
 from functools import partial
 from typing import NamedTuple
@@ -431,6 +432,13 @@ class BatchEvaluation:
         self.koopman = (prior, weight, huber_k, np.asarray(steps, dtype=int))
         self.activity = np.asarray(activity, dtype=int).copy()
 
+    def add_camera(self, k: int, measurement: CameraMeasurement) -> CameraMeasurement:
+        """The camera factor of keyframe k: its rows of the batch's measurement (which covers all keyframes)."""
+        return measurement.at(k)
+
+    def add_koopman(self, index: int, measurement: "KoopmanMeasurement", previous_steps: int = 1) -> None:
+        """Koopman factors read their rows from set_koopman's pairs: nothing to register."""
+
     def add_contact(self, k: int, joint: int, weight: float, huber_k: float) -> int:
         """Register the contact of foot `joint` over keyframes k, k + 1; returns its row in the batch."""
         row = len(self.contacts)
@@ -474,10 +482,10 @@ class BatchEvaluation:
         self.out = {}
 
     def lookup(self, kind: str, index: int, roots: tuple[tuple[int, np.ndarray], ...], jacobian: bool,
-               scale: float | None = None):
+               scale: float | None = None, values: gtsam.Values | None = None):
         """The cached (residual, Jacobians...) of factor `index` of `kind`, or None unless active and the
         factor's keyframes (k, root at k), and the progression scale of a factor that has one, all match
-        the cached state."""
+        the cached state (`values`, the factor's, is not read here)."""
         if not self.active or (jacobian and not self.jacobian) or kind not in self.out:
             return None
         if scale is not None and scale != self.scale:
@@ -487,10 +495,136 @@ class BatchEvaluation:
         return tuple(None if a is None else a[index] for a in self.out[kind])
 
 
-class _Slot(NamedTuple):
-    """Where a factor finds its rows in a BatchEvaluation."""
+class WindowEvaluation:
+    """The custom-factor rows of a sliding window's keyframes, computed in one batch per smoother update.
 
-    batch: BatchEvaluation
+    iSAM2 linearises every factor it relinearises in one update at the same linearisation point (its
+    theta, moved by the step of the relinearised variables before any factor is linearised). While
+    active (`updating`, around each update), the first factor gtsam asks computes the rows of every
+    registered factor of the window's keyframes [first, last] from the Values it was handed: one
+    keyframe_state per keyframe, shared by its camera, contact and Koopman factors, and one kernel call
+    per kind. The others read their rows; a factor whose keyframes' roots (or progression scale) differ
+    from the cached ones bit for bit computes its own, so a stale cache cannot leak into a result.
+    Factors register as they are built (camera_factor, contact_factor, koopman_factor with `batch`).
+    """
+
+    def __init__(self, camera: Camera):
+        self.camera = camera
+        self.measurement: dict[int, CameraMeasurement] = {}
+        self.koopman: dict[int, tuple[KoopmanMeasurement, int]] = {}  # index -> measurement, previous steps
+        self.activity: dict[int, int] = {}  # the Koopman factors' activity by keyframe (as _koopman_error reads it)
+        self.contacts: dict[int, tuple[int, int, float, float]] = {}  # index -> k, foot joint, weight, huber_k
+        self.forgotten = 0
+        self.first, self.last = 0, -1
+        self.active = False
+        self.out: dict[str, tuple] | None = None
+        self.rows: dict[str, dict[int, int]] = {}
+        self.jacobian = False
+        self.root: list[tuple] = []
+        self.scale: float | None = None
+
+    def add_camera(self, k: int, measurement: CameraMeasurement) -> CameraMeasurement:
+        """Register keyframe k's camera factor; `measurement` holds keyframe k alone."""
+        self.measurement[k] = measurement
+        return measurement
+
+    def add_koopman(self, index: int, measurement: "KoopmanMeasurement", previous_steps: int = 1) -> None:
+        """Register the Koopman factor on keyframes index, index + 1 (order 2: index, index + 1, index + 2)."""
+        self.koopman[index] = (measurement, previous_steps)
+        self.activity[index + (1 if prior_order(measurement.prior) == 2 else 0)] = measurement.activity
+
+    def add_contact(self, k: int, joint: int, weight: float, huber_k: float) -> int:
+        """Register the contact of foot `joint` over keyframes k, k + 1; returns its index."""
+        index = len(self.contacts) + self.forgotten
+        self.contacts[index] = (k, joint, weight, huber_k)
+        return index
+
+    @contextmanager
+    def updating(self, first: int, last: int):
+        """Cache active for one smoother update whose Values hold keyframes first .. last; older
+        registrations are forgotten (the smoother marginalised them)."""
+        for k in [k for k in self.measurement if k < first]:
+            del self.measurement[k]
+        for k in [k for k in self.koopman if k < first]:
+            del self.koopman[k]
+        for k in [k for k in self.activity if k < first]:
+            del self.activity[k]
+        for index in [i for i, c in self.contacts.items() if c[0] < first]:
+            del self.contacts[index]
+            self.forgotten += 1
+        self.first, self.last, self.active, self.out = first, last, True, None
+        try:
+            yield self
+        finally:
+            self.active, self.out = False, None
+
+    def _evaluate(self, values: gtsam.Values, jacobian: bool) -> None:
+        first, last = self.first, self.last
+        ks = range(first, last + 1)
+        root = np.array([values.atPoint3(root_key(k)) for k in ks])
+        R = np.array([[values.atRot3(rot_key(k, i)).matrix() for i in range(N_LINKS)] for k in ks])
+        x, Jx = keyframe_state(root, R, values.atVector(LENGTHS_KEY), jacobian)
+        at = lambda J, i: None if J is None else J[i]  # noqa: E731
+        out, rows = {}, {}
+        cams = [k for k in ks if k in self.measurement]
+        if cams:
+            m = [self.measurement[k] for k in cams]
+            stacked = CameraMeasurement(*(np.concatenate([getattr(a, f) for a in m]) for f in
+                                          ("uv_px", "depth_m", "w_uv", "w_depth")), m[0].depth_offset_m,
+                                        m[0].huber_k, np.concatenate([a.pair_mixed for a in m]))
+            i = np.array(cams) - first
+            out["camera"] = camera_residuals(stacked, self.camera, x[i], at(Jx, i))
+            rows["camera"] = {k: n for n, k in enumerate(cams)}
+        pairs = [j for j in sorted(self.koopman) if first <= j and j + self.span(j) <= last]
+        self.scale = float(values.atVector(PROGRESSION_KEY)[0]) if values.exists(PROGRESSION_KEY) else None
+        if pairs:
+            ms = [self.koopman[j][0] for j in pairs]
+            prior, weight, huber_k = ms[0].prior, ms[0].weight, ms[0].huber_k
+            activity = np.array([m.activity for m in ms])
+            steps = np.array([m.steps for m in ms])
+            i = np.array(pairs) - first
+            if prior_order(prior) == 2:
+                previous = np.array([self.koopman[j][1] for j in pairs])
+                out["koopman"] = order2_residuals(prior, activity, weight, huber_k, x[i], x[i + 1], x[i + 2],
+                                                  at(Jx, i), at(Jx, i + 1), at(Jx, i + 2), steps, previous)
+            else:
+                out["koopman"] = koopman_residuals(prior, activity, weight, huber_k, x[i], x[i + 1], at(Jx, i),
+                                                   at(Jx, i + 1), self.scale, steps)
+            rows["koopman"] = {j: n for n, j in enumerate(pairs)}
+        live = [c for c, (k, *_) in self.contacts.items() if first <= k < last]
+        if live:
+            k, joint, weight, huber_k = (np.array(a) for a in zip(*(self.contacts[c] for c in live)))
+            i = k - first
+            out["contact"] = contact_residuals(joint, weight, float(huber_k[0]), x[i], x[i + 1], at(Jx, i),
+                                               at(Jx, i + 1))
+            rows["contact"] = {c: n for n, c in enumerate(live)}
+        self.out, self.rows, self.jacobian = out, rows, jacobian
+        self.root = [tuple(r) for r in root.tolist()]
+
+    def span(self, index: int) -> int:
+        """Keyframes after `index` that the Koopman factor registered at `index` spans (1, or 2 for order 2)."""
+        return 2 if prior_order(self.koopman[index][0].prior) == 2 else 1
+
+    def lookup(self, kind: str, index: int, roots: tuple[tuple[int, np.ndarray], ...], jacobian: bool,
+               scale: float | None = None, values: gtsam.Values | None = None):
+        """The rows of factor `index` of `kind` (computed from `values` on the first call of an update), or
+        None when inactive or when its keyframes' roots or its progression scale differ from the batch's."""
+        if not self.active or values is None:
+            return None
+        if self.out is None or (jacobian and not self.jacobian):
+            self._evaluate(values, jacobian)
+        row = self.rows.get(kind, {}).get(index)
+        if row is None or (scale is not None and scale != self.scale):
+            return None
+        if any(not self.first <= k <= self.last or self.root[k - self.first] != tuple(root) for k, root in roots):
+            return None
+        return tuple(None if a is None else a[row] for a in self.out[kind])
+
+
+class _Slot(NamedTuple):
+    """Where a factor finds its rows in a BatchEvaluation or WindowEvaluation."""
+
+    batch: "BatchEvaluation | WindowEvaluation"
     index: int
 
 
@@ -502,7 +636,7 @@ def _camera_error(measurement: CameraMeasurement, camera: Camera, slot: _Slot | 
     keys = this.keys()
     jacobian = H is not None
     root = values.atPoint3(keys[0])
-    hit = None if slot is None else slot.batch.lookup("camera", slot.index, ((k, root),), jacobian)
+    hit = None if slot is None else slot.batch.lookup("camera", slot.index, ((k, root),), jacobian, values=values)
     if hit is None:
         _, R = read_keyframe(values, keys)
         x, Jx = keyframe_state(root[None], R[None], values.atVector(keys[7]), jacobian)
@@ -521,7 +655,7 @@ def camera_factor(k: int, measurement: CameraMeasurement, camera: Camera, batch:
     `measurement` holds keyframe k alone (CameraMeasurement.at(k)), or all keyframes with `batch`.
     """
     slot = None if batch is None else _Slot(batch, k)
-    single = measurement if batch is None else measurement.at(k)
+    single = measurement if batch is None else batch.add_camera(k, measurement)
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * N_JOINTS), keyframe_keys(k) + [LENGTHS_KEY],
                               partial(_camera_error, single, camera, slot, k))
 
@@ -558,7 +692,7 @@ def _contact_error(measurement: ContactMeasurement, slot: _Slot | None, k: int, 
     hit = None
     if slot is not None:
         roots = ((k, values.atPoint3(keys[0])), (k + 1, values.atPoint3(keys[len(chain) + 1])))
-        hit = slot.batch.lookup("contact", slot.index, roots, jacobian)
+        hit = slot.batch.lookup("contact", slot.index, roots, jacobian, values=values)
     if hit is None:
         root, R, lengths = _read_pair(values, keys, chain)
         x, Jx = keyframe_state(root, R, lengths, jacobian)
@@ -614,7 +748,7 @@ def _koopman_error(measurement: KoopmanMeasurement, slot: _Slot | None, k: int, 
     hit = None
     if slot is not None and slot.batch.activity is not None and slot.batch.activity[k] == measurement.activity:
         roots = ((k, values.atPoint3(keys[0])), (k + 1, values.atPoint3(keys[7])))
-        hit = slot.batch.lookup("koopman", slot.index, roots, jacobian, scale)
+        hit = slot.batch.lookup("koopman", slot.index, roots, jacobian, scale, values)
     if hit is None:
         root0, R0 = read_keyframe(values, keys[0:7])
         root1, R1 = read_keyframe(values, keys[7:14])
@@ -645,10 +779,14 @@ def koopman_factor(k: int, prior: MotionPrior, activity: int, config: GraphConfi
         if k < 1:
             raise ValueError(f"koopman_factor: a prior of order 2 predicts keyframe k + 1 from k and k - 1; k = {k}")
         slot = None if batch is None else _Slot(batch, k - 1)
+        if batch is not None:
+            batch.add_koopman(k - 1, measurement, int(previous_steps))
         keys = keyframe_keys(k - 1) + keyframe_keys(k) + keyframe_keys(k + 1) + [LENGTHS_KEY]
         return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * N_JOINTS), keys,
                                   partial(_order2_error, measurement, int(previous_steps), slot, k))
     slot = None if batch is None else _Slot(batch, k)
+    if batch is not None:
+        batch.add_koopman(k, measurement)
     keys = keyframe_keys(k) + keyframe_keys(k + 1) + [LENGTHS_KEY]
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3 * N_JOINTS),
                               keys + ([PROGRESSION_KEY] if config.koopman_progression_sigma > 0 else []),
@@ -662,7 +800,7 @@ def _order2_error(measurement: KoopmanMeasurement, previous_steps: int, slot: _S
     hit = None
     if slot is not None and slot.batch.activity is not None and slot.batch.activity[k] == measurement.activity:
         roots = tuple((k - 1 + i, values.atPoint3(keys[7 * i])) for i in range(3))
-        hit = slot.batch.lookup("koopman", slot.index, roots, jacobian)
+        hit = slot.batch.lookup("koopman", slot.index, roots, jacobian, values=values)
     if hit is None:
         states = [read_keyframe(values, keys[7 * i:7 * i + 7]) for i in range(3)]
         x, Jx = keyframe_state(np.array([s[0] for s in states]), np.array([s[1] for s in states]),
@@ -789,18 +927,21 @@ def gyro_bias_from_still(stream: ImuStream, window_s: float, max_std_rad_s: floa
     return sums[still].sum(axis=0) / count[still].sum()
 
 
-def keyframe_gravity(stream: ImuStream, t_s: np.ndarray, quiet_acc_m_s2: float, quiet_gyro_rad_s: float
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def keyframe_gravity(stream: ImuStream, t_s: np.ndarray, quiet_acc_m_s2: float, quiet_gyro_rad_s: float,
+                     period_s: float | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Gravity direction in the sensor frame at each keyframe (K, 3) and where it is trustworthy (K,) bool.
 
     The accelerometer (mean over the keyframe interval around t_k) reads +g up at rest; a keyframe is
     quiet when that mean's magnitude is within quiet_acc_m_s2 of g and the mean rate below
     quiet_gyro_rad_s (little linear or centripetal acceleration). NaN samples are left out; a keyframe
-    with no sample around it is not quiet.
+    with no sample around it is not quiet. The keyframe interval is period_s (default: the median of t_s's).
     """
     stream = finite_samples(stream)
     t = np.asarray(stream.t_s, dtype=float)
-    half = 0.5 * float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.02
+    if period_s is not None:
+        half = 0.5 * float(period_s)
+    else:
+        half = 0.5 * float(np.median(np.diff(t_s))) if len(t_s) > 1 else 0.02
     first = np.searchsorted(t, t_s - half, side="left")
     stop = np.searchsorted(t, t_s + half, side="right")
     acc_sum = np.vstack([np.zeros(3), np.cumsum(stream.acc_m_s2, axis=0)])

@@ -46,7 +46,7 @@ from fusion.inputs import FusionInputs
 from fusion.kinematics import so3_exp, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities, prior_order
 from pipeline.core.config import GraphConfig
-from pipeline.core.records import ACTIVITIES, _Frozen, frame_steps, runs
+from pipeline.core.records import ACTIVITIES, ImuStream, _Frozen, frame_steps, runs
 from pipeline.core.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
@@ -209,18 +209,18 @@ def imu_factors(imus: tuple[fa.ImuCalibration, ...], k: int, config: GraphConfig
 
 
 def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tuple[fa.ImuCalibration, ...],
-                     camera: fa.Camera, contact: np.ndarray | None, batch: fa.BatchEvaluation | None = None
-                     ) -> list:
+                     camera: fa.Camera, contact: np.ndarray | None,
+                     batch: fa.BatchEvaluation | fa.WindowEvaluation | None = None) -> list:
     """The factors that arrive with keyframe k: its camera factor, and the IMU and contact factors
     from k - 1 to k (the Koopman factor and the priors are added apart); `contact` holds the contact
     factors' weights (contact_weights). With `batch`, the custom factors read their rows from it (its
     measurement covers all keyframes)."""
     factors = []
     if config.use_image or config.use_depth:
-        if batch is None:
-            factors.append(fa.camera_factor(k, fa.camera_measurement_at(inputs, k, config), camera))
-        else:
+        if isinstance(batch, fa.BatchEvaluation):
             factors.append(fa.camera_factor(k, batch.measurement, camera, batch))
+        else:
+            factors.append(fa.camera_factor(k, fa.camera_measurement_at(inputs, k, config), camera, batch))
     if k == 0:
         return factors
     factors += imu_factors(imus, k, config)
@@ -275,20 +275,29 @@ def _graph(factors) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
-def standing_still(inputs: FusionInputs, imus: tuple[fa.ImuCalibration, ...], config: GraphConfig) -> np.ndarray:
+def standing_still(inputs: FusionInputs, imus: tuple[fa.ImuCalibration, ...], config: GraphConfig,
+                   at: int | None = None, period_s: float | None = None) -> np.ndarray:
     """(K,) bool: keyframes where every IMU is quiet (factors.keyframe_gravity with
     standing_quiet_acc_m_s2 and calibration_quiet_gyro_rad_s) and both thighs lie within
     config.standing_max_thigh_tilt_deg of vertical (the accelerometer's up through the calibrated
-    mounting against the link, which points from hip to knee). All False without both thigh IMUs."""
-    K = inputs.n_keyframes
+    mounting against the link, which points from hip to knee). All False without both thigh IMUs.
+    With `at`, keyframe `at` alone ((1,)), from the IMU samples within half a frame period_s of it
+    (default: the median keyframe interval)."""
+    t_s = inputs.t_s if at is None else inputs.t_s[at:at + 1]
+    if period_s is None:
+        period_s = float(np.median(np.diff(inputs.t_s)))
     thighs = {LINK_NAMES.index("r_thigh"), LINK_NAMES.index("l_thigh")}
     if config.standing_max_thigh_tilt_deg <= 0 or not thighs <= {imu.link for imu in imus}:
-        return np.zeros(K, bool)
+        return np.zeros(len(t_s), bool)
     streams = {imu.stream.sensor: imu.stream for imu in inputs.imus}
-    still = np.ones(K, bool)
+    still = np.ones(len(t_s), bool)
     for imu in imus:
-        up_sensor, quiet = fa.keyframe_gravity(streams[imu.sensor], inputs.t_s, config.standing_quiet_acc_m_s2,
-                                               config.calibration_quiet_gyro_rad_s)
+        stream = streams[imu.sensor]
+        if at is not None:  # the samples near the keyframe only (keyframe_gravity sums the whole stream)
+            a, b = np.searchsorted(stream.t_s, [t_s[0] - period_s, t_s[0] + period_s])
+            stream = ImuStream(stream.sensor, stream.t_s[a:b], stream.gyro_rad_s[a:b], stream.acc_m_s2[a:b])
+        up_sensor, quiet = fa.keyframe_gravity(stream, t_s, config.standing_quiet_acc_m_s2,
+                                               config.calibration_quiet_gyro_rad_s, period_s)
         still &= quiet
         if imu.link in thighs:
             down_along_link = -(up_sensor @ imu.R_link_sensor.T)[:, 2]
@@ -343,9 +352,14 @@ def _joint_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, K: in
     sigma = np.empty((K, N_JOINTS, 3))
     for k in range(K):
         keys = gtsam.KeyVector(fa.keyframe_keys(k) + [fa.LENGTHS_KEY])
-        cov = marginals.jointMarginalCovariance(keys).fullMatrix()
-        sigma[k] = np.sqrt(np.clip(np.diag(J[k] @ cov @ J[k].T), 0.0, None)).reshape(N_JOINTS, 3)
+        sigma[k] = _propagated_sigma(J[k], marginals.jointMarginalCovariance(keys).fullMatrix())
     return sigma
+
+
+def _propagated_sigma(J: np.ndarray, cov: np.ndarray) -> np.ndarray:
+    """(7, 3) joint standard deviations of one keyframe from its state Jacobian (21, 27) (state_jacobian) and the
+    marginal covariance (27, 27) of its root, rotations and lengths."""
+    return np.sqrt(np.clip(np.einsum("ij,jk,ik->i", J, cov, J), 0.0, None)).reshape(N_JOINTS, 3)
 
 
 # --- batch --------------------------------------------------------------------------------------------
@@ -857,102 +871,212 @@ class _SigmaState(NamedTuple):
 # --- fixed lag ----------------------------------------------------------------------------------------
 
 
+class LeftKeyframe(NamedTuple):
+    """A keyframe as the fixed-lag smoother reports it, when it leaves the window."""
+
+    k: int
+    root_m: np.ndarray
+    """(3,)"""
+    R_world_link: np.ndarray
+    """(6, 3, 3)"""
+    joint_sigma_m: np.ndarray | None
+    """(7, 3) from the smoother's marginal covariance of the keyframe and the lengths (None: not asked)."""
+
+
+def _grown(a: np.ndarray, n: int) -> np.ndarray:
+    """`a`, or a copy twice as long, so that it has at least n rows (the rows past the old end are 0)."""
+    if len(a) >= n:
+        return a
+    out = np.zeros((max(n, 2 * len(a)),) + a.shape[1:], dtype=a.dtype)
+    out[:len(a)] = a
+    return out
+
+
+class FixedLagGraph:
+    """The graph over a sliding window of config.fixed_lag_keyframes keyframes (IncrementalFixedLagSmoother),
+    fed one keyframe at a time: `step(k, ...)` adds keyframe k and returns the keyframes that left the window.
+    period_s is the camera's frame period (records.frame_steps counts the intervals in it).
+
+    A step reads nothing of a keyframe after k: its factors, contact weights, frame period, the standing
+    test and the activities (classified on the window's estimate, or the inputs' labels up to k - 1) come
+    from keyframes up to k, and keyframe k starts from its own guess. What it is given at the start,
+    the IMU calibrations, the lengths' guess and the frame period, solve_fixed_lag takes from the whole
+    recording (an online system would take them from a first stretch, and the camera's frame rate). The Koopman factor from k - 1 to k (of an order-2
+    prior: from k - 2 and k - 1 to k) takes the activity of keyframe k - 1 classified on the window's
+    current estimate. With `sigma`, each keyframe leaving the window carries its joint sigmas from the
+    smoother's joint marginal covariance of its root, rotations and the lengths (ISAM2).
+    """
+
+    def __init__(self, camera: fa.Camera, config: GraphConfig, imus: tuple[fa.ImuCalibration, ...],
+                 lengths_m: np.ndarray, period_s: float, prior: MotionPrior | None = None,
+                 classifier: ActivityClassifier | None = None, sigma: bool = False):
+        self.window = int(config.fixed_lag_keyframes)
+        if self.window < 2:
+            raise ValueError(f"FixedLagGraph: fixed_lag_keyframes must be at least 2, found {self.window}")
+        self.camera, self.config, self.imus, self.prior, self.classifier = camera, config, imus, prior, classifier
+        self.L0 = np.asarray(lengths_m, dtype=float)
+        self.period_s = float(period_s)
+        self.sigma = sigma
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(config.relinearize_threshold)
+        params.relinearizeSkip = 1
+        self.smoother = gtsam.IncrementalFixedLagSmoother(float(self.window - 1), params)
+        self.rows = fa.WindowEvaluation(camera)
+        self.koopman = config.use_koopman and prior is not None
+        self.order = prior_order(prior) if self.koopman else 1
+        self.progression = progression_used(config, prior)
+        # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
+        # towards the camera is barely observed, and an undamped step along it runs away).
+        self.anchor_config = replace(config, rotation_anchor_tilt_sigma_rad=config.rotation_anchor_sigma_rad)
+        # a contact's end (its heel roll) is seen only after the keyframes that need it: no roll here
+        self.contact_config = replace(config, contact_roll_s=0.0)
+        self.next = 0
+        self.estimate: gtsam.Values | None = None
+        self.root0, self.R0 = np.zeros((0, 3)), np.zeros((0, N_LINKS, 3, 3))
+        self.contact = np.zeros((0, 2))
+        self.still = np.zeros(0, bool)
+        self.steps = np.zeros(0, int)
+        self.activity = np.zeros(0, int)
+        self.timings = dict.fromkeys(("build", "update", "classify", "sigma"), 0.0)
+
+    def step(self, k: int, inputs: FusionInputs, root_m: np.ndarray, R_world_link: np.ndarray) -> list[LeftKeyframe]:
+        """Add keyframe k (the next one): its measurements from `inputs` (which holds keyframes 0 .. k at least;
+        none after k is read), its guess root (3,) and rotations (6, 3, 3). Returns the keyframe that left the
+        window (none while it fills)."""
+        if k != self.next:
+            raise ValueError(f"FixedLagGraph.step: keyframe {self.next} comes next, found {k}")
+        config, window = self.config, self.window
+        t = time.perf_counter()
+        self.root0, self.R0 = _grown(self.root0, k + 1), _grown(self.R0, k + 1)
+        self.root0[k], self.R0[k] = root_m, R_world_link
+        contact = None
+        if inputs.contact_probability is not None:
+            self.contact = _grown(self.contact, k + 1)
+            self.contact[k] = contact_weights(inputs.contact_probability[k:k + 1], inputs.t_s[k:k + 1],
+                                              self.contact_config)[0]
+            contact = self.contact
+        factors = keyframe_factors(inputs, k, config, self.imus, self.camera, contact, self.rows)
+        factors += prior_factors(self.root0, self.R0, self.L0, [k], k == 0, self.anchor_config)
+        new_values = gtsam.Values()
+        if k > 0:
+            # Start keyframe k from the guess, moved by how far the estimate of k - 1 is from its guess.
+            shift = self.estimate.atPoint3(fa.root_key(k - 1)) - self.root0[k - 1]
+            fa.insert_keyframe(new_values, k, self.root0[k] + shift, self.R0[k])
+        else:
+            fa.insert_keyframe(new_values, k, self.root0[k], self.R0[k])
+            new_values.insert(fa.LENGTHS_KEY, self.L0)
+            if self.progression:
+                new_values.insert(fa.PROGRESSION_KEY, np.ones(1))
+                factors.append(fa.progression_prior(config.koopman_progression_sigma))
+        self.timings["build"] += time.perf_counter() - t
+        self.activity = _grown(self.activity, k + 1)
+        self.activity[k] = -1
+        if self.koopman:
+            t = time.perf_counter()
+            self.still, self.steps = _grown(self.still, k + 1), _grown(self.steps, k + 1)
+            self.still[k] = standing_still(inputs, self.imus, config, at=k, period_s=self.period_s)[0]
+            if k > 0:  # frame periods from k - 1 to k, as records.frame_steps counts them
+                self.steps[k - 1] = max(1, int(np.rint((inputs.t_s[k] - inputs.t_s[k - 1]) / self.period_s)))
+                factors += self._koopman_factors(k, inputs)
+            self.timings["classify"] += time.perf_counter() - t
+        stamps = {key: float(k) for key in fa.keyframe_keys(k)}
+        stamps[fa.LENGTHS_KEY] = float(k)
+        if self.progression:
+            stamps[fa.PROGRESSION_KEY] = float(k)
+        t = time.perf_counter()
+        with self.rows.updating(max(0, k - window), k):
+            self.smoother.update(_graph(factors), new_values, stamps)
+        self.estimate = self.smoother.calculateEstimate()
+        self.timings["update"] += time.perf_counter() - t
+        self.next = k + 1
+        leaving = k - window + 1
+        return [self._report(leaving)] if leaving >= 0 else []
+
+    def _koopman_factors(self, k: int, inputs: FusionInputs) -> list:
+        """The Koopman and trunk factors from k - 1 to k, on keyframe k - 1's activity classified now."""
+        config, steps = self.config, self.steps
+        first = max(0, k - self.window)
+        ks = list(range(first, k))
+        root, R, L = read_estimate(self.estimate, ks)
+        codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], self.classifier,
+                            np.arange(first, k), self.still)
+        a = self.activity[k - 1] = codes[-1]
+        factors = []
+        if self.order == 1 and steps[k - 1] <= fa.MAX_KOOPMAN_STEPS:
+            factors.append(fa.koopman_factor(k - 1, self.prior, a, config, self.rows, steps=steps[k - 1]))
+        elif self.order == 2 and k >= 2 and max(steps[k - 1], steps[k - 2]) <= fa.MAX_KOOPMAN_STEPS:
+            factors.append(fa.koopman_factor(k - 1, self.prior, a, config, self.rows, steps=steps[k - 1],
+                                             previous_steps=steps[k - 2]))
+        return factors + fa.trunk_factors(k - 1, inputs.t_s[k] - inputs.t_s[k - 1], a, config)
+
+    def _report(self, k: int) -> LeftKeyframe:
+        root, R, L = read_estimate(self.estimate, [k])
+        sigma = None
+        if self.sigma:
+            t = time.perf_counter()
+            keys = fa.keyframe_keys(k) + [fa.LENGTHS_KEY]
+            cov = self.smoother.getISAM2().jointMarginalCovariance(keys).fullMatrix()
+            sigma = _propagated_sigma(state_jacobian(R[0], L), cov)
+            self.timings["sigma"] += time.perf_counter() - t
+        return LeftKeyframe(k, root[0], R[0], sigma)
+
+    def finish(self) -> list[LeftKeyframe]:
+        """The keyframes still in the window (the last K - 1), as estimated now."""
+        return [self._report(k) for k in range(max(self.next - self.window + 1, 0), self.next)]
+
+    @property
+    def lengths_m(self) -> np.ndarray:
+        return self.estimate.atVector(fa.LENGTHS_KEY)
+
+    @property
+    def progression_scale(self) -> float | None:
+        return read_progression(self.estimate) if self.progression else None
+
+    def error(self) -> float:
+        """The graph error of the smoother's factors (the marginalised keyframes' linear factor included)."""
+        return float(self.smoother.getFactors().error(self.estimate))
+
+
 def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: MotionPrior | None = None,
-                    classifier: ActivityClassifier | None = None, calibration_guess=None) -> GraphResult:
-    """The graph over a sliding window of config.fixed_lag_keyframes keyframes (IncrementalFixedLagSmoother).
+                    classifier: ActivityClassifier | None = None, calibration_guess=None,
+                    sigma: bool | None = None) -> GraphResult:
+    """The recording through the fixed-lag graph (FixedLagGraph), keyframe by keyframe.
 
     `initial` (root_m, R_world_link, lengths_m) gives each new keyframe its starting point (use the
     causal EKF, smooth=False, for an online run); `calibration_guess` (default: `initial`) the
     rotations the IMU mounting is calibrated against. Keyframe k is reported as estimated when it
-    leaves the window. The Koopman factor from k - 1 to k (of an order-2 prior: from k - 2 and k - 1 to k)
-    takes the activity of keyframe k - 1 classified on the window's current estimate.
+    leaves the window (the last K - 1: as the final window has them). `sigma` (default
+    config.fixed_lag_sigma): joint sigmas from the smoother's marginals, in GraphResult.joint_sigma_m.
     """
     start = time.perf_counter()
-    timings = dict.fromkeys(("calibrate", "build", "update", "classify"), 0.0)
     K = inputs.n_keyframes
-    window = int(config.fixed_lag_keyframes)
-    if window < 2:
-        raise ValueError(f"solve_fixed_lag: fixed_lag_keyframes must be at least 2, found {window}")
     root0, R0, L0 = (np.asarray(initial.root_m), np.asarray(initial.R_world_link), np.asarray(initial.lengths_m))
     guess = initial if calibration_guess is None else calibration_guess
+    sigma = config.fixed_lag_sigma if sigma is None else sigma
     with single_threaded_blas():
         t = time.perf_counter()
         imus = calibrate_imus(inputs, guess, config)
-        timings["calibrate"] = time.perf_counter() - t
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(config.relinearize_threshold)
-        params.relinearizeSkip = 1
-        smoother = gtsam.IncrementalFixedLagSmoother(float(window - 1), params)
-        camera = fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m)
-        koopman = config.use_koopman and prior is not None
-        order = prior_order(prior) if koopman else 1
-        progression = progression_used(config, prior)
-        still = standing_still(inputs, imus, config) if koopman else None
-        # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
-        # towards the camera is barely observed, and an undamped step along it runs away).
-        anchor_config = replace(config, rotation_anchor_tilt_sigma_rad=config.rotation_anchor_sigma_rad)
-        # a contact's end (its heel roll) is seen only after the keyframes that need it: no roll here
-        contact = contact_weights(inputs.contact_probability, inputs.t_s, replace(config, contact_roll_s=0.0))
-        activity = np.full(K, -1)
-        steps = frame_steps(inputs.t_s)
+        calibrate_s = time.perf_counter() - t
+        lag = FixedLagGraph(fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m), config, imus, L0,
+                            float(np.median(np.diff(inputs.t_s))), prior, classifier, sigma)
         root_out = np.empty((K, 3))
         R_out = np.empty((K, N_LINKS, 3, 3))
-        estimate = None
+        sigma_out = np.empty((K, N_JOINTS, 3)) if sigma else None
         for k in range(K):
-            t = time.perf_counter()
-            factors = keyframe_factors(inputs, k, config, imus, camera, contact)
-            factors += prior_factors(root0, R0, L0, [k], k == 0, anchor_config)
-            new_values = gtsam.Values()
-            if estimate is not None and k > 0:
-                # Start keyframe k from the guess, moved by how far the estimate of k - 1 is from its guess.
-                shift = estimate.atPoint3(fa.root_key(k - 1)) - root0[k - 1]
-                fa.insert_keyframe(new_values, k, root0[k] + shift, R0[k])
-            else:
-                fa.insert_keyframe(new_values, k, root0[k], R0[k])
-                new_values.insert(fa.LENGTHS_KEY, L0.astype(float))
-                if progression:
-                    new_values.insert(fa.PROGRESSION_KEY, np.ones(1))
-                    factors.append(fa.progression_prior(config.koopman_progression_sigma))
-            timings["build"] += time.perf_counter() - t
-            if koopman and k > 0:
-                t = time.perf_counter()
-                first = max(0, k - window)
-                ks = list(range(first, k))
-                root, R, L = read_estimate(estimate, ks)
-                codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], classifier,
-                                    np.arange(first, k), still)
-                activity[k - 1] = codes[-1]
-                if order == 1 and steps[k - 1] <= fa.MAX_KOOPMAN_STEPS:
-                    factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config, steps=steps[k - 1]))
-                elif order == 2 and k >= 2 and max(steps[k - 1], steps[k - 2]) <= fa.MAX_KOOPMAN_STEPS:
-                    factors.append(fa.koopman_factor(k - 1, prior, activity[k - 1], config, steps=steps[k - 1],
-                                                     previous_steps=steps[k - 2]))
-                factors += fa.trunk_factors(k - 1, inputs.t_s[k] - inputs.t_s[k - 1], activity[k - 1], config)
-                timings["classify"] += time.perf_counter() - t
-            stamps = {key: float(k) for key in fa.keyframe_keys(k)}
-            stamps[fa.LENGTHS_KEY] = float(k)
-            if progression:
-                stamps[fa.PROGRESSION_KEY] = float(k)
-            t = time.perf_counter()
-            smoother.update(_graph(factors), new_values, stamps)
-            estimate = smoother.calculateEstimate()
-            timings["update"] += time.perf_counter() - t
-            leaving = k - window + 1
-            if leaving >= 0:
-                root, R, _ = read_estimate(estimate, [leaving])
-                root_out[leaving], R_out[leaving] = root[0], R[0]
-        last = list(range(max(K - window + 1, 0), K))
-        root_out[last], R_out[last], L = read_estimate(estimate, last)
-        graph = smoother.getFactors()
-        final_error = float(graph.error(estimate))
-        scale = read_progression(estimate) if progression else None
-    timings["total"] = time.perf_counter() - start
-    log.info("fixed-lag graph: %d keyframes, window %d, in %.2f s%s", K, window, timings["total"],
+            for left in lag.step(k, inputs, root0[k], R0[k]) + (lag.finish() if k == K - 1 else []):
+                root_out[left.k], R_out[left.k] = left.root_m, left.R_world_link
+                if sigma:
+                    sigma_out[left.k] = left.joint_sigma_m
+        L = lag.lengths_m
+        final_error = lag.error()
+        scale = lag.progression_scale
+    timings = {"calibrate": calibrate_s} | lag.timings | {"total": time.perf_counter() - start}
+    log.info("fixed-lag graph: %d keyframes, window %d, in %.2f s%s", K, lag.window, timings["total"],
              "" if scale is None else f", progression scale {scale:.3f}")
     return GraphResult(
         t_s=inputs.t_s.copy(), root_m=root_out, R_world_link=R_out, lengths_m=L,
-        joints_m=forward_kinematics(root_out, R_out, L), joint_sigma_m=None, activity=activity, imu=imus,
-        iterations=K, initial_error=float("nan"), final_error=final_error, converged=True,
+        joints_m=forward_kinematics(root_out, R_out, L), joint_sigma_m=sigma_out, activity=lag.activity[:K].copy(),
+        imu=imus, iterations=K, initial_error=float("nan"), final_error=final_error, converged=True,
         mode="fixed_lag", timings_s=timings, progression_scale=scale,
     )
 
