@@ -1,4 +1,4 @@
-"""Fusion speed and accuracy on a simulated 10MWT: EKF, batch graph, fixed-lag graph (issue 5).
+"""Fusion speed and accuracy on a simulated 10MWT: EKF, batch graph, fixed-lag graph.
 
 Usage: .venv/bin/python benchmarks/bench_fusion.py [--participant N] [--repeat N] [--against KEY=VALUE ...]
        [--json FILE]
@@ -9,7 +9,8 @@ depth with the D435 sigma(z) (noise_sigma_m) plus 2% gross outliers and no depth
 IMUs (simulate_imus: noise, bias, misalignment; clock offset removed), contact probabilities 0.9 / 0.1
 from the true contacts. The "test prior" stands in for the Koopman prior: a right-foot-centred linear
 map per activity fitted on the truth of three other participants' 10MWTs (fusion.prior).
-Targets (issue 5): batch >= 300 keyframes/s, fixed lag K=20 >= 60 keyframes/s, EKF >= 2000 frames/s.
+Targets: batch >= 300 keyframes/s, fixed lag K=20 >= 60 keyframes/s (with and without its joint sigmas,
+and its speed against the batch's), EKF >= 2000 frames/s.
 Form error: every skeleton centred on its centroid per keyframe; median / p95 / max over all joints.
 --against runs the batch graph with all factors a second time, alternating with the first, on GraphConfig
 fields set as given (e.g. earlier defaults), for a speed ratio measured in one run.
@@ -122,7 +123,9 @@ def main() -> None:
     baseline, baseline_s, _ = timed(lambda: solve_batch(inputs, ekf, graph_config), args.repeat)
     koopman, koopman_s, koopman_runs = timed(lambda: solve_batch(inputs, ekf, graph_config, prior=prior), args.repeat)
     lag, lag_s, lag_runs = timed(lambda: solve_fixed_lag(inputs, causal, graph_config, prior=prior,
-                                                         calibration_guess=ekf), 1)
+                                                         calibration_guess=ekf, sigma=False), 1)
+    lag_sigma, lag_sigma_s, lag_sigma_runs = timed(lambda: solve_fixed_lag(
+        inputs, causal, graph_config, prior=prior, calibration_guess=ekf, sigma=True), 1)
     against = None
     if args.against:
         other = graph_overrides(graph_config, args.against)
@@ -150,8 +153,14 @@ def main() -> None:
             "batch_without_koopman_keyframes_per_s": round(K / baseline_s),
             "batch_without_koopman_iterations": baseline.iterations,
             "fixed_lag_K20_keyframes_per_s": round(K / lag_s),
+            "fixed_lag_K20_with_sigma_keyframes_per_s": round(K / lag_sigma_s),
+            "fixed_lag_sigma_ms_per_keyframe": round(1000 * lag_sigma.timings_s["sigma"] / K, 2),
+            "batch_over_fixed_lag_speed": round(lag_s / koopman_s, 2),
+            "batch_over_fixed_lag_with_sigma_speed": round(lag_sigma_s / koopman_s, 2),
+            "fixed_lag_timings_s": {k: round(v, 3) for k, v in lag.timings_s.items()},
             "runs_s": {"ekf": [round(t, 3) for t in ekf_runs], "batch_all": [round(t, 2) for t in koopman_runs],
-                       "fixed_lag": [round(t, 2) for t in lag_runs]},
+                       "fixed_lag": [round(t, 2) for t in lag_runs],
+                       "fixed_lag_with_sigma": [round(t, 2) for t in lag_sigma_runs]},
         },
         "form_error": {
             "ekf": form_error(ekf.joints_m, truth),

@@ -243,6 +243,82 @@ def test_fixed_lag_matches_the_batch(walk):
     assert via_mode.mode == "fixed_lag"
 
 
+def _poisoned_after(inputs, k: int):
+    """The inputs with every keyframe after k, and the IMU samples after its next keyframe's time, replaced by
+    other plausible values: a step that read any of them would give another result."""
+    K = inputs.n_keyframes
+    after = np.arange(K) > k
+    t_s = inputs.t_s + np.where(after, 0.5, 0.0)
+    rng = np.random.default_rng(k)
+    imus = []
+    for imu in inputs.imus:
+        s = imu.stream
+        late = s.t_s > (t_s[k + 1] if k + 1 < K else np.inf)
+        stream = type(s)(s.sensor, s.t_s, np.where(late[:, None], -3.0 * s.gyro_rad_s, s.gyro_rad_s),
+                         np.where(late[:, None], s.acc_m_s2[:, ::-1], s.acc_m_s2))
+        imus.append(replace(imu, stream=stream))
+    return replace(
+        inputs, t_s=t_s, uv_px=np.where(after[:, None, None], inputs.uv_px + 40.0, inputs.uv_px),
+        depth_m=np.where(after[:, None], inputs.depth_m + 1.0, inputs.depth_m),
+        contact_probability=np.where(after[:, None], 1.0 - inputs.contact_probability, inputs.contact_probability),
+        activity=np.where(after, rng.integers(0, 5, K), inputs.activity), imus=tuple(imus))
+
+
+def test_fixed_lag_step_by_step_reads_nothing_after_k(walk):
+    """FixedLagGraph fed keyframe by keyframe, at step k with inputs whose keyframes after k are garbage,
+    gives exactly solve_fixed_lag's result; its batched factor rows give the rows the factors compute alone."""
+    inputs, truth, ekf, prior = walk
+    causal = run_ekf(inputs, EkfConfig(smooth=False))
+    config = replace(CONFIG, fixed_lag_keyframes=10)
+    whole = gr.solve_fixed_lag(inputs, causal, config, prior=prior, calibration_guess=ekf, sigma=True)
+    period = float(np.median(np.diff(inputs.t_s)))
+
+    def stepwise(poison: bool, cached: bool = True):
+        lag = gr.FixedLagGraph(fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m), config,
+                               gr.calibrate_imus(inputs, ekf, config), causal.lengths_m, period, prior, sigma=True)
+        if not cached:
+            lag.rows.lookup = lambda *args, **kwargs: None
+        left = []
+        for k in range(inputs.n_keyframes):
+            left += lag.step(k, _poisoned_after(inputs, k) if poison else inputs, causal.root_m[k],
+                             causal.R_world_link[k])
+        assert [x.k for x in left] == list(range(inputs.n_keyframes - 9))
+        return left + lag.finish(), lag
+
+    left, lag = stepwise(poison=True)
+    assert [x.k for x in left] == list(range(inputs.n_keyframes))
+    np.testing.assert_array_equal(np.array([x.root_m for x in left]), whole.root_m)
+    np.testing.assert_array_equal(np.array([x.R_world_link for x in left]), whole.R_world_link)
+    np.testing.assert_array_equal(np.array([x.joint_sigma_m for x in left]), whole.joint_sigma_m)
+    np.testing.assert_array_equal(lag.activity[:inputs.n_keyframes], whole.activity)
+    alone, _ = stepwise(poison=False, cached=False)
+    np.testing.assert_allclose(np.array([x.root_m for x in alone]), whole.root_m, atol=1e-9)
+    with pytest.raises(ValueError, match="keyframe 30 comes next, found 31"):
+        lag.step(31, inputs, causal.root_m[0], causal.R_world_link[0])
+
+
+def test_fixed_lag_sigmas_from_the_smoother(walk):
+    """The smoother's joint sigmas: finite, positive, near the batch's marginals, and, where the camera's depth
+    is taken away, larger along the camera's view only."""
+    inputs, truth, ekf, prior = walk
+    causal = run_ekf(inputs, EkfConfig(smooth=False))
+    config = replace(CONFIG, fixed_lag_keyframes=10)
+    online = gr.solve_fixed_lag(inputs, causal, config, prior=prior, calibration_guess=ekf, sigma=True)
+    sigma = online.joint_sigma_m
+    assert sigma.shape == (30, 7, 3) and np.all(np.isfinite(sigma)) and np.all(sigma > 0)
+    batch = gr.solve_batch(inputs, ekf, config, prior=prior, compute_sigma=True).joint_sigma_m
+    ratio = np.median(sigma / batch)
+    assert 0.5 < ratio < 2.0
+    depth = inputs.depth_m.copy()
+    depth[8:16] = np.nan
+    blind = gr.solve_fixed_lag(replace(inputs, depth_m=depth), causal, config, prior=prior, calibration_guess=ekf,
+                               sigma=True).joint_sigma_m
+    along = int(np.argmax(np.abs(inputs.camera_pose.R_world_camera[:, 2])))  # the world axis nearest the view
+    grown = np.median(blind[8:16] / sigma[8:16], axis=(0, 1))
+    assert grown[along] > 1.25 and np.all(np.delete(grown, along) < 1.05)  # the image still holds the others
+    assert gr.solve_fixed_lag(inputs, causal, config, prior=prior, calibration_guess=ekf).joint_sigma_m is None
+
+
 def test_joint_sigmas_from_marginals(sim):
     inputs, truth = sim.window(*sim.simulate(), 250, 260)
     result = gr.solve_batch(inputs, run_ekf(inputs, EkfConfig()), CONFIG, compute_sigma=True)
