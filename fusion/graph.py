@@ -19,14 +19,17 @@ solved again (at most twice): past ~12 m the few depth samples left are often an
 with nothing else placing the person in depth they would pull the whole body towards the camera.
 
 Fixed lag (online): gtsam's IncrementalFixedLagSmoother (iSAM2, relinearize threshold from the
-config) over a window of K keyframes; keyframe k is reported when it leaves the window, so every
-estimate has seen K - 1 keyframes after it (the last K: the final window). New keyframes start
-from the forward (causal) EKF guess. The IMU mounting calibration uses the whole recording in both
-modes (an online system would calibrate on a first stretch). iSAM2 has no damping: keep
-rotation_anchor_sigma_rad > 0, or the unseen link twists make the system singular.
+config) over a window of K keyframes, fed one keyframe at a time (FixedLagGraph.step, which reads
+nothing after its keyframe; solve_fixed_lag drives it over a recording); keyframe k is reported when
+it leaves the window, so every estimate has seen K - 1 keyframes after it (the last K: the final
+window). New keyframes start from the forward (causal) EKF guess. The custom factors' rows of one
+update come from one batch over the window (factors.WindowEvaluation). The IMU mounting calibration
+uses the whole recording in both modes (an online system would calibrate on a first stretch). iSAM2
+has no damping: keep rotation_anchor_sigma_rad > 0, or the unseen link twists make the system singular.
 
 Any subset of the four IMUs works, none included (camera + Koopman prior only). Joint sigmas come
-from gtsam.Marginals when asked (compute_sigma): ~30 ms per keyframe, ten times the solve.
+from gtsam.Marginals when asked (compute_sigma): ~30 ms per keyframe, ten times the solve; in the
+fixed lag from the smoother's joint marginal of each keyframe leaving the window (fixed_lag_sigma).
 """
 
 from __future__ import annotations
@@ -901,10 +904,12 @@ class FixedLagGraph:
     test and the activities (classified on the window's estimate, or the inputs' labels up to k - 1) come
     from keyframes up to k, and keyframe k starts from its own guess. What it is given at the start,
     the IMU calibrations, the lengths' guess and the frame period, solve_fixed_lag takes from the whole
-    recording (an online system would take them from a first stretch, and the camera's frame rate). The Koopman factor from k - 1 to k (of an order-2
-    prior: from k - 2 and k - 1 to k) takes the activity of keyframe k - 1 classified on the window's
-    current estimate. With `sigma`, each keyframe leaving the window carries its joint sigmas from the
-    smoother's joint marginal covariance of its root, rotations and the lengths (ISAM2).
+    recording (an online system would take them from a first stretch, and the camera's frame rate). The
+    Koopman factor from k - 1 to k (of an order-2 prior: from k - 2 and k - 1 to k) takes the activity of
+    keyframe k - 1 classified on the window's current estimate. With `sigma`, each keyframe leaving the
+    window carries its joint sigmas from the smoother's joint marginal covariance of its root, rotations
+    and the lengths (ISAM2.jointMarginalCovariance, propagated as the batch's _joint_sigmas does).
+    The standing test reads the IMU samples up to half a frame period after keyframe k.
     """
 
     def __init__(self, camera: fa.Camera, config: GraphConfig, imus: tuple[fa.ImuCalibration, ...],

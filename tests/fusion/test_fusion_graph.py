@@ -244,8 +244,9 @@ def test_fixed_lag_matches_the_batch(walk):
 
 
 def _poisoned_after(inputs, k: int):
-    """The inputs with every keyframe after k, and the IMU samples after its next keyframe's time, replaced by
-    other plausible values: a step that read any of them would give another result."""
+    """The inputs with every keyframe after k, and the IMU samples more than 0.6 frame periods after keyframe k
+    (the standing test reads half a period), replaced by other plausible values: a step that read any of
+    them would give another result."""
     K = inputs.n_keyframes
     after = np.arange(K) > k
     t_s = inputs.t_s + np.where(after, 0.5, 0.0)
@@ -253,7 +254,7 @@ def _poisoned_after(inputs, k: int):
     imus = []
     for imu in inputs.imus:
         s = imu.stream
-        late = s.t_s > (t_s[k + 1] if k + 1 < K else np.inf)
+        late = s.t_s > inputs.t_s[k] + 0.6 * np.median(np.diff(inputs.t_s))
         stream = type(s)(s.sensor, s.t_s, np.where(late[:, None], -3.0 * s.gyro_rad_s, s.gyro_rad_s),
                          np.where(late[:, None], s.acc_m_s2[:, ::-1], s.acc_m_s2))
         imus.append(replace(imu, stream=stream))
