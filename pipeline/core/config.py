@@ -726,9 +726,10 @@ class GraphConfig:
     """Give up on a step when the damping exceeds this."""
     fixed_lag_keyframes: Annotated[int, Range(2)] = 20
     """Window length K of the fixed-lag smoother."""
-    fixed_lag_sigma: bool = False
+    fixed_lag_sigma: bool = True
     """Fixed lag: joint sigmas of every keyframe as it leaves the window, from the smoother's marginal
-    covariance of its state and the lengths (fusion.graph.FixedLagGraph)."""
+    covariance of its state and the lengths (fusion.graph.FixedLagGraph); about a quarter of the fixed
+    lag's time (benchmarks/bench_fusion.py)."""
     relinearize_threshold: NonNegative = 0.01
     """iSAM2 relinearisation threshold of the fixed-lag smoother (tangent units)."""
     calibration_pair_step: PositiveInt = 3

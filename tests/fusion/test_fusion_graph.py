@@ -317,7 +317,8 @@ def test_fixed_lag_sigmas_from_the_smoother(walk):
     along = int(np.argmax(np.abs(inputs.camera_pose.R_world_camera[:, 2])))  # the world axis nearest the view
     grown = np.median(blind[8:16] / sigma[8:16], axis=(0, 1))
     assert grown[along] > 1.25 and np.all(np.delete(grown, along) < 1.05)  # the image still holds the others
-    assert gr.solve_fixed_lag(inputs, causal, config, prior=prior, calibration_guess=ekf).joint_sigma_m is None
+    assert gr.solve_fixed_lag(inputs, causal, replace(config, fixed_lag_sigma=False), prior=prior,
+                              calibration_guess=ekf).joint_sigma_m is None
 
 
 def test_joint_sigmas_from_marginals(sim):
