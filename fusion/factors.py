@@ -515,6 +515,8 @@ class WindowEvaluation:
         self.activity: dict[int, int] = {}  # the Koopman factors' activity by keyframe (as _koopman_error reads it)
         self.contacts: dict[int, tuple[int, int, float, float]] = {}  # index -> k, foot joint, weight, huber_k
         self.forgotten = 0
+        self.hits = self.misses = 0
+        """Lookups while active that found their rows, and that did not (the factor computed its own)."""
         self.first, self.last = 0, -1
         self.active = False
         self.out: dict[str, tuple] | None = None
@@ -614,10 +616,12 @@ class WindowEvaluation:
         if self.out is None or (jacobian and not self.jacobian):
             self._evaluate(values, jacobian)
         row = self.rows.get(kind, {}).get(index)
-        if row is None or (scale is not None and scale != self.scale):
+        if (row is None or (scale is not None and scale != self.scale)
+                or any(not self.first <= k <= self.last or self.root[k - self.first] != tuple(root)
+                       for k, root in roots)):
+            self.misses += 1
             return None
-        if any(not self.first <= k <= self.last or self.root[k - self.first] != tuple(root) for k, root in roots):
-            return None
+        self.hits += 1
         return tuple(None if a is None else a[row] for a in self.out[kind])
 
 

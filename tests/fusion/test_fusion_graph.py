@@ -265,10 +265,16 @@ def _poisoned_after(inputs, k: int):
         activity=np.where(after, rng.integers(0, 5, K), inputs.activity), imus=tuple(imus))
 
 
-def test_fixed_lag_step_by_step_reads_nothing_after_k(walk):
+@pytest.mark.parametrize("order", [1, 2])
+def test_fixed_lag_step_by_step_reads_nothing_after_k(walk, order):
     """FixedLagGraph fed keyframe by keyframe, at step k with inputs whose keyframes after k are garbage,
-    gives exactly solve_fixed_lag's result; its batched factor rows give the rows the factors compute alone."""
+    gives exactly solve_fixed_lag's result; its batched factor rows give the rows the factors compute alone
+    (a prior of order 1 with its progression scale, and the constant-velocity prior of order 2)."""
+    from fusion.prior import ConstantVelocityPrior
+
     inputs, truth, ekf, prior = walk
+    if order == 2:
+        prior = ConstantVelocityPrior(sigma_m=np.full((7, 3), 0.01))
     causal = run_ekf(inputs, EkfConfig(smooth=False))
     config = replace(CONFIG, fixed_lag_keyframes=10)
     whole = gr.solve_fixed_lag(inputs, causal, config, prior=prior, calibration_guess=ekf, sigma=True)
@@ -288,6 +294,7 @@ def test_fixed_lag_step_by_step_reads_nothing_after_k(walk):
 
     left, lag = stepwise(poison=True)
     assert [x.k for x in left] == list(range(inputs.n_keyframes))
+    assert lag.rows.hits > 15 * inputs.n_keyframes and lag.rows.misses == 0  # a window of 10: ~30 per update
     np.testing.assert_array_equal(np.array([x.root_m for x in left]), whole.root_m)
     np.testing.assert_array_equal(np.array([x.R_world_link for x in left]), whole.R_world_link)
     np.testing.assert_array_equal(np.array([x.joint_sigma_m for x in left]), whole.joint_sigma_m)
