@@ -286,6 +286,7 @@ fusion:
     first_rotation_sigma_rad: 0.5
     rotation_anchor_sigma_rad: 1.0
     rotation_anchor_tilt_sigma_rad: 10.0
+    marginals: true  # batch: joint sigmas from the graph's marginal covariances at the solution
     max_iterations: 20
     relative_tolerance: 0.001
     lambda_initial: 0.001

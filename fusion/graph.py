@@ -25,8 +25,10 @@ from the forward (causal) EKF guess. The IMU mounting calibration uses the whole
 modes (an online system would calibrate on a first stretch). iSAM2 has no damping: keep
 rotation_anchor_sigma_rad > 0, or the unseen link twists make the system singular.
 
-Any subset of the four IMUs works, none included (camera + Koopman prior only). Joint sigmas come
-from gtsam.Marginals when asked (compute_sigma): ~30 ms per keyframe, ten times the solve.
+Any subset of the four IMUs works, none included (camera + Koopman prior only). Batch joint sigmas
+(config.marginals) come from the marginal covariances of the graph linearised at the solution, by one
+block-banded factorisation (marginal_covariances; gtsam.Marginals gives the same, ~30 ms per keyframe).
+A graph solved in segments gets each segment's (lengths held by the segments' tight prior).
 """
 
 from __future__ import annotations
@@ -336,7 +338,8 @@ def read_estimate(values: gtsam.Values, ks) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def _joint_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, K: int) -> np.ndarray:
-    """(K, 7, 3) joint standard deviations from the marginal covariance of each keyframe's state and L."""
+    """(K, 7, 3) joint standard deviations from gtsam.Marginals (slow: ~30 ms per keyframe); the reference
+    that marginal_covariances is tested against."""
     marginals = gtsam.Marginals(graph, values)
     _, R, lengths = read_estimate(values, range(K))
     J = state_jacobian(R, lengths)  # (K, 21, 27)
@@ -346,6 +349,119 @@ def _joint_sigmas(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, K: in
         cov = marginals.jointMarginalCovariance(keys).fullMatrix()
         sigma[k] = np.sqrt(np.clip(np.diag(J[k] @ cov @ J[k].T), 0.0, None)).reshape(N_JOINTS, 3)
     return sigma
+
+
+KEYFRAME_DIM = 3 + 3 * N_LINKS
+"""Tangent dimension of one keyframe's state: root, then the six link rotations."""
+
+
+def marginal_covariances(linear: gtsam.GaussianFactorGraph, K: int) -> np.ndarray:
+    """(K, 27, 27) joint marginal covariance of each keyframe's [root, rotations 0..5] and the lengths, from
+    the linearised graph `linear` (graph.linearize at the solution): the same as gtsam.Marginals'
+    jointMarginalCovariance (tests check to 1e-6), from one sparse pass.
+
+    The information matrix H = A^T A (A: the whitened sparse Jacobian) is block-banded in keyframe order
+    (factors span at most w neighbouring keyframes: blocks of w keyframes make it block-tridiagonal) with
+    a dense border: the lengths and the progression scale. The banded part B is factored once (block LDL^T),
+    its block diagonal inverted by the backward recursion Sigma_i = D_i^-1 + L_i^T Sigma_{i+1} L_i
+    (Takahashi), and the border enters through its Schur complement S = H_cc - C^T B^-1 C:
+    cov = B^-1 + (B^-1 C) S^-1 (B^-1 C)^T, cov(., border) = -(B^-1 C) S^-1, cov(border) = S^-1.
+    With a robust (Huber) loss these are the marginals of the reweighted linearisation GTSAM builds (each
+    residual's whitened rows scaled by the square root of its Huber weight at the solution), as
+    gtsam.Marginals gives them too. Raises np.linalg.LinAlgError when H is singular.
+    """
+    from scipy import linalg, sparse
+
+    triplets = linear.sparseJacobian_()
+    rows, cols, vals = triplets[0].astype(int) - 1, triplets[1].astype(int) - 1, triplets[2]
+    keys = sorted(linear.keys())  # sparseJacobian_'s columns: the keys in order, each its dimension
+    dims = {key: 3 for key in keys}
+    dims[fa.LENGTHS_KEY] = N_LINKS
+    if fa.PROGRESSION_KEY in dims:
+        dims[fa.PROGRESSION_KEY] = 1
+    n_border = sum(d for key, d in dims.items() if key in (fa.LENGTHS_KEY, fa.PROGRESSION_KEY))
+    n_state = K * KEYFRAME_DIM
+    where = {}  # key -> first column in keyframe order (k: root, rotations), then L, then s
+    for k in range(K):
+        for i, key in enumerate(fa.keyframe_keys(k)):
+            where[key] = k * KEYFRAME_DIM + 3 * i
+    where[fa.LENGTHS_KEY] = n_state
+    where[fa.PROGRESSION_KEY] = n_state + N_LINKS
+    if len(keys) != 7 * K + (n_border > N_LINKS) + 1 or fa.LENGTHS_KEY not in dims:
+        raise ValueError(f"marginal_covariances: the graph has {len(keys)} variables, not those of {K} keyframes")
+    column = np.empty(sum(dims[key] for key in keys), int)
+    start = 0
+    for key in keys:
+        column[start:start + dims[key]] = where[key] + np.arange(dims[key])
+        start += dims[key]
+    inside = cols < len(column)  # the last column is b
+    rows, cols, vals = rows[inside], column[cols[inside]], vals[inside]
+    n = n_state + n_border
+    A = sparse.csc_matrix((vals, (rows, cols)), shape=(int(rows.max()) + 1, n))
+    H = (A.T @ A).tocoo()
+    i, j, h = H.row, H.col, H.data
+    state = (i < n_state) & (j < n_state)
+    w = max(1, int(np.max(np.abs(i[state] // KEYFRAME_DIM - j[state] // KEYFRAME_DIM), initial=0)))
+    m = w * KEYFRAME_DIM
+    nb = -(-K // w)
+    diag = np.zeros((nb, m, m))
+    pad = np.arange(n_state, nb * m)  # past keyframe K (K not a multiple of w): decoupled unit variables
+    diag[pad // m, pad % m, pad % m] = 1.0
+    lower = np.zeros((nb, m, m))  # H[block b + 1, block b]
+    border = np.zeros((nb, m, n_border))
+    bi, bj = i // m, j // m
+    same = state & (bi == bj)
+    np.add.at(diag, (bi[same], i[same] % m, j[same] % m), h[same])
+    below = state & (bi == bj + 1)
+    np.add.at(lower, (bj[below], i[below] % m, j[below] % m), h[below])
+    right = (i < n_state) & (j >= n_state)
+    np.add.at(border, (bi[right], i[right] % m, j[right] - n_state), h[right])
+    corner = np.zeros((n_border, n_border))
+    inner = (i >= n_state) & (j >= n_state)
+    np.add.at(corner, (i[inner] - n_state, j[inner] - n_state), h[inner])
+
+    # block LDL^T of the banded part, and Y = L^-1 C on the way
+    factors, gain = [], np.zeros((nb, m, m))  # gain[b] = L_{b+1,b} = H_{b+1,b} D_b^-1
+    Y = border.copy()
+    D = diag[0]
+    for b in range(nb):
+        c = linalg.cho_factor(D, lower=True, check_finite=False)
+        factors.append(c)
+        if b + 1 < nb:
+            gain[b] = linalg.cho_solve(c, lower[b].T, check_finite=False).T
+            D = diag[b + 1] - gain[b] @ lower[b].T
+            Y[b + 1] -= gain[b] @ Y[b]
+    X = np.empty_like(Y)  # B^-1 C
+    Sigma = np.empty((nb, m, m))  # block diagonal of B^-1
+    for b in range(nb - 1, -1, -1):
+        d_inv = linalg.cho_solve(factors[b], np.eye(m), check_finite=False)
+        X[b] = d_inv @ Y[b]
+        Sigma[b] = d_inv
+        if b + 1 < nb:
+            X[b] -= gain[b].T @ X[b + 1]
+            Sigma[b] += gain[b].T @ Sigma[b + 1] @ gain[b]
+    S = corner - np.einsum("bmi,bmj->ij", border, X)
+    P = linalg.cho_solve(linalg.cho_factor(S, lower=True, check_finite=False), np.eye(n_border), check_finite=False)
+    XP = X @ P  # (nb, m, n_border)
+    block_cov = Sigma + XP @ np.swapaxes(X, 1, 2)
+    XP_k = XP.reshape(nb * w, KEYFRAME_DIM, n_border)[:K, :, :N_LINKS]
+    cov = np.empty((K, KEYFRAME_DIM + N_LINKS, KEYFRAME_DIM + N_LINKS))
+    for r in range(w):  # each keyframe's own diagonal sub-block of its block of w
+        ks = np.arange(r, K, w)
+        cov[ks, :KEYFRAME_DIM, :KEYFRAME_DIM] = block_cov[ks // w][:, r * KEYFRAME_DIM:(r + 1) * KEYFRAME_DIM,
+                                                                  r * KEYFRAME_DIM:(r + 1) * KEYFRAME_DIM]
+    cov[:, :KEYFRAME_DIM, KEYFRAME_DIM:] = -XP_k
+    cov[:, KEYFRAME_DIM:, :KEYFRAME_DIM] = -np.swapaxes(XP_k, 1, 2)
+    cov[:, KEYFRAME_DIM:, KEYFRAME_DIM:] = P[:N_LINKS, :N_LINKS]
+    return cov
+
+
+def joint_sigmas(cov: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray) -> np.ndarray:
+    """(K, 7, 3) joint standard deviations from the state covariances cov (K, 27, 27) (marginal_covariances),
+    propagated through forward kinematics at rotations (K, 6, 3, 3) and lengths (6,)."""
+    J = state_jacobian(R_world_link, lengths_m)  # (K, 21, 27)
+    var = np.einsum("kia,kab,kib->ki", J, cov, J)
+    return np.sqrt(np.clip(var, 0.0, None)).reshape(-1, N_JOINTS, 3)
 
 
 # --- batch --------------------------------------------------------------------------------------------
@@ -600,7 +716,7 @@ def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphC
 
 
 def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: MotionPrior | None = None,
-                classifier: ActivityClassifier | None = None, compute_sigma: bool = False) -> GraphResult:
+                classifier: ActivityClassifier | None = None, compute_sigma: bool | None = None) -> GraphResult:
     """The batch factor graph over all K keyframes, solved by Levenberg-Marquardt (see module docs).
 
     `initial` has root_m (K, 3), R_world_link (K, 6, 3, 3), lengths_m (6,) (an EkfResult; its
@@ -609,7 +725,8 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
     standing where the IMUs say the body stands still (standing_still). With
     depth_gate_sigma, depth samples far off the solution are dropped and the graph solved again
     from it; with calibration_refinements, IMU mountings calibrated here are re-fitted on the
-    solution and the graph solved again from it.
+    solution and the graph solved again from it. compute_sigma (default config.marginals): the joints'
+    marginal sigmas (marginal_covariances) at the solution, in joint_sigma_m.
     """
     start = time.perf_counter()
     timings = dict.fromkeys(("calibrate", "build", "linearize", "solve", "error", "classify"), 0.0)
@@ -696,7 +813,16 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
             iterations += more
         root, R, L = read_estimate(values, range(K))
-        sigma = _joint_sigmas(problem.graph, values, K) if compute_sigma else None
+        sigma = None
+        if config.marginals if compute_sigma is None else compute_sigma:
+            t = time.perf_counter()
+            try:
+                cov = marginal_covariances(problem.evaluate(values, True, (root, R, L)), K)
+                sigma = joint_sigmas(cov, R, L)
+            except np.linalg.LinAlgError as exc:
+                notes.append(f"no joint sigmas: the graph's information matrix is singular at the solution ({exc})")
+                log.warning("batch graph: %s", notes[-1])
+            timings["marginals"] = time.perf_counter() - t
         scale = read_progression(values) if problem.progression else None
         worse = np.zeros(K, bool)
         if config.check_cost_ratio > 0 and problem.batch.measurement is not None:
@@ -833,7 +959,8 @@ def _segmented_if_better(inputs: FusionInputs, initial, config: GraphConfig, pri
     if not kept:
         return replace(whole, notes=whole.notes + (note,))
     return replace(
-        whole, root_m=root, R_world_link=R, joints_m=joints, joint_sigma_m=None,
+        whole, root_m=root, R_world_link=R, joints_m=joints, joint_sigma_m=None if any(
+            p.joint_sigma_m is None for p in parts) else np.concatenate([p.joint_sigma_m for p in parts]),
         activity=np.concatenate([p.activity for p in parts]),
         iterations=whole.iterations + sum(p.iterations for p in parts),
         final_error=float("nan"), converged=all(p.converged for p in parts),

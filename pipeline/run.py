@@ -269,6 +269,7 @@ def _run_graph(recording, out: Path, config: Config, progress: bool) -> None:
         arrays = {"t_s": perception.keypoints.t_s, "joints_m": perception.vision_world_m, "activity": unknown}
     elif method == "ekf":
         arrays = {k: init.arrays[k] for k in ("t_s", "joints_m", "joint_sigma_m")} | {"activity": unknown}
+        header["joint_sigma"] = "EKF"
     else:
         inputs = fusion_inputs(recording, perception, config, init.arrays.get("contact_probability"))
         initial = _Initial(init.arrays["root_m"], init.arrays["R_world_link"], init.arrays["lengths_m"],
@@ -276,6 +277,9 @@ def _run_graph(recording, out: Path, config: Config, progress: bool) -> None:
         result = run_graph(inputs, initial, config)
         arrays = {"t_s": result.t_s, "joints_m": result.joints_m, "root_m": result.root_m,
                   "R_world_link": result.R_world_link, "lengths_m": result.lengths_m, "activity": result.activity}
+        if result.joint_sigma_m is not None:  # the graph's marginals (GraphConfig.marginals, batch)
+            arrays["joint_sigma_m"] = result.joint_sigma_m
+            header["joint_sigma"] = "graph marginals"
         header |= {"iterations": result.iterations, "final_error": result.final_error,
                    "converged": result.converged, "timings_s": result.timings_s,
                    "progression_scale": result.progression_scale, "notes": list(result.notes),

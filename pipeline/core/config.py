@@ -713,6 +713,10 @@ class GraphConfig:
     """The same anchor's sigma for the tilt of each link's direction, which the camera sees: the EKF's tilts
     are poor where depth is missing (tens of degrees past 12 m), and a tighter anchor holds the far skeleton
     to them. Batch only: the fixed-lag smoother (no damping) anchors the tilts with rotation_anchor_sigma_rad."""
+    marginals: bool = True
+    """Batch: joint sigmas from the graph's marginal covariances at the solution (fusion.graph.
+    marginal_covariances; a fraction of the solve's time), stored by the graph stage and written to
+    joints.csv; false: none (joints.csv then takes the EKF's)."""
     max_iterations: PositiveInt = 20
     """Levenberg-Marquardt outer iterations (batch), or iSAM2 updates per new keyframe (fixed lag)."""
     relative_tolerance: NonNegative = 1.0e-3

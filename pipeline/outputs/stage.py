@@ -6,8 +6,8 @@ while computing leaves the folder as it was, and a crash while writing never lea
 files of an earlier run that this run does not write (the report switched off, no sigma) are removed.
 
     OUT/joints.csv       motion CSV (t_s, {joint}_{x,y,z}, {joint}_sigma_m, activity), world frame, metres;
-                         the 3-D sigma per joint is the graph artifact's or else the EKF's (none for the
-                         vision method); outcomes.json says which
+                         the 3-D sigma per joint is the graph artifact's (the batch graph's marginals)
+                         or else the EKF's (none for the vision method); outcomes.json says which
     OUT/angles.csv       t_s, hip and knee flexion per side in degrees (pipeline.outputs.outcomes)
     OUT/events.csv       t_s, foot, event (heel strikes and toe-offs)
     OUT/outcomes.json    clinical outcomes with units and the times/keyframes they came from; "notes": the
@@ -90,10 +90,13 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     if init is not None and "contact_probability" in init.arrays:
         contact = _on_keyframes(t_s, init.arrays["t_s"], init.arrays["contact_probability"])
     if "joint_sigma_m" in graph.arrays:
-        sigma, sigma_source = graph.arrays["joint_sigma_m"], f"{method} estimate"
+        sigma = graph.arrays["joint_sigma_m"]
+        sigma_source = {"graph marginals": f"{method} graph: marginal covariances at its solution",
+                        "EKF": "EKF estimate"}.get(graph.header.get("joint_sigma"), f"{method} estimate")
     elif init is not None and "joint_sigma_m" in init.arrays and method != "vision":
         sigma = _on_keyframes(t_s, init.arrays["t_s"], init.arrays["joint_sigma_m"])
-        sigma_source = "EKF initial guess (init stage); the graph's own marginals are not computed"
+        sigma_source = ("EKF initial guess (init stage); the graph's own marginals are not computed "
+                        "(fusion.graph.marginals off, or the fixed-lag mode)")
 
     meta = recording.meta
     truth = recording.truth if cfg.report else None

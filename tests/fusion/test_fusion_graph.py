@@ -244,11 +244,55 @@ def test_fixed_lag_matches_the_batch(walk):
 
 
 def test_joint_sigmas_from_marginals(sim):
+    """On by default (config.marginals); off when asked."""
     inputs, truth = sim.window(*sim.simulate(), 250, 260)
-    result = gr.solve_batch(inputs, run_ekf(inputs, EkfConfig()), CONFIG, compute_sigma=True)
+    ekf = run_ekf(inputs, EkfConfig())
+    result = gr.solve_batch(inputs, ekf, CONFIG)
     assert result.joint_sigma_m.shape == (10, 7, 3)
     assert np.all(np.isfinite(result.joint_sigma_m)) and np.all(result.joint_sigma_m > 0)
     assert np.all(result.joint_sigma_m < 0.2)
+    assert gr.solve_batch(inputs, ekf, replace(CONFIG, marginals=False)).joint_sigma_m is None
+
+
+@pytest.mark.parametrize("order", [1, 2])
+def test_marginal_covariances_equal_gtsam_marginals(walk, order):
+    """The block-banded selected inverse equals gtsam.Marginals' joint marginals (keyframe state and lengths)
+    on the linearised graph: one-keyframe factors with the progression scale (order 1), and two-keyframe
+    blocks (order 2, the constant-velocity prior)."""
+    import gtsam
+
+    from fusion.prior import ConstantVelocityPrior
+
+    inputs, truth, ekf, prior = walk
+    inputs = inputs.subset(0, 15)
+    prior = prior if order == 1 else ConstantVelocityPrior(sigma_m=0.02)
+    K = inputs.n_keyframes
+    problem = gr._Problem(inputs, (ekf.root_m[:K], ekf.R_world_link[:K], ekf.lengths_m), CONFIG, prior)
+    problem.set_imus(gr.calibrate_imus(inputs, gr._State(ekf.root_m[:K], ekf.R_world_link[:K], ekf.lengths_m),
+                                       CONFIG))
+    problem.set_activities(np.zeros(K, int))
+    assert problem.progression == (order == 1)
+    values = gr._initial_values(truth.joints_m[:K, 0], truth.R_world_link[:K], ekf.lengths_m, range(K),
+                                problem.progression)
+    linear = problem.evaluate(values, True)
+    cov = gr.marginal_covariances(linear, K)
+    marginals = gtsam.Marginals(linear, values)
+    for k in range(K):
+        ref = marginals.jointMarginalCovariance(gtsam.KeyVector(fa.keyframe_keys(k) + [fa.LENGTHS_KEY])).fullMatrix()
+        np.testing.assert_allclose(cov[k], ref, rtol=1e-6, atol=1e-6 * np.abs(ref).max())
+    sigma = gr.joint_sigmas(cov, truth.R_world_link[:K], ekf.lengths_m)
+    assert sigma.shape == (K, 7, 3) and np.all(sigma > 0)
+
+
+def test_marginal_covariances_raise_on_a_singular_graph(walk):
+    """Without the rotation anchors nothing fixes the unseen twists of the pelvis links: singular."""
+    inputs, truth, ekf, prior = walk
+    inputs = inputs.subset(0, 5)
+    config = replace(CONFIG, rotation_anchor_sigma_rad=0.0)
+    problem = gr._Problem(inputs, (ekf.root_m[:5], ekf.R_world_link[:5], ekf.lengths_m), config, None)
+    values = gr._initial_values(ekf.root_m[:5], ekf.R_world_link[:5], ekf.lengths_m, range(5), False)
+    with pytest.raises(np.linalg.LinAlgError):
+        gr.marginal_covariances(problem.evaluate(values, True), 5)
 
 
 def test_initial_guess_shapes_are_checked(walk):
