@@ -286,7 +286,7 @@ fusion:
     first_rotation_sigma_rad: 0.5
     rotation_anchor_sigma_rad: 1.0
     rotation_anchor_tilt_sigma_rad: 10.0
-    marginals: true  # batch: joint sigmas from the graph's marginal covariances at the solution
+    marginals: true
     max_iterations: 20
     relative_tolerance: 0.001
     lambda_initial: 0.001
@@ -324,6 +324,11 @@ outputs:
   max_step_time_s: 2.0
   max_turn_deg: 20.0
   bout_trim_steps: 2
+  ci_bootstrap: 2000
+  ci_samples: 200
+  ci_correlation_s: 0.5
+  ci_sigma_scale: 1.0
+  ci_seed: 0
   export_units: mm
   trc_axes: opensim
   report: true

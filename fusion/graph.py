@@ -94,6 +94,8 @@ class GraphResult(_Frozen):
     solution worse than its initial guess in view and the segments did better; () when solved as one."""
     notes: tuple[str, ...] = ()
     """Warnings about the solution (the check's), for the outputs' notes."""
+    joint_cov_m2: np.ndarray | None = None
+    """(K, 21, 21) marginal covariance of each keyframe's joint coordinates (joint-major), when computed."""
 
 
 # --- BLAS threads -------------------------------------------------------------------------------------
@@ -456,12 +458,17 @@ def marginal_covariances(linear: gtsam.GaussianFactorGraph, K: int) -> np.ndarra
     return cov
 
 
-def joint_sigmas(cov: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray) -> np.ndarray:
-    """(K, 7, 3) joint standard deviations from the state covariances cov (K, 27, 27) (marginal_covariances),
-    propagated through forward kinematics at rotations (K, 6, 3, 3) and lengths (6,)."""
+def joint_covariances(cov: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray) -> np.ndarray:
+    """(K, 21, 21) covariance of each keyframe's joints (joint-major, x y z) from the state covariances cov
+    (K, 27, 27) (marginal_covariances), propagated through forward kinematics at rotations (K, 6, 3, 3) and
+    lengths (6,)."""
     J = state_jacobian(R_world_link, lengths_m)  # (K, 21, 27)
-    var = np.einsum("kia,kab,kib->ki", J, cov, J)
-    return np.sqrt(np.clip(var, 0.0, None)).reshape(-1, N_JOINTS, 3)
+    return J @ cov @ np.swapaxes(J, 1, 2)
+
+
+def joint_sigmas(joint_cov: np.ndarray) -> np.ndarray:
+    """(K, 7, 3) joint standard deviations from their covariances (K, 21, 21)."""
+    return np.sqrt(np.clip(np.diagonal(joint_cov, 0, 1, 2), 0.0, None)).reshape(-1, N_JOINTS, 3)
 
 
 # --- batch --------------------------------------------------------------------------------------------
@@ -813,12 +820,13 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
             iterations += more
         root, R, L = read_estimate(values, range(K))
-        sigma = None
+        sigma = joint_cov = None
         if config.marginals if compute_sigma is None else compute_sigma:
             t = time.perf_counter()
             try:
                 cov = marginal_covariances(problem.evaluate(values, True, (root, R, L)), K)
-                sigma = joint_sigmas(cov, R, L)
+                joint_cov = joint_covariances(cov, R, L)
+                sigma = joint_sigmas(joint_cov)
             except np.linalg.LinAlgError as exc:
                 notes.append(f"no joint sigmas: the graph's information matrix is singular at the solution ({exc})")
                 log.warning("batch graph: %s", notes[-1])
@@ -836,7 +844,8 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
              initial_error, error, timings["total"], "" if scale is None else f", progression scale {scale:.3f}")
     result = GraphResult(
         t_s=inputs.t_s.copy(), root_m=root, R_world_link=R, lengths_m=L, joints_m=forward_kinematics(root, R, L),
-        joint_sigma_m=sigma, activity=np.asarray(activity, dtype=int), imu=imus, iterations=iterations,
+        joint_sigma_m=sigma, joint_cov_m2=joint_cov, activity=np.asarray(activity, dtype=int), imu=imus,
+        iterations=iterations,
         initial_error=float(initial_error), final_error=float(error), converged=converged, mode="batch",
         timings_s=timings, depth_rejected=rejected, progression_scale=scale, notes=tuple(notes),
     )
@@ -961,6 +970,8 @@ def _segmented_if_better(inputs: FusionInputs, initial, config: GraphConfig, pri
     return replace(
         whole, root_m=root, R_world_link=R, joints_m=joints, joint_sigma_m=None if any(
             p.joint_sigma_m is None for p in parts) else np.concatenate([p.joint_sigma_m for p in parts]),
+        joint_cov_m2=None if any(p.joint_cov_m2 is None for p in parts) else np.concatenate(
+            [p.joint_cov_m2 for p in parts]),
         activity=np.concatenate([p.activity for p in parts]),
         iterations=whole.iterations + sum(p.iterations for p in parts),
         final_error=float("nan"), converged=all(p.converged for p in parts),

@@ -279,6 +279,7 @@ def _run_graph(recording, out: Path, config: Config, progress: bool) -> None:
                   "R_world_link": result.R_world_link, "lengths_m": result.lengths_m, "activity": result.activity}
         if result.joint_sigma_m is not None:  # the graph's marginals (GraphConfig.marginals, batch)
             arrays["joint_sigma_m"] = result.joint_sigma_m
+            arrays["joint_cov_m2"] = result.joint_cov_m2
             header["joint_sigma"] = "graph marginals"
         header |= {"iterations": result.iterations, "final_error": result.final_error,
                    "converged": result.converged, "timings_s": result.timings_s,

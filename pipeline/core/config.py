@@ -827,6 +827,19 @@ class OutputsConfig:
     """Steps whose stride turns more than this from the previous stride are not steady gait."""
     bout_trim_steps: NonNegativeInt = 2
     """Heel strikes dropped at each end of a walking bout (acceleration, deceleration) outside a timed zone."""
+    ci_bootstrap: PositiveInt = 2000
+    """Resamples of the steps in the bootstrap of the step-based outcomes' 95% intervals (ci95)."""
+    ci_samples: PositiveInt = 200
+    """Skeletons sampled from the joint sigmas for the event-timed outcomes' 95% intervals (gait speed,
+    TUG and its phases, 5xSTS)."""
+    ci_correlation_s: NonNegative = 0.5
+    """The sampled skeletons' errors: each joint coordinate's a moving average of white noise over this
+    many seconds, scaled to its marginal sigma (the graph's errors persist over neighbouring keyframes;
+    independent errors would average out in the smoothed signals the events are read from)."""
+    ci_sigma_scale: Positive = 1.0
+    """The joint sigmas are multiplied by this before sampling (a calibration factor; 1: as estimated)."""
+    ci_seed: NonNegativeInt = 0
+    """Seed of the bootstrap and of the sampled skeletons."""
     export_units: typing.Literal["mm", "m"] = "mm"
     """Units of joints.trc and joints.c3d."""
     trc_axes: typing.Literal["opensim", "world"] = "opensim"

@@ -59,8 +59,10 @@ that applies but cannot be measured is absent and explained under "notes".
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
@@ -463,7 +465,9 @@ def gait_parameters(t_s: np.ndarray, steps: Steps, window: tuple[float, float] |
     out = {}
     if counted.sum() >= 2:
         out["cadence"] = {"value": round(60.0 / float(np.mean(steps.step_time_s[counted])), 3), "unit": "steps/min",
-                          "n": int(counted.sum()), **_span(t_s, steps, counted)}
+                          "n": int(counted.sum()), **_span(t_s, steps, counted),
+                          **bootstrap_interval(steps.step_time_s[counted], lambda x: 60.0 / np.mean(x, axis=-1),
+                                               config, "cadence", 3)}
     foot = steps.foot[keep]
     for name, values, unit in (("step_time", steps.step_time_s[keep], "s"),
                                ("step_length", steps.step_length_m[keep], "m"),
@@ -472,8 +476,132 @@ def gait_parameters(t_s: np.ndarray, steps: Steps, window: tuple[float, float] |
                                ("step_width", steps.step_width_m[keep], "m")):
         summary = _summary(values, unit, foot)
         if summary is not None:
-            out[name] = {**summary, **_span(t_s, steps, keep)}
+            out[name] = {**summary, **_span(t_s, steps, keep),
+                         **bootstrap_interval(values, lambda x: np.mean(x, axis=-1), config, name, 4)}
     return out
+
+
+# ----------------------------------------------------------------------------------------------------
+# 95% intervals
+
+MIN_BOOTSTRAP_STEPS = 3
+"""Fewer steps than this get no bootstrap interval."""
+BOOTSTRAP_METHOD = ("bootstrap over the steps used ({ci_bootstrap} resamples with replacement, seeded): value +- "
+                    "t(0.975, n - 1) x the resampled statistic's sd x sqrt(n / (n - 1)); none under "
+                    + str(MIN_BOOTSTRAP_STEPS) + " steps")
+SAMPLED_METHOD = ("skeletons sampled from the joints' uncertainty ({ci_samples} of them, seeded: each keyframe's "
+                  "joints Gaussian with the graph's marginal covariance, else independently with their sigmas, "
+                  "times {ci_sigma_scale:g}; over time correlated over {ci_correlation_s:g} s), the outcome "
+                  "measured on each: value +- 1.96 x their sd")
+_QUANTISED = ", their variance plus that of the keyframe quantisation of the outcome's two event times (2 dt^2 / 12)"
+
+
+def bootstrap_interval(values: np.ndarray, statistic, config: OutputsConfig, name: str, digits: int) -> dict:
+    """{"ci95": [lo, hi] | None, "ci95_method", and "ci95_note" when None}: the 95% interval of
+    statistic(values) (a function of (..., n) arrays, along the last axis) by a seeded bootstrap over the
+    finite values (S,) (BOOTSTRAP_METHOD; the t quantile and sqrt(n / (n - 1)) keep a few steps honest)."""
+    from scipy import stats
+
+    ok = np.asarray(values, dtype=float)
+    ok = ok[np.isfinite(ok)]
+    out: dict = {"ci95": None, "ci95_method": "bootstrap over steps"}
+    if len(ok) < MIN_BOOTSTRAP_STEPS:
+        out["ci95_note"] = f"{len(ok)} step(s): the bootstrap needs at least {MIN_BOOTSTRAP_STEPS}"
+        return out
+    rng = np.random.default_rng([config.ci_seed, _stream(name)])
+    resampled = statistic(ok[rng.integers(0, len(ok), (config.ci_bootstrap, len(ok)))])
+    n = len(ok)
+    half = float(stats.t.ppf(0.975, n - 1) * np.std(resampled) * np.sqrt(n / (n - 1)))
+    value = float(statistic(ok))
+    out["ci95"] = [round(value - half, digits), round(value + half, digits)]
+    return out
+
+
+def _stream(name: str) -> int:
+    """A fixed seed stream per outcome name, so one outcome's draws do not depend on the others'."""
+    return zlib.crc32(name.encode())
+
+
+def sampled_skeletons(t_s: np.ndarray, joints_m: np.ndarray, joint_sigma_m: np.ndarray,
+                      config: OutputsConfig, joint_cov_m2: np.ndarray | None = None):
+    """config.ci_samples skeletons (K, 7, 3), one at a time: joints_m plus Gaussian errors with each
+    keyframe's joint covariance joint_cov_m2 (K, 21, 21) (joint-major; the graph's marginals, which
+    correlate the joints), else independent ones of sigma joint_sigma_m (K, 7, 3), times ci_sigma_scale;
+    over time each a moving average over ci_correlation_s of white noise (unit variance); seeded."""
+    rng = np.random.default_rng([config.ci_seed, _stream("skeletons")])
+    K = len(t_s)
+    n = _samples(t_s, config.ci_correlation_s) if config.ci_correlation_s > 0 else 1
+    if joint_cov_m2 is not None:
+        cov = np.nan_to_num(np.asarray(joint_cov_m2, dtype=float), nan=0.0)
+        scale = np.sqrt(np.clip(np.diagonal(cov, 0, 1, 2), 1e-18, None))  # Cholesky of the correlations
+        corr = cov / scale[:, :, None] / scale[:, None, :] + 1e-9 * np.eye(cov.shape[-1])
+        factor = np.linalg.cholesky(corr) * scale[:, :, None]
+    else:
+        factor = np.nan_to_num(np.asarray(joint_sigma_m, dtype=float), nan=0.0).reshape(K, -1)[:, :, None] \
+            * np.eye(3 * joints_m.shape[1])
+    factor = factor * config.ci_sigma_scale
+    for _ in range(config.ci_samples):
+        summed = np.cumsum(rng.standard_normal((K + n, factor.shape[-1])), axis=0)
+        white = (summed[n:] - summed[:-n]) / np.sqrt(n)
+        yield joints_m + np.einsum("kij,kj->ki", factor, white).reshape(joints_m.shape)
+
+
+def _event_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray, test: str, course: dict,
+                    config: OutputsConfig) -> dict[str, float]:
+    """The event-timed outcomes of one skeleton (dotted name -> value; absent where not measured)."""
+    values = {}
+    if test in TIMED_ZONES_M:
+        with contextlib.suppress(_Absent):
+            values["gait_speed"] = timed_walk(t_s, joints_m, activity, test, course, config, [])["value"]
+    if test in ("tug", "5xsts"):
+        transitions, _ = sit_stand_transitions(t_s, joints_m, activity, config)
+        with contextlib.suppress(_Absent):
+            if test == "tug":
+                tug = timed_up_and_go(t_s, joints_m, transitions, config)
+                values["tug_time"] = tug["value"]
+                values |= {f"tug_time.phases.{k}": v["value"] for k, v in tug.get("phases", {}).items()}
+            else:
+                values["five_times_sit_to_stand_time"] = five_times_sit_to_stand(t_s, transitions)["value"]
+    return values
+
+
+def event_intervals(out: dict, t_s: np.ndarray, joints_m: np.ndarray, joint_sigma_m: np.ndarray | None,
+                    activity: np.ndarray, test: str, course: dict, config: OutputsConfig,
+                    joint_cov_m2: np.ndarray | None = None) -> None:
+    """Add ci95 (and ci95_method, ci95_note) to the event-timed outcomes of `out` (clinical_outcomes'
+    dict): SAMPLED_METHOD; the sit-to-stand times (transitions and turns fall on keyframes) with the
+    keyframe quantisation in quadrature. None, with the reason, without joint sigmas or where the
+    outcome is measured on fewer than half of the sampled skeletons."""
+    targets = {}
+    for name in ("gait_speed", "tug_time", "five_times_sit_to_stand_time"):
+        if name in out:
+            targets[name] = out[name]
+            targets |= {f"{name}.phases.{k}": v for k, v in out[name].get("phases", {}).items()}
+    if not targets:
+        return
+    if joint_sigma_m is None:
+        for entry in targets.values():
+            entry.update(ci95=None, ci95_method="sampled skeletons", ci95_note="no joint sigmas for this estimate")
+        return
+    drawn: dict[str, list[float]] = {name: [] for name in targets}
+    for skeleton in sampled_skeletons(t_s, joints_m, joint_sigma_m, config, joint_cov_m2):
+        values = _event_outcomes(t_s, skeleton, activity, test, course, config)
+        for name in targets:
+            drawn[name].append(values.get(name, np.nan))
+    dt = float(np.median(np.diff(t_s)))
+    for name, entry in targets.items():
+        x = np.asarray(drawn[name])
+        ok = np.isfinite(x)
+        entry["ci95_method"] = "sampled skeletons" + ("" if name == "gait_speed" else " + keyframe quantisation")
+        if ok.sum() < max(2, config.ci_samples / 2):
+            entry.update(ci95=None, ci95_note=f"measured on only {int(ok.sum())} of {config.ci_samples} sampled "
+                                              f"skeletons")
+            continue
+        var = float(np.var(x[ok])) + (0.0 if name == "gait_speed" else 2.0 * dt ** 2 / 12.0)
+        half = 1.96 * np.sqrt(var)
+        entry["ci95"] = [round(entry["value"] - half, 4), round(entry["value"] + half, 4)]
+        if not ok.all():
+            entry["ci95_note"] = f"measured on {int(ok.sum())} of {config.ci_samples} sampled skeletons"
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -763,6 +891,7 @@ _PHASE_SOURCE = "t_start_s-t_end_s of the phase, frames: their keyframes"
 
 OUTCOME_DEFINITIONS: dict[str, dict[str, str]] = {
     "gait_speed": {
+        "interval": SAMPLED_METHOD,
         "unit": "m/s",
         "definition": "Length of the timed zone / the time between the pelvis' first crossings of its two "
                       "lines. The pelvis (midpoint of the hips) is followed along the course, its progress "
@@ -773,35 +902,43 @@ OUTCOME_DEFINITIONS: dict[str, dict[str, str]] = {
         "source": "the pelvis (joints.csv); t_start_s-t_end_s: the two crossings, frames: their keyframes, "
                   "time_s: the time, zone_m: the zone, course: where the zone came from"},
     "tug_time": {
+        "interval": SAMPLED_METHOD + _QUANTISED,
         "unit": "s",
         "definition": "From the start of the first stand-up to the end of the last sit-down (seated again). "
                       "{transitions}",
         "source": "t_start_s-t_end_s: the first stand-up's start and the last sit-down's end, frames: their "
                   "keyframes; walk: the steps of the cadence" + _TRANSITION_SOURCE},
     "tug_time.phases.sit_to_stand": {
+        "interval": SAMPLED_METHOD + _QUANTISED,
         "unit": "s", "definition": "The first stand-up, from its start to its end.", "source": _PHASE_SOURCE},
     "tug_time.phases.walk_out": {
+        "interval": SAMPLED_METHOD + _QUANTISED,
         "unit": "s",
         "definition": "From the end of standing up to the start of the turn farthest from the chair (the "
                       "pelvis where standing up starts). " + _TURN,
         "source": _PHASE_SOURCE},
     "tug_time.phases.turn": {
+        "interval": SAMPLED_METHOD + _QUANTISED,
         "unit": "s", "definition": "That turn, from its start to its end.", "source": _PHASE_SOURCE},
     "tug_time.phases.walk_back": {
+        "interval": SAMPLED_METHOD + _QUANTISED,
         "unit": "s",
         "definition": "From the end of that turn to the start of the next turn, else to the start of the last "
                       "sit-down.",
         "source": _PHASE_SOURCE},
     "tug_time.phases.turn_and_sit": {
+        "interval": SAMPLED_METHOD + _QUANTISED,
         "unit": "s", "definition": "From the end of the walk back to the end of the last sit-down (seated).",
         "source": _PHASE_SOURCE},
     "five_times_sit_to_stand_time": {
+        "interval": SAMPLED_METHOD + _QUANTISED,
         "unit": "s",
         "definition": "From the start of the first stand-up to the end of the fifth (standing fully for the "
                       "fifth time). {transitions}",
         "source": "t_start_s-t_end_s: the first stand-up's start and the fifth's end, frames: their keyframes; "
                   "stands: the five stand-ups" + _TRANSITION_SOURCE},
     "cadence": {
+        "interval": BOOTSTRAP_METHOD,
         "unit": "steps/min",
         "definition": "60 / the mean step time of the steps counted, turns included: the steps that start and "
                       "end inside the gait speed's timed zone (10MWT, 4MGS); in a TUG the steps of its walk "
@@ -811,10 +948,12 @@ OUTCOME_DEFINITIONS: dict[str, dict[str, str]] = {
                       "most {max_step_time_s:g} s later. n: the steps counted.",
         "source": _STEP_SOURCE},
     "step_time": {
+        "interval": BOOTSTRAP_METHOD,
         "unit": "s",
         "definition": "Mean time from the other foot's previous heel strike to a heel strike, " + _STEADY + ".",
         "source": _STEP_SOURCE},
     "step_length": {
+        "interval": BOOTSTRAP_METHOD,
         "unit": "m",
         "definition": "Mean distance from the other foot's previous footprint to this foot's footprint, along "
                       "this foot's stride (its previous footprint to this one), " + _STEADY + ". A footprint "
@@ -822,16 +961,19 @@ OUTCOME_DEFINITIONS: dict[str, dict[str, str]] = {
                       "strike to toe-off).",
         "source": _STEP_SOURCE},
     "stride_time": {
+        "interval": BOOTSTRAP_METHOD,
         "unit": "s",
         "definition": "Mean time between two heel strikes of the same foot (two consecutive steps), "
                       + _STEADY + ".",
         "source": _STEP_SOURCE},
     "stride_length": {
+        "interval": BOOTSTRAP_METHOD,
         "unit": "m",
         "definition": "Mean horizontal distance between two consecutive footprints of the same foot (the "
                       "ankle's median position over the first half of each stance), " + _STEADY + ".",
         "source": _STEP_SOURCE},
     "step_width": {
+        "interval": BOOTSTRAP_METHOD,
         "unit": "m",
         "definition": "Mean distance of the other foot's previous footprint from the line of this foot's "
                       "stride, " + _STEADY + ".",
@@ -848,7 +990,8 @@ OUTCOME_DEFINITIONS: dict[str, dict[str, str]] = {
         "source": "source: contacts, kinematics, or contacts with kinematics in IMU gaps"},
 }
 """Every outcome outcomes.json can hold (dotted: nested inside another) -> its unit, what the code computes
-(a template of OutputsConfig's fields) and where its times and frames come from: outcome_definitions."""
+(a template of OutputsConfig's fields), where its times and frames come from, and how its 95% interval
+(ci95) is had: outcome_definitions."""
 
 
 def outcome_names(test: str) -> tuple[str, ...]:
@@ -876,7 +1019,8 @@ def outcome_definitions(test: str, config: OutputsConfig = OutputsConfig()) -> d
 
 def clinical_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray | None, test: str,
                       course: dict | None = None, contact: np.ndarray | Contacts | None = None,
-                      config: OutputsConfig = OutputsConfig()) -> dict:
+                      config: OutputsConfig = OutputsConfig(), joint_sigma_m: np.ndarray | None = None,
+                      joint_cov_m2: np.ndarray | None = None) -> dict:
     """The clinical outcomes of one recording of `test` (DESIGN.md), as a JSON-ready dict.
 
     t_s (K,), joints_m (K, 7, 3) world frame z up, activity (K,) codes into ACTIVITIES (-1 unknown) or
@@ -885,7 +1029,11 @@ def clinical_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarra
     gait_speed (10mwt, gait4m), tug_time (tug), five_times_sit_to_stand_time (5xsts), and the gait
     parameters cadence, step_time, step_length, stride_time, stride_length, step_width (walking tests);
     each a dict with "value", "unit" and the times ("t_start_s", "t_end_s") and keyframes ("frames") it
-    used. Also: "test", "events" (source and counts) and "notes" (why an applicable outcome is absent).
+    used, and its 95% interval "ci95" [lo, hi] with "ci95_method" (null with "ci95_note" where there is
+    none): the step-based ones by a bootstrap over the steps (bootstrap_interval), the event-timed ones
+    from skeletons sampled from joint_sigma_m (K, 7, 3), or the joints' covariances joint_cov_m2 (K, 21, 21)
+    where given (event_intervals; none without either).
+    Also: "test", "events" (source and counts) and "notes" (why an applicable outcome is absent).
     """
     t_s = np.asarray(t_s, dtype=float)
     joints_m = np.asarray(joints_m, dtype=float)
@@ -928,6 +1076,7 @@ def clinical_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarra
         out.update(params)
         out["events"] = {"source": source, "heel_strikes": int(np.sum(events.kind == "heel_strike")),
                          "toe_offs": int(np.sum(events.kind == "toe_off"))}
+    event_intervals(out, t_s, joints_m, joint_sigma_m, activity, test, course, config, joint_cov_m2)
     out["notes"] = notes
     for note in notes:
         log.warning("%s: %s", test, note)

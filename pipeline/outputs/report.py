@@ -230,6 +230,10 @@ def _value(entry: dict | None) -> str:
         text += f" (sd {entry['sd']:.3f}, n {entry['n']})"
     if "time_s" in entry:
         text += f" ({entry['distance_m']:g} m in {entry['time_s']:.2f} s)"
+    if entry.get("ci95"):
+        text += f"<br><small>95% interval {entry['ci95'][0]:.3f}-{entry['ci95'][1]:.3f}</small>"
+    elif "ci95_note" in entry:
+        text += f"<br><small>no 95% interval: {html.escape(entry['ci95_note'])}</small>"
     return text
 
 
@@ -281,7 +285,9 @@ def _definitions_table(data: ReportData) -> str:
                     if _entry(data.outcomes, name) is not None or _entry(data.truth_outcomes, name) is not None),
                    key=lambda item: order.get(item[0].split(".")[0], len(order)))
     rows = [f"<tr><td>{html.escape(name.split('.')[-1].replace('_', ' '))}</td><td>{html.escape(d['unit'])}</td>"
-            f"<td>{html.escape(d['definition'])}<br><small>{html.escape(d['source'])}</small></td></tr>"
+            f"<td>{html.escape(d['definition'])}<br><small>{html.escape(d['source'])}</small>"
+            + (f"<br><small>95% interval: {html.escape(d['interval'])}</small>" if "interval" in d else "")
+            + "</td></tr>"
             for name, d in shown]
     if not rows:
         return ""

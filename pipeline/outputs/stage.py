@@ -86,11 +86,11 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     joints = np.asarray(graph.arrays["joints_m"], dtype=float)
     activity = np.asarray(graph.arrays.get("activity", np.full(len(t_s), -1)), dtype=np.int8)
     method = graph.header.get("method", "unknown")
-    contact = sigma = None
+    contact = sigma = cov = None
     if init is not None and "contact_probability" in init.arrays:
         contact = _on_keyframes(t_s, init.arrays["t_s"], init.arrays["contact_probability"])
     if "joint_sigma_m" in graph.arrays:
-        sigma = graph.arrays["joint_sigma_m"]
+        sigma, cov = graph.arrays["joint_sigma_m"], graph.arrays.get("joint_cov_m2")
         sigma_source = {"graph marginals": f"{method} graph: marginal covariances at its solution",
                         "EKF": "EKF estimate"}.get(graph.header.get("joint_sigma"), f"{method} estimate")
     elif init is not None and "joint_sigma_m" in init.arrays and method != "vision":
@@ -101,7 +101,7 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     meta = recording.meta
     truth = recording.truth if cfg.report else None
     angles, (events, event_source), outcomes, true_outcomes = in_renderer(
-        renderer, _outcome_products, t_s, joints, activity, contact, meta.test, meta.course, truth, cfg)()
+        renderer, _outcome_products, t_s, joints, activity, contact, meta.test, meta.course, truth, cfg, sigma, cov)()
     outcomes = {"recording_id": meta.id, "participant": meta.participant, "method": method,
                 "koopgait_version": __version__, "config_hash": config_hash(cfg), **outcomes}
     # the recording's, the estimator's, then the outcomes'
@@ -138,14 +138,14 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     return tuple(paths)
 
 
-def _outcome_products(t_s, joints, activity, contact, test: str, course, truth, cfg):
-    """Joint angles, (gait events, their source), clinical outcomes of the estimate, and those of `truth`
-    (a recording's truth, or None): what the outputs compute from the skeleton (scipy.signal's filters and
-    peaks)."""
+def _outcome_products(t_s, joints, activity, contact, test: str, course, truth, cfg, sigma=None, cov=None):
+    """Joint angles, (gait events, their source), clinical outcomes of the estimate (their intervals from
+    the joint sigmas (K, 7, 3) or covariances (K, 21, 21), if any), and those of `truth` (a recording's
+    truth, or None): what the outputs compute from the skeleton (scipy.signal's filters and peaks)."""
     from pipeline.outputs.outcomes import clinical_outcomes, gait_events, joint_angles, outcomes_of_truth
 
     return (joint_angles(t_s, joints, cfg.angle_lowpass_hz, cfg), gait_events(t_s, joints, contact, cfg),
-            clinical_outcomes(t_s, joints, activity, test, course, contact, cfg),
+            clinical_outcomes(t_s, joints, activity, test, course, contact, cfg, sigma, cov),
             None if truth is None else outcomes_of_truth(truth, test, course, cfg))
 
 

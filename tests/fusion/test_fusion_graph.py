@@ -251,6 +251,7 @@ def test_joint_sigmas_from_marginals(sim):
     assert result.joint_sigma_m.shape == (10, 7, 3)
     assert np.all(np.isfinite(result.joint_sigma_m)) and np.all(result.joint_sigma_m > 0)
     assert np.all(result.joint_sigma_m < 0.2)
+    assert result.joint_cov_m2.shape == (10, 21, 21)
     assert gr.solve_batch(inputs, ekf, replace(CONFIG, marginals=False)).joint_sigma_m is None
 
 
@@ -280,8 +281,10 @@ def test_marginal_covariances_equal_gtsam_marginals(walk, order):
     for k in range(K):
         ref = marginals.jointMarginalCovariance(gtsam.KeyVector(fa.keyframe_keys(k) + [fa.LENGTHS_KEY])).fullMatrix()
         np.testing.assert_allclose(cov[k], ref, rtol=1e-6, atol=1e-6 * np.abs(ref).max())
-    sigma = gr.joint_sigmas(cov, truth.R_world_link[:K], ekf.lengths_m)
+    joint_cov = gr.joint_covariances(cov, truth.R_world_link[:K], ekf.lengths_m)
+    sigma = gr.joint_sigmas(joint_cov)
     assert sigma.shape == (K, 7, 3) and np.all(sigma > 0)
+    np.testing.assert_allclose(joint_cov, np.swapaxes(joint_cov, 1, 2), atol=1e-12)
 
 
 def test_marginal_covariances_raise_on_a_singular_graph(walk):

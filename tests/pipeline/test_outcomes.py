@@ -317,9 +317,11 @@ def test_every_outcome_written_has_its_definition_and_unit(test):
     assert written and set(written) <= set(definitions) <= set(OUTCOME_DEFINITIONS)
     for name, entry in written.items():
         assert entry.get("unit", "count") == definitions[name]["unit"], name
-    for d in definitions.values():
-        assert set(d) == {"unit", "definition", "source"} and all(d.values())
-        assert "{" not in d["definition"] + d["source"]  # every template field filled in
+        # every outcome with a value says how its 95% interval is had (ci95 beside it, null with a note)
+        assert name == "events" or ("ci95" in entry and entry["ci95_method"] and "interval" in definitions[name])
+    for name, d in definitions.items():
+        assert set(d) == {"unit", "definition", "source"} | ({"interval"} if name != "events" else set())
+        assert all(d.values()) and "{" not in "".join(d.values())  # every template field filled in
     assert set(OUTCOME_ORDER) <= set(OUTCOME_DEFINITIONS)  # every outcome the report and compare show
 
 

@@ -1,0 +1,109 @@
+"""95% intervals on every outcome: step-based ones by a bootstrap over the steps, event-timed ones from
+skeletons sampled from the joint sigmas; each contains its value, widens with the noise, and is null
+with a reason where it cannot be had."""
+
+import dataclasses
+import functools
+
+import numpy as np
+import pytest
+
+from pipeline.core.config import OutputsConfig, load_config
+from pipeline.core.records import Contacts
+from pipeline.outputs.outcomes import OUTCOME_DEFINITIONS, bootstrap_interval, clinical_outcomes
+from pipeline.simulator.clinical import simulate_motion
+from pipeline.simulator.motion import draw_participant
+
+KEYFRAME_STEP = 20
+"""The simulator's dense 600 Hz clock every 20th sample: 30 Hz keyframes."""
+CONFIG = OutputsConfig(ci_samples=60)
+STEP_BASED = ("cadence", "step_time", "step_length", "stride_time", "stride_length", "step_width")
+
+
+@functools.lru_cache(maxsize=4)
+def _body(test: str):
+    config = load_config().simulator
+    sim = simulate_motion(test, draw_participant(1, config.gait), config.camera, np.random.default_rng(0))
+    return sim, sim.body.every(KEYFRAME_STEP)
+
+
+def _outcomes(test: str, sigma_m: float | None, ankle_noise_m: float = 0.0, config=CONFIG):
+    sim, body = _body(test)
+    joints = body.joints_world_m.copy()
+    if ankle_noise_m:
+        rng = np.random.default_rng(1)
+        joints[:, [3, 6], :2] += rng.normal(0.0, ankle_noise_m, (len(joints), 2, 2))
+    sigma = None if sigma_m is None else np.full(joints.shape, sigma_m)
+    return clinical_outcomes(body.t_s, joints, body.activity, test, sim.course, Contacts(body.t_s, body.contact),
+                             config, sigma)
+
+
+def _entries(out: dict) -> dict:
+    """Every outcome entry with a value, by dotted name (phases included)."""
+    found = {}
+    for name in OUTCOME_DEFINITIONS:
+        entry = out
+        for part in name.split("."):
+            entry = entry.get(part) if isinstance(entry, dict) else None
+        if isinstance(entry, dict) and "value" in entry:
+            found[name] = entry
+    return found
+
+
+def _width(entry: dict) -> float:
+    return entry["ci95"][1] - entry["ci95"][0]
+
+
+@pytest.mark.parametrize("test, event", [("10mwt", ("gait_speed",)),
+                                         ("tug", ("tug_time", "tug_time.phases.turn")),
+                                         ("5xsts", ("five_times_sit_to_stand_time",))])
+def test_every_outcome_has_an_interval_that_contains_its_value_and_widens_with_the_sigmas(test, event):
+    out = _outcomes(test, 0.02)
+    wider = _entries(_outcomes(test, 0.06))
+    entries = _entries(out)
+    assert set(event) <= set(entries)
+    if test != "5xsts":
+        assert set(STEP_BASED) <= set(entries)
+    for name, entry in entries.items():
+        assert entry["ci95_method"], name
+        lo, hi = entry["ci95"]
+        assert lo <= entry["value"] <= hi, name  # the simulator's strides are all alike: some widths are 0
+    for name in event:
+        assert _width(entries[name]) > 0, name
+        assert entries[name]["ci95_method"].startswith("sampled skeletons")
+        assert _width(wider[name]) > 1.5 * _width(entries[name]), name
+    same = _entries(_outcomes(test, 0.02))
+    assert all(same[n]["ci95"] == entries[n]["ci95"] for n in entries)  # seeded
+
+
+def test_the_gait_speed_interval_is_the_crossing_times_error():
+    """The whole skeleton off by sigma along the course (the graph's joints share the root's error), each
+    crossing is off by sigma / v and the speed by sqrt(2) sigma / T: linearised propagation agrees."""
+    sim, body = _body("10mwt")
+    sigma_m = 0.03
+    cov = np.kron(np.ones((7, 7)), np.eye(3)) * sigma_m ** 2  # one rigid offset per keyframe
+    config = dataclasses.replace(CONFIG, ci_samples=300, crossing_window_s=0.0)
+    out = clinical_outcomes(body.t_s, body.joints_world_m, body.activity, "10mwt", sim.course, None, config,
+                            np.full(body.joints_world_m.shape, sigma_m), np.broadcast_to(cov, (len(body.t_s), 21, 21)))
+    speed = out["gait_speed"]
+    expected_half = 1.96 * np.sqrt(2.0) * sigma_m / speed["time_s"]
+    assert _width(speed) / 2 == pytest.approx(expected_half, rel=0.2)
+
+
+def test_step_based_intervals_widen_with_noisier_footprints():
+    clean, noisy = _entries(_outcomes("10mwt", 0.02)), _entries(_outcomes("10mwt", 0.02, ankle_noise_m=0.03))
+    for name in ("step_length", "stride_length", "step_width"):
+        assert noisy[name]["ci95_method"] == "bootstrap over steps"
+        assert _width(noisy[name]) > _width(clean[name]), name
+
+
+def test_one_stride_gives_a_null_interval_with_its_reason():
+    ci = bootstrap_interval(np.array([1.1, np.nan]), lambda x: np.mean(x, axis=-1), CONFIG, "stride_length", 4)
+    assert ci["ci95"] is None and "1 step(s)" in ci["ci95_note"]
+
+
+def test_without_joint_sigmas_the_event_intervals_are_null_with_their_reason():
+    out = _outcomes("10mwt", None)
+    assert out["gait_speed"]["ci95"] is None
+    assert out["gait_speed"]["ci95_note"] == "no joint sigmas for this estimate"
+    assert out["step_length"]["ci95"] is not None  # the bootstrap needs none
