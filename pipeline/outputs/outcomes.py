@@ -492,8 +492,10 @@ BOOTSTRAP_METHOD = ("bootstrap over the steps used ({ci_bootstrap} resamples wit
 SAMPLED_METHOD = ("skeletons sampled from the joints' uncertainty ({ci_samples} of them, seeded: each keyframe's "
                   "joints Gaussian with the graph's marginal covariance, else independently with their sigmas, "
                   "times {ci_sigma_scale:g}; over time correlated over {ci_correlation_s:g} s), the outcome "
-                  "measured on each: value +- 1.96 x their sd")
-_QUANTISED = ", their variance plus that of the keyframe quantisation of the outcome's two event times (2 dt^2 / 12)"
+                  "measured on each: the value minus (median - 2.5th percentile) to the value plus (97.5th "
+                  "percentile - median) of the sampled values")
+_QUANTISED = (", each side and 1.96 sigma of the keyframe quantisation of the outcome's two event times "
+              "(variance 2 dt^2 / 12) added in quadrature")
 
 
 def bootstrap_interval(values: np.ndarray, statistic, config: OutputsConfig, name: str, digits: int) -> dict:
@@ -569,7 +571,7 @@ def event_intervals(out: dict, t_s: np.ndarray, joints_m: np.ndarray, joint_sigm
                     activity: np.ndarray, test: str, course: dict, config: OutputsConfig,
                     joint_cov_m2: np.ndarray | None = None) -> None:
     """Add ci95 (and ci95_method, ci95_note) to the event-timed outcomes of `out` (clinical_outcomes'
-    dict): SAMPLED_METHOD; the sit-to-stand times (transitions and turns fall on keyframes) with the
+    dict): SAMPLED_METHOD; the TUG and 5xSTS times (transitions and turns fall on keyframes) with the
     keyframe quantisation in quadrature. None, with the reason, without joint sigmas or where the
     outcome is measured on fewer than half of the sampled skeletons."""
     targets = {}
@@ -597,9 +599,12 @@ def event_intervals(out: dict, t_s: np.ndarray, joints_m: np.ndarray, joint_sigm
             entry.update(ci95=None, ci95_note=f"measured on only {int(ok.sum())} of {config.ci_samples} sampled "
                                               f"skeletons")
             continue
-        var = float(np.var(x[ok])) + (0.0 if name == "gait_speed" else 2.0 * dt ** 2 / 12.0)
-        half = 1.96 * np.sqrt(var)
-        entry["ci95"] = [round(entry["value"] - half, 4), round(entry["value"] + half, 4)]
+        # the sampled values' 2.5-97.5% spread about their median, moved onto the value: robust to the few
+        # samples whose turn or transition the detection places elsewhere (an sd would blow up on them)
+        lo, mid, hi = np.percentile(x[ok], [2.5, 50.0, 97.5])
+        quantised = 0.0 if name == "gait_speed" else 1.96 ** 2 * 2.0 * dt ** 2 / 12.0
+        below, above = np.sqrt((mid - lo) ** 2 + quantised), np.sqrt((hi - mid) ** 2 + quantised)
+        entry["ci95"] = [round(entry["value"] - below, 4), round(entry["value"] + above, 4)]
         if not ok.all():
             entry["ci95_note"] = f"measured on {int(ok.sum())} of {config.ci_samples} sampled skeletons"
 

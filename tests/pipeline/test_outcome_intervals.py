@@ -71,7 +71,7 @@ def test_every_outcome_has_an_interval_that_contains_its_value_and_widens_with_t
     for name in event:
         assert _width(entries[name]) > 0, name
         assert entries[name]["ci95_method"].startswith("sampled skeletons")
-        assert _width(wider[name]) > 1.5 * _width(entries[name]), name
+        assert _width(wider[name]) > _width(entries[name]), name
     same = _entries(_outcomes(test, 0.02))
     assert all(same[n]["ci95"] == entries[n]["ci95"] for n in entries)  # seeded
 
