@@ -180,8 +180,8 @@ def main() -> None:
         for r in test:
             name = f"{r['test']}-p{r['participant']}"
             out = work / f"out-{name}-{args.method}-scaled"  # its own folder: the unscaled outputs stay
-            if not (out / "stages").is_dir():
-                shutil.copytree(work / f"out-{name}-{args.method}" / "stages", out / "stages")
+            if not (out / "stages").is_dir():  # the whole folder: its record of what koopgait wrote too
+                shutil.copytree(work / f"out-{name}-{args.method}", out)
             run(work / name, out, noise, args.method, ["--from", "outputs", "--set",
                                                        f"outputs.ci_sigma_scale={scale:.4f}"])
             rows += outcome_rows(work / name, out)
