@@ -738,6 +738,10 @@ class GraphConfig:
     """The same anchor's sigma for the tilt of each link's direction, which the camera sees: the EKF's tilts
     are poor where depth is missing (tens of degrees past 12 m), and a tighter anchor holds the far skeleton
     to them. Batch only: the fixed-lag smoother (no damping) anchors the tilts with rotation_anchor_sigma_rad."""
+    marginals: bool = True
+    """Batch: joint sigmas from the graph's marginal covariances at the solution (fusion.graph.
+    marginal_covariances; a fraction of the solve's time), stored by the graph stage and written to
+    joints.csv; false: none (joints.csv then takes the EKF's)."""
     max_iterations: PositiveInt = 20
     """Levenberg-Marquardt outer iterations (batch), or iSAM2 updates per new keyframe (fixed lag)."""
     relative_tolerance: NonNegative = 1.0e-3
@@ -852,6 +856,19 @@ class OutputsConfig:
     """Steps whose stride turns more than this from the previous stride are not steady gait."""
     bout_trim_steps: NonNegativeInt = 2
     """Heel strikes dropped at each end of a walking bout (acceleration, deceleration) outside a timed zone."""
+    ci_bootstrap: PositiveInt = 2000
+    """Resamples of the steps in the bootstrap of the step-based outcomes' 95% intervals (ci95)."""
+    ci_samples: PositiveInt = 200
+    """Skeletons sampled from the joint sigmas for the event-timed outcomes' 95% intervals (gait speed,
+    TUG and its phases, 5xSTS)."""
+    ci_correlation_s: NonNegative = 0.5
+    """The sampled skeletons' errors: each joint coordinate's a moving average of white noise over this
+    many seconds, scaled to its marginal sigma (the graph's errors persist over neighbouring keyframes;
+    independent errors would average out in the smoothed signals the events are read from)."""
+    ci_sigma_scale: Positive = 1.0
+    """The joint sigmas are multiplied by this before sampling (a calibration factor; 1: as estimated)."""
+    ci_seed: NonNegativeInt = 0
+    """Seed of the bootstrap and of the sampled skeletons."""
     export_units: typing.Literal["mm", "m"] = "mm"
     """Units of joints.trc and joints.c3d."""
     trc_axes: typing.Literal["opensim", "world"] = "opensim"
