@@ -135,6 +135,33 @@ def scores(pooled: Sequence[Samples]) -> dict:
             "bins": bins}
 
 
+def depth_bias(pooled: Sequence[Samples], edges_m: Sequence[float]) -> dict:
+    """Per distance bin [edges_m[i], edges_m[i + 1]) of the truth's depth (the last bin open-ended): its
+    keyframes, the mean signed centroid depth error (m; estimate minus truth, negative: too near) and its
+    RMSE (m)."""
+    out = {}
+    for lo, hi in zip(edges_m, [*edges_m[1:], np.inf]):
+        err = _finite(np.concatenate([s.depth_error_m[_inside(s.true_depth_m, lo, hi)] for s in pooled]))
+        out[_bin_name(lo, hi)] = {"keyframes": int(len(err)), "bias_m": float(err.mean()) if len(err) else None,
+                                  "rmse_m": float(np.sqrt(np.mean(err**2))) if len(err) else None}
+    return out
+
+
+def centroid_lag_s(t_s: np.ndarray, joints_m: np.ndarray, truth: JointTrack, pose: CameraPose, from_m: float,
+                   max_lag_s: float = 0.5, step_s: float = 0.005) -> float | None:
+    """The delay d (s) for which the estimate's centroid depth at t best matches (least squares) the truth's at
+    t - d, over the keyframes whose true centroid depth is from_m or more (positive: the estimate runs late);
+    None where there are no such keyframes."""
+    depth = pose.to_camera(_complete(joints_m).mean(axis=1))[:, 2]
+    far = _inside(pose.to_camera(truth_at(truth, t_s).mean(axis=1))[:, 2], from_m, np.inf) & np.isfinite(depth)
+    if not far.any():
+        return None
+    lags = np.arange(-max_lag_s, max_lag_s + step_s / 2, step_s)
+    cost = [np.nanmean((depth[far] - pose.to_camera(truth_at(truth, t_s[far] - d).mean(axis=1))[:, 2]) ** 2)
+            for d in lags]
+    return float(lags[int(np.nanargmin(cost))])
+
+
 def evaluate_estimate(t_s: np.ndarray, joints_m: np.ndarray, truth: JointTrack, pose: CameraPose) -> dict:
     """Form error stats (m), and per distance bin: centroid depth RMSE, jitter p95 (m), jump count."""
     return scores([samples(t_s, joints_m, truth, pose)])
