@@ -270,7 +270,7 @@ fusion:
     gyro_noise_density_rad_s_rt_hz: 0.001
     imu_sigma_rad: 0.001
     imu_rotation_sigma_fraction: 0.05
-    contact_sigma_m: 0.02
+    contact_sigma_m: 0.005
     contact_min_probability: 0.5
     contact_roll_s: 0.2
     contact_roll_sigma_m: 0.05

@@ -662,8 +662,10 @@ class GraphConfig:
     imu_rotation_sigma_fraction: NonNegative = 0.05
     """Between-rotation sigma growing with the interval's rotation angle (this fraction of it): an error of the
     calibrated mounting tilts the rotation axis, which errs in proportion to how far the segment turns."""
-    contact_sigma_m: Positive = 0.02
-    """How far a foot in contact may move between keyframes (one sigma, per axis)."""
+    contact_sigma_m: Positive = 0.005
+    """How far a foot in contact may move between keyframes (one sigma, per axis). A planted foot stays put:
+    looser, the feet slide back under the image's small steady pull where no depth places the body (past
+    12 m the walk lagged and came out too near the camera)."""
     contact_min_probability: Fraction = 0.5
     """Contact factors only where P(contact) exceeds this; their information is scaled by P."""
     contact_roll_s: NonNegative = 0.2

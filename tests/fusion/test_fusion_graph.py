@@ -14,7 +14,7 @@ from fusion.ekf import run_ekf
 from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
 from pipeline.core.config import EkfConfig, GraphConfig
 from pipeline.core.records import IMU_SENSORS, frame_steps
-from pipeline.core.skeleton import LEG_PAIRS
+from pipeline.core.skeleton import LEG_PAIRS, LINKS
 
 CONFIG = GraphConfig()
 
@@ -317,6 +317,27 @@ def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(far_walk, wa
 
     rolled, held = far_bias_m(CONFIG), far_bias_m(replace(CONFIG, contact_roll_s=0.0))
     assert held < -0.1 and abs(rolled) < 0.85 * abs(held)  # -0.26 against -0.33 m with this test prior
+
+
+def test_planted_feet_stay_put_past_the_depth(far_walk):
+    """Past 12 m nothing but the legs places the walk in depth, and a small steady pull of the image (its
+    keypoints' hip and knee bias) moved a stance foot allowed 2 cm per keyframe by 4.6 mm a keyframe
+    (5 cm a stance); held to 5 mm it slides 1.8 mm (shipped prior, true link lengths)."""
+    from learning.koopman import load_koopman
+    from learning.train import KOOPMAN_MODEL
+
+    inputs, truth, ekf, far = far_walk
+    true_m = np.median(np.linalg.norm(truth.joints_m[:, [c for _, c in LINKS]] - truth.joints_m[:, [p for p, _ in LINKS]],
+                                      axis=-1), axis=0)
+    ekf = replace(ekf, lengths_m=true_m)
+    planted = truth.contact[1:] & truth.contact[:-1] & (far[1:] & far[:-1])[:, None]  # (K - 1, 2)
+
+    def slide_m(config: GraphConfig) -> float:
+        joints = gr.solve_batch(inputs, ekf, config, prior=load_koopman(KOOPMAN_MODEL)).joints_m
+        moved = np.diff(joints[:, [3, 6]] - truth.joints_m[:, [3, 6]], axis=0)  # the feet's steps less the truth's
+        return float(np.mean(np.linalg.norm(moved[planted], axis=-1)))
+
+    assert slide_m(CONFIG) < 0.003 < slide_m(replace(CONFIG, contact_sigma_m=0.02))
 
 
 class _Slowed:
