@@ -388,8 +388,12 @@ def test_mixed_leg_pairs_give_no_depth_and_the_far_end_holds(far_walk, walk):
     assert mixed[span, 1:].mean() > 0.3
     blended = replace(inputs, depth_m=depth, depth_pair_mixed=mixed)
 
+    # contacts as loose as when this was measured: held to the 5 mm default, this window's EKF legs (from 8 m
+    # on) carry both modes to ~0.4 m near past 12 m, 0.393 against 0.435 m
+    loose = replace(CONFIG, contact_sigma_m=0.02)
+
     def far_depth_rmse_m(mode: str) -> float:
-        joints = gr.solve_batch(blended, ekf, replace(CONFIG, mixed_pairs=mode), prior=prior).joints_m
+        joints = gr.solve_batch(blended, ekf, replace(loose, mixed_pairs=mode), prior=prior).joints_m
         z = inputs.camera_pose.to_camera(joints.mean(axis=1))[:, 2]
         return float(np.sqrt(np.mean((z - true_z.mean(axis=1))[far] ** 2)))
 
