@@ -27,6 +27,7 @@ from _cache import cached_perception, fuse, graph_samples
 from bench_faults import RESOLUTIONS, camera_overrides, noise_model_file, work_folder
 
 from pipeline.core.config import load_config
+from pipeline.core.errors import KoopgaitError
 from pipeline.outputs.evaluate import centroid_lag_s, depth_bias, scores
 from pipeline.sources import open_recording
 
@@ -82,6 +83,10 @@ def main() -> None:
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
 
+    try:  # a bad override stops here, before minutes of simulation
+        load_config(None, args.overrides)
+    except KoopgaitError as exc:
+        raise SystemExit(f"bench_far_range: {exc}") from None
     factor = RESOLUTIONS[args.resolution]
     work = work_folder(args.keep, "far-range")
     noise = noise_model_file(factor, work)
