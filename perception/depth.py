@@ -69,9 +69,6 @@ ADULT_STATURE_M = (1.4, 2.1)
 """Statures the legs' lengths may imply (DESIGN.md: thigh ~0.245, shank ~0.246 of stature)."""
 MIN_LEG_FRAMES = 10
 """Frames a thigh or shank is seen in for its length to count towards the stature."""
-RANGE_SEARCH_SIGMAS = 4.0
-RANGE_BISECTIONS = 40
-"""range_corrected searches the surface depth up to this many pixel sigmas beyond the median, in this many steps."""
 MAD_TO_SIGMA = 1.4826
 MEDIAN_VARIANCE_FACTOR = math.pi / 2
 """Variance of a sample median over that of the mean, for Gaussian samples."""
@@ -508,32 +505,6 @@ def _nearest_cluster(z_m: np.ndarray, weight: np.ndarray, count: np.ndarray, noi
     return centre[:, 0], size[:, 0], spread[:, 0]
 
 
-def range_corrected(median_m: np.ndarray, sigma_m: np.ndarray, range_max_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """The depth mu (J,) of a surface whose pixels scatter N(mu, sigma_m) and whose pixels beyond range_max_m
-    the camera dropped, from the median of the pixels it kept (J,), and d mu / d median (J,).
-
-    Near the camera's range the far half of the noise is cut off, so the kept pixels' median lies short of
-    the surface: median = mu + sigma Phi^-1(Phi((range_max_m - mu) / sigma) / 2), solved for mu by bisection
-    (the right side grows with mu). Far below the range the correction vanishes and the gain is 1.
-    """
-    from scipy.special import ndtr, ndtri
-
-    m, s = np.asarray(median_m, dtype=float), np.asarray(sigma_m, dtype=float)
-
-    def median_of(mu):
-        return mu + s * ndtri(0.5 * ndtr((range_max_m - mu) / s))
-
-    lo, hi = m.copy(), m + RANGE_SEARCH_SIGMAS * s
-    for _ in range(RANGE_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        below = median_of(mid) < m
-        lo, hi = np.where(below, mid, lo), np.where(below, hi, mid)
-    mu = 0.5 * (lo + hi)
-    step = 1e-3 * s
-    gain = 2 * step / (median_of(mu + step) - median_of(mu - step))
-    return mu, gain
-
-
 def _window(z_m: np.ndarray, d2_px: np.ndarray, radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The depths of the points within radius_px of each keypoint, from point depths (N,) and squared
     pixel distances (J, N): sorted ascending (J, M) padded with inf, their weights (J, M) (Gaussian in
@@ -551,10 +522,9 @@ def _window(z_m: np.ndarray, d2_px: np.ndarray, radius_px: float) -> tuple[np.nd
 
 def sample_joint_depth(points_m: np.ndarray, uv_px: np.ndarray, ok: np.ndarray, stride: int,
                        intrinsics: CameraIntrinsics, noise: DepthNoiseModel,
-                       config: DepthStageConfig, range_max_m: float = np.inf) -> FrameJointDepth:
+                       config: DepthStageConfig) -> FrameJointDepth:
     """Joint depths from filtered points (N, 3) and keypoints (7, 2) (`ok` (7,) marks the usable ones),
-    `stride` the pixel stride the points were taken at, range_max_m the largest depth the camera reported
-    (the surface depths are range_corrected for the pixels it dropped beyond).
+    `stride` the pixel stride the points were taken at.
 
     Each window has radius clip(fx sample_radius_m / z, sample_radius_min_px, sample_radius_max_px)
     pixels, z the person's depth (the median depth of the points inside the keypoints' box): a fixed
@@ -579,13 +549,10 @@ def sample_joint_depth(points_m: np.ndarray, uv_px: np.ndarray, ok: np.ndarray, 
     if len(joints) == 0:
         return out
     surface, n, spread = _nearest_cluster(depths, weights, count, noise, config)
-    gain = 1.0
-    if np.isfinite(range_max_m):
-        surface, gain = range_corrected(surface, noise.sigma_m(surface), range_max_m)
     pixel_sigma = np.maximum(noise.sigma_m(surface), spread)
     covered_px = np.minimum(n * stride**2, np.pi * radius**2)
     independent = np.maximum(1.0, covered_px / (4 * np.pi * config.noise_correlation_px**2))
-    sigma = np.sqrt(MEDIAN_VARIANCE_FACTOR * (gain * pixel_sigma)**2 / independent + config.offset_sigma_m**2)
+    sigma = np.sqrt(MEDIAN_VARIANCE_FACTOR * pixel_sigma**2 / independent + config.offset_sigma_m**2)
     valid = (n >= config.min_points) & (covered_px >= config.min_cluster_px)
     joints, surface, sigma, n = joints[valid], surface[valid], sigma[valid], n[valid]
     out.surface_depth_m[joints] = surface
@@ -665,13 +632,12 @@ def frame_joint_depth(depth_m: np.ndarray, uv_px: np.ndarray, confidence: np.nda
                       intrinsics: CameraIntrinsics, floor_plane: np.ndarray, noise: DepthNoiseModel,
                       config: DepthStageConfig) -> FrameJointDepth:
     """The joint depths of one frame: depth (H, W) metres (0 invalid), keypoints (7, 2) px, confidence (7,),
-    the floor plane (4,) (NaN: keep the floor). The frame's largest depth stands for the camera's range
-    (sample_joint_depth): where the scene reaches past it, the camera dropped what lay beyond."""
+    the floor plane (4,) (NaN: keep the floor)."""
     ok = usable_keypoints(uv_px, confidence, intrinsics, config.min_keypoint_confidence)
     if not ok.any():
         return _invalid_frame()
     points, stride = person_points(depth_m, uv_px[ok], intrinsics, floor_plane, noise, config)
-    return sample_joint_depth(points, uv_px, ok, stride, intrinsics, noise, config, float(depth_m.max(initial=0.0)))
+    return sample_joint_depth(points, uv_px, ok, stride, intrinsics, noise, config)
 
 
 def needed_rows(uv_px: np.ndarray, confidence: np.ndarray, intrinsics: CameraIntrinsics,

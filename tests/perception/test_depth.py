@@ -19,8 +19,8 @@ from pipeline.core.recording import load_recording
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.core.skeleton import MIRROR, N_JOINTS
 from perception.depth import (FrameJointDepth, JointDepth, estimate_joint_depth, filtered_points, fit_floor,
-                              frame_joint_depth, hidden_leg_joints, point_cloud, positions, range_corrected,
-                              ray_depth_on_plane, sample_joint_depth, usable_keypoints, window_median_depth)
+                              frame_joint_depth, hidden_leg_joints, point_cloud, positions, ray_depth_on_plane,
+                              sample_joint_depth, usable_keypoints, window_median_depth)
 from perception.noise import load_noise_model
 
 HALF_CAMERA = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
@@ -29,7 +29,6 @@ HALF_CAMERA = ["simulator.camera.width_px=424", "simulator.camera.height_px=240"
 CONFIG = load_config(None).perception.depth
 NOISE = dataclasses.replace(load_noise_model(), c_per_m=2 * load_noise_model().c_per_m, source="half the D435's fx")
 """Half the focal length doubles the disparity noise in depth."""
-NOISE_FULL = load_noise_model()
 
 
 @pytest.fixture(scope="module")
@@ -436,39 +435,6 @@ def test_a_cluster_of_a_few_pixels_gives_no_depth_but_a_few_points_at_a_stride_d
     assert loose.valid[3] and loose.surface_depth_m[3] < 11.0
     near = sample_joint_depth(_pixels_at(K, (424, 260), 4, 2.0, step=4), uv, ok, 4, K, NOISE, CONFIG)
     assert near.valid[3] and near.n_points[3] < CONFIG.min_cluster_px
-
-
-def _truncated_patch(K: CameraIntrinsics, centre_px, z_m: float, range_max_m: float, seed: int) -> np.ndarray:
-    """Points of a 41 x 41 px patch at depth z_m with the packaged per-pixel noise, less those the camera
-    drops beyond range_max_m."""
-    u, v = np.meshgrid(*(np.arange(c - 20, c + 21) for c in centre_px))
-    uv = np.stack([u.ravel(), v.ravel()], -1).astype(float)
-    z = z_m + load_noise_model().sigma_m(z_m) * np.random.default_rng(seed).standard_normal(len(uv))
-    keep = z <= range_max_m
-    return K.back_project(uv[keep], z[keep])
-
-
-def test_a_surface_near_the_cameras_range_keeps_its_depth():
-    """A surface 11.4 m away, seen by a camera that reports nothing past 12 m (0.5 m per-pixel noise there):
-    the pixels it kept are the near part of the noise, their median ~10 cm short; corrected for the range
-    the joint depth is unbiased over 40 frames. Far inside the range the correction is nil."""
-    K = CameraIntrinsics(848, 480, 424.0, 424.0, 424.0, 240.0)
-    uv = np.full((N_JOINTS, 2), np.nan)
-    uv[0] = (424.0, 240.0)
-    ok = np.isfinite(uv).all(axis=1)
-    config = dataclasses.replace(CONFIG, sample_radius_min_px=12.0, sample_radius_max_px=12.0)
-    raw, corrected = [], []
-    for seed in range(40):
-        points = _truncated_patch(K, (424, 240), 11.4, 12.0, seed)
-        raw.append(sample_joint_depth(points, uv, ok, 1, K, NOISE_FULL, config).surface_depth_m[0])
-        out = sample_joint_depth(points, uv, ok, 1, K, NOISE_FULL, config, range_max_m=12.0)
-        corrected.append(out.surface_depth_m[0])
-        assert out.sigma_m[0] > sample_joint_depth(points, uv, ok, 1, K, NOISE_FULL, config).sigma_m[0]
-    assert np.mean(raw) - 11.4 < -0.06
-    assert abs(np.mean(corrected) - 11.4) < 0.02
-    mu, gain = range_corrected(np.array([5.0]), np.array([0.1]), 12.0)
-    np.testing.assert_allclose(mu, 5.0, atol=1e-9)
-    np.testing.assert_allclose(gain, 1.0, atol=1e-6)
 
 
 def test_open3d_keeps_to_a_worker_processs_share_of_the_cores(monkeypatch):
