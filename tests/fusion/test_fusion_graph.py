@@ -14,7 +14,7 @@ from fusion.ekf import run_ekf
 from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
 from pipeline.core.config import EkfConfig, GraphConfig
 from pipeline.core.records import IMU_SENSORS, frame_steps
-from pipeline.core.skeleton import LEG_PAIRS
+from pipeline.core.skeleton import LEG_PAIRS, LINKS
 
 CONFIG = GraphConfig()
 
@@ -451,6 +451,27 @@ def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(far_walk, wa
     assert held < -0.1 and abs(rolled) < 0.85 * abs(held)  # -0.26 against -0.33 m with this test prior
 
 
+def test_planted_feet_stay_put_past_the_depth(far_walk):
+    """Past 12 m nothing but the legs places the walk in depth, and a small steady pull of the image (its
+    keypoints' hip and knee bias) moved a stance foot allowed 2 cm per keyframe by 4.6 mm a keyframe
+    (5 cm a stance); held to 5 mm it slides 1.8 mm (shipped prior, true link lengths)."""
+    from learning.koopman import load_koopman
+    from learning.train import KOOPMAN_MODEL
+
+    inputs, truth, ekf, far = far_walk
+    true_m = np.median(np.linalg.norm(truth.joints_m[:, [c for _, c in LINKS]] - truth.joints_m[:, [p for p, _ in LINKS]],
+                                      axis=-1), axis=0)
+    ekf = replace(ekf, lengths_m=true_m)
+    planted = truth.contact[1:] & truth.contact[:-1] & (far[1:] & far[:-1])[:, None]  # (K - 1, 2)
+
+    def slide_m(config: GraphConfig) -> float:
+        joints = gr.solve_batch(inputs, ekf, config, prior=load_koopman(KOOPMAN_MODEL)).joints_m
+        moved = np.diff(joints[:, [3, 6]] - truth.joints_m[:, [3, 6]], axis=0)  # the feet's steps less the truth's
+        return float(np.mean(np.linalg.norm(moved[planted], axis=-1)))
+
+    assert slide_m(CONFIG) < 0.003 < slide_m(replace(CONFIG, contact_sigma_m=0.02))
+
+
 class _Slowed:
     """A prior whose predicted horizontal centroid step is `factor` of `prior`'s (a model of slower walkers)."""
 
@@ -499,8 +520,12 @@ def test_mixed_leg_pairs_give_no_depth_and_the_far_end_holds(far_walk, walk):
     assert mixed[span, 1:].mean() > 0.3
     blended = replace(inputs, depth_m=depth, depth_pair_mixed=mixed)
 
+    # contacts as loose as when this was measured: held to the 5 mm default, this window's EKF legs (from 8 m
+    # on) carry both modes to ~0.4 m near past 12 m, 0.393 against 0.435 m
+    loose = replace(CONFIG, contact_sigma_m=0.02)
+
     def far_depth_rmse_m(mode: str) -> float:
-        joints = gr.solve_batch(blended, ekf, replace(CONFIG, mixed_pairs=mode), prior=prior).joints_m
+        joints = gr.solve_batch(blended, ekf, replace(loose, mixed_pairs=mode), prior=prior).joints_m
         z = inputs.camera_pose.to_camera(joints.mean(axis=1))[:, 2]
         return float(np.sqrt(np.mean((z - true_z.mean(axis=1))[far] ** 2)))
 
