@@ -716,9 +716,11 @@ def start_helpers(processes: int) -> DepthHelpers | None:
 
 def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoints: Keypoints2D | None = None,
                          noise: DepthNoiseModel | None = None, progress: bool = False,
-                         processes: int = 1, helpers: DepthHelpers | None = None) -> JointDepth:
+                         processes: int = 1, helpers: DepthHelpers | None = None,
+                         floor_plane: np.ndarray | None = None) -> JointDepth:
     """The depth stage over a whole recording: joint depths (F, 7) at the keypoints (default: the
-    recording's own), floor plane fitted once, sigmas from `noise` (default: config.noise_model).
+    recording's own), floor plane fitted once (or `floor_plane`, fit_floor's, given), sigmas from `noise`
+    (default: config.noise_model).
 
     With processes > 1 (depth frames in PNG files, at least MIN_FRAMES_PER_PROCESS for each) this process
     shares the frames with helper processes (pipeline.core.processes.worker_pool) in pieces (_shared_frames):
@@ -747,7 +749,7 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
         helpers = start_helpers(processes)
     try:
         check_depth_units(recording, config)
-        floor = fit_floor(recording, keypoints, config)
+        floor = fit_floor(recording, keypoints, config) if floor_plane is None else floor_plane
         with tqdm(desc="joint depth", unit="frame", total=F, disable=not progress) as bar:
             if processes > 1:
                 frames = _shared_frames(recording, keypoints, floor, noise, config, helpers, bar)

@@ -16,7 +16,9 @@ from perception.depth import (
     DepthHelpers,
     JointDepth,
     check_depth_scale,
+    check_depth_units,
     estimate_joint_depth,
+    fit_floor,
 )
 from perception.imu import ImuClean, ImuGap, clean_imu
 from perception.keypoints import KeypointTrack, track_keypoints, track_single
@@ -80,14 +82,26 @@ def resolve_camera_pose(recording: Recording, mode: str, floor_plane: np.ndarray
             notes.append(note)
     if given is not None and mode == "given":
         return given, {"source": "given", **_rounded(pose_angles(given)), **info}, tuple(notes)
-    if not floor_ok:
-        why = "has no camera_to_world" if given is None else "camera_to_world is to be measured"
-        raise InputError(recording.path / META_FILE, f"{why}, and no floor plane was found in the first frames "
-                                                     "of the depth images to measure it from; add camera_to_world")
+    require_floor(recording, mode, floor_plane)
     measured = measure_camera_pose(floor_plane, recording.depth_t_s, joints_camera_m)
     info = {"source": "measured", **_rounded(pose_angles(measured.pose)), "yaw_from": measured.yaw_from,
             "travel_m": round(measured.travel_m, 3), "origin": "floor below the camera", **info}
     return measured.pose, info, tuple(notes)
+
+
+def measures_pose(recording: Recording, mode: str) -> bool:
+    """Whether resolve_camera_pose measures the pose (no camera_to_world, or `mode` 'measured')."""
+    return recording.meta.camera_pose is None or mode == "measured"
+
+
+def require_floor(recording: Recording, mode: str, floor_plane: np.ndarray) -> None:
+    """InputError naming recording.yaml where the pose is to be measured and the floor (4,) was not found."""
+    from pipeline.core.recording import META_FILE
+
+    if measures_pose(recording, mode) and not np.all(np.isfinite(floor_plane)):
+        why = "has no camera_to_world" if recording.meta.camera_pose is None else "camera_to_world is to be measured"
+        raise InputError(recording.path / META_FILE, f"{why}, and no floor plane was found in the first frames "
+                                                     "of the depth images to measure it from; add camera_to_world")
 
 
 def _rounded(values: dict) -> dict:
@@ -204,8 +218,13 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
     else:
         track = track_single(recording.keypoints, config.keypoints)
     noise = noise or load_noise_model(config.depth.noise_model or None)
-    depth = estimate_joint_depth(recording, config.depth, track.to_keypoints2d(), noise, progress, processes,
-                                 helpers)
+    keypoints = track.to_keypoints2d()
+    floor = None
+    if measures_pose(recording, config.camera_pose):  # no floor, no pose: said before the depth of every frame
+        check_depth_units(recording, config.depth)
+        floor = fit_floor(recording, keypoints, config.depth)
+        require_floor(recording, config.camera_pose, floor)
+    depth = estimate_joint_depth(recording, config.depth, keypoints, noise, progress, processes, helpers, floor)
     camera_points = recording.meta.depth_intrinsics.back_project(track.uv_px, np.where(depth.valid, depth.depth_m,
                                                                                        np.nan))
     pose, pose_info, pose_notes = resolve_camera_pose(recording, config.camera_pose, depth.floor_plane,

@@ -561,3 +561,33 @@ def test_the_perception_stage_refuses_a_doubled_depth_scale(recording, tmp_path,
     else:  # 4 cm: within the depth-scale check's 10 cm, beyond the floor check's 3 cm
         (note,) = perceive(rec, config, NOISE).notes
         assert "the floor disagrees with camera_to_world" in note and "--camera-pose measured" in note
+
+
+def test_no_floor_in_view_and_no_pose_is_refused_before_the_depth_of_every_frame(recording, tmp_path, caplog):
+    """camera_to_world removed and the lower half of the first frames empty (a camera looking over a
+    floor it does not see): one error naming recording.yaml and the cure, before any joint depth."""
+    import cv2
+
+    from perception.stage import perceive
+
+    out = tmp_path / "no-floor"
+    shutil.copytree(recording.path, out)
+    meta = yaml.safe_load((out / "recording.yaml").read_text())
+    (out / "recording.yaml").write_text(yaml.safe_dump({k: v for k, v in meta.items() if k != "camera_to_world"}))
+    for png in sorted((out / "depth").glob("*.png"))[:CONFIG.floor_frames]:
+        depth = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+        depth[depth.shape[0] // 3:] = 0
+        cv2.imwrite(str(png), depth)
+    rec = _first_frames(load_recording(out), 60)
+    config = dataclasses.replace(load_config(None).perception, depth=dataclasses.replace(CONFIG, seed=0))
+    caplog.set_level(logging.INFO, logger="perception.depth")
+    with pytest.raises(InputError, match="has no camera_to_world, and no floor plane was found in the first "
+                                         "frames of the depth images to measure it from; add camera_to_world"
+                       ) as info:
+        perceive(rec, config, NOISE)
+    assert info.value.path == out / "recording.yaml"
+    assert "no floor plane within" in caplog.text and "joint depth:" not in caplog.text
+    # with its camera_to_world the floor is not needed
+    (out / "recording.yaml").write_text(yaml.safe_dump(meta))
+    result = perceive(_first_frames(load_recording(out), 60), config, NOISE)
+    assert np.isnan(result.depth.floor_plane).all() and result.camera_pose_info["source"] == "given"
