@@ -9,6 +9,7 @@ height within 2 cm, tilt within 1 deg, form error within 10% of the true pose's 
 0.02 m/s of the truth.
 
 Usage: .venv/bin/python benchmarks/bench_camera_pose.py [--resolution quarter] [--placements 10]
+       [--start 0]
        [--participant 1] [--seed 0] [--method koopman] [--keep DIR] [--json FILE]
 """
 
@@ -70,6 +71,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--resolution", choices=tuple(RESOLUTIONS), default="quarter")
     parser.add_argument("--placements", type=int, default=len(HEIGHTS_M), help="the first N placements")
+    parser.add_argument("--start", type=int, default=0,
+                        help="begin at this placement (0-based): a second process with the same --keep takes the rest")
     parser.add_argument("--participant", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--method", default="koopman", choices=METHODS)
@@ -83,7 +86,7 @@ def main() -> None:
     overrides = [f"perception.depth.floor_stride={max(1, FLOOR_STRIDE_FULL // factor)}"]
     overrides += [] if noise is None else [f"perception.depth.noise_model={noise}"]
     rows = []
-    for height_m, pitch_deg in list(zip(HEIGHTS_M, PITCHES_DEG))[:args.placements]:
+    for height_m, pitch_deg in list(zip(HEIGHTS_M, PITCHES_DEG))[args.start:args.placements]:
         name = f"h{height_m:.2f}-p{pitch_deg:+.1f}"
         given = work / name / "recording"
         if not (given / "recording.yaml").is_file():
