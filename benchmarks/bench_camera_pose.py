@@ -4,9 +4,9 @@ with camera_to_world removed from recording.yaml (the perception stage measures 
 Per placement (simulator.camera.height_m / pitch_deg): the measured height and tilt (the angle between the
 measured and the true up, in the camera frame) against the truth; the skeleton form error median of both
 runs (the measured run's skeleton taken to the truth's world frame through the camera frame, since its
-world's yaw and origin are its own); the 10MWT gait speed of both runs against the truth's. Targets:
-height within 2 cm, tilt within 1 deg, form error within 10% of the true pose's run, gait speed within
-0.02 m/s of the truth.
+world's yaw and origin are its own); the 10MWT gait speed of both runs against the truth's (a run without
+one: None, and the targets are not met). Targets: height within 2 cm, tilt within 1 deg, form error within
+10% of the true pose's run, gait speed of both runs within 0.02 m/s of the truth.
 
 Usage: .venv/bin/python benchmarks/bench_camera_pose.py [--resolution quarter] [--placements 10]
        [--start 0]
@@ -119,19 +119,23 @@ def main() -> None:
                "speed_truth_m_s": truth_speed, "speed_given_m_s": gait_speed(work / name / "out-given"),
                "speed_measured_m_s": gait_speed(work / name / "out-measured")}
         row["form_ratio"] = round(row["form_measured_cm"] / row["form_given_cm"], 3)
-        row["speed_error_m_s"] = (None if truth_speed is None or row["speed_measured_m_s"] is None
-                                  else round(row["speed_measured_m_s"] - truth_speed, 4))
+        for run in ("given", "measured"):
+            speed = row[f"speed_{run}_m_s"]
+            row[f"speed_{run}_error_m_s"] = (None if truth_speed is None or speed is None
+                                             else round(speed - truth_speed, 4))
         rows.append(row)
         print(f"{name:<14} height {row['height_error_cm']:+6.2f} cm  tilt {row['tilt_error_deg']:5.2f} deg  form "
               f"{row['form_given_cm']:.2f} -> {row['form_measured_cm']:.2f} cm (x{row['form_ratio']:.3f})  speed "
-              f"{row['speed_measured_m_s']} vs truth {truth_speed} m/s", flush=True)
+              f"given {row['speed_given_m_s']}, measured {row['speed_measured_m_s']}, truth {truth_speed} m/s",
+              flush=True)
 
-    def worst(key, absolute=True):
-        values = [abs(r[key]) if absolute else r[key] for r in rows if r[key] is not None]
-        return max(values) if len(values) == len(rows) else None
+    def worst(*keys, absolute=True):
+        values = [abs(r[k]) if absolute else r[k] for r in rows for k in keys if r[k] is not None]
+        return max(values) if len(values) == len(rows) * len(keys) else None
 
     summary = {"max_height_error_cm": worst("height_error_cm"), "max_tilt_error_deg": worst("tilt_error_deg"),
-               "max_form_ratio": worst("form_ratio", absolute=False), "max_speed_error_m_s": worst("speed_error_m_s")}
+               "max_form_ratio": worst("form_ratio", absolute=False),
+               "max_speed_error_m_s": worst("speed_given_error_m_s", "speed_measured_error_m_s")}
     summary["meets_targets"] = bool(all(v is not None for v in summary.values())
                                     and summary["max_height_error_cm"] <= TARGETS["height_cm"]
                                     and summary["max_tilt_error_deg"] <= TARGETS["tilt_deg"]
