@@ -6,7 +6,8 @@ measured and the true up, in the camera frame) against the truth; the skeleton f
 runs (the measured run's skeleton taken to the truth's world frame through the camera frame, since its
 world's yaw and origin are its own); the 10MWT gait speed of both runs against the truth's (a run without
 one: None, and the targets are not met). Targets: height within 2 cm, tilt within 1 deg, form error within
-10% of the true pose's run, gait speed of both runs within 0.02 m/s of the truth.
+10% of the true pose's run, gait speed of both runs within 0.02 m/s of the truth. A run that fails is
+reported with its error line (and tried again by a rerun with the same --keep).
 
 Usage: .venv/bin/python benchmarks/bench_camera_pose.py [--resolution quarter] [--placements 10]
        [--start 0]
@@ -46,13 +47,13 @@ FLOOR_STRIDE_FULL = 4
 per area with floor_stride = FLOOR_STRIDE_FULL / factor."""
 
 
-def run(recording: Path, out: Path, overrides: list[str], method: str) -> None:
+def run(recording: Path, out: Path, overrides: list[str], method: str) -> str | None:
+    """`koopgait run` in a child process; None, or the line it failed with (a placement's failure is a result)."""
     command = [sys.executable, "-m", "pipeline.cli", "run", str(recording), "--out", str(out), "--method", method]
     for item in overrides:
         command += ["--set", item]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
-    if done.returncode != 0:
-        raise SystemExit(f"koopgait run {recording} failed: {(done.stderr.strip().splitlines() or ['?'])[-1]}")
+    return None if done.returncode == 0 else (done.stderr.strip().splitlines() or ["?"])[-1]
 
 
 def form_median_cm(out: Path, recording, to_truth_world) -> float:
@@ -99,35 +100,45 @@ def main() -> None:
             meta = yaml.safe_load((posefree / "recording.yaml").read_text())
             meta.pop("camera_to_world")
             (posefree / "recording.yaml").write_text(yaml.safe_dump(meta, sort_keys=False))
-        for folder, out in ((given, work / name / "out-given"), (posefree, work / name / "out-measured")):
+        failed = {}
+        for run_name, folder in (("given", given), ("measured", posefree)):
+            out = work / name / f"out-{run_name}"
             if not (out / "outcomes.json").is_file():
-                run(folder, out, overrides, args.method)
+                failed[run_name] = run(folder, out, overrides, args.method)
+        failed = {k: v for k, v in failed.items() if v is not None}
         recording = load_recording(given)
         true = recording.meta.camera_pose
-        measured = load_perception(work / name / "out-measured").camera_pose
-        tilt_deg, height_off_m = floor_disagreement(np.r_[measured.R_world_camera.T[:, 2],
-                                                          measured.t_world_camera_m[2]], true)
-        angles = pose_angles(measured)
         truth_speed = (truth_outcomes(recording, load_config(None).outputs) or {}).get("gait_speed", {}).get("value")
-        row = {"placement": name, "height_m": height_m, "pitch_deg": pitch_deg,
-               "measured_height_m": round(angles["height_m"], 4), "measured_pitch_deg": round(angles["pitch_deg"], 3),
-               "measured_roll_deg": round(angles["roll_deg"], 3),
-               "height_error_cm": round(100 * height_off_m, 2), "tilt_error_deg": round(tilt_deg, 3),
-               "form_given_cm": form_median_cm(work / name / "out-given", recording, lambda j: j),
-               "form_measured_cm": form_median_cm(work / name / "out-measured", recording,
-                                                  lambda j: true.to_world(measured.to_camera(j))),
-               "speed_truth_m_s": truth_speed, "speed_given_m_s": gait_speed(work / name / "out-given"),
-               "speed_measured_m_s": gait_speed(work / name / "out-measured")}
-        row["form_ratio"] = round(row["form_measured_cm"] / row["form_given_cm"], 3)
-        for run in ("given", "measured"):
-            speed = row[f"speed_{run}_m_s"]
-            row[f"speed_{run}_error_m_s"] = (None if truth_speed is None or speed is None
-                                             else round(speed - truth_speed, 4))
+        row = {"placement": name, "height_m": height_m, "pitch_deg": pitch_deg, "failed": failed,
+               "speed_truth_m_s": truth_speed, "measured_height_m": None, "measured_pitch_deg": None,
+               "measured_roll_deg": None, "height_error_cm": None, "tilt_error_deg": None, "form_given_cm": None,
+               "form_measured_cm": None, "speed_given_m_s": None, "speed_measured_m_s": None, "form_ratio": None}
+        if "given" not in failed:
+            row["form_given_cm"] = form_median_cm(work / name / "out-given", recording, lambda j: j)
+            row["speed_given_m_s"] = gait_speed(work / name / "out-given")
+        if "measured" not in failed:
+            measured = load_perception(work / name / "out-measured").camera_pose
+            tilt_deg, height_off_m = floor_disagreement(np.r_[measured.R_world_camera.T[:, 2],
+                                                              measured.t_world_camera_m[2]], true)
+            angles = pose_angles(measured)
+            row.update({"measured_height_m": round(angles["height_m"], 4),
+                        "measured_pitch_deg": round(angles["pitch_deg"], 3),
+                        "measured_roll_deg": round(angles["roll_deg"], 3),
+                        "height_error_cm": round(100 * height_off_m, 2), "tilt_error_deg": round(tilt_deg, 3),
+                        "form_measured_cm": form_median_cm(work / name / "out-measured", recording,
+                                                           lambda j, m=measured: true.to_world(m.to_camera(j))),
+                        "speed_measured_m_s": gait_speed(work / name / "out-measured")})
+        if not failed:
+            row["form_ratio"] = round(row["form_measured_cm"] / row["form_given_cm"], 3)
+        for run_name in ("given", "measured"):
+            speed = row[f"speed_{run_name}_m_s"]
+            row[f"speed_{run_name}_error_m_s"] = (None if truth_speed is None or speed is None
+                                                  else round(speed - truth_speed, 4))
         rows.append(row)
-        print(f"{name:<14} height {row['height_error_cm']:+6.2f} cm  tilt {row['tilt_error_deg']:5.2f} deg  form "
-              f"{row['form_given_cm']:.2f} -> {row['form_measured_cm']:.2f} cm (x{row['form_ratio']:.3f})  speed "
-              f"given {row['speed_given_m_s']}, measured {row['speed_measured_m_s']}, truth {truth_speed} m/s",
-              flush=True)
+        print(f"{name:<14} height {row['height_error_cm']} cm  tilt {row['tilt_error_deg']} deg  form "
+              f"{row['form_given_cm']} -> {row['form_measured_cm']} cm (x{row['form_ratio']})  speed given "
+              f"{row['speed_given_m_s']}, measured {row['speed_measured_m_s']}, truth {truth_speed} m/s"
+              + "".join(f"\n    {k} run failed: {v}" for k, v in failed.items()), flush=True)
 
     def worst(*keys, absolute=True):
         values = [abs(r[k]) if absolute else r[k] for r in rows for k in keys if r[k] is not None]
