@@ -71,6 +71,7 @@ perception:
     min_tracking_confidence: 0.5
     min_person_px: 60.0
     crop_margin: 0.25
+    every_n_frames: 1
     crop_px: 256
     hip_shift_thigh_fraction: 0.0
   depth:

@@ -694,7 +694,16 @@ def _levenberg_marquardt(problem: _Problem, values: gtsam.Values, config: GraphC
             damped = gtsam.GaussianFactorGraph()
             damped.push_back(linear)
             damped.push_back(problem.damping(lam))
-            delta = damped.optimize(problem.ordering)
+            try:
+                delta = damped.optimize(problem.ordering)
+            except RuntimeError as exc:  # gtsam's IndeterminateSystemException: too little damping for the
+                if "Indeterminate linear system" not in str(exc):  # conditioning; a rejected step
+                    raise
+                timings["solve"] += time.perf_counter() - t
+                log.debug("LM: the damped system at lambda %.1e is indeterminate; more damping", lam)
+                lam = problem.damping.snap(lam * nu)
+                nu *= 2.0
+                continue
             trial, trial_state = _retract(values, state, delta, problem.K)
             predicted = model_at_zero - linear.error(delta)
             timings["solve"] += time.perf_counter() - t

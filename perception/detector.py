@@ -288,13 +288,36 @@ def read_video(path: Path) -> tuple[list[np.ndarray], float]:
 
 def detect_frames(frames: Iterable[np.ndarray], config: DetectorConfig, n_frames: int | None = None,
                   progress: bool = False) -> list[np.ndarray]:
-    """Per frame the participant's joints (P, 7, 3), P 0 or 1, in image pixels."""
+    """Per frame the participant's joints (P, 7, 3), P 0 or 1, in image pixels: detected on every
+    config.every_n_frames-th frame and the last, `interpolated` between."""
     from tqdm import tqdm
 
-    out = []
+    stride = int(config.every_n_frames)
+    out: list[np.ndarray | None] = []
+    last = None
     with open_detector(config) as detector:
-        for rgb in tqdm(frames, total=n_frames, desc="keypoints", unit="frame", disable=not progress):
-            out.append(detector.detect(rgb))
+        for i, rgb in enumerate(tqdm(frames, total=n_frames, desc="keypoints", unit="frame", disable=not progress)):
+            out.append(detector.detect(rgb) if i % stride == 0 else None)
+            last = rgb
+        if out and out[-1] is None:
+            out[-1] = detector.detect(last)
+    return interpolated(out)
+
+
+def interpolated(detections: list[np.ndarray | None]) -> list[np.ndarray]:
+    """Frames not detected (None) filled from the detected frames on either side: each joint's pixels
+    linearly in time, its confidence the lower of the two; no one where either side has no one."""
+    out = list(detections)
+    known = [i for i, d in enumerate(out) if d is not None]
+    for a, b in zip(known, known[1:]):
+        for i in range(a + 1, b):
+            if len(out[a]) and len(out[b]):
+                w = (i - a) / (b - a)
+                joints = (1.0 - w) * out[a] + w * out[b]
+                joints[..., 2] = np.minimum(out[a][..., 2], out[b][..., 2])
+                out[i] = joints
+            else:
+                out[i] = np.zeros((0, N_JOINTS, 3))
     return out
 
 

@@ -449,6 +449,9 @@ class DetectorConfig:
     crop_margin: Positive = 0.25
     """The next frame is cropped to the tracked person's keypoint box grown by this fraction of its size
     on each side (the whole frame while no one is tracked)."""
+    every_n_frames: Annotated[int, Range(1, 4)] = 1
+    """Detect on every n-th frame (and the last), the joints linearly interpolated between: n times fewer
+    detector calls, at the accuracy cost benchmarks/bench_keypoints.py measures."""
     crop_px: Annotated[int, Range(64, 2048)] = 256
     """The crop (a square) is resized to this many pixels a side before the detector sees it."""
     hip_shift_thigh_fraction: Annotated[float, Range(-0.5, 0.5)] = 0.0

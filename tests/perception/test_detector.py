@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 
-from perception.detector import detect_frames, register_to_depth, keypoints_command, read_video, to_body25
+from perception.detector import (detect_frames, interpolated, keypoints_command, read_video, register_to_depth,
+                                 to_body25)
 from pipeline.core.config import DetectorConfig
 from pipeline.core.errors import ConfigError, InputError, RecordingError
 from pipeline.core.records import CameraIntrinsics, Extrinsics
@@ -56,6 +57,21 @@ def test_the_same_video_gives_the_same_keypoints():
     again = detect_frames(frames[:15], DetectorConfig())
     for a, b in zip(again, walking()[:15]):
         np.testing.assert_array_equal(a, b)
+
+
+def test_detecting_every_second_frame_interpolates_between():
+    frames, _ = read_video(WALKING)
+    config = DetectorConfig(every_n_frames=2)
+    sparse = detect_frames(frames[:20], config)  # frames 0, 2, ..., 18 and the last, 19, detected
+    assert len(sparse) == 20 and all(len(d) == 1 for d in sparse)
+    for i in range(1, 19, 2):
+        np.testing.assert_allclose(sparse[i][0, :, :2], (sparse[i - 1][0, :, :2] + sparse[i + 1][0, :, :2]) / 2)
+        np.testing.assert_array_equal(sparse[i][0, :, 2], np.minimum(sparse[i - 1][0, :, 2], sparse[i + 1][0, :, 2]))
+    joints = sparse[10][0]  # a hand-annotated frame: detected, legs not swapped
+    for right, left in zip(SIDES["r"], SIDES["l"]):
+        assert joints[right, 0] > joints[left, 0]
+    gap = interpolated([walking()[0], None, np.zeros((0, 7, 3))])
+    assert len(gap[1]) == 0  # no one on one side: no one between
 
 
 def test_the_command_writes_body25_json_per_frame(tmp_path):
