@@ -22,9 +22,9 @@ log = logging.getLogger(__name__)
 CAMERA_SUFFIXES = tuple(Path(name).suffix for name in CAMERA_FILES)
 
 
-def ros_topics(config) -> "RosTopics | None":
-    """perception.readers.RosTopics of config.perception.ros (a RosConfig); None where no depth topic is set
-    (the camera file is then a RealSense recording)."""
+def ros_topics(config):
+    """The perception.readers.RosTopics of config.perception.ros (a RosConfig); None where no depth topic is
+    set (the camera file is then a RealSense recording)."""
     if not config.depth:
         return None
     from perception.readers import ImuTopics, RosTopics
