@@ -202,16 +202,12 @@ def _initial_states(inputs: FusionInputs, config: EkfConfig, k: int, joints: np.
     return x0, P0, ok
 
 
-def scale_depth(inputs: FusionInputs, min_depth_m: float = 0.1, window_s: float = 0.5) -> np.ndarray:
-    """Person depth (K,) from apparent size: fx sqrt(sum(l^2) / sum(p^2 - noise)) over the links seen in
-    the `window_s` around each keyframe; NaN if none, or where the noise swamps them.
+def scale_depth(inputs: FusionInputs, min_depth_m: float = 0.1) -> np.ndarray:
+    """Person depth (K,) from apparent size: fx sum(l) / sum(pixel lengths) over the links seen; NaN if none.
 
-    The link lengths l are the medians over keyframes where both ends have a depth sample. A link's squared
-    pixel length p^2 is inflated by the keypoints' noise, 2 (sigma_parent^2 + sigma_child^2) on average,
-    which is taken off: a far person's links are a few pixels long, comparable with that noise, and the
-    raw ratio would put them at a fraction of their depth. Summing over a short window keeps the debiased
-    sum positive. Links foreshortened towards the camera make this an overestimate (by 1 / cos of their
-    tilt), so it only stands in, with a wide sigma, where the depth camera sees nothing (past ~10 m).
+    The link lengths l are the medians over keyframes where both ends have a depth sample. Links
+    foreshortened towards the camera make this an overestimate (by 1 / cos of their tilt), so it only
+    stands in, with a wide sigma, where the depth camera sees nothing (past ~10 m).
     """
     uv = inputs.uv_px
     depth = np.where(inputs.depth_m > min_depth_m, inputs.depth_m, np.nan)
@@ -225,18 +221,11 @@ def scale_depth(inputs: FusionInputs, min_depth_m: float = 0.1, window_s: float 
         warnings.simplefilter("ignore", RuntimeWarning)  # a link never seen whole: NaN, left out below
         lengths = np.nanmedian(lengths_3d, axis=0)  # (6,)
     f = 0.5 * (inputs.intrinsics.fx_px + inputs.intrinsics.fy_px)
-    pixel2 = np.sum((uv[:, children] - uv[:, parents]) ** 2, axis=-1)  # (K, 6)
-    sigma = np.where(np.isfinite(inputs.pixel_sigma_px), inputs.pixel_sigma_px, 0.0)
-    noise2 = 2.0 * (sigma[:, children] ** 2 + sigma[:, parents] ** 2)
-    seen = np.isfinite(pixel2) & np.isfinite(lengths) & (pixel2 > 1.0)
-    total_px2 = np.cumsum(np.r_[0.0, np.where(seen, pixel2 - noise2, 0.0).sum(axis=1)])
-    total_m2 = np.cumsum(np.r_[0.0, np.where(seen, lengths**2, 0.0).sum(axis=1)])
-    t = inputs.t_s
-    lo = np.searchsorted(t, t - 0.5 * window_s, side="left")
-    hi = np.searchsorted(t, t + 0.5 * window_s, side="right")
-    px2, m2 = total_px2[hi] - total_px2[lo], total_m2[hi] - total_m2[lo]
-    ok = (px2 > 0) & (m2 > 0) & seen.any(axis=1)
-    return np.where(ok, f * np.sqrt(np.where(ok, m2, 0.0) / np.where(ok, px2, 1.0)), np.nan)
+    pixel = np.linalg.norm(uv[:, children] - uv[:, parents], axis=-1)  # (K, 6)
+    seen = np.isfinite(pixel) & np.isfinite(lengths) & (pixel > 1.0)
+    total_px = np.where(seen, pixel, 0.0).sum(axis=1)
+    total_m = np.where(seen, lengths, 0.0).sum(axis=1)
+    return np.where(total_px > 0, f * total_m / np.where(total_px > 0, total_px, 1.0), np.nan)
 
 
 def _measurements(inputs: FusionInputs, config: EkfConfig) -> tuple[np.ndarray, np.ndarray]:

@@ -629,9 +629,8 @@ class EkfConfig:
     min_depth_m: NonNegative = 0.1
     """Depth samples nearer than this count as missing."""
     scale_depth_sigma_fraction: NonNegative = 0.15
-    """A keypoint without depth gets the person's depth from its apparent size (fusion.ekf.scale_depth,
-    keypoint noise taken off its pixel lengths) as a pseudo-measurement with this relative sigma; 0 turns it
-    off (depth then drifts)."""
+    """A keypoint without depth gets the person's depth from its apparent size (fx sum(l) / sum(pixel
+    lengths)) as a pseudo-measurement with this relative sigma; 0 turns it off (depth then drifts)."""
     gate_probability: OpenFraction = 0.999
     """Chi-square gate: a (u, v, depth) measurement beyond this quantile (3 dof) is retried as (u, v)
     (2 dof), and skipped when that fails too."""

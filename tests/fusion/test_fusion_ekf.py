@@ -99,29 +99,6 @@ def test_scale_depth_and_a_never_seen_joint(walk):
         run_ekf(replace(inputs, uv_px=uv), CONFIG)
 
 
-def test_scale_depth_of_a_far_person_a_few_pixels_tall(sim):
-    """At a quarter of the D435's resolution a person 8-10 m away has links of 4-10 px, as long as the
-    keypoints' noise: the noise's share of the pixel lengths is taken off, so depth is not underestimated."""
-    inputs, truth = sim.simulate()
-    intr = inputs.intrinsics
-    quarter = type(intr)(intr.width_px // 4, intr.height_px // 4, intr.fx_px / 4, intr.fy_px / 4,
-                         intr.cx_px / 4, intr.cy_px / 4)
-    camera = inputs.camera_pose.to_camera(truth.joints_m)
-    rng = np.random.default_rng(3)
-    sigma_px = 3.5
-    uv = quarter.project(camera) + sigma_px * rng.standard_normal(camera.shape[:2] + (2,))
-    near = camera[..., 2] < 4.0  # depth only close by, where the link lengths are learnt
-    far_inputs = replace(inputs, intrinsics=quarter, uv_px=uv, pixel_sigma_px=np.full(uv.shape[:2], sigma_px),
-                         depth_m=np.where(near, camera[..., 2], np.nan),
-                         depth_sigma_m=np.where(near, inputs.depth_sigma_m, np.nan))
-    z_true = np.median(camera[..., 2], axis=1)
-    z = scale_depth(far_inputs)
-    for lo, hi in ((2.0, 4.0), (6.0, 8.0), (8.0, 10.0)):
-        band = (z_true > lo) & (z_true < hi)
-        assert band.sum() > 20 and np.mean(np.isfinite(z[band])) > 0.8
-        assert np.nanmedian(z[band] / z_true[band]) == pytest.approx(1.0, abs=0.12), (lo, hi)
-
-
 def test_inputs_are_validated(walk):
     inputs, _ = walk
     with pytest.raises(InputError, match="uv_px must have shape"):
