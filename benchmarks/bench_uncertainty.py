@@ -40,7 +40,7 @@ from pipeline.core.recording import load_recording
 from pipeline.core.skeleton import JOINTS
 from pipeline.core.stages import load_stage
 from pipeline.outputs.evaluate import truth_at
-from pipeline.outputs.outcomes import OUTCOME_DEFINITIONS, outcomes_of_truth
+from pipeline.outputs.outcomes import outcome_entries, outcomes_of_truth
 from pipeline.simulator.recorder import simulate_recording
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -76,23 +76,12 @@ def joint_z(recording_dir: Path, out: Path) -> tuple[np.ndarray, dict]:
     return error / np.asarray(graph.arrays["joint_sigma_m"]), graph.header.get("timings_s", {})
 
 
-def _entries(outcomes: dict) -> dict:
-    found = {}
-    for name in OUTCOME_DEFINITIONS:
-        entry = outcomes
-        for part in name.split("."):
-            entry = entry.get(part) if isinstance(entry, dict) else None
-        if isinstance(entry, dict) and "value" in entry:
-            found[name] = entry
-    return found
-
-
 def outcome_rows(recording_dir: Path, out: Path) -> list[dict]:
     """Every estimated outcome with its ci95, the truth's value, and whether the interval holds it."""
     recording = load_recording(recording_dir)
     config = load_config(out / "config.yaml") if (out / "config.yaml").is_file() else load_config()
-    estimate = _entries(json.loads((out / "outcomes.json").read_text()))
-    truth = _entries(outcomes_of_truth(recording.truth, recording.meta.test, recording.meta.course,
+    estimate = outcome_entries(json.loads((out / "outcomes.json").read_text()))
+    truth = outcome_entries(outcomes_of_truth(recording.truth, recording.meta.test, recording.meta.course,
                                        config.outputs))
     rows = []
     for name, entry in estimate.items():

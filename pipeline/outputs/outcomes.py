@@ -986,6 +986,20 @@ OUTCOME_DEFINITIONS: dict[str, dict[str, str]] = {
 (ci95) is had: outcome_definitions."""
 
 
+def outcome_entry(outcomes: dict | None, name: str):
+    """The entry of a dotted outcome name ('tug_time.phases.turn') in outcomes, None where absent."""
+    entry = outcomes
+    for part in name.split("."):
+        entry = entry.get(part) if isinstance(entry, dict) else None
+    return entry
+
+
+def outcome_entries(outcomes: dict) -> dict:
+    """Every outcome entry of OUTCOME_DEFINITIONS with a value, by dotted name (phases included)."""
+    found = {name: outcome_entry(outcomes, name) for name in OUTCOME_DEFINITIONS}
+    return {name: e for name, e in found.items() if isinstance(e, dict) and "value" in e}
+
+
 def outcome_names(test: str) -> tuple[str, ...]:
     """The outcomes (OUTCOME_DEFINITIONS keys) that clinical_outcomes computes for `test`, where measurable."""
     names = ("gait_speed",) if test in TIMED_ZONES_M else ()

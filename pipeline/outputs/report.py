@@ -270,19 +270,14 @@ def _outcomes_table(data: ReportData) -> str:
     return f"<table>{head}{''.join(rows)}</table>{extra}" + (f"<ul class='notes'>{notes}</ul>" if notes else "")
 
 
-def _entry(outcomes: dict | None, name: str):
-    """The entry of a dotted outcome name ('tug_time.phases.turn') in outcomes, None where absent."""
-    entry = outcomes
-    for part in name.split("."):
-        entry = entry.get(part) if isinstance(entry, dict) else None
-    return entry
-
-
 def _definitions_table(data: ReportData) -> str:
     """What each outcome shown (in the estimate or the truth) is: outcomes.json's "definitions"."""
+    from pipeline.outputs.outcomes import outcome_entry
+
     order = {key: i for i, key in enumerate(OUTCOME_ORDER)}  # the outcomes table's; phases after their outcome
     shown = sorted(((name, d) for name, d in data.outcomes.get("definitions", {}).items()
-                    if _entry(data.outcomes, name) is not None or _entry(data.truth_outcomes, name) is not None),
+                    if outcome_entry(data.outcomes, name) is not None
+                    or outcome_entry(data.truth_outcomes, name) is not None),
                    key=lambda item: order.get(item[0].split(".")[0], len(order)))
     rows = [f"<tr><td>{html.escape(name.split('.')[-1].replace('_', ' '))}</td><td>{html.escape(d['unit'])}</td>"
             f"<td>{html.escape(d['definition'])}<br><small>{html.escape(d['source'])}</small>"

@@ -10,7 +10,7 @@ import pytest
 
 from pipeline.core.config import OutputsConfig, load_config
 from pipeline.core.records import Contacts
-from pipeline.outputs.outcomes import OUTCOME_DEFINITIONS, bootstrap_interval, clinical_outcomes
+from pipeline.outputs.outcomes import bootstrap_interval, clinical_outcomes, outcome_entries
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.motion import draw_participant
 
@@ -38,18 +38,6 @@ def _outcomes(test: str, sigma_m: float | None, ankle_noise_m: float = 0.0, conf
                              config, sigma)
 
 
-def _entries(out: dict) -> dict:
-    """Every outcome entry with a value, by dotted name (phases included)."""
-    found = {}
-    for name in OUTCOME_DEFINITIONS:
-        entry = out
-        for part in name.split("."):
-            entry = entry.get(part) if isinstance(entry, dict) else None
-        if isinstance(entry, dict) and "value" in entry:
-            found[name] = entry
-    return found
-
-
 def _width(entry: dict) -> float:
     return entry["ci95"][1] - entry["ci95"][0]
 
@@ -59,8 +47,8 @@ def _width(entry: dict) -> float:
                                          ("5xsts", ("five_times_sit_to_stand_time",))])
 def test_every_outcome_has_an_interval_that_contains_its_value_and_widens_with_the_sigmas(test, event):
     out = _outcomes(test, 0.02)
-    wider = _entries(_outcomes(test, 0.06))
-    entries = _entries(out)
+    wider = outcome_entries(_outcomes(test, 0.06))
+    entries = outcome_entries(out)
     assert set(event) <= set(entries)
     if test != "5xsts":
         assert set(STEP_BASED) <= set(entries)
@@ -72,7 +60,7 @@ def test_every_outcome_has_an_interval_that_contains_its_value_and_widens_with_t
         assert _width(entries[name]) > 0, name
         assert entries[name]["ci95_method"].startswith("sampled skeletons")
         assert _width(wider[name]) > _width(entries[name]), name
-    same = _entries(_outcomes(test, 0.02))
+    same = outcome_entries(_outcomes(test, 0.02))
     assert all(same[n]["ci95"] == entries[n]["ci95"] for n in entries)  # seeded
 
 
@@ -91,7 +79,7 @@ def test_the_gait_speed_interval_is_the_crossing_times_error():
 
 
 def test_step_based_intervals_widen_with_noisier_footprints():
-    clean, noisy = _entries(_outcomes("10mwt", 0.02)), _entries(_outcomes("10mwt", 0.02, ankle_noise_m=0.03))
+    clean, noisy = outcome_entries(_outcomes("10mwt", 0.02)), outcome_entries(_outcomes("10mwt", 0.02, ankle_noise_m=0.03))
     for name in ("step_length", "stride_length", "step_width"):
         assert noisy[name]["ci95_method"] == "bootstrap over steps"
         assert _width(noisy[name]) > _width(clean[name]), name
