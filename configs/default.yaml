@@ -318,6 +318,13 @@ batch:
   workers: 0
   threads_per_worker: 0
   scheduler: ''
+live:
+  warmup_s: 2.0
+  block_s: 0.5
+  context_s: 1.0
+  clock_sync_max_s: 10.0
+  report_every_s: 2.0
+  frame_timeout_s: 5.0
 outputs:
   angle_lowpass_hz: 6.0
   contact_threshold: 0.5

@@ -1136,6 +1136,18 @@ class FixedLagGraph:
         leaving = k - window + 1
         return [self._report(leaving)] if leaving >= 0 else []
 
+    def extend_imus(self, inputs: FusionInputs) -> None:
+        """The IMUs' between-keyframe rotations over every keyframe of `inputs` (a stream that has grown since
+        the calibration), their mounting and gyro bias as calibrated."""
+        streams = {imu.link: imu for imu in inputs.imus}
+        extended = []
+        for cal in self.imus:
+            fixed = replace(streams[cal.link], R_link_sensor=cal.R_link_sensor, gyro_bias_rad_s=cal.gyro_bias_rad_s)
+            grown = fa.calibrate_imu(fixed, inputs.t_s, None, self.config)
+            extended.append(replace(cal, delta_R_link=grown.delta_R_link, covered=grown.covered,
+                                    sigma_rad=grown.sigma_rad))
+        self.imus = tuple(extended)
+
     def _koopman_factors(self, k: int, inputs: FusionInputs) -> list:
         """The Koopman and trunk factors from k - 1 to k, on keyframe k - 1's activity classified now."""
         config, steps = self.config, self.steps

@@ -204,9 +204,11 @@ def with_keypoints(recording: Recording, arrays: dict[str, np.ndarray]) -> Recor
 
 
 def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseModel | None = None,
-             progress: bool = False, processes: int = 1, helpers: DepthHelpers | None = None) -> Perception:
+             progress: bool = False, processes: int = 1, helpers: DepthHelpers | None = None,
+             floor_plane: np.ndarray | None = None) -> Perception:
     """Run the perception stage on a loaded recording (its depth frames on `processes` processes, or
-    on this one and `helpers`, started earlier: perception.depth.start_helpers)."""
+    on this one and `helpers`, started earlier: perception.depth.start_helpers); `floor_plane` (4,): the
+    floor found before (a live stream's warm-up), in place of fitting it on these frames."""
     if recording.keypoints is None:
         from pipeline.core.errors import RecordingError
 
@@ -219,8 +221,8 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
         track = track_single(recording.keypoints, config.keypoints)
     noise = noise or load_noise_model(config.depth.noise_model or None)
     keypoints = track.to_keypoints2d()
-    floor = None
-    if measures_pose(recording, config.camera_pose):  # no floor, no pose: said before the depth of every frame
+    floor = floor_plane
+    if floor is None and measures_pose(recording, config.camera_pose):  # no floor, no pose: said before the depth of every frame
         check_depth_units(recording, config.depth)
         floor = fit_floor(recording, keypoints, config.depth)
         require_floor(recording, config.camera_pose, floor)

@@ -118,6 +118,23 @@ def _parser() -> argparse.ArgumentParser:
     _overwrite_arg(run)
     run.set_defaults(func=cmd_run)
 
+    live = sub.add_parser("live", help="the fixed-lag graph on a stream (a recording played back, or a connected "
+                                       "RealSense): outcomes printed as they complete, the run's outputs at the end")
+    live.add_argument("source", help="a recording folder (or one holding its .bag/.db3), played back; or realsense, "
+                                     "realsense:SERIAL for a connected camera (Ctrl-C ends the session)")
+    live.add_argument("--out", type=Path, required=True, help="output folder (the same files as koopgait run)")
+    live.add_argument("--realtime", action="store_true",
+                      help="play a recording at the speed it was recorded (default: as fast as it is processed); "
+                           "the output is the same, the latency is a live camera's")
+    live.add_argument("--method", choices=("baseline", "cv", "koopman"),
+                      help="the graph's motion prior (default koopman; sets fusion.method)")
+    live.add_argument("--test", choices=("10mwt", "tug", "5xsts", "gait4m", "fga", "free"),
+                      help=f"with realsense: {TESTS_HELP}")
+    live.add_argument("--participant", help="with realsense: pseudonymous participant code, e.g. P07")
+    _config_args(live)
+    _overwrite_arg(live)
+    live.set_defaults(func=cmd_live)
+
     imp = sub.add_parser("import", help="a RealSense .bag/.db3 and the IMUs' own export files (Movella DOT, APDM "
                                         "Opal, Shimmer, CSV) -> a recording folder")
     imp.add_argument("camera", type=Path, metavar="CAMERA_FILE_OR_FOLDER",
@@ -388,6 +405,25 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"rerun recording: {write_rrd(recording, args.out, args.rrd, config)}")
         record_output_file(args.rrd, "run")
     print(f"output: {result.out_dir}")
+    return 0
+
+
+def cmd_live(args: argparse.Namespace) -> int:
+    from pipeline.core.config import load_config
+    from pipeline.live import live_session
+
+    config = load_config(args.config, args.set + ([f"fusion.method={args.method}"] if args.method else []))
+    camera = args.source.startswith("realsense")
+    given = [f"--{n}" for n in ("test", "participant") if getattr(args, n) is not None]
+    if given and not camera:
+        raise InputError(given[0], "only goes with a connected camera (realsense); a recording has its own")
+    summary = live_session(args.source if camera else Path(args.source), args.out, config, realtime=args.realtime,
+                           overwrite=args.overwrite, test=args.test, participant=args.participant)
+    latency = summary.latency_s
+    print(f"live: {summary.n_frames} frames over {summary.duration_s:.1f} s; latency per keyframe median "
+          f"{1e3 * latency['median_s']:.0f} ms, p95 {1e3 * latency['p95_s']:.0f} ms (the window itself "
+          f"{1e3 * latency['window_s']:.0f} ms); stopped: {summary.stopped}")
+    print(f"output: {summary.out_dir}")
     return 0
 
 

@@ -66,15 +66,18 @@ def fusion_inputs(recording: Recording, perception, config: Config, contact_prob
     )
 
 
-def contact_probability(perception, t_s: np.ndarray):
-    """P(foot contact) (K, 2) at the keyframes from the shipped contact classifier, or None without IMUs."""
+def contact_probability(perception, t_s: np.ndarray, model=None):
+    """P(foot contact) (K, 2) at the keyframes from the contact classifier `model` (default: the shipped
+    one, loaded now), or None without IMUs."""
     if perception.imu is None:
         return None
-    from learning.contact import ContactModel
-    from learning.train import CONTACT_MODEL
+    if model is None:
+        from learning.contact import ContactModel
+        from learning.train import CONTACT_MODEL
 
+        model = ContactModel.load(CONTACT_MODEL)
     streams = [perception.imu.stream(s) for s in perception.imu.sensors]
-    return ContactModel.load(CONTACT_MODEL).probability_at(streams, t_s)
+    return model.probability_at(streams, t_s)
 
 
 def activity_classifier():
@@ -97,13 +100,11 @@ def constant_velocity_prior(path=None):
     return ConstantVelocityPrior(sigma_m=load_cv_sigma(CV_MODEL if path is None else path))
 
 
-def run_graph(inputs, initial, config: Config):
-    """The factor graph of `config.fusion.method` on an initial guess: baseline without a motion prior; cv
-    with the constant-velocity prior (no activities: no classifier, and no trunk factors, which the
-    activities switch on); koopman with the Koopman prior and the activity classifier."""
+def graph_setup(config: Config):
+    """(graph config, prior, classifier) of `config.fusion.method`: baseline without a motion prior; cv with the
+    constant-velocity prior (no activities: no classifier, and no trunk factors, which the activities switch
+    on); koopman with the Koopman prior and the activity classifier."""
     import dataclasses
-
-    from fusion.graph import solve
 
     method = config.fusion.method
     graph_config = dataclasses.replace(config.fusion.graph, use_koopman=method in ("cv", "koopman"))
@@ -116,4 +117,11 @@ def run_graph(inputs, initial, config: Config):
     elif method == "cv":
         prior = constant_velocity_prior()
         graph_config = dataclasses.replace(graph_config, trunk_tilt_rate_rad_s=0.0)
-    return solve(inputs, initial, graph_config, prior, classifier)
+    return graph_config, prior, classifier
+
+
+def run_graph(inputs, initial, config: Config):
+    """The factor graph of `config.fusion.method` (graph_setup) on an initial guess."""
+    from fusion.graph import solve
+
+    return solve(inputs, initial, *graph_setup(config))

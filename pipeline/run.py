@@ -10,6 +10,7 @@ later leaves the previous run's files as they were (pipeline.core.outdir).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass
@@ -130,6 +131,51 @@ def run_stages(recording, work_dir: Path, config: Config, span: tuple[str, ...],
     """The stages of `span` in `work_dir` (a staging folder holding the artifacts the first one reads):
     config.yaml, run.log (starting with the `held` records), stages/ and the outputs; the wall time of each
     stage. `helpers` (the depth stage's processes) are shut down here."""
+    renderer = None
+    try:
+        with stage_log(work_dir, config, held):
+            timings: dict[str, float] = {}
+            start = time.perf_counter()
+            recording = _detected_keypoints(recording, work_dir)
+            for stage in span:
+                if stage == "keypoints":
+                    _run_keypoints(recording, work_dir, config, progress)
+                    recording = _detected_keypoints(recording, work_dir)
+                    timings[stage] = time.perf_counter() - start
+                    log.info("stage %s: %.2f s", stage, timings[stage])
+                    start = time.perf_counter()
+                    continue
+                if stage != "perception":
+                    recording = posed_recording(recording, work_dir)
+                if stage != "perception" and renderer is None and processes > 1 and span[-1] == "outputs" \
+                        and config.outputs.report:
+                    from pipeline.outputs.report import start_renderer
+
+                    renderer = start_renderer()  # stages ahead of the report: its imports on a spare core
+                if stage == "perception":
+                    _run_perception(recording, work_dir, config, progress, processes, helpers)
+                    if helpers is not None:
+                        helpers.shutdown(wait=False)  # their exit (~0.2 s) off this process's path
+                        helpers = None
+                elif stage == "outputs":
+                    _run_outputs(recording, work_dir, config, progress, renderer)
+                else:
+                    {"init": _run_init, "graph": _run_graph}[stage](recording, work_dir, config, progress)
+                timings[stage] = time.perf_counter() - start
+                log.info("stage %s: %.2f s", stage, timings[stage])
+                start = time.perf_counter()
+            return timings
+    finally:
+        if helpers is not None:
+            helpers.shutdown()
+        if renderer is not None:
+            renderer.shutdown(wait=False, cancel_futures=True)
+
+
+@contextlib.contextmanager
+def stage_log(work_dir: Path, config: Config, held: list[logging.LogRecord] = ()):
+    """`work_dir`/config.yaml written, and `work_dir`/run.log receiving the INFO and later records while the
+    block runs (starting with the `held` ones)."""
     work_dir.mkdir(parents=True, exist_ok=True)
     with atomic_file(work_dir / "config.yaml") as f:
         f.write(config_yaml(config))
@@ -140,44 +186,9 @@ def run_stages(recording, work_dir: Path, config: Config, span: tuple[str, ...],
         handler.emit(record)
     root = logging.getLogger()
     root.addHandler(handler)
-    renderer = None
     try:
-        timings: dict[str, float] = {}
-        start = time.perf_counter()
-        recording = _detected_keypoints(recording, work_dir)
-        for stage in span:
-            if stage == "keypoints":
-                _run_keypoints(recording, work_dir, config, progress)
-                recording = _detected_keypoints(recording, work_dir)
-                timings[stage] = time.perf_counter() - start
-                log.info("stage %s: %.2f s", stage, timings[stage])
-                start = time.perf_counter()
-                continue
-            if stage != "perception":
-                recording = posed_recording(recording, work_dir)
-            if stage != "perception" and renderer is None and processes > 1 and span[-1] == "outputs" \
-                    and config.outputs.report:
-                from pipeline.outputs.report import start_renderer
-
-                renderer = start_renderer()  # stages ahead of the report: its imports on a spare core
-            if stage == "perception":
-                _run_perception(recording, work_dir, config, progress, processes, helpers)
-                if helpers is not None:
-                    helpers.shutdown(wait=False)  # their exit (~0.2 s) off this process's path
-                    helpers = None
-            elif stage == "outputs":
-                _run_outputs(recording, work_dir, config, progress, renderer)
-            else:
-                {"init": _run_init, "graph": _run_graph}[stage](recording, work_dir, config, progress)
-            timings[stage] = time.perf_counter() - start
-            log.info("stage %s: %.2f s", stage, timings[stage])
-            start = time.perf_counter()
-        return timings
+        yield
     finally:
-        if helpers is not None:
-            helpers.shutdown()
-        if renderer is not None:
-            renderer.shutdown(wait=False, cancel_futures=True)
         root.removeHandler(handler)
         handler.close()
 
@@ -219,10 +230,10 @@ def _run_perception(recording, out: Path, config: Config, progress: bool, proces
     result = perceive(recording, config.perception, progress=progress, processes=processes, helpers=helpers)
     arrays, header = perception_arrays(result)
     save_stage(out, "perception", arrays, config_hash(config.perception), recording.meta.id, header)
-    _write_resolved_recording(with_camera_pose(recording, result.camera_pose), out)
+    write_resolved_recording(with_camera_pose(recording, result.camera_pose), out)
 
 
-def _write_resolved_recording(recording, out: Path) -> None:
+def write_resolved_recording(recording, out: Path) -> None:
     """OUT/recording_resolved.yaml: recording.yaml with the camera_to_world the run used (given or measured).
     Not named recording.yaml, so a batch never takes a run's folder for a recording."""
     from pipeline.core.recording import write_meta
@@ -247,13 +258,18 @@ def _run_init(recording, out: Path, config: Config, progress: bool) -> None:
 
     perception = load_perception(out)
     ekf = run_ekf(fusion_inputs(recording, perception, config), config.fusion.ekf)
+    save_stage(out, "init", init_arrays(ekf, contact_probability(perception, ekf.t_s)),
+               config_hash(config.fusion.ekf), recording.meta.id, {"n_rejected": ekf.n_rejected, "wall_s": ekf.wall_s})
+
+
+def init_arrays(ekf, contacts=None) -> dict:
+    """The init stage's artifact arrays: the EKF's estimate (root, rotations, lengths: the graph's starting
+    point; joints and their sigmas) and the contact probabilities (K, 2), where there are any."""
     arrays = {"t_s": ekf.t_s, "joints_m": ekf.joints_m, "joint_sigma_m": ekf.joint_sigma_m, "root_m": ekf.root_m,
               "R_world_link": ekf.R_world_link, "lengths_m": ekf.lengths_m}
-    contacts = contact_probability(perception, ekf.t_s)
     if contacts is not None:
         arrays["contact_probability"] = contacts
-    save_stage(out, "init", arrays, config_hash(config.fusion.ekf), recording.meta.id,
-               {"n_rejected": ekf.n_rejected, "wall_s": ekf.wall_s})
+    return arrays
 
 
 def _run_graph(recording, out: Path, config: Config, progress: bool) -> None:
@@ -276,19 +292,26 @@ def _run_graph(recording, out: Path, config: Config, progress: bool) -> None:
         inputs = fusion_inputs(recording, perception, config, init.arrays.get("contact_probability"))
         initial = _Initial(init.arrays["root_m"], init.arrays["R_world_link"], init.arrays["lengths_m"],
                            init.arrays["joint_sigma_m"])
-        result = run_graph(inputs, initial, config)
-        arrays = {"t_s": result.t_s, "joints_m": result.joints_m, "root_m": result.root_m,
-                  "R_world_link": result.R_world_link, "lengths_m": result.lengths_m, "activity": result.activity}
-        if result.joint_sigma_m is not None:  # the graph's marginals (marginals, batch; fixed_lag_sigma)
-            arrays["joint_sigma_m"] = result.joint_sigma_m
-            header["joint_sigma"] = "graph marginals"
-        if result.joint_cov_m2 is not None:  # the batch's: the joints of a keyframe correlated
-            arrays["joint_cov_m2"] = result.joint_cov_m2
-        header |= {"iterations": result.iterations, "final_error": result.final_error,
-                   "converged": result.converged, "timings_s": result.timings_s,
-                   "progression_scale": result.progression_scale, "notes": list(result.notes),
-                   "segments": [list(b) for b in result.segments]}
+        arrays, graph_header = graph_arrays(run_graph(inputs, initial, config))
+        header |= graph_header
     save_stage(out, "graph", arrays, config_hash(config.fusion), recording.meta.id, header)
+
+
+def graph_arrays(result) -> tuple[dict, dict]:
+    """The graph stage's artifact arrays and header fields of a fusion.graph.GraphResult."""
+    arrays = {"t_s": result.t_s, "joints_m": result.joints_m, "root_m": result.root_m,
+              "R_world_link": result.R_world_link, "lengths_m": result.lengths_m, "activity": result.activity}
+    header: dict = {}
+    if result.joint_sigma_m is not None:  # the graph's marginals (marginals, batch; fixed_lag_sigma)
+        arrays["joint_sigma_m"] = result.joint_sigma_m
+        header["joint_sigma"] = "graph marginals"
+    if result.joint_cov_m2 is not None:  # the batch's: the joints of a keyframe correlated
+        arrays["joint_cov_m2"] = result.joint_cov_m2
+    header |= {"iterations": result.iterations, "final_error": result.final_error,
+               "converged": result.converged, "timings_s": result.timings_s,
+               "progression_scale": result.progression_scale, "notes": list(result.notes),
+               "segments": [list(b) for b in result.segments]}
+    return arrays, header
 
 
 def _run_outputs(recording, out: Path, config: Config, progress: bool, renderer=None) -> None:

@@ -823,6 +823,32 @@ class BatchConfig:
 
 
 @dataclass(frozen=True)
+class LiveConfig:
+    """`koopgait live` (pipeline/live.py): the fixed-lag graph on a stream, perceived causally in blocks."""
+
+    warmup_s: Positive = 2.0
+    """The first seconds of the stream fix what the rest of it is perceived with: the floor plane, the camera
+    pose (where recording.yaml gives none: height and tilt from the floor, yaw from the camera's axis unless
+    the person walks far enough), the IMUs' gyro bias (the protocol's standing still), clock offset and
+    mounting, and the link lengths' first guess."""
+    block_s: Positive = 0.5
+    """The stream is perceived in blocks of this many seconds of frames (tracking, swap repair, joint depth,
+    the EKF's starting points), each with the context_s before it."""
+    context_s: NonNegative = 1.0
+    """Seconds of frames before each block that its perception sees again (swap repair and the hidden legs
+    look at their neighbours), without re-estimating them."""
+    clock_sync_max_s: Positive = 10.0
+    """With IMUs and no imu_clock_offset_s in recording.yaml, the graph waits (the frames kept) until the
+    camera-IMU clock offset is estimated (perception.imu: 3 s of motion in view), for at most this long; then
+    it starts with the offset at 0."""
+    report_every_s: Positive = 2.0
+    """Outcomes are computed on the keyframes estimated so far every this many seconds of stream, and each
+    printed when it first has a value."""
+    frame_timeout_s: Positive = 5.0
+    """A connected camera that sends no frame for this long is lost: the run stops, keeping what it estimated."""
+
+
+@dataclass(frozen=True)
 class OutputsConfig:
     """Outputs stage: joint angles, gait events, clinical outcomes, exports, report (pipeline/outputs/stage.py)."""
 
@@ -893,6 +919,7 @@ class Config:
     learning: LearningConfig = field(default_factory=LearningConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     batch: BatchConfig = field(default_factory=BatchConfig)
+    live: LiveConfig = field(default_factory=LiveConfig)
     outputs: OutputsConfig = field(default_factory=OutputsConfig)
 
 

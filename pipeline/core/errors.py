@@ -68,6 +68,12 @@ class NotImplementedStageError(KoopgaitError):
     exit_code = 3
 
 
+class CameraLostError(KoopgaitError):
+    """A connected camera stopped sending frames mid-stream (`koopgait live`); what was estimated is kept."""
+
+    exit_code = 4
+
+
 EXIT_CODES = (
     (0, "success"),
     (1, "a batch finished with failed recordings (see its summary.csv), a helper process died, or an internal "
@@ -76,6 +82,7 @@ EXIT_CODES = (
         "output koopgait refuses to write (an input, or a folder holding files it did not write, without "
         "--overwrite)"),
     (3, "an optional extra is not installed (the line names the pip install), or the option is not built yet"),
+    (4, "koopgait live lost its camera mid-stream: the outputs of what was estimated until then are written"),
     (130, "interrupted (Ctrl-C): a run leaves its previous output as it was; a batch keeps the recordings that "
           "finished"),
 )

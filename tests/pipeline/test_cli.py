@@ -127,11 +127,11 @@ def test_help_is_for_users_and_lists_the_exit_codes():
     text = _parser().format_help()
     assert "RealSense D435 depth camera" in " ".join(text.split()) and "parse, load, call" not in text
     codes = [line.split()[0] for line in text.split("exit codes:\n")[1].splitlines() if line[:5].strip()]
-    assert codes == [str(code) for code, _ in errors.EXIT_CODES] == ["0", "1", "2", "3", "130"]
+    assert codes == [str(code) for code, _ in errors.EXIT_CODES] == ["0", "1", "2", "3", "4", "130"]
     documented = {code for code, _ in errors.EXIT_CODES}
     classes = [errors.KoopgaitError, errors.InputError, errors.OutputError, errors.ConfigError,
                errors.RecordingError, errors.HelperProcessError, errors.MissingExtraError,
-               errors.NotImplementedStageError]
+               errors.NotImplementedStageError, errors.CameraLostError]
     assert {c.exit_code for c in classes} <= documented
 
 
@@ -205,7 +205,7 @@ def test_explain_an_unknown_key_names_close_matches(key, close, capsys):
 def test_explain_with_no_close_match_lists_the_sections(capsys):
     assert main(["config", "--explain", "zzz"]) == 2
     assert capsys.readouterr().err == ("koopgait: error: --explain: unknown config key 'zzz'; sections: simulator, "
-                                       "perception, learning, fusion, batch, outputs\n")
+                                       "perception, learning, fusion, batch, live, outputs\n")
 
 
 def test_config_without_explain_prints_the_yaml(capsys):
