@@ -180,6 +180,11 @@ perception:
       r_shank: ''
       l_thigh: ''
       l_shank: ''
+    image: ''
+    image_camera_info: ''
+    image_registered: false
+    color_to_depth_R: []
+    color_to_depth_t_m: []
 learning:
   data:
     tests:

@@ -380,35 +380,49 @@ class KeypointsResult:
     """True where the keypoints were registered to the depth image (a recording)."""
 
 
-def detect_on_camera_file(frames, config: DetectorConfig, progress: bool = False) -> list[np.ndarray]:
-    """Per depth frame of a decoded RealSense file (perception.readers.DepthFrames, read with an image
-    stream) the participant's joints in depth pixels, registered with the file's own lens models and
-    extrinsics."""
+def detect_on_camera_file(frames, config: DetectorConfig, progress: bool = False,
+                          color_intrinsics: CameraIntrinsics | None = None,
+                          color_to_depth: Extrinsics | None = None) -> list[np.ndarray]:
+    """Per depth frame of a decoded camera file (perception.readers.DepthFrames, read with an image stream)
+    the participant's joints in depth pixels, registered with the file's own lens models and extrinsics, else
+    with `color_intrinsics` and `color_to_depth` (recording.yaml's)."""
     if not frames.has_color:
-        raise InputError(frames.source, "has neither a colour nor a left infrared stream: record colour or "
-                                        "infrared, or supply keypoints")
+        raise InputError(frames.source, "has neither a colour nor a left infrared stream (for a ROS bag: no "
+                                        "perception.ros.image topic): record colour or infrared, or supply "
+                                        "keypoints")
+    color = frames.color_intrinsics or color_intrinsics
+    if color is None:
+        raise InputError(frames.source, "the image topic has no intrinsics: set perception.ros.image_camera_info, "
+                                        "or give color_intrinsics in the recording folder's recording.yaml")
     indices = np.arange(frames.n_frames)
-    return detect_in_depth_pixels((frames.color_rgb(i) for i in indices), indices, frames.color_intrinsics,
-                                  frames.intrinsics, config, frames.source, progress, frames.color_to_depth,
+    return detect_in_depth_pixels((frames.color_rgb(i) for i in indices), indices, color, frames.intrinsics,
+                                  config, frames.source, progress, frames.color_to_depth or color_to_depth,
                                   frames.depth_m)
 
 
-def _read_camera_file(path: Path):
-    from perception.readers import RealSenseOptions, read_realsense
+def _read_camera_file(path: Path, ros=None):
+    """The frames of a RealSense file with its colour (else left infrared) stream, or with `ros`
+    (perception.readers.RosTopics) of a ROS bag with its image topic."""
+    import dataclasses
 
+    from perception.readers import ImuTopics, RealSenseOptions, read_realsense, read_ros_bag
+
+    if ros is not None:
+        return read_ros_bag(path, dataclasses.replace(ros, imu=ImuTopics())).depth
     return read_realsense(path, RealSenseOptions(image="auto"))
 
 
-def detect_input(source: Path, config: DetectorConfig, progress: bool = False
+def detect_input(source: Path, config: DetectorConfig, progress: bool = False, ros=None
                  ) -> tuple[np.ndarray, list[np.ndarray], bool]:
     """Frame indices (F,), per frame the joints (P, 7, 3) and whether they are in depth pixels, for a
     recording folder (color/NNNNNN.png, or its camera file's colour or left infrared stream: registered to
-    the depth image), a RealSense .bag/.db3 (the same) or a video file (image pixels)."""
+    the depth image), a RealSense .bag/.db3 (the same), with `ros` (perception.readers.RosTopics) a ROS bag's
+    image topic (the same), or a video file (image pixels)."""
     from perception.readers import REALSENSE_SUFFIXES
 
     source = Path(source)
     if source.is_file() and source.suffix.lower() in REALSENSE_SUFFIXES:
-        with _read_camera_file(source) as frames:
+        with _read_camera_file(source, ros) as frames:
             return np.arange(frames.n_frames), detect_on_camera_file(frames, config, progress), True
     if source.is_dir():
         from pipeline.core.recording import CAMERA_FILES, META_FILE, load_recording, read_meta
@@ -416,8 +430,14 @@ def detect_input(source: Path, config: DetectorConfig, progress: bool = False
         indices, files = color_frames(source)
         cameras = [source / name for name in CAMERA_FILES if (source / name).is_file()]
         if not files and len(cameras) == 1:
-            with _read_camera_file(cameras[0]) as frames:
-                return np.arange(frames.n_frames), detect_on_camera_file(frames, config, progress), True
+            with _read_camera_file(cameras[0], ros) as frames:
+                color, color_to_depth = None, None
+                lacking = frames.color_intrinsics is None or frames.color_to_depth is None
+                if lacking and (source / META_FILE).is_file():  # a ROS bag's image topic may leave them to it
+                    meta = read_meta(source / META_FILE)
+                    color, color_to_depth = meta.color_intrinsics, meta.color_to_depth
+                detections = detect_on_camera_file(frames, config, progress, color, color_to_depth)
+                return np.arange(frames.n_frames), detections, True
         if not files:
             from pipeline.core.recording import KEYPOINTS_CSV, KEYPOINTS_DIR
 
@@ -445,12 +465,13 @@ def detect_input(source: Path, config: DetectorConfig, progress: bool = False
 
 
 def keypoints_command(source: Path, out: Path, config: DetectorConfig, progress: bool = False,
-                      overwrite: bool = False) -> KeypointsResult:
+                      overwrite: bool = False, ros=None) -> KeypointsResult:
     """`koopgait keypoints INPUT --out DIR`: OUT/keypoints/NNNNNN_keypoints.json for every frame; nothing is
-    written unless every frame was read and someone was found."""
+    written unless every frame was read and someone was found. `ros`: perception.readers.RosTopics to read a
+    .bag/.db3 as a ROS bag with an image topic."""
     from pipeline.core.outdir import OutputFolder
 
     with OutputFolder(out, "keypoints", inputs=[source], overwrite=overwrite) as folder:
-        indices, detections, registered = detect_input(source, config, progress)
+        indices, detections, registered = detect_input(source, config, progress, ros)
         write_keypoints(folder.staging, indices, detections)
     return KeypointsResult(len(detections), sum(len(d) > 0 for d in detections), registered)

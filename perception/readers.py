@@ -5,7 +5,8 @@
                                 post-processing filters
     read_ros_bag(path, topics)  ROS1 bag (.bag) or ROS2 bag file (.db3, sqlite3 storage) with
                                 sensor_msgs/Image depth (16UC1 mm or 32FC1 m), optional
-                                sensor_msgs/CameraInfo and one sensor_msgs/Imu topic per leg IMU, via rosbags
+                                sensor_msgs/CameraInfo, one sensor_msgs/Imu topic per leg IMU and an optional
+                                colour or infrared image topic (keypoints are detected on it), via rosbags
 
 Every reader validates at the boundary and fails with one `RecordingError` naming the file and the problem.
 Camera files are decoded once, front to back, when opened (a truncated or wrong file fails then, not half
@@ -58,6 +59,13 @@ INFRARED_INDEX = 1
 """The left infrared imager of a D400: the depth image's own viewpoint (registered to depth by design)."""
 IMAGE_CHANNELS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True), "y8": (1, False)}
 """librealsense image format -> (channels, stored as BGR)."""
+ROS_IMAGE_ENCODINGS = {"rgb8": (3, False), "bgr8": (3, True), "rgba8": (4, False), "bgra8": (4, True),
+                       "mono8": (1, False)}
+"""sensor_msgs/Image encoding of an image to detect keypoints on -> (channels, stored as BGR)."""
+ROS_IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+ROS_LENS_MODELS = {"plumb_bob": 5, "rational_polynomial": 8}
+"""CameraInfo distortion_model -> its number of D coefficients; both read as brown_conrady [k1, k2, p1, p2,
+k3] (rational_polynomial only with k4 = k5 = k6 = 0)."""
 STALL_LIMIT = 3
 """A playback that has not stopped but gives no frame for STALL_LIMIT x frame_timeout_s has stalled."""
 
@@ -121,6 +129,14 @@ class RosTopics:
     camera_info: str | None = None
     """sensor_msgs/CameraInfo of the depth image; None = intrinsics come from recording.yaml."""
     imu: ImuTopics = field(default_factory=ImuTopics)
+    image: str | None = None
+    """sensor_msgs/Image (ROS_IMAGE_ENCODINGS) or sensor_msgs/CompressedImage to detect keypoints on; None =
+    none read."""
+    image_camera_info: str | None = None
+    """sensor_msgs/CameraInfo of the image; None = recording.yaml's color_intrinsics, or with
+    `image_to_depth` the identity those of the depth image."""
+    image_to_depth: Extrinsics | None = None
+    """The image's optical frame to the depth one; None = recording.yaml's color_to_depth."""
 
 
 # --------------------------------------------------------------------------------------------------
@@ -462,8 +478,11 @@ def _format_name(profile) -> str:
 
 def _image_array(frame, fmt: str) -> np.ndarray:
     """(H, W, 3) RGB of a color frame, (H, W) grey of a y8 infrared frame."""
-    channels, bgr = IMAGE_CHANNELS[fmt]
-    image = np.asanyarray(frame.get_data())
+    return _as_rgb(np.asanyarray(frame.get_data()), *IMAGE_CHANNELS[fmt])
+
+
+def _as_rgb(image: np.ndarray, channels: int, bgr: bool) -> np.ndarray:
+    """(H, W, 3) RGB of (H, W, channels) pixels stored RGB(A) or BGR(A); (H, W) of one channel."""
     if channels == 1:
         return np.ascontiguousarray(image.reshape(image.shape[0], image.shape[1]))
     image = image.reshape(image.shape[0], image.shape[1], channels)[..., :3]
@@ -731,6 +750,16 @@ def _message_times(path: Path, topic: str, stamps: list[float], bag_times_ns: li
     return t_s
 
 
+def _pixel_rows(path: Path, topic: str, k: int, message, pixel_bytes: int) -> np.ndarray:
+    """(H, W * pixel_bytes) uint8 of one sensor_msgs/Image, its row padding (step) dropped."""
+    height, width, step = int(message.height), int(message.width), int(message.step)
+    data = np.asarray(message.data, dtype=np.uint8)
+    if height <= 0 or width <= 0 or step < width * pixel_bytes or data.size < step * height:
+        raise RecordingError(path, f"{topic}: message {k} is {width}x{height} {message.encoding} with step "
+                                   f"{step} but holds {data.size} bytes")
+    return np.ascontiguousarray(data[: step * height].reshape(height, step)[:, : width * pixel_bytes])
+
+
 def _decode_image(path: Path, topic: str, k: int, message) -> tuple[np.ndarray, float]:
     """(H, W) uint16 counts or float32 metres of one sensor_msgs/Image, and metres per value."""
     if message.encoding not in ROS_DEPTH_ENCODINGS:
@@ -738,16 +767,78 @@ def _decode_image(path: Path, topic: str, k: int, message) -> tuple[np.ndarray, 
                                    f"(millimetres) or 32FC1 (metres)")
     kind, scale = ROS_DEPTH_ENCODINGS[message.encoding]
     dtype = np.dtype((">" if message.is_bigendian else "<") + kind)
-    height, width, step = int(message.height), int(message.width), int(message.step)
-    data = np.asarray(message.data, dtype=np.uint8)
-    if height <= 0 or width <= 0 or step < width * dtype.itemsize or data.size < step * height:
-        raise RecordingError(path, f"{topic}: message {k} is {width}x{height} {message.encoding} with step "
-                                   f"{step} but holds {data.size} bytes")
-    rows = data[: step * height].reshape(height, step)[:, : width * dtype.itemsize]
-    image = np.ascontiguousarray(rows).view(dtype).reshape(height, width).astype(dtype.newbyteorder("="))
+    rows = _pixel_rows(path, topic, k, message, dtype.itemsize)
+    image = rows.view(dtype).reshape(int(message.height), int(message.width)).astype(dtype.newbyteorder("="))
     if image.dtype.kind == "f":
         image = np.where(np.isfinite(image) & (image > 0), image, 0).astype(np.float32)
     return image, scale
+
+
+def _decode_colour(path: Path, topic: str, k: int, message, compressed: bool) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of one sensor_msgs/Image (ROS_IMAGE_ENCODINGS) or CompressedImage, (H, W) of
+    mono8."""
+    if compressed:
+        import cv2
+
+        image = None
+        if "compresseddepth" not in message.format.lower():
+            image = cv2.imdecode(np.asarray(message.data, dtype=np.uint8), cv2.IMREAD_COLOR)
+        if image is None:
+            raise RecordingError(path, f"{topic} (image): message {k} (format {message.format!r}) does not decode "
+                                       f"as a colour image; expected JPEG or PNG")
+        return np.ascontiguousarray(image[..., ::-1])
+    if message.encoding not in ROS_IMAGE_ENCODINGS:
+        raise RecordingError(path, f"{topic} (image): message {k} has encoding {message.encoding!r}; expected "
+                                   f"{', '.join(ROS_IMAGE_ENCODINGS)}")
+    channels, bgr = ROS_IMAGE_ENCODINGS[message.encoding]
+    rows = _pixel_rows(path, topic, k, message, channels)
+    return _as_rgb(rows.reshape(int(message.height), int(message.width), channels), channels, bgr)
+
+
+def _read_ros_images(bag: _RosBag, topic: str, connections: list, cache: _CacheWriter) -> tuple[np.ndarray, str]:
+    """Decode every image into `cache`; (N,) times in s, and "infrared" for mono8 images, else "color"."""
+    msgtype = connections[0].msgtype
+    stamps, bag_times, kinds = [], [], set()
+    for k, (bag_ns, message) in enumerate(bag.messages(topic, connections, msgtype)):
+        image = _decode_colour(bag.path, topic, k, message, msgtype.endswith("CompressedImage"))
+        kinds.add(image.ndim)
+        try:
+            cache.append(image)
+        except ValueError as exc:
+            raise RecordingError(bag.path, f"{topic} (image): {exc}") from None
+        stamps.append(_stamp_s(message))
+        bag_times.append(bag_ns)
+    return _message_times(bag.path, topic, stamps, bag_times), "infrared" if kinds == {2} else "color"
+
+
+def _pair_ros_images(path: Path, topic: str, depth_t_s: np.ndarray, image_t_s: np.ndarray) -> np.ndarray:
+    """(F,) index of the image nearest each depth frame, within half a depth frame period (-1: none); an error
+    where no depth frame has one."""
+    times = depth_t_s if len(depth_t_s) > 1 else image_t_s
+    period = float(np.median(np.diff(times))) if len(times) > 1 else 1.0
+    index = _pair_color(depth_t_s, image_t_s, 0.5 * period)
+    if not np.any(index >= 0):
+        raise RecordingError(path, f"{topic} (image): no image within {500 * period:.1f} ms of any depth frame "
+                                   f"(images at {image_t_s[0]:.3f}-{image_t_s[-1]:.3f} s, depth frames at "
+                                   f"{depth_t_s[0]:.3f}-{depth_t_s[-1]:.3f} s)")
+    if np.any(index < 0):
+        log.warning("%s: %d of %d depth frames have no image of %s within %.1f ms", path, int(np.sum(index < 0)),
+                    len(index), topic, 500 * period)
+    return index
+
+
+def _image_intrinsics(bag: _RosBag, topics: RosTopics, connections: list | None, shape: tuple[int, int],
+                      depth: CameraIntrinsics | None) -> CameraIntrinsics | None:
+    """The image's intrinsics: from its CameraInfo; else the depth image's where the image shares its viewpoint
+    (identity `image_to_depth`) and size; else None (recording.yaml's color_intrinsics)."""
+    if connections is not None:
+        _, message = next(bag.messages(topics.image_camera_info, connections, "sensor_msgs/msg/CameraInfo"))
+        return _camera_info_intrinsics(bag.path, topics.image_camera_info, message, shape, "images", lens=True)
+    e = topics.image_to_depth
+    same_view = e is not None and np.array_equal(e.R, np.eye(3)) and not np.any(e.t_m)
+    if same_view and depth is not None and (depth.height_px, depth.width_px) == tuple(shape):
+        return depth
+    return None
 
 
 def _imu_stream(path: Path, topic: str, sensor: str, t_s: np.ndarray, gyro: np.ndarray,
@@ -771,9 +862,13 @@ def read_ros_bag(path: str | Path, topics: RosTopics, cache_dir: str | Path | No
     Depth: sensor_msgs/Image in 16UC1 (mm, stored as counts with 0.001 m each) or 32FC1 (m; NaN, inf and
     values <= 0 become 0 = invalid); one encoding and one size throughout. Intrinsics from the first
     sensor_msgs/CameraInfo on `topics.camera_info` (K), else None. IMUs: sensor_msgs/Imu angular_velocity
-    (rad/s) and linear_acceleration (m/s^2, gravity included), in each sensor's own frame. Times are
-    header stamps in seconds, strictly increasing. Errors: a topic that is missing, carries another type or
-    holds no messages; wrong encodings; a truncated or damaged bag.
+    (rad/s) and linear_acceleration (m/s^2, gravity included), in each sensor's own frame. Image
+    (`topics.image`): sensor_msgs/Image rgb8, bgr8, rgba8, bgra8 or mono8 (grey), or CompressedImage (JPEG,
+    PNG), one size throughout, each depth frame paired with the image nearest in time (within half a depth
+    frame period, as for a RealSense file); its intrinsics and lens from `topics.image_camera_info` (K, D).
+    Times are header stamps in seconds, strictly increasing. Errors: a topic that is missing, carries
+    another type or holds no messages; wrong encodings; no image near any depth frame; a truncated or
+    damaged bag.
     """
     from rosbags.typesys import Stores, get_typestore
 
@@ -785,7 +880,7 @@ def read_ros_bag(path: str | Path, topics: RosTopics, cache_dir: str | Path | No
     else:
         from rosbags.rosbag1 import Reader
     folder = _cache_folder(cache_dir)
-    cache = _CacheWriter(folder / "depth.raw")
+    cache, image_cache = _CacheWriter(folder / "depth.raw"), _CacheWriter(folder / "color.raw")
     try:
         try:
             with Reader(path) as reader:
@@ -795,6 +890,10 @@ def read_ros_bag(path: str | Path, topics: RosTopics, cache_dir: str | Path | No
                 info = (None if topics.camera_info is None else
                         bag.connections(topics.camera_info, "sensor_msgs/msg/CameraInfo", "camera_info"))
                 imus = {s: bag.connections(t, "sensor_msgs/msg/Imu", f"IMU {s}") for s, t in topics.imu.items()}
+                images = None if topics.image is None else bag.connections(topics.image, ROS_IMAGE_TYPES, "image")
+                image_info = (None if images is None or topics.image_camera_info is None else
+                              bag.connections(topics.image_camera_info, "sensor_msgs/msg/CameraInfo",
+                                              "image camera_info"))
                 depth_t_s, seq, scale = _read_ros_depth(bag, topics.depth, depth, cache)
                 intrinsics = None
                 if info is not None:
@@ -802,18 +901,29 @@ def read_ros_bag(path: str | Path, topics: RosTopics, cache_dir: str | Path | No
                     intrinsics = _camera_info_intrinsics(path, topics.camera_info, message, cache.shape)
                 streams = tuple(_read_ros_imu(bag, sensor, getattr(topics.imu, sensor), connections)
                                 for sensor, connections in imus.items())
+                image_kind = image_intrinsics = image_index = None
+                if images is not None:
+                    image_t_s, image_kind = _read_ros_images(bag, topics.image, images, image_cache)
+                    image_index = _pair_ros_images(path, topics.image, depth_t_s, image_t_s)
+                    image_intrinsics = _image_intrinsics(bag, topics, image_info, image_cache.shape[:2],
+                                                         intrinsics)
         except RecordingError:
             raise
         except Exception as exc:  # rosbags raises ReaderError, or ValueError, UnicodeDecodeError for bad bytes
             raise RecordingError(path, f"truncated or damaged bag ({_one_line(exc)})") from None
-        values = cache.finish()
+        values, color = cache.finish(), image_cache.finish()
     except BaseException:
         cache.close()
+        image_cache.close()
         shutil.rmtree(folder, ignore_errors=True)
         raise
-    frames = DepthFrames(path, folder, depth_t_s, seq, values, scale, intrinsics)
-    log.info("%s: %d depth frames %dx%d from %s, IMUs %s", path, frames.n_frames, frames.shape[1],
-             frames.shape[0], topics.depth, ", ".join(s.sensor for s in streams) or "none")
+    frames = DepthFrames(path, folder, depth_t_s, seq, values, scale, intrinsics, color=color,
+                         color_index=image_index, color_intrinsics=image_intrinsics,
+                         color_to_depth=topics.image_to_depth if color is not None else None,
+                         image_stream=image_kind)
+    log.info("%s: %d depth frames %dx%d from %s, IMUs %s%s", path, frames.n_frames, frames.shape[1],
+             frames.shape[0], topics.depth, ", ".join(s.sensor for s in streams) or "none",
+             f", {len(color)} {image_kind} images from {topics.image}" if color is not None else "")
     return RosBagContents(depth=frames, imu=streams)
 
 
@@ -827,8 +937,9 @@ class _RosBag:
     ros2: bool = False
     """CDR-serialised ROS2 messages (else ROS1)."""
 
-    def connections(self, topic: str, msgtype: str, role: str) -> list:
-        """The connections of `topic`, checked to exist, carry `msgtype` and hold messages."""
+    def connections(self, topic: str, msgtype: str | tuple[str, ...], role: str) -> list:
+        """The connections of `topic`, checked to exist, carry `msgtype` (or one of several) and hold
+        messages."""
         by_topic: dict[str, list] = {}
         for connection in self.reader.connections:
             by_topic.setdefault(connection.topic, []).append(connection)
@@ -836,10 +947,11 @@ class _RosBag:
         if not found:
             listed = ", ".join(sorted(by_topic)[:12]) + (", ..." if len(by_topic) > 12 else "")
             raise RecordingError(self.path, f"no topic {topic} ({role}); the bag has {listed or 'no topics'}")
-        types = {c.msgtype for c in found}
-        if types != {msgtype}:
+        types, wanted = {c.msgtype for c in found}, (msgtype,) if isinstance(msgtype, str) else msgtype
+        if len(types) != 1 or not types <= set(wanted):
+            expected = " or ".join(t.replace("/msg/", "/") for t in wanted)
             raise RecordingError(self.path, f"{topic} ({role}) carries {', '.join(sorted(types))}; expected "
-                                            f"{msgtype.replace('/msg/', '/')}")
+                                            f"{expected}")
         if sum(c.msgcount for c in found) == 0:
             raise RecordingError(self.path, f"{topic} ({role}) holds no messages")
         return found
@@ -889,13 +1001,32 @@ def _read_ros_imu(bag: _RosBag, sensor: str, topic: str, connections: list) -> I
                        values[:, :3], values[:, 3:])
 
 
-def _camera_info_intrinsics(path: Path, topic: str, info, shape: tuple[int, int]) -> CameraIntrinsics:
+def _camera_info_intrinsics(path: Path, topic: str, info, shape: tuple[int, int], images: str = "depth images",
+                            lens: bool = False) -> CameraIntrinsics:
+    """CameraIntrinsics of a sensor_msgs/CameraInfo of `images` (H, W); with `lens`, its distortion too."""
     K = np.asarray(info.K if hasattr(info, "K") else info.k, dtype=float)  # ROS2 names it k
     fx, cx, fy, cy = K[0], K[2], K[4], K[5]
     if not (np.isfinite(K).all() and fx > 0 and fy > 0):
         raise RecordingError(path, f"{topic}: K = {K.tolist()} has no positive focal lengths")
     if (int(info.height), int(info.width)) != tuple(shape):
-        raise RecordingError(path, f"{topic}: camera_info is {info.width}x{info.height} but the depth images "
+        raise RecordingError(path, f"{topic}: camera_info is {info.width}x{info.height} but the {images} "
                                    f"are {shape[1]}x{shape[0]}")
+    model, coeffs = _camera_info_lens(path, topic, info) if lens else ("none", (0.0,) * 5)
     return CameraIntrinsics(width_px=int(info.width), height_px=int(info.height), fx_px=float(fx),
-                            fy_px=float(fy), cx_px=float(cx), cy_px=float(cy))
+                            fy_px=float(fy), cx_px=float(cx), cy_px=float(cy), distortion=model, coeffs=coeffs)
+
+
+def _camera_info_lens(path: Path, topic: str, info) -> tuple[str, tuple[float, ...]]:
+    """(CameraIntrinsics distortion, coeffs) of a CameraInfo's distortion_model and D: plumb_bob [k1, k2, p1,
+    p2, k3] is OpenCV's model, brown_conrady here; all-zero D is "none". realsense-ros labels every
+    librealsense model but Kannala-Brandt plumb_bob, a D400 colour stream's inverse_brown_conrady included
+    (whose coefficients D435 units report as 0)."""
+    model = str(info.distortion_model)
+    D = np.asarray(info.D if hasattr(info, "D") else info.d, dtype=float)  # ROS2 names it d
+    if np.all(D == 0):  # none given, or all 0
+        return "none", (0.0,) * 5
+    if ROS_LENS_MODELS.get(model) != D.size or not np.isfinite(D).all() or np.any(D[5:]):
+        raise RecordingError(path, f"{topic}: distortion_model {model!r} with D = {D.tolist()}; koopgait reads "
+                                   f"plumb_bob [k1, k2, p1, p2, k3] (and rational_polynomial with k4 = k5 = k6 = "
+                                   f"0)")
+    return "brown_conrady", tuple(float(d) for d in D[:5])

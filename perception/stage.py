@@ -115,8 +115,9 @@ def vision_sigma_m(track: KeypointTrack, depth: JointDepth, fx_px: float) -> np.
     return np.where(depth.valid, np.sqrt((2.0 * sideways**2 + depth.sigma_m**2) / 3.0), np.nan)
 
 
-NO_KEYPOINTS = ("no keypoints (keypoints/ or keypoints.csv) and no images to detect them on (color/NNNNNN.png, or a "
-                "colour or left infrared stream in the camera file): record colour or IR, or supply keypoints")
+NO_KEYPOINTS = ("no keypoints (keypoints/ or keypoints.csv) and no images to detect them on (color/NNNNNN.png, a "
+                "colour or left infrared stream in the camera file, or a ROS bag's perception.ros.image topic): "
+                "record colour or IR, or supply keypoints")
 
 
 def colour_frames(recording: Recording) -> tuple[object, np.ndarray, tuple] | None:

@@ -229,8 +229,8 @@ def _parser() -> argparse.ArgumentParser:
                                           "or of a video (MediaPipe Pose by default) as OpenPose BODY_25 JSON")
     kp.add_argument("input", type=Path, metavar="INPUT",
                     help="a recording folder (color/NNNNNN.png, or its camera file's colour or left infrared "
-                         "stream), a RealSense .bag/.db3 (keypoints in depth-image pixels), or a video file "
-                         "(image pixels)")
+                         "stream), a RealSense .bag/.db3, a ROS bag with perception.ros.image set (keypoints in "
+                         "depth-image pixels), or a video file (image pixels)")
     kp.add_argument("--out", type=Path, required=True, help="folder to write keypoints/NNNNNN_keypoints.json into")
     _config_args(kp)
     _overwrite_arg(kp)
@@ -578,8 +578,11 @@ def cmd_keypoints(args: argparse.Namespace) -> int:
     from perception.detector import keypoints_command
     from pipeline.core.config import load_config
 
-    config = load_config(args.config, args.set).perception.detector
-    result = keypoints_command(args.input, args.out, config, progress=_progress(args), overwrite=args.overwrite)
+    from pipeline.sources import ros_topics
+
+    config = load_config(args.config, args.set)
+    result = keypoints_command(args.input, args.out, config.perception.detector, progress=_progress(args),
+                               overwrite=args.overwrite, ros=ros_topics(config.perception.ros, images=True))
     print(f"wrote {args.out / 'keypoints'}: {result.n_frames} frames, a person in {result.n_with_person} "
           f"({'depth' if result.registered else 'image'} pixels)")
     return 0

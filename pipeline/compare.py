@@ -63,8 +63,9 @@ def compare_recording(recording_path: str | Path, out_dir: str | Path, config: C
     from pipeline.core.stages import stage_path
 
     # a bad recording is refused before OUT is made
-    recording = open_recording(recording_path, realsense=colour_options(recording_path, SHARED_STAGES),
-                               ros=ros_topics(config.perception.ros))
+    colour = colour_options(recording_path, SHARED_STAGES)
+    recording = open_recording(recording_path, realsense=colour,
+                               ros=ros_topics(config.perception.ros, images=colour is not None))
     out = Path(out_dir)
     with OutputFolder(out, "compare", inputs=[recording_path], overwrite=overwrite, log_name=RUN_LOG) as folder:
         work = folder.staging

@@ -71,8 +71,9 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
             helpers = start_helpers(processes)  # before the recording loads: their start-up overlaps it
         kept = [stage_path(out, s) for s in STAGES[:STAGES.index(span[0])] if s != "outputs"]
         try:
-            recording = open_recording(recording_path, realsense=colour_options(recording_path, span),
-                                       ros=ros_topics(config.perception.ros))
+            colour = colour_options(recording_path, span)
+            recording = open_recording(recording_path, realsense=colour,
+                                       ros=ros_topics(config.perception.ros, images=colour is not None))
             span = _keypoint_span(recording, out, span)
             if kept and span[0] != "perception":  # the artifact it reads: present, readable, of this recording
                 _check_same_recording(out, STAGES[STAGES.index(span[0]) - 1], recording)
@@ -96,7 +97,7 @@ def process_recording(recording_path: str | Path, out_dir: str | Path, config: C
 
 def colour_options(recording_path, span: tuple[str, ...]):
     """RealSense options decoding the camera file's colour stream (else its left infrared) where the keypoints
-    stage may need it."""
+    stage may need it (None where not: a ROS bag's image topic is then not read either)."""
     from pipeline.core.recording import KEYPOINTS_CSV, KEYPOINTS_DIR
 
     root = Path(recording_path)

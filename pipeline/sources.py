@@ -15,22 +15,51 @@ from pathlib import Path
 
 from pipeline.core.errors import ConfigError, RecordingError
 from pipeline.core.recording import CAMERA_FILES, FRAMES_FILE, load_recording
-from pipeline.core.records import Recording
+from pipeline.core.records import Extrinsics, Recording
 
 log = logging.getLogger(__name__)
 
 CAMERA_SUFFIXES = tuple(Path(name).suffix for name in CAMERA_FILES)
 
 
-def ros_topics(config):
+def ros_topics(config, images: bool = False):
     """The perception.readers.RosTopics of config.perception.ros (a RosConfig); None where no depth topic is
-    set (the camera file is then a RealSense recording)."""
+    set (the camera file is then a RealSense recording). `images`: also read the image topic (the keypoints
+    stage needs it; as RealSenseOptions.image, off by default). ConfigError for color_to_depth_R / _t_m that are no rigid transform, or that are given
+    with image_registered."""
     if not config.depth:
         return None
     from perception.readers import ImuTopics, RosTopics
 
     imu = {sensor: topic or None for sensor, topic in dataclasses.asdict(config.imu).items()}
-    return RosTopics(depth=config.depth, camera_info=config.camera_info or None, imu=ImuTopics(**imu))
+    image = config.image if images and config.image else None
+    return RosTopics(depth=config.depth, camera_info=config.camera_info or None, imu=ImuTopics(**imu),
+                     image=image, image_camera_info=config.image_camera_info or None,
+                     image_to_depth=_image_to_depth(config))
+
+
+def _image_to_depth(config) -> Extrinsics | None:
+    import numpy as np
+
+    from pipeline.core.recording import rotation_problem
+
+    where = "perception.ros.color_to_depth"
+    R, t = config.color_to_depth_R, config.color_to_depth_t_m
+    if config.image_registered:
+        if R or t:
+            raise ConfigError(None, f"{where}_R / _t_m are given with image_registered (identity extrinsics); "
+                                    f"keep one")
+        return Extrinsics(np.eye(3), np.zeros(3))
+    if not (R or t):
+        return None
+    if len(R) != 9 or len(t) != 3:
+        raise ConfigError(None, f"{where}_R has {len(R)} values and {where}_t_m {len(t)}; expected 9 (a rotation, "
+                                f"row by row) and 3 (metres)")
+    R = np.asarray(R, dtype=float).reshape(3, 3)
+    problem = rotation_problem(R)
+    if problem is not None:
+        raise ConfigError(None, f"{where}_R: {problem}")
+    return Extrinsics(R, np.asarray(t, dtype=float))
 
 
 def open_recording(path: str | Path, realsense=None, ros=None, cache_dir: str | Path | None = None) -> Recording:

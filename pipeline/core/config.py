@@ -482,6 +482,22 @@ class RosConfig:
     camera_info: str = ""
     """sensor_msgs/CameraInfo of the depth image ("" = the intrinsics of recording.yaml)."""
     imu: RosImuTopicsConfig = field(default_factory=RosImuTopicsConfig)
+    image: str = ""
+    """sensor_msgs/Image (rgb8, bgr8, rgba8, bgra8, mono8) or sensor_msgs/CompressedImage topic the keypoints
+    are detected on where the recording has none, e.g. realsense-ros /camera/color/image_raw or
+    /camera/infra1/image_rect_raw ("" = no images)."""
+    image_camera_info: str = ""
+    """sensor_msgs/CameraInfo of the image (K, and D of distortion_model plumb_bob); "" = recording.yaml's
+    color_intrinsics, or with image_registered the depth image's intrinsics."""
+    image_registered: bool = False
+    """The image shares the depth image's viewpoint: the left infrared (realsense-ros infra1) with depth, or
+    colour with depth aligned to it (aligned_depth_to_color): identity colour-to-depth extrinsics."""
+    color_to_depth_R: tuple[Annotated[float, Range(-1.0, 1.0)], ...] = ()
+    """The image's optical frame to the depth one, p_depth = R p_image + t: R row by row (9 values); () =
+    recording.yaml's color_to_depth. From realsense-ros's extrinsics/depth_to_color message: R is its
+    column-major `rotation` read row by row, t = -R `translation`."""
+    color_to_depth_t_m: tuple[Annotated[float, Range(-1.0, 1.0)], ...] = ()
+    """t of color_to_depth_R in metres (3 values)."""
 
 
 @dataclass(frozen=True)

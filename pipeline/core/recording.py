@@ -149,6 +149,17 @@ def _meta_to_dict(meta: RecordingMeta) -> dict:
     return _plain(data)
 
 
+def rotation_problem(R: np.ndarray) -> str | None:
+    """Why the finite (3, 3) `R` is no proper rotation (within ROTATION_TOLERANCE); None where it is one."""
+    with np.errstate(over="ignore", invalid="ignore"):  # entries like 1e200: inf or NaN, refused below
+        orthonormality = float(np.max(np.abs(R.T @ R - np.eye(3))))
+        det = float(np.linalg.det(R))
+    if orthonormality <= ROTATION_TOLERANCE and abs(det - 1.0) <= ROTATION_TOLERANCE:
+        return None
+    return (f"not a proper rotation: max |R^T R - I| = {orthonormality:.2g}, det = {det:.6g}; expected "
+            f"orthonormal with det +1 (tolerance {ROTATION_TOLERANCE:g})")
+
+
 @dataclass(frozen=True)
 class _YamlChecker:
     """Typed access to the values of one YAML file; every failure names the file and the key."""
@@ -214,13 +225,9 @@ class _YamlChecker:
 
     def rotation(self, value, where: str) -> np.ndarray:
         R = self.array(value, where, (3, 3))
-        with np.errstate(over="ignore", invalid="ignore"):  # entries like 1e200: inf or NaN, refused below
-            orthonormality = float(np.max(np.abs(R.T @ R - np.eye(3))))
-            det = float(np.linalg.det(R))
-        if not (orthonormality <= ROTATION_TOLERANCE and abs(det - 1.0) <= ROTATION_TOLERANCE):
-            raise self.error(where, f"not a proper rotation: max |R^T R - I| = {orthonormality:.2g}, "
-                                    f"det = {det:.6g}; expected orthonormal with det +1 "
-                                    f"(tolerance {ROTATION_TOLERANCE:g})")
+        problem = rotation_problem(R)
+        if problem is not None:
+            raise self.error(where, problem)
         return R
 
     def intrinsics(self, value, where: str, rectified: bool = False) -> CameraIntrinsics:

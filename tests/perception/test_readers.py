@@ -30,7 +30,8 @@ from perception.readers import (
 from pipeline.core import recording as rio
 from pipeline.sources import open_recording
 from pipeline.core.errors import ConfigError, InputError, RecordingError
-from pipeline.core.records import IMU_SENSORS, CameraIntrinsics, CameraPose, ImuPlacement, ImuStream, RecordingMeta
+from pipeline.core.records import (IMU_SENSORS, CameraIntrinsics, CameraPose, Extrinsics, ImuPlacement, ImuStream,
+                                   RecordingMeta)
 
 ROOT = Path(__file__).resolve().parents[2]
 HEIGHT, WIDTH = 12, 16
@@ -378,6 +379,8 @@ def test_bag_written_by_librealsense_2_55(tmp_path):
 TOPICS = RosTopics(depth="/camera/depth/image_raw", camera_info="/camera/depth/camera_info",
                    imu=ImuTopics(**{s: f"/imu/{s}" for s in IMU_SENSORS}))
 IMU_T_S = 100.0 + np.arange(30) / 120.0
+IMAGE_TOPIC, IMAGE_INFO_TOPIC = "/camera/color/image_raw", "/camera/color/camera_info"
+"""realsense-ros's colour topics."""
 
 
 def imu_samples(k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -390,10 +393,15 @@ def imu_samples(k: int) -> tuple[np.ndarray, np.ndarray]:
 
 def write_ros_bag(path: Path, depth: list[np.ndarray], encoding: str = "16UC1", camera_info: bool = True,
                   imu_sensors=IMU_SENSORS, empty_topics=(), big_endian: bool = False, pad_bytes: int = 0,
-                  acc_scale: float = 1.0, depth_order=None, ros2: bool = False) -> Path:
+                  acc_scale: float = 1.0, depth_order=None, ros2: bool = False, intrinsics=INTRINSICS,
+                  images=None, image_encoding: str = "rgb8", image_info=None, image_t_s=None,
+                  lens_model: str = "plumb_bob") -> Path:
     """A ROS1 bag with sensor_msgs/Image depth at 10 Hz from t = 100 s (stamped in `depth_order`, default
-    in order), CameraInfo, and Imu per sensor; each image row padded with `pad_bytes`. `ros2`: a ROS2 bag
-    (sqlite3 storage) written into the folder `path`, whose .db3 file is returned."""
+    in order), CameraInfo, and Imu per sensor; each image row padded with `pad_bytes`. `images`: (H, W, C)
+    uint8 pixels as stored in `image_encoding` ("png": a CompressedImage of RGB pixels) on IMAGE_TOPIC,
+    stamped `image_t_s` (default 4 ms after each depth frame), with a CameraInfo of `image_info` (its coeffs as D of
+    `lens_model`) on IMAGE_INFO_TOPIC. `ros2`: a ROS2 bag (sqlite3 storage) written into the folder `path`,
+    whose .db3 file is returned."""
     from rosbags.typesys import Stores, get_typestore
 
     if ros2:
@@ -426,19 +434,39 @@ def write_ros_bag(path: Path, depth: list[np.ndarray], encoding: str = "16UC1", 
                                                  is_bigendian=int(big_endian), step=rows.shape[1],
                                                  data=rows.ravel())
             writer.write(conn, int(t * 1e9), serialize(message, "sensor_msgs/msg/Image"))
-        if camera_info:
-            conn = writer.add_connection(TOPICS.camera_info, "sensor_msgs/msg/CameraInfo", typestore=store)
-            fx, fy, cx, cy = INTRINSICS.fx_px, INTRINSICS.fy_px, INTRINSICS.cx_px, INTRINSICS.cy_px
-            K = np.array([fx, 0, cx, 0, fy, cy, 0, 0, 1])
+        def write_info(topic: str, c: CameraIntrinsics, model: str):
+            conn = writer.add_connection(topic, "sensor_msgs/msg/CameraInfo", typestore=store)
+            K = np.array([c.fx_px, 0, c.cx_px, 0, c.fy_px, c.cy_px, 0, 0, 1], dtype=float)
             roi = T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0,
                                                         do_rectify=False)
-            matrices = dict(D=np.zeros(5), K=K.astype(float), R=np.eye(3).ravel(), P=np.zeros(12))
+            D = np.array(c.coeffs + (0.0,) * (3 if model == "rational_polynomial" else 0))
+            matrices = dict(D=D, K=K, R=np.eye(3).ravel(), P=np.zeros(12))
             if ros2:  # ROS2 names them in lower case
                 matrices = {name.lower(): value for name, value in matrices.items()}
             info = T["sensor_msgs/msg/CameraInfo"](
-                header=header(0, 100.0), height=HEIGHT, width=WIDTH, distortion_model="plumb_bob",
+                header=header(0, 100.0), height=c.height_px, width=c.width_px, distortion_model=model,
                 binning_x=0, binning_y=0, roi=roi, **matrices)
             writer.write(conn, int(100e9), serialize(info, "sensor_msgs/msg/CameraInfo"))
+        if camera_info:
+            write_info(TOPICS.camera_info, intrinsics, "plumb_bob")
+        if images is not None:
+            kind = "sensor_msgs/msg/CompressedImage" if image_encoding == "png" else "sensor_msgs/msg/Image"
+            conn = writer.add_connection(IMAGE_TOPIC, kind, typestore=store)
+            for k, pixels in enumerate(images):
+                t = 100.0 + 0.1 * k + 0.004 if image_t_s is None else image_t_s[k]
+                if image_encoding == "png":
+                    import cv2
+
+                    data = cv2.imencode(".png", np.ascontiguousarray(pixels[..., ::-1]))[1].ravel()
+                    message = T[kind](header=header(k, t), format="rgb8; png compressed bgr8", data=data)
+                else:
+                    rows = pixels.reshape(pixels.shape[0], -1)
+                    message = T[kind](header=header(k, t), height=pixels.shape[0], width=pixels.shape[1],
+                                      encoding=image_encoding, is_bigendian=0, step=rows.shape[1],
+                                      data=rows.ravel())
+                writer.write(conn, int(t * 1e9), serialize(message, kind))
+        if image_info is not None:
+            write_info(IMAGE_INFO_TOPIC, image_info, lens_model)
         vector = T["geometry_msgs/msg/Vector3"]
         for k, sensor in enumerate(IMU_SENSORS):
             if sensor not in imu_sensors:
@@ -519,6 +547,120 @@ def test_ros_topic_of_wrong_type_and_truncated_bag(tmp_path):
     cut.write_bytes(path.read_bytes()[:-100])
     with pytest.raises(RecordingError, match="truncated or damaged bag"):
         read_ros_bag(cut, TOPICS)
+
+
+COLOR_INFO = CameraIntrinsics(WIDTH, HEIGHT, 30.0, 31.0, 8.0, 6.0, "brown_conrady", (0.1, -0.2, 0.001, 0.002, 0.05))
+IMAGE_TOPICS = dataclasses.replace(TOPICS, image=IMAGE_TOPIC, image_camera_info=IMAGE_INFO_TOPIC)
+
+
+def stored_as(rgb: np.ndarray, encoding: str) -> np.ndarray:
+    """(n, H, W, C) pixels of RGB images as `encoding` stores them."""
+    if encoding == "bgr8":
+        return rgb[..., ::-1]
+    if encoding in ("rgba8", "bgra8"):
+        alpha = np.full(rgb.shape[:-1] + (1,), 255, np.uint8)
+        return np.concatenate([rgb if encoding == "rgba8" else rgb[..., ::-1], alpha], axis=-1)
+    if encoding == "mono8":
+        return rgb[..., :1]
+    return rgb
+
+
+@pytest.mark.parametrize("ros2", [False, True], ids=["ros1", "ros2"])
+@pytest.mark.parametrize("encoding", ["rgb8", "bgr8", "rgba8", "bgra8", "mono8", "png"])
+def test_ros_image_topic_round_trip_with_its_lens(tmp_path, ros2, encoding):
+    rgb = color_images()
+    rgb[:, 2:5, 3:9] = [200, 30, 90]  # not grey, so a swapped channel shows
+    stored = stored_as(rgb, encoding)
+    path = write_ros_bag(tmp_path / ("rig2" if ros2 else "rig.bag"), list(depth_counts()), ros2=ros2,
+                         images=list(stored), image_encoding=encoding, image_info=COLOR_INFO)
+    extrinsics = Extrinsics(COLOR_TO_DEPTH_R, COLOR_TO_DEPTH_T_M)
+    with read_ros_bag(path, dataclasses.replace(IMAGE_TOPICS, image_to_depth=extrinsics)).depth as frames:
+        assert frames.has_color and frames.color_intrinsics == COLOR_INFO
+        assert frames.color_to_depth is extrinsics and frames.intrinsics == INTRINSICS
+        assert frames.image_stream == ("infrared" if encoding == "mono8" else "color")
+        for i in range(N_FRAMES):
+            expected = np.repeat(rgb[i, ..., :1], 3, axis=-1) if encoding == "mono8" else rgb[i]
+            np.testing.assert_array_equal(frames.color_rgb(i), expected)
+
+
+def test_ros_images_pair_with_the_nearest_depth_frame_within_half_a_period(tmp_path):
+    """Depth at 100.0, 100.1, 100.2, 100.3 s; images at 100.004, 100.104, 100.349 s: frame 2 has none within
+    50 ms, frame 3 takes the image 49 ms late."""
+    rgb = color_images(3)
+    path = write_ros_bag(tmp_path / "rig.bag", list(depth_counts()), images=list(rgb), image_info=COLOR_INFO,
+                         image_t_s=[100.004, 100.104, 100.349])
+    with read_ros_bag(path, IMAGE_TOPICS).depth as frames:
+        assert frames.color_rgb(2) is None
+        for i, k in ((0, 0), (1, 1), (3, 2)):
+            np.testing.assert_array_equal(frames.color_rgb(i), rgb[k])
+
+
+def test_ros_images_without_their_camera_info(tmp_path):
+    """No image camera_info: the intrinsics are left to recording.yaml, or with identity extrinsics (an image
+    registered to the depth image) and the depth image's size, the depth image's own."""
+    path = write_ros_bag(tmp_path / "rig.bag", list(depth_counts()), images=list(color_images()))
+    topics = dataclasses.replace(IMAGE_TOPICS, image_camera_info=None)
+    with read_ros_bag(path, topics).depth as frames:
+        assert frames.has_color and frames.color_intrinsics is None and frames.color_to_depth is None
+    registered = dataclasses.replace(topics, image_to_depth=Extrinsics(np.eye(3), np.zeros(3)))
+    with read_ros_bag(path, registered).depth as frames:
+        assert frames.color_intrinsics == INTRINSICS
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"images": None}, f"no topic {IMAGE_TOPIC} (image); the bag has {IMAGE_INFO_TOPIC}, /camera/depth/camera_info"),
+    ({"image_encoding": "yuv422"},
+     f"{IMAGE_TOPIC} (image): message 0 has encoding 'yuv422'; expected rgb8, bgr8, rgba8, bgra8, mono8"),
+    ({"image_info": dataclasses.replace(COLOR_INFO, width_px=WIDTH + 2)},
+     f"{IMAGE_INFO_TOPIC}: camera_info is {WIDTH + 2}x{HEIGHT} but the images are {WIDTH}x{HEIGHT}"),
+    ({"lens_model": "equidistant"}, f"{IMAGE_INFO_TOPIC}: distortion_model 'equidistant' with D = [0.1, -0.2"),
+    ({"image_t_s": [50.0, 50.1, 50.2, 50.3]},
+     f"{IMAGE_TOPIC} (image): no image within 50.0 ms of any depth frame (images at 50.000-50.300 s, depth "
+     f"frames at 100.000-100.300 s)"),
+])
+def test_wrong_ros_image_topic_is_one_clear_error(tmp_path, change, message):
+    images = color_images()
+    if change.get("image_encoding") == "yuv422":
+        images = images[..., :2]
+    kwargs = {"images": list(images), "image_info": COLOR_INFO, **change}
+    path = write_ros_bag(tmp_path / "bad.bag", list(depth_counts()), **kwargs)
+    with pytest.raises(RecordingError, match=re.escape(message)) as info:
+        read_ros_bag(path, IMAGE_TOPICS)
+    assert str(info.value).startswith(f"{path}: ") and "\n" not in str(info.value)
+
+
+def test_ros_image_topic_of_another_type(tmp_path):
+    path = write_ros_bag(tmp_path / "ok.bag", list(depth_counts()))
+    with pytest.raises(RecordingError, match=re.escape(
+            "/camera/depth/camera_info (image) carries sensor_msgs/msg/CameraInfo; expected sensor_msgs/Image "
+            "or sensor_msgs/CompressedImage")):
+        read_ros_bag(path, dataclasses.replace(TOPICS, image=TOPICS.camera_info))
+
+
+def test_ros_image_config_gives_the_extrinsics():
+    from pipeline.core.config import load_config
+    from pipeline.sources import ros_topics
+
+    def topics(*sets, images=True):
+        base = ["perception.ros.depth=/d", f"perception.ros.image={IMAGE_TOPIC}"]
+        return ros_topics(load_config(None, base + list(sets)).perception.ros, images=images)
+
+    assert topics().image == IMAGE_TOPIC and topics().image_to_depth is None
+    assert topics(images=False).image is None  # the keypoints stage is not run: the images are not read
+    identity = topics("perception.ros.image_registered=true").image_to_depth
+    np.testing.assert_array_equal(identity.R, np.eye(3))
+    np.testing.assert_array_equal(identity.t_m, np.zeros(3))
+    R, t = COLOR_TO_DEPTH_R.ravel().tolist(), COLOR_TO_DEPTH_T_M.tolist()
+    given = topics(f"perception.ros.color_to_depth_R={R}", f"perception.ros.color_to_depth_t_m={t}").image_to_depth
+    np.testing.assert_array_equal(given.R, COLOR_TO_DEPTH_R)
+    np.testing.assert_array_equal(given.t_m, COLOR_TO_DEPTH_T_M)
+    with pytest.raises(ConfigError, match=r"color_to_depth_R: not a proper rotation: max \|R\^T R - I\| = 0.75"):
+        topics(f"perception.ros.color_to_depth_R={[r / 2 for r in R]}", f"perception.ros.color_to_depth_t_m={t}")
+    with pytest.raises(ConfigError, match="color_to_depth_R has 9 values and perception.ros.color_to_depth_t_m 0"):
+        topics(f"perception.ros.color_to_depth_R={R}")
+    with pytest.raises(ConfigError, match="given with image_registered"):
+        topics("perception.ros.image_registered=true", f"perception.ros.color_to_depth_R={R}",
+               f"perception.ros.color_to_depth_t_m={t}")
 
 
 # --------------------------------------------------------------------------------------------------
