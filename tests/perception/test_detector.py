@@ -3,7 +3,9 @@ the body; bad inputs refused in one line with nothing written."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import sys
 from functools import cache
 from pathlib import Path
 
@@ -228,4 +230,130 @@ def test_a_missing_rtmpose_model_file(tmp_path):
     config = DetectorConfig(name="rtmpose", model_path=str(tmp_path / "rtmpose-m.onnx"))
     with pytest.raises(ConfigError, match="rtmpose-m.onnx: RTMPose model file missing"):
         keypoints_command(WALKING, tmp_path / "out", config)
+    assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------------------------ ROS bags
+
+ROS_COLOR = CameraIntrinsics(768, 432, 600.0, 601.0, 386.0, 214.0, "brown_conrady", (0.04, -0.08, 0.001, -0.0005, 0.02))
+ROS_DEPTH = CameraIntrinsics(384, 216, 300.0, 300.0, 192.0, 108.0)
+"""A rig's colour camera on walking.mp4's 768x432 frames, and a depth camera of half its resolution."""
+_YAW = np.radians(1.0)
+ROS_COLOR_TO_DEPTH = Extrinsics(np.array([[np.cos(_YAW), 0.0, np.sin(_YAW)], [0.0, 1.0, 0.0],
+                                          [-np.sin(_YAW), 0.0, np.cos(_YAW)]]), np.array([-0.015, 0.0002, 0.0003]))
+ROS_FRAMES = slice(8, 23)
+ROS_DEPTH_M = 3.0
+
+
+def _ros_sets(image_topic: str | None = None) -> list[str]:
+    from test_readers import IMAGE_INFO_TOPIC, IMAGE_TOPIC, TOPICS
+
+    e = ROS_COLOR_TO_DEPTH
+    sets = [f"perception.ros.depth={TOPICS.depth}", f"perception.ros.camera_info={TOPICS.camera_info}",
+            f"perception.ros.image={image_topic or IMAGE_TOPIC}", f"perception.ros.image_camera_info={IMAGE_INFO_TOPIC}",
+            f"perception.ros.color_to_depth_R={e.R.ravel().tolist()}",
+            f"perception.ros.color_to_depth_t_m={e.t_m.tolist()}"]
+    return [a for kv in sets for a in ("--set", kv)]
+
+
+def _ros_bag(where: Path, ros2: bool, **changes) -> tuple[Path, list[np.ndarray]]:
+    """A ROS1 .bag or ROS2 .db3 of the rig: 15 frames of walking.mp4 on the rgb8 colour topic, a wall 3 m
+    away on the 16UC1 depth topic, both camera_infos; and the frames."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_readers import write_ros_bag
+
+    rgb = read_video(WALKING)[0][ROS_FRAMES]
+    depth = np.full((len(rgb), ROS_DEPTH.height_px, ROS_DEPTH.width_px), int(ROS_DEPTH_M * 1000), np.uint16)
+    kwargs = {"images": rgb, "image_info": ROS_COLOR, **changes}
+    return write_ros_bag(where, list(depth), ros2=ros2, intrinsics=ROS_DEPTH, imu_sensors=(), **kwargs), rgb
+
+
+def _registered(rgb: list[np.ndarray]) -> list[np.ndarray]:
+    """What the keypoints of the rig's bag must be: the detections on the colour frames, registered."""
+    wall = np.full((ROS_DEPTH.height_px, ROS_DEPTH.width_px), ROS_DEPTH_M, np.float32)
+    return [register_to_depth(d, ROS_COLOR, ROS_DEPTH, ROS_COLOR_TO_DEPTH, wall) if len(d) else d
+            for d in detect_frames(rgb, DetectorConfig())]
+
+
+@pytest.mark.parametrize("ros2", [False, True], ids=["ros1", "ros2"])
+def test_the_keypoints_stage_detects_on_a_ros_bags_image_topic(tmp_path, ros2):
+    """A recording folder whose camera file is a ROS bag with an rgb8 colour topic (the real clip) and no
+    keypoints: the keypoints stage of `koopgait run` finds the person in nearly every frame, at the depth
+    pixels register_to_depth gives with the lens of the colour camera_info and the configured extrinsics."""
+    from pipeline.core.config import load_config
+    from pipeline.core.recording import write_meta
+    from pipeline.core.records import CameraPose, RecordingMeta
+    from pipeline.core.stages import load_stage
+    from pipeline.run import process_recording
+
+    bag, rgb = _ros_bag(tmp_path / ("rig2" if ros2 else "rig.bag"), ros2)
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    (rec / f"camera{bag.suffix}").write_bytes(bag.read_bytes())
+    write_meta(rec / "recording.yaml", RecordingMeta(id="ros-0001", test="10mwt", participant="P001",
+                                                     depth_intrinsics=ROS_DEPTH, imus=(),
+                                                     camera_pose=CameraPose(np.eye(3), np.array([0.0, 0.0, 1.0]))))
+    sets = _ros_sets()[1::2]
+    result = process_recording(rec, tmp_path / "out", load_config(None, sets), to_stage="keypoints")
+    assert result.stages == ("keypoints",)
+    arrays = load_stage(tmp_path / "out", "keypoints").arrays
+    person, joints = arrays["person"], arrays["joints_px"]
+    assert len(person) == len(rgb) and person.mean() >= 0.95, person.mean()
+    expected = _registered(rgb)
+    for k in range(len(rgb)):
+        assert person[k] == (len(expected[k]) > 0)
+        if person[k]:
+            want = expected[k][0]
+            np.testing.assert_allclose(joints[k], np.where(want[:, 2:] > 0, want, 0.0), atol=1e-6)
+    # the extrinsics and the lens moved the pixels: the same detections taken as sharing one centre, without
+    # the lens, land several pixels away
+    k = int(np.argmax(person))
+    plain = dataclasses.replace(ROS_COLOR, distortion="none")
+    shared = register_to_depth(detect_frames(rgb[k:k + 1], DetectorConfig())[0], plain, ROS_DEPTH)
+    assert np.max(np.linalg.norm(shared[0, :, :2] - joints[k, :, :2], axis=1)) > 3.0
+
+
+def test_the_keypoints_command_reads_a_bare_ros2_bag(tmp_path, capsys):
+    from pipeline.cli import main
+
+    bag, rgb = _ros_bag(tmp_path / "rig2", ros2=True)
+    assert main(["keypoints", str(bag), "--out", str(tmp_path / "out"), *_ros_sets()]) == 0
+    assert "(depth pixels)" in capsys.readouterr().out
+    files = sorted((tmp_path / "out" / "keypoints").glob("*_keypoints.json"))
+    expected = _registered(rgb)
+    assert len(files) == len(rgb) and sum(len(e) > 0 for e in expected) >= 0.95 * len(rgb)
+    for path, want in zip(files, expected):
+        people = json.loads(path.read_text())["people"]
+        assert len(people) == len(want)
+        if len(want):
+            body25 = np.array(people[0]["pose_keypoints_2d"]).reshape(25, 3)
+            np.testing.assert_allclose(body25[list(BODY25)], np.where(want[0, :, 2:] > 0, want[0], 0.0), atol=1e-6)
+
+
+@pytest.mark.parametrize("command", ["keypoints", "run"])
+@pytest.mark.parametrize("case, problem", [
+    ("absent", "no topic /camera/color/missing (image); the bag has"),
+    ("encoding", "/camera/color/image_raw (image): message 0 has encoding 'yuv422'; expected rgb8, bgr8, rgba8, "
+                 "bgra8, mono8"),
+])
+def test_a_bad_ros_image_topic_is_one_line_from_the_command_line(tmp_path, capsys, command, case, problem):
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_readers import N_FRAMES, depth_counts, write_ros_bag
+    from pipeline.cli import main
+    from pipeline.core.recording import write_meta
+    from pipeline.core.records import RecordingMeta
+
+    images = np.zeros((N_FRAMES, 12, 16, 2 if case == "encoding" else 3), np.uint8)
+    rec = tmp_path / "rec"
+    rec.mkdir()
+    intrinsics = CameraIntrinsics(16, 12, 20.0, 21.0, 7.5, 5.5)
+    bag = write_ros_bag(rec / "camera.bag", list(depth_counts()), imu_sensors=(), images=list(images),
+                        image_encoding="yuv422" if case == "encoding" else "rgb8", image_info=intrinsics)
+    write_meta(rec / "recording.yaml", RecordingMeta(id="ros-0002", test="10mwt", participant="P001",
+                                                     depth_intrinsics=intrinsics, camera_pose=None, imus=()))
+    sets = _ros_sets("/camera/color/missing" if case == "absent" else None)
+    target = [str(bag)] if command == "keypoints" else [str(rec)]
+    assert main([command, *target, "--out", str(tmp_path / "out"), *sets]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("koopgait: error: ") and f"{bag}: {problem}" in err[0], err
     assert not (tmp_path / "out").exists()
