@@ -133,8 +133,8 @@ class RosTopics:
     """sensor_msgs/Image (ROS_IMAGE_ENCODINGS) or sensor_msgs/CompressedImage to detect keypoints on; None =
     none read."""
     image_camera_info: str | None = None
-    """sensor_msgs/CameraInfo of the image; None = recording.yaml's color_intrinsics, or with
-    `image_to_depth` the identity those of the depth image."""
+    """sensor_msgs/CameraInfo of the image; None = recording.yaml's color_intrinsics (the depth image's for an
+    image of its size with identity `image_to_depth`)."""
     image_to_depth: Extrinsics | None = None
     """The image's optical frame to the depth one; None = recording.yaml's color_to_depth."""
 
@@ -798,17 +798,16 @@ def _decode_colour(path: Path, topic: str, k: int, message, compressed: bool) ->
 def _read_ros_images(bag: _RosBag, topic: str, connections: list, cache: _CacheWriter) -> tuple[np.ndarray, str]:
     """Decode every image into `cache`; (N,) times in s, and "infrared" for mono8 images, else "color"."""
     msgtype = connections[0].msgtype
-    stamps, bag_times, kinds = [], [], set()
+    stamps, bag_times = [], []
     for k, (bag_ns, message) in enumerate(bag.messages(topic, connections, msgtype)):
         image = _decode_colour(bag.path, topic, k, message, msgtype.endswith("CompressedImage"))
-        kinds.add(image.ndim)
         try:
             cache.append(image)
         except ValueError as exc:
             raise RecordingError(bag.path, f"{topic} (image): {exc}") from None
         stamps.append(_stamp_s(message))
         bag_times.append(bag_ns)
-    return _message_times(bag.path, topic, stamps, bag_times), "infrared" if kinds == {2} else "color"
+    return _message_times(bag.path, topic, stamps, bag_times), "infrared" if len(cache.shape) == 2 else "color"
 
 
 def _pair_ros_images(path: Path, topic: str, depth_t_s: np.ndarray, image_t_s: np.ndarray) -> np.ndarray:

@@ -157,7 +157,8 @@ def check_detectable(recording: Recording) -> tuple[object, np.ndarray, tuple]:
 
         raise RecordingError(recording.path / META_FILE, "has no color_intrinsics; they are needed to register "
                                                          "the keypoints detected on the colour images to the "
-                                                         "depth image")
+                                                         "depth image (a ROS bag can give them: "
+                                                         "perception.ros.image_camera_info)")
     return found
 
 
@@ -168,6 +169,10 @@ def detect_keypoints(recording: Recording, config: DetectorConfig, progress: boo
 
     source, indices, files = check_detectable(recording)
     meta = recording.meta
+    if recording.camera is not None and meta.color_to_depth is None:
+        log.warning("%s: no colour-to-depth extrinsics (perception.ros.color_to_depth_R / _t_m, image_registered, "
+                    "or recording.yaml color_to_depth): the image is taken as seen from the depth camera's optical "
+                    "centre and axes", source)
     images = read_images(files) if files else (recording.camera.color_rgb(i) for i in indices)
     return detect_in_depth_pixels(images, indices, meta.color_intrinsics, meta.depth_intrinsics, config, source,
                                   progress, meta.color_to_depth, recording.depth_m)
