@@ -25,8 +25,8 @@ CAMERA_SUFFIXES = tuple(Path(name).suffix for name in CAMERA_FILES)
 def ros_topics(config, images: bool = False):
     """The perception.readers.RosTopics of config.perception.ros (a RosConfig); None where no depth topic is
     set (the camera file is then a RealSense recording). `images`: also read the image topic (the keypoints
-    stage needs it; as RealSenseOptions.image, off by default). ConfigError for color_to_depth_R / _t_m that are no rigid transform, or that are given
-    with image_registered."""
+    stage needs it; as RealSenseOptions.image, off by default). ConfigError for color_to_depth_R / _t_m that
+    are no rigid transform, or that are given with image_registered."""
     if not config.depth:
         return None
     from perception.readers import ImuTopics, RosTopics

@@ -250,7 +250,8 @@ def _ros_sets(image_topic: str | None = None) -> list[str]:
 
     e = ROS_COLOR_TO_DEPTH
     sets = [f"perception.ros.depth={TOPICS.depth}", f"perception.ros.camera_info={TOPICS.camera_info}",
-            f"perception.ros.image={image_topic or IMAGE_TOPIC}", f"perception.ros.image_camera_info={IMAGE_INFO_TOPIC}",
+            f"perception.ros.image={image_topic or IMAGE_TOPIC}",
+            f"perception.ros.image_camera_info={IMAGE_INFO_TOPIC}",
             f"perception.ros.color_to_depth_R={e.R.ravel().tolist()}",
             f"perception.ros.color_to_depth_t_m={e.t_m.tolist()}"]
     return [a for kv in sets for a in ("--set", kv)]
@@ -356,4 +357,18 @@ def test_a_bad_ros_image_topic_is_one_line_from_the_command_line(tmp_path, capsy
     assert main([command, *target, "--out", str(tmp_path / "out"), *sets]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("koopgait: error: ") and f"{bag}: {problem}" in err[0], err
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_ros_image_without_intrinsics_is_one_line(tmp_path):
+    """No image camera_info, no identity extrinsics: a bare bag cannot say where its image pixels point."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_readers import IMAGE_TOPIC, TOPICS, color_images, depth_counts, write_ros_bag
+    from perception.readers import ImuTopics
+
+    bag = write_ros_bag(tmp_path / "rig.bag", list(depth_counts()), imu_sensors=(), images=list(color_images()))
+    topics = dataclasses.replace(TOPICS, imu=ImuTopics(), image=IMAGE_TOPIC)
+    with pytest.raises(InputError, match=f"{bag}: the image topic has no intrinsics: set "
+                                         f"perception.ros.image_camera_info"):
+        keypoints_command(bag, tmp_path / "out", DetectorConfig(), ros=topics)
     assert not (tmp_path / "out").exists()
