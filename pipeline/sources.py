@@ -2,7 +2,8 @@
 
 depth/frames.csv present: the canonical folder (pipeline.core.recording.load_recording). Otherwise camera.db3
 or camera.bag: a RealSense recording, or, with ROS topics from the rig (config perception.ros), a ROS1 bag
-(camera.bag) or ROS2 bag file (camera.db3) whose IMU topics (if any) replace imu.csv; the camera file is
+(camera.bag) or ROS2 bag file (camera.db3) whose IMU topics (if any) replace imu.csv and whose image topic
+(if any) the keypoints stage detects on, as on a RealSense file's colour stream; the camera file is
 decoded by perception.readers, and recording.yaml, keypoints, imu.csv and truth/ are read from the folder as
 usual, with frame i the camera file's i-th depth frame.
 """
