@@ -115,8 +115,9 @@ def vision_sigma_m(track: KeypointTrack, depth: JointDepth, fx_px: float) -> np.
     return np.where(depth.valid, np.sqrt((2.0 * sideways**2 + depth.sigma_m**2) / 3.0), np.nan)
 
 
-NO_KEYPOINTS = ("no keypoints (keypoints/ or keypoints.csv) and no images to detect them on (color/NNNNNN.png, or a "
-                "colour or left infrared stream in the camera file): record colour or IR, or supply keypoints")
+NO_KEYPOINTS = ("no keypoints (keypoints/ or keypoints.csv) and no images to detect them on (color/NNNNNN.png, a "
+                "colour or left infrared stream in the camera file, or a ROS bag's perception.ros.image topic): "
+                "record colour or IR, or supply keypoints")
 
 
 def colour_frames(recording: Recording) -> tuple[object, np.ndarray, tuple] | None:
@@ -156,7 +157,8 @@ def check_detectable(recording: Recording) -> tuple[object, np.ndarray, tuple]:
 
         raise RecordingError(recording.path / META_FILE, "has no color_intrinsics; they are needed to register "
                                                          "the keypoints detected on the colour images to the "
-                                                         "depth image")
+                                                         "depth image (a ROS bag can give them: "
+                                                         "perception.ros.image_camera_info)")
     return found
 
 
@@ -167,6 +169,10 @@ def detect_keypoints(recording: Recording, config: DetectorConfig, progress: boo
 
     source, indices, files = check_detectable(recording)
     meta = recording.meta
+    if recording.camera is not None and meta.color_to_depth is None:
+        log.warning("%s: no colour-to-depth extrinsics (perception.ros.color_to_depth_R / _t_m, image_registered, "
+                    "or recording.yaml color_to_depth): the image is taken as seen from the depth camera's optical "
+                    "centre and axes", source)
     images = read_images(files) if files else (recording.camera.color_rgb(i) for i in indices)
     return detect_in_depth_pixels(images, indices, meta.color_intrinsics, meta.depth_intrinsics, config, source,
                                   progress, meta.color_to_depth, recording.depth_m)
