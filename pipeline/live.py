@@ -660,11 +660,12 @@ def live_session(source: Path | str, out: Path, config: Config, realtime: bool =
         path, imu = Path(str(source)), ()
         inputs = []
     else:
+        from pipeline.run import colour_options
         from pipeline.sources import open_recording, ros_topics
-        from perception.readers import RealSenseOptions
 
-        recording = open_recording(source, realsense=RealSenseOptions(image="auto"),
-                                   ros=ros_topics(config.perception.ros))
+        colour = colour_options(source, ("keypoints",))  # the images, where keypoints are to be detected
+        recording = open_recording(source, realsense=colour,
+                                   ros=ros_topics(config.perception.ros, images=colour is not None))
         meta, path, imu = recording.meta, recording.path, recording.imu
         stream = recording_frames(recording, realtime, config.perception.detector) if frames is None else frames
         inputs = [source]
