@@ -1171,8 +1171,13 @@ class FixedLagGraph:
         if self.sigma:
             t = time.perf_counter()
             keys = fa.keyframe_keys(k) + [fa.LENGTHS_KEY]
-            cov = self.smoother.getISAM2().jointMarginalCovariance(keys).fullMatrix()
-            sigma = joint_sigmas(joint_covariances(cov[None], R, L))[0]
+            try:
+                cov = self.smoother.getISAM2().jointMarginalCovariance(keys).fullMatrix()
+                sigma = joint_sigmas(joint_covariances(cov[None], R, L))[0]
+            except RuntimeError as exc:  # gtsam: an indeterminate system (a keyframe barely observed)
+                log.warning("fixed-lag graph: no marginal covariance of keyframe %d (%s): its sigmas are NaN", k,
+                            str(exc).strip().splitlines()[0])
+                sigma = np.full((N_JOINTS, 3), np.nan)
             self.timings["sigma"] += time.perf_counter() - t
         return LeftKeyframe(k, root[0], R[0], sigma)
 

@@ -31,7 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.core.errors import ConfigError, InputError, MissingExtraError, RecordingError, regular_file
+from pipeline.core.errors import (CameraLostError, ConfigError, InputError, MissingExtraError, RecordingError,
+                                  regular_file)
 from pipeline.core.records import (
     DISTORTION_MODELS,
     IMU_SENSORS,
@@ -716,6 +717,74 @@ def _play(rs, path: Path, playback, streams: list, collector: _Collector, wanted
             sensor.close()
     if collector.error is not None:
         raise collector.error
+
+
+@dataclass(frozen=True)
+class LiveCamera:
+    """A connected RealSense camera streaming (open_realsense_device)."""
+
+    source: Path
+    """realsense-SERIAL, for messages."""
+    depth_intrinsics: CameraIntrinsics
+    color_intrinsics: CameraIntrinsics
+    color_to_depth: Extrinsics | None
+    depth_scale_m: float
+    frames: Iterator[tuple[float, np.ndarray, np.ndarray]]
+    """(t_s, depth (H, W) float32 metres, colour (H, W, 3) uint8 RGB) per frame; close() stops the camera."""
+
+
+def open_realsense_device(serial: str = "", frame_timeout_s: float = 5.0) -> LiveCamera:
+    """The connected RealSense D400 camera (the one with `serial`, else the first) streaming depth 848x480
+    z16 and colour 848x480 rgb8 at 30 fps. InputError where none is connected; CameraLostError from its
+    frames when none comes for frame_timeout_s."""
+    try:
+        import pyrealsense2 as rs
+    except ImportError as exc:
+        reason = "is not installed" if exc.name == "pyrealsense2" else f"does not import ({exc})"
+        raise MissingExtraError(f"a connected RealSense camera is read through pyrealsense2, which {reason}: "
+                                f"{REALSENSE_INSTALL}") from None
+    devices = list(rs.context().query_devices())
+    if serial:
+        devices = [d for d in devices if d.get_info(rs.camera_info.serial_number) == serial]
+    if not devices:
+        raise InputError("realsense" + (f":{serial}" if serial else ""),
+                         "no RealSense camera connected" + (f" with serial {serial}" if serial else ""))
+    number = devices[0].get_info(rs.camera_info.serial_number)
+    where = Path(f"realsense-{number}")
+    pipe, cfg = rs.pipeline(), rs.config()
+    cfg.enable_device(number)
+    cfg.enable_stream(rs.stream.depth, 848, 480, rs.format.z16, 30)
+    cfg.enable_stream(rs.stream.color, 848, 480, rs.format.rgb8, 30)
+    try:
+        profile = pipe.start(cfg)
+    except RuntimeError as exc:
+        raise InputError(where, f"cannot stream depth and colour at 848x480, 30 fps ({_rs_reason(exc)})") from None
+    depth_profile = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+    color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
+    scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+
+    def frames() -> Iterator[tuple[float, np.ndarray, np.ndarray]]:
+        count = 0
+        try:
+            while True:
+                try:
+                    got = pipe.wait_for_frames(int(1000 * frame_timeout_s))
+                except RuntimeError as exc:
+                    raise CameraLostError(f"{where}: no frame for {frame_timeout_s:g} s after {count} frames "
+                                          f"({_rs_reason(exc)}); the estimate so far is kept") from None
+                depth, color = got.get_depth_frame(), got.get_color_frame()
+                if not depth or not color:
+                    continue
+                count += 1
+                yield (depth.get_timestamp() / 1000.0,
+                       np.asanyarray(depth.get_data()).astype(np.float32) * np.float32(scale),
+                       _image_array(color, _format_name(color.get_profile())))
+        finally:
+            pipe.stop()
+
+    return LiveCamera(where, _intrinsics(where, "depth", depth_profile.get_intrinsics()),
+                      _intrinsics(where, "image", color_profile.get_intrinsics()),
+                      _extrinsics(color_profile, depth_profile), scale, frames())
 
 
 # --------------------------------------------------------------------------------------------------

@@ -500,45 +500,40 @@ def recording_frames(recording: Recording, realtime: bool = False, detector_conf
         k = recording.keypoints
         single = np.concatenate([np.nan_to_num(k.uv_px), k.confidence[..., None]], axis=-1)
         single[k.confidence <= 0] = 0.0
-    detect = None
+    detect = images = None
     if people is None and single is None:
-        detect = _recording_detector(recording, detector_config)
+        images = _recording_images(recording)
+        detect = _FrameDetector(recording.meta, detector_config)
     start = time.perf_counter()
     t0 = float(recording.depth_t_s[0])
-    try:
+    with detect if detect is not None else contextlib.nullcontext():
         for i, depth in enumerate(recording.depth_frames()):
             t = float(recording.depth_t_s[i])
             due = start + (t - t0)
-            if realtime:
-                wait = due - time.perf_counter()
-                if wait > 0:
-                    time.sleep(wait)
+            if realtime and due > time.perf_counter():
+                time.sleep(due - time.perf_counter())
             arrival = due if realtime else time.perf_counter()
             if people is not None:
                 found = people[i]
             elif single is not None:
                 found = to_body25(single[i:i + 1]) if (single[i, :, 2] > 0).any() else np.zeros((0, 25, 3))
             else:
-                found = detect(i, depth)
+                found = detect(images(i), depth)
             yield StreamFrame(t, depth, found, arrival)
-    finally:
-        if detect is not None:
-            detect.close()
 
 
 class _FrameDetector:
-    """The detector on one colour frame at a time, its joints registered to the depth image."""
+    """The detector on one image at a time, its joints registered to the depth image (BODY_25 layout)."""
 
-    def __init__(self, images: Callable[[int], np.ndarray | None], meta: RecordingMeta, config):
+    def __init__(self, meta: RecordingMeta, config):
         from perception.detector import open_detector
 
-        self.images, self.meta = images, meta
+        self.meta = meta
         self.detector = open_detector(config)
 
-    def __call__(self, index: int, depth_m: np.ndarray) -> np.ndarray:
+    def __call__(self, image: np.ndarray | None, depth_m: np.ndarray) -> np.ndarray:
         from perception.detector import register_to_depth, to_body25
 
-        image = self.images(index)
         if image is None:
             return np.zeros((0, 25, 3))
         found = self.detector.detect(image if image.ndim == 3 else np.repeat(image[..., None], 3, -1))
@@ -547,81 +542,41 @@ class _FrameDetector:
         m = self.meta
         return to_body25(register_to_depth(found, m.color_intrinsics, m.depth_intrinsics, m.color_to_depth, depth_m))
 
-    def close(self) -> None:
+    def __enter__(self) -> "_FrameDetector":
+        return self
+
+    def __exit__(self, *exc) -> None:
         self.detector.close()
 
 
-def _recording_detector(recording: Recording, config) -> _FrameDetector:
+def _recording_images(recording: Recording) -> Callable[[int], np.ndarray | None]:
+    """Frame index -> the recording's colour (or infrared) image, where keypoints are to be detected."""
     from perception.detector import read_images
     from perception.stage import check_detectable
 
     _, _, files = check_detectable(recording)
     if files:
-        def image(i: int):
-            return next(read_images([files[i]]))
-    else:
-        image = recording.camera.color_rgb
-    return _FrameDetector(image, recording.meta, config)
+        return lambda i: next(read_images([files[i]]))
+    return recording.camera.color_rgb
 
 
 def realsense_frames(serial: str, config: Config, test: str, participant: str
                      ) -> tuple[RecordingMeta, Iterator[StreamFrame]]:
-    """A connected RealSense D400 camera: its recording.yaml-like description (its own intrinsics, no
-    camera_to_world: measured in the warm-up) and its frames, depth 848x480 at 30 fps with the colour
-    stream, keypoints detected on each colour frame. CameraLostError when no frame comes for
-    live.frame_timeout_s."""
-    from perception.readers import REALSENSE_INSTALL, _image_array, _format_name, _intrinsics, _extrinsics
-    from pipeline.core.errors import MissingExtraError
+    """A connected RealSense camera (perception.readers.open_realsense_device): a recording.yaml-like
+    description (its own intrinsics, no camera_to_world: measured in the warm-up) and its frames, the
+    keypoints detected on each colour frame."""
+    from perception.readers import open_realsense_device
 
-    try:
-        import pyrealsense2 as rs
-    except ImportError:
-        raise MissingExtraError(f"a connected RealSense camera is read through pyrealsense2, which is not "
-                                f"installed: {REALSENSE_INSTALL}") from None
-    devices = list(rs.context().query_devices())
-    if serial:
-        devices = [d for d in devices if d.get_info(rs.camera_info.serial_number) == serial]
-    if not devices:
-        raise InputError("realsense" + (f":{serial}" if serial else ""),
-                         "no RealSense camera connected" + (f" with serial {serial}" if serial else ""))
-    device = devices[0]
-    pipe, cfg = rs.pipeline(), rs.config()
-    cfg.enable_device(device.get_info(rs.camera_info.serial_number))
-    cfg.enable_stream(rs.stream.depth, 848, 480, rs.format.z16, 30)
-    cfg.enable_stream(rs.stream.color, 848, 480, rs.format.rgb8, 30)
-    profile = pipe.start(cfg)
-    depth_profile = profile.get_stream(rs.stream.depth).as_video_stream_profile()
-    color_profile = profile.get_stream(rs.stream.color).as_video_stream_profile()
-    where = Path(f"realsense-{device.get_info(rs.camera_info.serial_number)}")
-    scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+    camera = open_realsense_device(serial, config.live.frame_timeout_s)
     meta = RecordingMeta(id=f"live-{participant}-{time.strftime('%Y%m%dT%H%M%S')}", test=test,
-                         participant=participant,
-                         depth_intrinsics=_intrinsics(where, "depth", depth_profile.get_intrinsics()),
-                         camera_pose=None, imus=(),
-                         color_intrinsics=_intrinsics(where, "image", color_profile.get_intrinsics()),
-                         color_to_depth=_extrinsics(color_profile, depth_profile), depth_scale_m=scale)
-    detect = _FrameDetector(lambda image: image, meta, config.perception.detector)
+                         participant=participant, depth_intrinsics=camera.depth_intrinsics, camera_pose=None,
+                         imus=(), color_intrinsics=camera.color_intrinsics, color_to_depth=camera.color_to_depth,
+                         depth_scale_m=camera.depth_scale_m)
 
     def frames() -> Iterator[StreamFrame]:
-        count = 0
-        try:
-            while True:
-                try:
-                    got = pipe.wait_for_frames(int(1000 * config.live.frame_timeout_s))
-                except RuntimeError as exc:
-                    raise CameraLostError(f"{where}: no frame for {config.live.frame_timeout_s:g} s after {count} "
-                                          f"frames ({exc}); the estimate so far is kept") from None
-                depth, color = got.get_depth_frame(), got.get_color_frame()
-                if not depth or not color:
-                    continue
-                depth_m = np.asanyarray(depth.get_data()).astype(np.float32) * np.float32(scale)
-                image = _image_array(color, _format_name(color.get_profile()))
-                count += 1
-                yield StreamFrame(depth.get_timestamp() / 1000.0, depth_m, detect(image, depth_m),
-                                  time.perf_counter())
-        finally:
-            pipe.stop()
-            detect.close()
+        with contextlib.closing(camera.frames), _FrameDetector(meta, config.perception.detector) as detect:
+            for t_s, depth_m, rgb in camera.frames:
+                yield StreamFrame(t_s, depth_m, detect(rgb, depth_m), time.perf_counter())
 
     return meta, frames()
 

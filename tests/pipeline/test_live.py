@@ -3,19 +3,24 @@ before it), the same output at recorded speed as played as fast as it goes, outc
 complete, a camera lost mid-stream keeping what was estimated, and the bad inputs."""
 
 import json
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
-from pipeline.core.config import load_config
-from pipeline.core.errors import CameraLostError, InputError
-from pipeline.core.recording import load_recording
-from pipeline.core.stages import load_stage
-from pipeline.live import StreamFrame, live_session, recording_frames
-from pipeline.outputs.evaluate import evaluate_estimate
-from pipeline.simulator.recorder import simulate_recording
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "perception"))
+from test_readers import write_db3  # noqa: E402
+
+from pipeline.core.config import load_config  # noqa: E402
+from pipeline.core.errors import CameraLostError, InputError  # noqa: E402
+from pipeline.core.recording import load_recording  # noqa: E402
+from pipeline.core.stages import load_stage  # noqa: E402
+from pipeline.live import StreamFrame, live_session, recording_frames  # noqa: E402
+from pipeline.outputs.evaluate import evaluate_estimate  # noqa: E402
+from pipeline.simulator.recorder import simulate_recording  # noqa: E402
 
 SMALL = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
          "simulator.camera.fx_px=212", "simulator.camera.fy_px=212"]
@@ -114,6 +119,24 @@ def test_recorded_speed_gives_the_same_output(walk, played):
     assert np.array_equal(_joints(root / "realtime"), _joints(played[0]))
     for name in ("joints.csv", "events.csv"):
         assert (root / "realtime" / name).read_bytes() == (played[0] / name).read_bytes()
+
+
+def test_a_camera_file_plays_back_as_its_recording_folder(walk, played):
+    """The walk's depth frames in a camera.db3 written by librealsense (its keypoints, IMUs and
+    recording.yaml beside it): played back through pyrealsense2, the same estimate as from the PNGs."""
+    from pipeline.core.depth_png import read_depth_png
+
+    root, _, config = walk
+    recording = load_recording(root / "rec")
+    folder = root / "bag"
+    folder.mkdir()
+    for name in ("recording.yaml", "imu.csv"):
+        shutil.copy(root / "rec" / name, folder / name)
+    shutil.copytree(root / "rec" / "keypoints", folder / "keypoints")
+    counts = np.stack([read_depth_png(f, recording.meta.depth_intrinsics) for f in recording.depth_files])
+    write_db3(folder / "camera.db3", counts, 1e3 * recording.depth_t_s, intrinsics=recording.meta.depth_intrinsics)
+    live_session(folder, root / "from_bag", config, printer=lambda line: None)
+    assert np.allclose(_joints(root / "from_bag"), _joints(played[0]), rtol=0.0, atol=1e-6)
 
 
 def _cli(*argv):
