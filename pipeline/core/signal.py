@@ -10,10 +10,9 @@ def fill_nan(x: np.ndarray) -> np.ndarray:
     x = np.array(x, dtype=float)
     flat = x.reshape(len(x), -1)
     k = np.arange(len(x))
-    for c in range(flat.shape[1]):
-        ok = np.isfinite(flat[:, c])
-        if ok.any() and not ok.all():
-            flat[:, c] = np.interp(k, k[ok], flat[ok, c])
+    ok = np.isfinite(flat)
+    for c in np.flatnonzero(ok.any(axis=0) & ~ok.all(axis=0)):
+        flat[:, c] = np.interp(k, k[ok[:, c]], flat[ok[:, c], c])
     return flat.reshape(x.shape)
 
 

@@ -103,14 +103,14 @@ def _smooth(x: np.ndarray, size: int) -> np.ndarray:
 
 
 def pelvis_m(joints_m: np.ndarray) -> np.ndarray:
-    """Midpoint of the hip joints (K, 3)."""
-    return 0.5 * (joints_m[:, 1] + joints_m[:, 4])
+    """Midpoint of the hip joints (..., 3) of joints_m (..., 7, 3)."""
+    return 0.5 * (joints_m[..., 1, :] + joints_m[..., 4, :])
 
 
 def trunk_lean_rad(joints_m: np.ndarray) -> np.ndarray:
-    """Angle of the trunk (pelvis -> sternum) from the vertical (K,), radians."""
-    trunk = joints_m[:, 0] - pelvis_m(joints_m)
-    return np.arctan2(np.linalg.norm(trunk[:, :2], axis=-1), trunk[:, 2])
+    """Angle of the trunk (pelvis -> sternum) from the vertical (...,) of joints_m (..., 7, 3), radians."""
+    trunk = joints_m[..., 0, :] - pelvis_m(joints_m)
+    return np.arctan2(np.linalg.norm(trunk[..., :2], axis=-1), trunk[..., 2])
 
 
 def forward_xy(joints_m: np.ndarray) -> np.ndarray:
@@ -511,12 +511,17 @@ def _stream(name: str) -> int:
     return zlib.crc32(name.encode())
 
 
+SAMPLE_BATCH_DRAWS = 2_000_000
+"""Random draws per batch of sampled_skeletons (each batch holds a few arrays of 8 bytes per draw)."""
+
+
 def sampled_skeletons(t_s: np.ndarray, joints_m: np.ndarray, joint_sigma_m: np.ndarray,
                       config: OutputsConfig, joint_cov_m2: np.ndarray | None = None):
-    """config.ci_samples skeletons (K, 7, 3), one at a time: joints_m plus Gaussian errors with each
-    keyframe's joint covariance joint_cov_m2 (K, 21, 21) (joint-major; the graph's marginals, which
+    """config.ci_samples skeletons in batches (K, B, 7, 3), time first: joints_m plus Gaussian errors with
+    each keyframe's joint covariance joint_cov_m2 (K, 21, 21) (joint-major; the graph's marginals, which
     correlate the joints), else independent ones of sigma joint_sigma_m (K, 7, 3), times ci_sigma_scale;
-    over time each a moving average over ci_correlation_s of white noise (unit variance); seeded."""
+    over time each a moving average over ci_correlation_s of white noise (unit variance); seeded. The
+    draws come in the same order whatever the batch size, so the skeletons do not depend on it."""
     rng = np.random.default_rng([config.ci_seed, _stream("skeletons")])
     K = len(t_s)
     n = _samples(t_s, config.ci_correlation_s) if config.ci_correlation_s > 0 else 1
@@ -529,28 +534,36 @@ def sampled_skeletons(t_s: np.ndarray, joints_m: np.ndarray, joint_sigma_m: np.n
         factor = np.nan_to_num(np.asarray(joint_sigma_m, dtype=float), nan=0.0).reshape(K, -1)[:, :, None] \
             * np.eye(3 * joints_m.shape[1])
     factor = factor * config.ci_sigma_scale
-    for _ in range(config.ci_samples):
-        summed = np.cumsum(rng.standard_normal((K + n, factor.shape[-1])), axis=0)
-        white = (summed[n:] - summed[:-n]) / np.sqrt(n)
-        yield joints_m + np.einsum("kij,kj->ki", factor, white).reshape(joints_m.shape)
+    per_batch = max(1, SAMPLE_BATCH_DRAWS // ((K + n) * factor.shape[-1]))
+    for first in range(0, config.ci_samples, per_batch):
+        B = min(per_batch, config.ci_samples - first)
+        summed = np.cumsum(rng.standard_normal((B, K + n, factor.shape[-1])), axis=1)
+        white = (summed[:, n:] - summed[:, :-n]) / np.sqrt(n)
+        errors = np.einsum("kij,bkj->kbi", factor, white).reshape((K, B) + joints_m.shape[1:])
+        yield joints_m[:, None] + errors
 
 
-def _event_outcomes(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray, test: str, course: dict,
-                    config: OutputsConfig) -> dict[str, float]:
-    """The event-timed outcomes of one skeleton (dotted name -> value; absent where not measured)."""
-    values = {}
-    if test in TIMED_ZONES_M:
-        with contextlib.suppress(_Absent):
-            values["gait_speed"] = timed_walk(t_s, joints_m, activity, test, course, config, [])["value"]
+def _event_outcomes(t_s: np.ndarray, skeletons_m: np.ndarray, activity: np.ndarray, test: str, course: dict,
+                    names, config: OutputsConfig) -> dict[str, np.ndarray]:
+    """The event-timed outcomes `names` (dotted) of the skeletons (K, S, 7, 3): name -> (S,) values, NaN
+    where not measured. The signals are computed for all skeletons at once, the events of each in turn."""
+    S = skeletons_m.shape[1]
+    values = {name: np.full(S, np.nan) for name in names}
+    if "gait_speed" in values:
+        values["gait_speed"] = gait_speeds(t_s, skeletons_m, activity, test, course, config)
     if test in ("tug", "5xsts"):
-        transitions, _ = sit_stand_transitions(t_s, joints_m, activity, config)
-        with contextlib.suppress(_Absent):
-            if test == "tug":
-                tug = timed_up_and_go(t_s, joints_m, transitions, config)
-                values["tug_time"] = tug["value"]
-                values |= {f"tug_time.phases.{k}": v["value"] for k, v in tug.get("phases", {}).items()}
-            else:
-                values["five_times_sit_to_stand_time"] = five_times_sit_to_stand(t_s, transitions)["value"]
+        filled = fill_nan(skeletons_m)
+        for s, (transitions, _) in enumerate(_sit_stand_transitions(t_s, filled, activity, config)):
+            with contextlib.suppress(_Absent):
+                if test == "tug":
+                    tug = timed_up_and_go(t_s, filled[:, s], transitions, config)
+                    found = {"tug_time": tug["value"]} | {f"tug_time.phases.{k}": v["value"]
+                                                         for k, v in tug.get("phases", {}).items()}
+                else:
+                    found = {"five_times_sit_to_stand_time": five_times_sit_to_stand(t_s, transitions)["value"]}
+                for name, value in found.items():
+                    if name in values:
+                        values[name][s] = value
     return values
 
 
@@ -572,14 +585,11 @@ def event_intervals(out: dict, t_s: np.ndarray, joints_m: np.ndarray, joint_sigm
         for entry in targets.values():
             entry.update(ci95=None, ci95_method="sampled skeletons", ci95_note="no joint sigmas for this estimate")
         return
-    drawn: dict[str, list[float]] = {name: [] for name in targets}
-    for skeleton in sampled_skeletons(t_s, joints_m, joint_sigma_m, config, joint_cov_m2):
-        values = _event_outcomes(t_s, skeleton, activity, test, course, config)
-        for name in targets:
-            drawn[name].append(values.get(name, np.nan))
+    batches = [_event_outcomes(t_s, skeletons, activity, test, course, targets, config)
+               for skeletons in sampled_skeletons(t_s, joints_m, joint_sigma_m, config, joint_cov_m2)]
     dt = float(np.median(np.diff(t_s)))
     for name, entry in targets.items():
-        x = np.asarray(drawn[name])
+        x = np.concatenate([values[name] for values in batches])
         ok = np.isfinite(x)
         entry["ci95_method"] = "sampled skeletons" + ("" if name == "gait_speed" else " + keyframe quantisation")
         if ok.sum() < max(2, config.ci_samples / 2):
@@ -627,16 +637,50 @@ class _Absent(Exception):
     """An applicable outcome that cannot be measured on this trajectory; the text goes to "notes"."""
 
 
-def _first_crossing(t_s: np.ndarray, x: np.ndarray, level: float, after: int = 0) -> tuple[float, int] | None:
-    """Time of the first upward crossing of `level` by x at or after sample `after` (interpolated)."""
-    above = np.flatnonzero(x[after:] >= level)
-    if not len(above):
-        return None
-    k = after + int(above[0])
-    if k == 0:
-        return float(t_s[0]), 0
-    w = (level - x[k - 1]) / (x[k] - x[k - 1])
-    return float(t_s[k - 1] + w * (t_s[k] - t_s[k - 1])), k
+def _first_crossings(t_s: np.ndarray, x: np.ndarray, level: float, after: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Times (S,) of the first upward crossings of `level` by the columns of x (K, S), each at or after
+    its sample `after` (S,) (interpolated), and the samples reached (S,); NaN and -1 where none."""
+    above = (x >= level) & (np.arange(len(x))[:, None] >= after)
+    found = above.any(axis=0)
+    k = np.where(found, np.argmax(above, axis=0), -1)
+    a, b, columns = np.maximum(k - 1, 0), np.maximum(k, 0), np.arange(x.shape[1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        w = (level - x[a, columns]) / (x[b, columns] - x[a, columns])
+    t = np.where(k == 0, t_s[0], t_s[a] + w * (t_s[b] - t_s[a]))
+    return np.where(found, t, np.nan), k
+
+
+def _zone_crossings(t_s: np.ndarray, skeletons_m: np.ndarray, start: np.ndarray, direction: np.ndarray,
+                    zone: tuple[float, float], config: OutputsConfig) -> tuple[np.ndarray, ...]:
+    """Where the pelvis of each skeleton (K, S, 7, 3) enters and leaves the timed zone along its course
+    (start (S, 2), unit direction (S, 2)): entry times, samples, exit times, samples (S,) (NaN / -1
+    where not crossed), and the progress (K, S) (averaged over crossing_window_s)."""
+    rel = fill_nan(pelvis_m(skeletons_m)[..., :2]) - start
+    progress = _smooth(rel[..., 0] * direction[:, 0] + rel[..., 1] * direction[:, 1],
+                       _samples(t_s, config.crossing_window_s))
+    enter_t, enter_k = _first_crossings(t_s, progress, zone[0], np.zeros(progress.shape[1], int))
+    leave_t, leave_k = _first_crossings(t_s, progress, zone[1], enter_k)
+    leave_t, leave_k = np.where(enter_k >= 0, leave_t, np.nan), np.where(enter_k >= 0, leave_k, -1)
+    return enter_t, enter_k, leave_t, leave_k, progress
+
+
+def gait_speeds(t_s: np.ndarray, skeletons_m: np.ndarray, activity: np.ndarray, test: str, course: dict,
+                config: OutputsConfig = OutputsConfig()) -> np.ndarray:
+    """timed_walk's gait speed (m/s, rounded as there) of each skeleton (K, S, 7, 3), at once (S,); NaN
+    where not measured."""
+    S = skeletons_m.shape[1]
+    if all(k in course for k in ("start_xy_m", "direction_deg", "timed_from_m", "timed_to_m")):
+        start, direction, zone, _ = _course_line(test, course, t_s, skeletons_m[:, 0], activity, config, [])
+        start, direction = np.broadcast_to(start, (S, 2)), np.broadcast_to(direction, (S, 2))
+    else:  # each skeleton's own walk
+        start, direction, zone = np.full((S, 2), np.nan), np.full((S, 2), np.nan), TIMED_ZONES_M[test]
+        for s in range(S):
+            with contextlib.suppress(_Absent):
+                start[s], direction[s], zone, _ = _course_line(test, course, t_s, skeletons_m[:, s], activity,
+                                                               config, [])
+    enter_t, _, leave_t, _, _ = _zone_crossings(t_s, skeletons_m, start, direction, zone, config)
+    return np.array([round((zone[1] - zone[0]) / (float(b) - float(a)), 4) for a, b in zip(enter_t, leave_t)])
 
 
 def timed_walk(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray, test: str, course: dict,
@@ -645,13 +689,12 @@ def timed_walk(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray, test
     the two timed lines (progress along the course averaged over crossing_window_s), speed (m/s)."""
     notes = [] if notes is None else notes
     start, direction, (lo, hi), source = _course_line(test, course, t_s, joints_m, activity, config, notes)
-    progress = (fill_nan(pelvis_m(joints_m)[:, :2]) - start) @ direction
-    progress = _smooth(progress, _samples(t_s, config.crossing_window_s))
-    enter = _first_crossing(t_s, progress, lo)
-    leave = None if enter is None else _first_crossing(t_s, progress, hi, enter[1])
-    if leave is None:
+    enter_t, enter_k, leave_t, leave_k, progress = _zone_crossings(t_s, joints_m[:, None], start[None],
+                                                                   direction[None], (lo, hi), config)
+    if leave_k[0] < 0:
         raise _Absent(f"the pelvis does not cross the timed zone {lo:g}-{hi:g} m (it reaches "
                       f"{np.nanmax(progress):.2f} m along the course)")
+    enter, leave = (float(enter_t[0]), int(enter_k[0])), (float(leave_t[0]), int(leave_k[0]))
     time_s = leave[0] - enter[0]
     return {"value": round((hi - lo) / time_s, 4), "unit": "m/s", "time_s": round(time_s, 4),
             "distance_m": hi - lo, "zone_m": [lo, hi], "t_start_s": round(enter[0], 4),
@@ -700,11 +743,20 @@ def _first_within(x: np.ndarray, lo: int, hi: int, level: float, below: bool) ->
 
 
 def _running_medians(x: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray]:
-    """Medians of x over the `size` samples before each sample and over the `size` samples after it
-    (both ending / starting at the sample; shorter at the ends)."""
-    padded = np.concatenate([np.full(size - 1, np.nan), x, np.full(size - 1, np.nan)])
-    windows = np.lib.stride_tricks.sliding_window_view(padded, size)
-    return np.nanmedian(windows[:len(x)], axis=1), np.nanmedian(windows[size - 1:], axis=1)
+    """Medians of x (K, ...) along axis 0 over the `size` samples before each sample and over the `size`
+    samples after it (both ending / starting at the sample; shorter at the ends)."""
+    K = len(x)
+    pad = np.full((size - 1,) + x.shape[1:], np.nan)
+    windows = np.lib.stride_tricks.sliding_window_view(np.concatenate([pad, x, pad]), size, axis=0)
+    before, after = windows[:K], windows[size - 1:]
+    if not np.isfinite(x).all():
+        return np.nanmedian(before, axis=-1), np.nanmedian(after, axis=-1)
+    # only the windows that reach into the padding need nanmedian (slow); the others hold no NaN
+    short = min(size - 1, K)
+    out_before, out_after = np.median(before, axis=-1), np.median(after, axis=-1)
+    out_before[:short], out_after[K - short:] = (np.nanmedian(before[:short], axis=-1),
+                                                 np.nanmedian(after[K - short:], axis=-1))
+    return out_before, out_after
 
 
 def _departure(x: np.ndarray, level: np.ndarray, lo: int, hi: int, peak: float, f: float, backward: bool
@@ -719,12 +771,22 @@ def _departure(x: np.ndarray, level: np.ndarray, lo: int, hi: int, peak: float, 
     return lo + int(hit[-1] if backward else hit[0])
 
 
-def _transitions_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig
-                                 ) -> list[Transition]:
-    """Stand-ups and sit-downs from pelvis height and trunk lean (module docstring)."""
+def _transitions_from_kinematics(t_s: np.ndarray, skeletons_m: np.ndarray, config: OutputsConfig
+                                 ) -> list[list[Transition]]:
+    """Stand-ups and sit-downs from pelvis height and trunk lean (module docstring) of each skeleton
+    (K, S, 7, 3, no NaN): the smoothed signals of all at once, the transitions of each in turn."""
     size = _samples(t_s, config.smoothing_s)
-    height = _smooth(pelvis_m(joints_m)[:, 2], size)
-    lean = _smooth(trunk_lean_rad(joints_m), size)
+    height = _smooth(pelvis_m(skeletons_m)[..., 2], size)
+    lean = _smooth(trunk_lean_rad(skeletons_m), size)
+    lean_before, lean_after = _running_medians(lean, size)
+    return [_transitions_of(t_s, height[:, s], lean[:, s], lean_before[:, s], lean_after[:, s], size, config)
+            for s in range(skeletons_m.shape[1])]
+
+
+def _transitions_of(t_s: np.ndarray, height: np.ndarray, lean: np.ndarray, lean_before: np.ndarray,
+                    lean_after: np.ndarray, size: int, config: OutputsConfig) -> list[Transition]:
+    """One skeleton's transitions from its smoothed pelvis height and trunk lean (K,) and the lean's
+    running medians before and after each keyframe over `size` keyframes."""
     low, high = np.percentile(height, [5, 95])
     if high - low < config.min_sit_stand_m:
         return []
@@ -737,7 +799,6 @@ def _transitions_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: 
     crossings = np.flatnonzero(state[1:] != state[:-1]) + 1
     reach = _samples(t_s, config.max_transition_s)
     f = config.transition_threshold
-    lean_before, lean_after = _running_medians(lean, size)
     out = []
     for i, c in enumerate(crossings):
         rising = bool(state[c])
@@ -769,11 +830,18 @@ def _transitions_from_kinematics(t_s: np.ndarray, joints_m: np.ndarray, config: 
 def sit_stand_transitions(t_s: np.ndarray, joints_m: np.ndarray, activity: np.ndarray | None,
                           config: OutputsConfig = OutputsConfig()) -> tuple[list[Transition], str]:
     """Stand-ups and sit-downs in time order, and their source ('kinematics' or 'activity labels')."""
+    return _sit_stand_transitions(t_s, fill_nan(joints_m)[:, None], activity, config)[0]
+
+
+def _sit_stand_transitions(t_s: np.ndarray, skeletons_m: np.ndarray, activity: np.ndarray | None,
+                           config: OutputsConfig) -> list[tuple[list[Transition], str]]:
+    """sit_stand_transitions of each skeleton (K, S, 7, 3, no NaN)."""
     if config.sit_stand_source == "activity":
         if activity is not None and np.any(np.isin(activity, (_STANDING_UP, _SITTING_DOWN))):
-            return _transitions_from_activity(t_s, np.asarray(activity)), "activity labels"
+            labelled = _transitions_from_activity(t_s, np.asarray(activity)), "activity labels"
+            return [labelled] * skeletons_m.shape[1]
         log.warning("no standing_up/sitting_down labels; sit-to-stand timing from kinematics")
-    return _transitions_from_kinematics(t_s, fill_nan(joints_m), config), "kinematics"
+    return [(found, "kinematics") for found in _transitions_from_kinematics(t_s, skeletons_m, config)]
 
 
 def five_times_sit_to_stand(t_s: np.ndarray, transitions: list[Transition]) -> dict:

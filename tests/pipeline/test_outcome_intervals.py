@@ -10,7 +10,8 @@ import pytest
 
 from pipeline.core.config import OutputsConfig, load_config
 from pipeline.core.records import Contacts
-from pipeline.outputs.outcomes import bootstrap_interval, clinical_outcomes, outcome_entries
+from pipeline.outputs import outcomes
+from pipeline.outputs.outcomes import bootstrap_interval, clinical_outcomes, outcome_entries, outcome_names
 from pipeline.simulator.clinical import simulate_motion
 from pipeline.simulator.motion import draw_participant
 
@@ -95,3 +96,51 @@ def test_without_joint_sigmas_the_event_intervals_are_null_with_their_reason():
     assert out["gait_speed"]["ci95"] is None
     assert out["gait_speed"]["ci95_note"] == "no joint sigmas for this estimate"
     assert out["step_length"]["ci95"] is not None  # the bootstrap needs none
+
+
+def _event_names(test: str) -> list[str]:
+    return [n for n in outcome_names(test) if n == "gait_speed" or n.startswith(("tug_time", "five_times"))]
+
+
+@pytest.mark.parametrize("test, course", [("10mwt", None), ("10mwt", {}), ("tug", None), ("5xsts", None)])
+def test_the_outcomes_of_a_batch_of_sampled_skeletons_are_those_of_each_skeleton_alone(test, course, monkeypatch):
+    """The intervals measure the sampled skeletons all at once; each one's values are what the outcome
+    functions give it alone (recording course or each skeleton's own detected walk), whatever the batch."""
+    sim, body = _body(test)
+    course = sim.course if course is None else course
+    t_s, joints, activity = body.t_s, body.joints_world_m, body.activity
+    config = dataclasses.replace(CONFIG, ci_samples=5)
+    (skeletons,) = outcomes.sampled_skeletons(t_s, joints, np.full(joints.shape, 0.03), config)
+    monkeypatch.setattr(outcomes, "SAMPLE_BATCH_DRAWS", 1)  # one skeleton per batch: the same draws
+    alone = list(outcomes.sampled_skeletons(t_s, joints, np.full(joints.shape, 0.03), config))
+    assert skeletons.shape == (len(t_s), 5, 7, 3) and len(alone) == 5
+    assert all(np.array_equal(a[:, 0], skeletons[:, s]) for s, a in enumerate(alone))
+    names = _event_names(test)
+    batch = outcomes._event_outcomes(t_s, skeletons, activity, test, course, names, config)
+    for s in range(5):
+        one = skeletons[:, s]
+        if test == "10mwt":
+            expected = {"gait_speed": outcomes.timed_walk(t_s, one, activity, test, course, config)["value"]}
+        else:
+            transitions, _ = outcomes.sit_stand_transitions(t_s, one, activity, config)
+            if test == "tug":
+                tug = outcomes.timed_up_and_go(t_s, one, transitions, config)
+                expected = {"tug_time": tug["value"]} | {f"tug_time.phases.{k}": v["value"]
+                                                         for k, v in tug["phases"].items()}
+            else:
+                expected = {"five_times_sit_to_stand_time": outcomes.five_times_sit_to_stand(t_s, transitions)["value"]}
+        assert set(expected) == set(names)
+        assert {n: batch[n][s] for n in names} == expected
+
+
+def test_running_medians_match_nanmedian_over_the_padded_windows():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(40, 3))
+    gappy = x.copy()
+    gappy[[5, 30], 1] = np.nan
+    for values in (x, gappy, x[:4]):
+        for size in (2, 4, 7):
+            before, after = outcomes._running_medians(values, size)
+            for k in range(len(values)):
+                np.testing.assert_array_equal(before[k], np.nanmedian(values[max(k - size + 1, 0):k + 1], axis=0))
+                np.testing.assert_array_equal(after[k], np.nanmedian(values[k:k + size], axis=0))
