@@ -245,8 +245,9 @@ def contact_gaps(t_s: np.ndarray, contact: np.ndarray) -> list[tuple[str, float,
 
 
 def _walking_mask(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Where the smoothed pelvis moves faster than walk_speed_min_m_s (K,), and its velocity (K, 2)."""
-    pelvis = _smooth(pelvis_m(joints_m)[:, :2], _samples(t_s, config.smoothing_s))
+    """Where the smoothed pelvis moves faster than walk_speed_min_m_s (K, ...), and its velocity (K, ..., 2),
+    of joints_m (K, ..., 7, 3)."""
+    pelvis = _smooth(pelvis_m(joints_m)[..., :2], _samples(t_s, config.smoothing_s))
     velocity = np.gradient(pelvis, t_s, axis=0)
     return np.linalg.norm(velocity, axis=-1) > config.walk_speed_min_m_s, velocity
 
@@ -553,10 +554,12 @@ def _event_outcomes(t_s: np.ndarray, skeletons_m: np.ndarray, activity: np.ndarr
         values["gait_speed"] = gait_speeds(t_s, skeletons_m, activity, test, course, config)
     if test in ("tug", "5xsts"):
         filled = fill_nan(skeletons_m)
+        heading, walking = travel_heading_rad(t_s, filled, config) if test == "tug" else (None, None)
         for s, (transitions, _) in enumerate(_sit_stand_transitions(t_s, filled, activity, config)):
             with contextlib.suppress(_Absent):
                 if test == "tug":
-                    tug = timed_up_and_go(t_s, filled[:, s], transitions, config)
+                    tug = timed_up_and_go(t_s, np.ascontiguousarray(filled[:, s]), transitions, config,
+                                          (heading[:, s], walking[:, s]))
                     found = {"tug_time": tug["value"]} | {f"tug_time.phases.{k}": v["value"]
                                                          for k, v in tug.get("phases", {}).items()}
                 else:
@@ -858,22 +861,26 @@ def five_times_sit_to_stand(t_s: np.ndarray, transitions: list[Transition]) -> d
 
 def travel_heading_rad(t_s: np.ndarray, joints_m: np.ndarray, config: OutputsConfig = OutputsConfig()
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """Unwrapped direction of travel of the smoothed pelvis (K,), radians, held where it stands, and
-    where it walks (K,) bool. (The hip axis is a poor heading seen from the side: it lies along depth.)"""
+    """Unwrapped direction of travel of the smoothed pelvis (K, ...), radians, held where it stands, and
+    where it walks (K, ...) bool, of joints_m (K, ..., 7, 3) (one skeleton, or several at once). (The hip
+    axis is a poor heading seen from the side: it lies along depth.)"""
     walking, velocity = _walking_mask(t_s, joints_m, config)
     velocity = _smooth(velocity, _samples(t_s, 2 * config.smoothing_s))
-    heading = np.where(walking, np.arctan2(velocity[:, 1], velocity[:, 0]), np.nan)
-    if not walking.any():
-        return np.zeros(len(t_s)), walking
-    k = np.flatnonzero(walking)
-    unwrapped = np.unwrap(heading[k])
-    return np.interp(np.arange(len(t_s)), k, unwrapped), walking
+    heading = np.where(walking, np.arctan2(velocity[..., 1], velocity[..., 0]), np.nan)
+    flat_heading, flat_walking = heading.reshape(len(t_s), -1), walking.reshape(len(t_s), -1)
+    out = np.zeros(flat_heading.shape)
+    for c in np.flatnonzero(flat_walking.any(axis=0)):
+        k = np.flatnonzero(flat_walking[:, c])
+        out[:, c] = np.interp(np.arange(len(t_s)), k, np.unwrap(flat_heading[k, c]))
+    return out.reshape(heading.shape), walking
 
 
-def _turns(t_s: np.ndarray, joints_m: np.ndarray, lo: int, hi: int, config: OutputsConfig) -> np.ndarray:
-    """(T, 2) [start, stop) keyframes in [lo, hi) where the direction of travel turns faster than
-    turn_rate_deg_s, gaps shorter than 0.5 s closed, turns shorter than 0.2 s dropped."""
-    heading, walking = travel_heading_rad(t_s, joints_m, config)
+def _turns(t_s: np.ndarray, travel: tuple[np.ndarray, np.ndarray], lo: int, hi: int, config: OutputsConfig
+           ) -> np.ndarray:
+    """(T, 2) [start, stop) keyframes in [lo, hi) where the direction of travel (travel_heading_rad's
+    heading and walking (K,)) turns faster than turn_rate_deg_s, gaps shorter than 0.5 s closed, turns
+    shorter than 0.2 s dropped."""
+    heading, walking = travel
     rate = np.gradient(heading, t_s)
     turning = walking & (np.abs(rate) > np.deg2rad(config.turn_rate_deg_s))
     turning[:lo], turning[hi:] = False, False
@@ -887,9 +894,10 @@ def _turns(t_s: np.ndarray, joints_m: np.ndarray, lo: int, hi: int, config: Outp
 
 
 def timed_up_and_go(t_s: np.ndarray, joints_m: np.ndarray, transitions: list[Transition],
-                    config: OutputsConfig = OutputsConfig()) -> dict:
+                    config: OutputsConfig = OutputsConfig(), travel: tuple[np.ndarray, np.ndarray] | None = None
+                    ) -> dict:
     """TUG time (s) from the first stand-up's start to the last sit-down's end, its five phases and its
-    walk (the steps of the cadence)."""
+    walk (the steps of the cadence). travel: travel_heading_rad of joints_m where computed already."""
     ups = [tr for tr in transitions if tr.kind == "stand_up"]
     downs = [tr for tr in transitions if tr.kind == "sit_down"]
     if not ups or not downs or downs[-1].t_start_s <= ups[0].t_end_s:
@@ -900,7 +908,8 @@ def timed_up_and_go(t_s: np.ndarray, joints_m: np.ndarray, transitions: list[Tra
            "t_end_s": round(down.t_end_s, 4), "frames": [up.k_start, down.k_end]}
     pelvis = fill_nan(pelvis_m(joints_m)[:, :2])
     chair = pelvis[up.k_start]
-    turns = _turns(t_s, fill_nan(joints_m), up.k_end, down.k_start, config)
+    travel = travel_heading_rad(t_s, fill_nan(joints_m), config) if travel is None else travel
+    turns = _turns(t_s, travel, up.k_end, down.k_start, config)
     k_back = down.k_start  # the start of the turn-and-sit: the end of the walk
     if len(turns):
         distance = np.linalg.norm(pelvis - chair, axis=-1)
