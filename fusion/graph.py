@@ -900,11 +900,21 @@ def _recalibrate_unfit(inputs: FusionInputs, values: gtsam.Values, imus: tuple[f
     return restart, kept, note
 
 
+CHECK_BLOCK_COST = 4.5
+"""Most that one joint's pixel pair, or its depth, adds to a keyframe's camera_costs (whitened units: half
+of 3 sigma squared). Keypoints the guess followed and the solution rightly left (a left/right swap over a
+few keyframes, some 20 sigma off) are the guess's outliers, not a worse fit of the solution: capped, each
+weighs no more than any other 3-sigma miss, and a solution dragged off what the camera sees still shows."""
+
+
 def camera_costs(batch: fa.BatchEvaluation, joints_m: np.ndarray) -> np.ndarray:
     """(K,) every keyframe's camera cost at joints (K, 7, 3): 0.5 sum of its squared whitened, robust
-    reprojection and depth residuals (factors.camera_residuals, with the depth gate's weights)."""
+    reprojection and depth residuals (factors.camera_residuals, with the depth gate's weights), each
+    joint's pixel pair and depth at most CHECK_BLOCK_COST."""
     r, _ = fa.camera_residuals(batch.measurement, batch.camera, np.asarray(joints_m, dtype=float), None)
-    return 0.5 * np.sum(r ** 2, axis=1)
+    r = r.reshape(len(r), N_JOINTS, 3)
+    blocks = 0.5 * np.stack([np.sum(r[..., :2] ** 2, axis=-1), r[..., 2] ** 2], axis=-1)
+    return np.sum(np.minimum(blocks, CHECK_BLOCK_COST), axis=(1, 2))
 
 
 def worse_stretches(cost: np.ndarray, initial_cost: np.ndarray, t_s: np.ndarray, config: GraphConfig

@@ -786,9 +786,11 @@ class GraphConfig:
     (the guess's link twists are noise, as the EKF's are when its hips are poor): the graph is solved
     without that IMU first, the mounting calibrated again on that solution and kept if it fits there."""
     check_cost_ratio: NonNegative = 1.5
-    """Batch: where the solution's camera cost (whitened reprojection + depth) over check_window_s exceeds
-    this many times the initial guess's, the graph worsened its own frames in view: the recording is solved
-    again in segments split there (and at the gaps in vision) and the better of the two kept. 0: no check."""
+    """Batch: where the solution's camera cost (whitened reprojection + depth, each joint's share capped at a
+    3-sigma miss, so that keypoints the guess followed and the solution left out do not count) over
+    check_window_s exceeds this many times the initial guess's, the graph worsened its own frames in view:
+    the recording is solved again in segments split there (and at the gaps in vision) and the better of the
+    two kept. 0: no check."""
     check_window_s: Positive = 1.0
     """Length of the stretches the check compares (and the shortest gap in vision it splits at)."""
 

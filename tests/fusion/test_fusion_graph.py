@@ -14,7 +14,7 @@ from fusion.ekf import run_ekf
 from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
 from pipeline.core.config import EkfConfig, GraphConfig
 from pipeline.core.records import IMU_SENSORS, frame_steps
-from pipeline.core.skeleton import LEG_PAIRS, LINKS
+from pipeline.core.skeleton import LEG_PAIRS, LINKS, forward_kinematics
 
 CONFIG = GraphConfig()
 
@@ -563,6 +563,24 @@ def test_camera_cost_check_stays_quiet_on_a_good_solution(walk):
     inputs, truth, ekf, prior = walk
     result = gr.solve_batch(inputs, ekf, CONFIG, prior=prior)
     assert result.notes == () and result.segments == () and "check" in result.timings_s
+
+
+def test_the_camera_cost_check_leaves_a_clean_standing_start_whole(sim, walk):
+    """The 10MWT's first 3 s (standing, then walking off). The EKF follows a left/right swap of the hip and
+    knee keypoints over three keyframes (some 20 sigma off) that the graph rightly leaves; uncapped, those
+    few residuals made the better solution's camera cost there worse than the guess's."""
+    inputs, truth = sim.window(*sim.simulate(), 0, 90)
+    ekf = run_ekf(inputs, EkfConfig())
+    result = gr.solve_batch(inputs, ekf, CONFIG, prior=walk[3])
+    assert result.segments == () and result.notes == ()
+    batch = gr._Problem(inputs, (ekf.root_m, ekf.R_world_link, ekf.lengths_m), CONFIG, None).batch
+    guess = forward_kinematics(ekf.root_m, ekf.R_world_link, ekf.lengths_m)
+    uncapped = lambda j: 0.5 * np.sum(fa.camera_residuals(batch.measurement, batch.camera, j, None)[0] ** 2, 1)  # noqa: E731
+    assert gr.worse_stretches(uncapped(result.joints_m), uncapped(guess), inputs.t_s, CONFIG).any()
+    assert not gr.worse_stretches(gr.camera_costs(batch, result.joints_m), gr.camera_costs(batch, guess),
+                                  inputs.t_s, CONFIG).any()
+    error = lambda j: np.median(np.linalg.norm(j - truth.joints_m, axis=-1))  # noqa: E731
+    assert error(result.joints_m) < 0.8 * error(guess)
 
 
 def test_worse_stretches_and_segment_bounds():
