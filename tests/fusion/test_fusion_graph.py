@@ -575,7 +575,8 @@ def test_the_camera_cost_check_leaves_a_clean_standing_start_whole(sim, walk):
     assert result.segments == () and result.notes == ()
     batch = gr._Problem(inputs, (ekf.root_m, ekf.R_world_link, ekf.lengths_m), CONFIG, None).batch
     guess = forward_kinematics(ekf.root_m, ekf.R_world_link, ekf.lengths_m)
-    uncapped = lambda j: 0.5 * np.sum(fa.camera_residuals(batch.measurement, batch.camera, j, None)[0] ** 2, 1)  # noqa: E731
+    residuals = lambda j: fa.camera_residuals(batch.measurement, batch.camera, j, None)[0]  # noqa: E731
+    uncapped = lambda j: 0.5 * np.sum(residuals(j) ** 2, axis=1)  # noqa: E731
     assert gr.worse_stretches(uncapped(result.joints_m), uncapped(guess), inputs.t_s, CONFIG).any()
     assert not gr.worse_stretches(gr.camera_costs(batch, result.joints_m), gr.camera_costs(batch, guess),
                                   inputs.t_s, CONFIG).any()
