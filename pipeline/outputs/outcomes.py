@@ -812,7 +812,7 @@ def _transitions_of(t_s: np.ndarray, height: np.ndarray, lean: np.ndarray, lean_
         # from the lean's half-way point back to where it leaves the level it holds over the `size` samples
         # before (forward to where it reaches the level it holds over the `size` samples after)
         top = lean[peak]
-        before, after = np.median(lean[lo:lo + size]), np.median(lean[max(hi + 1 - size, 0):hi + 1])
+        before, after = lean_after[lo], lean_before[hi]  # medians of lean[lo:lo + size], lean[hi + 1 - size:hi + 1]
         half_up = _last_within(lean, lo, peak, 0.5 * (before + top), below=True)
         half_down = _first_within(lean, peak, hi, 0.5 * (after + top), below=True)
         lean_start = _departure(lean, lean_before, lo, half_up, top, f, backward=True)
