@@ -307,6 +307,7 @@ fusion:
     lambda_factor: 10.0
     lambda_max: 100000000.0
     fixed_lag_keyframes: 20
+    fixed_lag_root_sigma_m: 100.0
     fixed_lag_sigma: true
     relinearize_threshold: 0.01
     calibration_pair_step: 3

@@ -1116,6 +1116,10 @@ class FixedLagGraph:
             # Start keyframe k from the guess, moved by how far the estimate of k - 1 is from its guess.
             shift = self.estimate.atPoint3(fa.root_key(k - 1)) - self.root0[k - 1]
             fa.insert_keyframe(new_values, k, self.root0[k] + shift, self.R0[k])
+            # and hold it there, weakly: a keyframe nothing else places (out of view, no contact, no prior
+            # step) would leave the smoother's system indeterminate
+            factors.append(gtsam.PriorFactorPoint3(fa.root_key(k), self.root0[k] + shift,
+                                                   gtsam.noiseModel.Isotropic.Sigma(3, config.fixed_lag_root_sigma_m)))
         else:
             fa.insert_keyframe(new_values, k, self.root0[k], self.R0[k])
             new_values.insert(fa.LENGTHS_KEY, self.L0)

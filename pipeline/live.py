@@ -43,6 +43,9 @@ from pipeline.core.skeleton import N_JOINTS
 log = logging.getLogger(__name__)
 
 GRAPH_METHODS = ("baseline", "cv", "koopman")
+TIME_TOLERANCE_S = 1e-4
+"""Time spans are compared with this slack: frame times read from different files (a CSV's decimals, a camera
+file's milliseconds) differ in their last bits, and a block must not end one frame earlier for it."""
 MAX_WARMUP_S = 30.0
 """The longest a stream may take to show the person whole (every joint with its depth) before it is refused."""
 TIMED_OUTCOMES = ("gait_speed", "tug_time", "five_times_sit_to_stand_time")
@@ -178,9 +181,9 @@ class LiveEngine:
         self.people.append(np.asarray(frame.people, dtype=float))
         self.depth.append(frame.depth_m)
         live = self.config.live
-        if not self.started and self.t[-1] - self.t[0] < live.warmup_s:
+        if not self.started and self.t[-1] - self.t[0] < live.warmup_s - TIME_TOLERANCE_S:
             return []
-        if self.t[-1] - self.t[self.done] >= live.block_s or not self.started:
+        if self.t[-1] - self.t[self.done] >= live.block_s - TIME_TOLERANCE_S or not self.started:
             return self._block(len(self.t))
         return []
 
@@ -218,7 +221,8 @@ class LiveEngine:
         from pipeline.estimate import fusion_inputs
 
         first = self.done
-        context = max(0, first - int(np.searchsorted(self.t, self.t[first] - self.config.live.context_s)))
+        context = max(0, first - int(np.searchsorted(self.t, self.t[first] - self.config.live.context_s
+                                                      - TIME_TOLERANCE_S)))
         lo = first - min(context, first - self.depth_first)
         window = self._window(lo, stop)
         with _quiet("perception", "fusion") if self.started else contextlib.nullcontext(), single_threaded_blas():
@@ -238,7 +242,8 @@ class LiveEngine:
             prefix = self._perception(imu)
             ready = stop
             if imu is not None and not final:
-                ready = int(np.searchsorted(self.t, self.t[stop - 1] - self._contact_lookahead_s(), side="right"))
+                ready = int(np.searchsorted(self.t, self.t[stop - 1] - self._contact_lookahead_s() + TIME_TOLERANCE_S,
+                                            side="right"))
             first_step = self.stepped
             left = []
             if ready > first_step:
@@ -299,7 +304,7 @@ class LiveEngine:
         from pipeline.estimate import fusion_inputs
 
         live, span = self.config.live, self.t[self.done - 1] - self.t[0]
-        if self.imu_raw and not self._imu_synced(final or span >= live.clock_sync_max_s):
+        if self.imu_raw and not self._imu_synced(final or span >= live.clock_sync_max_s - TIME_TOLERANCE_S):
             return False
         prefix = self._perception(None)
         try:
@@ -694,7 +699,7 @@ class _Reporter:
         from pipeline.outputs.outcomes import clinical_outcomes, outcome_entries
 
         t, joints, activity, contact = engine.estimated()
-        if len(t) < 2 or (self.next_s is not None and t[-1] < self.next_s):
+        if len(t) < 2 or (self.next_s is not None and t[-1] < self.next_s - TIME_TOLERANCE_S):
             return
         self.next_s = t[-1] + self.config.live.report_every_s
         with _quiet("pipeline.outputs"):

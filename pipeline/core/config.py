@@ -776,6 +776,9 @@ class GraphConfig:
     """Give up on a step when the damping exceeds this."""
     fixed_lag_keyframes: Annotated[int, Range(2)] = 20
     """Window length K of the fixed-lag smoother."""
+    fixed_lag_root_sigma_m: Positive = 100.0
+    """Fixed lag: a weak prior of each new keyframe's root at its starting point, so that one nothing else
+    places (out of view, no contact, no prior step) leaves the smoother's system determinate."""
     fixed_lag_sigma: bool = True
     """Fixed lag: joint sigmas of every keyframe as it leaves the window, from the smoother's marginal
     covariance of its state and the lengths (fusion.graph.FixedLagGraph); about a quarter of the fixed

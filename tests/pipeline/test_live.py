@@ -136,7 +136,21 @@ def test_a_camera_file_plays_back_as_its_recording_folder(walk, played):
     counts = np.stack([read_depth_png(f, recording.meta.depth_intrinsics) for f in recording.depth_files])
     write_db3(folder / "camera.db3", counts, 1e3 * recording.depth_t_s, intrinsics=recording.meta.depth_intrinsics)
     live_session(folder, root / "from_bag", config, printer=lambda line: None)
-    assert np.allclose(_joints(root / "from_bag"), _joints(played[0]), rtol=0.0, atol=1e-6)
+    bag, png = root / "from_bag", played[0]
+    for stage in ("perception", "init"):  # the same frames, perceived the same (their times differ in the last bit)
+        a, b = load_stage(bag, stage).arrays, load_stage(png, stage).arrays
+        assert a.keys() == b.keys()
+        for name in a:
+            if a[name].dtype.kind == "f":
+                assert np.allclose(a[name], b[name], rtol=0.0, atol=1e-9, equal_nan=True), (stage, name)
+            else:
+                assert np.array_equal(a[name], b[name]), (stage, name)
+    # the fixed-lag graph's relinearisation amplifies those last bits later in the walk (BENCHMARKS.md, Live)
+    assert np.allclose(_joints(bag)[:100], _joints(png)[:100], rtol=0.0, atol=1e-6)
+    truth = recording.truth.joints
+    medians = [evaluate_estimate(load_stage(o, "graph").arrays["t_s"], _joints(o), truth, recording.meta.camera_pose)
+               ["form_error_m"]["median"] for o in (bag, png)]
+    assert abs(medians[0] - medians[1]) < 0.003
 
 
 def _cli(*argv):
