@@ -5,14 +5,18 @@ A stream is a recording played back (a recording folder, or one holding a RealSe
 as fast as it can be processed, or with `realtime` at the speed it was recorded) or a connected RealSense
 camera. It is perceived causally, in blocks of live.block_s:
 
-- The first live.warmup_s fix what the rest is perceived with (`LiveEngine._start`): the floor plane, the
-  camera pose (recording.yaml's, else measured), the depth noise model, the IMUs' gyro bias, clock offset,
-  labels and mounting, and the first guess of the link lengths.
+- The first live.warmup_s fix what the rest is perceived with (`LiveEngine._first_block`): the floor plane,
+  the camera pose (recording.yaml's, else measured) and the depth noise model.
 - Each block's frames, with the live.context_s before them, go through the perception stage (person
-  tracking, swap repair, joint depth and hidden legs) with that floor and pose; the IMU samples up to the
-  block's last frame are put on the camera clock with the warm-up's offset; the EKF on the same frames gives
-  each new keyframe its starting point; the contact classifier reads the IMU samples so far.
-- The keyframes then enter fusion.graph.FixedLagGraph one at a time; one that leaves the window is final.
+  tracking, swap repair, joint depth and hidden legs) with that floor and pose, and the EKF on the same
+  frames gives each new keyframe its starting point.
+- The graph starts once the IMUs' labels, gyro bias and clock offset are found on the frames so far (the
+  offset estimated, given in recording.yaml, or live.clock_sync_max_s passed: `_imu_synced`) and every joint
+  has been seen with its depth; their mounting and the link lengths' first guess come from those frames.
+  From then on the IMU samples up to each block's last frame are put on the camera clock with that offset,
+  and the contact classifier reads them.
+- The keyframes enter fusion.graph.FixedLagGraph one at a time, as far as the contact classifier has the IMU
+  samples it looks ahead to; one that leaves the window is final (its joints on the lengths of that moment).
 
 Nothing of a frame after a block is read while the block is processed (tests/pipeline/test_live.py
 changes the frames after a time and checks that every keyframe estimated before is the same bit for bit).
