@@ -308,9 +308,9 @@ class LiveEngine:
         from pipeline.estimate import fusion_inputs
 
         live, span = self.config.live, self.t[self.done - 1] - self.t[0]
-        if self.imu_raw and not self._imu_synced(final or span >= live.clock_sync_max_s - TIME_TOLERANCE_S):
-            return False
         prefix = self._perception(None)
+        if self.imu_raw and not self._imu_synced(prefix, final or span >= live.clock_sync_max_s - TIME_TOLERANCE_S):
+            return False
         try:
             ekf = run_ekf(fusion_inputs(SimpleNamespace(meta=self.meta), prefix, self.config),
                           self.config.fusion.ekf)
@@ -325,9 +325,10 @@ class LiveEngine:
         log.info("live: the graph starts after %.2f s of stream", span)
         return True
 
-    def _imu_synced(self, last_try: bool) -> bool:
+    def _imu_synced(self, prefix, last_try: bool) -> bool:
         """The IMUs cleaned on the frames so far (perception.imu.clean_imu: labels, clock offset, gyro bias),
-        kept for the rest of the stream, once the offset is estimated, given, or this is the `last_try`."""
+        kept for the rest of the stream, once the offset is estimated, given, or this is the `last_try`;
+        `prefix`: the perception of those frames."""
         from perception.imu import clean_imu, relabel, to_seconds
         from pipeline.core.records import JointTrack
         from perception.stage import vision_sigma_m
@@ -335,7 +336,6 @@ class LiveEngine:
         cfg = self.config.perception.imu
         given = self.meta.imu_clock_offset_s
         seconds, _ = to_seconds(self.imu_raw, cfg.rate_hz)
-        prefix = self._perception(None)
         t = prefix.keypoints.t_s
         vision = JointTrack(t, prefix.vision_world_m, np.full(len(t), -1, np.int8))
         with _quiet("perception") if not last_try else contextlib.nullcontext():
