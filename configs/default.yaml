@@ -51,6 +51,9 @@ simulator:
     step_width_m:
     - 0.08
     - 0.12
+    stance_width_m:
+    - 0.15
+    - 0.35
     asymmetry:
     - 0.0
     - 0.1

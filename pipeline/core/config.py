@@ -154,6 +154,9 @@ class GaitConfig:
     speed_m_s: tuple[Positive, Positive] = (0.5, 1.5)
     cadence_steps_min: tuple[Positive, Positive] = (80.0, 120.0)
     step_width_m: tuple[NonNegative, NonNegative] = (0.08, 0.12)
+    stance_width_m: tuple[NonNegative, NonNegative] = (0.15, 0.35)
+    """Distance between the ankle centres when standing still or seated (one per participant): hip width
+    up to a wide calibration stance."""
     asymmetry: tuple[Fraction, Fraction] = (0.0, 0.1)
     """Relative difference between right and left step length."""
     stance_fraction: OpenFraction = 0.6

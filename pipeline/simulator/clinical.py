@@ -98,7 +98,7 @@ def _chair(p: mo.Participant, seat_xy: np.ndarray, heading: float) -> list[Box]:
 def _standing_ankles(p: mo.Participant, xy: np.ndarray, heading: float) -> np.ndarray:
     left = np.array([-np.sin(heading), np.cos(heading), 0.0])
     base = np.array([xy[0], xy[1], p.ankle_height_m])
-    return np.stack([base - 0.5 * p.hip_width_m * left, base + 0.5 * p.hip_width_m * left])
+    return np.stack([base - 0.5 * p.stance_width_m * left, base + 0.5 * p.stance_width_m * left])
 
 
 def _straight_walk(p, tl, rng, start_x: float, length_m: float, stand_s=(1.5, 1.5)):

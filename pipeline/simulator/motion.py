@@ -52,6 +52,8 @@ class Participant:
     speed_m_s: float
     cadence_steps_min: float
     step_width_m: float
+    stance_width_m: float
+    """Distance between the ankle centres when standing still or seated, and after a walk's closing step."""
     asymmetry: float
     """Right step = (1 + a/2) x, left = (1 - a/2) x the mean step."""
     stance_fraction: float
@@ -98,6 +100,10 @@ def draw_participant(number: int, config: GaitConfig) -> Participant:
     span = (speed - lo) / (hi - lo) if hi > lo else 0.5
     c_lo, c_hi = config.cadence_steps_min
     cadence = float(np.clip(c_lo + span * (c_hi - c_lo) + rng.normal(0.0, 4.0), c_lo, c_hi))
+    step_width = rng.uniform(*config.step_width_m)
+    asymmetry = rng.uniform(*config.asymmetry)
+    transition = rng.uniform(*config.transition_s)
+    stance_width = rng.uniform(*config.stance_width_m)  # drawn last: the earlier draws stay as they were
     return Participant(
         number=number,
         stature_m=float(stature),
@@ -108,10 +114,11 @@ def draw_participant(number: int, config: GaitConfig) -> Participant:
         shape=body_shape_for(stature),
         speed_m_s=float(speed),
         cadence_steps_min=cadence,
-        step_width_m=float(rng.uniform(*config.step_width_m)),
-        asymmetry=float(rng.uniform(*config.asymmetry)),
+        step_width_m=float(step_width),
+        stance_width_m=float(stance_width),
+        asymmetry=float(asymmetry),
         stance_fraction=config.stance_fraction,
-        transition_s=float(rng.uniform(*config.transition_s)),
+        transition_s=float(transition),
         seat_height_m=config.seat_height_m,
     )
 
@@ -235,7 +242,7 @@ def seated_pelvis(p: Participant, seat_xy: np.ndarray) -> np.ndarray:
 def seated_ankles(p: Participant, seat_xy: np.ndarray, heading: float) -> np.ndarray:
     """(2, 3) feet flat in front of a seat, shanks near vertical."""
     base = np.array([seat_xy[0], seat_xy[1], p.ankle_height_m]) + 0.92 * p.thigh_m * _forward(heading)
-    half = 0.5 * p.hip_width_m * _left(heading)
+    half = 0.5 * p.stance_width_m * _left(heading)
     return np.stack([base - half, base + half])
 
 
@@ -399,7 +406,7 @@ def plan_steps(p: Participant, path: Path, start_ankles: np.ndarray, t0: float, 
     last_sigma = [0.0, 0.0]
     for j, (sig, f) in enumerate(zip(sigmas, feet)):
         xy, heading = path.at(sig)
-        width = p.step_width_m if j < len(sigmas) - 1 and sig < length else p.hip_width_m
+        width = p.step_width_m if j < len(sigmas) - 1 and sig < length else p.stance_width_m
         ankle = np.array([xy[0], xy[1], p.ankle_height_m]) + side[f] * width * _left(heading)
         prev = prints[f][-1]
         toe_off = t_strike - swing_t
