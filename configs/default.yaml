@@ -216,6 +216,21 @@ learning:
     body_length_scale: 4.0
     body_ridge: 1.0
     body_seed: 0
+    body_damping:
+    - 0.0
+    - 0.5
+    - 0.7
+    - 0.8
+    - 0.9
+    - 0.95
+    - 1.0
+    body_shrink:
+    - 0.0
+    - 0.5
+    - 1.0
+    body_select_every: 4
+    body_select_steps: 15
+    body_select_slack_cm: 0.005
   contact:
     windows_s:
     - 0.05

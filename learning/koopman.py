@@ -19,7 +19,8 @@ J_i = K_a^[7] dPsi/dxbar (xbar_i); the scale (c_max - c_min) cancels. The 21-vec
 x.reshape(21) of a (7, 3) skeleton, [n^0_x, n^0_y, n^0_z, n^1_x, ...].
 
 This is the `paper` form (KoopmanTrainingConfig.form). The `body` form (BodyKoopmanPrior, order 2:
-it reads x_k and x_{k-1}) predicts in a body frame a residual over constant velocity; see its docstring.
+it reads x_k and x_{k-1}) predicts in a body frame a residual over a (damped) constant-velocity step; see
+its docstring.
 An artifact's header names its form (absent: paper); `load_koopman` reads either.
 
 `KoopmanPrior` is plain numpy (this module imports numpy, learning.artifacts and pipeline base modules
@@ -456,7 +457,9 @@ class BodyKoopmanPrior:
 
     i.e. the state rows of a linear map of Psi. W_a = 0 is constant velocity; W_a is the ridge fit of the
     residual over it (fit_body_koopman), which therefore never does worse in squared error on the training
-    triples. No rotation copies: the body frame removes the heading.
+    triples; or, with the damping and shrink chosen on held-out subjects (select_body_dynamics), a damped
+    step z_k + a (z_k - z_{k-1}) plus a shrunk fit, both in W_a. No rotation copies: the body frame removes
+    the heading.
     """
 
     W: np.ndarray
@@ -602,24 +605,29 @@ class BodyKoopmanPrior:
         return prior
 
 
-def fit_body_koopman(triples: "KoopmanTriples", config: "KoopmanTrainingConfig", config_hash: str,
-                     basis: tuple[np.ndarray, np.ndarray] | None = None) -> BodyKoopmanPrior:
-    """Residual weights per activity by ridge least squares, rows weighted by s^2 (world squared error).
+def _body_basis(config: "KoopmanTrainingConfig", basis: tuple[np.ndarray, np.ndarray] | None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(omega (F, 42), phase (F,)): `basis`, or drawn from config.body_seed."""
+    if basis is not None:
+        return tuple(np.asarray(a, dtype=float) for a in basis)
+    rng = np.random.default_rng(config.body_seed)
+    omega = rng.normal(0.0, 1.0 / config.body_length_scale, (config.body_features, _X2_DIM))
+    return omega, rng.uniform(0.0, 2 * np.pi, config.body_features)
 
-    Minimises sum_r s_r^2 |z_{k+1} - (2 z_k - z_{k-1}) - W^T Psi_r|^2 + ridge n |W|^2 over the triples of
-    each activity; W = 0 (constant velocity) is a candidate, so the fit is never worse on them. The random
-    frequencies and phases are drawn from config.body_seed, or given as `basis` (omega (F, 42), phase (F,)).
-    """
-    if len(triples) == 0:
-        raise ValueError("fit_body_koopman: no training triples")
-    if basis is None:
-        rng = np.random.default_rng(config.body_seed)
-        omega = rng.normal(0.0, 1.0 / config.body_length_scale, (config.body_features, _X2_DIM))
-        phase = rng.uniform(0.0, 2 * np.pi, config.body_features)
-    else:
-        omega, phase = (np.asarray(a, dtype=float) for a in basis)
-    F = len(phase)
-    n = 3 * N_JOINTS
+
+@dataclass(frozen=True)
+class _BodyGrams:
+    """The weighted least-squares sums of fit_body_koopman per activity, shared by every damping."""
+
+    u_mean: np.ndarray
+    u_std: np.ndarray
+    sums: dict
+    """code -> (G, H over constant velocity, H of the last step d = z_k - z_{k-1}, summed weight)."""
+
+
+def _body_grams(triples: "KoopmanTriples", config: "KoopmanTrainingConfig", omega: np.ndarray,
+                phase: np.ndarray) -> _BodyGrams:
+    n, F = 3 * N_JOINTS, len(phase)
     frame = BodyFrame.of(triples.x_m[:, 0])
     z = frame.to_body(np.concatenate([triples.x_m.reshape(len(triples), 2 * N_JOINTS, 3), triples.y_m], axis=1))
     z = z.reshape(len(triples), 3, n)
@@ -628,25 +636,138 @@ def fit_body_koopman(triples: "KoopmanTriples", config: "KoopmanTrainingConfig",
     std = np.where(std > 1e-12, std, 1.0)
     residual = z[:, 2] - 2 * z[:, 0] + z[:, 1]
     weight = frame.scale_m ** 2
-    W = np.zeros((len(ACTIVITIES), _X2_DIM + 1 + F, n))
-    fitted = np.zeros(len(ACTIVITIES), bool)
+    sums = {}
     for code in range(len(ACTIVITIES)):
         rows = np.flatnonzero(triples.activity == code)
         if 0 < len(rows) < config.min_pairs:
             log.warning("koopman: %d triples of %s (< %d): no weights", len(rows), ACTIVITIES[code], config.min_pairs)
         if len(rows) < config.min_pairs:
             continue
-        G, H = np.zeros((_X2_DIM + 1 + F,) * 2), np.zeros((_X2_DIM + 1 + F, n))
+        G, H, Hd = np.zeros((_X2_DIM + 1 + F,) * 2), np.zeros((_X2_DIM + 1 + F, n)), np.zeros((_X2_DIM + 1 + F, n))
         for start in range(0, len(rows), _CHUNK_ROWS // 4):
             chunk = rows[start:start + _CHUNK_ROWS // 4]
             psi = body_features((v[chunk] - mean) / std, omega, phase)
             wpsi = psi * weight[chunk, None]
             G += wpsi.T @ psi
             H += wpsi.T @ residual[chunk]
-        W[code] = solve_edmd(G, H, weight[rows].sum(), config.body_ridge).T
+            Hd += wpsi.T @ v[chunk, n:]
+        sums[code] = (G, H, Hd, weight[rows].sum())
+    return _BodyGrams(mean, std, sums)
+
+
+def _body_weights(grams: _BodyGrams, ridge: float, damping: np.ndarray, shrink: np.ndarray, F: int
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """W (5, 43 + F, 21) and fitted (5,) for per-activity damping a and shrink lam (see fit_body_koopman)."""
+    n = 3 * N_JOINTS
+    W = np.zeros((len(ACTIVITIES), _X2_DIM + 1 + F, n))
+    fitted = np.zeros(len(ACTIVITIES), bool)
+    for code, (G, H, Hd, total) in grams.sums.items():
+        slow = 1.0 - float(damping[code])  # residual over the damped step: z_{k+1} - 2 z_k + z_{k-1} + slow d
+        base = np.zeros_like(W[code])  # -slow d in the basis: d = std u_d + mean_d (the linear and constant rows)
+        base[n + np.arange(n), np.arange(n)] = -slow * grams.u_std[n:]
+        base[_X2_DIM] = -slow * grams.u_mean[n:]
+        W[code] = base + float(shrink[code]) * solve_edmd(G, H + slow * Hd, total, ridge).T
         fitted[code] = True
-        log.debug("koopman: body form %s from %d triples", ACTIVITIES[code], len(rows))
-    return BodyKoopmanPrior(W, fitted, mean, std, omega, phase, config_hash)
+    return W, fitted
+
+
+def fit_body_koopman(triples: "KoopmanTriples", config: "KoopmanTrainingConfig", config_hash: str,
+                     basis: tuple[np.ndarray, np.ndarray] | None = None, damping: Sequence[float] | None = None,
+                     shrink: Sequence[float] | None = None) -> BodyKoopmanPrior:
+    """Residual weights per activity by ridge least squares, rows weighted by s^2 (world squared error).
+
+    With an activity's damping a and shrink lam (each default 1), its prediction is the damped step
+    z_k + a (z_k - z_{k-1}) (a = 1 constant velocity, a = 0 constant position) plus lam times
+    the ridge fit minimising sum_r s_r^2 |z_{k+1} - z_k - a (z_k - z_{k-1}) - W^T Psi_r|^2 + ridge n |W|^2
+    over the triples of the activity; both terms are rows of W (the step through Psi's linear and constant
+    rows). With a = lam = 1, W = 0 (constant velocity) is a candidate, so the fit is never worse on them.
+    The random frequencies and phases are drawn from config.body_seed, or given as `basis` (omega (F, 42), phase (F,)).
+    """
+    if len(triples) == 0:
+        raise ValueError("fit_body_koopman: no training triples")
+    omega, phase = _body_basis(config, basis)
+    grams = _body_grams(triples, config, omega, phase)
+    ones = np.ones(len(ACTIVITIES))
+    damping = ones if damping is None else np.asarray(damping, dtype=float)
+    shrink = ones if shrink is None else np.asarray(shrink, dtype=float)
+    W, fitted = _body_weights(grams, config.body_ridge, damping, shrink, len(phase))
+    for code in np.flatnonzero(fitted):
+        log.debug("koopman: body form %s, damping %g, shrink %g", ACTIVITIES[code], damping[code], shrink[code])
+    return BodyKoopmanPrior(W, fitted, grams.u_mean, grams.u_std, omega, phase, config_hash)
+
+
+@dataclass(frozen=True)
+class BodySelection:
+    """Each activity's damping and shrink of the body form, chosen on held-out subjects (select_body_dynamics)."""
+
+    damping: np.ndarray
+    """(5,) a of the damped step z_k + a (z_k - z_{k-1}); 1 where not chosen."""
+    shrink: np.ndarray
+    """(5,) lam on the fitted residual; 1 where not chosen."""
+    subjects: tuple[str, ...]
+    """The held-out subjects they were chosen on."""
+    errors_cm: dict
+    """activity -> (one-step, select-steps) error of the choice and of (1, 1) on the held-out subjects."""
+
+    def to_dict(self) -> dict:
+        return {"held_out_subjects": list(self.subjects),
+                "activities": {name: {"damping": float(self.damping[code]), "shrink": float(self.shrink[code]),
+                                      **({"held_out_error_cm": self.errors_cm[name]} if name in self.errors_cm else {})}
+                               for code, name in enumerate(ACTIVITIES)}}
+
+
+def select_body_dynamics(sequences: Sequence["KeyframeSequence"], config: "KoopmanTrainingConfig",
+                         basis: tuple[np.ndarray, np.ndarray] | None = None) -> BodySelection:
+    """Per activity, the (damping, shrink) of config's candidates with the lowest config.body_select_steps
+    error on held-out subjects, among those whose one-step error there is at most constant velocity's
+    plus config.body_select_slack_cm.
+
+    Every config.body_select_every-th subject (participant ids sorted) is held out, the rest fitted; an
+    activity without held-out windows or training triples keeps (1, 1), the residual over constant velocity.
+    """
+    from learning.datasets import koopman_triples
+
+    ones = np.ones(len(ACTIVITIES))
+    subjects = sorted({s.participant for s in sequences})
+    every = config.body_select_every
+    held = tuple(subjects[every - 1::every]) if every else ()
+    fit = [s for s in sequences if s.participant not in held]
+    check = [s for s in sequences if s.participant in held]
+    triples = koopman_triples(fit)
+    if not held or not check or len(triples) == 0:
+        return BodySelection(ones, ones, held, {})
+    omega, phase = _body_basis(config, basis)
+    grams = _body_grams(triples, config, omega, phase)
+    steps = config.body_select_steps
+    windows = _held_out_windows(check, steps)
+    scores: dict = {}  # code -> [(steps error, one-step error, cv one-step, a, lam)]
+    for a in config.body_damping:
+        for lam in config.body_shrink:
+            W, fitted = _body_weights(grams, config.body_ridge, np.full(len(ACTIVITIES), a),
+                                      np.full(len(ACTIVITIES), lam), len(phase))
+            prior = BodyKoopmanPrior(W, fitted, grams.u_mean, grams.u_std, omega, phase, "selection")
+            for code, (x, first, last) in windows.items():
+                if not fitted[code]:
+                    continue
+                roll = prior.rollout(x, code, steps)
+                cv = _sum_error_m(2 * x[:, 0] - x[:, 1], first) / len(x)
+                scores.setdefault(code, []).append((100 * _sum_error_m(roll[-1], last) / len(x),
+                                                    100 * _sum_error_m(roll[0], first) / len(x), 100 * cv,
+                                                    float(a), float(lam)))
+    damping, shrink, errors = ones.copy(), ones.copy(), {}
+    for code, found in scores.items():
+        for c in found:
+            log.debug("koopman: %s damping %g shrink %g: held-out one-step %.4f cm (CV %.4f), %d-step %.4f cm",
+                      ACTIVITIES[code], c[3], c[4], c[1], c[2], steps, c[0])
+        allowed = [c for c in found if c[1] <= c[2] + config.body_select_slack_cm] or found
+        best = min(allowed, key=lambda c: (c[0], -c[3], -c[4]))
+        damping[code], shrink[code] = best[3], best[4]
+        plain = next((c for c in found if (c[3], c[4]) == (1.0, 1.0)), best)
+        errors[ACTIVITIES[code]] = {"chosen": [round(best[1], 4), round(best[0], 4)],
+                                    "cv_residual": [round(plain[1], 4), round(plain[0], 4)]}
+        log.info("koopman: %s damping %g shrink %g: held-out %d-step error %.3f cm (residual over CV %.3f cm)",
+                 ACTIVITIES[code], best[3], best[4], steps, best[0], plain[0])
+    return BodySelection(damping, shrink, held, errors)
 
 
 def _check_activities(artifact) -> None:
@@ -674,11 +795,34 @@ def load_koopman(path: str | Path) -> "KoopmanPrior | BodyKoopmanPrior":
     raise ArtifactError(artifact.path, f"Koopman form {form!r}; this koopgait reads {', '.join(FORMS)}")
 
 
+SELECT_STRIDE = 3
+"""select_body_dynamics scores windows starting every SELECT_STRIDE-th keyframe (neighbours overlap)."""
+
+
+def _held_out_windows(sequences: Sequence["KeyframeSequence"], steps: int) -> dict:
+    """code -> (inputs (M, 2, 7, 3), x_{k+1} (M, 7, 3), x_{k+steps} (M, 7, 3)) of the labelled windows
+    k-1 .. k+steps of one activity (as evaluate_koopman's), every SELECT_STRIDE-th start."""
+    parts: dict = {}
+    for seq in sequences:
+        joints, label = seq.joints_world_m, np.asarray(seq.activity, dtype=np.int64)
+        ks = _windows(seq.valid, label, steps)[::SELECT_STRIDE]
+        for code in np.unique(label[ks]):
+            if code < 0:
+                continue
+            k = ks[label[ks] == code]
+            parts.setdefault(int(code), []).append((np.stack([joints[k], joints[k - 1]], axis=1), joints[k + 1],
+                                                    joints[k + steps]))
+    return {code: tuple(np.concatenate(a) for a in zip(*chunks)) for code, chunks in sorted(parts.items())}
+
+
 def fit_form(data, config: "KoopmanTrainingConfig", config_hash: str, progress: bool = False,
-             basis: tuple[np.ndarray, np.ndarray] | None = None):
-    """fit_koopman (pairs) or fit_body_koopman (triples, with `basis` if given), as config.form says."""
+             basis: tuple[np.ndarray, np.ndarray] | None = None, selection: BodySelection | None = None):
+    """fit_koopman (pairs) or fit_body_koopman (triples, with `basis` and `selection`'s damping and shrink
+    if given), as config.form says."""
     if config.form == "body":
-        return fit_body_koopman(data, config, config_hash, basis)
+        if selection is None:
+            return fit_body_koopman(data, config, config_hash, basis)
+        return fit_body_koopman(data, config, config_hash, basis, selection.damping, selection.shrink)
     return fit_koopman(data, config, config_hash, progress=progress)
 
 

@@ -123,9 +123,9 @@ def contact_config_hash(config: Config) -> str:
                   "gait": config_to_dict(config.simulator.gait), "imu": config_to_dict(config.simulator.imu)})
 
 
-def _write_report(result: TrainingResult, kind: str, config: Config) -> None:
+def _write_report(result: TrainingResult, kind: str, config: Config, extra: dict | None = None) -> None:
     report = {"kind": kind, "artifact": result.path.name, "config_hash": result.config_hash,
-              "training_seconds": round(result.seconds, 2), "counts": result.counts,
+              "training_seconds": round(result.seconds, 2), "counts": result.counts, **(extra or {}),
               "learning": config_to_dict(config.learning)}
     report_path(result.path).write_text(json.dumps(report, indent=2) + "\n")
 
@@ -136,24 +136,31 @@ def train_koopman(config: Config, sequences: Iterable["KeyframeSequence"], out_p
     keyframe sequences and save them.
 
     `motion`: the motion CSVs the sequences were read from (their bytes replace the simulated
-    participants in the config hash); empty for simulated training participants.
+    participants in the config hash); empty for simulated training participants. The body form first
+    chooses each activity's damping and shrink on held-out training subjects (select_body_dynamics);
+    the sidecar records them.
     """
-    from learning.koopman import fit_form, training_data
+    from learning.koopman import fit_form, select_body_dynamics, training_data
 
     start = time.perf_counter()
     form = config.learning.koopman.form
-    pairs = training_data(tuple(sequences), form)
+    sequences = tuple(sequences)
+    pairs = training_data(sequences, form)
     digest = koopman_config_hash(config, [Path(p) for p in motion])
     if len(pairs) == 0:
         frames = "three" if form == "body" else "two"
         raise InputError(motion[0] if motion else None, f"no training {'triples' if form == 'body' else 'pairs'} "
                                                         f"({frames} consecutive complete, labelled keyframes of one "
                                                         "activity)")
+    selection, extra = None, {}
     with one_blas_thread():
-        prior = fit_form(pairs, config.learning.koopman, digest, progress=progress)
+        if form == "body":
+            selection = select_body_dynamics(sequences, config.learning.koopman)
+            extra = {"body_selection": selection.to_dict()}
+        prior = fit_form(pairs, config.learning.koopman, digest, progress=progress, selection=selection)
     path = prior.save(out_path)
     result = TrainingResult(path, digest, time.perf_counter() - start, pairs.counts())
-    _write_report(result, "koopman", config)
+    _write_report(result, "koopman", config, extra)
     log.info("koopman (%s form): %s from %d pairs in %.1f s", form, path, len(pairs), result.seconds)
     return result
 

@@ -562,6 +562,20 @@ class KoopmanTrainingConfig:
     """Body form: ridge weight per training row on the residual over constant velocity (0: plain least squares)."""
     body_seed: Seed = 0
     """Body form: seed of the random frequencies and phases."""
+    body_damping: tuple[Fraction, ...] = (0.0, 0.5, 0.7, 0.8, 0.9, 0.95, 1.0)
+    """Body form: candidates a of each activity's step z_k + a (z_k - z_{k-1}) under the learned residual
+    (1: constant velocity, 0: constant position), chosen with body_shrink on held-out subjects."""
+    body_shrink: tuple[Fraction, ...] = (0.0, 0.5, 1.0)
+    """Body form: candidates of the factor on each activity's learned residual (0: the damped step alone)."""
+    body_select_every: NonNegativeInt = 4
+    """Body form: every n-th training subject (participant ids sorted) is held out to choose each activity's
+    damping and shrink by its body_select_steps error (one-step within body_select_slack_cm of constant
+    velocity's), then all are fitted; 0: no choice (damping and shrink 1, the residual over constant velocity)."""
+    body_select_steps: PositiveInt = 15
+    """Body form: the prediction horizon (keyframes) whose held-out error chooses damping and shrink."""
+    body_select_slack_cm: NonNegative = 0.005
+    """Body form: a choice's held-out one-step error may exceed constant velocity's by this much (half the
+    0.01 cm the benchmarks report): standing's sway is smooth over one step, not over fifteen."""
 
 
 @dataclass(frozen=True)

@@ -177,3 +177,69 @@ def test_unfitted_activity_is_refused(body, held_out_sequences):
     x, _ = _inputs(held_out_sequences, 1)
     with pytest.raises(ValueError, match="no Koopman weights for 'sitting'"):
         partial.predict(x[0], "sitting")
+
+
+def test_damping_and_shrink_give_the_damped_step(triples, held_out_sequences):
+    """shrink 0 leaves the damped step x_k + a (x_k - x_{k-1}) alone: a = 0 constant position, 1 velocity."""
+    x, act = _inputs(held_out_sequences)
+    for a in (0.0, 0.6, 1.0):
+        prior = fit_body_koopman(triples, BODY, "t", damping=np.full(5, a), shrink=np.zeros(5))
+        np.testing.assert_allclose(prior.predict_many(x, act), x[:, 0] + a * (x[:, 0] - x[:, 1]), atol=1e-12)
+        np.testing.assert_allclose(prior.jacobian(x[0], int(act[0])),
+                                   np.hstack([(1 + a) * np.eye(21), -a * np.eye(21)]), atol=1e-10)
+    plain, damped = (fit_body_koopman(triples, BODY, "t", damping=np.full(5, a)) for a in (1.0, 0.5))
+    assert not np.allclose(plain.W, damped.W)
+    np.testing.assert_array_equal(plain.W, fit_body_koopman(triples, BODY, "t").W)
+
+
+def test_jacobian_of_a_damped_and_shrunk_fit_matches_numerical_differences(triples, held_out_sequences):
+    prior = fit_body_koopman(triples, BODY, "t", damping=np.full(5, 0.7), shrink=np.full(5, 0.5))
+    x, act = _inputs(held_out_sequences, 2, seed=4)
+    for xi, code in zip(x, act):
+        numeric, h = np.zeros((21, 42)), 1e-6
+        for i in range(42):
+            step = np.zeros(42)
+            step[i] = h
+            up, down = (xi + s.reshape(2, 7, 3) for s in (step, -step))
+            numeric[:, i] = (prior.predict(up, int(code)) - prior.predict(down, int(code))).reshape(21) / (2 * h)
+        J = prior.jacobian(xi, int(code))
+        np.testing.assert_allclose(J, numeric, atol=2e-6 * max(1.0, np.abs(J).max()))
+
+
+def _still_and_gliding(subjects: int, seed: int = 5):
+    """Per subject: a still skeleton with 2 mm marker noise (standing) and one gliding at a constant
+    velocity (walking): constant position, resp. velocity, is the best predictor of each."""
+    rng = np.random.default_rng(seed)
+    shape = np.array([[0, 0, 1.4], [0.1, 0, 1.0], [0.1, 0.05, 0.55], [0.1, 0, 0.1],
+                      [-0.1, 0, 1.0], [-0.1, -0.05, 0.55], [-0.1, 0.02, 0.1]])
+    standing, walking = ACTIVITIES.index("standing"), ACTIVITIES.index("walking")
+    sequences = []
+    for i in range(subjects):
+        pose = rotate_about_vertical(shape, rng.uniform(0, 2 * np.pi))
+        still = pose[None] + rng.normal(0, 0.002, (60, 7, 3))
+        velocity = rng.normal(0, 0.02, 3) * [1, 1, 0]
+        glide = pose[None] + np.arange(60)[:, None, None] * velocity
+        for name, track, code in (("still", still, standing), ("glide", glide, walking)):
+            sequences.append(KeyframeSequence(np.arange(60) / 30, track, np.full(60, code, np.int8), f"S{i:02d}", name))
+    return sequences
+
+
+def test_selection_damps_noisy_stillness_and_keeps_velocity_for_a_glide():
+    from learning.koopman import select_body_dynamics
+
+    config = replace(BODY, body_damping=(0.0, 0.5, 1.0), body_shrink=(0.0, 1.0), body_select_every=2)
+    sequences = _still_and_gliding(8)
+    selection = select_body_dynamics(sequences, config)
+    standing, walking = ACTIVITIES.index("standing"), ACTIVITIES.index("walking")
+    assert selection.subjects == ("S01", "S03", "S05", "S07")
+    assert selection.damping[standing] < 1.0 and selection.damping[walking] == 1.0
+    chosen, plain = (selection.errors_cm["standing"][k] for k in ("chosen", "cv_residual"))
+    assert chosen[1] < 0.5 * plain[1]  # 15 steps: held-out error far below the residual over velocity
+    prior = fit_body_koopman(koopman_triples(sequences), config, "t", damping=selection.damping,
+                             shrink=selection.shrink)
+    rows = {(r.activity, r.horizon): r for r in evaluate_koopman(prior, _still_and_gliding(3, seed=6), (1, 15)).rows}
+    for horizon in (1, 15):
+        r = rows["standing", horizon]
+        assert r.koopman_cm < r.constant_velocity_cm, horizon
+    assert rows["walking", 15].koopman_cm < 1e-3
+    assert select_body_dynamics(sequences, replace(config, body_select_every=0)).damping.tolist() == [1.0] * 5
