@@ -228,6 +228,9 @@ learning:
     - 0.0
     - 0.5
     - 1.0
+    body_select_activities:
+    - standing
+    - sitting
     body_select_every: 4
     body_select_steps: 15
     body_select_slack_cm: 0.005

@@ -722,8 +722,9 @@ def select_body_dynamics(sequences: Sequence["KeyframeSequence"], config: "Koopm
     error on held-out subjects, among those whose one-step error there is at most constant velocity's
     plus config.body_select_slack_cm.
 
-    Every config.body_select_every-th subject (participant ids sorted) is held out, the rest fitted; an
-    activity without held-out windows or training triples keeps (1, 1), the residual over constant velocity.
+    Only config.body_select_activities are chosen for. Every config.body_select_every-th subject
+    (participant ids sorted) is held out, the rest fitted; an activity not chosen for, or without held-out
+    windows or training triples, keeps (1, 1), the residual over constant velocity.
     """
     from learning.datasets import koopman_triples
 
@@ -739,7 +740,8 @@ def select_body_dynamics(sequences: Sequence["KeyframeSequence"], config: "Koopm
     omega, phase = _body_basis(config, basis)
     grams = _body_grams(triples, config, omega, phase)
     steps = config.body_select_steps
-    windows = _held_out_windows(check, steps)
+    chosen = [ACTIVITIES.index(name) for name in config.body_select_activities]
+    windows = {code: w for code, w in _held_out_windows(check, steps).items() if code in chosen}
     scores: dict = {}  # code -> [(steps error, one-step error, cv one-step, a, lam)]
     for a in config.body_damping:
         for lam in config.body_shrink:

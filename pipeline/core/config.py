@@ -369,6 +369,8 @@ class KeypointStageConfig:
 
 
 ImuSensor = typing.Literal["r_thigh", "r_shank", "l_thigh", "l_shank"]
+Activity = typing.Literal["walking", "standing", "sitting", "standing_up", "sitting_down"]
+"""pipeline.core.records.ACTIVITIES."""
 """An IMU's name (pipeline.core.records.IMU_SENSORS)."""
 
 
@@ -567,6 +569,10 @@ class KoopmanTrainingConfig:
     (1: constant velocity, 0: constant position), chosen with body_shrink on held-out subjects."""
     body_shrink: tuple[Fraction, ...] = (0.0, 0.5, 1.0)
     """Body form: candidates of the factor on each activity's learned residual (0: the damped step alone)."""
+    body_select_activities: tuple[Activity, ...] = ("standing", "sitting")
+    """Body form: the activities whose damping and shrink are chosen; the others keep the residual over
+    constant velocity (a moving body keeps moving: damped walks fitted the held-out CMU walks and lost on
+    the other real subjects)."""
     body_select_every: NonNegativeInt = 4
     """Body form: every n-th training subject (participant ids sorted) is held out to choose each activity's
     damping and shrink by its body_select_steps error (one-step within body_select_slack_cm of constant

@@ -227,8 +227,15 @@ def _still_and_gliding(subjects: int, seed: int = 5):
 def test_selection_damps_noisy_stillness_and_keeps_velocity_for_a_glide():
     from learning.koopman import select_body_dynamics
 
-    config = replace(BODY, body_damping=(0.0, 0.5, 1.0), body_shrink=(0.0, 1.0), body_select_every=2)
+    import typing
+
+    from pipeline.core.config import Activity
+
+    assert typing.get_args(Activity) == ACTIVITIES
+    config = replace(BODY, body_damping=(0.0, 0.5, 1.0), body_shrink=(0.0, 1.0), body_select_every=2,
+                     body_select_activities=("standing", "walking"))
     sequences = _still_and_gliding(8)
+    assert select_body_dynamics(sequences, replace(config, body_select_activities=("walking",))).damping[1] == 1.0
     selection = select_body_dynamics(sequences, config)
     standing, walking = ACTIVITIES.index("standing"), ACTIVITIES.index("walking")
     assert selection.subjects == ("S01", "S03", "S05", "S07")
