@@ -12,8 +12,9 @@ map per activity fitted on the truth of three other participants' 10MWTs (fusion
 Targets: batch >= 300 keyframes/s, fixed lag K=20 >= 60 keyframes/s (with and without its joint sigmas,
 and its speed against the batch's), EKF >= 2000 frames/s.
 Form error: every skeleton centred on its centroid per keyframe; median / p95 / max over all joints.
---against runs the batch graph with all factors a second time, alternating with the first, on GraphConfig
-fields set as given (e.g. earlier defaults), for a speed ratio measured in one run.
+--against runs the batch graph with all factors a second time, alternating with the first, and the fixed-lag
+graph a second time, on GraphConfig fields set as given (e.g. earlier defaults), for speed ratios measured in
+one run.
 """
 
 from __future__ import annotations
@@ -137,6 +138,13 @@ def main() -> None:
                    "speed_ratio_default_over_it": round(float(np.median(theirs)) / float(np.median(mine)), 3),
                    "form_error": form_error(pair[1][0].joints_m, truth),
                    "form_error_beyond_7m": form_error(pair[1][0].joints_m[distance > 7.0], truth[distance > 7.0])}
+        lags = [timed(lambda c=c: solve_fixed_lag(inputs, causal, c, prior=prior, calibration_guess=ekf, sigma=False), 1)
+                for c in (graph_config, other)]
+        against["fixed_lag"] = {
+            "keyframes_per_s": round(K / lags[1][1]), "default_keyframes_per_s": round(K / lags[0][1]),
+            "speed_ratio_default_over_it": round(lags[0][1] / lags[1][1], 3),
+            "form_error": form_error(lags[1][0].joints_m, truth),
+            "form_error_beyond_7m": form_error(lags[1][0].joints_m[distance > 7.0], truth[distance > 7.0])}
 
     far = distance > 7.0
     result = {
@@ -172,6 +180,7 @@ def main() -> None:
             "ekf": form_error(ekf.joints_m[far], truth[far]),
             "graph_without_koopman": form_error(baseline.joints_m[far], truth[far]),
             "graph_with_test_prior": form_error(koopman.joints_m[far], truth[far]),
+            "fixed_lag_with_test_prior": form_error(lag.joints_m[far], truth[far]),
         },
         "against": against,
         "machine": f"{platform.machine()}, {platform.processor() or 'cpu'}, python {platform.python_version()}",

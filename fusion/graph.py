@@ -1047,7 +1047,8 @@ def _grown(a: np.ndarray, n: int) -> np.ndarray:
 class FixedLagGraph:
     """The graph over a sliding window of config.fixed_lag_keyframes keyframes (IncrementalFixedLagSmoother),
     fed one keyframe at a time: `step(k, ...)` adds keyframe k and returns the keyframes that left the window.
-    period_s is the camera's frame period (records.frame_steps counts the intervals in it).
+    Each step runs up to config.fixed_lag_updates iSAM2 updates (the later ones relinearise what the earlier
+    moved). period_s is the camera's frame period (records.frame_steps counts the intervals in it).
 
     A step reads nothing of a keyframe after k: its factors, contact weights, frame period, the standing
     test and the activities (classified on the window's estimate, or the inputs' labels up to k - 1) come
@@ -1113,9 +1114,13 @@ class FixedLagGraph:
         factors += prior_factors(self.root0, self.R0, self.L0, [k], k == 0, self.anchor_config)
         new_values = gtsam.Values()
         if k > 0:
-            # Start keyframe k from the guess, moved by how far the estimate of k - 1 is from its guess.
-            shift = self.estimate.atPoint3(fa.root_key(k - 1)) - self.root0[k - 1]
-            fa.insert_keyframe(new_values, k, self.root0[k] + shift, self.R0[k])
+            # Start keyframe k from the estimate of k - 1, moved as the guess moves from k - 1 to k (a start
+            # from the guess itself is often a tenth of a radian off the window's rotations, and one iSAM2
+            # update does not close that far from the camera)
+            root_prev, R_prev, _ = read_estimate(self.estimate, [k - 1])
+            shift = root_prev[0] - self.root0[k - 1]
+            R_start = R_prev[0] @ np.swapaxes(self.R0[k - 1], -1, -2) @ self.R0[k]
+            fa.insert_keyframe(new_values, k, self.root0[k] + shift, R_start)
             # and hold it there, weakly: a keyframe nothing else places (out of view, no contact, no prior
             # step) would leave the smoother's system indeterminate
             factors.append(gtsam.PriorFactorPoint3(fa.root_key(k), self.root0[k] + shift,
@@ -1144,6 +1149,11 @@ class FixedLagGraph:
         t = time.perf_counter()
         with self.rows.updating(max(0, k - window), k):
             self.smoother.update(_graph(factors), new_values, stamps)
+        with self.rows.updating(max(0, k - window + 1), k):
+            for _ in range(config.fixed_lag_updates - 1):
+                if np.max(np.abs(self.smoother.getDelta().vector()), initial=0.0) <= config.relinearize_threshold:
+                    break  # an update would relinearise nothing
+                self.smoother.update()
         self.estimate = self.smoother.calculateEstimate()
         self.timings["update"] += time.perf_counter() - t
         self.next = k + 1

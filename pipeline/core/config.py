@@ -764,7 +764,7 @@ class GraphConfig:
     marginal_covariances; a fraction of the solve's time), stored by the graph stage and written to
     joints.csv; false: none (joints.csv then takes the EKF's)."""
     max_iterations: PositiveInt = 20
-    """Levenberg-Marquardt outer iterations (batch), or iSAM2 updates per new keyframe (fixed lag)."""
+    """Levenberg-Marquardt outer iterations (batch graph)."""
     relative_tolerance: NonNegative = 1.0e-3
     """Stop when an accepted step lowers the error by less than this fraction (on simulated walks the
     joints stop changing after ~10 iterations, while the error creeps on along weak far-range directions)."""
@@ -776,6 +776,11 @@ class GraphConfig:
     """Give up on a step when the damping exceeds this."""
     fixed_lag_keyframes: Annotated[int, Range(2)] = 20
     """Window length K of the fixed-lag smoother."""
+    fixed_lag_updates: PositiveInt = 1
+    """Fixed lag: iSAM2 updates per new keyframe, at most. The first adds the keyframe; each further one
+    relinearises what the last moved by more than relinearize_threshold and solves again, and is skipped
+    when nothing did. More than one lowers the far keyframes' error, at up to twice the time
+    (benchmarks/bench_fusion.py --against fixed_lag_updates=2)."""
     fixed_lag_root_sigma_m: Positive = 100.0
     """Fixed lag: a weak prior of each new keyframe's root at its starting point, so that one nothing else
     places (out of view, no contact, no prior step) leaves the smoother's system determinate."""

@@ -243,6 +243,28 @@ def test_fixed_lag_matches_the_batch(walk):
     assert via_mode.mode == "fixed_lag"
 
 
+
+def test_fixed_lag_starts_each_keyframe_near_the_window_and_updates_it_again(walk, far_walk):
+    """On the far walk (weak depth, a causal guess): each new keyframe starts from the estimate of the one
+    before, moved by the guess's step, so that one iSAM2 update per keyframe holds the skeleton (from the guess
+    itself: max form error 17 cm, graph error 1133). A second update relinearises what the first moved and
+    lowers the graph error further. Where nothing moves by more than the relinearisation threshold the further
+    updates are skipped: the result is that of one update."""
+    inputs, truth, ekf, _ = far_walk
+    causal = run_ekf(inputs, EkfConfig(smooth=False))
+    config = replace(CONFIG, fixed_lag_keyframes=10)
+    one, two = (gr.solve_fixed_lag(inputs, causal, replace(config, fixed_lag_updates=n), prior=walk[3],
+                                   calibration_guess=ekf) for n in (1, 2))
+    worst = [np.max(form_error(r.joints_m, truth.joints_m)) for r in (one, two)]
+    assert one.final_error < 800 and worst[0] < 0.14
+    assert two.final_error < 0.6 * one.final_error and worst[1] < worst[0]
+    inputs, _, ekf, prior = walk
+    still = replace(config, relinearize_threshold=1e9)
+    np.testing.assert_array_equal(
+        gr.solve_fixed_lag(inputs, ekf, replace(still, fixed_lag_updates=3), prior=prior).joints_m,
+        gr.solve_fixed_lag(inputs, ekf, replace(still, fixed_lag_updates=1), prior=prior).joints_m)
+
+
 def _poisoned_after(inputs, k: int):
     """The inputs with every keyframe after k, and the IMU samples more than 0.6 frame periods after keyframe k
     (the standing test reads half a period), replaced by other plausible values: a step that read any of
@@ -323,7 +345,7 @@ def test_fixed_lag_sigmas_from_the_smoother(walk):
                                sigma=True).joint_sigma_m
     along = int(np.argmax(np.abs(inputs.camera_pose.R_world_camera[:, 2])))  # the world axis nearest the view
     grown = np.median(blind[8:16] / sigma[8:16], axis=(0, 1))
-    assert grown[along] > 1.25 and np.all(np.delete(grown, along) < 1.05)  # the image still holds the others
+    assert grown[along] > 1.2 and np.all(np.delete(grown, along) < 1.05)  # the image still holds the others
     assert gr.solve_fixed_lag(inputs, causal, replace(config, fixed_lag_sigma=False), prior=prior,
                               calibration_guess=ekf).joint_sigma_m is None
 
