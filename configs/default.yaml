@@ -328,6 +328,7 @@ fusion:
     lambda_factor: 10.0
     lambda_max: 100000000.0
     fixed_lag_keyframes: 20
+    fixed_lag_updates: 1
     fixed_lag_root_sigma_m: 100.0
     fixed_lag_sigma: true
     relinearize_threshold: 0.01
