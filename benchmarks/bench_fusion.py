@@ -138,8 +138,8 @@ def main() -> None:
                    "speed_ratio_default_over_it": round(float(np.median(theirs)) / float(np.median(mine)), 3),
                    "form_error": form_error(pair[1][0].joints_m, truth),
                    "form_error_beyond_7m": form_error(pair[1][0].joints_m[distance > 7.0], truth[distance > 7.0])}
-        lags = [timed(lambda c=c: solve_fixed_lag(inputs, causal, c, prior=prior, calibration_guess=ekf, sigma=False), 1)
-                for c in (graph_config, other)]
+        lags = [timed(lambda c=c: solve_fixed_lag(inputs, causal, c, prior=prior, calibration_guess=ekf,
+                                                  sigma=False), 1) for c in (graph_config, other)]
         against["fixed_lag"] = {
             "keyframes_per_s": round(K / lags[1][1]), "default_keyframes_per_s": round(K / lags[0][1]),
             "speed_ratio_default_over_it": round(lags[0][1] / lags[1][1], 3),

@@ -169,7 +169,7 @@ perception:
     max_lag_s: 0.2
     smoothing_s: 0.08
     min_signal_rad_s: 0.1
-    min_quality: 0.6
+    min_quality: 0.55
     min_overlap_s: 3.0
     model_sigma_rad_s: 0.1
     mapping: []

@@ -405,8 +405,9 @@ class ImuStageConfig:
     min_signal_rad_s: NonNegative = 0.1
     """A sensor takes part in the offset estimate only if its smoothed angular speed varies by at
     least this (standard deviation): standing still carries no timing information."""
-    min_quality: Fraction = 0.6
-    """Peak normalised cross-correlation needed to trust an estimated clock offset."""
+    min_quality: Fraction = 0.55
+    """Peak normalised cross-correlation needed to trust an estimated clock offset (a simulated TUG at half
+    resolution, participant 2: 0.596 with the offset 8 ms off; standing still: 0)."""
     min_overlap_s: Positive = 3.0
     """Vision and IMU must overlap for this long (valid samples; where vision's joint sigmas are known,
     the effective length of the weighted overlap) to estimate the clock offset."""

@@ -121,7 +121,9 @@ def test_a_mixed_pair_gives_one_depth_row_on_its_mean(walk, jac, mode):
     factor = fa.camera_factor(0, m, camera)
     values = truth_values(truth)
     r = factor.whitenedError(values).reshape(7, 3)
-    assert np.all(r[:, :2] == 0) and np.all(r[[0, 1, 3, 4, 6], 2] == 0)  # only the knees' depths are off
+    zero = np.ones((7, 3), bool)
+    zero[[2, 5], 2] = False  # only the knees' depths are off (the rest zero but for rounding)
+    assert np.all(np.abs(r[zero]) < 1e-9)
     if mode == "keep":
         w = np.sqrt(CONFIG.depth_weight) / inputs.depth_sigma_m[0, [2, 5]]
         np.testing.assert_allclose(r[[2, 5], 2], [0.06 * w[0], -0.06 * w[1]], rtol=1e-6)  # within Huber's k
