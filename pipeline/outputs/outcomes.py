@@ -648,9 +648,9 @@ def _first_crossings(t_s: np.ndarray, x: np.ndarray, level: float, after: np.nda
     found = above.any(axis=0)
     k = np.where(found, np.argmax(above, axis=0), -1)
     a, b, columns = np.maximum(k - 1, 0), np.maximum(k, 0), np.arange(x.shape[1])
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore"):  # the columns without a crossing are NaN below
         w = (level - x[a, columns]) / (x[b, columns] - x[a, columns])
-    t = np.where(k == 0, t_s[0], t_s[a] + w * (t_s[b] - t_s[a]))
+        t = np.where(k == 0, t_s[0], t_s[a] + w * (t_s[b] - t_s[a]))
     return np.where(found, t, np.nan), k
 
 
