@@ -1094,10 +1094,13 @@ class FixedLagGraph:
         self.activity = np.zeros(0, int)
         self.timings = dict.fromkeys(("build", "update", "classify", "sigma"), 0.0)
 
-    def step(self, k: int, inputs: FusionInputs, root_m: np.ndarray, R_world_link: np.ndarray) -> list[LeftKeyframe]:
+    def step(self, k: int, inputs: FusionInputs, root_m: np.ndarray, R_world_link: np.ndarray,
+             previous: tuple[np.ndarray, np.ndarray] | None = None) -> list[LeftKeyframe]:
         """Add keyframe k (the next one): its measurements from `inputs` (which holds keyframes 0 .. k at least;
-        none after k is read), its guess root (3,) and rotations (6, 3, 3). Returns the keyframe that left the
-        window (none while it fills)."""
+        none after k is read), its guess root (3,) and rotations (6, 3, 3). Keyframe k starts from the estimate
+        of k - 1, moved by the guess's step from k - 1 to k: `previous` (root, rotations) is keyframe k - 1 in
+        the same guess as k's, where the guesses come in pieces (default: the guess given at k - 1). Returns
+        the keyframe that left the window (none while it fills)."""
         if k != self.next:
             raise ValueError(f"FixedLagGraph.step: keyframe {self.next} comes next, found {k}")
         config, window = self.config, self.window
@@ -1117,13 +1120,14 @@ class FixedLagGraph:
             # Start keyframe k from the estimate of k - 1, moved as the guess moves from k - 1 to k (a start
             # from the guess itself is often a tenth of a radian off the window's rotations, and one iSAM2
             # update does not close that far from the camera)
+            root_before, R_before = (self.root0[k - 1], self.R0[k - 1]) if previous is None else previous
             root_prev, R_prev, _ = read_estimate(self.estimate, [k - 1])
-            shift = root_prev[0] - self.root0[k - 1]
-            R_start = R_prev[0] @ np.swapaxes(self.R0[k - 1], -1, -2) @ self.R0[k]
-            fa.insert_keyframe(new_values, k, self.root0[k] + shift, R_start)
+            root_start = root_prev[0] + self.root0[k] - root_before
+            R_start = R_prev[0] @ np.swapaxes(R_before, -1, -2) @ self.R0[k]
+            fa.insert_keyframe(new_values, k, root_start, R_start)
             # and hold it there, weakly: a keyframe nothing else places (out of view, no contact, no prior
             # step) would leave the smoother's system indeterminate
-            factors.append(gtsam.PriorFactorPoint3(fa.root_key(k), self.root0[k] + shift,
+            factors.append(gtsam.PriorFactorPoint3(fa.root_key(k), root_start,
                                                    gtsam.noiseModel.Isotropic.Sigma(3, config.fixed_lag_root_sigma_m)))
         else:
             fa.insert_keyframe(new_values, k, self.root0[k], self.R0[k])

@@ -117,6 +117,9 @@ class _Guess(NamedTuple):
     lengths_m: np.ndarray
     joints_m: np.ndarray
     joint_sigma_m: np.ndarray
+    before: tuple[np.ndarray, np.ndarray] | None = None
+    """The same EKF's root and rotations of the frame before the first (FixedLagGraph.step's `previous`: two
+    blocks' EKFs can differ by much far from the camera, and their difference is no step of the person)."""
 
 
 @contextlib.contextmanager
@@ -263,8 +266,10 @@ class LiveEngine:
                 else:
                     self.lag.extend_imus(inputs)
                 root, R = _cat([g.root_m for g in self.guesses]), _cat([g.R_world_link for g in self.guesses])
+                starts = np.cumsum([0] + [len(g.t_s) for g in self.guesses[:-1]])
+                before = {int(k): g.before for k, g in zip(starts, self.guesses) if g.before is not None}
                 for j in range(first_step, ready):
-                    left += self._keep(self.lag.step(j, inputs, root[j], R[j]))
+                    left += self._keep(self.lag.step(j, inputs, root[j], R[j], previous=before.get(j)))
                 self.stepped = ready
         self._drop_old_depth()
         return left
@@ -416,8 +421,9 @@ class LiveEngine:
             skip = self.done - (len(seen.vision_world_m) - skip)
             ekf = run_ekf(fusion_inputs(window, self._perception(None), self.config), self.config.fusion.ekf)
         s = slice(skip, None)
+        before = (ekf.root_m[skip - 1], ekf.R_world_link[skip - 1]) if skip > 0 else None
         return _Guess(ekf.t_s[s], ekf.root_m[s], ekf.R_world_link[s], ekf.lengths_m, ekf.joints_m[s],
-                      ekf.joint_sigma_m[s])
+                      ekf.joint_sigma_m[s], before)
 
     def _start_graph(self, inputs) -> None:
         """The fixed-lag graph, its IMU mounting calibrated and its lengths guessed on the warm-up."""

@@ -327,6 +327,33 @@ def test_fixed_lag_step_by_step_reads_nothing_after_k(walk, order):
         lag.step(31, inputs, causal.root_m[0], causal.R_world_link[0])
 
 
+def test_fixed_lag_guess_in_pieces_steps_within_each_piece(walk):
+    """A guess made in pieces (live: one EKF per block), the second piece 2 m off the first: given the second
+    piece's own keyframe before its first (`previous`), each keyframe starts from the estimate of the one
+    before moved by that piece's step, and the result is that of one guess; without it the start jumps by
+    the pieces' difference."""
+    inputs, truth, ekf, prior = walk
+    causal = run_ekf(inputs, EkfConfig(smooth=False))
+    config = replace(CONFIG, fixed_lag_keyframes=10)
+    period = float(np.median(np.diff(inputs.t_s)))
+    imus = gr.calibrate_imus(inputs, ekf, config)
+    piece = 15
+    off = np.where(np.arange(inputs.n_keyframes)[:, None] >= piece, [2.0, 0.0, 0.0], 0.0)
+
+    def run(root, previous=None):
+        lag = gr.FixedLagGraph(fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m), config, imus,
+                               causal.lengths_m, period, prior)
+        left = []
+        for k in range(inputs.n_keyframes):
+            left += lag.step(k, inputs, root[k], causal.R_world_link[k], previous=previous if k == piece else None)
+        return np.array([x.root_m for x in left + lag.finish()])
+
+    one = run(causal.root_m)
+    pieces = run(causal.root_m + off, (causal.root_m[piece - 1] + off[piece], causal.R_world_link[piece - 1]))
+    np.testing.assert_allclose(pieces, one, atol=1e-9)
+    assert np.max(np.abs(run(causal.root_m + off) - one)) > 0.01
+
+
 def test_fixed_lag_sigmas_from_the_smoother(walk):
     """The smoother's joint sigmas: finite, positive, near the batch's marginals, and, where the camera's depth
     is taken away, larger along the camera's view only."""
