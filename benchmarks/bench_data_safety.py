@@ -302,7 +302,8 @@ def full_disk(inputs: Inputs, tmp: Path) -> Result:
 
 def interrupted_batch_counts_what_finished(inputs: Inputs, tmp: Path) -> Result:
     folder = tmp / "in"
-    for name in ("a", "b", "c", "d", "e", "f"):  # rounds of work left after the first finishes, whatever the load
+    for name in "abcdefghijkl":  # rounds of work left after the first finishes, even if this process is held
+        # off the cores for seconds on a loaded machine (six were not always enough)
         inputs.copy_recording(folder / name)
     out = tmp / "out"
     batch = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "batch", str(folder), "--out", str(out),
