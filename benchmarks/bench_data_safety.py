@@ -302,11 +302,14 @@ def full_disk(inputs: Inputs, tmp: Path) -> Result:
 
 def interrupted_batch_counts_what_finished(inputs: Inputs, tmp: Path) -> Result:
     folder = tmp / "in"
-    for name in "abcdefghijkl":  # rounds of work left after the first finishes, even if this process is held
-        # off the cores for seconds on a loaded machine (six were not always enough)
+    for name in ("a", "b", "c", "d", "e", "f"):  # rounds of work left after the first finishes, whatever the load
         inputs.copy_recording(folder / name)
     out = tmp / "out"
-    batch = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "batch", str(folder), "--out", str(out),
+    # Ctrl-C's own handling, also where this runs with SIGINT ignored (a shell's background job inherits that,
+    # and a Python started so never raises KeyboardInterrupt)
+    start = ("import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+             "runpy.run_module('pipeline.cli', run_name='__main__')")
+    batch = subprocess.Popen([sys.executable, "-c", start, "batch", str(folder), "--out", str(out),
                               "--workers", "2", *inputs.overrides()], cwd=ROOT, stdout=subprocess.DEVNULL,
                              stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.monotonic() + 240
