@@ -127,6 +127,11 @@ def main() -> None:
                                                          calibration_guess=ekf, sigma=False), 1)
     lag_sigma, lag_sigma_s, lag_sigma_runs = timed(lambda: solve_fixed_lag(
         inputs, causal, graph_config, prior=prior, calibration_guess=ekf, sigma=True), 1)
+    far = distance > 7.0
+
+    def scored(joints: np.ndarray) -> dict:
+        return {"form_error": form_error(joints, truth), "form_error_beyond_7m": form_error(joints[far], truth[far])}
+
     against = None
     if args.against:
         other = graph_overrides(graph_config, args.against)
@@ -136,17 +141,14 @@ def main() -> None:
         against = {"config": args.against, "keyframes_per_s": round(K / float(np.median(theirs))),
                    "iterations": pair[1][0].iterations, "default_keyframes_per_s": round(K / float(np.median(mine))),
                    "speed_ratio_default_over_it": round(float(np.median(theirs)) / float(np.median(mine)), 3),
-                   "form_error": form_error(pair[1][0].joints_m, truth),
-                   "form_error_beyond_7m": form_error(pair[1][0].joints_m[distance > 7.0], truth[distance > 7.0])}
+                   **scored(pair[1][0].joints_m)}
+        # the default's fixed lag again, beside the other's: a speed ratio of two adjacent runs
         lags = [timed(lambda c=c: solve_fixed_lag(inputs, causal, c, prior=prior, calibration_guess=ekf,
                                                   sigma=False), 1) for c in (graph_config, other)]
         against["fixed_lag"] = {
             "keyframes_per_s": round(K / lags[1][1]), "default_keyframes_per_s": round(K / lags[0][1]),
-            "speed_ratio_default_over_it": round(lags[0][1] / lags[1][1], 3),
-            "form_error": form_error(lags[1][0].joints_m, truth),
-            "form_error_beyond_7m": form_error(lags[1][0].joints_m[distance > 7.0], truth[distance > 7.0])}
+            "speed_ratio_default_over_it": round(lags[0][1] / lags[1][1], 3), **scored(lags[1][0].joints_m)}
 
-    far = distance > 7.0
     result = {
         "benchmark": "fusion on a simulated 10mwt",
         "participant": args.participant, "keyframes": K, "recording_s": round(float(inputs.t_s[-1] - inputs.t_s[0]), 2),

@@ -803,7 +803,7 @@ class GraphConfig:
     fixed_lag_updates: PositiveInt = 1
     """Fixed lag: iSAM2 updates per new keyframe, at most. The first adds the keyframe; each further one
     relinearises what the last moved by more than relinearize_threshold and solves again, and is skipped
-    when nothing did. More than one lowers the far keyframes' error, at up to twice the time
+    when nothing did. More than one lowers the far keyframes' error, at 1.5-2.3x the time
     (benchmarks/bench_fusion.py --against fixed_lag_updates=2)."""
     fixed_lag_root_sigma_m: Positive = 100.0
     """Fixed lag: a weak prior of each new keyframe's root at its starting point, so that one nothing else
