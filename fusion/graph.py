@@ -314,16 +314,18 @@ def standing_still(inputs: FusionInputs, imus: tuple[fa.ImuCalibration, ...], co
 
 
 def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, classifier: ActivityClassifier | None,
-                index: np.ndarray, still: np.ndarray | None = None, min_transition_s: float = 0.0) -> np.ndarray:
+                index: np.ndarray, still: np.ndarray | None = None, min_transition_s: float = 0.0,
+                last: bool = False) -> np.ndarray:
     """Activity codes for keyframes `index`: the classifier's on joints (n, 7, 3), else the inputs', else 0;
     walking or sitting where `still` (K,) (standing_still) says the body stands still is standing; no
-    stand-up or sit-down shorter than min_transition_s (drop_short_transitions)."""
+    stand-up or sit-down shorter than min_transition_s (drop_short_transitions). With `last`, the code
+    of the last of them alone ((1,); no transition dropped)."""
     if classifier is not None:
-        codes = checked_activities(classifier, joints, t_s)
-    elif inputs.activity is not None:
-        codes = inputs.activity[index]
-    else:
-        codes = np.zeros(len(index), int)
+        codes = checked_activities(classifier, joints, t_s, last)
+    if last:
+        index, t_s = index[-1:], t_s[-1:]
+    if classifier is None:
+        codes = inputs.activity[index] if inputs.activity is not None else np.zeros(len(index), int)
     codes = np.where(codes < 0, 0, codes)
     if still is not None:
         codes = np.where(still[index] & np.isin(codes, (WALKING, SITTING)), STANDING, codes)
@@ -1182,9 +1184,9 @@ class FixedLagGraph:
         first = max(0, k - self.window)
         ks = list(range(first, k))
         root, R, L = read_estimate(self.estimate, ks)
-        codes = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], self.classifier,
-                            np.arange(first, k), self.still)
-        a = self.activity[k - 1] = codes[-1]
+        code = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], self.classifier,
+                           np.arange(first, k), self.still, last=True)
+        a = self.activity[k - 1] = code[0]
         factors = []
         if self.order == 1 and steps[k - 1] <= fa.MAX_KOOPMAN_STEPS:
             factors.append(fa.koopman_factor(k - 1, self.prior, a, config, self.rows, steps=steps[k - 1]))

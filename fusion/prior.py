@@ -49,7 +49,8 @@ class ActivityClassifier(Protocol):
     """Per-keyframe activity codes (index into records.ACTIVITIES) of a joint trajectory."""
 
     def classify(self, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-        """(K,) int codes for joints (K, 7, 3) at times t_s (K,)."""
+        """(K,) int codes for joints (K, 7, 3) at times t_s (K,). A classifier may also have
+        `classify_last(joints, t_s) -> int`: the last of these codes alone, at less cost (the ST-GCN)."""
         ...
 
 
@@ -122,12 +123,16 @@ def checked_predictions(prior: MotionPrior, x: np.ndarray, activity: np.ndarray,
     return xhat, J
 
 
-def checked_activities(classifier: ActivityClassifier, joints: np.ndarray, t_s: np.ndarray) -> np.ndarray:
-    """classifier.classify with its output checked: (K,) int."""
+def checked_activities(classifier: ActivityClassifier, joints: np.ndarray, t_s: np.ndarray, last: bool = False
+                       ) -> np.ndarray:
+    """classifier.classify with its output checked: (K,) int; with `last`, the last keyframe's code alone
+    ((1,)), from the classifier's classify_last where it has one."""
+    if last and hasattr(classifier, "classify_last"):
+        return np.array([int(classifier.classify_last(joints, t_s))])
     codes = np.asarray(classifier.classify(joints, t_s))
     if codes.shape != (len(joints),):
         raise ValueError(f"ActivityClassifier.classify returned shape {codes.shape}, expected ({len(joints)},)")
-    return codes.astype(int)
+    return codes.astype(int)[-1:] if last else codes.astype(int)
 
 
 class ConstantPositionPrior:

@@ -442,6 +442,20 @@ def _batch_norm_relu(x: np.ndarray, weights: Mapping[str, np.ndarray], name: str
     return np.maximum(x * scale + (weights[f"{name}.bias"] - weights[f"{name}.running_mean"] * scale), 0.0)
 
 
+_TAPS: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+
+
+def _temporal_taps(weight: np.ndarray) -> np.ndarray:
+    """The taps (G, C, O), contiguous, of a temporal convolution weight (O, C, 1, G): made once per weight
+    array (a few recent ones kept), since the copy costs a quarter of a fixed-lag keyframe's classification."""
+    hit = _TAPS.get(id(weight))
+    if hit is None or hit[0] is not weight:
+        if len(_TAPS) >= 16:
+            _TAPS.clear()
+        hit = _TAPS[id(weight)] = (weight, np.ascontiguousarray(weight[:, :, 0, :].transpose(2, 1, 0)))
+    return hit[1]
+
+
 def _features(weights: Mapping[str, np.ndarray], spec: NetworkSpec, x: np.ndarray) -> np.ndarray:
     """The ST layers of the torch module (SpatioTemporalLayer) in numpy, channels last:
     (B, N, T, C_in) -> (B, N, T - layers (G - 1), C_out)."""
@@ -454,7 +468,7 @@ def _features(weights: Mapping[str, np.ndarray], spec: NetworkSpec, x: np.ndarra
         mixing = weights["adjacency"] * weights[f"{layer}.edge_mask"]  # (K, i, m): A_j o M_j
         h = _batch_norm_relu(np.einsum("bmtkc,kim->bitc", h, mixing, optimize=True), weights, f"{layer}.spatial_norm")
         # the unpadded temporal convolution: one product per kernel tap, each on contiguous keyframe runs
-        kernel = np.ascontiguousarray(weights[f"{layer}.temporal.weight"][:, :, 0, :].transpose(2, 1, 0))  # (G, C, O)
+        kernel = _temporal_taps(weights[f"{layer}.temporal.weight"])  # (G, C, O)
         out_t = t - spec.temporal_kernel + 1
         conv = h[:, :, :out_t] @ kernel[0]
         for g in range(1, spec.temporal_kernel):
@@ -758,6 +772,18 @@ class ActivityClassifierModel(_StgcnModel):
             log.warning("stgcn: a joint is missing in every keyframe; activities unknown")
             return np.full(len(joints), -1, np.int64)
         return self.predict_keyframes(centred_frames(filled).astype(np.float32), t_s)
+
+    def classify_last(self, joints: np.ndarray, t_s: np.ndarray) -> int:
+        """classify(joints, t_s)[-1] from the last keyframe's window alone (a fixed-lag window needs no more)."""
+        joints = np.asarray(joints, dtype=float)
+        if joints.ndim != 3 or joints.shape[1:] != (N_JOINTS, 3) or len(joints) == 0:
+            raise ValueError(f"classify_last: joints must be (K >= 1, {N_JOINTS}, 3), found {joints.shape}")
+        filled, seen = fill_missing(joints)
+        if not seen.all():
+            return -1
+        values = centred_frames(filled).astype(np.float32)
+        return int(self.predict_windows(keyframe_windows(values, t_s, self.rate_hz, self.spec.window,
+                                                         self.spec.lookahead)[-1:])[0])
 
 
 class ImuActivityModel(_StgcnModel):

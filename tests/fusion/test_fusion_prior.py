@@ -72,6 +72,20 @@ def test_fixed_activities_look_up_the_nearest_time():
         checked_activities(FixedActivities(np.zeros(1), np.zeros(1, int)), np.zeros((3, 7, 3)), np.zeros(2))
 
 
+def test_the_last_code_comes_from_classify_last_where_the_classifier_has_it():
+    t = np.array([-1.0, 0.4, 0.6, 9.0])
+    plain = FixedActivities(np.array([0.0, 1.0, 2.0]), np.array([4, 0, 1]))
+    np.testing.assert_array_equal(checked_activities(plain, np.zeros((4, 7, 3)), t, last=True), [1])
+
+    class Fast(FixedActivities):
+        def classify_last(self, joints, t_s):
+            return 3
+
+    fast = Fast(plain.t_s, plain.codes)
+    np.testing.assert_array_equal(checked_activities(fast, np.zeros((4, 7, 3)), t, last=True), [3])
+    np.testing.assert_array_equal(checked_activities(fast, np.zeros((4, 7, 3)), t), [4, 4, 0, 1])
+
+
 def test_batched_predictions_equal_the_single_ones():
     from fusion.prior import checked_predictions
 

@@ -226,6 +226,23 @@ def test_one_pass_over_the_sequence_equals_window_by_window(model, held_out_sequ
                                   model.predict_windows(irregular))
 
 
+def test_the_last_code_alone_equals_the_last_of_all_codes(model, held_out_sequences):
+    """classify_last (what a fixed-lag window asks for each keyframe) is classify(...)[-1], on runs on the
+    model's clock, on dropped frames, on windows shorter than the network's, and with a lost joint."""
+    seq = held_out_sequences[1]
+    joints, t = seq.joints_world_m, seq.t_s
+    kept = np.sort(np.random.default_rng(2).choice(len(t), len(t) * 3 // 4, replace=False))
+    for j, ts in ((joints, t), (joints[kept], t[kept])):
+        for end in (1, 5, 13, 40, len(ts)):
+            window = slice(max(0, end - 20), end)  # a fixed-lag window: the last 20 keyframes at most
+            assert model.classify_last(j[window], ts[window]) == model.classify(j[window], ts[window])[-1]
+    lost = joints[:20].copy()
+    lost[:, 5] = np.nan
+    assert model.classify_last(lost, t[:20]) == -1
+    with pytest.raises(ValueError, match=r"K >= 1"):
+        model.classify_last(joints[:0], t[:0])
+
+
 def test_missing_joints_are_held_and_a_lost_joint_gives_unknown(model, held_out_sequences):
     seq = held_out_sequences[0]
     joints = seq.joints_world_m.copy()
