@@ -61,7 +61,9 @@ SEGMENT_ALIASES = {
     "l_shank": ("left shank", "left shin", "left lower leg", "left tibia", "l shank", "lshank"),
 }
 """Device labels that name a segment without a map (APDM's "Label 0", a DOT tag, a generic sensor name)."""
-_MAC = re.compile(r"(?<![0-9A-Fa-f])((?:[0-9A-Fa-f]{2}[:_-]?){5}[0-9A-Fa-f]{2})(?![0-9A-Fa-f])")
+_MAC = re.compile(r"(?<![0-9A-Fa-f])([0-9A-Fa-f]{2}([:_-]?)(?:[0-9A-Fa-f]{2}\2){4}[0-9A-Fa-f]{2})(?![0-9A-Fa-f])")
+"""Six hex pairs with one separator throughout (or none): a MAC address, not a date and time
+(2021-08-30_17:05 of a DOT export's StartTime line)."""
 
 
 @dataclass(frozen=True)
@@ -221,10 +223,10 @@ def detect_format(path: Path, imu_map: ImuMap) -> str:
     if magic == b"\x89HDF\r\n\x1a\n":
         return "apdm_h5"
     lines = _text_lines(path)
+    if any(line.split(",")[0].strip() == "PacketCounter" for line in lines):
+        return "xsens_dot"  # (a DOT export starts with a sep=, line too)
     if lines and lines[0].strip().strip('"').lower().startswith("sep="):
         return "shimmer_csv"
-    if any(line.split(",")[0].strip() == "PacketCounter" for line in lines):
-        return "xsens_dot"
     if imu_map.csv is not None:
         return "csv"
     first = next((line for line in lines if line.strip()), "")
@@ -308,6 +310,14 @@ def read_xsens_dot(path: Path) -> tuple[VendorStream, ...]:
     acc = _numbers(path, rows, acc_col, "Acc", first)
     gyro = _numbers(path, rows, gyro_col, "Gyr", first)
     _finite_rows(path, "SampleTimeFine, Acc and Gyr", np.column_stack([ticks, acc, gyro]), first)
+    # the DOT writes its first packet before the first measurement: acceleration and rate all exactly zero
+    empty = np.all(acc == 0.0, axis=1) & np.all(gyro == 0.0, axis=1)
+    lead = len(empty) if empty.all() else int(np.argmax(~empty))
+    if lead == len(empty):
+        raise InputError(path, "every sample has acceleration and rate all exactly zero")
+    if lead:
+        log.info("%s: the first %d sample(s), acceleration and rate all exactly zero, left out", path, lead)
+        ticks, acc, gyro, first = ticks[lead:], acc[lead:], gyro[lead:], first + lead
     wraps = np.concatenate([[0], np.cumsum(np.diff(ticks) < -DOT_TIME_WRAP / 2)])
     t_s = (ticks + wraps * DOT_TIME_WRAP) * 1e-6
     macs, tags = [], []

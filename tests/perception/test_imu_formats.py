@@ -1,6 +1,7 @@
 """IMU vendor export readers, each on a small file written here from the vendor's documented layout:
 values go in in the vendor's units and on its clock, and must come back in rad/s, m/s^2 and seconds,
-named by segment; every bad input is one InputError naming the file and the problem."""
+named by segment; every bad input is one InputError naming the file and the problem. The Movella DOT
+reader also reads real exports (data/imu, data/NOTICE)."""
 
 from __future__ import annotations
 
@@ -54,6 +55,38 @@ def test_xsens_dot_csv(tmp_path):
     imu_map = ImuMap(sensors={"d422cd001234": "r_shank"})  # another spelling of the MAC
     (out,) = to_segments([stream], imu_map)
     assert out.sensor == "r_shank"
+
+
+REAL = Path(__file__).resolve().parents[2] / "data" / "imu"
+
+
+def test_real_movella_dot_export():
+    """A DOT offline export as the Movella DOT app wrote it (sep=, first, StartTime, packet 0 empty)."""
+    path = REAL / "ydt_D4CA6EF17197_20210830_170505.csv"
+    assert path.read_text().startswith("sep=,\nDeviceTag:,ydt\n")
+    (stream,) = read_imu_file(path)
+    assert stream.names == ("D4CA6EF17197", "ydt", path.stem)  # the MAC from the file name; no StartTime
+    assert len(stream.t_s) == 599  # 600 packets, the first (before any measurement) all zero
+    np.testing.assert_allclose(np.diff(stream.t_s), 1 / 120, atol=2e-6)
+    acc = np.linalg.norm(stream.acc_m_s2, axis=1)
+    assert np.all(acc > 5.0) and 9.3 < np.median(acc) < 10.3  # specific force, gravity included
+    assert 0.02 < np.median(np.linalg.norm(stream.gyro_rad_s, axis=1)) < 3.0  # deg/s -> rad/s, a moving thigh
+    (out,) = to_segments([stream], ImuMap(sensors={"ydt": "r_thigh"}))
+    assert out.sensor == "r_thigh" and len(out.t_s) == 599
+    (by_mac,) = to_segments([stream], ImuMap(sensors={"D4:CA:6E:F1:71:97": "r_thigh"}))
+    np.testing.assert_array_equal(by_mac.gyro_rad_s, out.gyro_rad_s)
+
+
+def test_real_movella_dot_realtime_export_without_gravity_is_refused():
+    path = REAL / "LFemur_20210820_202113_831.csv"
+    with pytest.raises(InputError, match=re.escape(f"{path}: only FreeAcc (gravity removed) and no Acc columns")):
+        read_imu_file(path)
+
+
+def test_dot_export_with_only_empty_packets(tmp_path):
+    path = dot_csv(tmp_path / "DOT.csv", *(np.zeros((N, 3)),) * 2)
+    with pytest.raises(InputError, match="every sample has acceleration and rate all exactly zero"):
+        read_imu_file(path)
 
 
 def apdm_h5(path: Path, cases: dict[str, tuple[str | None, np.ndarray, np.ndarray]], t0_us: int = 1_700_000_000_000_000,
