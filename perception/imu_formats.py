@@ -13,6 +13,13 @@ Formats, each as its vendor documents it:
   microseconds (uint32, wraps at 2^32); Acc_X..Z m/s^2 with gravity; Gyr_X..Z deg/s; Euler_*, Quat_*,
   FreeAcc_* (gravity removed) and Mag_* are not used. The device's MAC address is in the header or the
   file name.
+- Xsens MT Manager text export (MTw Awinda, MTi; the "MT Manager User Manual" on exporting ASCII data, and
+  the "MT Low Level Communication Protocol" for SampleTimeFine and PacketCounter): header lines starting `//` (`// Update Rate: 100.0Hz`, filter profile, firmware), then a
+  tab-separated column row `PacketCounter<TAB>SampleTimeFine...`; Acc_X..Z m/s^2 with gravity, Gyr_X..Z
+  rad/s; SampleTimeFine in ticks of a 10 kHz clock (uint32), often left empty, when the times come from
+  PacketCounter (uint16, wraps at 2^16; the Awinda station counts for all its sensors) and the update
+  rate. The device ID (8 hex digits) ends the file name, MT_<station>_<trial>_<device ID>.txt. Rows
+  without Acc or Gyr (packets the station lost) are left out.
 - APDM Opal HDF5, file format version 5 ("APDM HDF5 File Format", APDM Wearable Technologies):
   /Sensors/<case id>/Accelerometer (N, 3) m/s^2, Gyroscope (N, 3) rad/s, Time (N,) microseconds since the
   Unix epoch, Configuration with attribute "Label 0" (the placement label the user gave); a dataset's
@@ -45,7 +52,7 @@ from pipeline.core.records import GRAVITY_M_S2, IMU_SENSORS, ImuStream, imu_unit
 
 log = logging.getLogger(__name__)
 
-FORMATS = ("xsens_dot", "apdm_h5", "shimmer_csv", "csv")
+FORMATS = ("xsens_dot", "xsens_mt", "apdm_h5", "shimmer_csv", "csv")
 TIME_UNITS_S = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9}
 GYRO_UNITS_RAD_S = {"rad/s": 1.0, "deg/s": np.pi / 180.0}
 ACC_UNITS_M_S2 = {"m/s^2": 1.0, "g": GRAVITY_M_S2}
@@ -54,6 +61,10 @@ SKIP = "none"
 MAX_CSV_BYTES = 2_000_000_000
 DOT_TIME_WRAP = 2 ** 32
 """SampleTimeFine is a uint32 microsecond counter."""
+MT_TICK_S = 1e-4
+"""An MT Manager export's SampleTimeFine counts a 10 kHz clock (uint32, wraps like the DOT's)."""
+MT_COUNTER_WRAP = 2 ** 16
+"""PacketCounter is a uint16."""
 SEGMENT_ALIASES = {
     "r_thigh": ("right thigh", "right upper leg", "r thigh", "rthigh"),
     "r_shank": ("right shank", "right shin", "right lower leg", "right tibia", "r shank", "rshank"),
@@ -105,6 +116,9 @@ class ImuMap:
     csv: CsvLayout | None = None
     clock_offset_s: float | None = None
     """t_camera = t_imu + clock_offset_s where known; None: estimated by cross-correlation in the run."""
+    rate_hz: float | None = None
+    """The sample rate of an Xsens MT Manager export whose header gives none and whose SampleTimeFine is
+    empty (its times are then PacketCounter / rate_hz)."""
 
 
 def _key(name: str) -> str:
@@ -167,6 +181,7 @@ def load_imu_map(path: str | Path | None) -> ImuMap:
         csv: {time: {column: t_ms, unit: ms}, gyro: {columns: [gx, gy, gz], unit: deg/s},
               acc: {columns: [ax, ay, az], unit: g}, sensor_column: device}
         clock_offset_s: 0.0      # optional: t_camera = t_imu + offset; absent: estimated in the run
+        rate_hz: 100             # optional: an Xsens MT Manager export's rate, where its header has none
 
     Quote a serial that YAML would read as a number (all digits and colons)."""
     if path is None:
@@ -176,9 +191,9 @@ def load_imu_map(path: str | Path | None) -> ImuMap:
     if not isinstance(data, dict) or not data:
         raise InputError(path, f"expected a mapping with 'sensors' (and optional csv, clock_offset_s), found "
                                f"{quote(data)}")
-    unknown = sorted(set(map(str, data)) - {"sensors", "csv", "clock_offset_s"})
+    unknown = sorted(set(map(str, data)) - {"sensors", "csv", "clock_offset_s", "rate_hz"})
     if unknown:
-        raise InputError(path, f"unknown keys {', '.join(unknown)}; valid: sensors, csv, clock_offset_s")
+        raise InputError(path, f"unknown keys {', '.join(unknown)}; valid: sensors, csv, clock_offset_s, rate_hz")
     sensors = data.get("sensors") or {}
     if not isinstance(sensors, dict):
         raise _map_error(path, "sensors", f"expected a mapping device -> segment, found {quote(sensors)}")
@@ -198,9 +213,13 @@ def load_imu_map(path: str | Path | None) -> ImuMap:
     if offset is not None and (isinstance(offset, bool) or not isinstance(offset, (int, float))
                                or not np.isfinite(offset)):
         raise _map_error(path, "clock_offset_s", f"expected seconds, found {quote(offset)}")
+    rate = data.get("rate_hz")
+    if rate is not None and (isinstance(rate, bool) or not isinstance(rate, (int, float)) or not 0 < rate < 1e5):
+        raise _map_error(path, "rate_hz", f"expected a sample rate in Hz, found {quote(rate)}")
     layout = None if data.get("csv") is None else _layout(path, data["csv"])
     return ImuMap(path=path, sensors=mapping, csv=layout,
-                  clock_offset_s=None if offset is None else float(offset))
+                  clock_offset_s=None if offset is None else float(offset),
+                  rate_hz=None if rate is None else float(rate))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -225,13 +244,16 @@ def detect_format(path: Path, imu_map: ImuMap) -> str:
     lines = _text_lines(path)
     if any(line.split(",")[0].strip() == "PacketCounter" for line in lines):
         return "xsens_dot"  # (a DOT export starts with a sep=, line too)
+    if any(line.split("\t")[0].strip() == "PacketCounter" for line in lines):
+        return "xsens_mt"
     if lines and lines[0].strip().strip('"').lower().startswith("sep="):
         return "shimmer_csv"
     if imu_map.csv is not None:
         return "csv"
     first = next((line for line in lines if line.strip()), "")
     found = ", ".join(c.strip() for c in re.split(r"[,;\t]", first)[:12]) if first else "no text"
-    raise InputError(path, f"not an IMU export koopgait knows (Movella DOT CSV, APDM Opal .h5, Shimmer "
+    raise InputError(path, f"not an IMU export koopgait knows (Movella DOT CSV, Xsens MT Manager .txt, APDM "
+                           f"Opal .h5, Shimmer "
                            f"Consensys CSV); first line: {quote(found)}; describe its columns and units under "
                            f"csv: in --imu-map")
 
@@ -318,8 +340,7 @@ def read_xsens_dot(path: Path) -> tuple[VendorStream, ...]:
     if lead:
         log.info("%s: the first %d sample(s), acceleration and rate all exactly zero, left out", path, lead)
         ticks, acc, gyro, first = ticks[lead:], acc[lead:], gyro[lead:], first + lead
-    wraps = np.concatenate([[0], np.cumsum(np.diff(ticks) < -DOT_TIME_WRAP / 2)])
-    t_s = (ticks + wraps * DOT_TIME_WRAP) * 1e-6
+    t_s = _unwrapped(ticks, DOT_TIME_WRAP) * 1e-6
     macs, tags = [], []
     for line in lines[:skip]:
         key, _, value = line.partition(",")
@@ -330,6 +351,55 @@ def read_xsens_dot(path: Path) -> tuple[VendorStream, ...]:
     names = [n for n in dict.fromkeys([*macs, *tags, path.stem]) if n]
     _increasing(path, names[0], t_s, first)
     return (VendorStream(path, tuple(names), t_s, gyro * GYRO_UNITS_RAD_S["deg/s"], acc),)
+
+
+def _unwrapped(counter: np.ndarray, wrap: int) -> np.ndarray:
+    """A counter that wraps at `wrap`, unwrapped (a step back by more than half the range is one wrap)."""
+    return counter + wrap * np.concatenate([[0], np.cumsum(np.diff(counter) < -wrap / 2)])
+
+
+def read_xsens_mt(path: Path, rate_hz: float | None = None) -> tuple[VendorStream, ...]:
+    """An Xsens MT Manager text export: one device per file (see the module docstring for the format).
+    rate_hz: the sample rate where the header gives none and SampleTimeFine holds no times."""
+    lines = _text_lines(path)
+    skip = next((i for i, line in enumerate(lines) if line.split("\t")[0].strip() == "PacketCounter"), None)
+    if skip is None:
+        raise InputError(path, "no PacketCounter column row; expected an Xsens MT Manager export")
+    header, rows = _read_csv(path, skip, "\t")
+    acc_col = _need(path, header, ["Acc_X", "Acc_Y", "Acc_Z"], "acceleration in m/s^2")
+    gyro_col = _need(path, header, ["Gyr_X", "Gyr_Y", "Gyr_Z"], "angular rate in rad/s")
+    first = skip + 2
+    acc = _numbers(path, rows, acc_col, "Acc", first)
+    gyro = _numbers(path, rows, gyro_col, "Gyr", first)
+    counter = _numbers(path, rows, [0], "PacketCounter", first)[:, 0]
+    fine = (_numbers(path, rows, [header.index("SampleTimeFine")], "SampleTimeFine", first)[:, 0]
+            if "SampleTimeFine" in header else np.full(len(rows), np.nan))
+    kept = np.isfinite(acc).all(axis=1) & np.isfinite(gyro).all(axis=1)
+    if not kept.any():
+        raise InputError(path, "no row has all of Acc_X..Z and Gyr_X..Z; export the calibrated acceleration "
+                               "and angular rate")
+    if not kept.all():
+        log.warning("%s: %d of %d rows without Acc or Gyr (packets lost) left out", path, int((~kept).sum()), len(kept))
+    fine = fine[kept]
+    if np.isfinite(fine).all() and np.all(np.diff(_unwrapped(fine, DOT_TIME_WRAP)) > 0):
+        t_s = _unwrapped(fine, DOT_TIME_WRAP) * MT_TICK_S
+    else:  # SampleTimeFine empty (or all 0, as newer MT Manager versions write it): the packet counter
+        header_rate = next((float(m.group(1)) for line in lines[:skip]
+                            if (m := re.match(r"//\s*Update Rate:\s*([0-9.]+)\s*Hz", line.strip(), re.I))), None)
+        rate = header_rate or rate_hz
+        if not rate:
+            raise InputError(path, "SampleTimeFine holds no times and no '// Update Rate: ...Hz' line gives the "
+                                   "rate; give the rate as rate_hz: in --imu-map, or export with SampleTimeFine")
+        if header_rate and rate_hz and abs(header_rate - rate_hz) > 1e-6 * rate_hz:
+            raise InputError(path, f"the header's update rate {header_rate:g} Hz differs from rate_hz: {rate_hz:g} "
+                                   f"of the IMU map")
+        _finite_rows(path, "PacketCounter", counter[kept, None], first)
+        t_s = _unwrapped(counter[kept], MT_COUNTER_WRAP) / rate
+    ids = [m.group(1) for line in lines[:skip] if (m := re.match(r"//\s*DeviceId:\s*([0-9A-Fa-f]{8})\b", line.strip()))]
+    device = re.search(r"_([0-9A-Fa-f]{8})$", path.stem)
+    names = tuple(dict.fromkeys(n for n in (*ids, device.group(1) if device else None, path.stem) if n))
+    _increasing(path, names[0], t_s, first)
+    return (VendorStream(path, names, t_s, gyro[kept], acc[kept]),)
 
 
 def _h5_units(path: Path, dataset, name: str, units: dict, default: str) -> float:
@@ -482,6 +552,8 @@ def read_imu_file(path: str | Path, imu_map: ImuMap | None = None) -> tuple[Vend
         streams = read_shimmer_csv(path)
     elif kind == "xsens_dot":
         streams = read_xsens_dot(path)
+    elif kind == "xsens_mt":
+        streams = read_xsens_mt(path, imu_map.rate_hz)
     else:
         streams = read_generic_csv(path, imu_map.csv)
     log.info("%s: %s, %d device%s (%s)", path, kind, len(streams), "s" * (len(streams) != 1),

@@ -135,13 +135,13 @@ def _parser() -> argparse.ArgumentParser:
     _overwrite_arg(live)
     live.set_defaults(func=cmd_live)
 
-    imp = sub.add_parser("import", help="a RealSense .bag/.db3 and the IMUs' own export files (Movella DOT, APDM "
-                                        "Opal, Shimmer, CSV) -> a recording folder")
+    imp = sub.add_parser("import", help="a RealSense .bag/.db3 and the IMUs' own export files (Movella DOT, Xsens "
+                                        "MT Manager, APDM Opal, Shimmer, CSV) -> a recording folder")
     imp.add_argument("camera", type=Path, metavar="CAMERA_FILE_OR_FOLDER",
                      help="the RealSense recording (.bag or .db3), or a folder holding one")
     imp.add_argument("--imu", nargs="+", type=Path, required=True, metavar="FILE",
-                     help="IMU export files: Movella DOT .csv, APDM Opal .h5, Shimmer Consensys .csv, or any CSV "
-                          "described under csv: in --imu-map")
+                     help="IMU export files: Movella DOT .csv, Xsens MT Manager .txt, APDM Opal .h5, Shimmer Consensys "
+                          ".csv, or any CSV described under csv: in --imu-map")
     imp.add_argument("--out", type=Path, required=True, help="the recording folder to write")
     _intake_args(imp, required=True)
     _config_args(imp)

@@ -1,7 +1,7 @@
 """IMU vendor export readers, each on a small file written here from the vendor's documented layout:
 values go in in the vendor's units and on its clock, and must come back in rad/s, m/s^2 and seconds,
-named by segment; every bad input is one InputError naming the file and the problem. The Movella DOT
-reader also reads real exports (data/imu, data/NOTICE)."""
+named by segment; every bad input is one InputError naming the file and the problem. The Movella DOT and
+Xsens MT Manager readers also read real exports (data/imu, data/NOTICE)."""
 
 from __future__ import annotations
 
@@ -87,6 +87,65 @@ def test_dot_export_with_only_empty_packets(tmp_path):
     path = dot_csv(tmp_path / "DOT.csv", *(np.zeros((N, 3)),) * 2)
     with pytest.raises(InputError, match="every sample has acceleration and rate all exactly zero"):
         read_imu_file(path)
+
+
+def test_real_xsens_mt_manager_exports():
+    """Two MTw sensors of one MT Manager recording (SampleTimeFine empty: PacketCounter at the header's
+    100 Hz), mapped by device ID: one clock, rad/s and m/s^2 as exported."""
+    paths = [REAL / f"MT_012005D6_031-000_{device}.txt" for device in ("00B421AF", "00B4227B")]
+    streams = [read_imu_file(p)[0] for p in paths]
+    assert [s.names[0] for s in streams] == ["00B421AF", "00B4227B"]
+    for stream in streams:
+        assert len(stream.t_s) == 500 and stream.t_s[0] == pytest.approx(35.83)
+        np.testing.assert_allclose(np.diff(stream.t_s), 0.01, atol=1e-9)
+        assert 9.3 < np.median(np.linalg.norm(stream.acc_m_s2, axis=1)) < 10.3
+        assert 0.005 < np.median(np.linalg.norm(stream.gyro_rad_s, axis=1)) < 3.0
+    np.testing.assert_allclose(streams[0].acc_m_s2[0], [3.030769, 5.254238, -7.714005])
+    np.testing.assert_allclose(streams[0].gyro_rad_s[0], [0.005991, -0.032133, 0.022713])
+    thigh, shank = to_segments(streams, ImuMap(sensors={"00B421AF": "r_shank", "00b4227b": "r_thigh"}))
+    assert (thigh.sensor, shank.sensor) == ("r_thigh", "r_shank")
+    np.testing.assert_array_equal(thigh.t_s, shank.t_s)
+
+
+def mt_txt(path: Path, gyro: np.ndarray, acc: np.ndarray, fine: np.ndarray | None, rate_line: bool,
+           counter0: int = 65500) -> Path:
+    """An MT Manager export as its newer versions write it: '//  DeviceId:' in the header, no update rate
+    (unless rate_line), SampleTimeFine given or all 0, a uint16 PacketCounter that wraps."""
+    lines = ["// General information: ", "//  MT Manager version: 2022.2.0 ", "// Device information: ",
+             "//  DeviceId: 10B426DB", "//  ProductCode: MTW2-3A7G6", "// Coordinate system: ENU"]
+    if rate_line:
+        lines.insert(1, "// Update Rate: 60.0Hz")
+    lines.append("\t".join(["PacketCounter", "SampleTimeFine", "Acc_X", "Acc_Y", "Acc_Z", "Gyr_X", "Gyr_Y", "Gyr_Z"]))
+    for k in range(N):
+        time = 0 if fine is None else int(fine[k])
+        lines.append("\t".join([f"{(counter0 + k) % 2 ** 16:05d}", str(time)] + [f"{v:.6f}" for v in (*acc[k], *gyro[k])]))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_xsens_mt_times_from_sample_time_fine_or_the_packet_counter(tmp_path, caplog):
+    gyro, acc = motion(1)
+    ticks = (4_294_960_000 + np.rint(np.arange(N) * 1e4 / RATE_HZ).astype(np.int64)) % 2 ** 32  # 10 kHz, wraps
+    (stream,) = read_imu_file(mt_txt(tmp_path / "fine.txt", gyro, acc, ticks, rate_line=False))
+    assert stream.names == ("10B426DB", "fine")
+    np.testing.assert_allclose(np.diff(stream.t_s), 1 / RATE_HZ, atol=1e-4)
+    np.testing.assert_allclose(stream.gyro_rad_s, gyro, atol=1e-6)
+    np.testing.assert_allclose(stream.acc_m_s2, acc, atol=1e-6)
+    counted = mt_txt(tmp_path / "MT_01_000_10B426DB.txt", gyro, acc, None, rate_line=False)
+    with pytest.raises(InputError, match=re.escape(f"{counted}: SampleTimeFine holds no times and no")):
+        read_imu_file(counted)
+    (stream,) = read_imu_file(counted, ImuMap(rate_hz=RATE_HZ))  # the counter wraps past 65535
+    np.testing.assert_allclose(stream.t_s, (65500 + np.arange(N)) / RATE_HZ)
+    rated = mt_txt(tmp_path / "rated.txt", gyro, acc, None, rate_line=True)
+    np.testing.assert_allclose(read_imu_file(rated)[0].t_s, (65500 + np.arange(N)) / 60.0)
+    with pytest.raises(InputError, match="the header's update rate 60 Hz differs from rate_hz: 100"):
+        read_imu_file(rated, ImuMap(rate_hz=100.0))
+    lines = counted.read_text().splitlines()
+    lines[20] = "\t".join(lines[20].split("\t")[:2] + [""] * 6)  # a packet the station lost
+    counted.write_text("\n".join(lines) + "\n")
+    (stream,) = read_imu_file(counted, ImuMap(rate_hz=RATE_HZ))
+    assert len(stream.t_s) == N - 1 and "1 of 120 rows without Acc or Gyr (packets lost) left out" in caplog.text
+    assert not np.any(np.isclose(stream.t_s, (65500 + 13) / RATE_HZ))
 
 
 def apdm_h5(path: Path, cases: dict[str, tuple[str | None, np.ndarray, np.ndarray]], t0_us: int = 1_700_000_000_000_000,
@@ -241,8 +300,9 @@ def test_unmapped_sensor_twice_mapped_and_clocks(tmp_path):
 @pytest.mark.parametrize("text, message", [
     ("sensors: {a: r_knee}\n", "sensors.a: 'r_knee'; expected one of r_thigh, r_shank, l_thigh, l_shank or none"),
     ("sensors: {a: r_thigh, b: r_thigh}\n", "sensors: r_thigh given to more than one device"),
-    ("sensor: {a: r_thigh}\n", "unknown keys sensor; valid: sensors, csv, clock_offset_s"),
+    ("sensor: {a: r_thigh}\n", "unknown keys sensor; valid: sensors, csv, clock_offset_s, rate_hz"),
     ("sensors: {}\nclock_offset_s: soon\n", "clock_offset_s: expected seconds, found 'soon'"),
+    ("sensors: {}\nrate_hz: -100\n", "rate_hz: expected a sample rate in Hz, found -100"),
     ("csv: {time: {column: t, unit: min}, gyro: {columns: [a, b, c], unit: rad/s}, acc: {columns: [d, e, f], "
      "unit: g}}\n", "csv.time.unit: 'min'; expected one of s, ms, us, ns"),
 ])
