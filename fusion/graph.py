@@ -1168,14 +1168,20 @@ class FixedLagGraph:
 
     def extend_imus(self, inputs: FusionInputs) -> None:
         """The IMUs' between-keyframe rotations over every keyframe of `inputs` (a stream that has grown since
-        the calibration), their mounting and gyro bias as calibrated."""
+        the calibration), their mounting and gyro bias as calibrated. The intervals the graph has used (those
+        before keyframe `next` - 1) are kept; the later ones are integrated again on the grown streams (each
+        interval from its own samples), so a block costs its own keyframes, not the stream's."""
         streams = {imu.link: imu for imu in inputs.imus}
+        first = max(0, self.next - 1)
         extended = []
         for cal in self.imus:
             fixed = replace(streams[cal.link], R_link_sensor=cal.R_link_sensor, gyro_bias_rad_s=cal.gyro_bias_rad_s)
-            grown = fa.calibrate_imu(fixed, inputs.t_s, None, self.config)
-            extended.append(replace(cal, delta_R_link=grown.delta_R_link, covered=grown.covered,
-                                    sigma_rad=grown.sigma_rad))
+            if len(cal.covered) < first:
+                raise ValueError(f"extend_imus: the IMUs cover {len(cal.covered)} intervals, {first} used")
+            grown = fa.calibrate_imu(fixed, inputs.t_s[first:], None, self.config)
+            extended.append(replace(cal, delta_R_link=np.concatenate([cal.delta_R_link[:first], grown.delta_R_link]),
+                                    covered=np.concatenate([cal.covered[:first], grown.covered]),
+                                    sigma_rad=np.concatenate([cal.sigma_rad[:first], grown.sigma_rad])))
         self.imus = tuple(extended)
 
     def _koopman_factors(self, k: int, inputs: FusionInputs) -> list:

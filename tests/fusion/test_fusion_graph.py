@@ -354,6 +354,36 @@ def test_fixed_lag_guess_in_pieces_steps_within_each_piece(walk):
     assert np.max(np.abs(run(causal.root_m + off) - one)) > 0.01
 
 
+def test_fixed_lag_extends_its_imus_over_the_intervals_still_to_use(walk):
+    """extend_imus (live: each block grows the streams) keeps the between-keyframe rotations of the
+    intervals the graph has used and integrates the others again: those equal integrating every interval
+    on the whole stream, bit for bit, and a block costs its own keyframes."""
+    inputs, truth, ekf, prior = walk
+    config = replace(CONFIG, fixed_lag_keyframes=10)
+    period = float(np.median(np.diff(inputs.t_s)))
+    imus = gr.calibrate_imus(inputs, ekf, config)
+
+    def graph():
+        return gr.FixedLagGraph(fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m), config, imus,
+                                ekf.lengths_m, period, prior)
+
+    fresh, stepped = graph(), graph()
+    for k in range(25):
+        stepped.step(k, inputs, ekf.root_m[k], ekf.R_world_link[k])
+    used = [replace(cal, delta_R_link=np.broadcast_to(np.eye(3), cal.delta_R_link.shape).copy()) for cal in stepped.imus]
+    stepped.imus = tuple(used)  # marks the kept intervals
+    fresh.extend_imus(inputs)
+    stepped.extend_imus(inputs)
+    for again, kept, whole in zip(stepped.imus, used, fresh.imus):
+        np.testing.assert_array_equal(again.delta_R_link[:24], kept.delta_R_link[:24])
+        for name in ("delta_R_link", "covered", "sigma_rad"):
+            assert np.array_equal(getattr(again, name)[24:], getattr(whole, name)[24:]), name
+        assert not np.allclose(whole.delta_R_link[:24], np.eye(3))
+    stepped.imus = tuple(replace(cal, covered=cal.covered[:10]) for cal in stepped.imus)
+    with pytest.raises(ValueError, match="the IMUs cover 10 intervals, 24 used"):
+        stepped.extend_imus(inputs)
+
+
 def test_fixed_lag_sigmas_from_the_smoother(walk):
     """The smoother's joint sigmas: finite, positive, near the batch's marginals, and, where the camera's depth
     is taken away, larger along the camera's view only."""
