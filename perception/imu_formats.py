@@ -14,12 +14,14 @@ Formats, each as its vendor documents it:
   FreeAcc_* (gravity removed) and Mag_* are not used. The device's MAC address is in the header or the
   file name.
 - Xsens MT Manager text export (MTw Awinda, MTi; the "MT Manager User Manual" on exporting ASCII data, and
-  the "MT Low Level Communication Protocol" for SampleTimeFine and PacketCounter): header lines starting `//` (`// Update Rate: 100.0Hz`, filter profile, firmware), then a
+  the "MT Low Level Communication Protocol" for SampleTimeFine and PacketCounter): header lines starting
+  `//` (`// Update Rate: 100.0Hz` in older versions, `//  DeviceId: 00B4A3CC` in newer ones), then a
   tab-separated column row `PacketCounter<TAB>SampleTimeFine...`; Acc_X..Z m/s^2 with gravity, Gyr_X..Z
-  rad/s; SampleTimeFine in ticks of a 10 kHz clock (uint32), often left empty, when the times come from
+  rad/s; SampleTimeFine in ticks of a 10 kHz clock (uint32), often empty or 0, when the times come from
   PacketCounter (uint16, wraps at 2^16; the Awinda station counts for all its sensors) and the update
-  rate. The device ID (8 hex digits) ends the file name, MT_<station>_<trial>_<device ID>.txt. Rows
-  without Acc or Gyr (packets the station lost) are left out.
+  rate (the header's, else the map's rate_hz). The device ID (8 hex digits) is in the header or ends the
+  file name, MT_<station>_<trial>_<device ID>.txt. Rows without Acc or Gyr (packets the station lost)
+  are left out.
 - APDM Opal HDF5, file format version 5 ("APDM HDF5 File Format", APDM Wearable Technologies):
   /Sensors/<case id>/Accelerometer (N, 3) m/s^2, Gyroscope (N, 3) rad/s, Time (N,) microseconds since the
   Unix epoch, Configuration with attribute "Label 0" (the placement label the user gave); a dataset's
@@ -253,9 +255,8 @@ def detect_format(path: Path, imu_map: ImuMap) -> str:
     first = next((line for line in lines if line.strip()), "")
     found = ", ".join(c.strip() for c in re.split(r"[,;\t]", first)[:12]) if first else "no text"
     raise InputError(path, f"not an IMU export koopgait knows (Movella DOT CSV, Xsens MT Manager .txt, APDM "
-                           f"Opal .h5, Shimmer "
-                           f"Consensys CSV); first line: {quote(found)}; describe its columns and units under "
-                           f"csv: in --imu-map")
+                           f"Opal .h5, Shimmer Consensys CSV); first line: {quote(found)}; describe its columns "
+                           f"and units under csv: in --imu-map")
 
 
 def _finite_rows(path: Path, what: str, values: np.ndarray, first_row: int) -> None:
@@ -393,7 +394,7 @@ def read_xsens_mt(path: Path, rate_hz: float | None = None) -> tuple[VendorStrea
         if header_rate and rate_hz and abs(header_rate - rate_hz) > 1e-6 * rate_hz:
             raise InputError(path, f"the header's update rate {header_rate:g} Hz differs from rate_hz: {rate_hz:g} "
                                    f"of the IMU map")
-        _finite_rows(path, "PacketCounter", counter[kept, None], first)
+        _finite_rows(path, "PacketCounter", counter[:, None], first)
         t_s = _unwrapped(counter[kept], MT_COUNTER_WRAP) / rate
     ids = [m.group(1) for line in lines[:skip] if (m := re.match(r"//\s*DeviceId:\s*([0-9A-Fa-f]{8})\b", line.strip()))]
     device = re.search(r"_([0-9A-Fa-f]{8})$", path.stem)

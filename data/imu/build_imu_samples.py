@@ -35,7 +35,8 @@ FILES = {  # name: (source, commit, path, samples kept after the column row, or 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dot", type=Path, required=True, help="a bare git clone of Allwillcome/XsensDot2Mtw4OpenSense")
+    parser.add_argument("--dot", type=Path, required=True,
+                        help="a bare git clone of Allwillcome/XsensDot2Mtw4OpenSense")
     parser.add_argument("--opensim", type=Path, required=True, help="a bare git clone of opensim-org/opensim-core")
     parser.add_argument("--out", type=Path, default=Path(__file__).parent)
     args = parser.parse_args()

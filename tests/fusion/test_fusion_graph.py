@@ -370,7 +370,8 @@ def test_fixed_lag_extends_its_imus_over_the_intervals_still_to_use(walk):
     fresh, stepped = graph(), graph()
     for k in range(25):
         stepped.step(k, inputs, ekf.root_m[k], ekf.R_world_link[k])
-    used = [replace(cal, delta_R_link=np.broadcast_to(np.eye(3), cal.delta_R_link.shape).copy()) for cal in stepped.imus]
+    used = [replace(cal, delta_R_link=np.broadcast_to(np.eye(3), cal.delta_R_link.shape).copy())
+            for cal in stepped.imus]
     stepped.imus = tuple(used)  # marks the kept intervals
     fresh.extend_imus(inputs)
     stepped.extend_imus(inputs)

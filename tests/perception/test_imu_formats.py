@@ -118,7 +118,8 @@ def mt_txt(path: Path, gyro: np.ndarray, acc: np.ndarray, fine: np.ndarray | Non
     lines.append("\t".join(["PacketCounter", "SampleTimeFine", "Acc_X", "Acc_Y", "Acc_Z", "Gyr_X", "Gyr_Y", "Gyr_Z"]))
     for k in range(N):
         time = 0 if fine is None else int(fine[k])
-        lines.append("\t".join([f"{(counter0 + k) % 2 ** 16:05d}", str(time)] + [f"{v:.6f}" for v in (*acc[k], *gyro[k])]))
+        values = [f"{v:.6f}" for v in (*acc[k], *gyro[k])]
+        lines.append("\t".join([f"{(counter0 + k) % 2 ** 16:05d}", str(time)] + values))
     path.write_text("\n".join(lines) + "\n")
     return path
 
