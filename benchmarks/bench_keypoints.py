@@ -4,9 +4,11 @@ frame only (perception.detector.every_n_frames, the joints interpolated between)
 
     python benchmarks/bench_keypoints.py [VIDEO] [--every 1 2 3] [--json]
 
-Per setting: ms per frame (the detector's time over the whole clip / its frames; median and p90 of the
-detected frames' own times), the detection rate, and on the frames not detected the pixel distance of the
-interpolated joints from every-frame detection (median, p95; joints seen by both). The clip is 10 fps: at
+Per setting: ms per frame (the detector's time over the clip after its first frame / those frames; median
+and p90 of the detected frames' own times), the first frame's time apart (it starts the model's
+interpreters: once per recording, like the model's loading), the detection rate, and on the frames not
+detected the pixel distance of the interpolated joints from every-frame detection (median, p95; joints seen
+by both). The clip is 10 fps: at
 a camera's 30 fps the motion between frames, and so the interpolation error, is about a third of this.
 """
 
@@ -23,8 +25,8 @@ import numpy as np
 
 
 def timed_detections(frames: list[np.ndarray], config) -> tuple[list[np.ndarray], list[float], float]:
-    """Every frame's joints as detect_frames gives them, the detector's time per detected frame, and the
-    whole time."""
+    """Every frame's joints as detect_frames gives them, the detector's time per detected frame (the first
+    frame's first), and the whole time."""
     from perception.detector import interpolated, open_detector
 
     stride, out, times = config.every_n_frames, [], []
@@ -57,9 +59,11 @@ def main() -> None:
     results = []
     for n in sorted(set([1] + args.every)):
         detections, times, total = timed_detections(frames, dataclasses.replace(DetectorConfig(), every_n_frames=n))
-        result = {"every_n_frames": n, "frames": len(frames), "ms_per_frame": 1e3 * total / len(frames),
-                  "ms_per_detection_median": 1e3 * float(np.median(times)),
-                  "ms_per_detection_p90": 1e3 * float(np.percentile(times, 90)),
+        result = {"every_n_frames": n, "frames": len(frames),
+                  "ms_per_frame": 1e3 * (total - times[0]) / (len(frames) - 1),
+                  "ms_first_frame": 1e3 * times[0],
+                  "ms_per_detection_median": 1e3 * float(np.median(times[1:])),
+                  "ms_per_detection_p90": 1e3 * float(np.percentile(times[1:], 90)),
                   "detection_rate": float(np.mean([len(d) > 0 for d in detections])),
                   "load_average_1min": os.getloadavg()[0], "cpus": os.cpu_count()}
         if n == 1:
