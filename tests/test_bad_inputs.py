@@ -738,6 +738,22 @@ def run_cli(argv: list[str], kill_after_s: float) -> tuple[int, str, str, float,
                 seconds, peak[0], killed[0])
 
 
+def _run_case(case: Case, inputs, tmp_path_factory) -> Outcome:
+    """The case's command on a fresh copy of its inputs."""
+    setup = Setup(inputs, tmp_path_factory.mktemp(case.name))
+    argv, message_path = case.build(setup)
+    out = Path(argv[argv.index("--out") + 1]) if "--out" in argv else setup.out
+    if "--json" in argv:
+        out = Path(argv[argv.index("--json") + 1])
+    out.parent.mkdir(parents=True, exist_ok=True)
+    siblings = set(os.listdir(out.parent))
+    before, log_before = _digest(out), _log_tail(out)
+    rc, stdout, stderr, seconds, rss, killed = run_cli(argv, case.limit_s + 3.0)
+    leftovers = sorted(set(os.listdir(out.parent)) - siblings - {out.name})
+    return Outcome(rc, stdout, stderr, seconds, rss, killed, message_path, before, _digest(out), leftovers,
+                   log_before, _log_tail(out))
+
+
 @pytest.fixture(scope="module")
 def outcomes(inputs, tmp_path_factory):
     """case name -> Outcome, each case run once, on first use."""
@@ -745,20 +761,15 @@ def outcomes(inputs, tmp_path_factory):
 
     def get(case: Case) -> Outcome:
         if case.name not in cache:
-            setup = Setup(inputs, tmp_path_factory.mktemp(case.name))
-            argv, message_path = case.build(setup)
-            out = Path(argv[argv.index("--out") + 1]) if "--out" in argv else setup.out
-            if "--json" in argv:
-                out = Path(argv[argv.index("--json") + 1])
-            out.parent.mkdir(parents=True, exist_ok=True)
-            siblings = set(os.listdir(out.parent))
-            before, log_before = _digest(out), _log_tail(out)
-            rc, stdout, stderr, seconds, rss, killed = run_cli(argv, case.limit_s + 3.0)
-            leftovers = sorted(set(os.listdir(out.parent)) - siblings - {out.name})
-            cache[case.name] = Outcome(rc, stdout, stderr, seconds, rss, killed, message_path, before,
-                                       _digest(out), leftovers, log_before, _log_tail(out))
+            cache[case.name] = _run_case(case, inputs, tmp_path_factory)
         return cache[case.name]
     return get
+
+
+@pytest.fixture(scope="module")
+def seconds_again(inputs, tmp_path_factory):
+    """case -> the seconds of one more run of it (a timing that a busy machine stalled, measured again)."""
+    return lambda case: _run_case(case, inputs, tmp_path_factory).seconds
 
 
 def _params(bug_field: str):
@@ -771,7 +782,7 @@ def test_there_are_enough_cases():
 
 
 @pytest.mark.parametrize("case", _params("line_bug"))
-def test_one_clear_line(case, outcomes):
+def test_one_clear_line(case, outcomes, seconds_again):
     o = outcomes(case)
     assert not o.killed, f"still running after {o.seconds:.1f} s: {o.stderr[-500:]}"
     assert "Traceback" not in o.stderr, o.stderr[-3000:]
@@ -786,8 +797,11 @@ def test_one_clear_line(case, outcomes):
     assert o.returncode == 2, (o.returncode, line)
     assert o.seconds <= case.limit_s, f"{o.seconds:.1f} s for: {line}"
     if case.quick_as is not None:
-        small = outcomes(next(c for c in CASES if c.name == case.quick_as)).seconds
-        assert o.seconds <= 1.4 * small + 0.3, f"{o.seconds:.2f} s against {small:.2f} s for: {line}"
+        quick = next(c for c in CASES if c.name == case.quick_as)
+        big, small = o.seconds, outcomes(quick).seconds
+        if big > 1.4 * small + 0.3:  # one stalled run on a shared machine: the faster of two runs of each
+            big, small = min(big, seconds_again(case)), min(small, seconds_again(quick))
+        assert big <= 1.4 * small + 0.3, f"{big:.2f} s against {small:.2f} s for: {line}"
     assert o.max_rss_mb <= case.max_rss_mb, f"{o.max_rss_mb:.0f} MB for: {line}"
 
 
