@@ -320,16 +320,17 @@ def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, class
     walking or sitting where `still` (K,) (standing_still) says the body stands still is standing; no
     stand-up or sit-down shorter than min_transition_s (drop_short_transitions). With `last`, the code
     of the last of them alone ((1,); no transition dropped)."""
+    picked = index[-1:] if last else index
     if classifier is not None:
         codes = checked_activities(classifier, joints, t_s, last)
-    if last:
-        index, t_s = index[-1:], t_s[-1:]
-    if classifier is None:
-        codes = inputs.activity[index] if inputs.activity is not None else np.zeros(len(index), int)
+    elif inputs.activity is not None:
+        codes = inputs.activity[picked]
+    else:
+        codes = np.zeros(len(picked), int)
     codes = np.where(codes < 0, 0, codes)
     if still is not None:
-        codes = np.where(still[index] & np.isin(codes, (WALKING, SITTING)), STANDING, codes)
-    return drop_short_transitions(codes, t_s, min_transition_s)
+        codes = np.where(still[picked] & np.isin(codes, (WALKING, SITTING)), STANDING, codes)
+    return drop_short_transitions(codes, t_s[-1:] if last else t_s, min_transition_s)
 
 
 def drop_short_transitions(codes: np.ndarray, t_s: np.ndarray, min_s: float) -> np.ndarray:

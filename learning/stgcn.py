@@ -767,23 +767,29 @@ class ActivityClassifierModel(_StgcnModel):
             raise ValueError(f"classify: joints must be (K, {N_JOINTS}, 3), found {joints.shape}")
         if len(joints) == 0:
             return np.zeros(0, np.int64)
-        filled, seen = fill_missing(joints)
-        if not seen.all():
+        values = _network_frames(joints)
+        if values is None:
             log.warning("stgcn: a joint is missing in every keyframe; activities unknown")
             return np.full(len(joints), -1, np.int64)
-        return self.predict_keyframes(centred_frames(filled).astype(np.float32), t_s)
+        return self.predict_keyframes(values, t_s)
 
     def classify_last(self, joints: np.ndarray, t_s: np.ndarray) -> int:
         """classify(joints, t_s)[-1] from the last keyframe's window alone (a fixed-lag window needs no more)."""
         joints = np.asarray(joints, dtype=float)
         if joints.ndim != 3 or joints.shape[1:] != (N_JOINTS, 3) or len(joints) == 0:
             raise ValueError(f"classify_last: joints must be (K >= 1, {N_JOINTS}, 3), found {joints.shape}")
-        filled, seen = fill_missing(joints)
-        if not seen.all():
+        values = _network_frames(joints)
+        if values is None:
             return -1
-        values = centred_frames(filled).astype(np.float32)
         return int(self.predict_windows(keyframe_windows(values, t_s, self.rate_hz, self.spec.window,
                                                          self.spec.lookahead)[-1:])[0])
+
+
+def _network_frames(joints: np.ndarray) -> np.ndarray | None:
+    """Joints (K, 7, 3) as the network's frames: missing ones held (fill_missing), centred, float32; None
+    where a joint is never seen."""
+    filled, seen = fill_missing(joints)
+    return centred_frames(filled).astype(np.float32) if seen.all() else None
 
 
 class ImuActivityModel(_StgcnModel):

@@ -381,9 +381,9 @@ def read_xsens_mt(path: Path, rate_hz: float | None = None) -> tuple[VendorStrea
                                "and angular rate")
     if not kept.all():
         log.warning("%s: %d of %d rows without Acc or Gyr (packets lost) left out", path, int((~kept).sum()), len(kept))
-    fine = fine[kept]
-    if np.isfinite(fine).all() and np.all(np.diff(_unwrapped(fine, DOT_TIME_WRAP)) > 0):
-        t_s = _unwrapped(fine, DOT_TIME_WRAP) * MT_TICK_S
+    fine = _unwrapped(fine[kept], DOT_TIME_WRAP)
+    if np.isfinite(fine).all() and np.all(np.diff(fine) > 0):
+        t_s = fine * MT_TICK_S
     else:  # SampleTimeFine empty (or all 0, as newer MT Manager versions write it): the packet counter
         header_rate = next((float(m.group(1)) for line in lines[:skip]
                             if (m := re.match(r"//\s*Update Rate:\s*([0-9.]+)\s*Hz", line.strip(), re.I))), None)
