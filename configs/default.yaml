@@ -118,6 +118,9 @@ perception:
     leg_order_sigmas: 2.0
     leg_order_window_s: 1.5
     leg_order_agreement: 0.5
+    hidden_knee_fraction: 0.6
+    hidden_knee_sigmas: 3.0
+    hidden_knee_facing_m: 0.05
     noise_correlation_px: 1.5
     min_keypoint_confidence: 0.0
     plausible_depth_m:

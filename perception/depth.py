@@ -8,7 +8,8 @@ nearest substantial depth cluster is the depth of the body surface; the joint ce
 `surface_offset_m` behind it. The sigma combines the noise model, the cluster's spread, the number of independent noise
 samples in the window, and the uncertainty of the offset. Over the recording, a joint whose window
 holds only the other leg's surface (a side view) is put behind that leg, or made invalid
-(`hidden_leg_joints`).
+(`hidden_leg_joints`); a knee the person's own hips hide, seen from behind while seated, loses its depth
+(`hidden_knees`).
 
 Depth is z along the optical axis of the depth camera (x right, y down, z forward), metres. Planes are
 (n_x, n_y, n_z, d) with n . p + d = 0, unit n, oriented so that the camera (p = 0) is on the positive
@@ -35,7 +36,7 @@ from pipeline.core.config import DepthStageConfig
 from pipeline.core.errors import HelperProcessError, InputError, RecordingError
 from pipeline.core.records import CameraIntrinsics, Keypoints2D, Recording, _Frozen
 from pipeline.core.recording import META_FILE
-from pipeline.core.skeleton import LEG_PAIRS, LINKS, N_JOINTS, ROOT, link_lengths_from_stature
+from pipeline.core.skeleton import LEG_PAIRS, LINKS, N_JOINTS, ROOT, SIDES, link_lengths_from_stature
 from perception.noise import DepthNoiseModel, load_noise_model
 
 log = logging.getLogger(__name__)
@@ -628,6 +629,56 @@ def hidden_leg_joints(frames: FrameJointDepth, t_s: np.ndarray, uv_px: np.ndarra
     return FrameJointDepth(depth, surface, sigma, n_points, valid, mixed)
 
 
+def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraIntrinsics,
+                 config: DepthStageConfig) -> FrameJointDepth:
+    """Joint depths (arrays (F, 7), as stacked) with the knees the person's own body hides made invalid;
+    uv_px (F, 7, 2) the keypoints sampled at.
+
+    Seated or rising, the thigh points forward from the hip. Seen from behind (the right hip on the
+    image's right of the left one, by more than hidden_knee_facing_m across the ray), a thigh pointing
+    along the ray puts the knee behind the hip and buttocks, and the knee's window finds their surface:
+    the thigh comes out short. A knee whose 3-D distance from its hip is below hidden_knee_fraction of
+    the thigh's length, by more than hidden_knee_sigmas of their depths' combined sigma, is taken as
+    hidden and its depth dropped (the graph places it from the thigh's length, the image and the IMUs).
+    The thigh's length is the 90th percentile over the recording of those distances less two sigmas:
+    hidden knees shorten them, depth noise lengthens them (far away by much more than the thigh's
+    length). Facing the camera the knee is in front and seen.
+    """
+    valid = frames.valid.copy()
+    depth = np.where(valid, frames.depth_m, np.nan)
+    points = intrinsics.back_project(uv_px, depth)  # (F, 7, 3), NaN without depth
+    right, left = SIDES["r"][0], SIDES["l"][0]
+    across_m = (uv_px[:, right, 0] - uv_px[:, left, 0]) * np.fmin(depth[:, right], depth[:, left]) / intrinsics.fx_px
+    with np.errstate(invalid="ignore"):
+        from_behind = across_m > config.hidden_knee_facing_m
+    hidden = np.zeros_like(valid)
+    for hip, knee in (SIDES["r"][:2], SIDES["l"][:2]):
+        thigh = np.linalg.norm(points[:, knee] - points[:, hip], axis=-1)
+        sigma = np.hypot(frames.sigma_m[:, hip], frames.sigma_m[:, knee])
+        seen = np.isfinite(thigh)
+        if seen.sum() < MIN_THIGH_FRAMES:
+            continue
+        length = float(np.quantile((thigh - 2 * sigma)[seen], 0.9))
+        with np.errstate(invalid="ignore"):
+            hidden[:, knee] = (from_behind & (thigh < config.hidden_knee_fraction * length)
+                               & (length - thigh > config.hidden_knee_sigmas * sigma))
+    if not hidden.any():
+        return frames
+    valid &= ~hidden
+    knees = LEG_PAIRS.index((SIDES["r"][1], SIDES["l"][1]))
+    mixed = frames.pair_mixed.copy()
+    mixed[:, knees] &= ~hidden[:, list(LEG_PAIRS[knees])].any(axis=1)
+    log.info("knees: %d joint-frames hidden behind the person's own hips (seen from behind, thigh along the ray)",
+             int(hidden.sum()))
+    gone = ~valid
+    return FrameJointDepth(np.where(gone, np.nan, frames.depth_m), np.where(gone, np.nan, frames.surface_depth_m),
+                           np.where(gone, np.nan, frames.sigma_m), np.where(gone, 0, frames.n_points), valid, mixed)
+
+
+MIN_THIGH_FRAMES = 10
+"""hidden_knees needs a thigh seen with both depths in this many frames to know its length."""
+
+
 def frame_joint_depth(depth_m: np.ndarray, uv_px: np.ndarray, confidence: np.ndarray,
                       intrinsics: CameraIntrinsics, floor_plane: np.ndarray, noise: DepthNoiseModel,
                       config: DepthStageConfig) -> FrameJointDepth:
@@ -762,6 +813,7 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
     stacked = FrameJointDepth(*(np.stack(column) for column in zip(*frames)))
     stacked = hidden_leg_joints(stacked, recording.depth_t_s, keypoints.uv_px,
                                 recording.meta.depth_intrinsics.fx_px, config)
+    stacked = hidden_knees(stacked, keypoints.uv_px, recording.meta.depth_intrinsics, config)
     result = JointDepth(t_s=recording.depth_t_s.copy(), floor_plane=floor, noise=noise, **stacked._asdict())
     log.info("joint depth: %.1f%% of joints valid over %d frames", 100 * result.valid.mean(), recording.n_frames)
     return result

@@ -300,6 +300,15 @@ class DepthStageConfig:
     leg_order_agreement: Fraction = 0.5
     """... this fraction of their number (else the legs take turns being nearer, as walking towards the
     camera, and the pair is left as measured); with none there, both joints of a hidden pair are invalid."""
+    hidden_knee_fraction: Fraction = 0.6
+    """A knee seen from behind whose depth puts it nearer its hip than this fraction of the thigh's length
+    is hidden behind the hips and buttocks (seated or rising, the thigh along the ray) and loses its depth
+    (perception.depth.hidden_knees) ..."""
+    hidden_knee_sigmas: Positive = 3.0
+    """... when the shortfall is more than this many sigmas of the hip's and knee's depths ..."""
+    hidden_knee_facing_m: NonNegative = 0.05
+    """... and the right hip lies right of the left one in the image by more than this (metres across the
+    ray at the hips' depth: the person seen from behind)."""
     noise_correlation_px: Positive = 1.5
     """Spatial correlation (Gaussian sigma, pixels) of the depth noise: a window holds area / (4 pi s^2)
     independent samples."""

@@ -19,7 +19,7 @@ from pipeline.core.recording import load_recording
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.core.skeleton import MIRROR, N_JOINTS
 from perception.depth import (FrameJointDepth, JointDepth, estimate_joint_depth, filtered_points, fit_floor,
-                              frame_joint_depth, hidden_leg_joints, point_cloud, positions, ray_depth_on_plane,
+                              frame_joint_depth, hidden_knees, hidden_leg_joints, point_cloud, positions, ray_depth_on_plane,
                               sample_joint_depth, usable_keypoints, window_median_depth)
 from perception.noise import load_noise_model
 
@@ -392,6 +392,47 @@ def test_a_joint_the_other_leg_hides_is_put_behind_it_or_left_without_depth(left
         hidden = [1, 2, 4, 5]
         assert not out.valid[:, hidden].any() and np.isnan(out.depth_m[:, hidden]).all()
         assert (out.n_points[:, hidden] == 0).all() and out.valid[:, [0, 3, 6]].all()
+
+
+def _seated_from_behind(hips_apart_px: float, sigma_m: float) -> tuple[FrameJointDepth, np.ndarray]:
+    """20 frames 2 m from the camera: 10 standing (thighs 0.42 m down the image, knees at the hips' depth),
+    then 10 seated with the thighs along the ray (knees 10 px below the hips, their windows on the hips'
+    surface). hips_apart_px > 0 puts the right hip right of the left one: the person seen from behind."""
+    F, z, fx = 20, 2.0, 424.0
+    uv = np.zeros((F, N_JOINTS, 2))
+    uv[:, 0] = (424.0, 100.0)
+    for hip, knee, foot, side in ((1, 2, 3, 1.0), (4, 5, 6, -1.0)):
+        u = 424.0 + side * hips_apart_px / 2
+        uv[:, hip], uv[:, foot] = (u, 240.0), (u, 420.0)
+        uv[:, knee] = (u, 240.0 + fx * 0.42 / z)
+        uv[10:, knee, 1] = 250.0
+    depth = np.full((F, N_JOINTS), z)
+    frames = FrameJointDepth(depth, depth - 0.1, np.full((F, N_JOINTS), sigma_m), np.full((F, N_JOINTS), 50),
+                             np.ones((F, N_JOINTS), bool), np.ones((F, 3), bool))
+    return frames, uv
+
+
+@pytest.mark.parametrize("hips_apart_px, sigma_m, hidden", [(30.0, 0.02, True), (-30.0, 0.02, False),
+                                                            (2.0, 0.02, False), (30.0, 0.2, False)])
+def test_knees_the_hips_hide_from_behind_lose_their_depth(hips_apart_px, sigma_m, hidden):
+    """Seated and seen from behind, the knees' windows find the hips' surface and the thighs come out 5 cm
+    long against 42 cm standing: those knees lose their depth (and their pair its mixed mark), nothing else
+    does. Facing the camera (the knees in front, seen), with the hips on one spot (a side view) or with
+    depths too noisy to tell, nothing changes; hidden_knee_fraction = 0 turns it off."""
+    K = CameraIntrinsics(848, 480, 424.0, 424.0, 424.0, 240.0)
+    frames, uv = _seated_from_behind(hips_apart_px, sigma_m)
+    out = hidden_knees(frames, uv, K, CONFIG)
+    dropped = np.zeros_like(frames.valid)
+    if hidden:
+        dropped[10:, [2, 5]] = True
+    np.testing.assert_array_equal(out.valid, ~dropped)
+    assert np.isnan(out.depth_m[dropped]).all() and np.isnan(out.sigma_m[dropped]).all()
+    assert np.isnan(out.surface_depth_m[dropped]).all() and (out.n_points[dropped] == 0).all()
+    np.testing.assert_array_equal(out.depth_m[~dropped], frames.depth_m[~dropped])
+    np.testing.assert_array_equal(out.pair_mixed[:, 1], ~dropped[:, 2])
+    np.testing.assert_array_equal(out.pair_mixed[:, [0, 2]], frames.pair_mixed[:, [0, 2]])
+    off = hidden_knees(frames, uv, K, dataclasses.replace(CONFIG, hidden_knee_fraction=0.0))
+    np.testing.assert_array_equal(off.valid, frames.valid)
 
 
 @pytest.mark.parametrize("apart_px, mixed", [(10.0, True), (15.0, True), (17.0, False), (30.0, False)])
