@@ -318,6 +318,7 @@ fusion:
     trunk_tilt_rate_rad_s: 0.3
     trunk_twist_rate_rad_s: 1.5
     standing_max_thigh_tilt_deg: 30.0
+    sitting_min_thigh_tilt_deg: 60.0
     standing_quiet_acc_m_s2: 0.5
     length_prior_sigma_m: 0.05
     first_root_sigma_m: 0.5

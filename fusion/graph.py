@@ -283,43 +283,51 @@ def _graph(factors) -> gtsam.NonlinearFactorGraph:
     return graph
 
 
-def standing_still(inputs: FusionInputs, imus: tuple[fa.ImuCalibration, ...], config: GraphConfig,
-                   at: int | None = None, period_s: float | None = None) -> np.ndarray:
-    """(K,) bool: keyframes where every IMU is quiet (factors.keyframe_gravity with
-    standing_quiet_acc_m_s2 and calibration_quiet_gyro_rad_s) and both thighs lie within
-    config.standing_max_thigh_tilt_deg of vertical (the accelerometer's up through the calibrated
-    mounting against the link, which points from hip to knee). All False without both thigh IMUs.
-    With `at`, keyframe `at` alone ((1,)), from the IMU samples within half a frame period_s of it
+def still_posture(inputs: FusionInputs, imus: tuple[fa.ImuCalibration, ...], config: GraphConfig,
+                  at: int | None = None, period_s: float | None = None) -> np.ndarray:
+    """(K,) int8 activity codes of the keyframes where every IMU is quiet (factors.keyframe_gravity with
+    standing_quiet_acc_m_s2 and calibration_quiet_gyro_rad_s): STANDING where both thighs lie within
+    config.standing_max_thigh_tilt_deg of vertical, SITTING where both tilt more than
+    config.sitting_min_thigh_tilt_deg from it (the accelerometer's up through the calibrated mounting
+    against the link, which points from hip to knee); -1 elsewhere, and everywhere without both thigh
+    IMUs. With `at`, keyframe `at` alone ((1,)), from the IMU samples within half a frame period_s of it
     (default: the median keyframe interval)."""
     t_s = inputs.t_s if at is None else inputs.t_s[at:at + 1]
+    posture = np.full(len(t_s), -1, np.int8)
     if period_s is None:
         period_s = float(np.median(np.diff(inputs.t_s)))
     thighs = {LINK_NAMES.index("r_thigh"), LINK_NAMES.index("l_thigh")}
-    if config.standing_max_thigh_tilt_deg <= 0 or not thighs <= {imu.link for imu in imus}:
-        return np.zeros(len(t_s), bool)
+    stand, sit = config.standing_max_thigh_tilt_deg, config.sitting_min_thigh_tilt_deg
+    if (stand <= 0 and sit <= 0) or not thighs <= {imu.link for imu in imus}:
+        return posture
     streams = {imu.stream.sensor: imu.stream for imu in inputs.imus}
-    still = np.ones(len(t_s), bool)
+    quiet = np.ones(len(t_s), bool)
+    upright = np.full(len(t_s), stand > 0)
+    level = np.full(len(t_s), sit > 0)
     for imu in imus:
         stream = streams[imu.sensor]
         if at is not None:  # the samples near the keyframe only (keyframe_gravity sums the whole stream)
             a, b = np.searchsorted(stream.t_s, [t_s[0] - period_s, t_s[0] + period_s])
             stream = ImuStream(stream.sensor, stream.t_s[a:b], stream.gyro_rad_s[a:b], stream.acc_m_s2[a:b])
-        up_sensor, quiet = fa.keyframe_gravity(stream, t_s, config.standing_quiet_acc_m_s2,
+        up_sensor, still = fa.keyframe_gravity(stream, t_s, config.standing_quiet_acc_m_s2,
                                                config.calibration_quiet_gyro_rad_s, period_s)
-        still &= quiet
+        quiet &= still
         if imu.link in thighs:
             down_along_link = -(up_sensor @ imu.R_link_sensor.T)[:, 2]
-            still &= down_along_link >= np.cos(np.deg2rad(config.standing_max_thigh_tilt_deg))
-    return still
+            upright &= down_along_link >= np.cos(np.deg2rad(stand))
+            level &= down_along_link <= np.cos(np.deg2rad(sit))
+    posture[quiet & upright] = STANDING
+    posture[quiet & level] = SITTING
+    return posture
 
 
 def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, classifier: ActivityClassifier | None,
-                index: np.ndarray, still: np.ndarray | None = None, min_transition_s: float = 0.0,
+                index: np.ndarray, posture: np.ndarray | None = None, min_transition_s: float = 0.0,
                 last: bool = False) -> np.ndarray:
     """Activity codes for keyframes `index`: the classifier's on joints (n, 7, 3), else the inputs', else 0;
-    walking or sitting where `still` (K,) (standing_still) says the body stands still is standing; no
-    stand-up or sit-down shorter than min_transition_s (drop_short_transitions). With `last`, the code
-    of the last of them alone ((1,); no transition dropped)."""
+    where `posture` (K,) (still_posture) says the body stands or sits still, walking and the other of the
+    two are that posture; no stand-up or sit-down shorter than min_transition_s (drop_short_transitions).
+    With `last`, the code of the last of them alone ((1,); no transition dropped)."""
     picked = index[-1:] if last else index
     if classifier is not None:
         codes = checked_activities(classifier, joints, t_s, last)
@@ -328,8 +336,9 @@ def _activities(inputs: FusionInputs, joints: np.ndarray, t_s: np.ndarray, class
     else:
         codes = np.zeros(len(picked), int)
     codes = np.where(codes < 0, 0, codes)
-    if still is not None:
-        codes = np.where(still[picked] & np.isin(codes, (WALKING, SITTING)), STANDING, codes)
+    if posture is not None:
+        for held, other in ((STANDING, SITTING), (SITTING, STANDING)):
+            codes = np.where((posture[picked] == held) & np.isin(codes, (WALKING, other)), held, codes)
     return drop_short_transitions(codes, t_s[-1:] if last else t_s, min_transition_s)
 
 
@@ -750,7 +759,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
     `initial` has root_m (K, 3), R_world_link (K, 6, 3, 3), lengths_m (6,) (an EkfResult; its
     joint_sigma_m weighs the IMU calibration). The Koopman factors need `prior` (and
     config.use_koopman); activities come from `classifier`, else inputs.activity, else 0, and are
-    standing where the IMUs say the body stands still (standing_still). With
+    standing or sitting where the IMUs say the body stands or sits still (still_posture). With
     depth_gate_sigma, depth samples far off the solution are dropped and the graph solved again
     from it; with calibration_refinements, IMU mountings calibrated here are re-fitted on the
     solution and the graph solved again from it. compute_sigma (default config.marginals): the joints'
@@ -778,12 +787,12 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
                         config.calibration_max_residual_rad)
         problem.set_imus(tuple(c for c in imus if c.sensor not in unfit))
         activity = np.full(K, -1)
-        still = standing_still(inputs, imus, config) if problem.koopman else None
+        posture = still_posture(inputs, imus, config) if problem.koopman else None
 
         def classify(root: np.ndarray, R: np.ndarray, L: np.ndarray) -> np.ndarray:
             with blas_threads(threads_before):  # the ST-GCN's products: faster on the threads from before
                 return _activities(inputs, forward_kinematics(root, R, L), inputs.t_s, classifier, np.arange(K),
-                                   still, config.min_transition_s)
+                                   posture, config.min_transition_s)
 
         if problem.koopman:
             activity = classify(root0, R0, L0)
@@ -1092,7 +1101,7 @@ class FixedLagGraph:
         self.estimate: gtsam.Values | None = None
         self.root0, self.R0 = np.zeros((0, 3)), np.zeros((0, N_LINKS, 3, 3))
         self.contact = np.zeros((0, 2))
-        self.still = np.zeros(0, bool)
+        self.posture = np.zeros(0, np.int8)
         self.steps = np.zeros(0, int)
         self.activity = np.zeros(0, int)
         self.timings = dict.fromkeys(("build", "update", "classify", "sigma"), 0.0)
@@ -1143,8 +1152,8 @@ class FixedLagGraph:
         self.activity[k] = -1
         if self.koopman:
             t = time.perf_counter()
-            self.still, self.steps = _grown(self.still, k + 1), _grown(self.steps, k + 1)
-            self.still[k] = standing_still(inputs, self.imus, config, at=k, period_s=self.period_s)[0]
+            self.posture, self.steps = _grown(self.posture, k + 1), _grown(self.steps, k + 1)
+            self.posture[k] = still_posture(inputs, self.imus, config, at=k, period_s=self.period_s)[0]
             if k > 0:  # frame periods from k - 1 to k, as records.frame_steps counts them
                 self.steps[k - 1] = max(1, int(np.rint((inputs.t_s[k] - inputs.t_s[k - 1]) / self.period_s)))
                 factors += self._koopman_factors(k, inputs)
@@ -1192,7 +1201,7 @@ class FixedLagGraph:
         ks = list(range(first, k))
         root, R, L = read_estimate(self.estimate, ks)
         code = _activities(inputs, forward_kinematics(root, R, L), inputs.t_s[first:k], self.classifier,
-                           np.arange(first, k), self.still, last=True)
+                           np.arange(first, k), self.posture, last=True)
         a = self.activity[k - 1] = code[0]
         factors = []
         if self.order == 1 and steps[k - 1] <= fa.MAX_KOOPMAN_STEPS:

@@ -776,8 +776,13 @@ class GraphConfig:
     says of the skeleton (walking or sitting): it cannot walk with its legs still, nor sit with its
     thighs upright. Far away the classifier called the standing end of a 10MWT walking, and the walking
     Koopman matrix then leant the still body. 0 turns it off; needs both thigh IMUs."""
+    sitting_min_thigh_tilt_deg: Annotated[float, Range(0, 90)] = 60.0
+    """The same for sitting: every IMU quiet and both thighs more than this angle from vertical is sitting,
+    whatever the classifier says (walking or standing): seen obliquely, a TUG's last sit-down and the
+    seated seconds after it were called walking, and the walking Koopman matrix pulled the seated legs
+    20-30 cm. 0 turns it off."""
     standing_quiet_acc_m_s2: NonNegative = 0.5
-    """Quiet, for the standing test above: every accelerometer's mean within this of g over the keyframe
+    """Quiet, for the standing and sitting tests above: every accelerometer's mean within this of g over the keyframe
     (and its gyro below calibration_quiet_gyro_rad_s)."""
     length_prior_sigma_m: Positive = 0.05
     """Weak prior of the link lengths on the initial guess."""

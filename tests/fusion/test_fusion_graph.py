@@ -64,22 +64,32 @@ def test_trunk_factors_hold_the_far_trunk(far_walk, walk):
 
 
 @pytest.mark.parametrize("test", ["10mwt", "tug"])
-def test_a_still_body_with_upright_thighs_is_standing(sim, test):
+def test_a_still_body_with_upright_or_level_thighs_stands_or_sits(sim, test):
     """Every IMU quiet and both thighs within 30 deg of vertical: standing, whatever the skeleton's label
-    (far away the classifier called the 10MWT's standing end walking). Seated (thighs level) never."""
+    (far away the classifier called the 10MWT's standing end walking); both more than 60 deg from it:
+    sitting (seen obliquely, a TUG's seated end was called walking). Never the other way round, and
+    never while walking but for the walks' first and last steps."""
     inputs, truth = sim.simulate(test)
     imus = gr.calibrate_imus(inputs, run_ekf(inputs, EkfConfig()), CONFIG)
-    still = gr.standing_still(inputs, imus, CONFIG)
+    posture = gr.still_posture(inputs, imus, CONFIG)
     walking, standing, sitting = (truth.activity == a for a in (gr.WALKING, gr.STANDING, gr.SITTING))
-    assert still[standing].mean() >= 0.9
-    assert not still[sitting].any() and still[walking].mean() <= 0.03  # the walks' first and last steps
-    labelled = replace(inputs, activity=np.where(truth.activity == gr.STANDING, gr.WALKING, truth.activity))
-    codes = gr._activities(labelled, None, inputs.t_s, None, np.arange(inputs.n_keyframes), still)
-    np.testing.assert_array_equal(codes, np.where(still & np.isin(labelled.activity, (gr.WALKING, gr.SITTING)),
-                                                  gr.STANDING, labelled.activity))
+    assert (posture[standing] == gr.STANDING).mean() >= 0.9
+    assert not (posture[sitting] == gr.STANDING).any() and not (posture[standing] == gr.SITTING).any()
+    assert (posture[walking] >= 0).mean() <= 0.03
+    if test == "tug":
+        assert (posture[sitting] == gr.SITTING).mean() >= 0.9
+    for wrong in (gr.WALKING, gr.SITTING, gr.STANDING):
+        labelled = replace(inputs, activity=np.where(np.isin(truth.activity, (gr.STANDING, gr.SITTING)), wrong,
+                                                     truth.activity))
+        codes = gr._activities(labelled, None, inputs.t_s, None, np.arange(inputs.n_keyframes), posture)
+        held = (posture >= 0) & np.isin(labelled.activity, (gr.WALKING, gr.STANDING, gr.SITTING))
+        np.testing.assert_array_equal(codes, np.where(held, posture, labelled.activity))
     one_thigh = replace(inputs, imus=tuple(imu for imu in inputs.imus if imu.stream.sensor != "l_thigh"))
-    assert not gr.standing_still(one_thigh, tuple(i for i in imus if i.sensor != "l_thigh"), CONFIG).any()
-    assert not gr.standing_still(inputs, imus, replace(CONFIG, standing_max_thigh_tilt_deg=0.0)).any()
+    assert (gr.still_posture(one_thigh, tuple(i for i in imus if i.sensor != "l_thigh"), CONFIG) == -1).all()
+    off = replace(CONFIG, standing_max_thigh_tilt_deg=0.0, sitting_min_thigh_tilt_deg=0.0)
+    assert (gr.still_posture(inputs, imus, off) == -1).all()
+    no_sitting = gr.still_posture(inputs, imus, replace(CONFIG, sitting_min_thigh_tilt_deg=0.0))
+    np.testing.assert_array_equal(no_sitting, np.where(posture == gr.SITTING, -1, posture))
 
 
 def test_batch_improves_on_the_ekf(walk):
