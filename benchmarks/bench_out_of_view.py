@@ -8,10 +8,11 @@ Two cases, both seeded (participant 2, seed 0 unless told):
                zero confidence and every depth pixel invalid (no vision at all), the IMUs still running
     clean      the occluded case's recording without the fault: what its frames in view should match
 
-For every method (vision, ekf, baseline, koopman): the skeleton form error median / p95 (cm) over the whole
-recording, over the keyframes in view only and over those out of view, and the sudden jumps
-(pipeline.outputs.evaluate). In view: all 7 true joints project inside the depth image in front of the
-camera (rig), or the keyframe lies outside the fault's stretch (occluded).
+For every method (vision, ekf, baseline, cv, koopman): the skeleton form error median / p95 (cm) over the
+whole recording, over the keyframes in view only and over those out of view, and the sudden jumps
+(pipeline.outputs.evaluate); and the koopman run's activity labels against the truth's. In view: all 7
+true joints project inside the depth image in front of the camera (rig), or the keyframe lies outside the
+fault's stretch (occluded).
 
 Usage: .venv/bin/python benchmarks/bench_out_of_view.py [--resolution half] [--participant 2] [--seed 0]
        [--occlusion-s 10] [--cases rig occluded clean] [--keep DIR] [--json FILE]
@@ -30,6 +31,7 @@ from bench_faults import RESOLUTIONS, camera_overrides, fault_stretch, noise_mod
 
 from pipeline.compare import METHODS, method_estimates
 from pipeline.core.config import load_config
+from pipeline.core.records import ACTIVITIES
 from pipeline.core.recording import load_recording
 from pipeline.faults import inject_fault
 from pipeline.outputs.evaluate import samples, scores, truth_at
@@ -70,7 +72,17 @@ def score_case(recording_dir: Path, compare_dir: Path, stretch: tuple[float, flo
         rows[method] = {"all": _stats_cm(sample.form_m), "in_view": _stats_cm(sample.form_m[seen]),
                         "out_of_view": _stats_cm(sample.form_m[~seen]), "jumps": whole["jumps"],
                         "out_of_view_s": round(float(np.sum(~seen) * np.median(np.diff(t))), 2)}
+    rows["koopman"]["activity_accuracy"] = round(activity_accuracy(compare_dir / "koopman", recording), 4)
     return rows
+
+
+def activity_accuracy(run: Path, recording) -> float:
+    """Frame accuracy of a run's joints.csv activity column against the truth's labels at its times."""
+    table = np.genfromtxt(run / "joints.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    truth = recording.truth.joints
+    nearest = np.clip(np.searchsorted(truth.t_s, table["t_s"]), 0, len(truth.t_s) - 1)
+    labels = np.array([ACTIVITIES[a] for a in truth.activity[nearest]])
+    return float(np.mean(table["activity"] == labels))
 
 
 def compare(recording: Path, out: Path, noise: Path | None) -> None:
@@ -125,6 +137,7 @@ def main() -> None:
             cells = [f"{row[k].get('median_cm', float('nan')):.1f}/{row[k].get('p95_cm', float('nan')):.1f}"
                      for k in ("all", "in_view", "out_of_view")]
             print(f"{method:<9} {cells[0]:>18} {cells[1]:>14} {cells[2]:>14} {row['jumps']:>6}", flush=True)
+        print(f"koopman activities {100 * rows['koopman']['activity_accuracy']:.1f}% right")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
 

@@ -24,14 +24,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 from bench_faults import RESOLUTIONS, camera_overrides, noise_model_file, work_folder
-from bench_out_of_view import _stats_cm, compare
+from bench_out_of_view import _stats_cm, activity_accuracy, compare
 
 from learning.koopman import evaluate_koopman, load_koopman
 from learning.train import KOOPMAN_MODEL, STGCN_MODEL, evaluate_stgcn
 from pipeline.compare import method_estimates
 from pipeline.core.config import load_config
 from pipeline.core.recording import load_recording, read_motion_csv
-from pipeline.core.records import ACTIVITIES
 from pipeline.outputs.evaluate import samples, scores
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.training_data import motion_sequence, simulated_keyframes, train_model
@@ -72,15 +71,6 @@ def prediction(trials: list[Path], work: Path) -> dict:
     return result
 
 
-def _activity_accuracy(run: Path, recording) -> float:
-    """Frame accuracy of a run's joints.csv activity column against the truth's labels at its times."""
-    table = np.genfromtxt(run / "joints.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
-    truth = recording.truth.joints
-    nearest = np.clip(np.searchsorted(truth.t_s, table["t_s"]), 0, len(truth.t_s) - 1)
-    labels = np.array([ACTIVITIES[a] for a in truth.activity[nearest]])
-    return float(np.mean(table["activity"] == labels))
-
-
 def tracking(trials: list[Path], work: Path, factor: int) -> dict:
     """Per trial: every method's form error through the simulated rig, and the koopman run's activities."""
     noise = noise_model_file(factor, work)
@@ -99,7 +89,7 @@ def tracking(trials: list[Path], work: Path, factor: int) -> dict:
             methods[method] = {**_stats_cm(sample.form_m), "jumps": scores([sample])["jumps"]}
         labelled = bool(np.any(read_motion_csv(path).activity >= 0))
         result[path.stem] = {"methods": methods, "activity_accuracy":
-                             round(_activity_accuracy(compare_dir / "koopman", recording), 4) if labelled else None}
+                             round(activity_accuracy(compare_dir / "koopman", recording), 4) if labelled else None}
     return result
 
 

@@ -644,14 +644,13 @@ def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraI
     hidden knees shorten them, depth noise lengthens them (far away by much more than the thigh's
     length). Facing the camera the knee is in front and seen.
     """
-    valid = frames.valid.copy()
-    depth = np.where(valid, frames.depth_m, np.nan)
+    depth = np.where(frames.valid, frames.depth_m, np.nan)
     points = intrinsics.back_project(uv_px, depth)  # (F, 7, 3), NaN without depth
     right, left = SIDES["r"][0], SIDES["l"][0]
     across_m = (uv_px[:, right, 0] - uv_px[:, left, 0]) * np.fmin(depth[:, right], depth[:, left]) / intrinsics.fx_px
     with np.errstate(invalid="ignore"):
         from_behind = across_m > config.hidden_knee_facing_m
-    hidden = np.zeros_like(valid)
+    hidden = np.zeros_like(frames.valid)
     for hip, knee in (SIDES["r"][:2], SIDES["l"][:2]):
         thigh = np.linalg.norm(points[:, knee] - points[:, hip], axis=-1)
         sigma = np.hypot(frames.sigma_m[:, hip], frames.sigma_m[:, knee])
@@ -664,15 +663,14 @@ def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraI
                                & (length - thigh > config.hidden_knee_sigmas * sigma))
     if not hidden.any():
         return frames
-    valid &= ~hidden
     knees = LEG_PAIRS.index((SIDES["r"][1], SIDES["l"][1]))
     mixed = frames.pair_mixed.copy()
     mixed[:, knees] &= ~hidden[:, list(LEG_PAIRS[knees])].any(axis=1)
     log.info("knees: %d joint-frames hidden behind the person's own hips (seen from behind, thigh along the ray)",
              int(hidden.sum()))
-    gone = ~valid
-    return FrameJointDepth(np.where(gone, np.nan, frames.depth_m), np.where(gone, np.nan, frames.surface_depth_m),
-                           np.where(gone, np.nan, frames.sigma_m), np.where(gone, 0, frames.n_points), valid, mixed)
+    return FrameJointDepth(np.where(hidden, np.nan, frames.depth_m), np.where(hidden, np.nan, frames.surface_depth_m),
+                           np.where(hidden, np.nan, frames.sigma_m), np.where(hidden, 0, frames.n_points),
+                           frames.valid & ~hidden, mixed)
 
 
 MIN_THIGH_FRAMES = 10
