@@ -663,9 +663,8 @@ def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraI
                                & (length - thigh > config.hidden_knee_sigmas * sigma))
     if not hidden.any():
         return frames
-    knees = LEG_PAIRS.index((SIDES["r"][1], SIDES["l"][1]))
     mixed = frames.pair_mixed.copy()
-    mixed[:, knees] &= ~hidden[:, list(LEG_PAIRS[knees])].any(axis=1)
+    mixed[:, KNEE_PAIR] &= ~hidden.any(axis=1)  # only knees are hidden here
     log.info("knees: %d joint-frames hidden behind the person's own hips (seen from behind, thigh along the ray)",
              int(hidden.sum()))
     return FrameJointDepth(np.where(hidden, np.nan, frames.depth_m), np.where(hidden, np.nan, frames.surface_depth_m),
@@ -673,6 +672,8 @@ def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraI
                            frames.valid & ~hidden, mixed)
 
 
+KNEE_PAIR = LEG_PAIRS.index((SIDES["r"][1], SIDES["l"][1]))
+"""The knees' index in LEG_PAIRS."""
 MIN_THIGH_FRAMES = 10
 """hidden_knees needs a thigh seen with both depths in this many frames to know its length."""
 
