@@ -629,10 +629,25 @@ def hidden_leg_joints(frames: FrameJointDepth, t_s: np.ndarray, uv_px: np.ndarra
     return FrameJointDepth(depth, surface, sigma, n_points, valid, mixed)
 
 
+def thigh_samples(depth_m: np.ndarray, valid: np.ndarray, sigma_m: np.ndarray, uv_px: np.ndarray,
+                  intrinsics: CameraIntrinsics) -> np.ndarray:
+    """(F, 2) per frame, right and left: the 3-D distance from hip to knee of the joints at keypoints uv_px
+    (F, 7, 2) and depths (F, 7), less two sigmas of the two depths; NaN where either depth is missing.
+    What hidden_knees takes each thigh's length from (their 90th percentile)."""
+    depth = np.where(valid, depth_m, np.nan)
+    points = intrinsics.back_project(uv_px, depth)  # (F, 7, 3), NaN without depth
+    out = np.empty((len(depth), 2))
+    for side, (hip, knee) in enumerate((SIDES["r"][:2], SIDES["l"][:2])):
+        out[:, side] = (np.linalg.norm(points[:, knee] - points[:, hip], axis=-1)
+                        - 2 * np.hypot(sigma_m[:, hip], sigma_m[:, knee]))
+    return out
+
+
 def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraIntrinsics,
-                 config: DepthStageConfig) -> FrameJointDepth:
+                 config: DepthStageConfig, earlier: np.ndarray | None = None) -> FrameJointDepth:
     """Joint depths (arrays (F, 7), as stacked) with the knees the person's own body hides made invalid;
-    uv_px (F, 7, 2) the keypoints sampled at.
+    uv_px (F, 7, 2) the keypoints sampled at; `earlier` (N, 2): the thigh_samples of frames before these
+    (a live stream's), pooled with theirs for the thighs' lengths.
 
     Seated or rising, the thigh points forward from the hip. Seen from behind (the right hip on the
     image's right of the left one, by more than hidden_knee_facing_m across the ray), a thigh pointing
@@ -640,24 +655,25 @@ def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraI
     the thigh comes out short. A knee whose 3-D distance from its hip is below hidden_knee_fraction of
     the thigh's length, by more than hidden_knee_sigmas of their depths' combined sigma, is taken as
     hidden and its depth dropped (the graph places it from the thigh's length, the image and the IMUs).
-    The thigh's length is the 90th percentile over the recording of those distances less two sigmas:
-    hidden knees shorten them, depth noise lengthens them (far away by much more than the thigh's
-    length). Facing the camera the knee is in front and seen.
+    The thigh's length is the 90th percentile over the recording of those distances less two sigmas
+    (thigh_samples): hidden knees shorten them, depth noise lengthens them (far away by much more than
+    the thigh's length). Facing the camera the knee is in front and seen.
     """
     depth = np.where(frames.valid, frames.depth_m, np.nan)
-    points = intrinsics.back_project(uv_px, depth)  # (F, 7, 3), NaN without depth
     right, left = SIDES["r"][0], SIDES["l"][0]
     across_m = (uv_px[:, right, 0] - uv_px[:, left, 0]) * np.fmin(depth[:, right], depth[:, left]) / intrinsics.fx_px
     with np.errstate(invalid="ignore"):
         from_behind = across_m > config.hidden_knee_facing_m
+    samples = thigh_samples(frames.depth_m, frames.valid, frames.sigma_m, uv_px, intrinsics)
+    pooled = samples if earlier is None else np.concatenate([np.asarray(earlier, dtype=float).reshape(-1, 2), samples])
     hidden = np.zeros_like(frames.valid)
-    for hip, knee in (SIDES["r"][:2], SIDES["l"][:2]):
-        thigh = np.linalg.norm(points[:, knee] - points[:, hip], axis=-1)
-        sigma = np.hypot(frames.sigma_m[:, hip], frames.sigma_m[:, knee])
-        seen = np.isfinite(thigh)
+    for side, (hip, knee) in enumerate((SIDES["r"][:2], SIDES["l"][:2])):
+        seen = np.isfinite(pooled[:, side])
         if seen.sum() < MIN_THIGH_FRAMES:
             continue
-        length = float(np.quantile((thigh - 2 * sigma)[seen], 0.9))
+        length = float(np.quantile(pooled[seen, side], 0.9))
+        sigma = np.hypot(frames.sigma_m[:, hip], frames.sigma_m[:, knee])
+        thigh = samples[:, side] + 2 * sigma
         with np.errstate(invalid="ignore"):
             hidden[:, knee] = (from_behind & (thigh < config.hidden_knee_fraction * length)
                                & (length - thigh > config.hidden_knee_sigmas * sigma))
@@ -767,10 +783,12 @@ def start_helpers(processes: int) -> DepthHelpers | None:
 def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoints: Keypoints2D | None = None,
                          noise: DepthNoiseModel | None = None, progress: bool = False,
                          processes: int = 1, helpers: DepthHelpers | None = None,
-                         floor_plane: np.ndarray | None = None) -> JointDepth:
+                         floor_plane: np.ndarray | None = None, earlier_thighs: np.ndarray | None = None
+                         ) -> JointDepth:
     """The depth stage over a whole recording: joint depths (F, 7) at the keypoints (default: the
     recording's own), floor plane fitted once (or `floor_plane`, fit_floor's, given), sigmas from `noise`
-    (default: config.noise_model).
+    (default: config.noise_model); `earlier_thighs`: the thigh_samples of the frames before these (a live
+    stream's), for hidden_knees.
 
     With processes > 1 (depth frames in PNG files, at least MIN_FRAMES_PER_PROCESS for each) this process
     shares the frames with helper processes (pipeline.core.processes.worker_pool) in pieces (_shared_frames):
@@ -812,7 +830,7 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
     stacked = FrameJointDepth(*(np.stack(column) for column in zip(*frames)))
     stacked = hidden_leg_joints(stacked, recording.depth_t_s, keypoints.uv_px,
                                 recording.meta.depth_intrinsics.fx_px, config)
-    stacked = hidden_knees(stacked, keypoints.uv_px, recording.meta.depth_intrinsics, config)
+    stacked = hidden_knees(stacked, keypoints.uv_px, recording.meta.depth_intrinsics, config, earlier_thighs)
     result = JointDepth(t_s=recording.depth_t_s.copy(), floor_plane=floor, noise=noise, **stacked._asdict())
     log.info("joint depth: %.1f%% of joints valid over %d frames", 100 * result.valid.mean(), recording.n_frames)
     return result

@@ -211,10 +211,11 @@ def with_keypoints(recording: Recording, arrays: dict[str, np.ndarray]) -> Recor
 
 def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseModel | None = None,
              progress: bool = False, processes: int = 1, helpers: DepthHelpers | None = None,
-             floor_plane: np.ndarray | None = None) -> Perception:
+             floor_plane: np.ndarray | None = None, earlier_thighs: np.ndarray | None = None) -> Perception:
     """Run the perception stage on a loaded recording (its depth frames on `processes` processes, or
     on this one and `helpers`, started earlier: perception.depth.start_helpers); `floor_plane` (4,): the
-    floor found before (a live stream's warm-up), in place of fitting it on these frames."""
+    floor found before (a live stream's warm-up), in place of fitting it on these frames; `earlier_thighs`:
+    the perception.depth.thigh_samples of the stream's frames before these."""
     if recording.keypoints is None:
         from pipeline.core.errors import RecordingError
 
@@ -232,7 +233,8 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
         check_depth_units(recording, config.depth)
         floor = fit_floor(recording, keypoints, config.depth)
         require_floor(recording, config.camera_pose, floor)
-    depth = estimate_joint_depth(recording, config.depth, keypoints, noise, progress, processes, helpers, floor)
+    depth = estimate_joint_depth(recording, config.depth, keypoints, noise, progress, processes, helpers, floor,
+                                 earlier_thighs)
     camera_points = recording.meta.depth_intrinsics.back_project(track.uv_px, np.where(depth.valid, depth.depth_m,
                                                                                        np.nan))
     pose, pose_info, pose_notes = resolve_camera_pose(recording, config.camera_pose, depth.floor_plane,

@@ -166,6 +166,7 @@ class LiveEngine:
         self.joint_depth: dict[str, list] = {k: [] for k in ("depth_m", "surface_depth_m", "sigma_m", "n_points",
                                                              "valid", "pair_mixed")}
         self.vision: list[np.ndarray] = []
+        self.thighs: list[np.ndarray] = []  # perception.depth.thigh_samples of the frames perceived
         self.guesses: list[_Guess] = []
         self.contact: list[np.ndarray] = []
         self.started = False
@@ -235,7 +236,8 @@ class LiveEngine:
         with _quiet("perception", "fusion") if self.started else contextlib.nullcontext(), single_threaded_blas():
             if first < stop:
                 if self.started:
-                    seen = perceive(window, self.block_config.perception, self.noise, floor_plane=self.floor)
+                    seen = perceive(window, self.block_config.perception, self.noise, floor_plane=self.floor,
+                                    earlier_thighs=_cat(self.thighs)[:lo])
                 else:
                     seen = self._first_block(window)
                 self._commit(seen, first - lo)
@@ -296,6 +298,8 @@ class LiveEngine:
 
     def _commit(self, seen, skip: int) -> None:
         """Keep a block's perception of its own frames (from frame `skip` of its window)."""
+        from perception.depth import thigh_samples
+
         keep = slice(skip, None)
         k, d = seen.keypoints, seen.depth
         for name in self.track:
@@ -304,6 +308,8 @@ class LiveEngine:
             value = getattr(d, name)
             self.joint_depth[name].append(np.zeros((len(d.t_s), 3), bool)[keep] if value is None else value[keep])
         self.vision.append(seen.vision_world_m[keep])
+        self.thighs.append(thigh_samples(d.depth_m[keep], d.valid[keep], d.sigma_m[keep], k.uv_px[keep],
+                                         self.meta.depth_intrinsics))
 
     def _graph_ready(self, final: bool) -> bool:
         """Whether the graph can start on the frames so far: the IMUs' clock offset estimated (or given in

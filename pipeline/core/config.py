@@ -788,6 +788,14 @@ class GraphConfig:
     """Weak prior of the link lengths on the initial guess."""
     first_root_sigma_m: Positive = 0.5
     """Weak prior of the first keyframe's root on the initial guess."""
+
+    def problem(self) -> str | None:
+        """Why the fields do not fit together, starting with the field's name (None: they do)."""
+        stand, sit = self.standing_max_thigh_tilt_deg, self.sitting_min_thigh_tilt_deg
+        if stand > 0 and sit > 0 and sit <= stand:
+            return (f"sitting_min_thigh_tilt_deg = {sit:g} must lie above standing_max_thigh_tilt_deg = {stand:g} "
+                    "(a thigh between the two would be both; 0 turns either off)")
+        return None
     first_rotation_sigma_rad: Positive = 0.5
     """Weak prior of the first keyframe's link rotations on the initial guess."""
     rotation_anchor_sigma_rad: NonNegative = 1.0

@@ -20,7 +20,7 @@ from pipeline.simulator.recorder import simulate_recording
 from pipeline.core.skeleton import MIRROR, N_JOINTS
 from perception.depth import (FrameJointDepth, JointDepth, estimate_joint_depth, filtered_points, fit_floor,
                               frame_joint_depth, hidden_knees, hidden_leg_joints, point_cloud, positions, ray_depth_on_plane,
-                              sample_joint_depth, usable_keypoints, window_median_depth)
+                              sample_joint_depth, thigh_samples, usable_keypoints, window_median_depth)
 from perception.noise import load_noise_model
 
 HALF_CAMERA = ["simulator.camera.width_px=424", "simulator.camera.height_px=240",
@@ -433,6 +433,24 @@ def test_knees_the_hips_hide_from_behind_lose_their_depth(hips_apart_px, sigma_m
     np.testing.assert_array_equal(out.pair_mixed[:, [0, 2]], frames.pair_mixed[:, [0, 2]])
     off = hidden_knees(frames, uv, K, dataclasses.replace(CONFIG, hidden_knee_fraction=0.0))
     np.testing.assert_array_equal(off.valid, frames.valid)
+
+
+def test_a_stream_seated_in_its_block_knows_the_thighs_from_earlier_frames():
+    """A live stream's block that is seated throughout has no long thigh of its own: it drops no knee
+    alone, and the same knees as the whole recording with the thigh_samples of the standing frames
+    before it."""
+    K = CameraIntrinsics(848, 480, 424.0, 424.0, 424.0, 240.0)
+    frames, uv = _seated_from_behind(30.0, 0.02)
+    whole = hidden_knees(frames, uv, K, CONFIG)
+    standing, seated = slice(0, 10), slice(10, None)
+    block = FrameJointDepth(*(a[seated] for a in frames))
+    np.testing.assert_array_equal(hidden_knees(block, uv[seated], K, CONFIG).valid, block.valid)
+    earlier = thigh_samples(frames.depth_m[standing], frames.valid[standing], frames.sigma_m[standing],
+                            uv[standing], K)
+    np.testing.assert_allclose(earlier, 0.42 - 2 * np.hypot(0.02, 0.02))
+    after = hidden_knees(block, uv[seated], K, CONFIG, earlier)
+    for a, b in zip(after, whole):
+        np.testing.assert_array_equal(a, b[seated])
 
 
 @pytest.mark.parametrize("apart_px, mixed", [(10.0, True), (15.0, True), (17.0, False), (30.0, False)])

@@ -69,6 +69,8 @@ def test_exponent_without_a_dot_is_a_number(tmp_path):
      "is not a relabelling"),
     ("perception:\n  imu:\n    mapping: [[r_shank, l_shank], [r_shank, r_shank]]\n", "is not a relabelling"),
     ("perception:\n  imu:\n    mapping: [[r_shank, r_foot]]\n", "perception.imu.mapping[0][1]: 'r_foot' is not one of"),
+    ("fusion:\n  graph:\n    sitting_min_thigh_tilt_deg: 25\n", "fusion.graph.sitting_min_thigh_tilt_deg = 25 must lie "
+     "above standing_max_thigh_tilt_deg = 30"),
 ])
 def test_bad_config_files_name_file_and_problem(tmp_path, text, message):
     path = tmp_path / "bad.yaml"
@@ -86,6 +88,14 @@ def test_imu_mapping_pairs():
     assert cfg.perception.imu.fix_mapping and Config().perception.imu.mapping == ()
     with pytest.raises(ConfigError, match="--set: perception.imu.mapping .* is not a relabelling"):
         load_config(None, ["perception.imu.mapping=[[r_shank, l_shank], [l_thigh, r_shank]]"])
+
+
+def test_still_posture_thresholds_either_off():
+    for overrides in (["fusion.graph.sitting_min_thigh_tilt_deg=0"],
+                      ["fusion.graph.standing_max_thigh_tilt_deg=0", "fusion.graph.sitting_min_thigh_tilt_deg=10"]):
+        load_config(None, overrides)  # one rule off: no order to keep
+    with pytest.raises(ConfigError, match="--set: fusion.graph.sitting_min_thigh_tilt_deg = 30 must lie above"):
+        load_config(None, ["fusion.graph.sitting_min_thigh_tilt_deg=30"])
 
 
 def test_missing_file_and_bad_override(tmp_path):
