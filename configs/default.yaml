@@ -377,6 +377,14 @@ outputs:
   ci_samples: 200
   ci_correlation_s: 0.5
   ci_sigma_scale: 1.0
+  joint_sigma_floor_m:
+  - 0.012
+  - 0.019
+  - 0.013
+  - 0.015
+  - 0.019
+  - 0.013
+  - 0.015
   ci_seed: 0
   export_units: mm
   trc_axes: opensim

@@ -970,6 +970,15 @@ class OutputsConfig:
     independent errors would average out in the smoothed signals the events are read from)."""
     ci_sigma_scale: Positive = 1.0
     """The joint sigmas are multiplied by this before sampling (a calibration factor; 1: as estimated)."""
+    joint_sigma_floor_m: tuple[NonNegative, NonNegative, NonNegative, NonNegative, NonNegative, NonNegative,
+                               NonNegative] = (0.012, 0.019, 0.013, 0.015, 0.019, 0.013, 0.015)
+    """Per joint (sternum, r hip, knee, foot, l hip, knee, foot), the sigma of the errors no factor of the
+    graph describes (the keypoints' offset from the joint centres, the body surface's from the joints),
+    added in quadrature to each coordinate's sigma from the graph's marginals: in joints.csv and in the
+    outcomes' sampled skeletons. Fitted on the batch graph's marginals of simulated training participants
+    1 and 2 at the D435's full resolution (`benchmarks/bench_uncertainty.py --fit 1 2`: 95% of their
+    coordinates within 1.96 sigma), used for the fixed lag's as well. At lower resolutions the errors
+    grow faster than the sigmas and this covers less. 0: the graph's marginals alone."""
     ci_seed: NonNegativeInt = 0
     """Seed of the bootstrap and of the sampled skeletons."""
     export_units: typing.Literal["mm", "m"] = "mm"

@@ -6,8 +6,9 @@ while computing leaves the folder as it was, and a crash while writing never lea
 files of an earlier run that this run does not write (the report switched off, no sigma) are removed.
 
     OUT/joints.csv       motion CSV (t_s, {joint}_{x,y,z}, {joint}_sigma_m, activity), world frame, metres;
-                         the 3-D sigma per joint is the graph artifact's (the batch graph's marginals)
-                         or else the EKF's (none for the vision method); outcomes.json says which
+                         the 3-D sigma per joint is the graph artifact's (the graph's marginals, with
+                         outputs.joint_sigma_floor_m added: calibrated_sigmas) or else the EKF's (none
+                         for the vision method); outcomes.json says which
     OUT/angles.csv       t_s, hip and knee flexion per side in degrees (pipeline.outputs.outcomes)
     OUT/events.csv       t_s, foot, event (heel strikes and toe-offs)
     OUT/outcomes.json    clinical outcomes with units and the times/keyframes they came from; "notes": the
@@ -64,6 +65,18 @@ def _on_keyframes(t_s: np.ndarray, source_t_s: np.ndarray, values: np.ndarray) -
     return out.reshape((len(t_s),) + values.shape[1:])
 
 
+def calibrated_sigmas(sigma_m: np.ndarray, cov_m2: np.ndarray | None, floor_m
+                      ) -> tuple[np.ndarray, np.ndarray | None]:
+    """The graph's joint sigmas (K, 7, 3) and covariances (K, 21, 21, joint-major, or None) with each
+    joint's floor_m (7,) (config outputs.joint_sigma_floor_m) added in quadrature to every coordinate:
+    an error independent of the graph's, the same for the three axes."""
+    floor = np.asarray(floor_m, dtype=float)
+    sigma = np.sqrt(np.asarray(sigma_m, dtype=float) ** 2 + floor[:, None] ** 2)
+    if cov_m2 is not None:
+        cov_m2 = np.asarray(cov_m2, dtype=float) + np.diag(np.repeat(floor ** 2, 3))
+    return sigma, cov_m2
+
+
 def write_outputs(recording: Recording, out_dir: str | Path, config: Config, renderer=None) -> tuple[Path, ...]:
     """Compute every output of one processed recording and write them into out_dir; returns their paths.
     The report is rendered by `renderer` (report.start_renderer) while the rest is computed, if given."""
@@ -95,6 +108,10 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
                                            + (" (fixed lag: as each keyframe left the window)"
                                               if cov is None else ""),
                         "EKF": "EKF estimate"}.get(graph.header.get("joint_sigma"), f"{method} estimate")
+        if graph.header.get("joint_sigma") == "graph marginals" and any(cfg.joint_sigma_floor_m):
+            sigma, cov = calibrated_sigmas(sigma, cov, cfg.joint_sigma_floor_m)
+            sigma_source += (", with each joint's floor (outputs.joint_sigma_floor_m, "
+                             f"{', '.join(f'{1000 * f:g}' for f in cfg.joint_sigma_floor_m)} mm) added in quadrature")
     elif init is not None and "joint_sigma_m" in init.arrays and method != "vision":
         sigma = _on_keyframes(t_s, init.arrays["t_s"], init.arrays["joint_sigma_m"])
         sigma_source = ("EKF initial guess (init stage); the graph's own marginals are not computed "

@@ -13,10 +13,11 @@ import numpy as np
 import pytest
 
 from pipeline.core.config import config_hash, load_config
+from pipeline.core.records import ACTIVITIES
 from pipeline.core.errors import InputError
 from pipeline.outputs.evaluate import truth_at
 from pipeline.outputs.outcomes import outcome_definitions
-from pipeline.outputs.stage import OUTPUT_FILES, write_outputs
+from pipeline.outputs.stage import OUTPUT_FILES, calibrated_sigmas, write_outputs
 from pipeline.core.recording import load_recording, read_events_csv, read_joint_sigma, read_motion_csv
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.core.stages import save_stage
@@ -211,6 +212,39 @@ def test_vision_estimate_with_missing_joints(recording, tmp_path):
     outcomes = json.loads((tmp_path / "outcomes.json").read_text())
     assert outcomes["events"]["source"] == "kinematics" and outcomes["gait_speed"]["value"] > 0.3
     assert np.isnan(read_motion_csv(tmp_path / "joints.csv").joints_world_m[::7, 2]).all()
+
+
+def test_the_graphs_marginals_get_each_joints_floor(recording, tmp_path):
+    t = recording.depth_t_s
+    rng = np.random.default_rng(1)
+    joints = truth_at(recording.truth.joints, t) + rng.normal(0.0, 0.01, (len(t), 7, 3))
+    A = rng.normal(0.0, 0.003, (len(t), 21, 21))
+    cov = A @ np.swapaxes(A, 1, 2) + 1e-6 * np.eye(21)  # correlated joints, as the graph's marginals
+    sigma = np.sqrt(np.diagonal(cov, 0, 1, 2)).reshape(len(t), 7, 3)
+    floor = np.array([0.011, 0.02, 0.013, 0.015, 0.02, 0.013, 0.015])
+    sigma2, cov2 = calibrated_sigmas(sigma, cov, floor)
+    assert np.allclose(sigma2, np.sqrt(sigma ** 2 + floor[:, None] ** 2))
+    assert np.allclose(np.sqrt(np.diagonal(cov2, 0, 1, 2)).reshape(len(t), 7, 3), sigma2)
+    off = ~np.eye(21, dtype=bool)
+    assert np.array_equal(cov2[:, off], cov[:, off])  # the floor is independent of the graph's errors
+    assert calibrated_sigmas(sigma, None, floor)[1] is None
+
+    walking = np.full(len(t), ACTIVITIES.index("walking"), np.int8)
+    save_stage(tmp_path, "graph", {"t_s": t, "joints_m": joints, "activity": walking, "joint_sigma_m": sigma,
+                                   "joint_cov_m2": cov},
+               "test", recording.meta.id, {"method": "koopman", "joint_sigma": "graph marginals"})
+    floored = "outputs.joint_sigma_floor_m=[" + ",".join(map(str, floor)) + "]"
+    sigmas, widths = {}, {}
+    for name, overrides in (("own", ["outputs.joint_sigma_floor_m=[0,0,0,0,0,0,0]"]), ("floor", [floored])):
+        write_outputs(recording, tmp_path, load_config(None, overrides + ["outputs.report=false"]))
+        sigmas[name] = read_joint_sigma(tmp_path / "joints.csv")
+        outcomes = json.loads((tmp_path / "outcomes.json").read_text())
+        lo, hi = outcomes["gait_speed"]["ci95"]
+        widths[name] = hi - lo
+        assert ("joint_sigma_floor_m" in outcomes["joint_sigma"]) == (name == "floor")
+    assert np.allclose(sigmas["own"], np.linalg.norm(sigma, axis=-1), atol=1e-6)
+    assert np.allclose(sigmas["floor"], np.linalg.norm(sigma2, axis=-1), atol=1e-6)
+    assert widths["floor"] > widths["own"]  # the sampled skeletons carry the floor too
 
 
 def test_a_renderer_process_writes_the_same_report(outputs, recording, tmp_path, caplog):
