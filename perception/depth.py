@@ -629,18 +629,24 @@ def hidden_leg_joints(frames: FrameJointDepth, t_s: np.ndarray, uv_px: np.ndarra
     return FrameJointDepth(depth, surface, sigma, n_points, valid, mixed)
 
 
-def thigh_samples(depth_m: np.ndarray, valid: np.ndarray, sigma_m: np.ndarray, uv_px: np.ndarray,
-                  intrinsics: CameraIntrinsics) -> np.ndarray:
+def _thighs(depth_m: np.ndarray, valid: np.ndarray, sigma_m: np.ndarray, uv_px: np.ndarray,
+            intrinsics: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     """(F, 2) per frame, right and left: the 3-D distance from hip to knee of the joints at keypoints uv_px
-    (F, 7, 2) and depths (F, 7), less two sigmas of the two depths; NaN where either depth is missing.
-    What hidden_knees takes each thigh's length from (their 90th percentile)."""
+    (F, 7, 2) and depths (F, 7) (NaN where either depth is missing), and the two depths' combined sigma."""
     depth = np.where(valid, depth_m, np.nan)
     points = intrinsics.back_project(uv_px, depth)  # (F, 7, 3), NaN without depth
-    out = np.empty((len(depth), 2))
-    for side, (hip, knee) in enumerate((SIDES["r"][:2], SIDES["l"][:2])):
-        out[:, side] = (np.linalg.norm(points[:, knee] - points[:, hip], axis=-1)
-                        - 2 * np.hypot(sigma_m[:, hip], sigma_m[:, knee]))
-    return out
+    pairs = (SIDES["r"][:2], SIDES["l"][:2])
+    distance = np.stack([np.linalg.norm(points[:, knee] - points[:, hip], axis=-1) for hip, knee in pairs], -1)
+    sigma = np.stack([np.hypot(sigma_m[:, hip], sigma_m[:, knee]) for hip, knee in pairs], -1)
+    return distance, sigma
+
+
+def thigh_samples(depth_m: np.ndarray, valid: np.ndarray, sigma_m: np.ndarray, uv_px: np.ndarray,
+                  intrinsics: CameraIntrinsics) -> np.ndarray:
+    """(F, 2) per frame, right and left: the hip-to-knee distance less two sigmas (_thighs), what
+    hidden_knees takes each thigh's length from (their 90th percentile)."""
+    distance, sigma = _thighs(depth_m, valid, sigma_m, uv_px, intrinsics)
+    return distance - 2 * sigma
 
 
 def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraIntrinsics,
@@ -664,19 +670,19 @@ def hidden_knees(frames: FrameJointDepth, uv_px: np.ndarray, intrinsics: CameraI
     across_m = (uv_px[:, right, 0] - uv_px[:, left, 0]) * np.fmin(depth[:, right], depth[:, left]) / intrinsics.fx_px
     with np.errstate(invalid="ignore"):
         from_behind = across_m > config.hidden_knee_facing_m
-    samples = thigh_samples(frames.depth_m, frames.valid, frames.sigma_m, uv_px, intrinsics)
-    pooled = samples if earlier is None else np.concatenate([np.asarray(earlier, dtype=float).reshape(-1, 2), samples])
+    thigh, sigma = _thighs(frames.depth_m, frames.valid, frames.sigma_m, uv_px, intrinsics)
+    pooled = thigh - 2 * sigma
+    if earlier is not None:
+        pooled = np.concatenate([np.asarray(earlier, dtype=float).reshape(-1, 2), pooled])
     hidden = np.zeros_like(frames.valid)
-    for side, (hip, knee) in enumerate((SIDES["r"][:2], SIDES["l"][:2])):
+    for side, knee in enumerate((SIDES["r"][1], SIDES["l"][1])):
         seen = np.isfinite(pooled[:, side])
         if seen.sum() < MIN_THIGH_FRAMES:
             continue
         length = float(np.quantile(pooled[seen, side], 0.9))
-        sigma = np.hypot(frames.sigma_m[:, hip], frames.sigma_m[:, knee])
-        thigh = samples[:, side] + 2 * sigma
         with np.errstate(invalid="ignore"):
-            hidden[:, knee] = (from_behind & (thigh < config.hidden_knee_fraction * length)
-                               & (length - thigh > config.hidden_knee_sigmas * sigma))
+            hidden[:, knee] = (from_behind & (thigh[:, side] < config.hidden_knee_fraction * length)
+                               & (length - thigh[:, side] > config.hidden_knee_sigmas * sigma[:, side]))
     if not hidden.any():
         return frames
     mixed = frames.pair_mixed.copy()
