@@ -120,13 +120,14 @@ def coverage(z: np.ndarray) -> float | None:
 
 def joint_summary(records: list[dict], floor_m=None) -> dict:
     """Coverage of the records' joint coordinates with floor_m (the runs' own floors when None)."""
-    z = np.concatenate([z_scores(r, r["floor"] if floor_m is None else floor_m) for r in records])
+    each = [z_scores(r, r["floor"] if floor_m is None else floor_m) for r in records]
+    z = np.concatenate(each)
     distance = np.concatenate([r["distance"] for r in records])
     bins = zip(DISTANCE_BINS_M[:-1], DISTANCE_BINS_M[1:])
+    tests = [r["test"] for r in records]
     return {"coverage": coverage(z), "per_joint": {name: coverage(z[:, j]) for j, name in enumerate(JOINTS)},
-            "per_test": {test: coverage(np.concatenate([z_scores(r, r["floor"] if floor_m is None else floor_m)
-                                                        for r in records if r["test"] == test]))
-                         for test in dict.fromkeys(r["test"] for r in records)},
+            "per_test": {test: coverage(np.concatenate([e for e, t in zip(each, tests) if t == test]))
+                         for test in dict.fromkeys(tests)},
             "per_distance_m": {f"{lo:g}-{hi:g}": coverage(z[(distance >= lo) & (distance < hi)]) for lo, hi in bins},
             "median_abs_z": round(float(np.nanmedian(np.abs(z))), 3), "n": int(np.isfinite(z).sum())}
 
