@@ -320,6 +320,7 @@ fusion:
     standing_max_thigh_tilt_deg: 30.0
     sitting_min_thigh_tilt_deg: 60.0
     standing_quiet_acc_m_s2: 0.5
+    gap_bridge_min_s: 0.5
     length_prior_sigma_m: 0.05
     first_root_sigma_m: 0.5
     first_rotation_sigma_rad: 0.5

@@ -49,7 +49,7 @@ import numpy as np
 
 from fusion import factors as fa
 from fusion.inputs import FusionInputs
-from fusion.kinematics import so3_exp, state_jacobian
+from fusion.kinematics import so3_exp, so3_log, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities, prior_order
 from pipeline.core.config import GraphConfig
 from pipeline.core.records import ACTIVITIES, ImuStream, _Frozen, frame_steps, runs
@@ -208,6 +208,50 @@ def calibrate_imus(inputs: FusionInputs, initial, config: GraphConfig) -> tuple[
             direction_sigma = np.sqrt(var) / max(float(initial.lengths_m[imu.link]), 1e-3)
         out.append(fa.calibrate_imu(imu, inputs.t_s, R, config, direction_sigma))
     return tuple(out)
+
+
+def unseen_stretches(inputs: FusionInputs, min_s: float) -> list[tuple[int, int]]:
+    """The runs [a, b) of keyframes with no keypoint and no depth at all that last at least min_s, from
+    the last keyframe seen before them to the first seen after (or their own span at either end)."""
+    seen = np.isfinite(inputs.uv_px[..., 0]).any(axis=1) | np.isfinite(inputs.depth_m).any(axis=1)
+    edges = np.diff(np.concatenate([[0], (~seen).astype(int), [0]]))
+    t, K = inputs.t_s, len(seen)
+    return [(int(a), int(b)) for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))
+            if t[min(b, K - 1)] - t[max(a - 1, 0)] >= min_s]
+
+
+def bridged_rotations(R_world_link: np.ndarray, imus: tuple[fa.ImuCalibration, ...],
+                      stretches: list[tuple[int, int]]) -> np.ndarray:
+    """R_world_link (K, 6, 3, 3) with each IMU link's rotations over the unseen stretches [a, b) its gyro's:
+    integrated forward from keyframe a - 1 and backward from keyframe b (the ones seen either side), and
+    blended along the stretch on the geodesic from the forward to the backward one (weight growing from 0
+    at a - 1 to 1 at b); one-sided at the recording's start or end. Links without an IMU, and IMUs that
+    do not cover the whole stretch, keep R_world_link's."""
+    R = np.array(R_world_link, dtype=float)
+    K = len(R)
+    for a, b in stretches:
+        lo, hi = a - 1, b  # the keyframes seen before and after; -1 or K where there is none
+        first, last = max(lo, 0), min(hi, K - 1)
+        for imu in imus:
+            if not imu.covered[first:last].all():
+                continue
+            delta = imu.delta_R_link[first:last]
+            forward = [R[first, imu.link]]
+            for d in delta:
+                forward.append(forward[-1] @ d)
+            backward = [R[last, imu.link]]
+            for d in delta[::-1]:
+                backward.append(backward[-1] @ d.T)
+            forward, backward = np.stack(forward), np.stack(backward[::-1])
+            if lo < 0:
+                weight = np.ones(len(forward))
+            elif hi >= K:
+                weight = np.zeros(len(forward))
+            else:
+                weight = np.linspace(0.0, 1.0, len(forward))
+            between = so3_log(np.swapaxes(forward, 1, 2) @ backward)
+            R[a:b, imu.link] = (forward @ so3_exp(weight[:, None] * between))[a - first:b - first]
+    return R
 
 
 def imu_factors(imus: tuple[fa.ImuCalibration, ...], k: int, config: GraphConfig) -> list:
@@ -776,6 +820,11 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         imus = calibrate_imus(inputs, initial, config)
         timings["calibrate"] = time.perf_counter() - t
         t = time.perf_counter()
+        stretches = unseen_stretches(inputs, config.gap_bridge_min_s) if config.gap_bridge_min_s > 0 else []
+        if stretches:
+            R0 = bridged_rotations(R0, imus, stretches)
+            log.info("batch graph: %d keyframes unseen in %d stretch(es) start from the gyros' rotations",
+                     sum(b - a for a, b in stretches), len(stretches))
         problem = _Problem(inputs, (root0, R0, L0), config, prior)
         bound = config.calibration_max_residual_rad
         unfit = {c.sensor for c in imus if c.mounting_calibrated and c.residual_rad > bound}  # NaN: no pairs, fits

@@ -784,6 +784,13 @@ class GraphConfig:
     standing_quiet_acc_m_s2: NonNegative = 0.5
     """Quiet, for the standing and sitting tests above: every accelerometer's mean within this of g over the keyframe
     (and its gyro below calibration_quiet_gyro_rad_s)."""
+    gap_bridge_min_s: NonNegative = 0.5
+    """Batch graph: a stretch of keyframes where the camera gives nothing (no keypoint, no depth) for at
+    least this long starts from each IMU link's rotations integrated by its gyro from the keyframes seen
+    either side, blended along the stretch (bridged_rotations), in place of the initial guess's there,
+    which draws each joint along the straight line across the gap. From that line the 10 s occlusion of a
+    TUG broke the gyro chain at a few keyframes once a stride (the shank 70-180 deg off) and stretched the
+    shared links 4 cm. 0 starts from the initial guess everywhere."""
     length_prior_sigma_m: Positive = 0.05
     """Weak prior of the link lengths on the initial guess."""
     first_root_sigma_m: Positive = 0.5

@@ -92,6 +92,45 @@ def test_a_still_body_with_upright_or_level_thighs_stands_or_sits(sim, test):
     np.testing.assert_array_equal(no_sitting, np.where(posture == gr.SITTING, -1, posture))
 
 
+def test_a_long_unseen_stretch_starts_from_the_gyros(sim):
+    """Nothing seen for 3 s of a TUG's walk: the EKF draws each joint along the straight line across the
+    gap. bridged_rotations gives the IMU links their gyros' rotations there (integrated from the keyframes
+    seen either side, blended), far nearer the truth's, and leaves the trunk and the seen keyframes as
+    they were; at the recording's end it integrates forward only. The batch graph started from them
+    tracks the unseen legs better than from the straight line."""
+    inputs, truth = sim.window(*sim.simulate("tug"), 200, 400)
+    gap = np.zeros(inputs.n_keyframes, bool)
+    gap[60:150] = True
+    blind = replace(inputs, uv_px=np.where(gap[:, None, None], np.nan, inputs.uv_px),
+                    depth_m=np.where(gap[:, None], np.nan, inputs.depth_m))
+    assert gr.unseen_stretches(blind, 0.5) == [(60, 150)]
+    assert gr.unseen_stretches(blind, 3.5) == [] and gr.unseen_stretches(inputs, 0.5) == []
+    ekf = run_ekf(blind, EkfConfig())
+    imus = gr.calibrate_imus(blind, ekf, CONFIG)
+    legs = [imu.link for imu in imus]
+    R = gr.bridged_rotations(ekf.R_world_link, imus, [(60, 150)])
+
+    def axis_error_deg(R_world_link: np.ndarray) -> np.ndarray:
+        cos = np.sum(R_world_link[gap][:, legs, :, 2] * truth.R_world_link[gap][:, legs, :, 2], axis=-1)
+        return np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+
+    assert np.median(axis_error_deg(R)) < 0.5 * np.median(axis_error_deg(ekf.R_world_link))
+    np.testing.assert_array_equal(R[~gap], ekf.R_world_link[~gap])
+    trunk = [link for link in range(len(LINKS)) if link not in legs]
+    np.testing.assert_array_equal(R[:, trunk], ekf.R_world_link[:, trunk])
+    end = gr.bridged_rotations(ekf.R_world_link, imus, [(190, 200)])
+    for imu in imus:
+        expected = ekf.R_world_link[189, imu.link]
+        for k in range(190, 200):
+            expected = expected @ imu.delta_R_link[k - 1]
+            np.testing.assert_allclose(end[k, imu.link], expected, atol=1e-9)
+
+    bridged = gr.solve_batch(blind, ekf, CONFIG)
+    straight = gr.solve_batch(blind, ekf, replace(CONFIG, gap_bridge_min_s=0.0))
+    assert (np.median(form_error(bridged.joints_m[gap], truth.joints_m[gap]))
+            < np.median(form_error(straight.joints_m[gap], truth.joints_m[gap])))
+
+
 def test_batch_improves_on_the_ekf(walk):
     inputs, truth, ekf, prior = walk
     result = gr.solve_batch(inputs, ekf, CONFIG)
