@@ -52,7 +52,7 @@ from fusion.inputs import FusionInputs
 from fusion.kinematics import so3_exp, so3_log, state_jacobian
 from fusion.prior import ActivityClassifier, MotionPrior, checked_activities, prior_order
 from pipeline.core.config import GraphConfig
-from pipeline.core.records import ACTIVITIES, ImuStream, _Frozen, frame_steps, runs
+from pipeline.core.records import ACTIVITIES, ImuStream, _Frozen, frame_steps, runs, true_runs
 from pipeline.core.skeleton import LINK_NAMES, LINKS, N_JOINTS, N_LINKS, forward_kinematics
 
 log = logging.getLogger(__name__)
@@ -214,10 +214,8 @@ def unseen_stretches(inputs: FusionInputs, min_s: float) -> list[tuple[int, int]
     """The runs [a, b) of keyframes with no keypoint and no depth at all that last at least min_s, from
     the last keyframe seen before them to the first seen after (or their own span at either end)."""
     seen = np.isfinite(inputs.uv_px[..., 0]).any(axis=1) | np.isfinite(inputs.depth_m).any(axis=1)
-    edges = np.diff(np.concatenate([[0], (~seen).astype(int), [0]]))
     t, K = inputs.t_s, len(seen)
-    return [(int(a), int(b)) for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))
-            if t[min(b, K - 1)] - t[max(a - 1, 0)] >= min_s]
+    return [(int(a), int(b)) for a, b in true_runs(~seen) if t[min(b, K - 1)] - t[max(a - 1, 0)] >= min_s]
 
 
 def bridged_rotations(R_world_link: np.ndarray, imus: tuple[fa.ImuCalibration, ...],
