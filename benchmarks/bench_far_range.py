@@ -9,7 +9,11 @@ on (estimate minus truth along the camera axis: negative is too near), and the c
 (evaluate.centroid_lag_s: positive, the estimate matches the truth of that much earlier).
 
 Usage: .venv/bin/python benchmarks/bench_far_range.py --keep DIR [--recordings suite new] [--only 1005]
-       [--resolution full] [--label NAME] [--set fusion.graph.KEY=VALUE ...] [--json FILE]
+       [--resolution full] [--label NAME] [--set fusion.graph.KEY=VALUE ...]
+       [--simulate-set simulator.KEY=VALUE ...] [--json FILE]
+--simulate-set changes the simulated sensors (e.g. simulator.keypoints.joint_offset_m=0: keypoints without the
+markerless hip and knee bias), to tell the estimator's share of an error from the sensors'; such recordings
+go to folders of their own (s{seed}-sim{hash of the overrides}).
 Targets: past 10 m <= 10 cm and 7-10 m <= 5 cm on every recording; no bias past 12 m beyond 3 cm.
 The perception here uses the packaged depth noise model (`koopgait bench` calibrates its own on a wall scene
 first), so the numbers can differ slightly from the suite's.
@@ -18,6 +22,7 @@ first), so the numbers can differ slightly from the suite's.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import platform
 from pathlib import Path
@@ -80,25 +85,30 @@ def main() -> None:
     parser.add_argument("--label", default="default", help="name of the fused run folder (far-LABEL)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="config override of the fused graph (repeatable)")
+    parser.add_argument("--simulate-set", dest="sim_overrides", action="append", default=[], metavar="KEY=VALUE",
+                        help="config override of the simulator (repeatable)")
     parser.add_argument("--json", type=Path)
     args = parser.parse_args()
 
     try:  # a bad override stops here, before minutes of simulation
         load_config(None, args.overrides)
+        load_config(None, args.sim_overrides)
     except KoopgaitError as exc:
         raise SystemExit(f"bench_far_range: {exc}") from None
     factor = RESOLUTIONS[args.resolution]
     work = work_folder(args.keep, "far-range")
     noise = noise_model_file(factor, work)
-    sim = camera_overrides(factor) if factor > 1 else []
+    sim = (camera_overrides(factor) if factor > 1 else []) + args.sim_overrides
+    variant = f"-sim{hashlib.sha1(' '.join(args.sim_overrides).encode()).hexdigest()[:8]}" if args.sim_overrides else ""
     perception = [f"perception.depth.noise_model={noise}"] if noise else []
     chosen = [r for group in args.recordings for r in {"suite": SUITE, "new": NEW}[group]
               if args.only is None or r[0] in args.only]
     rows = {}
     print(f"bias bins (m): {', '.join(f'{e:g}' for e in BIAS_EDGES_M)}+; lag past {LAG_FROM_M:g} m; "
-          f"overrides: {' '.join(args.overrides) or '(none)'}")
+          f"overrides: {' '.join(args.overrides) or '(none)'}; "
+          f"simulator: {' '.join(args.sim_overrides) or '(built-in)'}")
     for participant, seed in chosen:
-        folder = work / (f"s{seed}" if factor == 1 else f"{args.resolution}-s{seed}")
+        folder = work / ((f"s{seed}" if factor == 1 else f"{args.resolution}-s{seed}") + variant)
         clean, base = cached_perception(folder, "10mwt", participant, seed, load_config(None, sim).simulator,
                                         perception)
         graph, wall = fuse(clean, base, clean.parent / f"far-{args.label}", [*perception, *args.overrides])
@@ -108,7 +118,8 @@ def main() -> None:
     print(f"{sum(map(meets, rows.values()))}/{len(rows)} recordings meet every target")
     if args.json:
         args.json.write_text(json.dumps({"benchmark": "far_range", "resolution": args.resolution,
-                                         "overrides": args.overrides, "rows": rows, "work": str(work),
+                                         "overrides": args.overrides, "simulator_overrides": args.sim_overrides,
+                                         "rows": rows, "work": str(work),
                                          "machine": f"{platform.machine()}, python {platform.python_version()}"},
                                         indent=2))
 

@@ -310,6 +310,7 @@ fusion:
     imu_rotation_sigma_fraction: 0.05
     contact_sigma_m: 0.005
     contact_min_probability: 0.5
+    contact_min_swing_s: 0.15
     contact_roll_s: 0.2
     contact_roll_sigma_m: 0.05
     koopman_sigma_m: 0.03

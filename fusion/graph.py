@@ -284,19 +284,25 @@ def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tu
 
 def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, config: GraphConfig
                     ) -> np.ndarray | None:
-    """The contact factors' weights (K, 2): P(contact) above contact_min_probability (else 0), and in the
-    last contact_roll_s of each contact that ends, where the heel rolls off and the ankle (the skeleton's
-    foot joint) moves forward and up, scaled to a sigma of contact_roll_sigma_m instead of contact_sigma_m."""
+    """The contact factors' weights (K, 2): P(contact) above contact_min_probability (else 0), held through
+    breaks shorter than contact_min_swing_s (from the last keyframe in contact to the next), and in the last
+    contact_roll_s of each contact that ends, where the heel rolls off and the ankle (the skeleton's foot
+    joint) moves forward and up, scaled to a sigma of contact_roll_sigma_m instead of contact_sigma_m."""
     if contact_probability is None:
         return None
     p = np.nan_to_num(np.asarray(contact_probability, dtype=float))
     on = p > config.contact_min_probability
     weight = np.where(on, p, 0.0)
+    if config.contact_min_swing_s > 0:
+        for foot in range(p.shape[1]):
+            for a, b in true_runs(~on[:, foot]):  # keyframes a .. b - 1 out of contact
+                if 0 < a and b < len(p) and t_s[b] - t_s[a - 1] < config.contact_min_swing_s:
+                    on[a:b, foot] = True
+                    weight[a:b, foot] = min(p[a - 1, foot], p[b, foot])
     if config.contact_roll_s > 0:
         scale = (config.contact_sigma_m / config.contact_roll_sigma_m) ** 2
         for foot in range(p.shape[1]):
-            edges = np.diff(np.concatenate([[0], on[:, foot].astype(int), [0]]))
-            for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):  # keyframes a .. b - 1
+            for a, b in true_runs(on[:, foot]):  # keyframes a .. b - 1 in contact
                 if b < len(p):  # one that lasts to the end has not ended
                     rolling = t_s[a:b] > t_s[b - 1] - config.contact_roll_s
                     weight[a:b, foot] = np.where(rolling, scale * weight[a:b, foot], weight[a:b, foot])
@@ -1142,8 +1148,8 @@ class FixedLagGraph:
         # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
         # towards the camera is barely observed, and an undamped step along it runs away).
         self.anchor_config = replace(config, rotation_anchor_tilt_sigma_rad=config.rotation_anchor_sigma_rad)
-        # a contact's end (its heel roll) is seen only after the keyframes that need it: no roll here
-        self.contact_config = replace(config, contact_roll_s=0.0)
+        # a contact's end (its heel roll) and a break's are seen only after the keyframes that need them
+        self.contact_config = replace(config, contact_roll_s=0.0, contact_min_swing_s=0.0)
         self.next = 0
         self.estimate: gtsam.Values | None = None
         self.root0, self.R0 = np.zeros((0, 3)), np.zeros((0, N_LINKS, 3, 3))

@@ -13,7 +13,7 @@ from fusion import graph as gr
 from fusion.ekf import run_ekf
 from fusion.prior import ConstantPositionPrior, fit_centred_linear_prior
 from pipeline.core.config import EkfConfig, GraphConfig
-from pipeline.core.records import IMU_SENSORS, frame_steps
+from pipeline.core.records import IMU_SENSORS, frame_steps, true_runs
 from pipeline.core.skeleton import LEG_PAIRS, LINKS, forward_kinematics
 
 CONFIG = GraphConfig()
@@ -563,6 +563,49 @@ def test_the_heel_roll_weighs_less(sim):
     assert np.median(speed[held & ~rolling[1:]]) < 0.02 and np.median(speed[held & rolling[1:]]) > 0.3
     whole = gr.contact_weights(p, inputs.t_s, replace(CONFIG, contact_roll_s=0.0))
     assert np.array_equal(whole, np.where(contact, p, 0.0))
+
+
+def test_a_short_break_in_a_contact_is_no_swing():
+    """A walking swing lasts 0.3 s or more: a break of a foot's contact shorter than contact_min_swing_s
+    (from the last keyframe in contact to the next) is the contact model's miss, and the contact holds
+    through it at the smaller probability around it. A swing, a break at either end and a break with the
+    rule off stay as P says."""
+    t = np.arange(40) / 30.0
+    p = np.full((40, 2), 0.9)
+    p[10:12, 0] = [0.2, 0.4]  # 0.1 s from the last keyframe in contact to the next: a miss
+    p[9, 0], p[12, 0] = 0.95, 0.7
+    p[20:30, 0] = 0.1  # 0.37 s: a swing
+    p[0:2, 1] = 0.1  # from the start: may have been a swing
+    p[37:, 1] = 0.1  # to the end
+    config = replace(CONFIG, contact_roll_s=0.0)
+    weight = gr.contact_weights(p, t, config)
+    np.testing.assert_array_equal(weight[10:12, 0], 0.7)
+    assert np.all(weight[20:30, 0] == 0.0) and np.all(weight[:2, 1] == 0.0) and np.all(weight[37:, 1] == 0.0)
+    off = gr.contact_weights(p, t, replace(config, contact_min_swing_s=0.0))
+    np.testing.assert_array_equal(off, np.where(p > config.contact_min_probability, p, 0.0))
+    rolled = gr.contact_weights(p, t, CONFIG)  # one contact: its heel rolls off before the swing alone
+    assert rolled[9, 0] == 0.95 and rolled[11, 0] == 0.7 and np.all(rolled[14:20, 0] < 0.1)
+
+
+def test_a_missed_contact_lets_no_far_stance_foot_slide(far_walk, walk):
+    """Past 12 m only the legs place the walk in depth. A contact model that misses two keyframes of a
+    stance while the other foot swings left neither foot held, and the walk slid back towards the camera
+    (10MWT participant 1002: 13.9 -> 9.6 cm past 10 m, BENCHMARKS.md); bridged, the stance holds."""
+    inputs, truth, ekf, far = far_walk
+    p = np.array(inputs.contact_probability)
+    a, b = next(r for r in true_runs(truth.contact[:, 1] & ~truth.contact[:, 0] & far) if r[1] - r[0] >= 10)
+    middle = (a + b) // 2  # the left foot planted, the right swinging
+    p[middle:middle + 2, 1] = 0.05
+    missed = replace(inputs, contact_probability=p)
+    planted = slice(middle - 3, middle + 5)
+
+    def slide_m(config: GraphConfig) -> float:
+        foot, true = gr.solve_batch(missed, ekf, config, prior=walk[3]).joints_m[planted, 6], truth.joints_m[planted, 6]
+        return float(np.linalg.norm((foot[-1] - foot[0]) - (true[-1] - true[0])))
+
+    assert truth.contact[planted, 1].all()
+    held, missed_m = slide_m(CONFIG), slide_m(replace(CONFIG, contact_min_swing_s=0.0))
+    assert held < 0.005 and missed_m > 3 * held  # 2.1 against 12.0 mm over the 8 keyframes
 
 
 def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(far_walk, walk):
