@@ -706,6 +706,8 @@ class GraphConfig:
     use_imu: bool = True
     use_contact: bool = True
     use_koopman: bool = True
+    """The motion prior's factor (Koopman or constant velocity). `koopgait run` sets it from fusion.method
+    (on for koopman and cv, off for baseline): choose the method; this key is for fusion's own callers."""
     image_weight: NonNegative = 1.0
     """Information weight of the image factors (whitened residuals scale by its square root)."""
     depth_weight: NonNegative = 1.0
