@@ -49,11 +49,12 @@ def simulated(work: Path, test: str, participant: int, seed: int, simulator: Sim
 
 
 def cached_perception(work: Path, test: str, participant: int, seed: int, simulator: SimulatorConfig | None = None,
-                      overrides: Sequence[str] = ()) -> tuple[Path, Path]:
-    """(the simulated recording, the folder of its perception artifact), each made unless already there;
-    `simulator` as for `simulated`, `overrides` of the perception config (a scaled noise model)."""
+                      overrides: Sequence[str] = (), name: str = "perception") -> tuple[Path, Path]:
+    """(the simulated recording, the folder `name` beside it with its perception artifact), each made unless
+    already there; `simulator` as for `simulated`, `overrides` of the perception config (a scaled noise
+    model)."""
     clean = simulated(work, test, participant, seed, simulator)
-    base = clean.parent / "perception"
+    base = clean.parent / name
     config = load_config(None, overrides)
     if not ((base / PERCEPTION).is_file()
             and load_stage(base, "perception").header.get("config_hash") == config_hash(config.perception)):

@@ -13,7 +13,8 @@ Usage: .venv/bin/python benchmarks/bench_far_range.py --keep DIR [--recordings s
        [--simulate-set simulator.KEY=VALUE ...] [--json FILE]
 --simulate-set changes the simulated sensors (e.g. simulator.keypoints.joint_offset_m=0: keypoints without the
 markerless hip and knee bias), to tell the estimator's share of an error from the sensors'; such recordings
-go to folders of their own (s{seed}-sim{hash of the overrides}).
+go to folders of their own (s{seed}-sim{hash of the overrides}). A --set of perception.KEY remakes the
+perception with it (into perception-{hash} beside the recording); the others apply to init and the graph.
 Targets: past 10 m <= 10 cm and 7-10 m <= 5 cm on every recording; no bias past 12 m beyond 3 cm.
 The perception here uses the packaged depth noise model (`koopgait bench` calibrates its own on a wall scene
 first), so the numbers can differ slightly from the suite's.
@@ -65,6 +66,10 @@ def meets(row: dict) -> bool:
             and all(abs(b) <= BIAS_TARGET_M for b in far))
 
 
+def _hash(overrides: list[str]) -> str:
+    return hashlib.sha1(" ".join(overrides).encode()).hexdigest()[:8]
+
+
 def _cm(value) -> str:
     return "   -" if value is None else f"{100 * value:5.1f}"
 
@@ -84,7 +89,7 @@ def main() -> None:
     parser.add_argument("--resolution", choices=tuple(RESOLUTIONS), default="full")
     parser.add_argument("--label", default="default", help="name of the fused run folder (far-LABEL)")
     parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="config override of the fused graph (repeatable)")
+                        help="config override of the fused graph, or of the perception (repeatable)")
     parser.add_argument("--simulate-set", dest="sim_overrides", action="append", default=[], metavar="KEY=VALUE",
                         help="config override of the simulator (repeatable)")
     parser.add_argument("--json", type=Path)
@@ -99,8 +104,10 @@ def main() -> None:
     work = work_folder(args.keep, "far-range")
     noise = noise_model_file(factor, work)
     sim = (camera_overrides(factor) if factor > 1 else []) + args.sim_overrides
-    variant = f"-sim{hashlib.sha1(' '.join(args.sim_overrides).encode()).hexdigest()[:8]}" if args.sim_overrides else ""
+    variant = f"-sim{_hash(args.sim_overrides)}" if args.sim_overrides else ""
     perception = [f"perception.depth.noise_model={noise}"] if noise else []
+    perceived = [o for o in args.overrides if o.startswith("perception.")]
+    perception_folder = "perception" + (f"-{_hash(perceived)}" if perceived else "")
     chosen = [r for group in args.recordings for r in {"suite": SUITE, "new": NEW}[group]
               if args.only is None or r[0] in args.only]
     rows = {}
@@ -110,7 +117,7 @@ def main() -> None:
     for participant, seed in chosen:
         folder = work / ((f"s{seed}" if factor == 1 else f"{args.resolution}-s{seed}") + variant)
         clean, base = cached_perception(folder, "10mwt", participant, seed, load_config(None, sim).simulator,
-                                        perception)
+                                        [*perception, *perceived], perception_folder)
         graph, wall = fuse(clean, base, clean.parent / f"far-{args.label}", [*perception, *args.overrides])
         name = f"p{participant} s{seed}"
         rows[name] = {"wall_s": round(wall, 1), **score(graph, open_recording(clean))}
