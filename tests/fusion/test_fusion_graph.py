@@ -590,22 +590,24 @@ def test_a_short_break_in_a_contact_is_no_swing():
 def test_a_missed_contact_lets_no_far_stance_foot_slide(far_walk, walk):
     """Past 12 m only the legs place the walk in depth. A contact model that misses two keyframes of a
     stance while the other foot swings left neither foot held, and the walk slid back towards the camera
-    (10MWT participant 1002: 13.9 -> 9.6 cm past 10 m, BENCHMARKS.md); bridged, the stance holds."""
+    (10MWT participant 1002: 13.9 -> 9.6 cm past 10 m, BENCHMARKS.md); bridged, the stance foot moves
+    across the break as it does where the contact model missed nothing."""
     inputs, truth, ekf, far = far_walk
-    p = np.array(inputs.contact_probability)
     a, b = next(r for r in true_runs(truth.contact[:, 1] & ~truth.contact[:, 0] & far) if r[1] - r[0] >= 10)
     middle = (a + b) // 2  # the left foot planted, the right swinging
+    p = np.array(inputs.contact_probability)
     p[middle:middle + 2, 1] = 0.05
-    missed = replace(inputs, contact_probability=p)
-    planted = slice(middle - 3, middle + 5)
+    across = slice(middle - 1, middle + 3)  # the keyframes before, in and after the break
 
-    def slide_m(config: GraphConfig) -> float:
-        foot, true = gr.solve_batch(missed, ekf, config, prior=walk[3]).joints_m[planted, 6], truth.joints_m[planted, 6]
-        return float(np.linalg.norm((foot[-1] - foot[0]) - (true[-1] - true[0])))
+    def slide_m(config: GraphConfig, contact: np.ndarray) -> float:
+        """The left foot's steps across the break less the truth's, summed."""
+        joints = gr.solve_batch(replace(inputs, contact_probability=contact), ekf, config, prior=walk[3]).joints_m
+        return float(np.linalg.norm(np.diff(joints[across, 6] - truth.joints_m[across, 6], axis=0), axis=-1).sum())
 
-    assert truth.contact[planted, 1].all()
-    held, missed_m = slide_m(CONFIG), slide_m(replace(CONFIG, contact_min_swing_s=0.0))
-    assert held < 0.005 and missed_m > 3 * held  # 2.1 against 12.0 mm over the 8 keyframes
+    assert truth.contact[across, 1].all()
+    clean, bridged = slide_m(CONFIG, inputs.contact_probability), slide_m(CONFIG, p)
+    missed = slide_m(replace(CONFIG, contact_min_swing_s=0.0), p)  # 2.4, 2.4 and 12.8 mm
+    assert bridged < clean + 0.001 and missed > bridged + 0.003
 
 
 def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(far_walk, walk):
