@@ -5,8 +5,9 @@ artifact with the built-in config plus --set overrides (benchmarks/_cache.py), s
 switched off. Recordings: the suite's 10MWTs (participants 1001-1006 at seed 0, as `koopgait bench`
 simulates them) and NEW, six more seeds. Per recording it prints the centroid depth RMSE 7-10 m and past
 10 m (pipeline.outputs.evaluate.scores), the signed bias and RMSE per 1 m bin of the truth's depth from 8 m
-on (estimate minus truth along the camera axis: negative is too near), and the centroid's lag past 12 m
-(evaluate.centroid_lag_s: positive, the estimate matches the truth of that much earlier).
+on (estimate minus truth along the camera axis: negative is too near), the centroid's lag past 12 m
+(evaluate.centroid_lag_s: positive, the estimate matches the truth of that much earlier) and the graph's
+thighs and shanks, their summed length against the truth's (negative: short).
 
 Usage: .venv/bin/python benchmarks/bench_far_range.py --keep DIR [--recordings suite new] [--only 1005]
        [--resolution full] [--label NAME] [--set fusion.graph.KEY=VALUE ...]
@@ -34,6 +35,7 @@ from bench_faults import RESOLUTIONS, camera_overrides, noise_model_file, work_f
 
 from pipeline.core.config import load_config
 from pipeline.core.errors import KoopgaitError
+from pipeline.core.skeleton import LINK_NAMES, LINKS
 from pipeline.outputs.evaluate import centroid_lag_s, depth_bias, scores
 from pipeline.sources import open_recording
 
@@ -46,6 +48,14 @@ LAG_FROM_M = 12.0
 TARGETS_M = {"7-10 m": 0.05, "10+ m": 0.10}
 BIAS_TARGET_M = 0.03
 """The largest |bias| allowed in a bin past 12 m."""
+LEGS = [i for i, name in enumerate(LINK_NAMES) if "thigh" in name or "shank" in name]
+
+
+def legs_error(lengths_m: np.ndarray, truth_joints_m: np.ndarray) -> float:
+    """The thighs' and shanks' summed length against the truth's, as a fraction (negative: short)."""
+    true_m = np.array([np.median(np.linalg.norm(truth_joints_m[:, c] - truth_joints_m[:, p], axis=-1))
+                       for p, c in LINKS])
+    return float(lengths_m[LEGS].sum() / true_m[LEGS].sum() - 1.0)
 
 
 def score(graph, recording) -> dict:
@@ -54,6 +64,7 @@ def score(graph, recording) -> dict:
     bins = scores([sample])["bins"]
     pose = recording.meta.camera_pose
     return {"rmse_m": {name: bins[name]["depth_rmse_m"] for name in TARGETS_M},
+            "legs_error": legs_error(graph.arrays["lengths_m"], recording.truth.joints.joints_world_m),
             "bias": depth_bias([sample], BIAS_EDGES_M),
             "lag_s": centroid_lag_s(graph.arrays["t_s"], graph.arrays["joints_m"], recording.truth.joints, pose,
                                     LAG_FROM_M),
@@ -78,7 +89,8 @@ def line(name: str, row: dict) -> str:
     bias = " ".join(_cm(b["bias_m"]) for b in row["bias"].values())
     lag = "-" if row["lag_s"] is None else f"{1000 * row['lag_s']:.0f} ms"
     return (f"{name:<16} 7-10 m {_cm(row['rmse_m']['7-10 m'])}  10+ m {_cm(row['rmse_m']['10+ m'])} cm  "
-            f"bias {bias} cm  lag {lag:>7}  form {_cm(row['form_median_m'])} cm  {row['wall_s']:.0f} s  {'met' if meets(row) else 'NOT met'}")
+            f"bias {bias} cm  lag {lag:>7}  form {_cm(row['form_median_m'])} cm  legs {100 * row['legs_error']:+.1f}%  "
+            f"{row['wall_s']:.0f} s  {'met' if meets(row) else 'NOT met'}")
 
 
 def main() -> None:
