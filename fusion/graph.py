@@ -282,12 +282,18 @@ def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tu
     return factors
 
 
+BRIDGED_CONTACT_P = 0.9
+"""contact_weights holds a short break only between two contacts that each reach this P somewhere: a
+flicker just over contact_min_probability inside a swing (the foot at 1 m/s) is no contact to hold."""
+
+
 def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, config: GraphConfig
                     ) -> np.ndarray | None:
     """The contact factors' weights (K, 2): P(contact) above contact_min_probability (else 0), held through
-    breaks shorter than contact_min_swing_s (from the last keyframe in contact to the next), and in the last
-    contact_roll_s of each contact that ends, where the heel rolls off and the ankle (the skeleton's foot
-    joint) moves forward and up, scaled to a sigma of contact_roll_sigma_m instead of contact_sigma_m."""
+    breaks shorter than contact_min_swing_s (from the last keyframe in contact to the next) between two
+    confident contacts (BRIDGED_CONTACT_P), and in the last contact_roll_s of each contact that ends, where
+    the heel rolls off and the ankle (the skeleton's foot joint) moves forward and up, scaled to a sigma of
+    contact_roll_sigma_m instead of contact_sigma_m."""
     if contact_probability is None:
         return None
     p = np.nan_to_num(np.asarray(contact_probability, dtype=float))
@@ -295,8 +301,11 @@ def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, con
     weight = np.where(on, p, 0.0)
     if config.contact_min_swing_s > 0:
         for foot in range(p.shape[1]):
-            for a, b in true_runs(~on[:, foot]):  # keyframes a .. b - 1 out of contact
-                if 0 < a and b < len(p) and t_s[b] - t_s[a - 1] < config.contact_min_swing_s:
+            contacts = true_runs(on[:, foot])
+            for before, after in zip(contacts[:-1], contacts[1:]):
+                a, b = before[1], after[0]  # the break: keyframes a .. b - 1
+                confident = min(p[slice(*before), foot].max(), p[slice(*after), foot].max()) >= BRIDGED_CONTACT_P
+                if confident and t_s[b] - t_s[a - 1] < config.contact_min_swing_s:
                     on[a:b, foot] = True
                     weight[a:b, foot] = min(p[a - 1, foot], p[b, foot])
     if config.contact_roll_s > 0:

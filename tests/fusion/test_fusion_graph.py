@@ -568,19 +568,21 @@ def test_the_heel_roll_weighs_less(sim):
 def test_a_short_break_in_a_contact_is_no_swing():
     """A walking swing lasts 0.3 s or more: a break of a foot's contact shorter than contact_min_swing_s
     (from the last keyframe in contact to the next) is the contact model's miss, and the contact holds
-    through it at the smaller probability around it. A swing, a break at either end and a break with the
-    rule off stay as P says."""
+    through it at the smaller probability around it. A swing, a break at either end, a flicker of P just
+    over contact_min_probability inside a swing and a break with the rule off stay as P says."""
     t = np.arange(40) / 30.0
     p = np.full((40, 2), 0.9)
     p[10:12, 0] = [0.2, 0.4]  # 0.1 s from the last keyframe in contact to the next: a miss
     p[9, 0], p[12, 0] = 0.95, 0.7
     p[20:30, 0] = 0.1  # 0.37 s: a swing
     p[0:2, 1] = 0.1  # from the start: may have been a swing
+    p[20:30, 1] = [0.7, 0.45, 0.45, 0.53, 0.3, 0.1, 0.1, 0.1, 0.1, 0.1]  # a swing whose P flickers at its start
     p[37:, 1] = 0.1  # to the end
     config = replace(CONFIG, contact_roll_s=0.0)
     weight = gr.contact_weights(p, t, config)
     np.testing.assert_array_equal(weight[10:12, 0], 0.7)
     assert np.all(weight[20:30, 0] == 0.0) and np.all(weight[:2, 1] == 0.0) and np.all(weight[37:, 1] == 0.0)
+    np.testing.assert_array_equal(weight[20:30, 1], np.where(p[20:30, 1] > 0.5, p[20:30, 1], 0.0))
     off = gr.contact_weights(p, t, replace(config, contact_min_swing_s=0.0))
     np.testing.assert_array_equal(off, np.where(p > config.contact_min_probability, p, 0.0))
     rolled = gr.contact_weights(p, t, CONFIG)  # one contact: its heel rolls off before the swing alone
