@@ -749,10 +749,11 @@ class GraphConfig:
     """Contact factors only where P(contact) exceeds this; their information is scaled by P."""
     contact_min_swing_s: NonNegative = 0.15
     """Batch: a break in a foot's contact shorter than this (from the last keyframe in contact to the next)
-    is the contact model's miss, not a swing (a walking swing lasts 0.3 s or more): the contact holds
-    through it, at the smaller probability of the two keyframes around it. Taken as a swing, it freed the
-    stance foot while the other swung, and past 12 m the walk slid back (0: contacts as P says; the
-    fixed-lag smoother, which has not seen the break end, too)."""
+    is the contact model's miss, not a swing (a walking swing lasts 0.3 s or more), where the contacts on
+    both sides are confident (fusion.graph.BRIDGED_CONTACT_P): the contact holds through it, at the smaller
+    probability of the two keyframes around it. Taken as a swing, it freed the stance foot while the other
+    swung, and past 12 m the walk slid back (0: contacts as P says; the fixed-lag smoother, which has not
+    seen the break end, too)."""
     contact_roll_s: NonNegative = 0.2
     """Batch: in the last this many seconds of each contact the heel rolls off before toe-off, and the
     ankle, the skeleton's foot joint, moves forward and up with the toes still down (terminal stance
