@@ -35,7 +35,7 @@ from bench_faults import RESOLUTIONS, camera_overrides, noise_model_file, work_f
 
 from pipeline.core.config import load_config
 from pipeline.core.errors import KoopgaitError
-from pipeline.core.skeleton import LINK_NAMES, LINKS
+from pipeline.core.skeleton import LINK_NAMES, inverse_kinematics
 from pipeline.outputs.evaluate import centroid_lag_s, depth_bias, scores
 from pipeline.sources import open_recording
 
@@ -52,9 +52,9 @@ LEGS = [i for i, name in enumerate(LINK_NAMES) if "thigh" in name or "shank" in 
 
 
 def legs_error(lengths_m: np.ndarray, truth_joints_m: np.ndarray) -> float:
-    """The thighs' and shanks' summed length against the truth's, as a fraction (negative: short)."""
-    true_m = np.array([np.median(np.linalg.norm(truth_joints_m[:, c] - truth_joints_m[:, p], axis=-1))
-                       for p, c in LINKS])
+    """The thighs' and shanks' summed length against the truth's (its median per link), as a fraction
+    (negative: short)."""
+    true_m = inverse_kinematics(truth_joints_m)[2]
     return float(lengths_m[LEGS].sum() / true_m[LEGS].sum() - 1.0)
 
 
