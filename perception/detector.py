@@ -207,17 +207,18 @@ def to_body25(joints: np.ndarray) -> np.ndarray:
 def _depth_near(depth_m: np.ndarray, uv_px: np.ndarray, radius_px: int) -> np.ndarray:
     """(...,) median of the valid (> 0) depths within radius_px of each pixel (..., 2); NaN where none."""
     height, width = depth_m.shape
-    out = np.full(uv_px.shape[:-1], np.nan)
-    for index in np.ndindex(out.shape):
-        u, v = uv_px[index]
-        if not (np.isfinite(u) and np.isfinite(v)):
-            continue
-        c, r = int(round(u)), int(round(v))
-        patch = depth_m[max(r - radius_px, 0):min(r + radius_px + 1, height),
-                        max(c - radius_px, 0):min(c + radius_px + 1, width)]
-        valid = patch[patch > 0]
-        if valid.size:
-            out[index] = float(np.median(valid))
+    uv = np.asarray(uv_px, dtype=float)
+    finite = np.isfinite(uv).all(axis=-1)
+    centre = np.rint(np.where(finite[..., None], uv, -10.0 * (radius_px + 1))).astype(int)
+    step = np.arange(-radius_px, radius_px + 1)
+    rows = centre[..., 1, None, None] + step[:, None]  # (..., 2r+1, 1)
+    cols = centre[..., 0, None, None] + step[None, :]  # (..., 1, 2r+1)
+    inside = (rows >= 0) & (rows < height) & (cols >= 0) & (cols < width)
+    patch = np.where(inside, depth_m[np.clip(rows, 0, height - 1), np.clip(cols, 0, width - 1)], 0.0)
+    patch = np.where(patch > 0, patch, np.nan).reshape(*uv.shape[:-1], -1)
+    out = np.full(uv.shape[:-1], np.nan)
+    some = ~np.all(np.isnan(patch), axis=-1)
+    out[some] = np.nanmedian(patch[some], axis=-1)
     return out
 
 
@@ -241,6 +242,17 @@ def register_to_depth(joints: np.ndarray, color: CameraIntrinsics, depth: Camera
             point = scale[..., None] * direction + t
             uv = np.where((np.isfinite(z) & (point[..., 2] > 0))[..., None], depth.project(point), uv)
     out[..., :2] = uv
+    return out
+
+
+def register_people(people: np.ndarray, color: CameraIntrinsics, depth: CameraIntrinsics,
+                    color_to_depth: Extrinsics | None = None, depth_m: np.ndarray | None = None) -> np.ndarray:
+    """People (P, K, 3) [u, v, confidence] in colour pixels -> depth-image pixels (`register_to_depth`); a
+    keypoint not seen (confidence 0, or pixels not finite) stays as it is."""
+    out = np.array(people, dtype=float)
+    seen = (out[..., 2] > 0) & np.isfinite(out[..., :2]).all(axis=-1)
+    if seen.any():
+        out[seen] = register_to_depth(out[seen], color, depth, color_to_depth, depth_m)
     return out
 
 

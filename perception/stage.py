@@ -209,6 +209,46 @@ def with_keypoints(recording: Recording, arrays: dict[str, np.ndarray]) -> Recor
     return dataclasses.replace(recording, keypoints=keypoints, keypoint_people=people)
 
 
+def keypoints_in_depth_pixels(recording: Recording) -> Recording:
+    """The recording with its keypoints in depth-image pixels: a `keypoints_in: color` recording's registered
+    frame by frame (perception.detector.register_people, with each depth frame where the colour-to-depth
+    extrinsics hold a translation) and keypoints_in set to depth; any other as it is."""
+    import dataclasses
+
+    from perception.detector import register_people
+    from pipeline.core.recording import keypoints_to_joints
+    from pipeline.core.records import Keypoints2D
+
+    meta = recording.meta
+    if meta.keypoints_in == "depth" or recording.keypoints is None:
+        return recording
+    extrinsics = meta.color_to_depth
+    if extrinsics is None:
+        log.warning("%s: keypoints in colour pixels without color_to_depth in recording.yaml: the colour image is "
+                    "taken as seen from the depth camera's optical centre and axes", recording.path)
+    parallax = extrinsics is not None and bool(np.any(extrinsics.t_m))
+
+    def registered(frame: int, people: np.ndarray) -> np.ndarray:
+        if not len(people) or not (people[..., 2] > 0).any():
+            return people
+        return register_people(people, meta.color_intrinsics, meta.depth_intrinsics, extrinsics,
+                               recording.depth_m(frame) if parallax else None)
+
+    k = recording.keypoints
+    people = None
+    if recording.keypoint_people is not None:
+        people = tuple(registered(i, p) for i, p in enumerate(recording.keypoint_people))
+        uv, confidence = (np.array(column) for column in zip(*(keypoints_to_joints(p) for p in people)))
+    else:
+        joints = np.stack([registered(i, np.concatenate([k.uv_px[i], k.confidence[i, :, None]], axis=1)[None])[0]
+                           for i in range(len(k.t_s))])
+        uv, confidence = joints[..., :2], joints[..., 2]
+    keypoints = Keypoints2D(t_s=k.t_s, uv_px=uv.reshape(k.uv_px.shape),
+                            confidence=confidence.reshape(k.confidence.shape))
+    return dataclasses.replace(recording, meta=dataclasses.replace(meta, keypoints_in="depth"), keypoints=keypoints,
+                               keypoint_people=people)
+
+
 def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseModel | None = None,
              progress: bool = False, processes: int = 1, helpers: DepthHelpers | None = None,
              floor_plane: np.ndarray | None = None, earlier_thighs: np.ndarray | None = None) -> Perception:
@@ -222,6 +262,7 @@ def perceive(recording: Recording, config: PerceptionConfig, noise: DepthNoiseMo
         raise RecordingError(recording.path, NO_KEYPOINTS if colour_frames(recording) is None else
                              "has no keypoints (keypoints/ or keypoints.csv); run from the keypoints stage "
                              "to detect them on its colour images")
+    recording = keypoints_in_depth_pixels(recording)
     if recording.keypoint_people is not None:
         track = track_keypoints(recording.depth_t_s, recording.keypoint_people, config.keypoints)
     else:

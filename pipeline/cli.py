@@ -276,8 +276,12 @@ def _intake_args(p: argparse.ArgumentParser, required: bool) -> None:
     p.add_argument("--rig", type=Path, metavar="RIG.yaml",
                    help=f"{when}camera pose (camera: position_m, yaw_deg, pitch_deg); default a level camera 1 m up")
     p.add_argument("--keypoints", type=Path, metavar="DIR_OR_CSV",
-                   help=f"{when}2-D keypoints (OpenPose JSON folder or keypoints.csv, depth pixels); default: "
-                        "detected on the camera file's colour frames")
+                   help=f"{when}2-D keypoints (OpenPose JSON folder or keypoints.csv); default: detected on the "
+                        "camera file's colour frames")
+    p.add_argument("--keypoints-in", choices=("depth", "color"),
+                   help=f"{when}the image --keypoints' pixels are in: depth (default; the depth image or the left "
+                        "infrared one) or color (registered to the depth image in the run with the camera "
+                        "file's lens models and extrinsics)")
     p.add_argument("--imu-clock-offset", type=float, metavar="S",
                    help=f"{when}t_camera = t_imu + S; default: estimated by cross-correlation in the run")
 
@@ -287,7 +291,8 @@ def _import(args: argparse.Namespace, out: Path, config) -> object:
 
     return import_recording(args.camera if hasattr(args, "camera") else args.recording, args.imu, out, args.test,
                             args.participant, imu_map=args.imu_map, rig=args.rig, keypoints=args.keypoints,
-                            clock_offset_s=args.imu_clock_offset, detector_config=config.perception.detector,
+                            keypoints_in=args.keypoints_in or "depth", clock_offset_s=args.imu_clock_offset,
+                            detector_config=config.perception.detector,
                             overwrite=args.overwrite, progress=_progress(args))
 
 
@@ -381,8 +386,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"imported {summary.path}: {summary.n_frames} frames, IMUs {', '.join(summary.sensors)}")
         args.recording, args.out = summary.path, args.out / "run"
     else:
-        given = [f"--{n.replace('_', '-')}" for n in ("imu_map", "test", "participant", "rig", "keypoints",
-                                                       "imu_clock_offset") if getattr(args, n) is not None]
+        intake = ("imu_map", "test", "participant", "rig", "keypoints", "keypoints_in", "imu_clock_offset")
+        given = [f"--{n.replace('_', '-')}" for n in intake if getattr(args, n) is not None]
         if given:
             raise InputError(given[0], "only goes with --imu (a camera file and IMU export files)")
     if args.rrd:

@@ -6,7 +6,9 @@
                          the IMU clock offset where given (else 0: the run estimates it by cross-correlation)
     REC/camera.bag|.db3  the camera file, hard-linked where REC is on its file system, else copied
     REC/imu.csv          the leg IMUs, long format, rad/s and m/s^2 (perception.imu_formats)
-    REC/keypoints/       copied from --keypoints, else detected on the camera file's colour frames
+    REC/keypoints/       copied from --keypoints (in depth pixels, or with --keypoints-in color in colour
+                         pixels: keypoints_in in recording.yaml), else detected on the camera file's colour
+                         frames
 
 Nothing of the vendor files' metadata goes into REC but the segment each device was mapped to. REC is
 written through pipeline.core.outdir.OutputFolder (staged, then moved into place only once it loads
@@ -104,9 +106,11 @@ def _check_clock(camera: Path, streams, camera_t_s: np.ndarray, offset_s: float)
 
 def import_recording(camera: str | Path, imu_files, out: str | Path, test: str, participant: str,
                      imu_map: str | Path | None = None, rig: str | Path | None = None,
-                     keypoints: str | Path | None = None, clock_offset_s: float | None = None,
-                     detector_config=None, overwrite: bool = False, progress: bool = False) -> ImportSummary:
-    """Write the recording folder `out` from a camera file and IMU export files (see the module docstring)."""
+                     keypoints: str | Path | None = None, keypoints_in: str = "depth",
+                     clock_offset_s: float | None = None, detector_config=None, overwrite: bool = False,
+                     progress: bool = False) -> ImportSummary:
+    """Write the recording folder `out` from a camera file and IMU export files (see the module docstring);
+    `keypoints_in`: the image the pixels of `keypoints` are in, depth or color."""
     from perception.imu_formats import load_imu_map, read_imu_files
     from perception.readers import RealSenseOptions, read_realsense
     from pipeline.core.recording import CAMERA_FILES, META_FILE, load_recording, write_imu_csv, write_meta
@@ -119,6 +123,8 @@ def import_recording(camera: str | Path, imu_files, out: str | Path, test: str, 
     imu_files = [Path(p) for p in imu_files]
     if not imu_files:
         raise InputError("--imu", "no IMU file given")
+    if keypoints_in != "depth" and keypoints is None:
+        raise InputError("--keypoints-in", f"{keypoints_in} applies to keypoints given with --keypoints")
     supplied = _keypoint_files(Path(keypoints)) if keypoints is not None else None
     inputs = [camera, *imu_files] + ([Path(imu_map)] if imu_map else []) + ([Path(keypoints)] if keypoints else [])
     mapping = load_imu_map(imu_map)
@@ -136,6 +142,9 @@ def import_recording(camera: str | Path, imu_files, out: str | Path, test: str, 
                                      "supplied: record colour or infrared, or supply keypoints with --keypoints")
         if frames.intrinsics is None:
             raise InputError(camera, "holds no depth intrinsics")
+        if keypoints_in == "color" and frames.image_stream != "color":
+            raise InputError(camera, "holds no colour stream to take the lens model of keypoints in colour pixels "
+                                     "(--keypoints-in color) from")
         if offset is not None:
             _check_clock(camera, streams, frames.depth_t_s, offset)
         else:
@@ -145,7 +154,7 @@ def import_recording(camera: str | Path, imu_files, out: str | Path, test: str, 
                                                           for s in streams),
                              color_intrinsics=frames.color_intrinsics, color_to_depth=frames.color_to_depth,
                              imu_clock_offset_s=float(offset or 0.0),
-                             depth_scale_m=frames.depth_scale_m)
+                             depth_scale_m=frames.depth_scale_m, keypoints_in=keypoints_in)
         target = next(n for n in CAMERA_FILES if n.endswith(camera.suffix.lower()))
         with OutputFolder(out, "import", inputs=inputs, overwrite=overwrite) as folder:
             staging = folder.staging

@@ -55,12 +55,13 @@ def overview_figure(rec: Recording, path: str | Path) -> None:
         depth = rec.depth_m(i)
         image = ax.imshow(np.where(depth > 0, depth, np.nan), cmap="turbo", vmin=0.0)
         fig.colorbar(image, ax=ax, label="depth (m), white = invalid", shrink=0.8)
-        if rec.keypoints is not None:
+        drawn = rec.keypoints is not None and rec.meta.keypoints_in == "depth"  # colour pixels: registered in the run
+        if drawn:
             uv = rec.keypoints.uv_px[i]
             for a, b in LINKS:
                 ax.plot(uv[[a, b], 0], uv[[a, b], 1], "w-", lw=1.5)
             ax.plot(uv[:, 0], uv[:, 1], "wo", ms=3)
-        ax.set_title(f"depth frame {i} (t = {rec.depth_t_s[i]:.2f} s) and keypoints")
+        ax.set_title(f"depth frame {i} (t = {rec.depth_t_s[i]:.2f} s)" + (" and keypoints" if drawn else ""))
     ax.set_axis_off()
     if rec.truth is not None:
         truth = rec.truth.joints

@@ -14,7 +14,7 @@ import yaml
 
 from pipeline.core.config import load_config
 from pipeline.core.errors import InputError, RecordingError
-from pipeline.core.records import CameraIntrinsics, Keypoints2D
+from pipeline.core.records import CameraIntrinsics, Extrinsics, Keypoints2D
 from pipeline.core.recording import load_recording
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.core.skeleton import MIRROR, N_JOINTS
@@ -224,6 +224,71 @@ def test_keypoints_must_be_in_depth_pixels_and_present(recording):
     short = Keypoints2D(recording.depth_t_s[:5], recording.keypoints.uv_px[:5], recording.keypoints.confidence[:5])
     with pytest.raises(InputError, match="one row per depth frame"):
         estimate_joint_depth(recording, CONFIG, keypoints=short)
+
+
+HALF_COLOR = CameraIntrinsics(640, 360, 456.0, 455.5, 325.5, 181.0, "inverse_brown_conrady",
+                              (0.11, -0.21, 0.002, -0.001, 0.09))
+"""A D435's colour stream at half size, with its lens model."""
+
+
+def _in_colour_pixels(recording, tmp_path, extrinsics):
+    """A copy of the recording's first 60 frames with keypoints/ holding each keypoint as a colour camera
+    `extrinsics` (colour to depth) away sees the point its depth pixel shows (the ray at infinity where the
+    depth image has no depth there); keypoints_in: color."""
+    from perception.detector import _depth_near
+    from pipeline.core.recording import KEYPOINTS_DIR, keypoints_json_name, write_meta, write_openpose_json
+
+    out = tmp_path / "in-colour"
+    shutil.copytree(recording.path, out)
+    write_meta(out / "recording.yaml", dataclasses.replace(recording.meta, keypoints_in="color",
+                                                           color_intrinsics=HALF_COLOR, color_to_depth=extrinsics))
+    depth = recording.meta.depth_intrinsics
+    for i, people in enumerate(recording.keypoint_people[:60]):
+        moved = people.copy()
+        seen = people[..., 2] > 0
+        uv = people[seen][:, :2]
+        z = _depth_near(recording.depth_m(i), uv, 2)
+        at = np.isfinite(z)
+        point = depth.back_project(uv, np.where(at, z, 1.0))
+        point_color = np.where(at[:, None], point - extrinsics.t_m, point) @ extrinsics.R  # R^T (p - t)
+        moved[seen, :2] = HALF_COLOR.project(point_color)
+        write_openpose_json(out / KEYPOINTS_DIR / keypoints_json_name(i), list(moved))
+    colour = load_recording(out)
+    return dataclasses.replace(colour, depth_t_s=colour.depth_t_s[:60], depth_files=colour.depth_files[:60],
+                               keypoints=Keypoints2D(colour.depth_t_s[:60], colour.keypoints.uv_px[:60],
+                                                     colour.keypoints.confidence[:60]),
+                               keypoint_people=colour.keypoint_people[:60], imu=(), truth=None)
+
+
+def test_keypoints_in_colour_pixels_are_registered_to_the_depth_image(recording, tmp_path, caplog):
+    """OpenPose JSON in the pixels of a distorted colour camera 15 mm beside the depth camera (keypoints_in:
+    color): the perception stage registers it to the depth image frame by frame and finds the keypoints and
+    joint depths of the same JSON given in depth pixels; read as depth pixels they would be far off."""
+    from perception.stage import keypoints_in_depth_pixels, perceive
+
+    R = np.array([[0.9999, -0.0100, 0.0050], [0.0100, 0.9999, 0.0020], [-0.0050, -0.0020, 1.0]])
+    u, _, vt = np.linalg.svd(R)
+    extrinsics = Extrinsics(u @ vt, np.array([-0.0148, -0.0002, -0.0003]))
+    colour = _in_colour_pixels(recording, tmp_path, extrinsics)
+    config = dataclasses.replace(load_config(None).perception, depth=dataclasses.replace(CONFIG, seed=0))
+    given = perceive(_first_frames(recording, 60), config, NOISE)
+    registered = perceive(colour, config, NOISE)
+    seen = given.keypoints.confidence > 0
+    np.testing.assert_array_equal(registered.keypoints.confidence > 0, seen)
+    off_px = np.linalg.norm(registered.keypoints.uv_px - given.keypoints.uv_px, axis=-1)[seen]
+    assert np.max(off_px) < 0.01, np.percentile(off_px, [50, 95, 100])
+    np.testing.assert_array_equal(registered.depth.valid, given.depth.valid)
+    np.testing.assert_allclose(registered.depth.depth_m, given.depth.depth_m, atol=1e-6)
+    unregistered = np.linalg.norm(colour.keypoints.uv_px - given.keypoints.uv_px, axis=-1)[seen]
+    assert np.median(unregistered) > 10.0
+    # the folder's own keypoints stay in colour pixels; without extrinsics: a warning, one shared centre
+    assert colour.meta.keypoints_in == "color" and keypoints_in_depth_pixels(recording) is recording
+    shared = keypoints_in_depth_pixels(dataclasses.replace(colour, meta=dataclasses.replace(colour.meta,
+                                                                                            color_to_depth=None)))
+    assert "keypoints in colour pixels without color_to_depth" in caplog.text
+    assert shared.meta.keypoints_in == "depth"
+    shared_off = np.linalg.norm(shared.keypoints.uv_px - given.keypoints.uv_px, axis=-1)[seen]
+    assert 1.0 < np.median(shared_off) < 5.0, np.median(shared_off)  # the parallax and the rotation
 
 
 def test_an_all_zero_recording_gives_invalid_depth_without_a_floor(recording, tmp_path):

@@ -14,7 +14,8 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "perception"))
 
 from test_imu_formats import dot_csv, motion, shimmer_csv  # noqa: E402
-from test_readers import FRAME_T_MS, INTRINSICS, N_FRAMES, color_images, depth_counts, people, write_db3  # noqa: E402
+from test_readers import (COLOR_LENS, COLOR_TO_DEPTH_T_M, FRAME_T_MS, INTRINSICS, N_FRAMES, color_images,  # noqa: E402
+                          depth_counts, people, write_db3)
 
 from pipeline.cli import main  # noqa: E402
 from pipeline.core import recording as rio  # noqa: E402
@@ -88,6 +89,27 @@ def bad(tmp_path, inputs, capsys, **changes) -> tuple[int, str, Path]:
     assert len(lines) == 1, err
     assert not out.exists()
     return code, lines[0], out
+
+
+def test_import_takes_keypoints_in_colour_pixels(tmp_path, inputs, capsys):
+    """--keypoints-in color: recording.yaml says so, with the camera file's colour lens and extrinsics that
+    register them in the run; refused for a file without a colour stream, and without --keypoints."""
+    db3 = write_db3(tmp_path / "colour.db3", depth_counts(), color=color_images(), color_lens=COLOR_LENS,
+                    color_to_depth=True)
+    out = tmp_path / "rec-0002"
+    code, _, err = run_cli(["import", db3, "--imu", *inputs["dots"], "--imu-map", inputs["map"], "--test", "10mwt",
+                            "--participant", "P07", "--keypoints", inputs["keypoints"], "--keypoints-in", "color",
+                            "--imu-clock-offset", OFFSET_S, "--out", out], capsys)
+    assert code == 0, err
+    recording = open_recording(out)
+    assert recording.meta.keypoints_in == "color"
+    assert recording.meta.color_intrinsics.distortion == COLOR_LENS[0]
+    np.testing.assert_allclose(recording.meta.color_to_depth.t_m, COLOR_TO_DEPTH_T_M, atol=1e-6)
+    recording.camera.close()
+    code, line, _ = bad(tmp_path, inputs, capsys, **{"--keypoints-in": "color"})
+    assert code == 2 and "walk.db3: holds no colour stream to take the lens model of keypoints in colour" in line
+    code, line, _ = bad(tmp_path, inputs, capsys, camera=db3, **{"--keypoints": None, "--keypoints-in": "color"})
+    assert code == 2 and "--keypoints-in: color applies to keypoints given with --keypoints" in line
 
 
 def test_import_bad_inputs(tmp_path, inputs, capsys):
