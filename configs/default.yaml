@@ -296,6 +296,8 @@ fusion:
     use_contact: true
     use_koopman: true
     image_weight: 1.0
+    image_far_m: 8.0
+    image_far_power: 2.0
     depth_weight: 1.0
     imu_weight: 1.0
     contact_weight: 1.0

@@ -162,6 +162,15 @@ def pair_means(a: np.ndarray, mixed: np.ndarray) -> np.ndarray:
     return out
 
 
+def far_sigma_scale(depth_m: np.ndarray, config: GraphConfig) -> np.ndarray:
+    """(...) factor on the keypoints' pixel sigma at a person's depth (...) (config.image_far_m): 1 within
+    image_far_m, (depth / image_far_m) ** image_far_power beyond; 1 where the depth is unknown (NaN)."""
+    depth = np.nan_to_num(np.asarray(depth_m, dtype=float))
+    if config.image_far_m <= 0:
+        return np.ones_like(depth)
+    return np.maximum(depth / config.image_far_m, 1.0) ** config.image_far_power
+
+
 def camera_measurements(inputs: FusionInputs, config: GraphConfig, ks: slice | None = None) -> CameraMeasurement:
     """The CameraMeasurement of keyframes ks (all by default) from the inputs, switches and weights."""
     ks = slice(None) if ks is None else ks

@@ -282,6 +282,12 @@ def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tu
     return factors
 
 
+def person_depth(camera: fa.Camera, root_m: np.ndarray) -> np.ndarray:
+    """(...) depth from the camera of the root joint (the sternum) at root_m (..., 3): the distance
+    factors.far_sigma_scale scales the keypoints' pixel sigmas at."""
+    return camera.pose.to_camera(np.asarray(root_m, dtype=float))[..., 2]
+
+
 BRIDGED_CONTACT_P = 0.9
 """contact_weights holds a short break only between two contacts that each reach this P somewhere: a
 flicker just over contact_min_probability inside a swing (the foot at 1 m/s) is no contact to hold."""
@@ -601,6 +607,11 @@ class _Problem:
         camera = fa.Camera(inputs.intrinsics, inputs.camera_pose, config.min_depth_m)
         uses_camera = config.use_image or config.use_depth
         self.batch = fa.BatchEvaluation(camera, fa.camera_measurements(inputs, config) if uses_camera else None)
+        self._w_uv = None if self.batch.measurement is None else self.batch.measurement.w_uv.copy()
+        self.far = (config.use_image and config.image_far_m > 0 and self._w_uv is not None
+                    and bool(np.any(person_depth(camera, root0) > config.image_far_m)))
+        if self.far:
+            self.set_person_depth(person_depth(camera, root0))
         contact = contact_weights(inputs.contact_probability, inputs.t_s, config)
         factors = []
         for k in range(K):
@@ -645,6 +656,11 @@ class _Problem:
     def set_imus(self, imus: tuple[fa.ImuCalibration, ...]) -> None:
         self.imu_graph = _graph(f for k in range(1, self.K) for f in imu_factors(imus, k, self.config))
         self.graph = self._assemble()
+
+    def set_person_depth(self, depth_m: np.ndarray) -> None:
+        """Scale the pixel sigmas by factors.far_sigma_scale at the person's depth (K,) (in place, as
+        drop_depth does)."""
+        self.batch.measurement.w_uv[:] = self._w_uv / fa.far_sigma_scale(depth_m, self.config)[:, None]
 
     def drop_depth(self, rejected: np.ndarray) -> None:
         """Zero the weight of the depth samples `rejected` (K, 7), restoring every other one. The per-keyframe
@@ -873,12 +889,16 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             problem.set_activities(activity)
             return True
 
-        # With the depth gate, the first solve stops early (a tenth of the precision): the gate then drops
-        # the outliers and the solve goes on to full precision without them.
+        # With the depth gate, or the pixel sigmas scaled far away (problem.far), the first solve stops early
+        # (a thirtieth of the precision): the far scaling then takes the person's depth from it (the guess's,
+        # which it started from, lies metres too near where no depth is left), the gate drops the outliers,
+        # and the solve goes on to full precision.
         gate = config.depth_gate_sigma > 0 and config.use_depth and problem.batch.measurement is not None
         values, initial_error, error, iterations, converged = _levenberg_marquardt(
             problem, values, config, relabel, timings, tolerance=GATE_TOLERANCE_FACTOR * config.relative_tolerance
-            if gate else None)
+            if gate or problem.far else None)
+        if problem.far:
+            problem.set_person_depth(person_depth(problem.batch.camera, read_estimate(values, range(K))[0]))
         rejected = np.zeros((K, N_JOINTS), bool) if gate else None
         for _ in range(2 if gate else 0):
             outliers = depth_outliers(inputs, forward_kinematics(*read_estimate(values, range(K))),
@@ -891,7 +911,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             problem.drop_depth(rejected)
             values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
             iterations += more
-        if gate and not rejected.any():  # nothing dropped: finish the first solve
+        if (gate and not rejected.any()) or (problem.far and not gate):  # nothing dropped: finish the first solve
             values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
             iterations += more
         if unfit:

@@ -710,6 +710,14 @@ class GraphConfig:
     (on for koopman and cv, off for baseline): choose the method; this key is for fusion's own callers."""
     image_weight: NonNegative = 1.0
     """Information weight of the image factors (whitened residuals scale by its square root)."""
+    image_far_m: NonNegative = 8.0
+    """Batch: beyond this distance from the camera (the sternum's depth, from a first solve) the keypoints'
+    pixel sigma grows as (depth / image_far_m) ** image_far_power. Far away the pixel noise and the
+    detector's hip and knee bias are a sizeable fraction of the body's pixel size, and where no depth is
+    left they misread its scale, and with it its distance: mostly nearer (BENCHMARKS.md "Far range").
+    0: the sigma as the keypoints give it (and the fixed-lag smoother, whose legs' steps carry the far walk
+    less well: scaled there, its far range came out worse)."""
+    image_far_power: NonNegative = 2.0
     depth_weight: NonNegative = 1.0
     imu_weight: NonNegative = 1.0
     contact_weight: NonNegative = 1.0

@@ -645,7 +645,33 @@ def test_planted_feet_stay_put_past_the_depth(far_walk):
         moved = np.diff(joints[:, [3, 6]] - truth.joints_m[:, [3, 6]], axis=0)  # the feet's steps less the truth's
         return float(np.mean(np.linalg.norm(moved[planted], axis=-1)))
 
-    assert slide_m(CONFIG) < 0.003 < slide_m(replace(CONFIG, contact_sigma_m=0.02))
+    no_taper = replace(CONFIG, image_far_m=0.0)
+    loose = slide_m(replace(no_taper, contact_sigma_m=0.02))
+    assert slide_m(no_taper) < 0.003 < loose
+    # scaled far away (fusion.graph.image_far_m), the keypoints pull the loosely held feet less
+    assert slide_m(CONFIG) < 0.003 and slide_m(replace(CONFIG, contact_sigma_m=0.02)) < 0.7 * loose
+
+
+def test_far_pixel_sigmas_grow_with_the_sternum_depth(sim, walk):
+    """fusion.graph.image_far_m: beyond 8 m the keypoints count less, as (depth / 8 m)^2, at the depth of a
+    first solve; the joints' marginal sigmas past 12 m grow with it, those within 6 m barely, and a walk
+    that stays within 8 m is solved as without it, to the bit."""
+    from learning.koopman import load_koopman
+    from learning.train import KOOPMAN_MODEL
+
+    np.testing.assert_array_equal(fa.far_sigma_scale(np.array([np.nan, 3.0, 8.0, 12.0]), CONFIG), [1, 1, 1, 2.25])
+    np.testing.assert_array_equal(fa.far_sigma_scale(np.array([12.0]), replace(CONFIG, image_far_m=0.0)), [1.0])
+    inputs, truth, ekf, prior = walk
+    near = [gr.solve_batch(inputs, ekf, c, prior=prior).joints_m for c in (CONFIG, replace(CONFIG, image_far_m=0.0))]
+    np.testing.assert_array_equal(*near)
+    inputs, truth = sim.simulate()
+    ekf = run_ekf(inputs, EkfConfig())
+    depth = inputs.camera_pose.to_camera(truth.joints_m.mean(axis=1))[:, 2]
+    koopman = load_koopman(KOOPMAN_MODEL)
+    scaled, given = (gr.solve_batch(inputs, ekf, c, prior=koopman, compute_sigma=True).joint_sigma_m
+                     for c in (CONFIG, replace(CONFIG, image_far_m=0.0)))
+    ratio = np.median(scaled, axis=(1, 2)) / np.median(given, axis=(1, 2))
+    assert np.median(ratio[depth > 12.0]) > 1.3 and abs(np.median(ratio[depth < 6.0]) - 1.0) < 0.01
 
 
 class _Slowed:
