@@ -715,8 +715,8 @@ class GraphConfig:
     pixel sigma grows as (depth / image_far_m) ** image_far_power. Far away the pixel noise and the
     detector's hip and knee bias are a sizeable fraction of the body's pixel size, and where no depth is
     left they misread its scale, and with it its distance: mostly nearer (BENCHMARKS.md "Far range").
-    0: the sigma as the keypoints give it (and the fixed-lag smoother, whose legs' steps carry the far walk
-    less well: scaled there, its far range came out worse)."""
+    0: the sigma as the keypoints give it, as the fixed-lag smoother always takes it (scaled there, its far
+    range came out worse: its legs' steps carry the far walk less well than the batch graph's)."""
     image_far_power: NonNegative = 2.0
     depth_weight: NonNegative = 1.0
     imu_weight: NonNegative = 1.0
