@@ -592,7 +592,7 @@ def test_a_short_break_in_a_contact_is_no_swing():
 def test_a_missed_contact_lets_no_far_stance_foot_slide(far_walk, walk):
     """Past 12 m only the legs place the walk in depth. A contact model that misses two keyframes of a
     stance while the other foot swings left neither foot held, and the walk slid back towards the camera
-    (10MWT participant 1002: 13.9 -> 9.6 cm past 10 m, BENCHMARKS.md); bridged, the stance foot moves
+    (10MWT participant 1002: 13.9 -> 9.6 cm past 10 m, bench_far_range.py); bridged, the stance foot moves
     across the break as it does where the contact model missed nothing."""
     inputs, truth, ekf, far = far_walk
     a, b = next(r for r in true_runs(truth.contact[:, 1] & ~truth.contact[:, 0] & far) if r[1] - r[0] >= 10)
