@@ -809,7 +809,8 @@ def estimate_joint_depth(recording: Recording, config: DepthStageConfig, keypoin
         raise InputError(recording.path, "no keypoints: the depth stage samples depth at the joints' keypoints")
     if recording.meta.keypoints_in != "depth":
         raise InputError(recording.path, f"keypoints are in the {recording.meta.keypoints_in} image; the depth "
-                                         "stage needs them in depth-image pixels (perception.stage.keypoints_in_depth_pixels)")
+                                         "stage needs them in depth-image pixels "
+                                         "(perception.stage.keypoints_in_depth_pixels)")
     if keypoints.uv_px.shape != (recording.n_frames, N_JOINTS, 2):
         raise InputError(recording.path, f"keypoints have shape {keypoints.uv_px.shape}; expected "
                                          f"({recording.n_frames}, {N_JOINTS}, 2), one row per depth frame")
