@@ -894,9 +894,10 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         # which it started from, lies metres too near where no depth is left), the gate drops the outliers,
         # and the solve goes on to full precision.
         gate = config.depth_gate_sigma > 0 and config.use_depth and problem.batch.measurement is not None
+        coarse = gate or problem.far
         values, initial_error, error, iterations, converged = _levenberg_marquardt(
             problem, values, config, relabel, timings, tolerance=GATE_TOLERANCE_FACTOR * config.relative_tolerance
-            if gate or problem.far else None)
+            if coarse else None)
         if problem.far:
             problem.set_person_depth(person_depth(problem.batch.camera, read_estimate(values, range(K))[0]))
         rejected = np.zeros((K, N_JOINTS), bool) if gate else None
@@ -911,7 +912,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             problem.drop_depth(rejected)
             values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
             iterations += more
-        if (gate and not rejected.any()) or (problem.far and not gate):  # nothing dropped: finish the first solve
+        if coarse and not (gate and rejected.any()):  # nothing dropped: finish the first solve
             values, _, error, more, converged = _levenberg_marquardt(problem, values, config, relabel, timings, True)
             iterations += more
         if unfit:

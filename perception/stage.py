@@ -195,18 +195,15 @@ def with_keypoints(recording: Recording, arrays: dict[str, np.ndarray]) -> Recor
 
     from perception.detector import to_body25
     from pipeline.core.errors import RecordingError
-    from pipeline.core.recording import keypoints_to_joints
-    from pipeline.core.records import Keypoints2D
+    from pipeline.core.recording import keypoints_of_people
 
     joints, person = arrays["joints_px"], arrays["person"]
     if len(joints) != recording.n_frames:
         raise RecordingError(recording.path, f"the keypoint artifact has {len(joints)} frames, the recording "
                                              f"{recording.n_frames}; re-run from keypoints")
     people = tuple(to_body25(j[None]) if p else np.zeros((0, 0, 3)) for j, p in zip(joints, person))
-    uv, confidence = zip(*(keypoints_to_joints(p) for p in people)) if people else ((), ())
-    keypoints = Keypoints2D(t_s=recording.depth_t_s, uv_px=np.array(uv).reshape(-1, N_JOINTS, 2),
-                            confidence=np.array(confidence).reshape(-1, N_JOINTS))
-    return dataclasses.replace(recording, keypoints=keypoints, keypoint_people=people)
+    return dataclasses.replace(recording, keypoints=keypoints_of_people(recording.depth_t_s, people),
+                               keypoint_people=people)
 
 
 def keypoints_in_depth_pixels(recording: Recording) -> Recording:
@@ -216,7 +213,7 @@ def keypoints_in_depth_pixels(recording: Recording) -> Recording:
     import dataclasses
 
     from perception.detector import register_people
-    from pipeline.core.recording import keypoints_to_joints
+    from pipeline.core.recording import keypoints_of_people
     from pipeline.core.records import Keypoints2D
 
     meta = recording.meta
@@ -238,13 +235,11 @@ def keypoints_in_depth_pixels(recording: Recording) -> Recording:
     people = None
     if recording.keypoint_people is not None:
         people = tuple(registered(i, p) for i, p in enumerate(recording.keypoint_people))
-        uv, confidence = (np.array(column) for column in zip(*(keypoints_to_joints(p) for p in people)))
+        keypoints = keypoints_of_people(k.t_s, people)
     else:
         joints = np.stack([registered(i, np.concatenate([k.uv_px[i], k.confidence[i, :, None]], axis=1)[None])[0]
                            for i in range(len(k.t_s))])
-        uv, confidence = joints[..., :2], joints[..., 2]
-    keypoints = Keypoints2D(t_s=k.t_s, uv_px=uv.reshape(k.uv_px.shape),
-                            confidence=confidence.reshape(k.confidence.shape))
+        keypoints = Keypoints2D(t_s=k.t_s, uv_px=joints[..., :2], confidence=joints[..., 2])
     return dataclasses.replace(recording, meta=dataclasses.replace(meta, keypoints_in="depth"), keypoints=keypoints,
                                keypoint_people=people)
 

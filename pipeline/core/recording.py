@@ -468,6 +468,15 @@ def keypoints_to_joints(people: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return uv, confidence
 
 
+def keypoints_of_people(t_s: np.ndarray, people: Sequence[np.ndarray]) -> Keypoints2D:
+    """Keypoints2D at frame times t_s (F,) of the most confident person of each frame's people (P, K, 3)
+    (keypoints_to_joints)."""
+    uv, confidence = np.full((len(people), N_JOINTS, 2), np.nan), np.zeros((len(people), N_JOINTS))
+    for k, frame in enumerate(people):
+        uv[k], confidence[k] = keypoints_to_joints(frame)
+    return Keypoints2D(t_s=t_s, uv_px=uv, confidence=confidence)
+
+
 # --------------------------------------------------------------------------------------------------
 # CSV tables
 
@@ -882,16 +891,14 @@ def _load_keypoints(root: Path, index: np.ndarray, t_s: np.ndarray, frames_name:
         return _keypoints_from_csv(table, index, t_s, frames_name), None
     if not folder.is_dir():
         return None, None
-    uv, confidence = np.full((len(index), N_JOINTS, 2), np.nan), np.zeros((len(index), N_JOINTS))
     people = []
-    for k, i in enumerate(index):
+    for i in index:
         path = folder / keypoints_json_name(int(i))
         if not path.exists():
             raise RecordingError(folder, f"{frames_name} lists {len(index)} frames but "
                                          f"{KEYPOINTS_DIR}/{path.name} is missing")
         people.append(read_openpose_json(path))
-        uv[k], confidence[k] = keypoints_to_joints(people[-1])
-    return Keypoints2D(t_s=t_s, uv_px=uv, confidence=confidence), tuple(people)
+    return keypoints_of_people(t_s, people), tuple(people)
 
 
 def _keypoints_from_csv(path: Path, index: np.ndarray, t_s: np.ndarray, frames_name: str) -> Keypoints2D:
