@@ -51,7 +51,14 @@ $(VENV)/.crosscheck: $(VENV)/.test-installed
 	$(PIP) $(CROSSCHECK)
 	touch $@
 
-test: $(VENV)/.test-installed $(VENV)/.crosscheck
+# The RTMPose detector's test (tests/perception/test_detector.py): rtmlib goes in without its declared
+# dependencies, which would add opencv-python beside the OpenCV koopgait installs.
+$(VENV)/.rtmpose: $(VENV)/.test-installed
+	$(BIN)/pip install -q --no-deps rtmlib==0.0.16
+	$(PIP) onnxruntime==1.30.0
+	touch $@
+
+test: $(VENV)/.test-installed $(VENV)/.crosscheck $(VENV)/.rtmpose
 	@command -v chromium >/dev/null || { echo "installing chromium (the report test renders report.html)"; \
 	  if [ "$$(id -u)" = 0 ]; then SUDO=; else SUDO=sudo; fi; \
 	  $$SUDO apt-get update -qq && $$SUDO apt-get install -y -qq chromium >/dev/null; }

@@ -27,6 +27,8 @@ image's own viewpoint (identity extrinsics, same intrinsics): its keypoints need
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import logging
 import re
@@ -173,11 +175,21 @@ class RtmPoseDetector(Detector):
                               "RTMPose ONNX file (koopgait never downloads models)")
         try:
             from rtmlib import RTMPose
-        except ImportError:
-            raise MissingExtraError("the rtmpose detector needs rtmlib, which is not installed: "
-                                    "pip install rtmlib onnxruntime") from None
-        self._model = RTMPose(onnx_model=str(path), model_input_size=(192, 256), backend="onnxruntime",
-                              device="cpu")
+        except ImportError:  # rtmlib's own dependencies would add a second OpenCV package beside koopgait's
+            raise MissingExtraError("the rtmpose detector needs rtmlib and onnxruntime, which are not installed: "
+                                    "pip install onnxruntime && pip install --no-deps rtmlib") from None
+        try:
+            with contextlib.redirect_stdout(io.StringIO()):  # rtmlib prints the model it loads
+                self._model = RTMPose(onnx_model=str(path), model_input_size=(192, 256), backend="onnxruntime",
+                                      device="cpu")
+        except Exception as exc:  # onnxruntime's errors for a file that is no ONNX model
+            raise ConfigError(path, f"cannot be loaded as an ONNX model ({type(exc).__name__})") from None
+        session = self._model.session
+        shape = session.get_inputs()[0].shape
+        if len(session.get_outputs()) != 2 or len(shape) != 4 or not all(isinstance(n, int) for n in shape[2:]):
+            raise ConfigError(path, "is no RTMPose model: expected one image input (1, 3, H, W) and two SimCC "
+                                    f"outputs, found input {shape} and {len(session.get_outputs())} output(s)")
+        self._model.model_input_size = (shape[3], shape[2])  # (width, height): 192x256, or 288x384
 
     def _landmarks(self, image: np.ndarray) -> np.ndarray | None:
         height, width = image.shape[:2]

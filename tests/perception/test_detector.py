@@ -233,6 +233,69 @@ def test_a_missing_rtmpose_model_file(tmp_path):
     assert not (tmp_path / "out").exists()
 
 
+PROBE = Path(__file__).resolve().parent / "rtmpose_probe" / "probe.onnx"
+PROBE_JOINTS_PX = np.array([[0, 10], [-6, 34], [-7, 50], [-7, 66], [6, 34], [7, 50], [7, 66]], float)
+"""The 7 joints of the probe model's template (rtmpose_probe/build_probe.py), from its nose in model-input
+pixels: the sternum is its shoulders' midpoint, the feet its ankles."""
+
+
+def probe_frame(u: float, v: float) -> np.ndarray:
+    """An 848x480 RGB frame: black, a red spot (Gaussian, sigma 8 px) at (u, v) and a blue square elsewhere (the
+    probe reads red: handed RGB for BGR it would find the square)."""
+    rows, cols = np.mgrid[:480, :848]
+    frame = np.zeros((480, 848, 3), np.uint8)
+    frame[..., 0] = 255 * np.exp(-((cols - u) ** 2 + (rows - v) ** 2) / (2 * 8.0 ** 2))
+    frame[280:320, 580:620, 2] = 255
+    return frame
+
+
+def test_rtmpose_through_rtmlib_with_a_local_onnx_model(tmp_path):
+    """The RTMPose path end to end on a constructed ONNX model of RTMPose's interface (no trained RTMPose model
+    is reachable here): rtmlib's crop, BGR input and SimCC decoding, the tracked crop, COCO-17 -> the 7 joints,
+    and the keypoints command writing BODY_25. The probe puts the keypoints at its red channel's brightest spot
+    plus a fixed template, so each frame's joints must be that spot plus the template at one scale."""
+    import cv2
+
+    spots = [(300.0 + 8 * f, 60.0 + 3 * f) for f in range(4)]
+    video = cv2.VideoWriter(str(tmp_path / "probe.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30.0, (848, 480))
+    for spot in spots + [(-100.0, -100.0)]:  # the last frame: no spot, no one
+        video.write(probe_frame(*spot)[:, :, ::-1])
+    video.release()
+    config = DetectorConfig(name="rtmpose", model_path=str(PROBE))
+    result = keypoints_command(tmp_path / "probe.avi", tmp_path / "out", config)
+    assert (result.n_frames, result.n_with_person) == (5, 4)
+    files = sorted((tmp_path / "out" / "keypoints").glob("*_keypoints.json"))
+    scales = []
+    for f, spot in enumerate(spots):
+        people = json.loads(files[f].read_text())["people"]
+        joints = np.array(people[0]["pose_keypoints_2d"]).reshape(25, 3)[list(BODY25)]
+        offset = joints[:, :2] - spot
+        scale = float(np.sum(offset * PROBE_JOINTS_PX) / np.sum(PROBE_JOINTS_PX ** 2))  # frame px per model px
+        # SimCC bins are half a model pixel (the spot's, the joint's): within a model pixel of the template
+        np.testing.assert_allclose(offset, scale * PROBE_JOINTS_PX, atol=scale)
+        assert np.all(joints[:, 2] > 0.6) and np.all(joints[:, 2] <= 1.0), joints
+        for right, left in zip(SIDES["r"], SIDES["l"]):  # facing the camera: the right on the image's left
+            assert joints[right, 0] < joints[left, 0]
+        scales.append(scale)
+    # the first frame is scanned whole (848 px wide at 192 model px with rtmlib's 1.25 padding: 5.5 px per
+    # model px), the next ones in the crop around the joints before, which this template's fixed size shrinks
+    assert scales[0] == pytest.approx(848 / 192 * 1.25, rel=0.02)
+    assert all(a > b for a, b in zip(scales, scales[1:])), scales
+    assert json.loads(files[4].read_text())["people"] == []
+
+
+@pytest.mark.parametrize("content, problem", [
+    (b"not a model", "cannot be loaded as an ONNX model"),
+    ((PROBE.parent / "identity.onnx").read_bytes(), "is no RTMPose model: expected one image input"),
+])
+def test_an_rtmpose_model_file_that_is_no_rtmpose_model(tmp_path, content, problem):
+    path = tmp_path / "model.onnx"
+    path.write_bytes(content)
+    with pytest.raises(ConfigError, match=f"model.onnx: {problem}"):
+        keypoints_command(WALKING, tmp_path / "out", DetectorConfig(name="rtmpose", model_path=str(path)))
+    assert not (tmp_path / "out").exists()
+
+
 # ------------------------------------------------------------------------------------------ ROS bags
 
 ROS_COLOR = CameraIntrinsics(768, 432, 600.0, 601.0, 386.0, 214.0, "brown_conrady", (0.04, -0.08, 0.001, -0.0005, 0.02))
