@@ -260,7 +260,8 @@ def imu_factors(imus: tuple[fa.ImuCalibration, ...], k: int, config: GraphConfig
 
 def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tuple[fa.ImuCalibration, ...],
                      camera: fa.Camera, contact: np.ndarray | None,
-                     batch: fa.BatchEvaluation | fa.WindowEvaluation | None = None) -> list:
+                     batch: fa.BatchEvaluation | fa.WindowEvaluation | None = None,
+                     pixel_sigma_scale: float = 1.0) -> list:
     """The factors that arrive with keyframe k: its camera factor, and the IMU and contact factors
     from k - 1 to k (the Koopman factor and the priors are added apart); `contact` holds the contact
     factors' weights (contact_weights). With `batch`, the custom factors read their rows from it (its
@@ -270,7 +271,10 @@ def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tu
         if isinstance(batch, fa.BatchEvaluation):
             factors.append(fa.camera_factor(k, batch.measurement, camera, batch))
         else:
-            factors.append(fa.camera_factor(k, fa.camera_measurement_at(inputs, k, config), camera, batch))
+            measurement = fa.camera_measurement_at(inputs, k, config)
+            if pixel_sigma_scale != 1.0:
+                measurement = measurement._replace(w_uv=measurement.w_uv / pixel_sigma_scale)
+            factors.append(fa.camera_factor(k, measurement, camera, batch))
     if k == 0:
         return factors
     factors += imu_factors(imus, k, config)
@@ -287,6 +291,11 @@ def person_depth(camera: fa.Camera, root_m: np.ndarray) -> np.ndarray:
     factors.far_sigma_scale scales the keypoints' pixel sigmas at."""
     return camera.pose.to_camera(np.asarray(root_m, dtype=float))[..., 2]
 
+
+TIME_TOLERANCE_S = 1e-6
+"""Keyframe times this close count as equal where a duration is compared with a limit: 6 frames of 30 Hz are
+contact_roll_s = 0.2 s exactly, and the last bits of their times (milliseconds in a camera file, seconds
+in a recording folder) must not decide."""
 
 BRIDGED_CONTACT_P = 0.9
 """contact_weights holds a short break only between two contacts that each reach this P somewhere: a
@@ -311,7 +320,7 @@ def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, con
             for before, after in zip(contacts[:-1], contacts[1:]):
                 a, b = before[1], after[0]  # the break: keyframes a .. b - 1
                 confident = min(p[slice(*before), foot].max(), p[slice(*after), foot].max()) >= BRIDGED_CONTACT_P
-                if confident and t_s[b] - t_s[a - 1] < config.contact_min_swing_s:
+                if confident and t_s[b] - t_s[a - 1] < config.contact_min_swing_s - TIME_TOLERANCE_S:
                     on[a:b, foot] = True
                     weight[a:b, foot] = min(p[a - 1, foot], p[b, foot])
     if config.contact_roll_s > 0:
@@ -319,7 +328,7 @@ def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, con
         for foot in range(p.shape[1]):
             for a, b in true_runs(on[:, foot]):  # keyframes a .. b - 1 in contact
                 if b < len(p):  # one that lasts to the end has not ended
-                    rolling = t_s[a:b] > t_s[b - 1] - config.contact_roll_s
+                    rolling = t_s[a:b] > t_s[b - 1] - config.contact_roll_s + TIME_TOLERANCE_S
                     weight[a:b, foot] = np.where(rolling, scale * weight[a:b, foot], weight[a:b, foot])
     return weight
 
@@ -1139,6 +1148,11 @@ def _grown(a: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
+CONTACT_SPAN_WINDOWS = 3
+"""The fixed-lag graph weighs its contacts on this many windows of keyframes before the newest (a contact or a
+break longer than that is cut there)."""
+
+
 class FixedLagGraph:
     """The graph over a sliding window of config.fixed_lag_keyframes keyframes (IncrementalFixedLagSmoother),
     fed one keyframe at a time: `step(k, ...)` adds keyframe k and returns the keyframes that left the window.
@@ -1147,9 +1161,11 @@ class FixedLagGraph:
 
     A step reads nothing of a keyframe after k: its factors, contact weights, frame period, the standing
     test and the activities (classified on the window's estimate, or the inputs' labels up to k - 1) come
-    from keyframes up to k, and keyframe k starts from its own guess. What it is given at the start,
-    the IMU calibrations, the lengths' guess and the frame period, solve_fixed_lag takes from the whole
-    recording (an online system would take them from a first stretch, and the camera's frame rate). The
+    from keyframes up to k, and keyframe k starts from its own guess. A contact factor joins the window only
+    once its weight is settled (_contact_factors), and keyframe k's keypoints are weighed at the depth of its
+    start (image_far_m). What it is given at the start, the IMU calibrations, the lengths' guess and the
+    frame period, solve_fixed_lag takes from the whole recording (an online system would take them from a
+    first stretch, and the camera's frame rate). The
     Koopman factor from k - 1 to k (of an order-2 prior: from k - 2 and k - 1 to k) takes the activity of
     keyframe k - 1 classified on the window's current estimate. With `sigma`, each keyframe leaving the
     window carries its joint sigmas from the smoother's joint marginal covariance of its root, rotations
@@ -1178,9 +1194,14 @@ class FixedLagGraph:
         # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
         # towards the camera is barely observed, and an undamped step along it runs away).
         self.anchor_config = replace(config, rotation_anchor_tilt_sigma_rad=config.rotation_anchor_sigma_rad)
-        # a contact's end (its heel roll) and a break's are seen only after the keyframes that need them
-        self.contact_config = replace(config, contact_roll_s=0.0, contact_min_swing_s=0.0)
+        # a contact's end (its heel roll) and a short break's are seen only after the keyframes they weigh: the
+        # contact factor from j - 1 to j waits until keyframe j's weight is settled, contact_delay_s later, or
+        # until keyframe j - 1 is about to leave the window
+        self.contact_delay_s = ((config.contact_roll_s + config.contact_min_swing_s + self.period_s)
+                                if config.contact_roll_s > 0 or config.contact_min_swing_s > 0 else 0.0)
+        self.contact_next = 1  # the next keyframe j whose contact factors (from j - 1 to j) are to be added
         self.next = 0
+        self.inputs: FusionInputs | None = None  # the last step's
         self.estimate: gtsam.Values | None = None
         self.root0, self.R0 = np.zeros((0, 3)), np.zeros((0, N_LINKS, 3, 3))
         self.contact = np.zeros((0, 2))
@@ -1202,15 +1223,6 @@ class FixedLagGraph:
         t = time.perf_counter()
         self.root0, self.R0 = _grown(self.root0, k + 1), _grown(self.R0, k + 1)
         self.root0[k], self.R0[k] = root_m, R_world_link
-        contact = None
-        if inputs.contact_probability is not None:
-            self.contact = _grown(self.contact, k + 1)
-            self.contact[k] = contact_weights(inputs.contact_probability[k:k + 1], inputs.t_s[k:k + 1],
-                                              self.contact_config)[0]
-            contact = self.contact
-        factors = keyframe_factors(inputs, k, config, self.imus, self.camera, contact, self.rows)
-        factors += prior_factors(self.root0, self.R0, self.L0, [k], k == 0, self.anchor_config)
-        new_values = gtsam.Values()
         if k > 0:
             # Start keyframe k from the estimate of k - 1, moved as the guess moves from k - 1 to k (a start
             # from the guess itself is often a tenth of a radian off the window's rotations, and one iSAM2
@@ -1219,6 +1231,15 @@ class FixedLagGraph:
             root_prev, R_prev, _ = read_estimate(self.estimate, [k - 1])
             root_start = root_prev[0] + self.root0[k] - root_before
             R_start = R_prev[0] @ np.swapaxes(R_before, -1, -2) @ self.R0[k]
+        else:
+            root_start, R_start = self.root0[k], self.R0[k]
+        far = float(fa.far_sigma_scale(person_depth(self.camera, root_start), config)) if config.use_image else 1.0
+        factors = keyframe_factors(inputs, k, config, self.imus, self.camera, None, self.rows, far)
+        if inputs.contact_probability is not None and config.use_contact:
+            factors += self._contact_factors(k, inputs)
+        factors += prior_factors(self.root0, self.R0, self.L0, [k], k == 0, self.anchor_config)
+        new_values = gtsam.Values()
+        if k > 0:
             fa.insert_keyframe(new_values, k, root_start, R_start)
             # and hold it there, weakly: a keyframe nothing else places (out of view, no contact, no prior
             # step) would leave the smoother's system indeterminate
@@ -1245,19 +1266,26 @@ class FixedLagGraph:
         stamps[fa.LENGTHS_KEY] = float(k)
         if self.progression:
             stamps[fa.PROGRESSION_KEY] = float(k)
+        self._update(k, factors, new_values, stamps)
+        self.inputs = inputs
+        self.next = k + 1
+        leaving = k - window + 1
+        return [self._report(leaving)] if leaving >= 0 else []
+
+    def _update(self, k: int, factors: list, new_values: gtsam.Values, stamps: dict) -> None:
+        """The smoother's updates with the factors new at keyframe k, the newest (and its variables, when
+        new_values has them: the keyframe the window then drops is still in the first update's Values)."""
         t = time.perf_counter()
-        with self.rows.updating(max(0, k - window), k):
+        window = self.window
+        with self.rows.updating(max(0, k - window + (new_values.size() == 0)), k):
             self.smoother.update(_graph(factors), new_values, stamps)
         with self.rows.updating(max(0, k - window + 1), k):
-            for _ in range(config.fixed_lag_updates - 1):
-                if np.max(np.abs(self.smoother.getDelta().vector()), initial=0.0) <= config.relinearize_threshold:
+            for _ in range(self.config.fixed_lag_updates - 1):
+                if np.max(np.abs(self.smoother.getDelta().vector()), initial=0.0) <= self.config.relinearize_threshold:
                     break  # an update would relinearise nothing
                 self.smoother.update()
         self.estimate = self.smoother.calculateEstimate()
         self.timings["update"] += time.perf_counter() - t
-        self.next = k + 1
-        leaving = k - window + 1
-        return [self._report(leaving)] if leaving >= 0 else []
 
     def extend_imus(self, inputs: FusionInputs) -> None:
         """The IMUs' between-keyframe rotations over every keyframe of `inputs` (a stream that has grown since
@@ -1276,6 +1304,27 @@ class FixedLagGraph:
                                     covered=np.concatenate([cal.covered[:first], grown.covered]),
                                     sigma_rad=np.concatenate([cal.sigma_rad[:first], grown.sigma_rad])))
         self.imus = tuple(extended)
+
+    def _contact_factors(self, k: int, inputs: FusionInputs, final: bool = False) -> list:
+        """The contact factors whose weights are settled with keyframe k in (all of them where `final`): those
+        from j - 1 to j for keyframes j at least contact_delay_s before k (or window - 2 keyframes: a shorter
+        window settles less), weighed by contact_weights on the last CONTACT_SPAN_WINDOWS windows of contact
+        probabilities up to k."""
+        first = max(0, k - CONTACT_SPAN_WINDOWS * self.window)
+        t_s = inputs.t_s
+        self.contact = _grown(self.contact, k + 1)
+        self.contact[first:k + 1] = contact_weights(inputs.contact_probability[first:k + 1], t_s[first:k + 1],
+                                                    self.config)
+        factors = []
+        while self.contact_next <= k and (final or t_s[k] - t_s[self.contact_next] >= self.contact_delay_s
+                                          or k - self.contact_next >= self.window - 2):
+            j = self.contact_next
+            for foot in range(2):
+                both = min(self.contact[j - 1, foot], self.contact[j, foot])
+                if both > 0:
+                    factors.append(fa.contact_factor(j - 1, foot, float(both), self.config, self.rows))
+            self.contact_next += 1
+        return factors
 
     def _koopman_factors(self, k: int, inputs: FusionInputs) -> list:
         """The Koopman and trunk factors from k - 1 to k, on keyframe k - 1's activity classified now."""
@@ -1311,7 +1360,11 @@ class FixedLagGraph:
         return LeftKeyframe(k, root[0], R[0], sigma)
 
     def finish(self) -> list[LeftKeyframe]:
-        """The keyframes still in the window (the last K - 1), as estimated now."""
+        """The keyframes still in the window (the last K - 1), estimated with the contact factors not yet settled
+        (the last contact_delay_s: a contact lasting to the end has not ended)."""
+        last = self.next - 1
+        if self.contact_next <= last and self.inputs.contact_probability is not None and self.config.use_contact:
+            self._update(last, self._contact_factors(last, self.inputs, final=True), gtsam.Values(), {})
         return [self._report(k) for k in range(max(self.next - self.window + 1, 0), self.next)]
 
     @property

@@ -711,12 +711,11 @@ class GraphConfig:
     image_weight: NonNegative = 1.0
     """Information weight of the image factors (whitened residuals scale by its square root)."""
     image_far_m: NonNegative = 8.0
-    """Batch: beyond this distance from the camera (the sternum's depth, from a first solve) the keypoints'
-    pixel sigma grows as (depth / image_far_m) ** image_far_power. Far away the pixel noise and the
-    detector's hip and knee bias are a sizeable fraction of the body's pixel size, and where no depth is
-    left they misread its scale, and with it its distance: mostly nearer (BENCHMARKS.md "Far range").
-    0: the sigma as the keypoints give it, as the fixed-lag smoother always takes it (scaled there, its far
-    range came out worse: its legs' steps carry the far walk less well than the batch graph's)."""
+    """Beyond this distance from the camera (the sternum's depth: in the batch graph from a first solve, in
+    the fixed-lag graph from each new keyframe's start) the keypoints' pixel sigma grows as
+    (depth / image_far_m) ** image_far_power. Far away the pixel noise and the detector's hip and knee bias
+    are a sizeable fraction of the body's pixel size, and where no depth is left they misread its scale, and
+    with it its distance: mostly nearer (BENCHMARKS.md "Far range"). 0: the sigma as the keypoints give it."""
     image_far_power: NonNegative = 2.0
     depth_weight: NonNegative = 1.0
     imu_weight: NonNegative = 1.0

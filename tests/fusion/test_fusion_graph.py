@@ -376,6 +376,31 @@ def test_fixed_lag_step_by_step_reads_nothing_after_k(walk, order):
         lag.step(31, inputs, causal.root_m[0], causal.R_world_link[0])
 
 
+def test_fixed_lag_contacts_are_weighed_as_the_batch_weighs_them(walk, monkeypatch):
+    """Each contact factor waits in the window until its weight is settled (the contact's heel roll at its
+    end, a short break bridged): the fixed lag adds the batch graph's contact factors, weights included,
+    the last ones (a contact lasting to the end) at finish. With contacts weighed as they come, the walk
+    slid back at each contact's end (BENCHMARKS.md, Far range)."""
+    inputs, truth, ekf, prior = walk
+    config = replace(CONFIG, fixed_lag_keyframes=20)
+    weights = gr.contact_weights(inputs.contact_probability, inputs.t_s, config)
+    expected = sorted((j - 1, foot, min(weights[j - 1, foot], weights[j, foot])) for j in range(1, inputs.n_keyframes)
+                      for foot in range(2) if min(weights[j - 1, foot], weights[j, foot]) > 0)
+    rolled = weights < np.where(inputs.contact_probability > config.contact_min_probability,
+                                inputs.contact_probability, 0.0)
+    assert rolled.sum() >= 4, rolled.sum()  # the walk has contacts that end, and their heels roll
+    added = []
+
+    def spy(k, foot, probability, *args, **kwargs):
+        added.append((k, foot, probability))
+        return contact_factor(k, foot, probability, *args, **kwargs)
+
+    contact_factor = fa.contact_factor
+    monkeypatch.setattr(fa, "contact_factor", spy)
+    gr.solve_fixed_lag(inputs, run_ekf(inputs, EkfConfig(smooth=False)), config, prior=prior, calibration_guess=ekf)
+    assert sorted(added) == expected
+
+
 def test_fixed_lag_guess_in_pieces_steps_within_each_piece(walk):
     """A guess made in pieces (live: one EKF per block), the second piece 2 m off the first: given the second
     piece's own keyframe before its first (`previous`), each keyframe starts from the estimate of the one
@@ -654,24 +679,28 @@ def test_planted_feet_stay_put_past_the_depth(far_walk):
 
 def test_far_pixel_sigmas_grow_with_the_sternum_depth(sim, walk):
     """fusion.graph.image_far_m: beyond 8 m the keypoints count less, as (depth / 8 m)^2, at the depth of a
-    first solve; the joints' marginal sigmas past 12 m grow with it, those within 6 m barely, and a walk
-    that stays within 8 m is solved as without it, to the bit."""
+    first solve (fixed lag: of each keyframe's start); the joints' marginal sigmas past 12 m grow with it,
+    those within 6 m barely, and a walk that stays within 8 m is solved as without it, to the bit."""
     from learning.koopman import load_koopman
     from learning.train import KOOPMAN_MODEL
 
     np.testing.assert_array_equal(fa.far_sigma_scale(np.array([np.nan, 3.0, 8.0, 12.0]), CONFIG), [1, 1, 1, 2.25])
     np.testing.assert_array_equal(fa.far_sigma_scale(np.array([12.0]), replace(CONFIG, image_far_m=0.0)), [1.0])
     inputs, truth, ekf, prior = walk
-    near = [gr.solve_batch(inputs, ekf, c, prior=prior).joints_m for c in (CONFIG, replace(CONFIG, image_far_m=0.0))]
-    np.testing.assert_array_equal(*near)
+    causal = run_ekf(inputs, EkfConfig(smooth=False))
+    configs = (CONFIG, replace(CONFIG, image_far_m=0.0))
+    np.testing.assert_array_equal(*(gr.solve_batch(inputs, ekf, c, prior=prior).joints_m for c in configs))
+    np.testing.assert_array_equal(*(gr.solve_fixed_lag(inputs, causal, c, prior=prior, calibration_guess=ekf).joints_m
+                                    for c in configs))
     inputs, truth = sim.simulate()
-    ekf = run_ekf(inputs, EkfConfig())
+    ekf, causal = run_ekf(inputs, EkfConfig()), run_ekf(inputs, EkfConfig(smooth=False))
     depth = inputs.camera_pose.to_camera(truth.joints_m.mean(axis=1))[:, 2]
     koopman = load_koopman(KOOPMAN_MODEL)
-    scaled, given = (gr.solve_batch(inputs, ekf, c, prior=koopman, compute_sigma=True).joint_sigma_m
-                     for c in (CONFIG, replace(CONFIG, image_far_m=0.0)))
-    ratio = np.median(scaled, axis=(1, 2)) / np.median(given, axis=(1, 2))
-    assert np.median(ratio[depth > 12.0]) > 1.3 and abs(np.median(ratio[depth < 6.0]) - 1.0) < 0.01
+    for solve in (lambda c: gr.solve_batch(inputs, ekf, c, prior=koopman, compute_sigma=True),
+                  lambda c: gr.solve_fixed_lag(inputs, causal, c, prior=koopman, calibration_guess=ekf, sigma=True)):
+        scaled, given = (solve(c).joint_sigma_m for c in configs)
+        ratio = np.median(scaled, axis=(1, 2)) / np.median(given, axis=(1, 2))
+        assert np.median(ratio[depth > 12.0]) > 1.3 and abs(np.median(ratio[depth < 6.0]) - 1.0) < 0.01
 
 
 class _Slowed:
