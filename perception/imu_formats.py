@@ -521,7 +521,7 @@ def read_generic_csv(path: Path, layout: CsvLayout) -> tuple[VendorStream, ...]:
     """A CSV described by the map YAML's csv: section; one VendorStream per sensor_column value."""
     header, rows = _read_csv(path, layout.skip_rows, layout.delimiter)
     names = [layout.time, *layout.gyro, *layout.acc]
-    columns = _need(path, header, names, f"the columns csv: in the map names")
+    columns = _need(path, header, names, "the columns csv: in the map names")
     start = layout.skip_rows + 2
     values = _numbers(path, rows, columns, "samples", start)
     _finite_rows(path, "samples", values, start)

@@ -755,17 +755,17 @@ class GraphConfig:
     contact_min_probability: Fraction = 0.5
     """Contact factors only where P(contact) exceeds this; their information is scaled by P."""
     contact_min_swing_s: NonNegative = 0.15
-    """Batch: a break in a foot's contact shorter than this (from the last keyframe in contact to the next)
-    is the contact model's miss, not a swing (a walking swing lasts 0.3 s or more), where the contacts on
-    both sides are confident (fusion.graph.BRIDGED_CONTACT_P): the contact holds through it, at the smaller
+    """A break in a foot's contact shorter than this (from the last keyframe in contact to the next) is the
+    contact model's miss, not a swing (a walking swing lasts 0.3 s or more), where the contacts on both
+    sides are confident (fusion.graph.BRIDGED_CONTACT_P): the contact holds through it, at the smaller
     probability of the two keyframes around it. Taken as a swing, it freed the stance foot while the other
-    swung, and past 12 m the walk slid back (0: contacts as P says; the fixed-lag smoother, which has not
-    seen the break end, too)."""
+    swung, and past 12 m the walk slid back (0: contacts as P says). The fixed-lag smoother adds a contact
+    factor once contact_roll_s + contact_min_swing_s + a frame have passed, when its weight is settled."""
     contact_roll_s: NonNegative = 0.2
-    """Batch: in the last this many seconds of each contact the heel rolls off before toe-off, and the
-    ankle, the skeleton's foot joint, moves forward and up with the toes still down (terminal stance
-    and pre-swing, ~0.2 s at a normal pace): there its contact factors have contact_roll_sigma_m ...
-    (0: contact_sigma_m throughout; the fixed-lag smoother, which has not seen the contact end, too)."""
+    """In the last this many seconds of each contact the heel rolls off before toe-off, and the ankle, the
+    skeleton's foot joint, moves forward and up with the toes still down (terminal stance and pre-swing,
+    ~0.2 s at a normal pace): there its contact factors have contact_roll_sigma_m ... (0: contact_sigma_m
+    throughout)."""
     contact_roll_sigma_m: Positive = 0.05
     """... about twice the ankle's largest step between keyframes while it rolls (~2.4 cm at 30 Hz)."""
     koopman_sigma_m: Positive = 0.03

@@ -733,7 +733,8 @@ def test_the_progression_scale_absorbs_a_prior_s_pace(far_walk, walk, mode):
     assert slowed.progression_scale / plain.progression_scale == pytest.approx(1 / 0.75, rel=0.05 if mode == "batch"
                                                                                else 0.1)
     moved = lambda a, b: float(np.median(np.linalg.norm(a.joints_m - b.joints_m, axis=-1)[far]))  # noqa: E731
-    assert moved(plain, slowed) < 0.3 * moved(held_plain, held_slowed)  # 1.1 and 2.1 cm against 9 cm
+    # batch 0.2 against 1.7 cm; fixed lag 0.5 against 1.2 cm: the settled contacts hold the walk's steps too
+    assert moved(plain, slowed) < (0.3 if mode == "batch" else 0.5) * moved(held_plain, held_slowed)
 
 
 def test_mixed_leg_pairs_give_no_depth_and_the_far_end_holds(far_walk, walk):

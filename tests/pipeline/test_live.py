@@ -145,12 +145,8 @@ def test_a_camera_file_plays_back_as_its_recording_folder(walk, played):
                 assert np.allclose(a[name], b[name], rtol=0.0, atol=1e-9, equal_nan=True), (stage, name)
             else:
                 assert np.array_equal(a[name], b[name]), (stage, name)
-    # the fixed-lag graph's relinearisation amplifies those last bits later in the walk (BENCHMARKS.md, Live)
-    assert np.allclose(_joints(bag)[:100], _joints(png)[:100], rtol=0.0, atol=1e-6)
-    truth = recording.truth.joints
-    medians = [evaluate_estimate(load_stage(o, "graph").arrays["t_s"], _joints(o), truth, recording.meta.camera_pose)
-               ["form_error_m"]["median"] for o in (bag, png)]
-    assert abs(medians[0] - medians[1]) < 0.003
+    # and estimated the same: durations compared with a limit do not hang on those last bits (graph.TIME_TOLERANCE_S)
+    assert np.allclose(_joints(bag), _joints(png), rtol=0.0, atol=1e-6)
 
 
 def _cli(*argv):
