@@ -18,7 +18,7 @@ from onnx import TensorProto, helper, numpy_helper
 
 WIDTH, HEIGHT, SPLIT = 192, 256, 2
 GAIN = 0.3
-"""Scale of the normalised red channel: a white spot (255, normalised by rtmlib to 2.64) scores 0.79."""
+"""Scale of the normalised red channel: a spot of red 255 (normalised by rtmlib to 2.64) scores 0.79."""
 TEMPLATE_PX = np.array([
     [0, 0], [3, -3], [-3, -3], [6, -2], [-6, -2],  # nose, l/r eye, l/r ear
     [10, 10], [-10, 10], [14, 22], [-14, 22], [15, 32], [-15, 32],  # l/r shoulder, elbow, wrist
