@@ -1204,7 +1204,6 @@ class FixedLagGraph:
         self.inputs: FusionInputs | None = None  # the last step's
         self.estimate: gtsam.Values | None = None
         self.root0, self.R0 = np.zeros((0, 3)), np.zeros((0, N_LINKS, 3, 3))
-        self.contact = np.zeros((0, 2))
         self.posture = np.zeros(0, np.int8)
         self.steps = np.zeros(0, int)
         self.activity = np.zeros(0, int)
@@ -1233,7 +1232,7 @@ class FixedLagGraph:
             R_start = R_prev[0] @ np.swapaxes(R_before, -1, -2) @ self.R0[k]
         else:
             root_start, R_start = self.root0[k], self.R0[k]
-        far = float(fa.far_sigma_scale(person_depth(self.camera, root_start), config)) if config.use_image else 1.0
+        far = float(fa.far_sigma_scale(person_depth(self.camera, root_start), config))
         factors = keyframe_factors(inputs, k, config, self.imus, self.camera, None, self.rows, far)
         if inputs.contact_probability is not None and config.use_contact:
             factors += self._contact_factors(k, inputs)
@@ -1310,17 +1309,15 @@ class FixedLagGraph:
         from j - 1 to j for keyframes j at least contact_delay_s before k (or window - 2 keyframes: a shorter
         window settles less), weighed by contact_weights on the last CONTACT_SPAN_WINDOWS windows of contact
         probabilities up to k."""
-        first = max(0, k - CONTACT_SPAN_WINDOWS * self.window)
+        first = max(0, k - CONTACT_SPAN_WINDOWS * self.window)  # before every keyframe not yet settled
         t_s = inputs.t_s
-        self.contact = _grown(self.contact, k + 1)
-        self.contact[first:k + 1] = contact_weights(inputs.contact_probability[first:k + 1], t_s[first:k + 1],
-                                                    self.config)
+        weights = contact_weights(inputs.contact_probability[first:k + 1], t_s[first:k + 1], self.config)
         factors = []
         while self.contact_next <= k and (final or t_s[k] - t_s[self.contact_next] >= self.contact_delay_s
                                           or k - self.contact_next >= self.window - 2):
             j = self.contact_next
             for foot in range(2):
-                both = min(self.contact[j - 1, foot], self.contact[j, foot])
+                both = min(weights[j - 1 - first, foot], weights[j - first, foot])
                 if both > 0:
                     factors.append(fa.contact_factor(j - 1, foot, float(both), self.config, self.rows))
             self.contact_next += 1
