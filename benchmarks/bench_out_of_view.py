@@ -85,13 +85,16 @@ def activity_accuracy(run: Path, recording) -> float:
     return float(np.mean(table["activity"] == labels))
 
 
-def compare(recording: Path, out: Path, noise: Path | None) -> None:
-    """`koopgait compare` through the command line (all four methods from one perception)."""
+def compare(recording: Path, out: Path, noise: Path | None, sets: tuple[str, ...] = ()) -> None:
+    """`koopgait compare` through the command line (all four methods from one perception), with `sets`
+    (KEY=VALUE config overrides)."""
     if (out / "compare.json").is_file():
         return
     command = [sys.executable, "-m", "pipeline.cli", "compare", str(recording), "--out", str(out)]
     if noise is not None:
         command += ["--set", f"perception.depth.noise_model={noise}"]
+    for item in sets:
+        command += ["--set", item]
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
         raise SystemExit(f"bench: compare of {recording} failed: {done.stderr.strip()}")

@@ -8,11 +8,12 @@ default.yaml trains on the simulator plus the train split). Per real test trial:
                 of constant velocity and of constant position; the ST-GCN's frame accuracy against the
                 trial's activity labels; the same on the simulator's held-out participants
     tracking    the trial replayed through the simulated rig (`koopgait simulate --motion`), then every
-                method of `koopgait compare`: form error median / p95 (cm), jumps; and the activity labels
-                of the koopman run's joints.csv against the trial's own (frame accuracy)
+                method of `koopgait compare`: form error median / p95 (cm), jumps; the activity labels
+                of the koopman run's joints.csv against the trial's own (frame accuracy); and how far the
+                koopman run's IMU mountings lie from the ones the simulator drew (deg)
 
 Usage: .venv/bin/python benchmarks/bench_real_motion.py [--resolution half] [--parts prediction tracking]
-       [--keep DIR] [--json FILE]
+       [--keep DIR] [--json FILE] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from learning.train import KOOPMAN_MODEL, STGCN_MODEL, evaluate_stgcn
 from pipeline.compare import method_estimates
 from pipeline.core.config import load_config
 from pipeline.core.recording import load_recording, read_motion_csv
+from pipeline.core.stages import load_stage
 from pipeline.outputs.evaluate import samples, scores
 from pipeline.simulator.recorder import simulate_recording
 from pipeline.training_data import motion_sequence, simulated_keyframes, train_model
@@ -71,8 +73,9 @@ def prediction(trials: list[Path], work: Path) -> dict:
     return result
 
 
-def tracking(trials: list[Path], work: Path, factor: int) -> dict:
-    """Per trial: every method's form error through the simulated rig, and the koopman run's activities."""
+def tracking(trials: list[Path], work: Path, factor: int, sets: tuple[str, ...] = ()) -> dict:
+    """Per trial: every method's form error through the simulated rig, and the koopman run's activities;
+    `sets` (KEY=VALUE) go to `koopgait compare`."""
     noise = noise_model_file(factor, work)
     simulator = load_config(None, camera_overrides(factor)).simulator
     result = {}
@@ -81,7 +84,7 @@ def tracking(trials: list[Path], work: Path, factor: int) -> dict:
         if not (recording_dir / "recording.yaml").is_file():
             simulate_recording(recording_dir, "free", 1, 0, simulator, motion_csv=path)
         compare_dir = work / f"compare-{path.stem}"
-        compare(recording_dir, compare_dir, noise)
+        compare(recording_dir, compare_dir, noise, sets)
         recording = load_recording(recording_dir)
         methods = {}
         for method, (t, joints) in method_estimates(compare_dir).items():
@@ -89,8 +92,20 @@ def tracking(trials: list[Path], work: Path, factor: int) -> dict:
             methods[method] = {**_stats_cm(sample.form_m), "jumps": scores([sample])["jumps"]}
         labelled = bool(np.any(read_motion_csv(path).activity >= 0))
         result[path.stem] = {"methods": methods, "activity_accuracy":
-                             round(activity_accuracy(compare_dir / "koopman", recording), 4) if labelled else None}
+                             round(activity_accuracy(compare_dir / "koopman", recording), 4) if labelled else None,
+                             "mounting_error_deg": mounting_errors_deg(compare_dir / "koopman", recording_dir)}
     return result
+
+
+def mounting_errors_deg(run_dir: Path, recording_dir: Path) -> dict[str, float]:
+    """Per IMU, the angle (deg) between the graph's sensor-to-link rotation and the one the simulator drew."""
+    drawn = yaml.safe_load((recording_dir / "truth" / "imu.yaml").read_text())["sensors"]
+    used = load_stage(run_dir, "graph").header["imus"]
+    errors = {}
+    for sensor, cal in used.items():
+        E = np.asarray(cal["R_link_sensor"]) @ np.asarray(drawn[sensor]["R_link_sensor"]).T
+        errors[sensor] = round(float(np.degrees(np.arccos(np.clip(0.5 * (np.trace(E) - 1.0), -1.0, 1.0)))), 1)
+    return errors
 
 
 def main() -> None:
@@ -99,6 +114,8 @@ def main() -> None:
     parser.add_argument("--parts", nargs="+", choices=("prediction", "tracking"), default=["prediction", "tracking"])
     parser.add_argument("--keep", type=Path, help="keep recordings and outputs here (a rerun reuses them)")
     parser.add_argument("--json", type=Path)
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="a config override for the tracking runs (repeatable)")
     args = parser.parse_args()
 
     work = work_folder(args.keep, "real-motion")
@@ -113,10 +130,12 @@ def main() -> None:
                 print(f"{r['activity']:<13} {r['steps']:>5} {r['body']:>7.2f} {r['paper']:>7.2f} "
                       f"{r['constant_velocity']:>7.2f} {r['constant_position']:>7.2f}")
     if "tracking" in args.parts:
-        result["tracking"] = tracking(trials, work, RESOLUTIONS[args.resolution])
+        result["tracking"] = tracking(trials, work, RESOLUTIONS[args.resolution], tuple(args.set))
         for trial, entry in result["tracking"].items():
             accuracy = entry["activity_accuracy"]
-            print(f"\n{trial}: koopman activities {'-' if accuracy is None else f'{accuracy:.1%}'} right")
+            mounting = ", ".join(f"{k} {v:.1f}" for k, v in entry["mounting_error_deg"].items())
+            print(f"\n{trial}: koopman activities {'-' if accuracy is None else f'{accuracy:.1%}'} right; "
+                  f"IMU mountings off by (deg) {mounting}")
             for method, row in entry["methods"].items():
                 print(f"{method:<9} form error {row.get('median_cm', float('nan')):5.1f} / "
                       f"{row.get('p95_cm', float('nan')):5.1f} cm, jumps {row['jumps']}", flush=True)

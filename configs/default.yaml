@@ -344,6 +344,8 @@ fusion:
     calibration_min_angle_rad: 0.05
     calibration_quiet_acc_m_s2: 0.3
     calibration_quiet_gyro_rad_s: 0.3
+    calibration_min_quiet_keyframes: 10
+    calibration_force_window_s: 0.2
     calibration_refinements: 0
     bias_still_window_s: 0.5
     bias_still_gyro_std_rad_s: 0.02

@@ -968,6 +968,63 @@ def keyframe_gravity(stream: ImuStream, t_s: np.ndarray, quiet_acc_m_s2: float, 
     return acc / np.maximum(norm, 1e-9)[:, None], quiet
 
 
+def keyframe_specific_force(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.ndarray, half_window_s: float
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """Specific force in the sensor frame at each keyframe (K, 3), moving or not, and where it is defined (K,).
+
+    The mean of the accelerometer over [t_k - H, t_k + H] with triangle weights 1 - |t - t_k| / H, each
+    sample turned into the sensor's frame at t_k by the gyro chain (bias removed). The triangle is the
+    kernel of the second difference (p(t + H) - 2 p(t) + p(t - H)) / H^2, so this is what that difference
+    of the sensor's positions gives, plus g, seen in the sensor frame. Defined where the window lies
+    inside the stream (to a microsecond) and holds samples.
+    """
+    stream = finite_samples(stream)
+    t = np.asarray(stream.t_s, dtype=float)
+    t_s = np.asarray(t_s, dtype=float)
+    force = np.full((len(t_s), 3), np.nan)
+    if len(t) < 2 or half_window_s <= 0:
+        return force, np.zeros(len(t_s), bool)
+    w = np.asarray(stream.gyro_rad_s, dtype=float) - np.asarray(bias_rad_s, dtype=float)
+    steps = so3_exp(w[:-1] * np.diff(t)[:, None])
+    Q = np.empty((len(t), 3, 3))  # each sample's frame in the first sample's
+    Q[0] = np.eye(3)
+    for i, step in enumerate(steps):
+        Q[i + 1] = Q[i] @ step
+    f_first = np.einsum("nij,nj->ni", Q, np.asarray(stream.acc_m_s2, dtype=float))
+    first = np.searchsorted(t, t_s - half_window_s, side="left")
+    stop = np.searchsorted(t, t_s + half_window_s, side="right")
+    total, weight = np.zeros((len(t_s), 3)), np.zeros(len(t_s))
+    for m in range(int(np.max(stop - first, initial=0))):
+        i = np.minimum(first + m, len(t) - 1)
+        wm = np.where(m < stop - first, np.clip(1.0 - np.abs(t[i] - t_s) / half_window_s, 0.0, None), 0.0)
+        total += wm[:, None] * f_first[i]
+        weight += wm
+    ok = (t_s - half_window_s >= t[0] - 1e-6) & (t_s + half_window_s <= t[-1] + 1e-6) & (weight > 0)
+    nearest = np.clip(np.searchsorted(t, t_s), 0, len(t) - 1)
+    force[ok] = np.einsum("kji,kj->ki", Q[nearest[ok]], total[ok] / weight[ok, None])
+    return force, ok
+
+
+def link_specific_force(t_s: np.ndarray, point_m: np.ndarray, R_world_link: np.ndarray, half_window_s: float
+                        ) -> tuple[np.ndarray, np.ndarray]:
+    """The specific force a sensor at point_m (K, 3) on a link rotating as R_world_link (K, 3, 3) feels, in the
+    link frame (K, 3), from the second difference of its positions over +-half_window_s (the kernel of
+    `keyframe_specific_force`), and where it is defined (K,): the window inside t_s, the points finite."""
+    t_s = np.asarray(t_s, dtype=float)
+    p = np.asarray(point_m, dtype=float)
+    ok = (t_s - half_window_s >= t_s[0] - 1e-6) & (t_s + half_window_s <= t_s[-1] + 1e-6) & np.all(np.isfinite(p), axis=1)
+    force = np.full((len(t_s), 3), np.nan)
+    if half_window_s <= 0 or ok.sum() == 0:
+        return force, np.zeros(len(t_s), bool)
+    seen = np.all(np.isfinite(p), axis=1)
+    at = [np.stack([np.interp(t_s + d, t_s[seen], p[seen, c]) for c in range(3)], axis=1)
+          for d in (-half_window_s, half_window_s)]
+    acc = (at[0] - 2.0 * p + at[1]) / half_window_s**2
+    acc[:, 2] += GRAVITY_M_S2
+    force[ok] = np.einsum("kji,kj->ki", np.asarray(R_world_link, dtype=float)[ok], acc[ok])
+    return force, ok
+
+
 def _wahba(sets: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
     """X in SO(3) minimising sum_sets sum_i w_i |b_i - X a_i|^2 / sum_i w_i |a_i|^2, by SVD (Kabsch)."""
     B = np.zeros((3, 3))
@@ -1049,13 +1106,18 @@ class ImuCalibration(_Frozen):
 
 
 def calibrate_imu(imu: ImuInput, t_s: np.ndarray, R_world_link: np.ndarray, config: GraphConfig,
-                  direction_sigma_rad: np.ndarray | None = None) -> ImuCalibration:
+                  direction_sigma_rad: np.ndarray | None = None, point_m: np.ndarray | None = None) -> ImuCalibration:
     """Gyro bias and sensor-to-segment rotation of one IMU from the recording, then its link rotations.
 
     R_world_link (K, 6, 3, 3) is the initial guess (the EKF's) and direction_sigma_rad (K,) the
     uncertainty of its link direction per keyframe (weights; uniform when None). The mounting is the
     Wahba fit of `calibrate_mounting` on keyframe pairs calibration_pair_step apart and on the
-    gravity direction at quiet keyframes (R^T e_z against the accelerometer).
+    gravity direction at quiet keyframes (R^T e_z against the accelerometer). With fewer than
+    calibration_min_quiet_keyframes quiet ones (a recording that starts and ends walking), the
+    specific force at every keyframe takes their place: the accelerometer's (`keyframe_specific_force`)
+    against the guess's at point_m (K, 3), the sensor's position on the link (`link_specific_force`).
+    Walking turns a leg segment about one axis, so without a direction of gravity the mounting about
+    that axis is a guess (a replayed CMU walk: 10-70 deg off).
     """
     if imu.gyro_bias_rad_s is not None:
         bias, source = np.asarray(imu.gyro_bias_rad_s, dtype=float), "given"
@@ -1082,8 +1144,16 @@ def calibrate_imu(imu: ImuInput, t_s: np.ndarray, R_world_link: np.ndarray, conf
         delta_l = np.swapaxes(R[starts], -1, -2) @ R[starts + m]
         g_s, quiet = keyframe_gravity(imu.stream, t_s, config.calibration_quiet_acc_m_s2,
                                       config.calibration_quiet_gyro_rad_s)
+        g_l = R[:, 2, :]
+        window = config.calibration_force_window_s
+        if quiet.sum() < config.calibration_min_quiet_keyframes and point_m is not None and window > 0:
+            f_s, seen_s = keyframe_specific_force(imu.stream, t_s, bias, window)
+            f_l, seen_l = link_specific_force(t_s, point_m, R, window)
+            quiet = seen_s & seen_l
+            g_s, g_l = (f / np.maximum(np.linalg.norm(f, axis=1, keepdims=True), 1e-9) for f in (f_s, f_l))
+            log.debug("IMU %s: %d keyframes' specific force in place of gravity", imu.stream.sensor, int(quiet.sum()))
         X, residual, used = calibrate_mounting(
-            chained[ok], delta_l[ok], 1.0 / (var[starts] + var[starts + m])[ok], g_s[quiet], R[quiet, 2, :],
+            chained[ok], delta_l[ok], 1.0 / (var[starts] + var[starts + m])[ok], g_s[quiet], g_l[quiet],
             1.0 / var[quiet], config.calibration_min_angle_rad)
         log.debug("IMU %s: mounting calibrated on %d pairs and %d quiet keyframes, RMS residual %.4f rad",
                   imu.stream.sensor, used, int(quiet.sum()), residual)

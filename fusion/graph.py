@@ -199,14 +199,16 @@ def calibrate_imus(inputs: FusionInputs, initial, config: GraphConfig) -> tuple[
         return ()
     R = np.asarray(initial.R_world_link)
     sigma = getattr(initial, "joint_sigma_m", None)
+    joints = forward_kinematics(np.asarray(initial.root_m), R, np.asarray(initial.lengths_m))
     out = []
     for imu in inputs.imus:
+        parent, child = LINKS[imu.link]
         direction_sigma = None
         if sigma is not None:
-            parent, child = LINKS[imu.link]
             var = np.sum(sigma[:, parent] ** 2, axis=1) + np.sum(sigma[:, child] ** 2, axis=1)
             direction_sigma = np.sqrt(var) / max(float(initial.lengths_m[imu.link]), 1e-3)
-        out.append(fa.calibrate_imu(imu, inputs.t_s, R, config, direction_sigma))
+        midpoint = 0.5 * (joints[:, parent] + joints[:, child])  # where a leg IMU sits, about
+        out.append(fa.calibrate_imu(imu, inputs.t_s, R, config, direction_sigma, midpoint))
     return tuple(out)
 
 

@@ -311,8 +311,21 @@ def graph_arrays(result) -> tuple[dict, dict]:
     header |= {"iterations": result.iterations, "final_error": result.final_error,
                "converged": result.converged, "timings_s": result.timings_s,
                "progression_scale": result.progression_scale, "notes": list(result.notes),
-               "segments": [list(b) for b in result.segments]}
+               "segments": [list(b) for b in result.segments], "imus": imu_calibrations(result.imu)}
     return arrays, header
+
+
+def imu_calibrations(imus) -> dict:
+    """Per IMU the graph used (fusion.factors.ImuCalibration): its sensor-to-link rotation R_link_sensor, whether
+    that was calibrated or given, the calibration's RMS axis residual (rad; None when given) and the gyro bias
+    subtracted (perception's, from still periods, or zero: run.log says which)."""
+    import numpy as np
+
+    return {c.sensor: {"R_link_sensor": np.asarray(c.R_link_sensor).tolist(),
+                       "mounting": "calibrated" if c.mounting_calibrated else "given",
+                       "residual_rad": None if not np.isfinite(c.residual_rad) else float(c.residual_rad),
+                       "gyro_bias_rad_s": np.asarray(c.gyro_bias_rad_s).tolist()}
+            for c in imus}
 
 
 def _run_outputs(recording, out: Path, config: Config, progress: bool, renderer=None) -> None:

@@ -867,6 +867,13 @@ class GraphConfig:
     """Keyframes whose mean specific force lies this close to g (and rate below the next field) give
     the mounting calibration a gravity direction."""
     calibration_quiet_gyro_rad_s: NonNegative = 0.3
+    calibration_min_quiet_keyframes: NonNegativeInt = 10
+    """With fewer quiet keyframes than this, the mounting calibration takes the specific force of every
+    keyframe in place of gravity (fusion.factors.calibrate_imu)."""
+    calibration_force_window_s: NonNegative = 0.2
+    """Half window of that specific force: the accelerometer's triangle-weighted mean against the second
+    difference of the initial guess's link midpoints over +-this (longer: less of the guess's noise, more
+    of the sensor's turning in the mean); 0: gravity at quiet keyframes only."""
     calibration_refinements: NonNegativeInt = 0
     """Batch: after solving, re-calibrate the IMU mountings on the graph's rotations and solve again
     this many times (the EKF's rotations are noisy, above all far away)."""

@@ -127,6 +127,8 @@ def write_outputs(recording: Recording, out_dir: str | Path, config: Config, ren
     outcomes["notes"] = [*perception_notes, *graph.header.get("notes", []), *outcomes.get("notes", [])]
     if camera_pose:
         outcomes["camera_pose"] = camera_pose
+    if graph.header.get("imus"):
+        outcomes["imus"] = graph.header["imus"]
     if sigma is not None:
         outcomes["joint_sigma"] = sigma_source
     outcomes["definitions"] = outcome_definitions(meta.test, cfg)

@@ -397,6 +397,58 @@ def test_keyframe_gravity_reads_the_accelerometer_at_rest():
     np.testing.assert_allclose(g[:20], np.tile([0.0, 1.0, 0.0], (20, 1)), atol=1e-12)
 
 
+def test_keyframe_specific_force_is_the_second_difference_of_the_positions():
+    """A sensor that moves and turns: the accelerometer's triangle-weighted mean, turned into the sensor's frame
+    at t_k by the gyro, equals the second difference of its positions over +-H plus g in that frame (the
+    sensor as its own link); near the stream's ends, where the window leaves it, neither is defined."""
+    from fusion.kinematics import so3_log
+    from pipeline.core.records import ImuStream
+
+    def position(t):
+        return np.stack([1.2 * t + 0.05 * np.sin(11 * t), 0.03 * np.cos(7 * t), 0.9 + 0.02 * np.sin(13 * t)], 1)
+
+    def rotation(t):
+        return Rotation.from_rotvec(np.stack([0.6 * np.sin(6 * t), 0.2 * np.cos(4 * t), 0.3 * np.sin(2 * t)], 1)
+                                    ).as_matrix()
+
+    t = np.arange(0.0, 3.0, 1e-3)
+    acc_world = np.stack([-6.05 * np.sin(11 * t), -1.47 * np.cos(7 * t), -3.38 * np.sin(13 * t) + fa.GRAVITY_M_S2], 1)
+    R = rotation(t)
+    gyro = so3_log(np.swapaxes(R[:-1], -1, -2) @ R[1:]) / 1e-3  # zero-order hold: the chain gives R exactly
+    stream = ImuStream("r_thigh", t, np.vstack([gyro, gyro[-1]]), np.einsum("kji,kj->ki", R, acc_world))
+    t_s = np.arange(0.105, 2.85, 1 / 30)
+    measured, seen = fa.keyframe_specific_force(stream, t_s, np.zeros(3), 0.2)
+    predicted, defined = fa.link_specific_force(t_s, position(t_s), rotation(t_s), 0.2)
+    inside_stream = (t_s > 0.2) & (t_s < t[-1] - 0.2)  # no keyframe within 2 ms of these bounds
+    inside_keyframes = (t_s > t_s[0] + 0.2 - 1e-3) & (t_s < t_s[-1] - 0.2 + 1e-3)  # +-H: 6 keyframes
+    assert np.array_equal(seen, inside_stream) and np.array_equal(defined, inside_keyframes)
+    both = seen & defined
+    np.testing.assert_allclose(measured[both], predicted[both], atol=0.05)  # the frame of the sample nearest t_k
+    assert np.ptp(predicted[both] - rotation(t_s)[both, 2, :] * fa.GRAVITY_M_S2, axis=0).max() > 5.0  # not g alone
+
+
+def test_mounting_from_the_specific_force_where_nothing_is_quiet(sim):
+    """Five seconds of walking with no quiet keyframe: gravity alone leaves the mounting free about the
+    flexion axis (tens of degrees off), the specific force at every keyframe pins it."""
+    from pipeline.core.skeleton import LINKS
+
+    inputs, truth = sim.window(*sim.simulate(), 75, 225)
+    free = replace(CONFIG, calibration_force_window_s=0.0)
+    worst_free = 0.0
+    for s, imu in enumerate(inputs.imus):
+        quiet = fa.keyframe_gravity(imu.stream, inputs.t_s, CONFIG.calibration_quiet_acc_m_s2,
+                                    CONFIG.calibration_quiet_gyro_rad_s)[1]
+        assert quiet.sum() < CONFIG.calibration_min_quiet_keyframes
+        parent, child = LINKS[imu.link]
+        midpoint = 0.5 * (truth.joints_m[:, parent] + truth.joints_m[:, child])
+        cal = fa.calibrate_imu(imu, inputs.t_s, truth.R_world_link, CONFIG, None, midpoint)
+        assert Rotation.from_matrix(cal.R_link_sensor.T @ truth.imu.R_link_sensor[s]).magnitude() < np.deg2rad(1.0)
+        gravity_only = fa.calibrate_imu(imu, inputs.t_s, truth.R_world_link, free, None, midpoint)
+        worst_free = max(worst_free, Rotation.from_matrix(gravity_only.R_link_sensor.T @ truth.imu.R_link_sensor[s]
+                                                          ).magnitude())
+    assert worst_free > np.deg2rad(10.0)
+
+
 def test_an_imu_gap_leaves_its_keyframe_intervals_uncovered(sim):
     """NaN samples (perception's IMU gap, 1 s here) are missing samples: the keyframe intervals that touch
     them are not covered and hold the identity, every other interval integrates exactly as without the

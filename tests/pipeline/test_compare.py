@@ -57,6 +57,26 @@ def test_perception_runs_once_and_every_method_has_its_outputs(compared):
     assert all(set(e["timings_s"]) == {"graph", "outputs"} for e in summary["methods"].values())
 
 
+def test_outcomes_give_the_imu_mountings_the_graph_used(compared):
+    """The graph methods' outcomes.json name each IMU's sensor-to-link rotation as calibrated, near the one the
+    simulator drew; vision and ekf use no IMU calibration and have none."""
+    import yaml
+    from scipy.spatial.transform import Rotation
+
+    rec, out, _ = compared
+    drawn = yaml.safe_load((rec / "truth" / "imu.yaml").read_text())["sensors"]
+    for method in METHODS:
+        imus = json.loads((out / method / "outcomes.json").read_text()).get("imus")
+        if method in ("vision", "ekf"):
+            assert imus is None
+            continue
+        assert set(imus) == set(drawn)
+        for sensor, cal in imus.items():
+            assert cal["mounting"] == "calibrated" and cal["residual_rad"] > 0 and len(cal["gyro_bias_rad_s"]) == 3
+            off = Rotation.from_matrix(np.asarray(cal["R_link_sensor"]) @ np.asarray(drawn[sensor]["R_link_sensor"]).T)
+            assert off.magnitude() < np.deg2rad(20.0), (method, sensor)
+
+
 def test_scores_are_the_evaluation_of_each_method(compared):
     rec, out, _ = compared
     recording = load_recording(rec)
