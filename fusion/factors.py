@@ -976,7 +976,8 @@ def keyframe_specific_force(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.n
     sample turned into the sensor's frame at t_k by the gyro chain (bias removed). The triangle is the
     kernel of the second difference (p(t + H) - 2 p(t) + p(t - H)) / H^2, so this is what that difference
     of the sensor's positions gives, plus g, seen in the sensor frame. Defined where the window lies
-    inside the stream (to a microsecond) and holds samples.
+    inside the stream (to a microsecond) and overlaps no gap (a step over twice the median sample period;
+    NaN samples are missing ones, `finite_samples`).
     """
     stream = finite_samples(stream)
     t = np.asarray(stream.t_s, dtype=float)
@@ -1000,6 +1001,9 @@ def keyframe_specific_force(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.n
         total += wm[:, None] * f_first[i]
         weight += wm
     ok = (t_s - half_window_s >= t[0] - 1e-6) & (t_s + half_window_s <= t[-1] + 1e-6) & (weight > 0)
+    step = np.diff(t)
+    for i in np.flatnonzero(step > 2.0 * np.median(step)):  # a gap: no window that overlaps it
+        ok &= (t_s + half_window_s <= t[i]) | (t_s - half_window_s >= t[i + 1])
     nearest = np.clip(np.searchsorted(t, t_s), 0, len(t) - 1)
     force[ok] = np.einsum("kji,kj->ki", Q[nearest[ok]], total[ok] / weight[ok, None])
     return force, ok

@@ -476,6 +476,13 @@ def test_an_imu_gap_leaves_its_keyframe_intervals_uncovered(sim):
     after = t > stop + 0.1
     np.testing.assert_allclose(g[after], g_clean[after])  # NaN stays inside the gap
     assert np.array_equal(quiet[after], quiet_clean[after]) and np.isfinite(g[quiet]).all()
+    f_clean, seen_clean = fa.keyframe_specific_force(inputs.imus[0].stream, t, np.zeros(3), 0.2)
+    f, seen = fa.keyframe_specific_force(gapped.imus[0].stream, t, np.zeros(3), 0.2)
+    ts, finite = gapped.imus[0].stream.t_s, np.isfinite(gapped.imus[0].stream.gyro_rad_s).all(axis=1)
+    edges = ts[finite & (ts < start)].max(), ts[finite & (ts >= stop)].min()  # the samples either side
+    overlaps = (t + 0.2 > edges[0]) & (t - 0.2 < edges[1])  # windows that meet the gap
+    assert not seen[overlaps].any() and np.array_equal(seen[~overlaps], seen_clean[~overlaps])
+    np.testing.assert_allclose(f[seen], f_clean[seen], atol=1e-9)
 
 
 def test_mounting_calibration_skips_pairs_with_nan():
