@@ -1001,8 +1001,8 @@ def keyframe_specific_force(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.n
         total += wm[:, None] * f_first[i]
         weight += wm
     ok = (t_s - half_window_s >= t[0] - 1e-6) & (t_s + half_window_s <= t[-1] + 1e-6) & (weight > 0)
-    step = np.diff(t)
-    for i in np.flatnonzero(step > 2.0 * np.median(step)):  # a gap: no window that overlaps it
+    dt = np.diff(t)
+    for i in np.flatnonzero(dt > 2.0 * np.median(dt)):  # a gap: no window that overlaps it
         ok &= (t_s + half_window_s <= t[i]) | (t_s - half_window_s >= t[i + 1])
     nearest = np.clip(np.searchsorted(t, t_s), 0, len(t) - 1)
     force[ok] = np.einsum("kji,kj->ki", Q[nearest[ok]], total[ok] / weight[ok, None])
@@ -1016,11 +1016,11 @@ def link_specific_force(t_s: np.ndarray, point_m: np.ndarray, R_world_link: np.n
     `keyframe_specific_force`), and where it is defined (K,): the window inside t_s, the points finite."""
     t_s = np.asarray(t_s, dtype=float)
     p = np.asarray(point_m, dtype=float)
-    ok = (t_s - half_window_s >= t_s[0] - 1e-6) & (t_s + half_window_s <= t_s[-1] + 1e-6) & np.all(np.isfinite(p), axis=1)
-    force = np.full((len(t_s), 3), np.nan)
-    if half_window_s <= 0 or ok.sum() == 0:
-        return force, np.zeros(len(t_s), bool)
     seen = np.all(np.isfinite(p), axis=1)
+    ok = seen & (t_s - half_window_s >= t_s[0] - 1e-6) & (t_s + half_window_s <= t_s[-1] + 1e-6)
+    force = np.full((len(t_s), 3), np.nan)
+    if half_window_s <= 0 or not ok.any():
+        return force, np.zeros(len(t_s), bool)
     at = [np.stack([np.interp(t_s + d, t_s[seen], p[seen, c]) for c in range(3)], axis=1)
           for d in (-half_window_s, half_window_s)]
     acc = (at[0] - 2.0 * p + at[1]) / half_window_s**2
