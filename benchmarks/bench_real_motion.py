@@ -27,6 +27,7 @@ import yaml
 from bench_faults import RESOLUTIONS, camera_overrides, noise_model_file, work_folder
 from bench_out_of_view import _stats_cm, activity_accuracy, compare
 
+from fusion.kinematics import so3_log
 from learning.koopman import evaluate_koopman, load_koopman
 from learning.train import KOOPMAN_MODEL, STGCN_MODEL, evaluate_stgcn
 from pipeline.compare import method_estimates
@@ -101,11 +102,9 @@ def mounting_errors_deg(run_dir: Path, recording_dir: Path) -> dict[str, float]:
     """Per IMU, the angle (deg) between the graph's sensor-to-link rotation and the one the simulator drew."""
     drawn = yaml.safe_load((recording_dir / "truth" / "imu.yaml").read_text())["sensors"]
     used = load_stage(run_dir, "graph").header["imus"]
-    errors = {}
-    for sensor, cal in used.items():
-        E = np.asarray(cal["R_link_sensor"]) @ np.asarray(drawn[sensor]["R_link_sensor"]).T
-        errors[sensor] = round(float(np.degrees(np.arccos(np.clip(0.5 * (np.trace(E) - 1.0), -1.0, 1.0)))), 1)
-    return errors
+    return {sensor: round(float(np.degrees(np.linalg.norm(so3_log(
+        np.asarray(cal["R_link_sensor"]) @ np.asarray(drawn[sensor]["R_link_sensor"]).T)))), 1)
+        for sensor, cal in used.items()}
 
 
 def main() -> None:

@@ -45,6 +45,10 @@ PROGRESSION_KEY = gtsam.symbol("s", 0)
 """The Koopman factors' shared progression scale s (1-vector): see progression_steps."""
 GRAVITY_M_S2 = 9.81
 """What an accelerometer at rest reads (upwards)."""
+TIME_TOLERANCE_S = 1e-6
+"""Keyframe times this close count as equal where a duration is compared with a limit: 6 frames of 30 Hz are
+contact_roll_s = 0.2 s exactly, and the last bits of their times (milliseconds in a camera file, seconds
+in a recording folder) must not decide."""
 FEET = (3, 6)
 """Joint index of the right and left foot (contact_probability columns)."""
 
@@ -976,7 +980,7 @@ def keyframe_specific_force(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.n
     sample turned into the sensor's frame at t_k by the gyro chain (bias removed). The triangle is the
     kernel of the second difference (p(t + H) - 2 p(t) + p(t - H)) / H^2, so this is what that difference
     of the sensor's positions gives, plus g, seen in the sensor frame. Defined where the window lies
-    inside the stream (to a microsecond) and overlaps no gap (a step over twice the median sample period;
+    inside the stream (to TIME_TOLERANCE_S) and overlaps no gap (a step over twice the median sample period;
     NaN samples are missing ones, `finite_samples`).
     """
     stream = finite_samples(stream)
@@ -986,7 +990,8 @@ def keyframe_specific_force(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.n
     if len(t) < 2 or half_window_s <= 0:
         return force, np.zeros(len(t_s), bool)
     w = np.asarray(stream.gyro_rad_s, dtype=float) - np.asarray(bias_rad_s, dtype=float)
-    steps = so3_exp(w[:-1] * np.diff(t)[:, None])
+    dt = np.diff(t)
+    steps = so3_exp(w[:-1] * dt[:, None])
     Q = np.empty((len(t), 3, 3))  # each sample's frame in the first sample's
     Q[0] = np.eye(3)
     for i, step in enumerate(steps):
@@ -1000,8 +1005,8 @@ def keyframe_specific_force(stream: ImuStream, t_s: np.ndarray, bias_rad_s: np.n
         wm = np.where(m < stop - first, np.clip(1.0 - np.abs(t[i] - t_s) / half_window_s, 0.0, None), 0.0)
         total += wm[:, None] * f_first[i]
         weight += wm
-    ok = (t_s - half_window_s >= t[0] - 1e-6) & (t_s + half_window_s <= t[-1] + 1e-6) & (weight > 0)
-    dt = np.diff(t)
+    ok = (t_s - half_window_s >= t[0] - TIME_TOLERANCE_S) & (t_s + half_window_s <= t[-1] + TIME_TOLERANCE_S)
+    ok &= weight > 0
     for i in np.flatnonzero(dt > 2.0 * np.median(dt)):  # a gap: no window that overlaps it
         ok &= (t_s + half_window_s <= t[i]) | (t_s - half_window_s >= t[i + 1])
     nearest = np.clip(np.searchsorted(t, t_s), 0, len(t) - 1)
@@ -1017,7 +1022,7 @@ def link_specific_force(t_s: np.ndarray, point_m: np.ndarray, R_world_link: np.n
     t_s = np.asarray(t_s, dtype=float)
     p = np.asarray(point_m, dtype=float)
     seen = np.all(np.isfinite(p), axis=1)
-    ok = seen & (t_s - half_window_s >= t_s[0] - 1e-6) & (t_s + half_window_s <= t_s[-1] + 1e-6)
+    ok = seen & (t_s - half_window_s >= t_s[0] - TIME_TOLERANCE_S) & (t_s + half_window_s <= t_s[-1] + TIME_TOLERANCE_S)
     force = np.full((len(t_s), 3), np.nan)
     if half_window_s <= 0 or not ok.any():
         return force, np.zeros(len(t_s), bool)

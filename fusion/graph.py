@@ -294,10 +294,7 @@ def person_depth(camera: fa.Camera, root_m: np.ndarray) -> np.ndarray:
     return camera.pose.to_camera(np.asarray(root_m, dtype=float))[..., 2]
 
 
-TIME_TOLERANCE_S = 1e-6
-"""Keyframe times this close count as equal where a duration is compared with a limit: 6 frames of 30 Hz are
-contact_roll_s = 0.2 s exactly, and the last bits of their times (milliseconds in a camera file, seconds
-in a recording folder) must not decide."""
+TIME_TOLERANCE_S = fa.TIME_TOLERANCE_S
 
 BRIDGED_CONTACT_P = 0.9
 """contact_weights holds a short break only between two contacts that each reach this P somewhere: a
@@ -1311,12 +1308,17 @@ class FixedLagGraph:
         from j - 1 to j for keyframes j at least contact_delay_s before k (or window - 2 keyframes: a shorter
         window settles less), weighed by contact_weights on the last CONTACT_SPAN_WINDOWS windows of contact
         probabilities up to k."""
-        first = max(0, k - CONTACT_SPAN_WINDOWS * self.window)  # before every keyframe not yet settled
         t_s = inputs.t_s
-        weights = contact_weights(inputs.contact_probability[first:k + 1], t_s[first:k + 1], self.config)
+
+        def settled(j: int) -> bool:
+            return j <= k and (final or t_s[k] - t_s[j] >= self.contact_delay_s or k - j >= self.window - 2)
+
         factors = []
-        while self.contact_next <= k and (final or t_s[k] - t_s[self.contact_next] >= self.contact_delay_s
-                                          or k - self.contact_next >= self.window - 2):
+        if not settled(self.contact_next):
+            return factors
+        first = max(0, k - CONTACT_SPAN_WINDOWS * self.window)  # before every keyframe not yet settled
+        weights = contact_weights(inputs.contact_probability[first:k + 1], t_s[first:k + 1], self.config)
+        while settled(self.contact_next):
             j = self.contact_next
             for foot in range(2):
                 both = min(weights[j - 1 - first, foot], weights[j - first, foot])
