@@ -314,7 +314,8 @@ fusion:
     contact_min_probability: 0.5
     contact_min_swing_s: 0.15
     contact_roll_s: 0.2
-    contact_roll_sigma_m: 0.05
+    contact_roll_sigma_m: 0.01
+    contact_roll_speed_sigma_m_s: 1.0
     koopman_sigma_m: 0.03
     min_transition_s: 0.4
     koopman_progression_sigma: 0.3

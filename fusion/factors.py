@@ -2,7 +2,8 @@
 
 Variables, keyed with gtsam.symbol: per keyframe k the root n0_k (Point3, `root_key`) and six link
 rotations R_k^i (Rot3, `rot_key`); one shared lengths vector L (6,) (`LENGTHS_KEY`); with the Koopman
-factor, one shared progression scale s (1-vector, `PROGRESSION_KEY`, see `progression_steps`).
+factor, one shared progression scale s (1-vector, `PROGRESSION_KEY`, see `progression_steps`); with the
+heel rolls' velocity estimated, one shared roll velocity v (2-vector, `ROLL_KEY`, see `contact_residuals`).
 
 Each custom factor is a small error function, measurement first, bound with functools.partial; it
 fills its Jacobians only when gtsam asks, each of the shape (rows, dim of its key), because a
@@ -43,6 +44,8 @@ log = logging.getLogger(__name__)
 LENGTHS_KEY = gtsam.symbol("l", 0)
 PROGRESSION_KEY = gtsam.symbol("s", 0)
 """The Koopman factors' shared progression scale s (1-vector): see progression_steps."""
+ROLL_KEY = gtsam.symbol("v", 0)
+"""The heel rolls' shared ankle velocity v (2-vector, m/s: forward, up): see contact_residuals."""
 GRAVITY_M_S2 = 9.81
 """What an accelerometer at rest reads (upwards)."""
 TIME_TOLERANCE_S = 1e-6
@@ -400,18 +403,60 @@ def order2_residuals(prior: MotionPrior, activity: np.ndarray, weight: float | n
     return r, *out
 
 
+class RollMotion(NamedTuple):
+    """What a heel roll's contact rows predict the ankle does: move dt_s v[0] along the stance shank's
+    heading and dt_s v[1] up, per keyframe pair."""
+
+    dt_s: np.ndarray
+    """(C,) the pair's duration where its keyframes are in a heel roll, 0 elsewhere (no motion)."""
+    R_shank: np.ndarray
+    """(C, 3, 3) the stance shank's rotation at the pair's first keyframe."""
+    velocity_m_s: np.ndarray
+    """(2,) the shared roll velocity (ROLL_KEY)."""
+
+
+_E_Y_HAT = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
+"""hat(e_y): d(R e_y) / d theta = -R hat(e_y) for R exp(theta)."""
+_HORIZONTAL = np.array([1.0, 1.0, 0.0])
+
+
 def contact_residuals(joint: np.ndarray, weight: np.ndarray, huber_k: float, x0: np.ndarray, x1: np.ndarray,
-                      J0x: np.ndarray | None, J1x: np.ndarray | None
-                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """Foot motion n^f_{k+1} - n^f_k (C, 3), whitened (weight sqrt(w P) / sigma) and robustified, for C
-    contacts with foot joints joint (C,); d / d tangent_k and d / d tangent_{k+1} (C, 3, 27)."""
+                      J0x: np.ndarray | None, J1x: np.ndarray | None, roll: RollMotion | None = None
+                      ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None, np.ndarray | None]:
+    """Foot motion n^f_{k+1} - n^f_k - m (C, 3), whitened (weight sqrt(w P) / sigma) and robustified, for C
+    contacts with foot joints joint (C,); d / d tangent_k and d / d tangent_{k+1} (C, 3, 27); d / d v (C, 3, 2)
+    with `roll` (else None).
+
+    m is the heel roll's motion (0 without `roll`): dt (v[0] h + v[1] e_z), h the horizontal heading of the
+    stance shank at k (its y axis: skeleton.inverse_kinematics keeps the links' x axes lateral, so y points
+    forward). While the heel rolls off, the ankle pivots forward and up about the toes, which stay down; with
+    no foot segment in the skeleton the roll's velocity is one per recording, estimated where the camera sees
+    the rolls (near it) and carrying the steps where it does not.
+    """
     c = np.arange(len(joint))
-    e, J_rob = huber_residual((x1[c, joint] - x0[c, joint]) * weight[:, None], huber_k, lazy=True)
+    motion = 0.0
+    if roll is not None:
+        forward = roll.R_shank[:, :, 1] * _HORIZONTAL
+        norm = np.linalg.norm(forward, axis=-1)
+        heading = forward / norm[:, None]
+        up = np.broadcast_to(np.array([0.0, 0.0, 1.0]), heading.shape)
+        directions = roll.dt_s[:, None, None] * np.stack([heading, up], axis=-1)  # (C, 3, 2)
+        motion = directions @ roll.velocity_m_s
+    e, J_rob = huber_residual((x1[c, joint] - x0[c, joint] - motion) * weight[:, None], huber_k, lazy=True)
     if J0x is None:
-        return e, None, None
+        return e, None, None, None
     rows = 3 * joint[:, None] + np.arange(3)  # (C, 3)
     scale = weight[:, None, None] * (np.eye(3) if J_rob is None else J_rob)
-    return e, -scale @ J0x[c[:, None], rows], scale @ J1x[c[:, None], rows]
+    J0 = -scale @ J0x[c[:, None], rows]
+    J_roll = None
+    if roll is not None:
+        J_roll = -scale @ directions
+        d_heading = ((np.eye(3) - heading[:, :, None] * heading[:, None, :]) / norm[:, None, None] * _HORIZONTAL
+                     ) @ (-roll.R_shank @ _E_Y_HAT)  # (C, 3, 3): d h / d theta of the shank
+        shank_cols = np.stack([rotation_cols(j - 1).start + np.arange(3) for j in joint])  # link j - 1 ends at j
+        J0[c[:, None, None], np.arange(3)[None, :, None], shank_cols[:, None, :]] -= scale @ (
+            (roll.dt_s * roll.velocity_m_s[0])[:, None, None] * d_heading)
+    return e, J0, scale @ J1x[c[:, None], rows], J_roll
 
 
 class BatchEvaluation:
@@ -432,10 +477,12 @@ class BatchEvaluation:
         self.activity: np.ndarray | None = None
         self.contacts = np.zeros((0, 3), int)  # (C, 3): k, foot joint, row
         self.contact_weight = np.zeros(0)
+        self.contact_roll_dt_s = np.zeros(0)
         self.contact_huber_k = 0.0
         self.active = False
         self.root: np.ndarray | None = None
         self.scale: float | None = None
+        self.roll: tuple[float, float] | None = None
         self.out: dict[str, tuple] = {}
 
     def set_koopman(self, prior: MotionPrior, activity: np.ndarray, weight: float | np.ndarray, huber_k: float,
@@ -452,18 +499,21 @@ class BatchEvaluation:
     def add_koopman(self, index: int, measurement: "KoopmanMeasurement", previous_steps: int = 1) -> None:
         """Koopman factors read their rows from set_koopman's pairs: nothing to register."""
 
-    def add_contact(self, k: int, joint: int, weight: float, huber_k: float) -> int:
-        """Register the contact of foot `joint` over keyframes k, k + 1; returns its row in the batch."""
+    def add_contact(self, k: int, joint: int, weight: float, huber_k: float, roll_dt_s: float = 0.0) -> int:
+        """Register the contact of foot `joint` over keyframes k, k + 1 (a heel roll's over roll_dt_s > 0:
+        ContactMeasurement); returns its row in the batch."""
         row = len(self.contacts)
         self.contacts = np.vstack([self.contacts, [k, joint, row]])
         self.contact_weight = np.append(self.contact_weight, weight)
+        self.contact_roll_dt_s = np.append(self.contact_roll_dt_s, roll_dt_s)
         self.contact_huber_k = huber_k
         return row
 
     def evaluate(self, root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, jacobian: bool,
-                 scale: float | None = None) -> None:
-        """Compute every registered residual at the state (K, 3), (K, 6, 3, 3), (6,) and progression scale
-        (None: the Koopman factors have none) and activate the cache."""
+                 scale: float | None = None, roll_m_s: np.ndarray | None = None) -> None:
+        """Compute every registered residual at the state (K, 3), (K, 6, 3, 3), (6,), progression scale
+        (None: the Koopman factors have none) and roll velocity (2,) (None: no contact has a roll's motion)
+        and activate the cache."""
         x, Jx = keyframe_state(root_m, R_world_link, lengths_m, jacobian)
         out = {}
         if self.measurement is not None:
@@ -481,9 +531,12 @@ class BatchEvaluation:
                                                scale, steps)
         if len(self.contacts):
             k, joint = self.contacts[:, 0], self.contacts[:, 1]
+            roll = None if roll_m_s is None else RollMotion(self.contact_roll_dt_s, R_world_link[k, joint - 1],
+                                                            np.asarray(roll_m_s, dtype=float))
             out["contact"] = contact_residuals(joint, self.contact_weight, self.contact_huber_k, x[k], x[k + 1],
-                                               None if Jx is None else Jx[k], None if Jx is None else Jx[k + 1])
+                                               None if Jx is None else Jx[k], None if Jx is None else Jx[k + 1], roll)
         self.out, self.jacobian, self.active, self.scale = out, jacobian, True, scale
+        self.roll = None if roll_m_s is None else tuple(np.asarray(roll_m_s, dtype=float).tolist())
         self.root = [tuple(r) for r in np.asarray(root_m).tolist()]
 
     def error(self) -> float:
@@ -495,13 +548,13 @@ class BatchEvaluation:
         self.out = {}
 
     def lookup(self, kind: str, index: int, roots: tuple[tuple[int, np.ndarray], ...], jacobian: bool,
-               scale: float | None = None, values: gtsam.Values | None = None):
+               scale: float | None = None, values: gtsam.Values | None = None, roll: tuple | None = None):
         """The cached (residual, Jacobians...) of factor `index` of `kind`, or None unless active and the
-        factor's keyframes (k, root at k), and the progression scale of a factor that has one, all match
-        the cached state (`values`, the factor's, is not read here)."""
+        factor's keyframes (k, root at k), and the progression scale or roll velocity of a factor that has
+        one, all match the cached state (`values`, the factor's, is not read here)."""
         if not self.active or (jacobian and not self.jacobian) or kind not in self.out:
             return None
-        if scale is not None and scale != self.scale:
+        if (scale is not None and scale != self.scale) or (roll is not None and roll != self.roll):
             return None
         if any(self.root[k] != tuple(root) for k, root in roots):
             return None
@@ -516,9 +569,9 @@ class WindowEvaluation:
     active (`updating`, around each update), the first factor gtsam asks computes the rows of every
     registered factor of the window's keyframes [first, last] from the Values it was handed: one
     keyframe_state per keyframe, shared by its camera, contact and Koopman factors, and one kernel call
-    per kind. The others read their rows; a factor whose keyframes' roots (or progression scale) differ
-    from the cached ones bit for bit computes its own, so a stale cache cannot leak into a result.
-    Factors register as they are built (camera_factor, contact_factor, koopman_factor with `batch`).
+    per kind. The others read their rows; a factor whose keyframes' roots (or progression scale, or roll
+    velocity) differ from the cached ones bit for bit computes its own, so a stale cache cannot leak into a
+    result. Factors register as they are built (camera_factor, contact_factor, koopman_factor with `batch`).
     """
 
     def __init__(self, camera: Camera):
@@ -526,8 +579,10 @@ class WindowEvaluation:
         self.measurement: dict[int, CameraMeasurement] = {}
         self.koopman: dict[int, tuple[KoopmanMeasurement, int]] = {}  # index -> measurement, previous steps
         self.activity: dict[int, int] = {}  # the Koopman factors' activity by keyframe (as _koopman_error reads it)
-        self.contacts: dict[int, tuple[int, int, float, float]] = {}  # index -> k, foot joint, weight, huber_k
+        # index -> k, foot joint, weight, huber_k, roll_dt_s
+        self.contacts: dict[int, tuple[int, int, float, float, float]] = {}
         self.forgotten = 0
+        self.roll: tuple[float, float] | None = None
         self.hits = self.misses = 0
         """Lookups while active that found their rows, and that did not (the factor computed its own)."""
         self.first, self.last = 0, -1
@@ -548,10 +603,11 @@ class WindowEvaluation:
         self.koopman[index] = (measurement, previous_steps)
         self.activity[index + (1 if prior_order(measurement.prior) == 2 else 0)] = measurement.activity
 
-    def add_contact(self, k: int, joint: int, weight: float, huber_k: float) -> int:
-        """Register the contact of foot `joint` over keyframes k, k + 1; returns its index."""
+    def add_contact(self, k: int, joint: int, weight: float, huber_k: float, roll_dt_s: float = 0.0) -> int:
+        """Register the contact of foot `joint` over keyframes k, k + 1 (a heel roll's over roll_dt_s > 0);
+        returns its index."""
         index = len(self.contacts) + self.forgotten
-        self.contacts[index] = (k, joint, weight, huber_k)
+        self.contacts[index] = (k, joint, weight, huber_k, roll_dt_s)
         return index
 
     @contextmanager
@@ -606,12 +662,14 @@ class WindowEvaluation:
                 out["koopman"] = koopman_residuals(prior, activity, weight, huber_k, x[i], x[i + 1], at(Jx, i),
                                                    at(Jx, i + 1), self.scale, steps)
             rows["koopman"] = {j: n for n, j in enumerate(pairs)}
+        self.roll = tuple(values.atVector(ROLL_KEY).tolist()) if values.exists(ROLL_KEY) else None
         live = [c for c, (k, *_) in self.contacts.items() if first <= k < last]
         if live:
-            k, joint, weight, huber_k = (np.array(a) for a in zip(*(self.contacts[c] for c in live)))
+            k, joint, weight, huber_k, roll_dt_s = (np.array(a) for a in zip(*(self.contacts[c] for c in live)))
             i = k - first
+            roll = None if self.roll is None else RollMotion(roll_dt_s, R[i, joint - 1], np.array(self.roll))
             out["contact"] = contact_residuals(joint, weight, float(huber_k[0]), x[i], x[i + 1], at(Jx, i),
-                                               at(Jx, i + 1))
+                                               at(Jx, i + 1), roll)
             rows["contact"] = {c: n for n, c in enumerate(live)}
         self.out, self.rows, self.jacobian = out, rows, jacobian
         self.root = [tuple(r) for r in root.tolist()]
@@ -621,15 +679,16 @@ class WindowEvaluation:
         return 2 if prior_order(self.koopman[index][0].prior) == 2 else 1
 
     def lookup(self, kind: str, index: int, roots: tuple[tuple[int, np.ndarray], ...], jacobian: bool,
-               scale: float | None = None, values: gtsam.Values | None = None):
+               scale: float | None = None, values: gtsam.Values | None = None, roll: tuple | None = None):
         """The rows of factor `index` of `kind` (computed from `values` on the first call of an update), or
-        None when inactive or when its keyframes' roots or its progression scale differ from the batch's."""
+        None when inactive or when its keyframes' roots, its progression scale or its roll velocity differ
+        from the batch's."""
         if not self.active or values is None:
             return None
         if self.out is None or (jacobian and not self.jacobian):
             self._evaluate(values, jacobian)
         row = self.rows.get(kind, {}).get(index)
-        if (row is None or (scale is not None and scale != self.scale)
+        if (row is None or (scale is not None and scale != self.scale) or (roll is not None and roll != self.roll)
                 or any(not self.first <= k <= self.last or self.root[k - self.first] != tuple(root)
                        for k, root in roots)):
             self.misses += 1
@@ -688,6 +747,9 @@ class ContactMeasurement(NamedTuple):
     weight: float
     """sqrt(contact_weight P(contact)) / sigma_m."""
     huber_k: float
+    roll_dt_s: float = 0.0
+    """The pair's duration where its heel rolls and the roll velocity is estimated (the factor then has
+    ROLL_KEY and predicts the roll's motion: contact_residuals), else 0."""
 
 
 def _read_pair(values: gtsam.Values, keys, chain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -698,7 +760,7 @@ def _read_pair(values: gtsam.Values, keys, chain) -> tuple[np.ndarray, np.ndarra
     for i, link in enumerate(chain):
         R[0, link] = values.atRot3(keys[1 + i]).matrix()
         R[1, link] = values.atRot3(keys[n + 2 + i]).matrix()
-    return root, R, values.atVector(keys[-1])
+    return root, R, values.atVector(keys[2 * n + 2])
 
 
 def _contact_error(measurement: ContactMeasurement, slot: _Slot | None, k: int, this: gtsam.CustomFactor,
@@ -706,39 +768,47 @@ def _contact_error(measurement: ContactMeasurement, slot: _Slot | None, k: int, 
     keys = this.keys()
     chain = list(CHAINS[measurement.joint])
     jacobian = H is not None
+    rolls = measurement.roll_dt_s > 0
+    roll_m_s = values.atVector(ROLL_KEY) if rolls else None
     hit = None
     if slot is not None:
         roots = ((k, values.atPoint3(keys[0])), (k + 1, values.atPoint3(keys[len(chain) + 1])))
-        hit = slot.batch.lookup("contact", slot.index, roots, jacobian, values=values)
+        hit = slot.batch.lookup("contact", slot.index, roots, jacobian, values=values,
+                                roll=None if roll_m_s is None else tuple(roll_m_s.tolist()))
     if hit is None:
         root, R, lengths = _read_pair(values, keys, chain)
         x, Jx = keyframe_state(root, R, lengths, jacobian)
-        e, J0, J1 = contact_residuals(np.array([measurement.joint]), np.array([measurement.weight]),
-                                      measurement.huber_k, x[:1], x[1:], None if Jx is None else Jx[:1],
-                                      None if Jx is None else Jx[1:])
-        hit = (e[0], None if J0 is None else J0[0], None if J1 is None else J1[0])
-    e, J0, J1 = hit
+        joint = measurement.joint
+        roll = RollMotion(np.array([measurement.roll_dt_s]), R[:1, joint - 1], roll_m_s) if rolls else None
+        hit = tuple(None if a is None else a[0] for a in contact_residuals(
+            np.array([joint]), np.array([measurement.weight]), measurement.huber_k, x[:1], x[1:],
+            None if Jx is None else Jx[:1], None if Jx is None else Jx[1:], roll))
+    e, J0, J1, J_roll = hit
     if jacobian:
         blocks = []
         for J in (J0, J1):
             blocks += _split_state(J, chain)
-        _fill(H, blocks + [J0[:, LENGTH_COLS] + J1[:, LENGTH_COLS]], 3)
+        _fill(H, blocks + [J0[:, LENGTH_COLS] + J1[:, LENGTH_COLS]] + ([J_roll] if rolls else []), 3)
     return e
 
 
-def contact_factor(k: int, foot: int, probability: float, config: GraphConfig, batch: BatchEvaluation | None = None
-                   ) -> gtsam.CustomFactor:
-    """Foot `foot` (0 right, 1 left) stays put from keyframe k to k + 1: n^f_{k+1} - n^f_k = 0 (3 rows).
+def contact_factor(k: int, foot: int, probability: float, config: GraphConfig, batch: BatchEvaluation | None = None,
+                   roll_dt_s: float = 0.0) -> gtsam.CustomFactor:
+    """Foot `foot` (0 right, 1 left) stays put from keyframe k to k + 1: n^f_{k+1} - n^f_k = 0 (3 rows); in
+    a heel roll with its velocity estimated (roll_dt_s > 0, the pair's duration) it moves as the roll does
+    (contact_residuals).
 
-    Information scales with the contact probability; keys: root and chain rotations of k, then of k + 1, L.
+    Information scales with the contact probability; keys: root and chain rotations of k, then of k + 1, L,
+    and ROLL_KEY in a roll.
     """
     joint = FEET[foot]
     chain = CHAINS[joint]
     keys = ([root_key(k)] + [rot_key(k, i) for i in chain] + [root_key(k + 1)] + [rot_key(k + 1, i) for i in chain]
-            + [LENGTHS_KEY])
+            + [LENGTHS_KEY] + ([ROLL_KEY] if roll_dt_s > 0 else []))
     weight = float(np.sqrt(config.contact_weight * probability) / config.contact_sigma_m)
-    measurement = ContactMeasurement(joint, weight, robust_k(config))
-    slot = None if batch is None else _Slot(batch, batch.add_contact(k, joint, weight, measurement.huber_k))
+    measurement = ContactMeasurement(joint, weight, robust_k(config), float(roll_dt_s))
+    slot = None if batch is None else _Slot(batch, batch.add_contact(k, joint, weight, measurement.huber_k,
+                                                                     measurement.roll_dt_s))
     return gtsam.CustomFactor(gtsam.noiseModel.Unit.Create(3), keys, partial(_contact_error, measurement, slot, k))
 
 
@@ -832,6 +902,11 @@ def _order2_error(measurement: KoopmanMeasurement, previous_steps: int, slot: _S
         blocks = _split_state(Jp) + _split_state(J0) + _split_state(J1)
         _fill(H, blocks + [Jp[:, LENGTH_COLS] + J0[:, LENGTH_COLS] + J1[:, LENGTH_COLS]], len(r))
     return r
+
+
+def roll_prior(sigma_m_s: float) -> gtsam.PriorFactorVector:
+    """The roll velocity's prior: v = 0 give or take sigma (a weak one: the near rolls set it)."""
+    return gtsam.PriorFactorVector(ROLL_KEY, np.zeros(2), gtsam.noiseModel.Isotropic.Sigma(2, float(sigma_m_s)))
 
 
 def progression_prior(sigma: float) -> gtsam.PriorFactorVector:

@@ -93,6 +93,8 @@ class GraphResult(_Frozen):
     """(K, 7) bool: depth samples the batch solver's gate dropped (None: no gate ran)."""
     progression_scale: float | None = None
     """The Koopman factors' estimated progression scale s (fusion.factors.progression_steps); None: none."""
+    roll_velocity_m_s: np.ndarray | None = None
+    """(2,) the heel rolls' estimated ankle velocity, forward and up (fusion.factors.ROLL_KEY); None: none."""
     segments: tuple[tuple[int, int], ...] = ()
     """Batch: the keyframe ranges [first, stop) solved apart when the check (check_cost_ratio) found the whole
     solution worse than its initial guess in view and the segments did better; () when solved as one."""
@@ -171,13 +173,15 @@ def single_threaded_blas():
 
 
 def _initial_values(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, ks,
-                    progression: bool) -> gtsam.Values:
+                    progression: bool, roll: bool = False) -> gtsam.Values:
     values = gtsam.Values()
     for k in ks:
         fa.insert_keyframe(values, k, root_m[k], R_world_link[k])
     values.insert(fa.LENGTHS_KEY, np.asarray(lengths_m, dtype=float))
     if progression:
         values.insert(fa.PROGRESSION_KEY, np.ones(1))
+    if roll:
+        values.insert(fa.ROLL_KEY, np.zeros(2))
     return values
 
 
@@ -190,6 +194,11 @@ def progression_used(config: GraphConfig, prior: MotionPrior | None) -> bool:
 
 def read_progression(values: gtsam.Values) -> float:
     return float(values.atVector(fa.PROGRESSION_KEY)[0])
+
+
+def read_roll(values: gtsam.Values) -> np.ndarray | None:
+    """The heel rolls' velocity (2,) (fusion.factors.ROLL_KEY), None where not estimated."""
+    return values.atVector(fa.ROLL_KEY) if values.exists(fa.ROLL_KEY) else None
 
 
 def calibrate_imus(inputs: FusionInputs, initial, config: GraphConfig) -> tuple[fa.ImuCalibration, ...]:
@@ -261,7 +270,7 @@ def imu_factors(imus: tuple[fa.ImuCalibration, ...], k: int, config: GraphConfig
 
 
 def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tuple[fa.ImuCalibration, ...],
-                     camera: fa.Camera, contact: np.ndarray | None,
+                     camera: fa.Camera, contact: ContactWeights | None,
                      batch: fa.BatchEvaluation | fa.WindowEvaluation | None = None,
                      pixel_sigma_scale: float = 1.0) -> list:
     """The factors that arrive with keyframe k: its camera factor, and the IMU and contact factors
@@ -281,10 +290,7 @@ def keyframe_factors(inputs: FusionInputs, k: int, config: GraphConfig, imus: tu
         return factors
     factors += imu_factors(imus, k, config)
     if config.use_contact and contact is not None:
-        for foot in range(2):
-            both = min(contact[k - 1, foot], contact[k, foot])
-            if both > 0:
-                factors.append(fa.contact_factor(k - 1, foot, float(both), config, batch))
+        factors += contact_pair_factors(contact, k, inputs.t_s, config, batch)
     return factors
 
 
@@ -301,18 +307,28 @@ BRIDGED_CONTACT_P = 0.9
 flicker just over contact_min_probability inside a swing (the foot at 1 m/s) is no contact to hold."""
 
 
+class ContactWeights(NamedTuple):
+    """The contact factors' weights per keyframe and foot, and where the heel rolls."""
+
+    weight: np.ndarray
+    """(K, 2)"""
+    rolling: np.ndarray
+    """(K, 2) bool: keyframes in the last contact_roll_s of a contact that ends."""
+
+
 def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, config: GraphConfig
-                    ) -> np.ndarray | None:
+                    ) -> ContactWeights | None:
     """The contact factors' weights (K, 2): P(contact) above contact_min_probability (else 0), held through
     breaks shorter than contact_min_swing_s (from the last keyframe in contact to the next) between two
     confident contacts (BRIDGED_CONTACT_P), and in the last contact_roll_s of each contact that ends, where
     the heel rolls off and the ankle (the skeleton's foot joint) moves forward and up, scaled to a sigma of
-    contact_roll_sigma_m instead of contact_sigma_m."""
+    contact_roll_sigma_m instead of contact_sigma_m; and those rolling keyframes."""
     if contact_probability is None:
         return None
     p = np.nan_to_num(np.asarray(contact_probability, dtype=float))
     on = p > config.contact_min_probability
     weight = np.where(on, p, 0.0)
+    rolling = np.zeros(p.shape, bool)
     if config.contact_min_swing_s > 0:
         for foot in range(p.shape[1]):
             contacts = true_runs(on[:, foot])
@@ -327,9 +343,27 @@ def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, con
         for foot in range(p.shape[1]):
             for a, b in true_runs(on[:, foot]):  # keyframes a .. b - 1 in contact
                 if b < len(p):  # one that lasts to the end has not ended
-                    rolling = t_s[a:b] > t_s[b - 1] - config.contact_roll_s + TIME_TOLERANCE_S
-                    weight[a:b, foot] = np.where(rolling, scale * weight[a:b, foot], weight[a:b, foot])
-    return weight
+                    rolling[a:b, foot] = t_s[a:b] > t_s[b - 1] - config.contact_roll_s + TIME_TOLERANCE_S
+                    weight[a:b, foot] = np.where(rolling[a:b, foot], scale * weight[a:b, foot], weight[a:b, foot])
+    return ContactWeights(weight, rolling)
+
+
+def roll_used(config: GraphConfig) -> bool:
+    """Whether the graph estimates the heel rolls' velocity (fusion.factors.ROLL_KEY)."""
+    return config.use_contact and config.contact_roll_s > 0 and config.contact_roll_speed_sigma_m_s > 0
+
+
+def contact_pair_factors(contact: ContactWeights, k: int, t_s: np.ndarray, config: GraphConfig,
+                         batch: fa.BatchEvaluation | fa.WindowEvaluation | None, first: int = 0) -> list:
+    """The contact factors from keyframe k - 1 to k, from the weights of keyframes first .. (`contact`)."""
+    factors = []
+    for foot in range(2):
+        both = min(contact.weight[k - 1 - first, foot], contact.weight[k - first, foot])
+        if both > 0:
+            rolls = roll_used(config) and contact.rolling[k - first, foot]
+            factors.append(fa.contact_factor(k - 1, foot, float(both), config, batch,
+                                             float(t_s[k] - t_s[k - 1]) if rolls else 0.0))
+    return factors
 
 
 def prior_factors(root_m: np.ndarray, R_world_link: np.ndarray, lengths_m: np.ndarray, ks, first: bool,
@@ -456,8 +490,8 @@ def marginal_covariances(linear: gtsam.GaussianFactorGraph, K: int) -> np.ndarra
 
     The information matrix H = A^T A (A: the whitened sparse Jacobian) is block-banded in keyframe order
     (factors span at most w neighbouring keyframes: blocks of w keyframes make it block-tridiagonal) with
-    a dense border: the lengths and the progression scale. The banded part B is factored once (block LDL^T),
-    its block diagonal inverted by the backward recursion Sigma_i = D_i^-1 + L_i^T Sigma_{i+1} L_i
+    a dense border: the lengths, the progression scale and the roll velocity. The banded part B is factored
+    once (block LDL^T), its block diagonal inverted by the backward recursion Sigma_i = D_i^-1 + L_i^T Sigma_{i+1} L_i
     (Takahashi), and the border enters through its Schur complement S = H_cc - C^T B^-1 C:
     cov = B^-1 + (B^-1 C) S^-1 (B^-1 C)^T, cov(., border) = -(B^-1 C) S^-1, cov(border) = S^-1.
     With a robust (Huber) loss these are the marginals of the reweighted linearisation GTSAM builds (each
@@ -469,19 +503,20 @@ def marginal_covariances(linear: gtsam.GaussianFactorGraph, K: int) -> np.ndarra
     triplets = linear.sparseJacobian_()
     rows, cols, vals = triplets[0].astype(int) - 1, triplets[1].astype(int) - 1, triplets[2]
     keys = sorted(linear.keys())  # sparseJacobian_'s columns: the keys in order, each its dimension
-    dims = {key: 3 for key in keys}
-    dims[fa.LENGTHS_KEY] = N_LINKS
-    if fa.PROGRESSION_KEY in dims:
-        dims[fa.PROGRESSION_KEY] = 1
-    n_border = sum(d for key, d in dims.items() if key in (fa.LENGTHS_KEY, fa.PROGRESSION_KEY))
+    border_dims = {key: d for key, d in ((fa.LENGTHS_KEY, N_LINKS), (fa.PROGRESSION_KEY, 1), (fa.ROLL_KEY, 2))
+                   if key in keys}
+    dims = {key: border_dims.get(key, 3) for key in keys}
+    n_border = sum(border_dims.values())
     n_state = K * KEYFRAME_DIM
-    where = {}  # key -> first column in keyframe order (k: root, rotations), then L, then s
+    where = {}  # key -> first column in keyframe order (k: root, rotations), then L, s and v
     for k in range(K):
         for i, key in enumerate(fa.keyframe_keys(k)):
             where[key] = k * KEYFRAME_DIM + 3 * i
-    where[fa.LENGTHS_KEY] = n_state
-    where[fa.PROGRESSION_KEY] = n_state + N_LINKS
-    if len(keys) != 7 * K + (n_border > N_LINKS) + 1 or fa.LENGTHS_KEY not in dims:
+    start = n_state
+    for key, d in border_dims.items():
+        where[key] = start
+        start += d
+    if len(keys) != 7 * K + len(border_dims) or fa.LENGTHS_KEY not in dims:
         raise ValueError(f"marginal_covariances: the graph has {len(keys)} variables, not those of {K} keyframes")
     column = np.empty(sum(dims[key] for key in keys), int)
     start = 0
@@ -637,6 +672,10 @@ class _Problem:
         if self.progression:
             self.static.add(fa.progression_prior(config.koopman_progression_sigma))
             self.native_static.add(fa.progression_prior(config.koopman_progression_sigma))
+        self.roll = roll_used(config) and contact is not None
+        if self.roll:
+            self.static.add(fa.roll_prior(config.contact_roll_speed_sigma_m_s))
+            self.native_static.add(fa.roll_prior(config.contact_roll_speed_sigma_m_s))
         self.ordering = gtsam.Ordering()
         dims = {}
         for k in range(K):
@@ -648,6 +687,9 @@ class _Problem:
         if self.progression:
             self.ordering.push_back(fa.PROGRESSION_KEY)
             dims[fa.PROGRESSION_KEY] = 1
+        if self.roll:
+            self.ordering.push_back(fa.ROLL_KEY)
+            dims[fa.ROLL_KEY] = 2
         self.damping = _Damping(dims)
         self.graph = self._assemble()
 
@@ -699,7 +741,8 @@ class _Problem:
         """graph.linearize (jacobian) or graph.error at values (whose arrays `state` mirrors, when given),
         the custom factors batched: their error is summed from the batch, the built-in factors' by gtsam."""
         self.batch.evaluate(*(read_estimate(values, range(self.K)) if state is None else state), jacobian,
-                            read_progression(values) if self.progression else None)
+                            read_progression(values) if self.progression else None,
+                            read_roll(values) if self.roll else None)
         try:
             if jacobian:
                 return self.graph.linearize(values)
@@ -730,14 +773,14 @@ def _retract(values: gtsam.Values, state: tuple, delta: gtsam.VectorValues, K: i
     """values.retract(delta), and the same step on the arrays (root, R, L) that mirror values.
 
     The VectorValues stacks its keys in key order: L ('l'), the roots ('n'), the rotations ('r', keyframe
-    by keyframe), which the arrays follow, and the progression scale ('s') when there is one; a check on
-    two roots falls back to reading the values.
+    by keyframe), which the arrays follow, then the progression scale ('s') and the roll velocity ('v') when
+    there are; a check on two roots falls back to reading the values.
     """
     new = values.retract(delta)
     v = delta.vector()
     root, R, L = state
     n_state = N_LINKS + 3 * K + 3 * N_LINKS * K
-    if v.size == n_state + int(new.exists(fa.PROGRESSION_KEY)):
+    if v.size == n_state + int(new.exists(fa.PROGRESSION_KEY)) + 2 * int(new.exists(fa.ROLL_KEY)):
         L = L + v[:N_LINKS]
         root = root + v[N_LINKS:N_LINKS + 3 * K].reshape(K, 3)
         R = R @ so3_exp(v[N_LINKS + 3 * K:n_state].reshape(K, N_LINKS, 3))
@@ -883,7 +926,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
         if problem.koopman:
             activity = classify(root0, R0, L0)
             problem.set_activities(activity)
-        values = _initial_values(root0, R0, L0, range(K), problem.progression)
+        values = _initial_values(root0, R0, L0, range(K), problem.progression, problem.roll)
         timings["build"] = time.perf_counter() - t
 
         def relabel(state: tuple) -> bool:
@@ -953,6 +996,7 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
                 log.warning("batch graph: %s", notes[-1])
             timings["marginals"] = time.perf_counter() - t
         scale = read_progression(values) if problem.progression else None
+        roll = read_roll(values)
         worse = np.zeros(K, bool)
         if config.check_cost_ratio > 0 and problem.batch.measurement is not None:
             t = time.perf_counter()
@@ -961,14 +1005,16 @@ def solve_batch(inputs: FusionInputs, initial, config: GraphConfig, prior: Motio
             worse = worse_stretches(cost, initial_cost, inputs.t_s, config)
             timings["check"] = time.perf_counter() - t
     timings["total"] = time.perf_counter() - start
-    log.info("batch graph: %d keyframes, %d iterations, error %.6g -> %.6g in %.2f s%s", K, iterations,
-             initial_error, error, timings["total"], "" if scale is None else f", progression scale {scale:.3f}")
+    log.info("batch graph: %d keyframes, %d iterations, error %.6g -> %.6g in %.2f s%s%s", K, iterations,
+             initial_error, error, timings["total"], "" if scale is None else f", progression scale {scale:.3f}",
+             "" if roll is None else f", heel roll {roll[0]:.2f} m/s forward, {roll[1]:.2f} up")
     result = GraphResult(
         t_s=inputs.t_s.copy(), root_m=root, R_world_link=R, lengths_m=L, joints_m=forward_kinematics(root, R, L),
         joint_sigma_m=sigma, joint_cov_m2=joint_cov, activity=np.asarray(activity, dtype=int), imu=imus,
         iterations=iterations,
         initial_error=float(initial_error), final_error=float(error), converged=converged, mode="batch",
-        timings_s=timings, depth_rejected=rejected, progression_scale=scale, notes=tuple(notes),
+        timings_s=timings, depth_rejected=rejected, progression_scale=scale, roll_velocity_m_s=roll,
+        notes=tuple(notes),
     )
     if not worse.any():
         return result
@@ -993,9 +1039,11 @@ def _recalibrate_unfit(inputs: FusionInputs, values: gtsam.Values, imus: tuple[f
         f"{c.sensor} residual {c.residual_rad:.2f} rad" for c in imus if c.sensor in unfit))
     kept = tuple(c for c in imus if c.sensor not in dropped)
     problem.set_imus(kept)
-    restart = _initial_values(root, R, values.atVector(fa.LENGTHS_KEY), range(K), problem.progression)
+    restart = _initial_values(root, R, values.atVector(fa.LENGTHS_KEY), range(K), problem.progression, problem.roll)
     if problem.progression:
         restart.update(fa.PROGRESSION_KEY, values.atVector(fa.PROGRESSION_KEY))
+    if problem.roll:
+        restart.update(fa.ROLL_KEY, values.atVector(fa.ROLL_KEY))
     note = None
     if dropped:
         note = f"IMU {', '.join(dropped)} left out: its mounting fits neither the initial guess nor the solution"
@@ -1190,6 +1238,7 @@ class FixedLagGraph:
         self.koopman = config.use_koopman and prior is not None
         self.order = prior_order(prior) if self.koopman else 1
         self.progression = progression_used(config, prior)
+        self.roll = False  # set at keyframe 0: whether the heel rolls' velocity is estimated
         # iSAM2 has no damping: the anchors hold the tilts as tightly as the twists (a far keyframe's tilt
         # towards the camera is barely observed, and an undamped step along it runs away).
         self.anchor_config = replace(config, rotation_anchor_tilt_sigma_rad=config.rotation_anchor_sigma_rad)
@@ -1249,6 +1298,10 @@ class FixedLagGraph:
             if self.progression:
                 new_values.insert(fa.PROGRESSION_KEY, np.ones(1))
                 factors.append(fa.progression_prior(config.koopman_progression_sigma))
+            self.roll = roll_used(config) and inputs.contact_probability is not None
+            if self.roll:
+                new_values.insert(fa.ROLL_KEY, np.zeros(2))
+                factors.append(fa.roll_prior(config.contact_roll_speed_sigma_m_s))
         self.timings["build"] += time.perf_counter() - t
         self.activity = _grown(self.activity, k + 1)
         self.activity[k] = -1
@@ -1264,6 +1317,8 @@ class FixedLagGraph:
         stamps[fa.LENGTHS_KEY] = float(k)
         if self.progression:
             stamps[fa.PROGRESSION_KEY] = float(k)
+        if self.roll:
+            stamps[fa.ROLL_KEY] = float(k)
         self._update(k, factors, new_values, stamps)
         self.inputs = inputs
         self.next = k + 1
@@ -1319,11 +1374,7 @@ class FixedLagGraph:
         first = max(0, k - CONTACT_SPAN_WINDOWS * self.window)  # before every keyframe not yet settled
         weights = contact_weights(inputs.contact_probability[first:k + 1], t_s[first:k + 1], self.config)
         while settled(self.contact_next):
-            j = self.contact_next
-            for foot in range(2):
-                both = min(weights[j - 1 - first, foot], weights[j - first, foot])
-                if both > 0:
-                    factors.append(fa.contact_factor(j - 1, foot, float(both), self.config, self.rows))
+            factors += contact_pair_factors(weights, self.contact_next, t_s, self.config, self.rows, first)
             self.contact_next += 1
         return factors
 
@@ -1376,6 +1427,10 @@ class FixedLagGraph:
     def progression_scale(self) -> float | None:
         return read_progression(self.estimate) if self.progression else None
 
+    @property
+    def roll_velocity_m_s(self) -> np.ndarray | None:
+        return read_roll(self.estimate)
+
     def error(self) -> float:
         """The graph error of the smoother's factors (the marginalised keyframes' linear factor included)."""
         return float(self.smoother.getFactors().error(self.estimate))
@@ -1421,7 +1476,7 @@ def solve_fixed_lag(inputs: FusionInputs, initial, config: GraphConfig, prior: M
         t_s=inputs.t_s.copy(), root_m=root_out, R_world_link=R_out, lengths_m=L,
         joints_m=forward_kinematics(root_out, R_out, L), joint_sigma_m=sigma_out, activity=lag.activity[:K].copy(),
         imu=imus, iterations=K, initial_error=float("nan"), final_error=final_error, converged=True,
-        mode="fixed_lag", timings_s=timings, progression_scale=scale,
+        mode="fixed_lag", timings_s=timings, progression_scale=scale, roll_velocity_m_s=lag.roll_velocity_m_s,
     )
 
 

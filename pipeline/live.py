@@ -486,7 +486,8 @@ class LiveEngine:
                             joints_m=np.stack([self.left_joints[k] for k in ks]), joint_sigma_m=sigma,
                             activity=lag.activity[:K].copy(), imu=self.graph_imus, iterations=K,
                             initial_error=float("nan"), final_error=lag.error(), converged=True, mode="fixed_lag",
-                            timings_s=dict(lag.timings), progression_scale=lag.progression_scale)
+                            timings_s=dict(lag.timings), progression_scale=lag.progression_scale,
+                            roll_velocity_m_s=lag.roll_velocity_m_s)
         g = self.guesses
         guess = _Guess(_cat([x.t_s for x in g]), _cat([x.root_m for x in g]), _cat([x.R_world_link for x in g]),
                        g[0].lengths_m, _cat([x.joints_m for x in g]), _cat([x.joint_sigma_m for x in g]))

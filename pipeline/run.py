@@ -310,7 +310,9 @@ def graph_arrays(result) -> tuple[dict, dict]:
         arrays["joint_cov_m2"] = result.joint_cov_m2
     header |= {"iterations": result.iterations, "final_error": result.final_error,
                "converged": result.converged, "timings_s": result.timings_s,
-               "progression_scale": result.progression_scale, "notes": list(result.notes),
+               "progression_scale": result.progression_scale,
+               "roll_velocity_m_s": None if result.roll_velocity_m_s is None else result.roll_velocity_m_s.tolist(),
+               "notes": list(result.notes),
                "segments": [list(b) for b in result.segments], "imus": imu_calibrations(result.imu)}
     return arrays, header
 

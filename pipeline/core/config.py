@@ -764,10 +764,18 @@ class GraphConfig:
     contact_roll_s: NonNegative = 0.2
     """In the last this many seconds of each contact the heel rolls off before toe-off, and the ankle, the
     skeleton's foot joint, moves forward and up with the toes still down (terminal stance and pre-swing,
-    ~0.2 s at a normal pace): there its contact factors have contact_roll_sigma_m ... (0: contact_sigma_m
-    throughout)."""
-    contact_roll_sigma_m: Positive = 0.05
-    """... about twice the ankle's largest step between keyframes while it rolls (~2.4 cm at 30 Hz)."""
+    ~0.2 s at a normal pace): there its contact factors predict that motion (contact_roll_speed_sigma_m_s)
+    with contact_roll_sigma_m ... (0: contact_sigma_m throughout)."""
+    contact_roll_sigma_m: Positive = 0.01
+    """... per keyframe pair. With the roll's velocity estimated this is the ankle's departure from it (at
+    0.05 the rolls took up what the legs' short steps missed, and past 12 m the walk came out too near by a
+    centimetre or two per step); without it, set about twice the ankle's largest step between keyframes
+    while it rolls (0.05: ~2.4 cm at 30 Hz)."""
+    contact_roll_speed_sigma_m_s: NonNegative = 1.0
+    """The heel rolls' ankle velocity (forward along the stance shank's heading, up; one per recording,
+    fusion.factors.ROLL_KEY) is estimated with this prior sigma about 0 (m/s): near the camera the image and
+    depth see the rolls, and far from it they carry the steps. 0: not estimated, the rolling ankle held
+    still with contact_roll_sigma_m."""
     koopman_sigma_m: Positive = 0.03
     """Sigma of the Koopman prediction residual, per joint coordinate."""
     min_transition_s: NonNegative = 0.4

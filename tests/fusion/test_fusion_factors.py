@@ -153,6 +153,27 @@ def test_contact_factor(walk, jac, foot):
     jac.assert_match(factor, moved)
 
 
+@pytest.mark.parametrize("foot", [0, 1])
+def test_contact_factor_in_a_heel_roll(walk, jac, foot):
+    """In a heel roll the ankle moves dt (v[0] h + v[1] e_z), h the stance shank's horizontal heading: zero
+    there, not where it stays put; the Jacobians (the shank's rotation turns h; the roll velocity's
+    columns) match the numerical ones."""
+    _, truth = walk
+    dt, v = 1 / 30, np.array([0.25, 0.45])
+    joint = (3, 6)[foot]
+    heading = truth.R_world_link[0, joint - 1][:, 1] * [1, 1, 0]
+    assert np.linalg.norm(heading) > 0.9  # the shank is near vertical: its y axis points forward
+    motion = dt * (v[0] * heading / np.linalg.norm(heading) + v[1] * np.array([0.0, 0.0, 1.0]))
+    values = truth_values(truth, ks=(0,))
+    fa.insert_keyframe(values, 1, truth.joints_m[0, 0] + motion, truth.R_world_link[0])  # the ankle rolled
+    values.insert(fa.ROLL_KEY, v)
+    factor = fa.contact_factor(0, foot, 0.8, CONFIG, roll_dt_s=dt)
+    assert fa.ROLL_KEY in factor.keys() and fa.ROLL_KEY not in fa.contact_factor(0, foot, 0.8, CONFIG).keys()
+    check_three_ways(jac, factor, values, np.random.default_rng(12 + foot))
+    assert fa.contact_factor(0, foot, 0.8, CONFIG).error(values) > 1.0  # held still, the roll is an error
+    jac.assert_match(factor, jac.perturb(values, np.random.default_rng(7), 0.2))  # in the Huber tail
+
+
 def test_koopman_factor_with_a_centred_linear_prior(walk, jac):
     """A random linear map made exact on the true pair: zero at truth, and a non-trivial chain rule."""
     _, truth = walk
@@ -513,19 +534,27 @@ def test_batch_evaluation_hands_gtsam_the_same_rows(sim):
         (fa.camera_factor(2, measurement, camera, batch), fa.camera_factor(2, measurement.at(2), camera)),
         (fa.koopman_factor(3, prior, 0, CONFIG, batch, 2), fa.koopman_factor(3, prior, 0, CONFIG, steps=2)),
         (fa.contact_factor(1, 1, 0.7, CONFIG, batch), fa.contact_factor(1, 1, 0.7, CONFIG)),
+        (fa.contact_factor(3, 0, 0.9, CONFIG, batch, 0.05), fa.contact_factor(3, 0, 0.9, CONFIG, roll_dt_s=0.05)),
     ]
     values = jac_values = truth_values(truth, ks=range(6), progression=1.2)
+    values.insert(fa.ROLL_KEY, np.array([0.3, 0.5]))
     moved = gtsam.Values(values)
     moved.update(fa.root_key(2), values.atPoint3(fa.root_key(2)) + 0.01)
     rescaled = gtsam.Values(values)
     rescaled.update(fa.PROGRESSION_KEY, np.array([1.1]))
     from fusion.graph import read_estimate
 
-    batch.evaluate(*read_estimate(values, range(6)), jacobian=True, scale=1.2)
+    batch.evaluate(*read_estimate(values, range(6)), jacobian=True, scale=1.2, roll_m_s=np.array([0.3, 0.5]))
+    roots = ((3, values.atPoint3(fa.root_key(3))), (4, values.atPoint3(fa.root_key(4))))
+    assert batch.lookup("contact", 1, roots, True, roll=(0.3, 0.5)) is not None
+    assert batch.lookup("contact", 1, roots, True, roll=(0.3, 0.4)) is None
     assert batch.lookup("koopman", 3, ((3, values.atPoint3(fa.root_key(3))),), True, 1.2) is not None
     assert batch.lookup("koopman", 3, ((3, values.atPoint3(fa.root_key(3))),), True, 1.1) is None
     assert batch.lookup("camera", 2, ((2, values.atPoint3(fa.root_key(2))),), True) is not None  # has no scale
     np.testing.assert_allclose(pairs[1][0].error(rescaled), pairs[1][1].error(rescaled), rtol=1e-12)
+    rerolled = gtsam.Values(values)
+    rerolled.update(fa.ROLL_KEY, np.array([0.3, 0.4]))
+    np.testing.assert_allclose(pairs[3][0].error(rerolled), pairs[3][1].error(rerolled), rtol=1e-12)
     for cached, direct in pairs:
         A1, b1 = cached.linearize(jac_values).jacobian()
         A2, b2 = direct.linearize(jac_values).jacobian()

@@ -383,12 +383,13 @@ def test_fixed_lag_contacts_are_weighed_as_the_batch_weighs_them(walk, monkeypat
     slid back at each contact's end (BENCHMARKS.md, Far range)."""
     inputs, truth, ekf, prior = walk
     config = replace(CONFIG, fixed_lag_keyframes=20)
-    weights = gr.contact_weights(inputs.contact_probability, inputs.t_s, config)
+    weights, rolling = gr.contact_weights(inputs.contact_probability, inputs.t_s, config)
     expected = sorted((j - 1, foot, min(weights[j - 1, foot], weights[j, foot])) for j in range(1, inputs.n_keyframes)
                       for foot in range(2) if min(weights[j - 1, foot], weights[j, foot]) > 0)
     rolled = weights < np.where(inputs.contact_probability > config.contact_min_probability,
                                 inputs.contact_probability, 0.0)
     assert rolled.sum() >= 4, rolled.sum()  # the walk has contacts that end, and their heels roll
+    assert np.array_equal(rolled, rolling)
     added = []
 
     def spy(k, foot, probability, *args, **kwargs):
@@ -497,8 +498,8 @@ def test_joint_sigmas_from_marginals(sim):
 @pytest.mark.parametrize("order", [1, 2])
 def test_marginal_covariances_equal_gtsam_marginals(walk, order):
     """The block-banded selected inverse equals gtsam.Marginals' joint marginals (keyframe state and lengths)
-    on the linearised graph: one-keyframe factors with the progression scale (order 1), and two-keyframe
-    blocks (order 2, the constant-velocity prior)."""
+    on the linearised graph, whose border holds the heel rolls' velocity: one-keyframe factors with the
+    progression scale (order 1), and two-keyframe blocks (order 2, the constant-velocity prior)."""
     import gtsam
 
     from fusion.prior import ConstantVelocityPrior
@@ -512,8 +513,10 @@ def test_marginal_covariances_equal_gtsam_marginals(walk, order):
                                        CONFIG))
     problem.set_activities(np.zeros(K, int))
     assert problem.progression == (order == 1)
+    assert problem.roll and any(fa.ROLL_KEY in problem.graph.at(i).keys() for i in range(problem.graph.size()))
     values = gr._initial_values(truth.joints_m[:K, 0], truth.R_world_link[:K], ekf.lengths_m, range(K),
-                                problem.progression)
+                                problem.progression, problem.roll)
+    values.update(fa.ROLL_KEY, np.array([0.2, 0.4]))
     linear = problem.evaluate(values, True)
     cov = gr.marginal_covariances(linear, K)
     marginals = gtsam.Marginals(linear, values)
@@ -532,7 +535,7 @@ def test_marginal_covariances_raise_on_a_singular_graph(walk):
     inputs = inputs.subset(0, 5)
     config = replace(CONFIG, rotation_anchor_sigma_rad=0.0)
     problem = gr._Problem(inputs, (ekf.root_m[:5], ekf.R_world_link[:5], ekf.lengths_m), config, None)
-    values = gr._initial_values(ekf.root_m[:5], ekf.R_world_link[:5], ekf.lengths_m, range(5), False)
+    values = gr._initial_values(ekf.root_m[:5], ekf.R_world_link[:5], ekf.lengths_m, range(5), False, problem.roll)
     with pytest.raises(np.linalg.LinAlgError):
         gr.marginal_covariances(problem.evaluate(values, True), 5)
 
@@ -557,8 +560,9 @@ def test_batched_error_equals_the_graph_error(walk):
     problem.set_imus(gr.calibrate_imus(inputs, ekf, CONFIG))
     problem.set_activities(np.zeros(inputs.n_keyframes, int))
     values = gr._initial_values(ekf.root_m, ekf.R_world_link, ekf.lengths_m, range(inputs.n_keyframes),
-                                problem.progression)
-    assert problem.progression
+                                problem.progression, problem.roll)
+    assert problem.progression and problem.roll
+    values.update(fa.ROLL_KEY, np.array([0.2, 0.4]))
     values.update(fa.PROGRESSION_KEY, np.array([1.2]))  # the factors' scale, and its prior, off their start
     assert problem.evaluate(values, False) == pytest.approx(problem.graph.error(values), rel=1e-12)
 
@@ -570,10 +574,10 @@ def test_the_heel_roll_weighs_less(sim):
     moves at walking pace where it is cut. Below contact_min_probability: no factor."""
     inputs, truth = sim.simulate()
     p = inputs.contact_probability
-    weight = gr.contact_weights(p, inputs.t_s, CONFIG)
+    weight, rolling = gr.contact_weights(p, inputs.t_s, CONFIG)
     contact = p > CONFIG.contact_min_probability
     assert np.all(weight[~contact] == 0.0)
-    rolling = contact & (weight < p)
+    assert np.array_equal(rolling, contact & (weight < p))
     scale = (CONFIG.contact_sigma_m / CONFIG.contact_roll_sigma_m) ** 2
     np.testing.assert_allclose(weight[rolling], p[rolling] * scale)
     assert np.array_equal(weight[contact & ~rolling], p[contact & ~rolling])
@@ -587,7 +591,7 @@ def test_the_heel_roll_weighs_less(sim):
     held = contact[1:] & contact[:-1]  # the steps a contact factor spans
     assert np.median(speed[held & ~rolling[1:]]) < 0.02 and np.median(speed[held & rolling[1:]]) > 0.3
     whole = gr.contact_weights(p, inputs.t_s, replace(CONFIG, contact_roll_s=0.0))
-    assert np.array_equal(whole, np.where(contact, p, 0.0))
+    assert np.array_equal(whole.weight, np.where(contact, p, 0.0)) and not whole.rolling.any()
 
 
 def test_a_short_break_in_a_contact_is_no_swing():
@@ -604,14 +608,15 @@ def test_a_short_break_in_a_contact_is_no_swing():
     p[20:30, 1] = [0.7, 0.45, 0.45, 0.53, 0.3, 0.1, 0.1, 0.1, 0.1, 0.1]  # a swing whose P flickers at its start
     p[37:, 1] = 0.1  # to the end
     config = replace(CONFIG, contact_roll_s=0.0)
-    weight = gr.contact_weights(p, t, config)
+    weight = gr.contact_weights(p, t, config).weight
     np.testing.assert_array_equal(weight[10:12, 0], 0.7)
     assert np.all(weight[20:30, 0] == 0.0) and np.all(weight[:2, 1] == 0.0) and np.all(weight[37:, 1] == 0.0)
     np.testing.assert_array_equal(weight[20:30, 1], np.where(p[20:30, 1] > 0.5, p[20:30, 1], 0.0))
-    off = gr.contact_weights(p, t, replace(config, contact_min_swing_s=0.0))
+    off = gr.contact_weights(p, t, replace(config, contact_min_swing_s=0.0)).weight
     np.testing.assert_array_equal(off, np.where(p > config.contact_min_probability, p, 0.0))
-    rolled = gr.contact_weights(p, t, CONFIG)  # one contact: its heel rolls off before the swing alone
-    assert rolled[9, 0] == 0.95 and rolled[11, 0] == 0.7 and np.all(rolled[14:20, 0] < 0.1)
+    rolled, rolling = gr.contact_weights(p, t, CONFIG)  # one contact: its heel rolls off before the swing alone
+    assert rolled[9, 0] == 0.95 and rolled[11, 0] == 0.7 and np.all(rolled[14:20, 0] < 0.9)
+    assert np.array_equal(np.flatnonzero(rolling[:, 0]), np.arange(14, 20))
 
 
 def test_a_missed_contact_lets_no_far_stance_foot_slide(far_walk, walk):
@@ -650,6 +655,34 @@ def test_loosening_the_heel_roll_keeps_the_far_walk_at_its_distance(far_walk, wa
 
     rolled, held = far_bias_m(CONFIG), far_bias_m(replace(CONFIG, contact_roll_s=0.0))
     assert held < -0.1 and abs(rolled) < 0.85 * abs(held)  # -0.26 against -0.33 m with this test prior
+
+
+def test_the_heel_rolls_velocity_is_estimated(far_walk, walk):
+    """The heel rolls' ankle velocity (fusion.factors.ROLL_KEY, one per recording): the batch and the fixed
+    lag estimate it near the truth's mean over the rolling keyframe pairs (here 0.23 m/s forward, 0.42 up;
+    the legs' lengths, from an image, take up some of the rise), and past 12 m, where the rolls carry the
+    steps, the walk comes out nearer its distance than with the rolling ankle held still."""
+    inputs, truth, ekf, far = far_walk
+    contact = gr.contact_weights(inputs.contact_probability, inputs.t_s, CONFIG)
+    steps = []
+    for foot, joint in enumerate((3, 6)):
+        for k in np.flatnonzero((contact.weight[:-1, foot] > 0) & (contact.weight[1:, foot] > 0)
+                                & contact.rolling[1:, foot]) + 1:
+            step = (truth.joints_m[k, joint] - truth.joints_m[k - 1, joint]) / (inputs.t_s[k] - inputs.t_s[k - 1])
+            heading = truth.R_world_link[k - 1, joint - 1][:, 1] * [1, 1, 0]
+            steps.append([step @ heading / np.linalg.norm(heading), step[2]])
+    true_m_s = np.mean(steps, axis=0)
+    assert len(steps) > 50 and np.all(true_m_s > 0.15)
+    camera = lambda joints: inputs.camera_pose.to_camera(joints.mean(axis=1))[:, 2]  # noqa: E731
+    batch = gr.solve_batch(inputs, ekf, CONFIG, prior=walk[3])
+    lag = gr.solve_fixed_lag(inputs, ekf, CONFIG, prior=walk[3])
+    for result in (batch, lag):
+        forward, up = result.roll_velocity_m_s
+        assert abs(forward - true_m_s[0]) < 0.05 and 0.5 * true_m_s[1] < up < 1.1 * true_m_s[1]
+    held = gr.solve_batch(inputs, ekf, replace(CONFIG, contact_roll_speed_sigma_m_s=0.0), prior=walk[3])
+    assert held.roll_velocity_m_s is None
+    bias = [np.mean(camera(r.joints_m)[far] - camera(truth.joints_m)[far]) for r in (batch, held)]
+    assert abs(bias[0]) < 0.85 * abs(bias[1])  # -0.54 against -0.69 m with this test prior
 
 
 def test_planted_feet_stay_put_past_the_depth(far_walk):
