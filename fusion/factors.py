@@ -418,6 +418,7 @@ class RollMotion(NamedTuple):
 _E_Y_HAT = np.array([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]])
 """hat(e_y): d(R e_y) / d theta = -R hat(e_y) for R exp(theta)."""
 _HORIZONTAL = np.array([1.0, 1.0, 0.0])
+_ROTATION_START = np.array([rotation_cols(i).start for i in range(N_LINKS)])
 
 
 def contact_residuals(joint: np.ndarray, weight: np.ndarray, huber_k: float, x0: np.ndarray, x1: np.ndarray,
@@ -453,7 +454,7 @@ def contact_residuals(joint: np.ndarray, weight: np.ndarray, huber_k: float, x0:
         J_roll = -scale @ directions
         d_heading = ((np.eye(3) - heading[:, :, None] * heading[:, None, :]) / norm[:, None, None] * _HORIZONTAL
                      ) @ (-roll.R_shank @ _E_Y_HAT)  # (C, 3, 3): d h / d theta of the shank
-        shank_cols = np.stack([rotation_cols(j - 1).start + np.arange(3) for j in joint])  # link j - 1 ends at j
+        shank_cols = _ROTATION_START[joint - 1][:, None] + np.arange(3)  # link j - 1 ends at joint j
         J0[c[:, None, None], np.arange(3)[None, :, None], shank_cols[:, None, :]] -= scale @ (
             (roll.dt_s * roll.velocity_m_s[0])[:, None, None] * d_heading)
     return e, J0, scale @ J1x[c[:, None], rows], J_roll

@@ -300,8 +300,6 @@ def person_depth(camera: fa.Camera, root_m: np.ndarray) -> np.ndarray:
     return camera.pose.to_camera(np.asarray(root_m, dtype=float))[..., 2]
 
 
-TIME_TOLERANCE_S = fa.TIME_TOLERANCE_S
-
 BRIDGED_CONTACT_P = 0.9
 """contact_weights holds a short break only between two contacts that each reach this P somewhere: a
 flicker just over contact_min_probability inside a swing (the foot at 1 m/s) is no contact to hold."""
@@ -335,7 +333,7 @@ def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, con
             for before, after in zip(contacts[:-1], contacts[1:]):
                 a, b = before[1], after[0]  # the break: keyframes a .. b - 1
                 confident = min(p[slice(*before), foot].max(), p[slice(*after), foot].max()) >= BRIDGED_CONTACT_P
-                if confident and t_s[b] - t_s[a - 1] < config.contact_min_swing_s - TIME_TOLERANCE_S:
+                if confident and t_s[b] - t_s[a - 1] < config.contact_min_swing_s - fa.TIME_TOLERANCE_S:
                     on[a:b, foot] = True
                     weight[a:b, foot] = min(p[a - 1, foot], p[b, foot])
     if config.contact_roll_s > 0:
@@ -343,7 +341,7 @@ def contact_weights(contact_probability: np.ndarray | None, t_s: np.ndarray, con
         for foot in range(p.shape[1]):
             for a, b in true_runs(on[:, foot]):  # keyframes a .. b - 1 in contact
                 if b < len(p):  # one that lasts to the end has not ended
-                    rolling[a:b, foot] = t_s[a:b] > t_s[b - 1] - config.contact_roll_s + TIME_TOLERANCE_S
+                    rolling[a:b, foot] = t_s[a:b] > t_s[b - 1] - config.contact_roll_s + fa.TIME_TOLERANCE_S
                     weight[a:b, foot] = np.where(rolling[a:b, foot], scale * weight[a:b, foot], weight[a:b, foot])
     return ContactWeights(weight, rolling)
 

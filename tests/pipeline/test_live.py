@@ -145,7 +145,7 @@ def test_a_camera_file_plays_back_as_its_recording_folder(walk, played):
                 assert np.allclose(a[name], b[name], rtol=0.0, atol=1e-9, equal_nan=True), (stage, name)
             else:
                 assert np.array_equal(a[name], b[name]), (stage, name)
-    # and estimated the same: durations compared with a limit do not hang on those last bits (graph.TIME_TOLERANCE_S)
+    # and estimated the same: durations compared with a limit do not hang on those last bits (factors.TIME_TOLERANCE_S)
     assert np.allclose(_joints(bag), _joints(png), rtol=0.0, atol=1e-6)
 
 
